@@ -1,0 +1,20 @@
+"""The converter registry: source name -> converter module (see handdata/converter.py for the protocol)."""
+
+from __future__ import annotations
+
+from types import ModuleType
+
+from handdata.converters import arctic
+from handdata.errors import HanddataError
+
+CONVERTERS: dict[str, ModuleType] = {
+    arctic.DATASET: arctic,
+}
+
+
+def get(name: str) -> ModuleType:
+    """The converter for `name`; a miss lists the known names."""
+    try:
+        return CONVERTERS[name]
+    except KeyError:
+        raise HanddataError(None, None, f"unknown source {name!r}; known sources: {', '.join(CONVERTERS)}") from None

@@ -1,0 +1,74 @@
+"""Bad input and the error policy: HanddataError, and the per-run context that applies --on-error.
+
+The contract, once for every stage (as webdataset's handlers): code that meets bad input in one item (a frame,
+an image) builds a HanddataError naming the file, the item and what was expected, and hands it to
+`Context.error`. Under `fail` that raises; under `skip` it is recorded and the caller drops that item and goes
+on. An error raised directly (not through the context) is fatal for the unit, or for the run when it comes
+from discovery. Expected gaps that are not errors (an ARCTIC image with no GT row) are counted with
+`Context.skip`, so that nothing is dropped without a number in the manifest.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+
+
+class HanddataError(Exception):
+    """Bad input: which file, which item in it (may be None), and what was wrong."""
+
+    def __init__(self, path: str | Path | None, item: object, reason: str):
+        self.path = str(path) if path is not None else None
+        self.item = None if item is None else str(item)
+        self.reason = reason
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        parts = [p for p in (self.path, self.item) if p]
+        return ": ".join(parts + [self.reason])
+
+    def __reduce__(self):  # keep the three fields across process boundaries
+        return (HanddataError, (self.path, self.item, self.reason))
+
+    def record(self, unit: str | None) -> dict:
+        """The manifest's `errors` entry."""
+        return {"unit": unit, "file": self.path, "item": self.item, "reason": self.reason}
+
+
+class OnError(str, Enum):
+    fail = "fail"
+    skip = "skip"
+
+
+class ImageMode(str, Enum):
+    embed = "embed"
+    reference = "reference"
+
+
+@dataclass
+class Context:
+    """What a converter needs from the runner besides its options: the error policy, the image mode, and a
+    scratch folder where discovery may leave per-unit extracts of monolithic source files."""
+
+    on_error: OnError = OnError.fail
+    images: ImageMode = ImageMode.embed
+    scratch: Path | None = None
+    unit: str | None = None
+    errors: list[dict] = field(default_factory=list)
+    skipped: Counter = field(default_factory=Counter)
+
+    def error(self, exc: HanddataError, unit: str | None = None) -> None:
+        """Raise under `fail`; record and return under `skip` (the caller then drops the item or unit)."""
+        if self.on_error is OnError.fail:
+            raise exc
+        self.errors.append(exc.record(unit or self.unit))
+        self.skipped["error"] += 1
+
+    def skip(self, reason: str, n: int = 1) -> None:
+        """Count `n` items left out for an expected reason (not an error)."""
+        self.skipped[reason] += n
+
+    def for_unit(self, unit: str) -> "Context":
+        return Context(self.on_error, self.images, self.scratch, unit)

@@ -1,0 +1,75 @@
+"""Camera geometry: pinhole projection, intrinsics under resizing and cropping, boxes from joints.
+
+Conventions (formats/joints.md): OpenCV camera axes (x right, y down, z forward); 3D in metres;
+`u = fx * X / Z + cx`, pixel centres on integers (as `K @ X` gives); intrinsics as (fx, fy, cx, cy) in pixels
+of the image they belong to.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def intrinsics_from_matrix(K: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) camera matrices -> (..., 4) fx, fy, cx, cy. Skew must be zero (all sources here)."""
+    K = np.asarray(K, dtype=np.float64)
+    return np.stack([K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]], axis=-1)
+
+
+def project(points: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """Pinhole projection of camera-frame points (..., N, 3) with intrinsics (..., 4) -> pixels (..., N, 2)."""
+    points = np.asarray(points, dtype=np.float64)
+    k = np.asarray(intrinsics, dtype=np.float64)[..., None, :]
+    z = points[..., 2]
+    return np.stack([k[..., 0] * points[..., 0] / z + k[..., 2], k[..., 1] * points[..., 1] / z + k[..., 3]], -1)
+
+
+@dataclass(frozen=True)
+class ImageTransform:
+    """An axis-aligned crop then resize: stored = (source - origin) * scale, per axis, in pixels.
+
+    A plain resize by s is origin (0, 0), scale (s, s); ARCTIC's allocentric crop is origin at the crop's
+    top-left corner in full-resolution pixels and scale = 1000 / crop side. Each field is a scalar or an array
+    over rows (N,), one transform per row.
+    """
+
+    origin_x: float = 0.0
+    origin_y: float = 0.0
+    scale_x: float = 1.0
+    scale_y: float = 1.0
+
+    def points(self, uv: np.ndarray) -> np.ndarray:
+        """Map pixel coordinates (N, J, 2) (or (J, 2) for scalar fields) into the stored image."""
+        uv = np.asarray(uv, dtype=np.float64)
+        ox, oy, sx, sy = (np.asarray(v, dtype=np.float64)[..., None] for v in
+                          (self.origin_x, self.origin_y, self.scale_x, self.scale_y))
+        return np.stack([(uv[..., 0] - ox) * sx, (uv[..., 1] - oy) * sy], -1)
+
+    def intrinsics(self, k: np.ndarray) -> np.ndarray:
+        """Map (..., 4) fx, fy, cx, cy of the source image to the stored image (the projection commutes)."""
+        k = np.asarray(k, dtype=np.float64)
+        return np.stack([k[..., 0] * self.scale_x, k[..., 1] * self.scale_y,
+                         (k[..., 2] - self.origin_x) * self.scale_x, (k[..., 3] - self.origin_y) * self.scale_y], -1)
+
+
+def resize(scale: float) -> ImageTransform:
+    return ImageTransform(0.0, 0.0, scale, scale)
+
+
+def bbox_from_points(uv: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tight x0, y0, x1, y1 boxes around the valid points of each row.
+
+    uv (N, J, 2) pixels, valid (N, J) bool -> boxes (N, 4) float32 (NaN where none) and has_box (N,) bool.
+    Points are not clipped to the image: a hand partly outside the frame keeps its true extent.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool) & np.isfinite(uv).all(-1)
+    has_box = valid.any(-1)
+    masked = np.where(valid[..., None], uv, np.nan)
+    boxes = np.full((len(uv), 4), np.nan)
+    if has_box.any():
+        boxes[has_box, :2] = np.nanmin(masked[has_box], axis=1)
+        boxes[has_box, 2:] = np.nanmax(masked[has_box], axis=1)
+    return boxes.astype(np.float32), has_box

@@ -1,0 +1,150 @@
+"""Image bytes: JPEG/PNG header probe (size without decoding), truncation check, passthrough, decoding.
+
+Image bytes are stored as the source wrote them; nothing here re-encodes a source image. The probe reads the
+JPEG SOF segment or the PNG IHDR chunk for the size and checks the end marker (JPEG EOI, PNG IEND), which
+is how a truncated file is caught without decoding it.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from handdata.errors import HanddataError, ImageMode
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
+# Start-of-frame markers (baseline, progressive, lossless, arithmetic); C4 DHT, C8 JPG and CC DAC are not SOFs.
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_HEADER_READ = 1 << 16
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    format: str  # "jpeg" or "png"
+    width: int
+    height: int
+    channels: int
+
+
+def probe(data: bytes, where: str | Path, check_end: bool = True) -> ImageInfo:
+    """Format and size of an encoded image; HanddataError(where, ...) when it is not a whole JPEG or PNG."""
+    if data.startswith(b"\xff\xd8"):
+        info = _probe_jpeg(data, where)
+        if check_end and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+            raise HanddataError(where, None, "truncated JPEG (no end-of-image marker)")
+        return info
+    if data.startswith(_PNG_SIGNATURE):
+        info = _probe_png(data, where)
+        if check_end and not data.endswith(_PNG_IEND):
+            raise HanddataError(where, None, "truncated PNG (no IEND chunk)")
+        return info
+    if not data:
+        raise HanddataError(where, None, "empty image file")
+    raise HanddataError(where, None, "not a JPEG or PNG file")
+
+
+def _probe_jpeg(data: bytes, where: str | Path) -> ImageInfo:
+    pos, end = 2, len(data)
+    while pos + 4 <= end:
+        if data[pos] != 0xFF:
+            raise HanddataError(where, None, f"corrupt JPEG header (no marker at byte {pos})")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker == 0x01 or 0xD0 <= marker <= 0xD8:  # markers without a length
+            pos += 2
+            continue
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        if marker in _JPEG_SOF:
+            if pos + 10 > end:
+                break
+            height, width = struct.unpack_from(">HH", data, pos + 5)
+            channels = data[pos + 9]
+            if width == 0 or height == 0:
+                raise HanddataError(where, None, f"JPEG header gives size {width}x{height}")
+            return ImageInfo("jpeg", width, height, channels)
+        if marker in (0xDA, 0xD9):  # start of scan or end of image before any SOF
+            break
+        pos += 2 + length
+    raise HanddataError(where, None, "truncated or corrupt JPEG header (no frame size)")
+
+
+def _probe_png(data: bytes, where: str | Path) -> ImageInfo:
+    if len(data) < 29 or data[12:16] != b"IHDR":
+        raise HanddataError(where, None, "truncated or corrupt PNG header (no IHDR)")
+    width, height = struct.unpack_from(">II", data, 16)
+    color_type = data[25]
+    return ImageInfo("png", width, height, _PNG_CHANNELS.get(color_type, 3))
+
+
+def probe_file(path: str | Path) -> ImageInfo:
+    """Probe a file reading only its header and last bytes (for --images reference)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(_HEADER_READ)
+            size = os.fstat(f.fileno()).st_size
+            f.seek(max(size - 64, 0))
+            tail = f.read()
+    except FileNotFoundError:
+        raise HanddataError(path, None, "missing image") from None
+    except OSError as exc:
+        raise HanddataError(path, None, f"cannot read image ({exc.strerror})") from None
+    try:
+        info = probe(head, path, check_end=False)
+    except HanddataError:
+        if len(head) < size:  # a header longer than the first read: read it all
+            with open(path, "rb") as f:
+                return probe(f.read(), path)
+        raise
+    ending = tail.rstrip(b"\x00") if info.format == "jpeg" else tail
+    expected = b"\xff\xd9" if info.format == "jpeg" else _PNG_IEND
+    if not ending.endswith(expected):
+        raise HanddataError(path, None, f"truncated {info.format.upper()} (no end marker)")
+    return info
+
+
+def read_image(path: str | Path) -> tuple[bytes, ImageInfo]:
+    """The file's bytes, verbatim, and its probed header."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except FileNotFoundError:
+        raise HanddataError(path, None, "missing image") from None
+    except OSError as exc:
+        raise HanddataError(path, None, f"cannot read image ({exc.strerror})") from None
+    return data, probe(data, path)
+
+
+def image_value(path: Path, rel_path: str, mode: ImageMode) -> tuple[dict, ImageInfo]:
+    """The `image` column value for a source file: bytes verbatim (embed) or null (reference), and the path
+    relative to the dataset root."""
+    if mode is ImageMode.reference:
+        return {"bytes": None, "path": rel_path}, probe_file(path)
+    data, info = read_image(path)
+    return {"bytes": data, "path": rel_path}, info
+
+
+def decode(data: bytes, reduce: int = 1, color: bool = True) -> np.ndarray | None:
+    """Decode to a BGR (or grey) uint8 array, at 1/reduce of the size (reduce in 1, 2, 4, 8); JPEGs are decoded
+    at the reduced scale directly (libjpeg DCT scaling), which is several times faster than a full decode."""
+    flags = {
+        (1, True): cv2.IMREAD_COLOR,
+        (2, True): cv2.IMREAD_REDUCED_COLOR_2,
+        (4, True): cv2.IMREAD_REDUCED_COLOR_4,
+        (8, True): cv2.IMREAD_REDUCED_COLOR_8,
+        (1, False): cv2.IMREAD_GRAYSCALE,
+        (2, False): cv2.IMREAD_REDUCED_GRAYSCALE_2,
+        (4, False): cv2.IMREAD_REDUCED_GRAYSCALE_4,
+        (8, False): cv2.IMREAD_REDUCED_GRAYSCALE_8,
+    }
+    if (reduce, color) not in flags:
+        raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce}")
+    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags[(reduce, color)])

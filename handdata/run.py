@@ -1,0 +1,373 @@
+"""Runs a converter's units into a dataset folder: process pool, lock, resume, error policy, progress.
+
+Written once for every source. A run:
+1. takes an exclusive lock on OUT (flock on OUT/_work/lock, released by the kernel if the process dies);
+2. checks that OUT is empty, or holds a run of the same source and options (which it resumes);
+3. discovers units, drops the ones already finished (their records in OUT/_work/units/ or the manifest);
+4. converts the rest in worker processes; each unit's shards are placed atomically, then its record is written;
+5. writes manifest.json last (os.replace) and removes OUT/_work.
+Same inputs and options give byte-identical shards: units and rows are sorted, and no file holds a timestamp.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import logging
+import multiprocessing
+import os
+import queue as queue_module
+import shutil
+from collections import Counter
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import pyarrow as pa
+import pyarrow.compute as pc
+from tqdm import tqdm
+
+from handdata import __version__
+from handdata.converter import Unit
+from handdata.errors import Context, HanddataError, ImageMode, OnError
+from handdata.schema import SIDES, frame_schema
+from handdata.shards import (FORMAT, MANIFEST, SHARDS_DIR, WORK_DIR, ROW_GROUP_BYTES, FILE_BYTES, ShardInfo,
+                             ShardWriter, read_manifest, write_json_atomic)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RunSummary:
+    out: Path
+    manifest: dict
+    converted: int  # units converted by this call (the rest were already done)
+    resumed: int  # units found finished by an earlier call
+
+    @property
+    def errors(self) -> list[dict]:
+        return self.manifest["errors"]
+
+
+@dataclass
+class UnitResult:
+    unit: str
+    shards: list[ShardInfo] = field(default_factory=list)
+    counts: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)
+    errors: list[dict] = field(default_factory=list)
+    failure: HanddataError | None = None
+
+    def record(self) -> dict:
+        return {"id": self.unit, "shards": [asdict(s) for s in self.shards], "counts": self.counts,
+                "skipped": self.skipped, "errors": self.errors}
+
+
+@dataclass(frozen=True)
+class _Job:
+    converter: str
+    unit: Unit
+    options: Any
+    on_error: OnError
+    images: ImageMode
+    out: Path
+    row_group_bytes: int
+    file_bytes: int
+
+
+# ------------------------------------------------------------------------------------------- counting rows
+
+
+def empty_counts() -> dict:
+    return {"frames": 0, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}
+
+
+def count_batch(batch: pa.RecordBatch, counts: dict) -> None:
+    """Add a batch's frames and per-side hands (valid; valid with 3D joints; with a mask) to `counts`."""
+    counts["frames"] += batch.num_rows
+    for side in SIDES:
+        valid = batch.column(f"{side}_valid").fill_null(False)
+        has_3d = pc.and_(valid, pc.is_valid(batch.column(f"{side}_joints_3d")))
+        counts[side]["valid"] += pc.sum(valid).as_py() or 0
+        counts[side]["with_3d"] += pc.sum(has_3d).as_py() or 0
+        counts[side]["with_mask"] += pc.sum(pc.is_valid(batch.column(f"{side}_mask"))).as_py() or 0
+
+
+def add_counts(total: dict, part: dict) -> None:
+    for key, value in part.items():
+        if isinstance(value, dict):
+            add_counts(total.setdefault(key, {}), value)
+        else:
+            total[key] = total.get(key, 0) + value
+
+
+# ---------------------------------------------------------------------------------------------- one unit
+
+_progress_queue = None
+
+
+def _init_worker(progress_queue) -> None:
+    global _progress_queue
+    _progress_queue = progress_queue
+    logging.basicConfig(level=logging.WARNING)
+
+
+def _report_progress(rows: int) -> None:
+    if _progress_queue is not None:
+        _progress_queue.put(rows)
+
+
+def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> UnitResult:
+    """Convert one unit into its shard files. Bad input comes back as `failure`, never half-written output."""
+    from handdata.converters import get
+
+    converter = get(job.converter)
+    schema = frame_schema()
+    ctx = Context(job.on_error, job.images, unit=job.unit.id)
+    result = UnitResult(job.unit.id, counts=empty_counts())
+    writer = ShardWriter(job.out, job.unit.id, schema, row_group_bytes=job.row_group_bytes,
+                         file_bytes=job.file_bytes)
+    try:
+        for batch in converter.convert(job.unit, job.options, ctx):
+            schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
+            count_batch(batch, result.counts)
+            writer.write(batch)
+            on_rows(batch.num_rows)
+        result.shards = writer.close()
+    except HanddataError as exc:
+        writer.abort()
+        result.failure = exc
+    except BaseException:
+        writer.abort()
+        raise
+    result.skipped = dict(ctx.skipped)
+    result.errors = ctx.errors
+    return result
+
+
+# ------------------------------------------------------------------------------------------ the run state
+
+
+class OutputLock:
+    """Exclusive lock on a dataset folder; a second writer is refused with a clear message."""
+
+    def __init__(self, out: Path):
+        self.path = out / WORK_DIR / "lock"
+        self._fd: int | None = None
+
+    def __enter__(self) -> "OutputLock":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._fd)
+            holder = self.path.read_text().strip() or "another process"
+            raise HanddataError(self.path.parent.parent, None,
+                                f"another handdata run ({holder}) is writing here; wait for it or use another OUT") from None
+        os.ftruncate(self._fd, 0)
+        os.write(self._fd, f"pid {os.getpid()}".encode())
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+
+
+def _options_record(options: Any) -> dict:
+    if options is None:
+        return {}
+    if not is_dataclass(options):
+        raise TypeError(f"converter options must be a dataclass, got {type(options).__name__}")
+    return {f.name: _plain(getattr(options, f.name)) for f in fields(options)}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "value") and isinstance(getattr(value, "value"), str):  # str enums
+        return value.value
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _prepare_out(out: Path, source: dict, overwrite: bool) -> dict[str, dict]:
+    """Check OUT against this run; return the unit records of earlier finished work, keyed by unit id."""
+    manifest_path = out / MANIFEST
+    work = out / WORK_DIR
+    run_path = work / "run.json"
+    if overwrite:
+        for name in (MANIFEST,):
+            (out / name).unlink(missing_ok=True)
+        for name in (SHARDS_DIR, "labels"):
+            shutil.rmtree(out / name, ignore_errors=True)
+        for child in work.iterdir():
+            if child.name != "lock":
+                shutil.rmtree(child) if child.is_dir() else child.unlink()
+    known = {p.name for p in out.iterdir()} - {WORK_DIR}
+    previous: dict | None = None
+    records: dict[str, dict] = {}
+    if manifest_path.exists():
+        previous = read_manifest(out)
+        for unit in previous.get("units", []):
+            records[unit["id"]] = unit
+    elif run_path.exists():
+        previous = json.loads(run_path.read_text())
+    elif known - {SHARDS_DIR}:
+        raise HanddataError(out, None, f"not empty and not a handdata dataset (holds {sorted(known)[:3]}); "
+                            "use an empty or new folder")
+    if previous is not None and previous.get("source") != source:
+        diff = _describe_difference(previous.get("source", {}), source)
+        raise HanddataError(out, None, f"holds a conversion with other options ({diff}); "
+                            "use --overwrite to replace it, or another OUT")
+    shutil.rmtree(work / "tmp", ignore_errors=True)
+    (work / "units").mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run_path, {"source": source})
+    for path in sorted((work / "units").glob("*.json")):
+        record = json.loads(path.read_text())
+        records[record["id"]] = record
+    # A record counts only while every shard it names is there with its size.
+    return {uid: r for uid, r in records.items()
+            if all((out / s["path"]).is_file() and (out / s["path"]).stat().st_size == s["bytes"]
+                   for s in r["shards"])}
+
+
+def _describe_difference(old: dict, new: dict) -> str:
+    keys = sorted(set(old) | set(new))
+    parts = []
+    for key in keys:
+        if isinstance(old.get(key), dict) and isinstance(new.get(key), dict):
+            inner = _describe_difference(old[key], new[key])
+            if inner:
+                parts.append(inner)
+        elif old.get(key) != new.get(key):
+            parts.append(f"{key}: {old.get(key)!r} there, {new.get(key)!r} now")
+    return "; ".join(parts)
+
+
+def _manifest(source: dict, records: list[dict], errors: list[dict]) -> dict:
+    counts = empty_counts()
+    skipped: Counter = Counter()
+    shards: list[dict] = []
+    for record in records:
+        add_counts(counts, record["counts"])
+        skipped.update(record["skipped"])
+        shards.extend(record["shards"])
+    counts["skipped"] = dict(sorted(skipped.items()))
+    schema = frame_schema()
+    return {
+        "format": FORMAT,
+        "schema_version": schema.version,
+        "joint_convention": "mano21",
+        "handdata_version": __version__,
+        "source": source,
+        "shards": sorted(shards, key=lambda s: s["path"]),
+        "layers": {},
+        "counts": counts,
+        "units": [{"id": r["id"], "shards": r["shards"], "counts": r["counts"], "skipped": r["skipped"],
+                   "errors": r["errors"]} for r in records],
+        "errors": errors,
+    }
+
+
+# ------------------------------------------------------------------------------------------------ convert
+
+
+def convert(source: str, root: str | Path, out: str | Path, options: Any = None, *, workers: int | None = None,
+            executor: str = "local", images: str | ImageMode = "embed", on_error: str | OnError = "fail",
+            overwrite: bool = False, limit: int | None = None, progress: bool = False,
+            row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES) -> RunSummary:
+    """Convert a source dataset at `root` into a handdata dataset at `out` (see DESIGN.md §3, §4, §8).
+
+    Raises HanddataError for bad input (under on_error="fail") or an unusable OUT. Under on_error="skip",
+    bad items and units are listed in the manifest's `errors` and the run completes.
+    """
+    from handdata.converters import get
+
+    converter = get(source)
+    options = options if options is not None else converter.Options()
+    images, on_error = ImageMode(images), OnError(on_error)
+    if executor != "local":
+        raise HanddataError(None, None, f"--executor {executor}: only the local process pool is available in "
+                            "this version")
+    root, out = Path(root), Path(out)
+    if not root.is_dir():
+        raise HanddataError(root, None, "dataset root is not a folder")
+    workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
+    source_record = {"dataset": converter.DATASET, "root": str(root.resolve()),
+                     "options": _options_record(options), "images": images.value, "limit": limit}
+    out.mkdir(parents=True, exist_ok=True)
+    with OutputLock(out):
+        done = _prepare_out(out, source_record, overwrite)
+        ctx = Context(on_error, images, scratch=out / WORK_DIR / "scratch")
+        ctx.scratch.mkdir(parents=True, exist_ok=True)
+        units = converter.units(root, options, ctx)
+        if limit is not None:
+            units = units[:limit]
+        todo = [u for u in units if u.id not in done]
+        log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
+        jobs = [_Job(source, u, options, on_error, images, out, row_group_bytes, file_bytes) for u in todo]
+        failures: list[dict] = []
+        bar = tqdm(total=sum(u.frames for u in todo) or None, unit="frame", desc=f"{source} units 0/{len(todo)}",
+                   disable=None if progress else True, dynamic_ncols=True)
+        finished = 0
+        try:
+            for result in _execute(jobs, workers, bar.update):
+                finished += 1
+                bar.set_description(f"{source} units {finished}/{len(todo)}")
+                if result.failure is not None:
+                    if on_error is OnError.fail:
+                        raise result.failure
+                    failures.append(result.failure.record(result.unit))
+                    continue
+                record = result.record()
+                write_json_atomic(out / WORK_DIR / "units" / f"{result.unit}.json", record)
+                done[result.unit] = record
+        finally:
+            bar.close()
+        unit_ids = [u.id for u in units]
+        records = [done[uid] for uid in unit_ids if uid in done]
+        errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
+        errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
+        manifest = _manifest(source_record, records, errors)
+        write_json_atomic(out / MANIFEST, manifest)
+        for child in (out / WORK_DIR).iterdir():
+            if child.name != "lock":
+                shutil.rmtree(child) if child.is_dir() else child.unlink()
+    shutil.rmtree(out / WORK_DIR, ignore_errors=True)
+    log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
+             len(manifest["shards"]), len(errors))
+    return RunSummary(out, manifest, converted=len(jobs), resumed=len(units) - len(jobs))
+
+
+def _execute(jobs: list[_Job], workers: int, on_rows: Callable[[int], None]) -> Iterable[UnitResult]:
+    """Yield unit results as they finish: in this process for one worker, else from a spawn process pool."""
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield run_unit(job, on_rows)
+        return
+    mp = multiprocessing.get_context("spawn")
+    progress_queue = mp.Queue()
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp, initializer=_init_worker,
+                               initargs=(progress_queue,))
+    try:
+        pending = {pool.submit(run_unit, job) for job in jobs}
+        while pending:
+            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            _drain(progress_queue, on_rows)
+            for future in finished:
+                yield future.result()
+        _drain(progress_queue, on_rows)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _drain(progress_queue, on_rows: Callable[[int], None]) -> None:
+    while True:
+        try:
+            on_rows(progress_queue.get_nowait())
+        except queue_module.Empty:
+            return

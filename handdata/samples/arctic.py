@@ -1,0 +1,257 @@
+"""Writes a tiny ARCTIC tree in the release's layout, for tests, benchmarks and the demo.
+
+Layout and array shapes follow the real download (formats/arctic_and_wildhands.md §1-5):
+  meta/misc.json, splits_json/protocol_{p1,p2}.json, splits/{p1,p2}_{train,val}.npy (a pickled dict with
+  data_dict[seq] = {cam_coord, 2d, bbox, params} at their real keys and shapes, and imgnames),
+  optionally processed/<sid>/<seq>.npy, cropped_images/ and images/ <sid>/<seq>/<view>/NNNNN.jpg.
+The GT is geometrically consistent: one synthetic two-hand motion in a world frame, seen by a moving ego camera
+(view 0) and 8 static allocentric cameras, projected with each camera's K; every image shows the hand skeleton
+where its stored 2D joints are. Test sequences (hidden GT in the real release) are listed, never written.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from handdata.joints import MANO21_NAMES, SKELETON_EDGES
+
+SAMPLE_SPLITS = {
+    "train": ["s01/box_grab_01", "s01/laptop_use_02"],
+    "val": ["s05/box_use_01"],
+    "test": ["s03/mixer_use_01"],
+}
+SUBJECTS = {"s01": 2, "s03": 1, "s05": 1}  # sid -> ioi_offset (> 0: images lead the mocap by a frame or two)
+EGO_SIZE = (2800, 2000)  # (w, h) ARCTIC's egocentric frames
+ALLO_SIZE = (1280, 960)  # (w, h) sample allocentric size (the real one is read from misc.json)
+NUM_VIEWS = 9  # 0 ego, 1-8 allocentric; point arrays add slot 9 (distorted ego)
+EGO_DIST = np.array([-0.28, 0.09, 0.0006, -0.0004, -0.012, 0.0, 0.0, 0.0])  # k1 k2 p1 p2 k3 k4 k5 k6
+IMGNAME_PREFIXES = ("./arctic_data/data/images", "./data/arctic_data/data/images")  # both seen (UNVERIFIED)
+
+
+@dataclass
+class ArcticSample:
+    root: Path
+    sequences: dict[str, dict] = field(default_factory=dict)  # "s01/box_grab_01" -> the processed dict
+    misc: dict = field(default_factory=dict)
+    splits: dict[str, list[str]] = field(default_factory=dict)
+
+
+def canonical_hand(side: str) -> np.ndarray:
+    """A plausible (21, 3) hand in mano21 order, metres, in a hand frame (fingers along -y); left = mirrored."""
+    bases = {"index": (0.025, -0.085, 0.0), "middle": (0.005, -0.09, 0.0), "ring": (-0.015, -0.085, 0.0),
+             "pinky": (-0.032, -0.075, 0.0), "thumb": (0.03, -0.025, 0.012)}
+    lengths = {"thumb": (0.035, 0.03, 0.025)}
+    joints = np.zeros((21, 3))
+    for finger, base in bases.items():
+        base = np.array(base)
+        direction = base / np.linalg.norm(base)
+        curl = np.array([0.0, 0.0, 0.35])
+        points = [base]
+        for segment in lengths.get(finger, (0.04, 0.025, 0.02)):
+            direction = direction + curl
+            direction /= np.linalg.norm(direction)
+            points.append(points[-1] + segment * direction)
+        for k, point in enumerate(points, start=1):
+            joints[MANO21_NAMES.index(f"{finger}{k}")] = point
+    if side == "left":
+        joints[:, 0] *= -1
+    return joints
+
+
+def _rotation(axis_angle: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(axis_angle, dtype=np.float64))[0]
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4x4 world -> camera (OpenCV axes) for a camera at `eye` looking at `target`."""
+    z = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(np.array([0.0, -1.0, 0.0]), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ eye
+    return T
+
+
+def _camera_matrix(f: float, size: tuple[int, int], offset=(0.0, 0.0)) -> np.ndarray:
+    return np.array([[f, 0, size[0] / 2 + offset[0]], [0, f, size[1] / 2 + offset[1]], [0, 0, 1]])
+
+
+def make_misc(rng: np.random.Generator) -> dict:
+    centre = np.array([0.0, 0.0, 0.5])
+    misc = {}
+    for sid, ioi in SUBJECTS.items():
+        world2cam, intris = [], []
+        for i in range(8):
+            angle = 2 * np.pi * i / 8 + 0.1 * rng.standard_normal()
+            eye = centre + np.array([1.1 * np.cos(angle), -0.4 - 0.1 * rng.random(), 1.1 * np.sin(angle)])
+            world2cam.append(_look_at(eye, centre).tolist())
+            intris.append(_camera_matrix(900 + 50 * rng.random(), ALLO_SIZE, rng.normal(0, 8, 2)).tolist())
+        misc[sid] = {"gender": "female" if sid != "s03" else "male", "ioi_offset": ioi,
+                     "world2cam": world2cam, "intris_mat": intris,
+                     "image_size": [list(EGO_SIZE)] + [list(ALLO_SIZE)] * 8}
+    return misc
+
+
+def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator, tiled_shape: bool) -> dict:
+    """A processed sequence dict (processing.py::process_seq output minus world_coord) with real keys and shapes."""
+    T = num_frames
+    t = np.linspace(0, 1, T)[:, None]
+    K_ego = _camera_matrix(1450 + 30 * rng.random(), EGO_SIZE, rng.normal(0, 10, 2))
+    world = {}
+    for side, base in (("right", np.array([0.08, 0.05, 0.45])), ("left", np.array([-0.09, 0.06, 0.5]))):
+        hand = canonical_hand(side)
+        spin = rng.normal(0, 0.4, 3)
+        world[side] = np.stack([hand @ _rotation(spin * ti).T + base + 0.03 * np.sin(6 * ti + np.arange(3))
+                                for ti in t[:, 0]])
+    world2ego = np.repeat(np.eye(4)[None], T, axis=0)
+    world2ego[:, :3, 3] = 0.01 * np.sin(3 * t + np.array([0.0, 1.0, 2.0]))
+    cams = [world2ego] + [np.repeat(np.asarray(m)[None], T, axis=0) for m in misc_subject["world2cam"]]
+    Ks = [np.repeat(K_ego[None], T, 0)] + [np.repeat(np.asarray(k)[None], T, 0) for k in misc_subject["intris_mat"]]
+
+    def to_cam(points: np.ndarray, view: int) -> np.ndarray:  # (T, J, 3) world -> camera of `view`
+        M = cams[view]
+        return np.einsum("tij,tkj->tki", M[:, :3, :3], points) + M[:, None, :3, 3]
+
+    def to_px(points_cam: np.ndarray, view: int) -> np.ndarray:
+        uvw = np.einsum("tij,tkj->tki", Ks[view], points_cam)
+        return uvw[..., :2] / uvw[..., 2:]
+
+    def distorted_px(points_cam: np.ndarray) -> np.ndarray:
+        out = np.empty(points_cam.shape[:-1] + (2,))
+        for i in range(T):
+            out[i] = cv2.projectPoints(points_cam[i], np.zeros(3), np.zeros(3), K_ego, EGO_DIST)[0][:, 0]
+        return out
+
+    cam_coord, two_d = {}, {}
+    for side in ("right", "left"):
+        per_view = [to_cam(world[side], v) for v in range(NUM_VIEWS)]
+        cam_coord[f"joints.{side}"] = np.stack(per_view + [per_view[0]], axis=1).astype(np.float32)
+        px = [to_px(per_view[v], v) for v in range(NUM_VIEWS)] + [distorted_px(per_view[0])]
+        two_d[f"joints.{side}"] = np.stack(px, axis=1).astype(np.float32)
+    for key, count in (("bbox3d", 16), ("kp3d", 32), ("joints.smplx", 127)):
+        cam_coord[key] = rng.normal(0, 0.1, (T, 10, count, 3)).astype(np.float32)
+        two_d[key] = rng.normal(500, 100, (T, 10, count, 2)).astype(np.float32)
+    for key in ("rot_r_cam", "rot_l_cam", "obj_rot_cam"):
+        cam_coord[key] = rng.normal(0, 1, (T, NUM_VIEWS, 3)).astype(np.float32)
+    for key in ("is_valid", "right_valid", "left_valid"):
+        flags = np.ones((T, NUM_VIEWS), dtype=np.int64)
+        flags[rng.random((T, NUM_VIEWS)) < (0.08 if key == "is_valid" else 0.15)] = 0
+        cam_coord[key] = flags
+    # bbox: view 0 fixed on the whole ego frame; views 1-8 a >= 600 px square on the projected hands' centre.
+    bbox = np.zeros((T, NUM_VIEWS, 3), dtype=np.float32)
+    bbox[:, 0] = (EGO_SIZE[0] / 2, EGO_SIZE[1] / 2, EGO_SIZE[0] / 200)
+    for v in range(1, NUM_VIEWS):
+        centre = (two_d["joints.right"][:, v].mean(1) + two_d["joints.left"][:, v].mean(1)) / 2
+        bbox[:, v, :2] = centre
+        bbox[:, v, 2] = 3.0 + 0.2 * rng.random(T)
+    shape_r, shape_l = rng.normal(0, 1, 10), rng.normal(0, 1, 10)
+    params = {
+        "rot_r": rng.normal(0, 1, (T, 3)), "trans_r": rng.normal(0, 0.1, (T, 3)),
+        "rot_l": rng.normal(0, 1, (T, 3)), "trans_l": rng.normal(0, 0.1, (T, 3)),
+        "pose_r": rng.normal(0, 0.3, (T, 45)), "pose_l": rng.normal(0, 0.3, (T, 45)),
+        "shape_r": np.tile(shape_r, (T, 1)) if tiled_shape else shape_r,
+        "shape_l": np.tile(shape_l, (T, 1)) if tiled_shape else shape_l,
+        "fitting_err_r": rng.random(T), "fitting_err_l": rng.random(T),
+        "smplx_transl": rng.normal(0, 1, (T, 3)), "smplx_global_orient": rng.normal(0, 1, (T, 3)),
+        "smplx_body_pose": rng.normal(0, 1, (T, 63)), "smplx_jaw_pose": np.zeros((T, 3)),
+        "smplx_leye_pose": np.zeros((T, 3)), "smplx_reye_pose": np.zeros((T, 3)),
+        "smplx_left_hand_pose": rng.normal(0, 1, (T, 45)), "smplx_right_hand_pose": rng.normal(0, 1, (T, 45)),
+        "obj_arti": rng.random(T), "obj_rot": rng.normal(0, 1, (T, 3)), "obj_trans": rng.normal(0, 100, (T, 3)),
+        "world2ego": world2ego, "dist": np.tile(EGO_DIST, (T, 1)), "K_ego": np.repeat(K_ego[None], T, axis=0),
+    }
+    params = {k: np.asarray(v, dtype=np.float32) for k, v in params.items()}
+    return {"cam_coord": cam_coord, "2d": two_d, "bbox": bbox, "params": params}
+
+
+def draw_hands(size: tuple[int, int], joints_2d: dict[str, np.ndarray], rng: np.random.Generator,
+               texture: bool) -> np.ndarray:
+    """A BGR image of `size` (w, h) with each hand's skeleton drawn at its (21, 2) pixel joints."""
+    w, h = size
+    ramp = np.linspace(60, 180, w, dtype=np.float32)[None, :, None]
+    image = np.broadcast_to(ramp, (h, w, 3)).copy()
+    if texture:  # camera-like noise, so that JPEG sizes resemble real frames
+        image += rng.normal(0, 18, (h, w, 3)).astype(np.float32)
+    image = np.clip(image, 0, 255).astype(np.uint8)
+    thickness = max(1, w // 300)
+    for side, color in (("right", (40, 40, 230)), ("left", (230, 120, 40))):
+        uv = joints_2d[side]
+        if not np.isfinite(uv).all():
+            continue
+        for a, b in SKELETON_EDGES:
+            cv2.line(image, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)), color,
+                     thickness, cv2.LINE_AA)
+        for point in uv:
+            cv2.circle(image, tuple(np.round(point).astype(int)), thickness + 1, (255, 255, 255), -1)
+    return image
+
+
+def stored_joints_2d(seq: dict, vidx: int, view: int, image_set: str) -> tuple[dict, tuple[int, int]]:
+    """The 2D joints as they appear in the stored image (ARCTIC's crop_images.py transform) and its size."""
+    joints = {s: seq["2d"][f"joints.{s}"][vidx, view].astype(np.float64) for s in ("right", "left")}
+    if image_set == "full":
+        return joints, (EGO_SIZE if view == 0 else ALLO_SIZE)
+    if view == 0:
+        return {s: j * 0.3 for s, j in joints.items()}, (int(EGO_SIZE[0] * 0.3), int(EGO_SIZE[1] * 0.3))
+    cx, cy, scale = seq["bbox"][vidx, view].astype(np.float64)
+    side = 1.5 * 200 * scale
+    return {s: (j - (cx - side / 2, cy - side / 2)) * 1000 / side for s, j in joints.items()}, (1000, 1000)
+
+
+def write_arctic_sample(root: str | Path, *, num_frames: int = 36, splits: dict[str, list[str]] | None = None,
+                        protocols: tuple[str, ...] = ("p1", "p2"), image_sets: tuple[str, ...] = ("cropped", "full"),
+                        processed: bool = False, texture: bool = False, jpeg_quality: int = 90,
+                        seed: int = 0) -> ArcticSample:
+    """Write the tree under `root` (ARCTIC's arctic_data/data) and return what was written."""
+    root = Path(root)
+    rng = np.random.default_rng(seed)
+    splits = splits or SAMPLE_SPLITS
+    sample = ArcticSample(root, misc=make_misc(rng), splits=splits)
+    (root / "meta").mkdir(parents=True, exist_ok=True)
+    (root / "meta" / "misc.json").write_text(json.dumps(sample.misc))
+    (root / "splits_json").mkdir(exist_ok=True)
+    for protocol in ("p1", "p2"):
+        (root / "splits_json" / f"protocol_{protocol}.json").write_text(json.dumps(splits))
+    for i, seq in enumerate(sorted({s for seqs in splits.values() for s in seqs})):
+        sid = seq.split("/")[0]
+        sample.sequences[seq] = make_sequence(sample.misc[sid], num_frames, rng, tiled_shape=i % 2 == 0)
+    if processed:
+        for seq, data in sample.sequences.items():
+            path = root / "processed" / f"{seq}.npy"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(path, data)
+    quality = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+    written: set[str] = set()
+    for protocol in protocols:
+        views = [0] if protocol == "p2" else list(range(1, 9))
+        for split, seqs in splits.items():
+            if split == "test":  # the test GT is hidden in the real release
+                continue
+            imgnames = []
+            for k, seq in enumerate(seqs):
+                sid = seq.split("/")[0]
+                T = sample.sequences[seq]["params"]["pose_r"].shape[0]
+                prefix = IMGNAME_PREFIXES[k % 2]
+                for number in range(10, T - 10):  # split.py::glob_fnames
+                    for view in views:
+                        imgnames.append(f"{prefix}/{seq}/{view}/{number:05d}.jpg")
+                        vidx = number - sample.misc[sid]["ioi_offset"]
+                        for image_set in image_sets:
+                            rel = f"{'cropped_images' if image_set == 'cropped' else 'images'}/{seq}/{view}/{number:05d}.jpg"
+                            if rel in written:
+                                continue
+                            joints, size = stored_joints_2d(sample.sequences[seq], vidx, view, image_set)
+                            path = root / rel
+                            path.parent.mkdir(parents=True, exist_ok=True)
+                            cv2.imwrite(str(path), draw_hands(size, joints, rng, texture), quality)
+                            written.add(rel)
+            data_dict = {seq: sample.sequences[seq] for seq in seqs}
+            (root / "splits").mkdir(exist_ok=True)
+            np.save(root / "splits" / f"{protocol}_{split}.npy", {"data_dict": data_dict, "imgnames": imgnames})
+    return sample

@@ -1,0 +1,213 @@
+"""Shard files and the manifest: the Parquet writer, atomic placement, checksums, and reading back.
+
+On disk (DESIGN.md §4): OUT/shards/<unit-id>-NNNNN.parquet, OUT/manifest.json. A shard is written under
+OUT/_work/tmp/ and renamed into OUT/shards/ once complete, so a killed run leaves no half file visible.
+Parquet settings follow Hugging Face's writer: image bytes uncompressed, plain-encoded and without statistics;
+other columns zstd; row groups sized in bytes; files capped in bytes; the schema's `huggingface` metadata kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Iterator
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from handdata.errors import HanddataError
+from handdata.schema import TableSchema
+
+ROW_GROUP_BYTES = 96 << 20  # uncompressed Arrow bytes per row group (HF: 100 MB; fairseq2: 50-500 MB)
+FILE_BYTES = 1 << 30  # start a new file once a shard holds this many bytes
+MANIFEST = "manifest.json"
+SHARDS_DIR = "shards"
+WORK_DIR = "_work"
+FORMAT = "handdata"
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """A manifest `shards` entry; `path` is relative to the dataset folder."""
+
+    path: str
+    rows: int
+    bytes: int
+    sha256: str
+    unit: str
+
+
+class _HashingFile:
+    """A write-only file object that hashes what passes through it (no second read for the checksum)."""
+
+    def __init__(self, path: Path):
+        self._file = open(path, "wb")
+        self._sha = hashlib.sha256()
+        self.size = 0
+        self.closed = False
+
+    def write(self, data) -> int:
+        self._sha.update(data)
+        self.size += len(data)
+        return self._file.write(data)
+
+    def tell(self) -> int:
+        return self.size
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self.closed:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            self.closed = True
+
+    @property
+    def hexdigest(self) -> str:
+        return self._sha.hexdigest()
+
+
+@cache
+def _leaf_paths(schema: pa.Schema) -> tuple[str, ...]:
+    """Parquet leaf column paths of an Arrow schema (e.g. 'image.bytes', 'right_bbox.list.element')."""
+    sink = pa.BufferOutputStream()
+    pq.ParquetWriter(sink, schema).close()
+    parquet_schema = pq.ParquetFile(pa.BufferReader(sink.getvalue())).schema
+    return tuple(parquet_schema.column(i).path for i in range(len(parquet_schema)))
+
+
+def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",)) -> dict:
+    """ParquetWriter keyword arguments: embedded media raw, every other column zstd with statistics."""
+    leaves = _leaf_paths(schema)
+    is_media = [any(p == c or p.startswith(c + ".") for c in image_columns) for p in leaves]
+    is_bytes = [p.endswith(".bytes") and m for p, m in zip(leaves, is_media)]
+    return {
+        "compression": {p: ("NONE" if b else "ZSTD") for p, b in zip(leaves, is_bytes)},
+        "use_dictionary": [p for p, m in zip(leaves, is_media) if not m],
+        "write_statistics": [p for p, b in zip(leaves, is_bytes) if not b],
+        "column_encoding": {p: "PLAIN" for p, b in zip(leaves, is_bytes) if b},
+        "write_page_index": True,
+    }
+
+
+class ShardWriter:
+    """Writes one unit's batches into files `<unit>-NNNNN.parquet`, placed in `dest` only when complete."""
+
+    def __init__(self, out: Path, unit: str, schema: TableSchema, dest: str = SHARDS_DIR,
+                 row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES):
+        self.out, self.unit, self.schema, self.dest = out, unit, schema, dest
+        self.row_group_bytes, self.file_bytes = row_group_bytes, file_bytes
+        self.tmp_dir = out / WORK_DIR / "tmp"
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        (out / dest).mkdir(parents=True, exist_ok=True)
+        self._options = writer_options(schema.arrow)
+        self._pending: list[pa.RecordBatch] = []
+        self._pending_bytes = 0
+        self._writer: pq.ParquetWriter | None = None
+        self._file: _HashingFile | None = None
+        self._file_rows = 0
+        self._tmp_paths: list[Path] = []
+        self.shards: list[ShardInfo] = []
+
+    def write(self, batch: pa.RecordBatch) -> None:
+        if batch.num_rows == 0:
+            return
+        self._pending.append(batch)
+        self._pending_bytes += batch.nbytes
+        if self._pending_bytes >= self.row_group_bytes:
+            self._flush_row_group()
+
+    def _flush_row_group(self) -> None:
+        if not self._pending:
+            return
+        if self._writer is None:
+            name = f"{self.unit}-{len(self.shards):05d}.parquet"
+            tmp = self.tmp_dir / name
+            self._tmp_paths.append(tmp)
+            self._file = _HashingFile(tmp)
+            self._writer = pq.ParquetWriter(self._file, self.schema.arrow, **self._options)
+        table = pa.Table.from_batches(self._pending, schema=self.schema.arrow)
+        self._writer.write_table(table, row_group_size=table.num_rows)
+        self._file_rows += table.num_rows
+        self._pending, self._pending_bytes = [], 0
+        if self._file.size >= self.file_bytes:
+            self._finish_file()
+
+    def _finish_file(self) -> None:
+        self._writer.close()
+        self._file.close()
+        tmp = self._tmp_paths[-1]
+        rel = f"{self.dest}/{tmp.name}"
+        self.shards.append(ShardInfo(rel, self._file_rows, self._file.size, self._file.hexdigest, self.unit))
+        self._writer, self._file, self._file_rows = None, None, 0
+
+    def close(self) -> list[ShardInfo]:
+        """Flush, then move every finished file into place (os.replace: atomic on one file system)."""
+        self._flush_row_group()
+        if self._writer is not None:
+            self._finish_file()
+        for tmp, shard in zip(self._tmp_paths, self.shards):
+            os.replace(tmp, self.out / shard.path)
+        return self.shards
+
+    def abort(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._file.close()
+        for tmp in self._tmp_paths:
+            tmp.unlink(missing_ok=True)
+
+
+def sha256_file(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+# ------------------------------------------------------------------------------------------------ manifest
+
+
+def write_json_atomic(path: Path, value: dict) -> None:
+    """Write JSON to a temporary file beside `path` and os.replace it into place."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(value, f, indent=1, sort_keys=False)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(dataset: str | Path) -> dict:
+    """The manifest of a dataset folder; HanddataError when it is missing or not a handdata manifest."""
+    path = Path(dataset) / MANIFEST
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        hint = " (the conversion has not finished: re-run it to resume)" if (Path(dataset) / WORK_DIR).exists() else ""
+        raise HanddataError(path, None, f"no manifest: not a handdata dataset{hint}") from None
+    except json.JSONDecodeError as exc:
+        raise HanddataError(path, None, f"malformed JSON ({exc.msg} at line {exc.lineno})") from None
+    if manifest.get("format") != FORMAT:
+        raise HanddataError(path, None, f"format is {manifest.get('format')!r}, expected {FORMAT!r}")
+    return manifest
+
+
+def shard_paths(dataset: str | Path, manifest: dict | None = None) -> list[Path]:
+    manifest = manifest or read_manifest(dataset)
+    return [Path(dataset) / s["path"] for s in manifest["shards"]]
+
+
+def iter_batches(dataset: str | Path, columns: list[str] | None = None,
+                 manifest: dict | None = None) -> Iterator[pa.RecordBatch]:
+    """Every row of the dataset in manifest order, one row group at a time (bounded memory: no pre-buffering
+    of the whole file)."""
+    for path in shard_paths(dataset, manifest):
+        parquet = pq.ParquetFile(path, pre_buffer=False)
+        for i in range(parquet.num_row_groups):
+            yield from parquet.iter_batches(row_groups=[i], columns=columns, batch_size=1 << 16)
