@@ -135,11 +135,14 @@ def fixed_list_to_numpy(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
     if isinstance(column, pa.ChunkedArray):
         column = column.combine_chunks()
     shape = fixed_list_shape(column.type)
-    flat = column.flatten()
-    for _ in shape[1:]:
-        flat = flat.flatten()
-    values = flat.to_numpy(zero_copy_only=False)
-    return values.reshape((len(column), *shape))
+    flat: pa.Array = column
+    for size in shape:  # .values keeps the slots of null rows (flatten() would drop them)
+        flat = flat.values.slice(flat.offset * size, len(flat) * size)
+    values = flat.to_numpy(zero_copy_only=False).reshape((len(column), *shape))
+    if column.null_count and np.issubdtype(values.dtype, np.floating):
+        values = values.copy()
+        values[~column.is_valid().to_numpy(zero_copy_only=False)] = np.nan
+    return values
 
 
 # ---------------------------------------------------------------------------------------------- JSON -> Arrow

@@ -144,6 +144,10 @@ def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator,
         flags = np.ones((T, NUM_VIEWS), dtype=np.int64)
         flags[rng.random((T, NUM_VIEWS)) < (0.08 if key == "is_valid" else 0.15)] = 0
         cam_coord[key] = flags
+    # Deterministic gaps on top of the random ones: rows 10-12 are inside the split's frames for ioi <= 3.
+    cam_coord["right_valid"][10, :] = 0
+    cam_coord["left_valid"][11, :] = 0
+    cam_coord["is_valid"][12, :] = 0
     # bbox: view 0 fixed on the whole ego frame; views 1-8 a >= 600 px square on the projected hands' centre.
     bbox = np.zeros((T, NUM_VIEWS, 3), dtype=np.float32)
     bbox[:, 0] = (EGO_SIZE[0] / 2, EGO_SIZE[1] / 2, EGO_SIZE[0] / 200)

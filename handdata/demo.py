@@ -1,0 +1,73 @@
+"""`handdata demo`: write a sample ARCTIC tree, convert it, validate it, and draw what the shards hold.
+
+The preview overlays each row's stored 2D joints (from the shards, not from the sample writer) on its decoded
+image; on a correct conversion the dots sit on the skeleton drawn into the sample image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+
+from handdata.joints import SKELETON_EDGES
+from handdata.media import decode
+from handdata.run import RunSummary, convert
+from handdata.samples.arctic import write_arctic_sample
+from handdata.schema import SIDES, fixed_list_to_numpy
+from handdata.shards import shard_paths
+from handdata.validate import ValidationReport, validate
+
+PREVIEW_TILE = 320
+
+
+@dataclass
+class DemoResult:
+    raw: Path
+    runs: dict[str, RunSummary]
+    reports: dict[str, ValidationReport]
+    previews: dict[str, Path]
+
+
+def run_demo(directory: str | Path, workers: int | None = None, progress: bool = False) -> DemoResult:
+    directory = Path(directory)
+    raw = directory / "raw" / "arctic" / "arctic_data" / "data"
+    if not (raw / "meta" / "misc.json").exists():
+        write_arctic_sample(raw, num_frames=30, image_sets=("cropped",))
+    runs, reports, previews = {}, {}, {}
+    for protocol in ("p2", "p1"):
+        from handdata.converters.arctic import Options
+
+        name = f"arctic_{protocol}"
+        out = directory / name
+        runs[name] = convert("arctic", raw, out, Options(protocol=protocol), workers=workers, progress=progress)
+        reports[name] = validate(out, workers=workers)
+        previews[name] = draw_preview(out, directory / f"{name}_preview.jpg")
+    return DemoResult(raw, runs, reports, previews)
+
+
+def draw_preview(dataset: Path, path: Path, count: int = 8) -> Path:
+    """A grid of the first `count` rows with the stored 2D joints drawn over the stored image."""
+    table = pq.read_table(shard_paths(dataset)[0]).slice(0, count)
+    tiles = []
+    for row in range(table.num_rows):
+        image = decode(table.column("image")[row]["bytes"].as_py())
+        scale = PREVIEW_TILE / max(image.shape[:2])
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        for side, color in zip(SIDES, ((0, 255, 255), (255, 0, 255))):
+            if not table.column(f"{side}_valid")[row].as_py():
+                continue
+            uv = fixed_list_to_numpy(table.column(f"{side}_joints_2d").slice(row, 1))[0] * scale
+            for a, b in SKELETON_EDGES:
+                cv2.line(image, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)), color, 1)
+        tile = np.zeros((PREVIEW_TILE, PREVIEW_TILE, 3), np.uint8)
+        tile[: image.shape[0], : image.shape[1]] = image
+        tiles.append(tile)
+    while len(tiles) % 4:
+        tiles.append(np.zeros_like(tiles[0]))
+    grid = np.vstack([np.hstack(tiles[i : i + 4]) for i in range(0, len(tiles), 4)])
+    cv2.imwrite(str(path), grid)
+    return path
