@@ -105,7 +105,8 @@ class Options:
 
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
-    """One unit per sequence and the protocol's views, from the split file or from processed sequences."""
+    """One unit per sequence and the protocol's views (id `<sid>_<seq>_<protocol>`), from the split file or
+    from processed sequences."""
     protocol, split = Protocol(options.protocol), Split(options.split)
     views = PROTOCOL_VIEWS[protocol.value]
     misc_path = root / "meta" / "misc.json"
@@ -135,7 +136,7 @@ def _units_from_split(root: Path, split_path: Path, misc: dict, misc_path: Path,
     data_dict = split["data_dict"]
     units_out = []
     for seq in sorted(images):
-        uid = unit_id(*seq.split("/"), "-".join(map(str, views)) if len(views) > 1 else views[0])
+        uid = unit_id(*seq.split("/"), Protocol(options.protocol).value)
         try:
             if seq not in data_dict:
                 raise HanddataError(split_path, seq, "listed in imgnames but missing from data_dict")
@@ -160,7 +161,7 @@ def _units_from_processed(root: Path, misc: dict, misc_path: Path, views: tuple[
     units_out = []
     for seq in sorted(seqs):
         sid, name = seq.split("/")
-        uid = unit_id(sid, name, "-".join(map(str, views)) if len(views) > 1 else views[0])
+        uid = unit_id(sid, name, Protocol(options.protocol).value)
         path = Path(options.processed) / sid / f"{name}.npy"
         try:
             if not path.is_file():

@@ -121,21 +121,33 @@ class ShardWriter:
         self._pending.append(batch)
         self._pending_bytes += batch.nbytes
         if self._pending_bytes >= self.row_group_bytes:
-            self._flush_row_group()
+            self._flush_row_groups(final=False)
 
-    def _flush_row_group(self) -> None:
+    def _flush_row_groups(self, final: bool) -> None:
+        """Write the pending rows as row groups of about `row_group_bytes` (a large batch is sliced); keep a
+        short remainder pending unless `final`."""
         if not self._pending:
             return
+        table = pa.Table.from_batches(self._pending, schema=self.schema.arrow)
+        rows_per_group = max(1, table.num_rows * self.row_group_bytes // max(table.nbytes, 1))
+        start = 0
+        while table.num_rows - start >= rows_per_group or (final and start < table.num_rows):
+            chunk = table.slice(start, rows_per_group)
+            self._write_row_group(chunk)
+            start += chunk.num_rows
+        rest = table.slice(start)
+        self._pending = rest.to_batches() if rest.num_rows else []
+        self._pending_bytes = table.nbytes * rest.num_rows // max(table.num_rows, 1)
+
+    def _write_row_group(self, table: pa.Table) -> None:
         if self._writer is None:
             name = f"{self.unit}-{len(self.shards):05d}.parquet"
             tmp = self.tmp_dir / name
             self._tmp_paths.append(tmp)
             self._file = _HashingFile(tmp)
             self._writer = pq.ParquetWriter(self._file, self.schema.arrow, **self._options)
-        table = pa.Table.from_batches(self._pending, schema=self.schema.arrow)
         self._writer.write_table(table, row_group_size=table.num_rows)
         self._file_rows += table.num_rows
-        self._pending, self._pending_bytes = [], 0
         if self._file.size >= self.file_bytes:
             self._finish_file()
 
@@ -149,7 +161,7 @@ class ShardWriter:
 
     def close(self) -> list[ShardInfo]:
         """Flush, then move every finished file into place (os.replace: atomic on one file system)."""
-        self._flush_row_group()
+        self._flush_row_groups(final=True)
         if self._writer is not None:
             self._finish_file()
         for tmp, shard in zip(self._tmp_paths, self.shards):

@@ -215,7 +215,7 @@ def test_truncated_jpeg(arctic_copy, tmp_path, cli):
     result = cli("convert", "arctic", arctic_copy, tmp_path / "b", "--on-error", "skip")
     assert result.exit_code == 1
     manifest = read_manifest(tmp_path / "b")
-    assert [(e["file"], e["unit"]) for e in manifest["errors"]] == [(str(path), "s01_box_grab_01_0")]
+    assert [(e["file"], e["unit"]) for e in manifest["errors"]] == [(str(path), "s01_box_grab_01_p2")]
     assert manifest["counts"]["frames"] == 11 and manifest["counts"]["skipped"] == {"error": 1}
 
 
@@ -239,7 +239,7 @@ def test_split_file_with_a_missing_key(arctic_copy, tmp_path, cli):
     result = cli("convert", "arctic", arctic_copy, tmp_path / "b", "--on-error", "skip")
     assert result.exit_code == 1
     manifest = read_manifest(tmp_path / "b")
-    assert [e["unit"] for e in manifest["errors"]] == ["s01_laptop_use_02_0"]
+    assert [e["unit"] for e in manifest["errors"]] == ["s01_laptop_use_02_p2"]
     assert manifest["counts"]["frames"] == 6  # the other sequence converted
     del split["imgnames"]
     np.save(arctic_copy / "splits" / "p2_train.npy", split)
@@ -257,7 +257,7 @@ def test_misc_without_the_subject(arctic_copy, tmp_path, cli):
     assert result.exit_code == 2 and str(misc_path) in line and "subject s01" in line
     result = cli("convert", "arctic", arctic_copy, tmp_path / "b", "--on-error", "skip", "--split", "train")
     assert result.exit_code == 1
-    assert {e["unit"] for e in read_manifest(tmp_path / "b")["errors"]} == {"s01_box_grab_01_0", "s01_laptop_use_02_0"}
+    assert {e["unit"] for e in read_manifest(tmp_path / "b")["errors"]} == {"s01_box_grab_01_p2", "s01_laptop_use_02_p2"}
 
 
 def test_malformed_misc_json_and_missing_split(arctic_copy, tmp_path, cli):
