@@ -35,7 +35,7 @@ import pyarrow as pa
 from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
-from handdata.media import image_value
+from handdata.media import load_images
 from handdata.schema import frame_schema
 
 DATASET = "arctic"
@@ -48,7 +48,7 @@ BBOX_UNIT_PX = 200.0  # ARCTIC box side = scale * 200 px
 SPLIT_MARGIN = 10  # split.py: "ignore first 10 and last 10 frames as images may be entirely black"
 PROTOCOL_VIEWS = {"p1": tuple(range(1, 9)), "p2": (EGO_VIEW,)}
 IMAGE_DIRS = {"cropped": "cropped_images", "full": "images"}
-BATCH_ROWS = 64
+BATCH_ROWS = 256
 
 # Arrays with a view axis, read from a sequence dict: extract name -> key path. Points have 10 view slots
 # (slot 9 = distorted ego), rotations / validity / boxes 9 (formats §0.1); slots 0-8 are the same views.
@@ -285,39 +285,26 @@ class _Row(NamedTuple):
     slot: int  # index into the unit's views
     vidx: int  # GT row
     number: int  # image number
-    image: dict  # the image column value
-    width: int
-    height: int
+    rel: str  # image path relative to ROOT
 
 
 def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
     source = unit.source
-    root, seq, views = Path(source["root"]), source["seq"], tuple(source["views"])
+    views = tuple(source["views"])
     gt = _load_unit_gt(unit)
     num_frames = gt["pose_right"].shape[0]
     images = source["images"]
     if images is None:  # processed sequences: ARCTIC's own split rule
         images = [(view, n) for n in range(SPLIT_MARGIN, num_frames - SPLIT_MARGIN) for view in views]
-    images = sorted(images)
     ioi_offset = source["subject"]["ioi_offset"]
     image_dir = IMAGE_DIRS[source["image_set"]]
     pending: list[_Row] = []
-    for view, number in images:
+    for view, number in sorted(images):
         vidx = number - ioi_offset
         if not 0 <= vidx < num_frames:
             ctx.skip("no_gt_row")
             continue
-        rel = f"{image_dir}/{seq}/{view}/{number:05d}.jpg"
-        try:
-            value, info = image_value(root / rel, rel, ctx.images)
-            expected = _stored_size(view, source)
-            if (info.width, info.height) != expected:
-                raise HanddataError(root / rel, None, f"image is {info.width}x{info.height}, expected "
-                                    f"{expected[0]}x{expected[1]} for --image-set {source['image_set']}")
-        except HanddataError as exc:
-            ctx.error(exc)
-            continue
-        pending.append(_Row(views.index(view), vidx, number, value, info.width, info.height))
+        pending.append(_Row(views.index(view), vidx, number, f"{image_dir}/{source['seq']}/{view}/{number:05d}.jpg"))
         if len(pending) == BATCH_ROWS:
             yield from _rows_to_batch(pending, gt, source, ctx)
             pending = []
@@ -356,8 +343,22 @@ def _to_stored(view: int, slot_boxes: np.ndarray, image_set: str) -> geometry.Im
     return geometry.ImageTransform(slot_boxes[:, 0] - side / 2, slot_boxes[:, 1] - side / 2, scale, scale)
 
 
-def _rows_to_batch(rows: list[_Row], gt: dict[str, np.ndarray], source: dict,
+def _rows_to_batch(requested: list[_Row], gt: dict[str, np.ndarray], source: dict,
                    ctx: Context) -> Iterator[pa.RecordBatch]:
+    root = Path(source["root"])
+    loaded = load_images([(root / r.rel, r.rel) for r in requested], ctx.images)
+    for exc in loaded.errors:
+        ctx.error(exc)
+    rows = [r for r, ok in zip(requested, loaded.ok) if ok]
+    if not rows:
+        return
+    keep = np.ones(len(rows), dtype=bool)
+    for i, (row, info) in enumerate(zip(rows, loaded.infos)):
+        expected = _stored_size(source["views"][row.slot], source)
+        if (info.width, info.height) != expected:
+            keep[i] = False
+            ctx.error(HanddataError(root / row.rel, None, f"image is {info.width}x{info.height}, expected "
+                                    f"{expected[0]}x{expected[1]} for --image-set {source['image_set']}"))
     slots = np.array([r.slot for r in rows])
     vidx = np.array([r.vidx for r in rows])
     views = np.array(source["views"])[slots]
@@ -376,7 +377,6 @@ def _rows_to_batch(rows: list[_Row], gt: dict[str, np.ndarray], source: dict,
             k_full = geometry.intrinsics_from_matrix(np.asarray(source["subject"]["intris_mat"][int(view) - 1]))
         intrinsics[sel] = to_stored.intrinsics(k_full)
     is_valid = gt["is_valid"][vidx, slots].astype(bool)
-    keep = np.ones(n, dtype=bool)
     for side in ("right", "left"):
         valid = gt[f"valid_{side}"][vidx, slots].astype(bool) & is_valid
         joints_3d = gt[f"joints_3d_{side}"][vidx, slots]
@@ -406,9 +406,9 @@ def _rows_to_batch(rows: list[_Row], gt: dict[str, np.ndarray], source: dict,
         "sequence": [source["seq"]] * n,
         "camera": [str(v) for v in views],
         "frame": np.array(numbers, dtype=np.int64),
-        "image": [r.image for r in rows],
-        "image_width": np.array([r.width for r in rows], dtype=np.int32),
-        "image_height": np.array([r.height for r in rows], dtype=np.int32),
+        "image": loaded.column,
+        "image_width": np.array([info.width for info in loaded.infos], dtype=np.int32),
+        "image_height": np.array([info.height for info in loaded.infos], dtype=np.int32),
         "meta": [json.dumps({"vidx": int(v), "is_valid": int(gt["is_valid"][v, s]),
                              "right_valid": int(gt["valid_right"][v, s]), "left_valid": int(gt["valid_left"][v, s]),
                              **({"joints_2d": "undistorted"} if e else {})}, sort_keys=True)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 
 from handdata.errors import HanddataError, ImageMode
 
@@ -22,7 +23,8 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
 # Start-of-frame markers (baseline, progressive, lossless, arithmetic); C4 DHT, C8 JPG and CC DAC are not SOFs.
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-_HEADER_READ = 1 << 16
+_HEADER_READ = 1 << 16  # bytes read for a header from disk (--images reference)
+_HEADER_WINDOW = 1 << 12  # bytes first copied for a header from memory
 
 
 @dataclass(frozen=True)
@@ -104,9 +106,7 @@ def probe_file(path: str | Path) -> ImageInfo:
             with open(path, "rb") as f:
                 return probe(f.read(), path)
         raise
-    ending = tail.rstrip(b"\x00") if info.format == "jpeg" else tail
-    expected = b"\xff\xd9" if info.format == "jpeg" else _PNG_IEND
-    if not ending.endswith(expected):
+    if not _has_end_marker(info.format, tail):
         raise HanddataError(path, None, f"truncated {info.format.upper()} (no end marker)")
     return info
 
@@ -123,13 +123,92 @@ def read_image(path: str | Path) -> tuple[bytes, ImageInfo]:
     return data, probe(data, path)
 
 
-def image_value(path: Path, rel_path: str, mode: ImageMode) -> tuple[dict, ImageInfo]:
-    """The `image` column value for a source file: bytes verbatim (embed) or null (reference), and the path
-    relative to the dataset root."""
+IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+@dataclass
+class LoadedImages:
+    """The `image` column for the files that loaded, in request order, and what happened to the others."""
+
+    column: pa.StructArray
+    infos: list[ImageInfo]  # one per loaded file
+    ok: np.ndarray  # (requested,) bool: loaded
+    errors: list[HanddataError]
+
+
+def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
+    """Read (absolute path, path relative to the dataset root) files into an `image` column.
+
+    embed: each file is read once, straight into the buffer that becomes the Arrow binary column (one copy of
+    the bytes, no re-encoding); reference: only headers and ends are read, bytes are null. A missing, short or
+    truncated file is an error for that item, not for the batch.
+    """
+    ok = np.zeros(len(files), dtype=bool)
+    infos, errors, rels = [], [], []
     if mode is ImageMode.reference:
-        return {"bytes": None, "path": rel_path}, probe_file(path)
-    data, info = read_image(path)
-    return {"bytes": data, "path": rel_path}, info
+        for i, (path, rel) in enumerate(files):
+            try:
+                infos.append(probe_file(path))
+            except HanddataError as exc:
+                errors.append(exc)
+                continue
+            ok[i] = True
+            rels.append(rel)
+        data = pa.nulls(len(rels), pa.binary())
+    else:
+        sizes = []
+        for path, _ in files:
+            try:
+                sizes.append(os.stat(path).st_size)
+            except OSError:
+                sizes.append(-1)
+        buffer = np.empty(max(sum(s for s in sizes if s > 0), 1), dtype=np.uint8)
+        offsets = [0]
+        for i, ((path, rel), size) in enumerate(zip(files, sizes)):
+            try:
+                if size < 0:
+                    raise HanddataError(path, None, "missing image")
+                start = offsets[-1]
+                view = memoryview(buffer)[start : start + size]
+                with open(path, "rb") as f:
+                    if f.readinto(view) != size:
+                        raise HanddataError(path, None, "file changed size while being read")
+                info = _probe_buffer(view, path)
+            except HanddataError as exc:
+                errors.append(exc)
+                continue
+            except OSError as exc:
+                errors.append(HanddataError(path, None, f"cannot read image ({exc.strerror})"))
+                continue
+            ok[i] = True
+            infos.append(info)
+            rels.append(rel)
+            offsets.append(start + size)
+        if offsets[-1] >= 1 << 31:
+            raise ValueError("a batch of images over 2 GiB: use smaller batches (binary offsets are int32)")
+        data = pa.Array.from_buffers(pa.binary(), len(rels), [None, pa.py_buffer(np.array(offsets, np.int32)),
+                                                              pa.py_buffer(buffer[: offsets[-1]])])
+    column = pa.StructArray.from_arrays([data, pa.array(rels, pa.string())], fields=list(IMAGE_TYPE))
+    return LoadedImages(column, infos, ok, errors)
+
+
+def _probe_buffer(view: memoryview, path: Path) -> ImageInfo:
+    """probe() on a whole file in memory, copying only a small header window and the last bytes."""
+    info = None
+    for window in (_HEADER_WINDOW, _HEADER_READ, len(view)):  # the size is almost always in the first 4 KB
+        try:
+            info = probe(bytes(view[:window]), path, check_end=False)
+            break
+        except HanddataError:
+            if window >= len(view):
+                raise
+    if not _has_end_marker(info.format, bytes(view[-64:])):
+        raise HanddataError(path, None, f"truncated {info.format.upper()} (no end marker)")
+    return info
+
+
+def _has_end_marker(fmt: str, tail: bytes) -> bool:
+    return tail.rstrip(b"\x00").endswith(b"\xff\xd9") if fmt == "jpeg" else tail.endswith(_PNG_IEND)
 
 
 def decode(data: bytes, reduce: int = 1, color: bool = True) -> np.ndarray | None:

@@ -15,9 +15,11 @@ import fcntl
 import json
 import logging
 import multiprocessing
+import multiprocessing.forkserver
 import os
 import queue as queue_module
 import shutil
+import time
 from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
@@ -44,6 +46,7 @@ class RunSummary:
     manifest: dict
     converted: int  # units converted by this call (the rest were already done)
     resumed: int  # units found finished by an earlier call
+    seconds: dict = field(default_factory=dict)  # wall time: discovery, conversion (pool), total
 
     @property
     def errors(self) -> list[dict]:
@@ -300,11 +303,16 @@ def convert(source: str, root: str | Path, out: str | Path, options: Any = None,
     source_record = {"dataset": converter.DATASET, "root": str(root.resolve()),
                      "options": _options_record(options), "images": images.value, "limit": limit}
     out.mkdir(parents=True, exist_ok=True)
+    if workers > 1:  # the fork server imports handdata while discovery runs
+        worker_context()
+        multiprocessing.forkserver.ensure_running()
     with OutputLock(out):
         done = _prepare_out(out, source_record, overwrite)
         ctx = Context(on_error, images, scratch=out / WORK_DIR / "scratch")
         ctx.scratch.mkdir(parents=True, exist_ok=True)
+        started = time.perf_counter()
         units = converter.units(root, options, ctx)
+        discovered = time.perf_counter()
         if limit is not None:
             units = units[:limit]
         todo = [u for u in units if u.id not in done]
@@ -328,6 +336,11 @@ def convert(source: str, root: str | Path, out: str | Path, options: Any = None,
                 done[result.unit] = record
         finally:
             bar.close()
+        converted = time.perf_counter()
+        frames = sum(done[j.unit.id]["counts"]["frames"] for j in jobs if j.unit.id in done)
+        log.info("%s: discovery %.2f s; %d frames converted in %.2f s (%.0f frames/s, %d workers)", source,
+                 discovered - started, frames, converted - discovered, frames / max(converted - discovered, 1e-9),
+                 workers)
         unit_ids = [u.id for u in units]
         records = [done[uid] for uid in unit_ids if uid in done]
         errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
@@ -340,7 +353,17 @@ def convert(source: str, root: str | Path, out: str | Path, options: Any = None,
     shutil.rmtree(out / WORK_DIR, ignore_errors=True)
     log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
              len(manifest["shards"]), len(errors))
-    return RunSummary(out, manifest, converted=len(jobs), resumed=len(units) - len(jobs))
+    seconds = {"discovery": discovered - started, "conversion": converted - discovered,
+               "total": time.perf_counter() - started}
+    return RunSummary(out, manifest, converted=len(jobs), resumed=len(units) - len(jobs), seconds=seconds)
+
+
+def worker_context() -> multiprocessing.context.BaseContext:
+    """A fork server with handdata preloaded: workers start in milliseconds, and nothing is forked from a
+    process that runs threads (pyarrow's, tqdm's)."""
+    mp = multiprocessing.get_context("forkserver")
+    mp.set_forkserver_preload(["handdata._preload"])
+    return mp
 
 
 def _execute(jobs: list[_Job], workers: int, on_rows: Callable[[int], None]) -> Iterable[UnitResult]:
@@ -349,7 +372,7 @@ def _execute(jobs: list[_Job], workers: int, on_rows: Callable[[int], None]) -> 
         for job in jobs:
             yield run_unit(job, on_rows)
         return
-    mp = multiprocessing.get_context("spawn")
+    mp = worker_context()
     progress_queue = mp.Queue()
     pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp, initializer=_init_worker,
                                initargs=(progress_queue,))

@@ -20,6 +20,9 @@ import pyarrow as pa
 
 from handdata.errors import HanddataError
 
+_NUMPY_DTYPES = {pa.float32(): np.float32, pa.int32(): np.int32, pa.int64(): np.int64, pa.int8(): np.int8,
+                 pa.bool_(): np.bool_}
+
 _PRIMITIVES = {
     "string": pa.string(),
     "int64": pa.int64(),
@@ -86,11 +89,23 @@ def to_arrow(value: Any, typ: pa.DataType, num_rows: int, name: str = "") -> pa.
             array = array.cast(typ)
     elif pa.types.is_fixed_size_list(typ) and isinstance(value, (np.ndarray, list)):
         array = _fixed_list_array(value, typ, num_rows, name)
+    elif pa.types.is_struct(typ) and isinstance(value, list):
+        array = _struct_array(value, typ, num_rows, name)
     else:
         array = pa.array(value, type=typ)
     if len(array) != num_rows:
         raise ValueError(f"column {name}: {len(array)} values for {num_rows} rows")
     return array
+
+
+def _struct_array(values: list, typ: pa.StructType, num_rows: int, name: str) -> pa.Array:
+    """A struct column from a list of dicts (None = null row), built field by field: several times faster than
+    pa.array on the dicts for large binary fields (image bytes)."""
+    nulls = [v is None for v in values]
+    children = [to_arrow([None if v is None else v[f.name] for v in values], f.type, num_rows, f"{name}.{f.name}")
+                for f in typ]
+    mask = pa.array(nulls, pa.bool_()) if any(nulls) else None
+    return pa.StructArray.from_arrays(children, fields=list(typ), mask=mask)
 
 
 def _fixed_list_array(value: np.ndarray | list, typ: pa.DataType, num_rows: int, name: str) -> pa.Array:
@@ -100,9 +115,9 @@ def _fixed_list_array(value: np.ndarray | list, typ: pa.DataType, num_rows: int,
     null_rows = None
     if isinstance(value, list):
         null_rows = np.array([v is None for v in value], dtype=bool)
-        filler = np.zeros(shape, dtype=leaf.to_pandas_dtype())
+        filler = np.zeros(shape, dtype=_NUMPY_DTYPES[leaf])
         value = np.stack([filler if v is None else np.asarray(v) for v in value]) if value else filler[:0]
-    values = np.ascontiguousarray(value, dtype=leaf.to_pandas_dtype())
+    values = np.ascontiguousarray(value, dtype=_NUMPY_DTYPES[leaf])
     if values.shape != (num_rows, *shape):
         raise ValueError(f"column {name}: expected shape {(num_rows, *shape)}, got {values.shape}")
     levels = [typ]

@@ -28,6 +28,7 @@ MANIFEST = "manifest.json"
 SHARDS_DIR = "shards"
 WORK_DIR = "_work"
 FORMAT = "handdata"
+UNIQUE_STRINGS = frozenset({"sample_id", "meta"})  # one value per row: a dictionary would only cost
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,10 @@ class ShardInfo:
 
 
 class _HashingFile:
-    """A write-only file object that hashes what passes through it (no second read for the checksum)."""
+    """A write-only file object that hashes what passes through it (no second read for the checksum).
+
+    No fsync: the rename into place is what protects a killed run; damage from a power loss shows as a sha256
+    mismatch in `handdata validate`."""
 
     def __init__(self, path: Path):
         self._file = open(path, "wb")
@@ -63,8 +67,6 @@ class _HashingFile:
 
     def close(self) -> None:
         if not self.closed:
-            self._file.flush()
-            os.fsync(self._file.fileno())
             self._file.close()
             self.closed = True
 
@@ -83,14 +85,18 @@ def _leaf_paths(schema: pa.Schema) -> tuple[str, ...]:
 
 
 def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",)) -> dict:
-    """ParquetWriter keyword arguments: embedded media raw, every other column zstd with statistics."""
+    """ParquetWriter keyword arguments: embedded media raw (no compression, statistics or dictionary), every
+    other column zstd; dictionaries only for top-level strings that repeat (dataset, sequence, camera ...),
+    statistics only for top-level scalars (the ones a reader can filter on)."""
     leaves = _leaf_paths(schema)
-    is_media = [any(p == c or p.startswith(c + ".") for c in image_columns) for p in leaves]
-    is_bytes = [p.endswith(".bytes") and m for p, m in zip(leaves, is_media)]
+    top = {p: schema.field(p.split(".")[0]) for p in leaves}
+    is_bytes = [p.split(".")[0] in image_columns and p.endswith(".bytes") for p in leaves]
+    scalars = [p for p in leaves if "." not in p]
+    repeating = [p for p in scalars if pa.types.is_string(top[p].type) and p not in UNIQUE_STRINGS]
     return {
         "compression": {p: ("NONE" if b else "ZSTD") for p, b in zip(leaves, is_bytes)},
-        "use_dictionary": [p for p, m in zip(leaves, is_media) if not m],
-        "write_statistics": [p for p, b in zip(leaves, is_bytes) if not b],
+        "use_dictionary": repeating,
+        "write_statistics": [p for p in scalars if not pa.types.is_binary(top[p].type)],
         "column_encoding": {p: "PLAIN" for p, b in zip(leaves, is_bytes) if b},
         "write_page_index": True,
     }

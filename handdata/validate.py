@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -21,6 +20,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.media import decode, probe
+from handdata.run import worker_context
 from handdata.errors import HanddataError
 from handdata.schema import SIDES, fixed_list_to_numpy, frame_schema
 from handdata.shards import read_manifest, sha256_file
@@ -69,7 +69,7 @@ def validate(dataset: str | Path, workers: int | None = None) -> ValidationRepor
     if workers == 1:
         checks = [check_shard(*job) for job in jobs]
     else:
-        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(workers, mp_context=worker_context()) as pool:
             checks = list(pool.map(check_shard, *zip(*jobs)))
     seen: set[str] = set()
     for check in checks:

@@ -11,6 +11,7 @@ where its stored 2D joints are. Test sequences (hidden GT in the real release) a
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -174,14 +175,24 @@ def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator,
     return {"cam_coord": cam_coord, "2d": two_d, "bbox": bbox, "params": params}
 
 
+@functools.cache
+def _noise_field(w: int, h: int) -> np.ndarray:
+    rng = np.random.default_rng(w * 7919 + h)
+    fine = rng.normal(0, 10, (h + 64, w + 64, 3))
+    coarse = cv2.GaussianBlur(rng.normal(0, 60, (h + 64, w + 64, 3)), (0, 0), 6)
+    return (fine + coarse).astype(np.float32)
+
+
 def draw_hands(size: tuple[int, int], joints_2d: dict[str, np.ndarray], rng: np.random.Generator,
                texture: bool) -> np.ndarray:
     """A BGR image of `size` (w, h) with each hand's skeleton drawn at its (21, 2) pixel joints."""
     w, h = size
     ramp = np.linspace(60, 180, w, dtype=np.float32)[None, :, None]
     image = np.broadcast_to(ramp, (h, w, 3)).copy()
-    if texture:  # camera-like noise, so that JPEG sizes resemble real frames
-        image += rng.normal(0, 18, (h, w, 3)).astype(np.float32)
+    if texture:  # camera-like noise, so that JPEG sizes resemble real frames (a shifted window of one field)
+        field = _noise_field(w, h)
+        dx, dy = rng.integers(0, 64, 2)
+        image += field[dy : dy + h, dx : dx + w]
     image = np.clip(image, 0, 255).astype(np.uint8)
     thickness = max(1, w // 300)
     for side, color in (("right", (40, 40, 230)), ("left", (230, 120, 40))):

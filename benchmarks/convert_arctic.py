@@ -1,0 +1,141 @@
+"""Benchmark: `handdata convert arctic` on generated trees of realistic shape, against `cp -r` of the same images.
+
+For each size it writes an ARCTIC tree (p2 split file, 840x600 textured JPEGs at quality 75, PIL's default,
+which ARCTIC's crop_images.py saves with),
+then, with the page cache warm for both, times `cp -r cropped_images` (the baseline) and a conversion with
+--images embed, each in its own process. It prints frames/s, MB/s of JPEG bytes, the ratio to cp, and the peak
+RSS of the main process and of the largest pool worker. Run: python benchmarks/convert_arctic.py [--sizes ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+MEASURE = r"""
+import json, os, resource, sys, threading, time
+from pathlib import Path
+from handdata.converters.arctic import Options
+from handdata.run import convert
+
+def descendants(pid):
+    kids = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            kids += [int(k) for k in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return kids + [d for k in kids for d in descendants(k)]
+
+def poll_worker_peak(peak, stop):  # pool workers are children of the fork server: read their VmHWM
+    while not stop.is_set():
+        for pid in descendants(os.getpid()):
+            try:
+                status = Path(f"/proc/{pid}/status").read_text()
+            except OSError:
+                continue
+            hwm = [line for line in status.splitlines() if line.startswith("VmHWM")]
+            if hwm:
+                peak[0] = max(peak[0], int(hwm[0].split()[1]) / 1024)
+        time.sleep(0.02)
+
+if __name__ == "__main__":
+    root, out, workers = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    peak, stop = [0.0], threading.Event()
+    threading.Thread(target=poll_worker_peak, args=(peak, stop), daemon=True).start()
+    start = time.perf_counter()
+    summary = convert("arctic", root, out, Options(), workers=workers)
+    seconds = time.perf_counter() - start
+    stop.set()
+    print(json.dumps({"seconds": seconds, "conversion_s": summary.seconds["conversion"],
+                      "frames": summary.manifest["counts"]["frames"],
+                      "main_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "worker_rss_mb": peak[0]}))
+"""
+
+
+def write_tree(root: Path, frames: int) -> int:
+    from handdata.samples.arctic import write_arctic_sample
+
+    per_sequence = 300
+    count = -(-frames // per_sequence)
+    splits = {"train": [f"s01/box_grab_{i:02d}" for i in range(count)], "val": [], "test": []}
+    write_arctic_sample(root, num_frames=per_sequence + 20, splits=splits, protocols=("p2",),
+                        image_sets=("cropped",), texture=True, jpeg_quality=75, seed=1)
+    return sum(p.stat().st_size for p in (root / "cropped_images").rglob("*.jpg"))
+
+
+def read_all(folder: Path) -> None:
+    for path in folder.rglob("*.jpg"):  # warm the page cache, as for the conversion
+        path.read_bytes()
+
+
+def time_cp(src: Path, dst: Path) -> float:
+    start = time.perf_counter()
+    subprocess.run(["cp", "-r", str(src), str(dst)], check=True)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 6000], help="frames per tree")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--repeat", type=int, default=2, help="timed runs per size (best is reported)")
+    args = parser.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
+        for size in args.sizes:
+            root = Path(tmp) / f"arctic_{size}" / "arctic_data" / "data"
+            t = time.perf_counter()
+            jpeg_bytes = write_tree(root, size)
+            print(f"[{size}] wrote the tree in {time.perf_counter() - t:.1f} s: {jpeg_bytes / 1e6:.0f} MB of JPEG")
+            read_all(root / "cropped_images")
+            best_cp, best = float("inf"), None
+            for i in range(args.repeat):
+                best_cp = min(best_cp, time_cp(root / "cropped_images", Path(tmp) / f"cp_{size}_{i}"))
+                shutil.rmtree(Path(tmp) / f"cp_{size}_{i}")
+                out = Path(tmp) / f"out_{size}_{i}"
+                proc = subprocess.run([sys.executable, "-c", MEASURE, str(root), str(out), str(args.workers)],
+                                      check=True, capture_output=True, text=True)
+                run = json.loads(proc.stdout)
+                shutil.rmtree(out)
+                if best is None or run["seconds"] < best["seconds"]:
+                    best = run
+            mb = jpeg_bytes / 1e6
+            row = {"frames": best["frames"], "MB": mb, "convert_s": best["seconds"], "pool_s": best["conversion_s"],
+                   "cp_s": best_cp, "frames_per_s": best["frames"] / best["seconds"], "MB_per_s": mb / best["seconds"],
+                   "pool_MB_per_s": mb / best["conversion_s"], "cp_MB_per_s": mb / best_cp,
+                   "ratio": best_cp / best["seconds"], "pool_ratio": best_cp / best["conversion_s"],
+                   "main_rss_mb": best["main_rss_mb"], "worker_rss_mb": best["worker_rss_mb"]}
+            rows.append(row)
+            print(f"[{size}] {row['frames']} frames, {mb:.0f} MB: convert {row['convert_s']:.2f} s "
+                  f"({row['frames_per_s']:.0f} frames/s, {row['MB_per_s']:.0f} MB/s; conversion phase "
+                  f"{row['pool_s']:.2f} s, {row['pool_MB_per_s']:.0f} MB/s) | cp -r {best_cp:.2f} s "
+                  f"({row['cp_MB_per_s']:.0f} MB/s) | ratio {row['ratio']:.2f} of cp ({row['pool_ratio']:.2f} for the "
+                  f"conversion phase) | peak RSS main {row['main_rss_mb']:.0f} MB, worker {row['worker_rss_mb']:.0f} MB")
+    print("\nsummary (workers=%d; 'phase' excludes discovery and worker start-up)" % args.workers)
+    print(f"{'frames':>7} {'MB':>6} {'frames/s':>9} {'MB/s':>6} {'phase MB/s':>11} {'cp MB/s':>8} {'ratio':>6} "
+          f"{'phase ratio':>12} {'RSS main':>9} {'RSS worker':>11}")
+    for r in rows:
+        print(f"{r['frames']:>7} {r['MB']:>6.0f} {r['frames_per_s']:>9.0f} {r['MB_per_s']:>6.0f} "
+              f"{r['pool_MB_per_s']:>11.0f} {r['cp_MB_per_s']:>8.0f} {r['ratio']:>6.2f} {r['pool_ratio']:>12.2f} "
+              f"{r['main_rss_mb']:>8.0f}M {r['worker_rss_mb']:>10.0f}M")
+    if len(rows) >= 2:  # the difference between two sizes cancels fixed costs (worker start-up, manifest)
+        a, b = rows[0], rows[-1]
+        marginal = (b["MB"] - a["MB"]) / max(b["convert_s"] - a["convert_s"], 1e-9)
+        marginal_cp = (b["MB"] - a["MB"]) / max(b["cp_s"] - a["cp_s"], 1e-9)
+        print(f"marginal ({a['frames']} -> {b['frames']} frames): convert {marginal:.0f} MB/s, cp {marginal_cp:.0f} MB/s, "
+              f"ratio {marginal / marginal_cp:.2f}")
+        print(f"peak RSS growth: main {b['main_rss_mb'] - a['main_rss_mb']:+.0f} MB (the unpickled split file), "
+              f"worker {b['worker_rss_mb'] - a['worker_rss_mb']:+.0f} MB")
+    print("targets: ratio >= 0.5 with 2 workers; peak RSS < 1 GB and flat across sizes")
+
+
+if __name__ == "__main__":
+    main()
