@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from handdata.converters import arctic
+from handdata.converters import arctic, assemblyhands
 from handdata.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
     arctic.DATASET: arctic,
+    assemblyhands.DATASET: assemblyhands,
 }
 
 

@@ -15,7 +15,7 @@ from typing import Annotated, Callable, Optional
 
 import typer
 
-from handdata.converters import arctic
+from handdata.converters import arctic, assemblyhands
 from handdata.errors import HanddataError, ImageMode, OnError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -111,6 +111,21 @@ def convert_arctic(
     _convert("arctic", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
 
 
+@convert_app.command("assemblyhands")
+@_handles_errors
+def convert_assemblyhands(
+    root: Annotated[Path, typer.Argument(help="The folder holding annotations/ and images/.")],
+    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
+    split: Annotated[assemblyhands.Split, typer.Option(help="Split to convert.")] = assemblyhands.Split.train,
+    workers: Workers = None, executor: Executor = "local", ray_address: RayAddress = None,
+    images: Images = ImageMode.embed, on_error: OnErrorOpt = OnError.fail, overwrite: Overwrite = False,
+    limit: Limit = None,
+) -> None:
+    """AssemblyHands egocentric: both hands, 2D + 3D joints, intrinsics; one row per image."""
+    options = assemblyhands.Options(split=split)
+    _convert("assemblyhands", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
+
+
 # ---------------------------------------------------------------------------------------- inspect, check
 
 
@@ -159,16 +174,17 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
 @_handles_errors
 def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write the demo.")] = Path("demo"),
                  workers: Workers = None) -> None:
-    """Write a sample ARCTIC tree, convert it (p2 and p1), validate, and draw previews."""
+    """Write sample ARCTIC and AssemblyHands trees, convert them, validate, and draw previews."""
     from handdata.demo import run_demo
 
     result = run_demo(directory, workers=workers, progress=True)
-    typer.echo(f"sample ARCTIC tree: {result.raw}")
+    typer.echo(f"sample raw trees: {result.raw}")
     for name, summary in result.runs.items():
         counts = summary.manifest["counts"]
         report = result.reports[name]
         typer.echo(f"{name}: {counts['frames']} frames, right {counts['right']['valid']} / left "
-                   f"{counts['left']['valid']} valid hands -> {summary.out}; validate: "
+                   f"{counts['left']['valid']} hands ({counts['right']['with_3d'] + counts['left']['with_3d']} with 3D) "
+                   f"-> {summary.out}; validate: "
                    f"{'ok' if report.ok else report.problems}; preview: {result.previews[name]}")
     typer.echo(f"next: handdata info {directory / 'arctic_p2'}")
     if not all(r.ok for r in result.reports.values()):

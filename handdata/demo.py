@@ -1,4 +1,4 @@
-"""`handdata demo`: write a sample ARCTIC tree, convert it, validate it, and draw what the shards hold.
+"""`handdata demo`: write sample ARCTIC and AssemblyHands trees, convert, validate, draw what the shards hold.
 
 The preview overlays each row's stored 2D joints (from the shards, not from the sample writer) on its decoded
 image; on a correct conversion the dots sit on the skeleton drawn into the sample image.
@@ -17,6 +17,7 @@ from handdata.joints import SKELETON_EDGES
 from handdata.media import decode
 from handdata.run import RunSummary, convert
 from handdata.samples.arctic import write_arctic_sample
+from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.schema import SIDES, fixed_list_to_numpy
 from handdata.shards import shard_paths
 from handdata.validate import ValidationReport, validate
@@ -33,17 +34,25 @@ class DemoResult:
 
 
 def run_demo(directory: str | Path, workers: int | None = None, progress: bool = False) -> DemoResult:
-    directory = Path(directory)
-    raw = directory / "raw" / "arctic" / "arctic_data" / "data"
-    if not (raw / "meta" / "misc.json").exists():
-        write_arctic_sample(raw, num_frames=30, image_sets=("cropped",))
-    runs, reports, previews = {}, {}, {}
-    for protocol in ("p2", "p1"):
-        from handdata.converters.arctic import Options
+    from handdata.converters import arctic, assemblyhands
 
-        name = f"arctic_{protocol}"
+    directory = Path(directory)
+    raw = directory / "raw"
+    arctic_root = raw / "arctic" / "arctic_data" / "data"
+    if not (arctic_root / "meta" / "misc.json").exists():
+        write_arctic_sample(arctic_root, num_frames=30, image_sets=("cropped",))
+    assembly_root = raw / "assemblyhands"
+    if not (assembly_root / "annotations").exists():
+        write_assemblyhands_sample(assembly_root)
+    jobs = {
+        "arctic_p2": ("arctic", arctic_root, arctic.Options(protocol="p2")),
+        "arctic_p1": ("arctic", arctic_root, arctic.Options(protocol="p1")),
+        "assemblyhands": ("assemblyhands", assembly_root, assemblyhands.Options()),
+    }
+    runs, reports, previews = {}, {}, {}
+    for name, (source, root, options) in jobs.items():
         out = directory / name
-        runs[name] = convert("arctic", raw, out, Options(protocol=protocol), workers=workers, progress=progress)
+        runs[name] = convert(source, root, out, options, workers=workers, progress=progress)
         reports[name] = validate(out, workers=workers)
         previews[name] = draw_preview(out, directory / f"{name}_preview.jpg")
     return DemoResult(raw, runs, reports, previews)
