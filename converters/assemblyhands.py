@@ -24,14 +24,16 @@ facebookresearch/assemblyhands-toolkit src/dataset/AssemblyHands-Ego/dataset.py)
 
 from __future__ import annotations
 
-import gc
 import json
+from array import array
 from collections import defaultdict
+from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Iterator
 
+import ijson
 import numpy as np
 import pyarrow as pa
 
@@ -48,6 +50,7 @@ CALIB_SUFFIX = "_mono10bit"
 NUM_JOINTS = 42
 SIDE_JOINTS = {"right": slice(0, 21), "left": slice(21, 42)}
 MM_PER_M = 1000.0
+IMAGE_KEYS = ("id", "file_name", "seq_name", "camera", "frame_idx", "width", "height")
 BATCH_ROWS = 256
 
 
@@ -72,60 +75,35 @@ def annotation_path(root: Path, split: str, kind: str) -> Path:
 
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
-    """One unit per (sequence, camera). The three annotation files are read once, one at a time, into compact
-    per-unit arrays in ctx.scratch; workers read only their unit's extract."""
+    """One unit per (sequence, camera). Each annotation file is streamed once (ijson: one sequence in memory at a
+    time, never the whole file as Python objects) and its part of every unit is written to ctx.scratch at once:
+    <unit>.ego.npz, <unit>.calib.npz, and <sequence>.joints.npz (3D joints once per frame, shared by the
+    sequence's cameras). Workers read only their unit's extracts."""
     split = Split(options.split).value
     frames = _read_ego_data(annotation_path(root, split, "ego_data"), ctx)
-    _add_calibration(annotation_path(root, split, "ego_calib"), frames, ctx)
-    _add_joints(annotation_path(root, split, "joint_3d"), frames, ctx)
+    _read_calibration(annotation_path(root, split, "ego_calib"), frames, ctx)
+    _read_joints(annotation_path(root, split, "joint_3d"), frames, ctx)
     out = []
-    for (seq, camera), unit_frames in sorted(frames.items()):
+    for (seq, camera), frame_idx in sorted(frames.items()):
         uid = unit_id(seq, camera)
-        path = ctx.scratch / f"{uid}.npz"
-        np.savez(path, **unit_frames.arrays())
+        joints = ctx.scratch / f"{unit_id(seq)}.joints.npz"
         out.append(Unit(uid, {"root": str(root), "split": split, "seq": seq, "camera": camera,
-                              "extract": str(path)}, frames=len(unit_frames.image_ids)))
+                              "ego": str(ctx.scratch / f"{uid}.ego.npz"), "calib": str(ctx.scratch / f"{uid}.calib.npz"),
+                              "joints": str(joints) if joints.exists() else None}, frames=len(frame_idx)))
     return out
 
 
-class _UnitFrames:
-    """What one (sequence, camera) needs, gathered from the three files in turn."""
-
-    def __init__(self):
-        self.image_ids: list[int] = []
-        self.frame_idx: list[int] = []
-        self.file_names: list[str] = []
-        self.sizes: list[tuple[int, int]] = []
-        self.boxes: list[np.ndarray] = []  # (2, 4) right, left; NaN = null
-        self.joint_valid: list[np.ndarray] = []  # (42,) annotation's joint_valid
-        self.intrinsics = np.full((3, 3), np.nan)
-        self.extrinsics: np.ndarray | None = None  # (N, 3, 4) mm; NaN = missing
-        self.world: np.ndarray | None = None  # (N, 42, 3) mm; NaN = missing
-        self.valid_3d: np.ndarray | None = None  # (N, 42)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        n = len(self.image_ids)
-        return {
-            "image_id": np.array(self.image_ids, np.int64), "frame_idx": np.array(self.frame_idx, np.int64),
-            "file_name": np.array(self.file_names, dtype=str), "size": np.array(self.sizes, np.int64).reshape(n, 2),
-            "box": np.array(self.boxes, np.float64).reshape(n, 2, 4),
-            "joint_valid": np.array(self.joint_valid, np.int8).reshape(n, NUM_JOINTS),
-            "intrinsics": self.intrinsics, "extrinsics": self.extrinsics, "world": self.world,
-            "valid_3d": self.valid_3d,
-        }
-
-
-def _load_json(path: Path, top_key: str) -> dict:
+@contextmanager
+def _streaming(path: Path, what: str):
+    """Open an annotation file for ijson, turning a missing or malformed file into one clear error."""
     try:
         with open(path, "rb") as f:
-            value = json.load(f)
+            yield f
     except FileNotFoundError:
         raise HanddataError(path, None, "missing annotation file") from None
-    except json.JSONDecodeError as exc:
-        raise HanddataError(path, None, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
-    if not isinstance(value, dict) or top_key not in value:
-        raise HanddataError(path, None, f"missing key {top_key!r}")
-    return value
+    except ijson.JSONError as exc:
+        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__  # yajl: several lines
+        raise HanddataError(path, None, f"malformed JSON while reading {what} ({detail})") from None
 
 
 def _box(value, where: Path, item: str) -> np.ndarray:
@@ -137,44 +115,109 @@ def _box(value, where: Path, item: str) -> np.ndarray:
     return box
 
 
-def _read_ego_data(path: Path, ctx: Context) -> dict[tuple[str, str], _UnitFrames]:
-    data = _load_json(path, "images")
-    annotations: dict[int, list[dict]] = defaultdict(list)
-    for ann in data.get("annotations", []):
-        annotations[ann.get("image_id")].append(ann)
-    frames: dict[tuple[str, str], _UnitFrames] = defaultdict(_UnitFrames)
-    for image in sorted(data["images"], key=lambda im: (im.get("seq_name", ""), im.get("camera", ""),
-                                                        im.get("frame_idx", 0))):
+class _Annotations:
+    """Every annotation of ego_data in compact columns (about 110 bytes each, no per-item Python objects):
+    joint_valid as 42 bytes, boxes as 8 doubles (NaN = null side). A malformed one is kept raw, to be reported
+    with its image's name."""
+
+    def __init__(self):
+        self.row_of: dict[int, int] = {}  # image id -> row (-1: more than one annotation)
+        self.joint_valid = bytearray()
+        self.boxes = array("d")
+        self.malformed: dict[int, tuple] = {}
+
+    def add(self, image_id, joint_valid, bbox) -> None:
+        if image_id in self.row_of:
+            self.row_of[image_id] = -1
+            return
         try:
-            for key in ("id", "file_name", "seq_name", "camera", "frame_idx"):
-                if key not in image:
-                    raise HanddataError(path, f"image {image.get('id')}", f"missing key {key!r}")
-            item = f"image {image['id']} ({image['file_name']})"
-            anns = annotations.get(image["id"], [])
-            if not anns:
-                ctx.skip("no_annotation")
+            valid = np.asarray(joint_valid, dtype=np.float64).reshape(-1)
+            if valid.shape != (NUM_JOINTS,):
+                raise ValueError
+            boxes = np.stack([_box((bbox or {}).get(side), Path(), "") for side in SIDES])
+        except (HanddataError, TypeError, ValueError, AttributeError):
+            self.malformed[image_id] = (joint_valid, bbox)
+            self.row_of[image_id] = -2
+            return
+        self.row_of[image_id] = len(self.boxes) // 8
+        self.joint_valid += (valid > 0).astype(np.uint8).tobytes()
+        self.boxes.extend(boxes.reshape(-1).tolist())
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        n = len(self.boxes) // 8
+        return (np.frombuffer(bytes(self.joint_valid), np.uint8).reshape(n, NUM_JOINTS).astype(bool),
+                np.frombuffer(self.boxes, np.float64).reshape(n, 2, 4))
+
+
+def _read_ego_data(path: Path, ctx: Context) -> dict[tuple[str, str], np.ndarray]:
+    """Two streaming passes: annotations (compact, by image id), then images joined to them and grouped by
+    unit. Writes <unit>.ego.npz; returns each unit's frame numbers (sorted)."""
+    annotations = _Annotations()
+    with _streaming(path, "annotations") as f:
+        for ann in ijson.items(f, "annotations.item", use_float=True):
+            annotations.add(ann.get("image_id"), ann.get("joint_valid"), ann.get("bbox"))
+    joint_valid, boxes = annotations.arrays()
+    units: dict[tuple[str, str], dict[str, list | array]] = {}
+    seen = 0
+    used = 0
+    with _streaming(path, "images") as f:
+        for image in ijson.items(f, "images.item", use_float=True):
+            seen += 1
+            row = _annotation_row(image, annotations, path, ctx)
+            if row is None:
                 continue
-            if len(anns) > 1:
-                raise HanddataError(path, item, f"{len(anns)} annotations for one image, expected 1")
-            ann = anns[0]
-            joint_valid = np.asarray(ann.get("joint_valid", []), dtype=np.float64).reshape(-1)
-            if joint_valid.shape != (NUM_JOINTS,):
-                raise HanddataError(path, item, f"joint_valid has {joint_valid.size} values, expected 42")
-            bbox = ann.get("bbox") or {}
-            boxes = np.stack([_box(bbox.get(side), path, item) for side in SIDES])
-        except HanddataError as exc:
-            ctx.error(exc, unit=unit_id(image.get("seq_name", "?"), image.get("camera", "?")))
-            continue
-        unit = frames[(image["seq_name"], _camera_name(image["camera"]))]
-        unit.image_ids.append(int(image["id"]))
-        unit.frame_idx.append(int(image["frame_idx"]))
-        unit.file_names.append(image["file_name"])
-        unit.sizes.append((int(image.get("width", -1)), int(image.get("height", -1))))
-        unit.boxes.append(boxes)
-        unit.joint_valid.append(joint_valid > 0)
-    del data, annotations
-    gc.collect()
+            used += 1
+            key = (image["seq_name"], _camera_name(image["camera"]))
+            if key not in units:
+                units[key] = {"frame_idx": array("q"), "image_id": array("q"), "size": array("q"),
+                              "row": array("q"), "file_name": []}
+            unit = units[key]
+            unit["frame_idx"].append(int(image["frame_idx"]))
+            unit["image_id"].append(int(image["id"]))
+            unit["size"].extend((int(image.get("width") or -1), int(image.get("height") or -1)))
+            unit["row"].append(row)
+            unit["file_name"].append(image["file_name"])
+    if not seen:
+        raise HanddataError(path, None, "no images (missing key 'images' or an empty list)")
+    if len(annotations.row_of) > used:
+        ctx.skip("annotation_without_image", len(annotations.row_of) - used)
+    frames = {}
+    for key in sorted(units):
+        unit = units.pop(key)
+        frame_idx = np.frombuffer(unit["frame_idx"], np.int64)
+        order = np.argsort(frame_idx, kind="stable")
+        rows = np.frombuffer(unit["row"], np.int64)[order]
+        np.savez(ctx.scratch / f"{unit_id(*key)}.ego.npz", frame_idx=frame_idx[order],
+                 image_id=np.frombuffer(unit["image_id"], np.int64)[order],
+                 file_name=np.array(unit["file_name"], dtype=str)[order],
+                 size=np.frombuffer(unit["size"], np.int64).reshape(-1, 2)[order],
+                 box=boxes[rows], joint_valid=joint_valid[rows])
+        frames[key] = frame_idx[order]
     return frames
+
+
+def _annotation_row(image: dict, annotations: _Annotations, path: Path, ctx: Context) -> int | None:
+    """The annotation row of an image, or None (no annotation: counted; bad: reported)."""
+    try:
+        for key in IMAGE_KEYS[:5]:
+            if image.get(key) is None:
+                raise HanddataError(path, f"image {image.get('id')}", f"missing key {key!r}")
+        item = f"image {image['id']} ({image['file_name']})"
+        row = annotations.row_of.get(image["id"])
+        if row is None:
+            ctx.skip("no_annotation")
+            return None
+        if row == -1:
+            raise HanddataError(path, item, "several annotations for one image, expected 1")
+        if row == -2:
+            joint_valid, bbox = annotations.malformed[image["id"]]
+            for side in SIDES:  # raises the box's own error when a box is the malformed part
+                _box((bbox if isinstance(bbox, dict) else {}).get(side), path, item)
+            raise HanddataError(path, item, f"joint_valid is not 42 numbers: {str(joint_valid)[:60]}")
+        return row
+    except HanddataError as exc:
+        ctx.error(exc, unit=unit_id(image.get("seq_name") or "?", image.get("camera") or "?"))
+        return None
 
 
 def _camera_name(camera: str) -> str:
@@ -198,67 +241,92 @@ def _matrix(value, shape: tuple[int, int], path: Path, item: str) -> np.ndarray:
     return matrix
 
 
-def _add_calibration(path: Path, frames: dict[tuple[str, str], _UnitFrames], ctx: Context) -> None:
-    calibration = _load_json(path, "calibration")["calibration"]
-    for (seq, camera), unit in frames.items():
-        n = len(unit.image_ids)
-        unit.extrinsics = np.full((n, 3, 4), np.nan)
-        seq_calib = calibration.get(seq, {})
-        try:
-            key, K = _calib_entry(seq_calib.get("intrinsics", {}), camera)
-            if K is not None:
-                unit.intrinsics = _matrix(K, (3, 3), path, f"{seq} intrinsics {key}")
-        except HanddataError as exc:
-            ctx.error(exc, unit=unit_id(seq, camera))
-        per_frame = seq_calib.get("extrinsics", {})
-        for i, frame in enumerate(unit.frame_idx):
-            key, Rt = _calib_entry(per_frame.get(f"{frame:06d}", {}), camera)
-            if Rt is None:
-                continue
-            try:
-                unit.extrinsics[i] = _matrix(Rt, (3, 4), path, f"{seq} extrinsics {frame:06d} {key}")
-            except HanddataError as exc:  # under skip the frame keeps its boxes, without joints
-                ctx.error(exc, unit=unit_id(seq, camera))
-    del calibration
-    gc.collect()
+def _units_by_sequence(frames: dict[tuple[str, str], np.ndarray]) -> dict[str, list[tuple[str, np.ndarray]]]:
+    by_seq: dict[str, list[tuple[str, np.ndarray]]] = defaultdict(list)
+    for (seq, camera), frame_idx in frames.items():
+        by_seq[seq].append((camera, frame_idx))
+    return by_seq
 
 
-def _add_joints(path: Path, frames: dict[tuple[str, str], _UnitFrames], ctx: Context) -> None:
-    joints = _load_json(path, "annotations")["annotations"]
-    for (seq, camera), unit in frames.items():
-        n = len(unit.image_ids)
-        unit.world = np.full((n, NUM_JOINTS, 3), np.nan)
-        unit.valid_3d = np.zeros((n, NUM_JOINTS), dtype=bool)
-        seq_joints = joints.get(seq, {})
-        for i, frame in enumerate(unit.frame_idx):
-            entry = seq_joints.get(f"{frame:06d}")
-            if entry is None:
+def _read_calibration(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Context) -> None:
+    """Stream calibration[seq]; write <unit>.calib.npz: K (3, 3) and the unit's per-frame 3x4 world->camera (mm),
+    NaN where missing."""
+    by_seq = _units_by_sequence(frames)
+    written = set()
+    with _streaming(path, "calibration") as f:
+        for seq, seq_calib in ijson.kvitems(f, "calibration", use_float=True):
+            for camera, frame_idx in by_seq.get(seq, []):
+                K = np.full((3, 3), np.nan)
+                extrinsics = np.full((len(frame_idx), 3, 4), np.nan)
+                try:
+                    key, value = _calib_entry(seq_calib.get("intrinsics", {}), camera)
+                    if value is not None:
+                        K = _matrix(value, (3, 3), path, f"{seq} intrinsics {key}")
+                except HanddataError as exc:
+                    ctx.error(exc, unit=unit_id(seq, camera))
+                per_frame = seq_calib.get("extrinsics", {})
+                for i, frame in enumerate(frame_idx):
+                    key, Rt = _calib_entry(per_frame.get(f"{frame:06d}", {}), camera)
+                    if Rt is None:
+                        continue
+                    try:
+                        extrinsics[i] = _matrix(Rt, (3, 4), path, f"{seq} extrinsics {frame:06d} {key}")
+                    except HanddataError as exc:  # under skip the frame keeps its boxes, without joints
+                        ctx.error(exc, unit=unit_id(seq, camera))
+                np.savez(ctx.scratch / f"{unit_id(seq, camera)}.calib.npz", intrinsics=K, extrinsics=extrinsics)
+                written.add((seq, camera))
+    for seq, camera in set(frames) - written:  # a sequence the calibration file does not list
+        np.savez(ctx.scratch / f"{unit_id(seq, camera)}.calib.npz", intrinsics=np.full((3, 3), np.nan),
+                 extrinsics=np.full((len(frames[(seq, camera)]), 3, 4), np.nan))
+
+
+def _read_joints(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Context) -> None:
+    """Stream annotations[seq]; write <seq>.joints.npz: the frames any camera of the sequence needs, with
+    (42, 3) world mm (NaN where missing) and (42,) validity."""
+    by_seq = _units_by_sequence(frames)
+    with _streaming(path, "annotations") as f:
+        for seq, seq_joints in ijson.kvitems(f, "annotations", use_float=True):
+            if seq not in by_seq:
                 continue
-            try:
-                unit.world[i] = _matrix(entry.get("world_coord"), (NUM_JOINTS, 3), path, f"{seq} frame {frame:06d}")
-                # joint_valid is stored as (42,) or (42, 1) (UNVERIFIED): reshape(-1) reads both.
-                valid = np.asarray(entry.get("joint_valid", np.ones(NUM_JOINTS)), dtype=np.float64).reshape(-1)
-                if valid.size != NUM_JOINTS:
-                    raise HanddataError(path, f"{seq} frame {frame:06d}", f"joint_valid has {valid.size} values")
-                unit.valid_3d[i] = valid > 0
-            except HanddataError as exc:
-                unit.world[i] = np.nan
-                ctx.error(exc, unit=unit_id(seq, camera))
-    del joints
-    gc.collect()
+            needed = np.unique(np.concatenate([frame_idx for _, frame_idx in by_seq[seq]]))
+            world = np.full((len(needed), NUM_JOINTS, 3), np.nan)
+            valid_3d = np.zeros((len(needed), NUM_JOINTS), dtype=bool)
+            for i, frame in enumerate(needed):
+                entry = seq_joints.get(f"{frame:06d}")
+                if entry is None:
+                    continue
+                try:
+                    world[i] = _matrix(entry.get("world_coord"), (NUM_JOINTS, 3), path, f"{seq} frame {frame:06d}")
+                    # joint_valid is stored as (42,) or (42, 1) (UNVERIFIED): reshape(-1) reads both.
+                    valid = np.asarray(entry.get("joint_valid", np.ones(NUM_JOINTS)), dtype=np.float64).reshape(-1)
+                    if valid.size != NUM_JOINTS:
+                        raise HanddataError(path, f"{seq} frame {frame:06d}", f"joint_valid has {valid.size} values")
+                    valid_3d[i] = valid > 0
+                except HanddataError as exc:
+                    world[i] = np.nan
+                    ctx.error(exc, unit=unit_id(seq, by_seq[seq][0][0]))
+            np.savez(ctx.scratch / f"{unit_id(seq)}.joints.npz", frame_idx=needed, world=world, valid_3d=valid_3d)
 
 
 # ------------------------------------------------------------------------------------------------ convert
 
 
 def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
-    with np.load(unit.source["extract"]) as npz:
-        per_frame = {k: npz[k] for k in npz.files}
-    K = per_frame.pop("intrinsics")
+    source = unit.source
+    with np.load(source["ego"]) as ego, np.load(source["calib"]) as calib:
+        per_frame = {k: ego[k] for k in ego.files}
+        K, per_frame["extrinsics"] = calib["intrinsics"], calib["extrinsics"]
+    n = len(per_frame["frame_idx"])
+    per_frame["world"] = np.full((n, NUM_JOINTS, 3), np.nan)
+    per_frame["valid_3d"] = np.zeros((n, NUM_JOINTS), dtype=bool)
+    if source["joints"]:
+        with np.load(source["joints"]) as joints:
+            rows = np.searchsorted(joints["frame_idx"], per_frame["frame_idx"])  # every unit frame is in there
+            per_frame["world"], per_frame["valid_3d"] = joints["world"][rows], joints["valid_3d"][rows]
     if not np.isfinite(K).all():
-        raise HanddataError(annotation_path(Path(unit.source["root"]), unit.source["split"], "ego_calib"),
-                            f"{unit.source['seq']} {unit.source['camera']}", "no intrinsics for this camera")
-    for start in range(0, len(per_frame["image_id"]), BATCH_ROWS):
+        raise HanddataError(annotation_path(Path(source["root"]), source["split"], "ego_calib"),
+                            f"{source['seq']} {source['camera']}", "no intrinsics for this camera")
+    for start in range(0, n, BATCH_ROWS):
         yield from _batch({k: v[start : start + BATCH_ROWS] for k, v in per_frame.items()}, K, unit, ctx)
 
 

@@ -152,6 +152,20 @@ def test_bad_input(sample, tmp_path, cli):
     result = cli("convert", "assemblyhands", root, tmp_path / "b", "--on-error", "skip")
     assert result.exit_code == 1
     assert read_manifest(tmp_path / "b")["errors"][0]["item"] == f"{seq} extrinsics {key} {cam}"
+    ego_path = root / "annotations/train/assemblyhands_train_ego_data_v1-1.json"
+    ego = json.loads(ego_path.read_text())
+    ego["annotations"][0]["bbox"]["right"] = [1, 2, 3]
+    ego["annotations"][1]["joint_valid"] = [1] * 21
+    ego_path.write_text(json.dumps(ego))
+    result = cli("convert", "assemblyhands", root, tmp_path / "d", "--on-error", "skip")
+    reasons = sorted(e["reason"] for e in read_manifest(tmp_path / "d")["errors"])
+    assert result.exit_code == 1 and reasons[0].startswith("bbox is not [x0, y0, x1, y1]")
+    assert reasons[-1].startswith("joint_valid is not 42 numbers")
+    ego_path.write_text(json.dumps(ego)[:-50])
+    result = cli("convert", "assemblyhands", root, tmp_path / "e")
+    assert result.exit_code == 2 and "ego_data_v1-1.json: malformed JSON" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    shutil.copy(sample.root / "annotations/train/assemblyhands_train_ego_data_v1-1.json", ego_path)
     (root / "annotations/train/assemblyhands_train_joint_3d_v1-1.json").unlink()
     result = cli("convert", "assemblyhands", root, tmp_path / "c", "--on-error", "skip")
     assert result.exit_code == 2 and "joint_3d_v1-1.json: missing annotation file" in result.stderr
