@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from handdata.converters import arctic, assemblyhands
+from handdata.converters import arctic, assemblyhands, visor
 from handdata.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
     arctic.DATASET: arctic,
     assemblyhands.DATASET: assemblyhands,
+    visor.DATASET: visor,
 }
 
 

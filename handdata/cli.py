@@ -15,7 +15,7 @@ from typing import Annotated, Callable, Optional
 
 import typer
 
-from handdata.converters import arctic, assemblyhands
+from handdata.converters import arctic, assemblyhands, visor
 from handdata.errors import HanddataError, ImageMode, OnError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -124,6 +124,23 @@ def convert_assemblyhands(
     """AssemblyHands egocentric: both hands, 2D + 3D joints, intrinsics; one row per image."""
     options = assemblyhands.Options(split=split)
     _convert("assemblyhands", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
+
+
+@convert_app.command("visor")
+@_handles_errors
+def convert_visor(
+    root: Annotated[Path, typer.Argument(help="The folder holding GroundTruth-SparseAnnotations/.")],
+    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
+    split: Annotated[visor.Split, typer.Option(help="Split to convert.")] = visor.Split.train,
+    correct: Annotated[Optional[Path], typer.Option(help="VISOR-HOS's correct.json (fixes of in_contact_object).")] = None,
+    classes: Annotated[Optional[Path], typer.Option(help="EPIC_100_noun_classes_v2.csv (default: ROOT/EPIC_100_noun_classes_v2.csv).")] = None,
+    workers: Workers = None, executor: Executor = "local", ray_address: RayAddress = None,
+    images: Images = ImageMode.embed, on_error: OnErrorOpt = OnError.fail, overwrite: Overwrite = False,
+    limit: Limit = None,
+) -> None:
+    """EPIC-KITCHENS VISOR: hand masks (on-hand gloves merged) and contact; one row per annotated frame."""
+    options = visor.Options(split=split, correct=correct, classes=classes)
+    _convert("visor", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
 
 
 # ---------------------------------------------------------------------------------------- inspect, check

@@ -192,6 +192,28 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
     return LoadedImages(column, infos, ok, errors)
 
 
+def images_from_bytes(items: list[tuple[bytes | None, str, str]]) -> LoadedImages:
+    """An `image` column from in-memory files: (bytes or None when missing, path relative to the root, where
+    to name it in errors). For sources that are not files of their own (zip members, decoded video frames)."""
+    ok = np.zeros(len(items), dtype=bool)
+    infos, errors, datas, rels = [], [], [], []
+    for i, (data, rel, where) in enumerate(items):
+        try:
+            if data is None:
+                raise HanddataError(where, None, "missing image")
+            info = _probe_buffer(memoryview(data), where)
+        except HanddataError as exc:
+            errors.append(exc)
+            continue
+        ok[i] = True
+        infos.append(info)
+        datas.append(data)
+        rels.append(rel)
+    column = pa.StructArray.from_arrays([pa.array(datas, pa.binary()), pa.array(rels, pa.string())],
+                                        fields=list(IMAGE_TYPE))
+    return LoadedImages(column, infos, ok, errors)
+
+
 def _probe_buffer(view: memoryview, path: Path) -> ImageInfo:
     """probe() on a whole file in memory, copying only a small header window and the last bytes."""
     info = None
