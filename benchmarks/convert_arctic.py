@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 MEASURE = r"""
-import json, os, resource, sys, threading, time
+import json, os, sys, threading, time
 from pathlib import Path
 from handdata.converters.arctic import Options
 from handdata.run import convert
@@ -53,9 +53,10 @@ if __name__ == "__main__":
     summary = convert("arctic", root, out, Options(), workers=workers)
     seconds = time.perf_counter() - start
     stop.set()
+    # VmHWM, not ru_maxrss: Linux keeps ru_maxrss across execve, so a child would report its parent's peak.
+    hwm = [l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM")][0]
     print(json.dumps({"seconds": seconds, "conversion_s": summary.seconds["conversion"],
-                      "frames": summary.manifest["counts"]["frames"],
-                      "main_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "frames": summary.manifest["counts"]["frames"], "main_rss_mb": int(hwm.split()[1]) / 1024,
                       "worker_rss_mb": peak[0]}))
 """
 

@@ -26,9 +26,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from convert_arctic import MEASURE  # noqa: E402  (the same measuring child, for another source)
 
 BASELINE = r"""
-import json, resource, sys
+import json, sys
+from pathlib import Path
 files = [json.load(open(p, "rb")) for p in sys.argv[1:]]
-print(json.dumps({"rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+hwm = [l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM")][0]
+print(json.dumps({"rss_mb": int(hwm.split()[1]) / 1024}))
 """
 CAMERAS = ["HMC_21176875", "HMC_21176623", "HMC_21110305", "HMC_21179183"]
 

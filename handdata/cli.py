@@ -191,7 +191,7 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
 @_handles_errors
 def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write the demo.")] = Path("demo"),
                  workers: Workers = None) -> None:
-    """Write sample ARCTIC and AssemblyHands trees, convert them, validate, and draw previews."""
+    """Write sample ARCTIC, AssemblyHands and VISOR trees, convert them, validate, and draw previews."""
     from handdata.demo import run_demo
 
     result = run_demo(directory, workers=workers, progress=True)

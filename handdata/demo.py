@@ -1,7 +1,7 @@
-"""`handdata demo`: write sample ARCTIC and AssemblyHands trees, convert, validate, draw what the shards hold.
+"""`handdata demo`: write sample ARCTIC, AssemblyHands and VISOR trees, convert, validate, draw the shards.
 
-The preview overlays each row's stored 2D joints (from the shards, not from the sample writer) on its decoded
-image; on a correct conversion the dots sit on the skeleton drawn into the sample image.
+The preview overlays each row's stored 2D joints and mask outlines (from the shards, not from the sample
+writers) on its decoded image; on a correct conversion they sit on what the sample image shows.
 """
 
 from __future__ import annotations
@@ -13,11 +13,13 @@ import cv2
 import numpy as np
 import pyarrow.parquet as pq
 
+from handdata import masks
 from handdata.joints import SKELETON_EDGES
 from handdata.media import decode
 from handdata.run import RunSummary, convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
+from handdata.samples.visor import write_visor_sample
 from handdata.schema import SIDES, fixed_list_to_numpy
 from handdata.shards import shard_paths
 from handdata.validate import ValidationReport, validate
@@ -34,7 +36,7 @@ class DemoResult:
 
 
 def run_demo(directory: str | Path, workers: int | None = None, progress: bool = False) -> DemoResult:
-    from handdata.converters import arctic, assemblyhands
+    from handdata.converters import arctic, assemblyhands, visor
 
     directory = Path(directory)
     raw = directory / "raw"
@@ -44,10 +46,14 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     assembly_root = raw / "assemblyhands"
     if not (assembly_root / "annotations").exists():
         write_assemblyhands_sample(assembly_root)
+    visor_root = raw / "visor"
+    if not (visor_root / "GroundTruth-SparseAnnotations").exists():
+        write_visor_sample(visor_root)
     jobs = {
         "arctic_p2": ("arctic", arctic_root, arctic.Options(protocol="p2")),
         "arctic_p1": ("arctic", arctic_root, arctic.Options(protocol="p1")),
         "assemblyhands": ("assemblyhands", assembly_root, assemblyhands.Options()),
+        "visor": ("visor", visor_root, visor.Options()),
     }
     runs, reports, previews = {}, {}, {}
     for name, (source, root, options) in jobs.items():
@@ -69,8 +75,15 @@ def draw_preview(dataset: Path, path: Path, count: int = 8) -> Path:
         for side, color in zip(SIDES, ((0, 255, 255), (255, 0, 255))):
             if not table.column(f"{side}_valid")[row].as_py():
                 continue
+            rle = table.column(f"{side}_mask")[row].as_py()
+            if rle is not None:  # the mask's outline
+                mask = cv2.resize(masks.decode(rle), (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
+                contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+                cv2.drawContours(image, contours, -1, color, 2)
             uv = fixed_list_to_numpy(table.column(f"{side}_joints_2d").slice(row, 1))[0] * scale
             for a, b in SKELETON_EDGES:
+                if not np.isfinite(uv[[a, b]]).all():  # no joints (VISOR, Ego4D) or not given for this bone
+                    continue
                 cv2.line(image, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)), color, 1)
         tile = np.zeros((PREVIEW_TILE, PREVIEW_TILE, 3), np.uint8)
         tile[: image.shape[0], : image.shape[1]] = image
