@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from handdata.converters import arctic, assemblyhands, visor
+from handdata.converters import arctic, assemblyhands, ego4d, visor
 from handdata.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
     arctic.DATASET: arctic,
     assemblyhands.DATASET: assemblyhands,
     visor.DATASET: visor,
+    ego4d.DATASET: ego4d,
 }
 
 

@@ -35,6 +35,7 @@ import pyarrow as pa
 from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
+from handdata.lazynpy import LazyNpy
 from handdata.media import load_images
 from handdata.schema import frame_schema
 
@@ -122,7 +123,25 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 
 def _units_from_split(root: Path, split_path: Path, misc: dict, misc_path: Path, views: tuple[int, ...],
                       options: Options, ctx: Context) -> list[Unit]:
-    split = _load_pickled_dict(split_path)
+    with _open_split(split_path) as lazy:
+        return _units_from_lazy_split(root, split_path, lazy, misc, misc_path, views, options, ctx)
+
+
+def _open_split(path: Path) -> LazyNpy:
+    """The split file with its arrays left on disk (a split is many GB; one sequence is read at a time)."""
+    try:
+        lazy = LazyNpy(path)
+    except Exception as exc:  # a bad file raises pickle, EOF or value errors
+        raise HanddataError(path, None, f"not a readable ARCTIC .npy file ({type(exc).__name__}: {exc})") from None
+    if not isinstance(lazy.value, dict):
+        lazy.close()
+        raise HanddataError(path, None, f"expected a pickled dict, found {type(lazy.value).__name__}")
+    return lazy
+
+
+def _units_from_lazy_split(root: Path, split_path: Path, lazy: LazyNpy, misc: dict, misc_path: Path,
+                           views: tuple[int, ...], options: Options, ctx: Context) -> list[Unit]:
+    split = lazy.value
     for key in ("data_dict", "imgnames"):
         if key not in split:
             raise HanddataError(split_path, None, f"missing key {key!r} (has {sorted(split)})")
@@ -141,7 +160,7 @@ def _units_from_split(root: Path, split_path: Path, misc: dict, misc_path: Path,
             if seq not in data_dict:
                 raise HanddataError(split_path, seq, "listed in imgnames but missing from data_dict")
             subject = _subject(misc, misc_path, seq)
-            arrays = extract_sequence(data_dict[seq], views, f"{split_path}: {seq}")
+            arrays = extract_sequence(data_dict[seq], views, f"{split_path}: {seq}", lazy.materialize)
         except HanddataError as exc:
             ctx.error(exc, unit=uid)
             continue
@@ -235,8 +254,9 @@ def _load_pickled_dict(path: Path) -> dict:
 # ----------------------------------------------------------------------------------------- GT extraction
 
 
-def extract_sequence(data: dict, views: tuple[int, ...], where: str) -> dict[str, np.ndarray]:
-    """The arrays one unit needs from a sequence dict, sliced to `views` (axis 1), per frame (T, ...)."""
+def extract_sequence(data: dict, views: tuple[int, ...], where: str, materialize=np.asarray) -> dict[str, np.ndarray]:
+    """The arrays one unit needs from a sequence dict, sliced to `views` (axis 1), per frame (T, ...).
+    `materialize` reads an array left on disk (LazyNpy); the others are never read."""
 
     def get(path: tuple[str, ...]) -> np.ndarray:
         value = data
@@ -244,7 +264,7 @@ def extract_sequence(data: dict, views: tuple[int, ...], where: str) -> dict[str
             if not isinstance(value, dict) or key not in value:
                 raise HanddataError(where, None, f"missing key {'.'.join(path[: i + 1])}")
             value = value[key]
-        return np.asarray(value)
+        return np.asarray(materialize(value))
 
     first = get(FRAME_ARRAYS["pose_right"][0])
     num_frames = first.shape[0] if first.ndim == 2 else 0

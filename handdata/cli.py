@@ -11,11 +11,11 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated, Callable, Optional
+from typing import Annotated, Callable, List, Optional
 
 import typer
 
-from handdata.converters import arctic, assemblyhands, visor
+from handdata.converters import arctic, assemblyhands, ego4d, visor
 from handdata.errors import HanddataError, ImageMode, OnError
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
@@ -141,6 +141,38 @@ def convert_visor(
     """EPIC-KITCHENS VISOR: hand masks (on-hand gloves merged) and contact; one row per annotated frame."""
     options = visor.Options(split=split, correct=correct, classes=classes)
     _convert("visor", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
+
+
+@convert_app.command("ego4d")
+@_handles_errors
+def convert_ego4d(
+    root: Annotated[Path, typer.Argument(help="The folder holding ego4d.json and full_scale/ (the CLI's v2/).")],
+    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
+    frames: Annotated[Optional[Path], typer.Option(help="CSV of video_uid,frame (0-based canonical index).")] = None,
+    scenarios: Annotated[Optional[List[str]], typer.Option("--scenarios", help="A scenario name (repeatable), exact.")] = None,
+    kitchen: Annotated[bool, typer.Option("--kitchen", help="The kitchen and food-preparation scenarios.")] = False,
+    every: Annotated[float, typer.Option(min=0.001, help="Seconds between frames sampled by scenario.")] = 1.0,
+    max_per_video: Annotated[Optional[int], typer.Option(min=1, help="At most N frames a video, spread evenly.")] = None,
+    workers: Workers = None, executor: Executor = "local", ray_address: RayAddress = None,
+    images: Images = ImageMode.embed, on_error: OnErrorOpt = OnError.fail, overwrite: Overwrite = False,
+    limit: Limit = None,
+) -> None:
+    """Ego4D: frames of the canonical videos (JPEG q95), for pseudo-labelling; no hands, no intrinsics."""
+    options = ego4d.Options(frames=frames, scenarios=tuple(scenarios or ()), kitchen=kitchen, every=every,
+                            max_per_video=max_per_video)
+    _convert("ego4d", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
+
+
+@app.command("export-images")
+@_handles_errors
+def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+                          directory: Annotated[Path, typer.Argument(help="Where to write the images.")]) -> None:
+    """Write the images as files named by sample_id, with image_list.txt (a detector's input)."""
+    from handdata.export import export_images
+
+    summary = export_images(dataset, directory)
+    typer.echo(f"{summary.images} images ({summary.bytes / 1e6:.1f} MB) in {directory}; list: "
+               f"{directory / 'image_list.txt'}, ids: {directory / 'sample_ids.tsv'}")
 
 
 # ---------------------------------------------------------------------------------------- inspect, check

@@ -251,9 +251,9 @@ def _describe_difference(old: dict, new: dict) -> str:
     return "; ".join(parts)
 
 
-def _manifest(source: dict, records: list[dict], errors: list[dict]) -> dict:
+def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_skipped: Counter) -> dict:
     counts = empty_counts()
-    skipped: Counter = Counter()
+    skipped: Counter = Counter(discovery_skipped)  # items left out while discovering units
     shards: list[dict] = []
     for record in records:
         add_counts(counts, record["counts"])
@@ -345,7 +345,7 @@ def convert(source: str, root: str | Path, out: str | Path, options: Any = None,
         records = [done[uid] for uid in unit_ids if uid in done]
         errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
         errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
-        manifest = _manifest(source_record, records, errors)
+        manifest = _manifest(source_record, records, errors, ctx.skipped)
         write_json_atomic(out / MANIFEST, manifest)
         for child in (out / WORK_DIR).iterdir():
             if child.name != "lock":

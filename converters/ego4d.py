@@ -1,0 +1,259 @@
+"""Ego4D frames from the canonical videos: pixels only (hands absent, no intrinsics), for pseudo-labelling.
+
+Reads, under ROOT = the folder holding ego4d.json and full_scale/ (the Ego4D CLI's `v2/`; a ROOT holding `v2/`
+works too) (formats/visor_hands23_ego4d.md §3; facebookresearch/Ego4d, EGO4D/docs):
+  ego4d.json                 videos[] {video_uid, scenarios [str], video_metadata {fps, num_frames,
+                             display_resolution_width/height}, redacted_intervals [{start_frame, end_frame,
+                             start_sec, end_sec}]}, streamed (the file is large)
+  full_scale/<video_uid>.mp4 canonical videos (30 fps; resolution varies by device)
+
+Frames are chosen by `--frames CSV` (video_uid, frame: the 0-based canonical index) or by scenario (`--scenarios`
+or `--kitchen`, exact names after normalising the curly apostrophe) every `--every` seconds, at most
+`--max-per-video` spread evenly; frames in a redacted interval are left out and counted. One unit per video.
+Each frame is decoded once (sequential reads across short gaps, a seek across long ones) and stored as JPEG
+quality 95; its size is the decoded frame's (a disagreement with the metadata is logged). A frame past the end
+of the video (shorter than its metadata) is an error for that frame.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import ijson
+import numpy as np
+import pyarrow as pa
+
+from handdata.converter import Unit, unit_id
+from handdata.errors import Context, HanddataError, ImageMode
+from handdata.media import images_from_bytes
+from handdata.schema import SIDES, frame_schema
+
+log = logging.getLogger(__name__)
+
+DATASET = "ego4d"
+CAMERA = "0"
+JPEG_QUALITY = 95
+SEQUENTIAL_GAP = 60  # frames: read through a gap this short instead of seeking (a seek decodes from a keyframe)
+BATCH_ROWS = 64
+# formats §3.5: the kitchen and food-preparation scenarios, exact strings (U+2019 in "BBQ’ing/picnics").
+KITCHEN_SCENARIOS = ("Cooking", "Making a salad/sandwich", "Making coffee", "Baker", "Pastry chef", "chef",
+                     "Outdoor cooking", "Preparing hopot", "BBQ’ing/picnics")
+
+
+@dataclass(frozen=True)
+class Options:
+    frames: Path | None = None  # CSV of video_uid, frame
+    scenarios: tuple[str, ...] = ()
+    kitchen: bool = False
+    every: float = 1.0  # seconds between sampled frames
+    max_per_video: int | None = None
+
+
+def normalise_scenario(name: str) -> str:
+    return name.replace("\u2019", "'").replace("\u2018", "'")
+
+
+def metadata_path(root: Path) -> Path:
+    for candidate in (root / "ego4d.json", root / "v2" / "ego4d.json"):
+        if candidate.is_file():
+            return candidate
+    raise HanddataError(root / "ego4d.json", None, "missing file (the Ego4D CLI writes it with --metadata)")
+
+
+def video_path(root: Path, uid: str) -> Path | None:
+    for folder in (root / "full_scale", root / "v2" / "full_scale"):
+        if (folder / f"{uid}.mp4").is_file():
+            return folder / f"{uid}.mp4"
+    return None
+
+
+# ---------------------------------------------------------------------------------------------- discovery
+
+
+def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
+    if ctx.images is ImageMode.reference:
+        raise HanddataError(None, None, "--images reference: Ego4D frames exist only inside the videos; use embed")
+    wanted_scenarios = {normalise_scenario(s) for s in (*options.scenarios, *(KITCHEN_SCENARIOS if options.kitchen else ()))}
+    requested = read_frames_csv(Path(options.frames)) if options.frames else None
+    if requested is None and not wanted_scenarios:
+        raise HanddataError(None, None, "choose frames with --frames CSV, or --scenarios NAMES / --kitchen")
+    if requested is not None and wanted_scenarios:
+        raise HanddataError(None, None, "--frames and --scenarios/--kitchen are exclusive")
+    meta_path = metadata_path(root)
+    found = set()
+    out = []
+    try:
+        with open(meta_path, "rb") as f:
+            for video in ijson.items(f, "videos.item", use_float=True):
+                uid = video.get("video_uid")
+                if requested is not None:
+                    if uid not in requested:
+                        continue
+                elif not wanted_scenarios & {normalise_scenario(s) for s in video.get("scenarios") or []}:
+                    continue
+                found.add(uid)
+                unit = _video_unit(root, meta_path, video, requested, options, ctx)
+                if unit is not None:
+                    out.append(unit)
+    except ijson.JSONError as exc:
+        raise HanddataError(meta_path, None, f"malformed JSON ({str(exc).strip().splitlines()[0]})") from None
+    for uid in sorted(set(requested or ()) - found):
+        ctx.error(HanddataError(options.frames, uid, f"video_uid not in {meta_path.name}"), unit=unit_id(uid))
+    return sorted(out, key=lambda u: u.id)
+
+
+def read_frames_csv(path: Path) -> dict[str, list[int]]:
+    """video_uid, frame rows (a header line is allowed) -> uid -> sorted frame numbers."""
+    frames: dict[str, set[int]] = defaultdict(set)
+    try:
+        with open(path, newline="") as f:
+            for line, row in enumerate(csv.reader(f), start=1):
+                if not row or (line == 1 and row[0].strip() == "video_uid"):
+                    continue
+                try:
+                    uid, frame = row[0].strip(), int(row[1])
+                    if frame < 0:
+                        raise ValueError
+                except (IndexError, ValueError):
+                    raise HanddataError(path, f"line {line}", f"expected video_uid,frame (0-based), got {row}") from None
+                frames[uid].add(frame)
+    except FileNotFoundError:
+        raise HanddataError(path, None, "missing file (--frames)") from None
+    return {uid: sorted(v) for uid, v in frames.items()}
+
+
+def _video_unit(root: Path, meta_path: Path, video: dict, requested: dict | None, options: Options,
+                ctx: Context) -> Unit | None:
+    uid = video["video_uid"]
+    meta = video.get("video_metadata") or {}
+    try:
+        fps, num_frames = float(meta["fps"]), int(meta["num_frames"])
+    except (KeyError, TypeError, ValueError):
+        ctx.error(HanddataError(meta_path, uid, "video_metadata lacks fps or num_frames"), unit=unit_id(uid))
+        return None
+    path = video_path(root, uid)
+    if path is None:
+        ctx.error(HanddataError(root / "full_scale" / f"{uid}.mp4", None, "missing video"), unit=unit_id(uid))
+        return None
+    if requested is not None:
+        frames = requested[uid]
+    else:
+        step = max(1, int(round(options.every * fps)))
+        frames = list(range(0, num_frames, step))
+    redacted = _redacted(video.get("redacted_intervals") or [], fps)
+    kept = [f for f in frames if not any(a <= f < b for a, b in redacted)]
+    ctx.skip("redacted", len(frames) - len(kept))
+    if options.max_per_video is not None and len(kept) > options.max_per_video:
+        picks = np.linspace(0, len(kept) - 1, options.max_per_video).round().astype(int)
+        kept = [kept[i] for i in picks]
+    if not kept:
+        return None
+    return Unit(unit_id(uid), {
+        "root": str(root), "uid": uid, "video": str(path), "video_rel": str(path.relative_to(root)),
+        "frames": kept, "fps": fps, "num_frames": num_frames, "scenarios": list(video.get("scenarios") or []),
+        "size": (meta.get("display_resolution_width"), meta.get("display_resolution_height"))}, frames=len(kept))
+
+
+def _redacted(intervals: list[dict], fps: float) -> list[tuple[int, int]]:
+    """[start, end) frame ranges of the redacted intervals (frames if given, else seconds x fps)."""
+    out = []
+    for interval in intervals:
+        start = interval.get("start_frame")
+        end = interval.get("end_frame")
+        if start is None or end is None:
+            start = int(np.floor(float(interval.get("start_sec", 0)) * fps))
+            end = int(np.ceil(float(interval.get("end_sec", 0)) * fps))
+        out.append((int(start), int(end)))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ convert
+
+
+class FrameReader:
+    """Decodes chosen frames of one video, in increasing order, each once: grab() through short gaps (no colour
+    conversion), a seek across long ones."""
+
+    def __init__(self, path: str | Path):
+        self.path = str(path)
+        self.capture = cv2.VideoCapture(self.path)
+        if not self.capture.isOpened():
+            raise HanddataError(path, None, "unreadable video (OpenCV cannot open it)")
+        self.position = 0  # the index of the frame the next read() returns
+
+    def read(self, frame: int) -> np.ndarray | None:
+        """The frame as BGR, or None when the video ends before it."""
+        if frame < self.position or frame - self.position > SEQUENTIAL_GAP:
+            self.capture.set(cv2.CAP_PROP_POS_FRAMES, frame)
+            self.position = frame
+        while self.position < frame:
+            if not self.capture.grab():
+                return None
+            self.position += 1
+        ok, image = self.capture.read()
+        if not ok:
+            return None
+        self.position += 1
+        return image
+
+    def close(self) -> None:
+        self.capture.release()
+
+
+def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
+    source = unit.source
+    reader = FrameReader(source["video"])
+    warned = False
+    pending: list[tuple[int, bytes | None, str]] = []
+    try:
+        for frame in source["frames"]:
+            image = reader.read(frame)
+            where = f"{source['video']}: frame {frame}"
+            if image is None:
+                ctx.error(HanddataError(source["video"], f"frame {frame}", f"past the end of the video (the metadata "
+                                        f"says {source['num_frames']} frames; decoding stopped before {frame})"))
+                continue
+            h, w = image.shape[:2]
+            if not warned and source["size"][0] and (w, h) != tuple(source["size"]):
+                log.warning("%s: decoded frames are %dx%d, ego4d.json says %sx%s", source["video"], w, h, *source["size"])
+                warned = True
+            data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
+            pending.append((frame, data, where))
+            if len(pending) == BATCH_ROWS:
+                yield from _batch(pending, source, ctx)
+                pending = []
+        if pending:
+            yield from _batch(pending, source, ctx)
+    finally:
+        reader.close()
+
+
+def _batch(rows: list[tuple[int, bytes | None, str]], source: dict, ctx: Context) -> Iterator[pa.RecordBatch]:
+    loaded = images_from_bytes([(data, f"{source['video_rel']}#frame={frame}", where) for frame, data, where in rows])
+    for exc in loaded.errors:
+        ctx.error(exc)
+    frames = [frame for (frame, _, _), ok in zip(rows, loaded.ok) if ok]
+    n = len(frames)
+    if not n:
+        return
+    uid = source["uid"]
+    columns = {
+        "sample_id": [f"{DATASET}/{uid}/{CAMERA}/{f}" for f in frames], "dataset": [DATASET] * n,
+        # Ego4D's splits are per benchmark; these frames feed training (pseudo-labels)
+        "split": ["train"] * n, "sequence": [uid] * n, "camera": [CAMERA] * n, "frame": np.array(frames, np.int64),
+        "image": loaded.column, "image_width": np.array([i.width for i in loaded.infos], np.int32),
+        "image_height": np.array([i.height for i in loaded.infos], np.int32),
+        "meta": [json.dumps({"scenarios": source["scenarios"], "time_sec": round(f / source["fps"], 6)})
+                 for f in frames],
+        **{f"{s}_valid": np.zeros(n, bool) for s in SIDES},
+        **{f"{s}_joints_2d": np.full((n, 21, 2), np.nan, np.float32) for s in SIDES},
+        **{f"{s}_joints_valid": np.zeros((n, 21), bool) for s in SIDES},
+    }
+    yield frame_schema().batch(columns, n)
