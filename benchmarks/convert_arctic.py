@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -78,6 +79,7 @@ def read_all(folder: Path) -> None:
 
 
 def time_cp(src: Path, dst: Path) -> float:
+    os.sync()  # neither run pays for the other's write-back
     start = time.perf_counter()
     subprocess.run(["cp", "-r", str(src), str(dst)], check=True)
     return time.perf_counter() - start
@@ -87,7 +89,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 6000], help="frames per tree")
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--repeat", type=int, default=2, help="timed runs per size (best is reported)")
+    parser.add_argument("--repeat", type=int, default=3, help="timed runs per size (best is reported)")
     args = parser.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
@@ -102,6 +104,7 @@ def main() -> None:
                 best_cp = min(best_cp, time_cp(root / "cropped_images", Path(tmp) / f"cp_{size}_{i}"))
                 shutil.rmtree(Path(tmp) / f"cp_{size}_{i}")
                 out = Path(tmp) / f"out_{size}_{i}"
+                os.sync()
                 proc = subprocess.run([sys.executable, "-c", MEASURE, str(root), str(out), str(args.workers)],
                                       check=True, capture_output=True, text=True)
                 run = json.loads(proc.stdout)
@@ -129,11 +132,14 @@ def main() -> None:
               f"{r['main_rss_mb']:>8.0f}M {r['worker_rss_mb']:>10.0f}M")
     if len(rows) >= 2:  # the difference between two sizes cancels fixed costs (worker start-up, manifest)
         a, b = rows[0], rows[-1]
-        marginal = (b["MB"] - a["MB"]) / max(b["convert_s"] - a["convert_s"], 1e-9)
-        marginal_cp = (b["MB"] - a["MB"]) / max(b["cp_s"] - a["cp_s"], 1e-9)
-        print(f"marginal ({a['frames']} -> {b['frames']} frames): convert {marginal:.0f} MB/s, cp {marginal_cp:.0f} MB/s, "
-              f"ratio {marginal / marginal_cp:.2f}")
-        print(f"peak RSS growth: main {b['main_rss_mb'] - a['main_rss_mb']:+.0f} MB (the unpickled split file), "
+        if b["convert_s"] > a["convert_s"] and b["cp_s"] > a["cp_s"]:
+            marginal = (b["MB"] - a["MB"]) / (b["convert_s"] - a["convert_s"])
+            marginal_cp = (b["MB"] - a["MB"]) / (b["cp_s"] - a["cp_s"])
+            print(f"marginal ({a['frames']} -> {b['frames']} frames): convert {marginal:.0f} MB/s, cp "
+                  f"{marginal_cp:.0f} MB/s, ratio {marginal / marginal_cp:.2f}")
+        else:
+            print("marginal: n/a (a larger tree was not slower: timing noise; rerun)")
+        print(f"peak RSS growth: main {b['main_rss_mb'] - a['main_rss_mb']:+.0f} MB, "
               f"worker {b['worker_rss_mb'] - a['worker_rss_mb']:+.0f} MB")
     print("targets: ratio >= 0.5 with 2 workers; peak RSS < 1 GB and flat across sizes")
 

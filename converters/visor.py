@@ -268,7 +268,7 @@ def _batch(rows: list[tuple[int, str, dict]], reader: _Frames, source: dict, ctx
     n = len(rows)
     columns: dict[str, list] = {f"{s}_{c}": [] for s in SIDES for c in ("valid", "mask", "bbox", "contact")}
     metas = []
-    for (number, name, frame), info in zip(rows, loaded.infos):
+    for (_, name, frame), info in zip(rows, loaded.infos):
         counts: dict[str, int] = {}
         hands = frame_hands(frame.get("annotations") or [], source["corrections"].get(name, {}), counts)
         scale = (info.width / SPARSE_SIZE[0], info.height / SPARSE_SIZE[1])

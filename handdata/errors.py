@@ -69,6 +69,3 @@ class Context:
     def skip(self, reason: str, n: int = 1) -> None:
         """Count `n` items left out for an expected reason (not an error)."""
         self.skipped[reason] += n
-
-    def for_unit(self, unit: str) -> "Context":
-        return Context(self.on_error, self.images, self.scratch, unit)

@@ -190,7 +190,7 @@ def _options_record(options: Any) -> dict:
 def _plain(value: Any) -> Any:
     if isinstance(value, Path):
         return str(value)
-    if hasattr(value, "value") and isinstance(getattr(value, "value"), str):  # str enums
+    if hasattr(value, "value") and isinstance(value.value, str):  # str enums
         return value.value
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]

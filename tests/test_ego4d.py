@@ -12,7 +12,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from handdata.converters.ego4d import Options
-from handdata.export import export_images
 from handdata.run import convert
 from handdata.samples.ego4d import write_ego4d_sample
 from handdata.shards import read_manifest, shard_paths

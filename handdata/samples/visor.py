@@ -99,7 +99,7 @@ def _scenes(video: str) -> dict[int, list[dict]]:
 def _corrected_scene(video: str, frame: int, fixes: dict[str, str]) -> list[dict]:
     """A frame named in correct.json: the objects it points to exist, the hands say not in contact."""
     entities = []
-    for k, (hand, object_id) in enumerate(sorted(fixes.items())):
+    for hand, object_id in sorted(fixes.items()):
         x = 500 + 800 * (hand == "right hand")
         entities.append(_entity(video, frame, hand, [_blob(x, 700, 100, 130)], in_contact_object="hand-not-in-contact"))
         if all(e["id"] != object_id for e in entities):
