@@ -3,7 +3,8 @@
 The video's frames each hold two hands (two polygons each), an on-hand glove in every other frame and three
 objects. It prints the conversion's frames/s (workers=2, frames from the zip and from the extracted folder) and
 the mask stage alone: handdata's polygons -> RLE (pycocotools, no dense image) against the dense route a
-typical converter takes (cv2.fillPoly into a full-resolution array, then RLE encode), in the same process.
+typical converter takes (cv2.fillPoly into a full-resolution array, then RLE encode), in the same process. A first, untimed conversion
+takes the one-off start-up (imports, the worker pool's fork server) out of the figures.
 Run: python benchmarks/convert_visor.py [--frames 300]
 """
 
@@ -87,6 +88,7 @@ def main() -> None:
         ours, dense = timings["handdata polygons -> RLE"], timings["dense fillPoly + encode"]
         print(f"mask stage, {len(hands)} hands: handdata {1e3 * ours / len(hands):.2f} ms/hand, dense "
               f"{1e3 * dense / len(hands):.2f} ms/hand: {dense / ours:.1f}x faster")
+        convert("visor", root, Path(tmp) / "warm-up", workers=args.workers)  # the first run pays one-off start-up
         for form in ("zip", "folder"):
             if form == "zip":
                 (root / SPARSE / "rgb_frames" / "train" / "P01" / "P01_01").rename(root / "hidden")
