@@ -35,6 +35,7 @@ import pyarrow as pa
 from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
+from handdata.jsonfiles import read_json
 from handdata.lazynpy import LazyNpy
 from handdata.media import load_images
 from handdata.schema import frame_schema
@@ -111,7 +112,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     protocol, split = Protocol(options.protocol), Split(options.split)
     views = PROTOCOL_VIEWS[protocol.value]
     misc_path = root / "meta" / "misc.json"
-    misc = _load_json(misc_path)
+    misc = read_json(misc_path)
     split_path = root / "splits" / f"{protocol.value}_{split.value}.npy"
     if split_path.is_file():
         return _units_from_split(root, split_path, misc, misc_path, views, options, ctx)
@@ -176,7 +177,7 @@ def _units_from_lazy_split(root: Path, split_path: Path, lazy: LazyNpy, misc: di
 def _units_from_processed(root: Path, misc: dict, misc_path: Path, views: tuple[int, ...], options: Options,
                           ctx: Context) -> list[Unit]:
     json_path = root / "splits_json" / f"protocol_{Protocol(options.protocol).value}.json"
-    seqs = _sequences_of_split(_load_json(json_path), Split(options.split).value, json_path)
+    seqs = _sequences_of_split(read_json(json_path), Split(options.split).value, json_path)
     units_out = []
     for seq in sorted(seqs):
         sid, name = seq.split("/")
@@ -228,15 +229,6 @@ def _subject(misc: dict, misc_path: Path, seq: str) -> dict:
             raise HanddataError(misc_path, f"subject {sid}", f"missing key {key!r}")
     return {"ioi_offset": int(entry["ioi_offset"]), "intris_mat": entry["intris_mat"],
             "image_size": entry.get("image_size")}
-
-
-def _load_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise HanddataError(path, None, "missing file") from None
-    except json.JSONDecodeError as exc:
-        raise HanddataError(path, None, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
 
 
 def _load_pickled_dict(path: Path) -> dict:

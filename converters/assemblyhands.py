@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 from array import array
 from collections import defaultdict
-from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -41,6 +40,7 @@ from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
 from handdata.joints import ASSEMBLYHANDS_TO_MANO21
+from handdata.jsonfiles import streaming
 from handdata.media import load_images
 from handdata.schema import SIDES, frame_schema
 
@@ -93,19 +93,6 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     return out
 
 
-@contextmanager
-def _streaming(path: Path, what: str):
-    """Open an annotation file for ijson, turning a missing or malformed file into one clear error."""
-    try:
-        with open(path, "rb") as f:
-            yield f
-    except FileNotFoundError:
-        raise HanddataError(path, None, "missing annotation file") from None
-    except ijson.JSONError as exc:
-        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__  # yajl: several lines
-        raise HanddataError(path, None, f"malformed JSON while reading {what} ({detail})") from None
-
-
 def _box(value, where: Path, item: str) -> np.ndarray:
     if value is None or value == "None":
         return np.full(4, np.nan)
@@ -153,14 +140,14 @@ def _read_ego_data(path: Path, ctx: Context) -> dict[tuple[str, str], np.ndarray
     """Two streaming passes: annotations (compact, by image id), then images joined to them and grouped by
     unit. Writes <unit>.ego.npz; returns each unit's frame numbers (sorted)."""
     annotations = _Annotations()
-    with _streaming(path, "annotations") as f:
+    with streaming(path, "annotation file") as f:
         for ann in ijson.items(f, "annotations.item", use_float=True):
             annotations.add(ann.get("image_id"), ann.get("joint_valid"), ann.get("bbox"))
     joint_valid, boxes = annotations.arrays()
     units: dict[tuple[str, str], dict[str, list | array]] = {}
     seen = 0
     used = 0
-    with _streaming(path, "images") as f:
+    with streaming(path, "annotation file") as f:
         for image in ijson.items(f, "images.item", use_float=True):
             seen += 1
             row = _annotation_row(image, annotations, path, ctx)
@@ -253,7 +240,7 @@ def _read_calibration(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx
     NaN where missing."""
     by_seq = _units_by_sequence(frames)
     written = set()
-    with _streaming(path, "calibration") as f:
+    with streaming(path, "annotation file") as f:
         for seq, seq_calib in ijson.kvitems(f, "calibration", use_float=True):
             for camera, frame_idx in by_seq.get(seq, []):
                 K = np.full((3, 3), np.nan)
@@ -284,7 +271,7 @@ def _read_joints(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Con
     """Stream annotations[seq]; write <seq>.joints.npz: the frames any camera of the sequence needs, with
     (42, 3) world mm (NaN where missing) and (42,) validity."""
     by_seq = _units_by_sequence(frames)
-    with _streaming(path, "annotations") as f:
+    with streaming(path, "annotation file") as f:
         for seq, seq_joints in ijson.kvitems(f, "annotations", use_float=True):
             if seq not in by_seq:
                 continue

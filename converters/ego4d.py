@@ -32,6 +32,7 @@ import pyarrow as pa
 
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError, ImageMode
+from handdata.jsonfiles import streaming
 from handdata.media import images_from_bytes
 from handdata.schema import SIDES, frame_schema
 
@@ -89,21 +90,18 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     meta_path = metadata_path(root)
     found = set()
     out = []
-    try:
-        with open(meta_path, "rb") as f:
-            for video in ijson.items(f, "videos.item", use_float=True):
-                uid = video.get("video_uid")
-                if requested is not None:
-                    if uid not in requested:
-                        continue
-                elif not wanted_scenarios & {normalise_scenario(s) for s in video.get("scenarios") or []}:
+    with streaming(meta_path, "file") as f:
+        for video in ijson.items(f, "videos.item", use_float=True):
+            uid = video.get("video_uid")
+            if requested is not None:
+                if uid not in requested:
                     continue
-                found.add(uid)
-                unit = _video_unit(root, meta_path, video, requested, options, ctx)
-                if unit is not None:
-                    out.append(unit)
-    except ijson.JSONError as exc:
-        raise HanddataError(meta_path, None, f"malformed JSON ({str(exc).strip().splitlines()[0]})") from None
+            elif not wanted_scenarios & {normalise_scenario(s) for s in video.get("scenarios") or []}:
+                continue
+            found.add(uid)
+            unit = _video_unit(root, meta_path, video, requested, options, ctx)
+            if unit is not None:
+                out.append(unit)
     for uid in sorted(set(requested or ()) - found):
         ctx.error(HanddataError(options.frames, uid, f"video_uid not in {meta_path.name}"), unit=unit_id(uid))
     return sorted(out, key=lambda u: u.id)

@@ -36,6 +36,7 @@ import pyarrow as pa
 from handdata import masks
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError, ImageMode
+from handdata.jsonfiles import read_json
 from handdata.media import LoadedImages, images_from_bytes, load_images
 from handdata.schema import SIDES, frame_schema
 
@@ -97,12 +98,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 
 
 def load_corrections(path: Path) -> dict[str, dict[str, str]]:
-    try:
-        value = json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise HanddataError(path, None, "missing file (--correct)") from None
-    except json.JSONDecodeError as exc:
-        raise HanddataError(path, None, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
+    value = read_json(path, "file (--correct)")
     if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
         raise HanddataError(path, None, "expected {image name: {hand name: object id}}")
     return value
@@ -233,12 +229,10 @@ class _Frames:
 def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
     source = unit.source
     path = Path(source["annotations"])
-    try:
-        frames = json.loads(path.read_text())["video_annotations"]
-    except json.JSONDecodeError as exc:
-        raise HanddataError(path, None, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
-    except (KeyError, TypeError):
-        raise HanddataError(path, None, "missing key 'video_annotations'") from None
+    data = read_json(path, "annotation file")
+    if not isinstance(data, dict) or not isinstance(data.get("video_annotations"), list):
+        raise HanddataError(path, None, "missing key 'video_annotations'")
+    frames = data["video_annotations"]
     rows = []
     for frame in frames:
         name = (frame.get("image") or {}).get("name", "")
