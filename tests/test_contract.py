@@ -1,0 +1,92 @@
+"""The contract every converter in the registry meets: schema, counts, determinism, resume, a corrupted file."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+
+from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, visor
+from handdata.errors import HanddataError
+from handdata.run import convert
+from handdata.samples.arctic import write_arctic_sample
+from handdata.samples.assemblyhands import write_assemblyhands_sample
+from handdata.samples.ego4d import write_ego4d_sample
+from handdata.samples.visor import write_visor_sample
+from handdata.shards import read_manifest
+from handdata.validate import validate
+
+
+@dataclass(frozen=True)
+class Case:
+    write: Callable[[Path], Any]  # writes a sample tree at the given root
+    options: Any
+    corrupt: Callable[[Path], Path]  # damages one source file of the tree, returns it
+
+
+def _truncate(path: Path) -> Path:
+    path.write_bytes(path.read_bytes()[: len(path.read_bytes()) // 3])
+    return path
+
+
+def _cooking_video(root: Path) -> Path:
+    videos = json.loads((root / "ego4d.json").read_text())["videos"]
+    uid = next(v["video_uid"] for v in videos if "Cooking" in v["scenarios"])
+    return root / "full_scale" / f"{uid}.mp4"
+
+
+CASES = {
+    "arctic": Case(lambda r: write_arctic_sample(r, num_frames=24, protocols=("p2",), image_sets=("cropped",)),
+                   arctic.Options(), lambda r: _truncate(next((r / "cropped_images" / "s01").rglob("*.jpg")))),
+    "assemblyhands": Case(write_assemblyhands_sample, assemblyhands.Options(),
+                          lambda r: _truncate(next((r / "images").rglob("*.jpg")))),
+    "visor": Case(lambda r: write_visor_sample(r, zipped=False), visor.Options(),
+                  lambda r: _truncate(next((r / "GroundTruth-SparseAnnotations" / "rgb_frames").rglob("*.jpg")))),
+    "ego4d": Case(write_ego4d_sample, ego4d.Options(scenarios=("Car mechanic", "Cooking"), every=1.0),
+                  lambda r: _truncate(_cooking_video(r))),
+}
+
+
+def test_every_registered_converter_has_a_case():
+    assert set(CASES) == set(CONVERTERS)
+
+
+@pytest.fixture(scope="module", params=sorted(CASES))
+def tree(request, tmp_path_factory):
+    root = tmp_path_factory.mktemp(request.param) / "root"
+    CASES[request.param].write(root)
+    return request.param, root
+
+
+def test_contract(tree, tmp_path):
+    source, root = tree
+    case = CASES[source]
+    first = convert(source, root, tmp_path / "a", case.options, workers=2)
+    manifest = first.manifest
+    assert manifest["counts"]["frames"] > 0 and not first.errors
+    assert manifest["source"]["dataset"] == source and manifest["joint_convention"] == "mano21"
+    report = validate(tmp_path / "a", workers=1)  # schema, checksums, images, ids, finite joints
+    assert report.ok, report.problems
+    assert report.rows == manifest["counts"]["frames"] == sum(s["rows"] for s in manifest["shards"])
+    second = convert(source, root, tmp_path / "b", case.options, workers=1)  # determinism across worker counts
+    assert [s["sha256"] for s in second.manifest["shards"]] == [s["sha256"] for s in manifest["shards"]]
+    again = convert(source, root, tmp_path / "a", case.options, workers=2)  # resume: nothing left to do
+    assert again.converted == 0 and read_manifest(tmp_path / "a") == manifest
+
+
+def test_a_corrupted_file_is_named(tree, tmp_path):
+    import shutil
+
+    source, root = tree
+    case = CASES[source]
+    copy = tmp_path / "root"
+    shutil.copytree(root, copy)
+    damaged = case.corrupt(copy)
+    with pytest.raises(HanddataError) as failure:
+        convert(source, copy, tmp_path / "a", case.options, workers=1)
+    assert str(damaged) in str(failure.value)
+    skipped = convert(source, copy, tmp_path / "b", case.options, workers=1, on_error="skip")
+    assert skipped.errors and skipped.errors[0]["file"] == str(damaged)
