@@ -129,7 +129,8 @@ def _units_from_split(root: Path, split_path: Path, misc: dict, misc_path: Path,
 
 
 def _open_split(path: Path) -> LazyNpy:
-    """The split file with its arrays left on disk (a split is many GB; one sequence is read at a time)."""
+    """A split file or processed sequence (np.save of a dict) with its arrays left on disk: a split is many GB,
+    a processed sequence with --export_verts too; only the arrays a unit needs are read."""
     try:
         lazy = LazyNpy(path)
     except Exception as exc:  # a bad file raises pickle, EOF or value errors
@@ -231,18 +232,6 @@ def _subject(misc: dict, misc_path: Path, seq: str) -> dict:
             "image_size": entry.get("image_size")}
 
 
-def _load_pickled_dict(path: Path) -> dict:
-    """ARCTIC's .npy files hold one pickled dict (np.save of a dict)."""
-    try:
-        value = np.load(path, allow_pickle=True)
-        value = value.item() if isinstance(value, np.ndarray) and value.dtype == object else value
-    except Exception as exc:  # numpy raises many kinds for a bad file (pickle, EOF, value errors)
-        raise HanddataError(path, None, f"not a readable ARCTIC .npy file ({type(exc).__name__}: {exc})") from None
-    if not isinstance(value, dict):
-        raise HanddataError(path, None, f"expected a pickled dict, found {type(value).__name__}")
-    return value
-
-
 # ----------------------------------------------------------------------------------------- GT extraction
 
 
@@ -287,7 +276,8 @@ def _load_unit_gt(unit: Unit) -> dict[str, np.ndarray]:
         with np.load(source["gt"]) as npz:
             return {k: npz[k] for k in npz.files}
     path = Path(source["processed"])
-    return extract_sequence(_load_pickled_dict(path), tuple(source["views"]), f"{path}")
+    with _open_split(path) as lazy:  # a processed sequence is the same kind of file, one sequence
+        return extract_sequence(lazy.value, tuple(source["views"]), f"{path}", lazy.materialize)
 
 
 # ------------------------------------------------------------------------------------------------ convert
