@@ -41,7 +41,8 @@ def write_split(root: Path, sequences: int, frames: int) -> dict[str, int]:
     for i in range(4):
         path = root / f"template_{i}.jpg"
         path.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(path), rng.integers(0, 255, (480, 636), np.uint8) // 4 + 60)
+        texture = cv2.GaussianBlur(rng.normal(0, 40, (480, 636)), (0, 0), 3) + rng.normal(0, 4, (480, 636))
+        cv2.imwrite(str(path), np.clip(texture + np.linspace(60, 160, 636)[None, :], 0, 255).astype(np.uint8))
         templates.append(path)
     images, annotations, joints, calib = [], [], {}, {}
     image_id = 0
@@ -98,11 +99,14 @@ def main() -> None:
                                                  capture_output=True, text=True).stdout)
             run = json.loads(subprocess.run([sys.executable, "-c", measure, str(root), str(Path(tmp) / f"out_{sequences}"),
                                              str(args.workers)], check=True, capture_output=True, text=True).stdout)
+            image_mb = sum(p.stat().st_size for p in root.glob("template_*.jpg")) / 4 * run["frames"] / 1e6
             row = {"images": run["frames"], "json_mb": sum(sizes.values()) / 1e6, "json_load_mb": baseline["rss_mb"],
+                   "image_mb_per_s": image_mb / run["seconds"],
                    "main_mb": run["main_rss_mb"], "worker_mb": run["worker_rss_mb"],
                    "frames_per_s": run["frames"] / run["seconds"], "seconds": run["seconds"]}
             rows.append(row)
-            print(f"[{sequences} sequences] {row['images']} images: {row['seconds']:.1f} s ({row['frames_per_s']:.0f} frames/s) "
+            print(f"[{sequences} sequences] {row['images']} images: {row['seconds']:.1f} s ({row['frames_per_s']:.0f} frames/s, "
+                  f"{row['image_mb_per_s']:.0f} MB/s of JPEG) "
                   f"| peak RSS: json.load baseline {row['json_load_mb']:.0f} MB, convert main {row['main_mb']:.0f} MB "
                   f"({row['main_mb'] / row['json_load_mb']:.2f} of baseline), worker {row['worker_mb']:.0f} MB")
     print(f"\nsummary (workers={args.workers})")
