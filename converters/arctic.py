@@ -27,18 +27,17 @@ from collections import defaultdict
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import Iterator
 
 import numpy as np
-import pyarrow as pa
 
 from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
+from handdata.frames import Frames, Hand, ImageRef
 from handdata.jsonfiles import read_json
 from handdata.lazynpy import LazyNpy
-from handdata.media import load_images
-from handdata.schema import frame_schema
+from handdata.options import SourceOptions, option
 
 DATASET = "arctic"
 EGO_VIEW = 0
@@ -50,7 +49,6 @@ BBOX_UNIT_PX = 200.0  # ARCTIC box side = scale * 200 px
 SPLIT_MARGIN = 10  # split.py: "ignore first 10 and last 10 frames as images may be entirely black"
 PROTOCOL_VIEWS = {"p1": tuple(range(1, 9)), "p2": (EGO_VIEW,)}
 IMAGE_DIRS = {"cropped": "cropped_images", "full": "images"}
-BATCH_ROWS = 256
 
 # Arrays with a view axis, read from a sequence dict: extract name -> key path. Points have 10 view slots
 # (slot 9 = distorted ego), rotations / validity / boxes 9 (formats §0.1); slots 0-8 are the same views.
@@ -96,11 +94,36 @@ class ImageSet(str, Enum):
 
 
 @dataclass(frozen=True)
-class Options:
-    protocol: Protocol = Protocol.p2
-    split: Split = Split.train
-    image_set: ImageSet = ImageSet.cropped
-    processed: Path | None = None  # folder of processed sequences <sid>/<seq>.npy, used without a split file
+class Options(SourceOptions):
+    protocol: Protocol = option(Protocol.p2, "p2: egocentric view 0; p1: allocentric views 1-8.")
+    split: Split = option(Split.train, "Split to convert.")
+    image_set: ImageSet = option(ImageSet.cropped, "cropped (what WildHands trains on) or full resolution.")
+    processed: Path | None = option(None, "Folder of processed sequences <sid>/<seq>.npy, read when there is no "
+                                          "split file.")
+
+
+@dataclass(frozen=True)
+class Subject:
+    """What misc.json says of one subject."""
+
+    ioi_offset: int  # image number = GT row + ioi_offset
+    intris_mat: tuple  # 8 allocentric 3x3 matrices, full-resolution px
+    image_size: tuple | None  # 9 x (w, h): ego, then views 1-8
+
+
+@dataclass(frozen=True)
+class ArcticUnit:
+    """One sequence and the protocol's views: where its GT is (an extract, or a processed sequence file)."""
+
+    root: Path
+    seq: str  # "s01/box_grab_01"
+    views: tuple[int, ...]
+    subject: Subject
+    image_set: str
+    split: str
+    gt: Path | None = None  # extract written at discovery from the split file
+    processed: Path | None = None  # a processed sequence, read by the worker
+    images: tuple[tuple[int, int], ...] | None = None  # (view, image number); None: ARCTIC's split rule
 
 
 # ---------------------------------------------------------------------------------------------- discovery
@@ -109,23 +132,17 @@ class Options:
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     """One unit per sequence and the protocol's views (id `<sid>_<seq>_<protocol>`), from the split file or
     from processed sequences."""
-    protocol, split = Protocol(options.protocol), Split(options.split)
-    views = PROTOCOL_VIEWS[protocol.value]
+    views = PROTOCOL_VIEWS[options.protocol.value]
     misc_path = root / "meta" / "misc.json"
     misc = read_json(misc_path)
-    split_path = root / "splits" / f"{protocol.value}_{split.value}.npy"
+    split_path = root / "splits" / f"{options.protocol.value}_{options.split.value}.npy"
     if split_path.is_file():
-        return _units_from_split(root, split_path, misc, misc_path, views, options, ctx)
+        with _open_split(split_path) as lazy:
+            return _units_from_split(root, split_path, lazy, misc, misc_path, views, options, ctx)
     if options.processed is not None:
         return _units_from_processed(root, misc, misc_path, views, options, ctx)
     raise HanddataError(split_path, None, "no split file (download ARCTIC's splits.zip), and no --processed "
                         "folder of processed sequences given")
-
-
-def _units_from_split(root: Path, split_path: Path, misc: dict, misc_path: Path, views: tuple[int, ...],
-                      options: Options, ctx: Context) -> list[Unit]:
-    with _open_split(split_path) as lazy:
-        return _units_from_lazy_split(root, split_path, lazy, misc, misc_path, views, options, ctx)
 
 
 def _open_split(path: Path) -> LazyNpy:
@@ -141,8 +158,8 @@ def _open_split(path: Path) -> LazyNpy:
     return lazy
 
 
-def _units_from_lazy_split(root: Path, split_path: Path, lazy: LazyNpy, misc: dict, misc_path: Path,
-                           views: tuple[int, ...], options: Options, ctx: Context) -> list[Unit]:
+def _units_from_split(root: Path, split_path: Path, lazy: LazyNpy, misc: dict, misc_path: Path,
+                      views: tuple[int, ...], options: Options, ctx: Context) -> list[Unit]:
     split = lazy.value
     for key in ("data_dict", "imgnames"):
         if key not in split:
@@ -154,36 +171,37 @@ def _units_from_lazy_split(root: Path, split_path: Path, lazy: LazyNpy, misc: di
             images[seq].append((view, number))
         else:
             ctx.skip("view_not_in_protocol")
+    uids = {seq: unit_id(*seq.split("/"), options.protocol.value) for seq in images}
+    wanted = ctx.wanted(uids.values())
     data_dict = split["data_dict"]
     units_out = []
     for seq in sorted(images):
-        uid = unit_id(*seq.split("/"), Protocol(options.protocol).value)
+        uid = uids[seq]
         try:
             if seq not in data_dict:
                 raise HanddataError(split_path, seq, "listed in imgnames but missing from data_dict")
             subject = _subject(misc, misc_path, seq)
-            arrays = extract_sequence(data_dict[seq], views, f"{split_path}: {seq}", lazy.materialize)
+            gt_path = ctx.scratch / f"{uid}.npz"
+            if uid in wanted:  # the arrays of the others stay unread in the split file
+                np.savez(gt_path, **extract_sequence(data_dict[seq], views, f"{split_path}: {seq}", lazy.materialize))
         except HanddataError as exc:
             ctx.error(exc, unit=uid)
             continue
-        gt_path = ctx.scratch / f"{uid}.npz"
-        np.savez(gt_path, **arrays)
-        source = {"root": str(root), "seq": seq, "views": views, "gt": str(gt_path), "subject": subject,
-                  "images": sorted(images[seq]), "image_set": ImageSet(options.image_set).value,
-                  "split": Split(options.split).value}
-        units_out.append(Unit(uid, source, frames=len(images[seq])))
+        payload = ArcticUnit(root, seq, views, subject, options.image_set.value, options.split.value, gt=gt_path,
+                             images=tuple(sorted(images[seq])))
+        units_out.append(Unit(uid, payload, frames=len(images[seq])))
     return units_out
 
 
 def _units_from_processed(root: Path, misc: dict, misc_path: Path, views: tuple[int, ...], options: Options,
                           ctx: Context) -> list[Unit]:
-    json_path = root / "splits_json" / f"protocol_{Protocol(options.protocol).value}.json"
-    seqs = _sequences_of_split(read_json(json_path), Split(options.split).value, json_path)
+    json_path = root / "splits_json" / f"protocol_{options.protocol.value}.json"
+    seqs = _sequences_of_split(read_json(json_path), options.split.value, json_path)
     units_out = []
     for seq in sorted(seqs):
         sid, name = seq.split("/")
-        uid = unit_id(sid, name, Protocol(options.protocol).value)
-        path = Path(options.processed) / sid / f"{name}.npy"
+        uid = unit_id(sid, name, options.protocol.value)
+        path = options.processed / sid / f"{name}.npy"
         try:
             if not path.is_file():
                 raise HanddataError(path, seq, "missing processed sequence (run ARCTIC's process_seqs.py)")
@@ -191,10 +209,8 @@ def _units_from_processed(root: Path, misc: dict, misc_path: Path, views: tuple[
         except HanddataError as exc:
             ctx.error(exc, unit=uid)
             continue
-        source = {"root": str(root), "seq": seq, "views": views, "processed": str(path), "subject": subject,
-                  "images": None, "image_set": ImageSet(options.image_set).value,
-                  "split": Split(options.split).value}
-        units_out.append(Unit(uid, source))
+        payload = ArcticUnit(root, seq, views, subject, options.image_set.value, options.split.value, processed=path)
+        units_out.append(Unit(uid, payload))
     return units_out
 
 
@@ -220,7 +236,7 @@ def _parse_imgname(name: str, where: Path) -> tuple[str, int, int]:
         raise HanddataError(where, name, "imgname is not <sid>/<seq>/<view>/<number>.jpg") from None
 
 
-def _subject(misc: dict, misc_path: Path, seq: str) -> dict:
+def _subject(misc: dict, misc_path: Path, seq: str) -> Subject:
     sid = seq.split("/")[0]
     if sid not in misc:
         raise HanddataError(misc_path, f"subject {sid}", f"missing (misc.json has {', '.join(sorted(misc))})")
@@ -228,8 +244,9 @@ def _subject(misc: dict, misc_path: Path, seq: str) -> dict:
     for key in ("ioi_offset", "intris_mat"):
         if key not in entry:
             raise HanddataError(misc_path, f"subject {sid}", f"missing key {key!r}")
-    return {"ioi_offset": int(entry["ioi_offset"]), "intris_mat": entry["intris_mat"],
-            "image_size": entry.get("image_size")}
+    sizes = entry.get("image_size")
+    return Subject(int(entry["ioi_offset"]), tuple(tuple(map(tuple, m)) for m in entry["intris_mat"]),
+                   None if sizes is None else tuple(tuple(s) for s in sizes))
 
 
 # ----------------------------------------------------------------------------------------- GT extraction
@@ -270,62 +287,48 @@ def extract_sequence(data: dict, views: tuple[int, ...], where: str, materialize
     return out
 
 
-def _load_unit_gt(unit: Unit) -> dict[str, np.ndarray]:
-    source = unit.source
-    if source.get("gt"):
-        with np.load(source["gt"]) as npz:
+def _load_unit_gt(unit: ArcticUnit) -> dict[str, np.ndarray]:
+    if unit.gt is not None:
+        with np.load(unit.gt) as npz:
             return {k: npz[k] for k in npz.files}
-    path = Path(source["processed"])
-    with _open_split(path) as lazy:  # a processed sequence is the same kind of file, one sequence
-        return extract_sequence(lazy.value, tuple(source["views"]), f"{path}", lazy.materialize)
+    with _open_split(unit.processed) as lazy:  # a processed sequence is the same kind of file, one sequence
+        return extract_sequence(lazy.value, unit.views, f"{unit.processed}", lazy.materialize)
 
 
 # ------------------------------------------------------------------------------------------------ convert
 
 
-class _Row(NamedTuple):
-    slot: int  # index into the unit's views
-    vidx: int  # GT row
-    number: int  # image number
-    rel: str  # image path relative to ROOT
-
-
-def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
-    source = unit.source
-    views = tuple(source["views"])
-    gt = _load_unit_gt(unit)
+def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
+    """The unit's images (those with a GT row), with both hands from the GT arrays, in stored-image pixels."""
+    job: ArcticUnit = unit.payload
+    gt = _load_unit_gt(job)
     num_frames = gt["pose_right"].shape[0]
-    images = source["images"]
+    images = job.images
     if images is None:  # processed sequences: ARCTIC's own split rule
-        images = [(view, n) for n in range(SPLIT_MARGIN, num_frames - SPLIT_MARGIN) for view in views]
-    ioi_offset = source["subject"]["ioi_offset"]
-    image_dir = IMAGE_DIRS[source["image_set"]]
-    pending: list[_Row] = []
+        images = [(view, n) for n in range(SPLIT_MARGIN, num_frames - SPLIT_MARGIN) for view in job.views]
+    rows = []  # (view, GT row, image number)
     for view, number in sorted(images):
-        vidx = number - ioi_offset
+        vidx = number - job.subject.ioi_offset  # arctic_dataset.py: vidx = image number - ioi_offset
         if not 0 <= vidx < num_frames:
             ctx.skip("no_gt_row")
             continue
-        pending.append(_Row(views.index(view), vidx, number, f"{image_dir}/{source['seq']}/{view}/{number:05d}.jpg"))
-        if len(pending) == BATCH_ROWS:
-            yield from _rows_to_batch(pending, gt, source, ctx)
-            pending = []
-    if pending:
-        yield from _rows_to_batch(pending, gt, source, ctx)
+        rows.append((view, vidx, number))
+    if rows:
+        yield _frames(np.array(rows, dtype=np.int64), gt, job)
 
 
-def _stored_size(view: int, source: dict) -> tuple[int, int]:
+def _stored_size(view: int, job: ArcticUnit) -> tuple[int, int]:
     """(w, h) the stored image must have, so that the intrinsics carried into it are right."""
-    full = _full_size(view, source)
-    if source["image_set"] == ImageSet.full.value:
+    full = _full_size(view, job)
+    if job.image_set == ImageSet.full.value:
         return full
     if view == EGO_VIEW:  # crop_images.py: int(width * 0.3), int(height * 0.3)
         return int(full[0] * EGO_IMAGE_SCALE), int(full[1] * EGO_IMAGE_SCALE)
     return ALLO_CROP_SIZE, ALLO_CROP_SIZE
 
 
-def _full_size(view: int, source: dict) -> tuple[int, int]:
-    sizes = source["subject"]["image_size"]
+def _full_size(view: int, job: ArcticUnit) -> tuple[int, int]:
+    sizes = job.subject.image_size
     if sizes is not None and len(sizes) > view:
         return int(sizes[view][0]), int(sizes[view][1])  # misc.json image_size: [width, height]
     if view == EGO_VIEW:
@@ -345,76 +348,43 @@ def _to_stored(view: int, slot_boxes: np.ndarray, image_set: str) -> geometry.Im
     return geometry.ImageTransform(slot_boxes[:, 0] - side / 2, slot_boxes[:, 1] - side / 2, scale, scale)
 
 
-def _rows_to_batch(requested: list[_Row], gt: dict[str, np.ndarray], source: dict,
-                   ctx: Context) -> Iterator[pa.RecordBatch]:
-    root = Path(source["root"])
-    loaded = load_images([(root / r.rel, r.rel) for r in requested], ctx.images)
-    for exc in loaded.errors:
-        ctx.error(exc)
-    rows = [r for r, ok in zip(requested, loaded.ok) if ok]
-    if not rows:
-        return
-    keep = np.ones(len(rows), dtype=bool)
-    for i, (row, info) in enumerate(zip(rows, loaded.infos)):
-        expected = _stored_size(source["views"][row.slot], source)
-        if (info.width, info.height) != expected:
-            keep[i] = False
-            ctx.error(HanddataError(root / row.rel, None, f"image is {info.width}x{info.height}, expected "
-                                    f"{expected[0]}x{expected[1]} for --image-set {source['image_set']}"))
-    slots = np.array([r.slot for r in rows])
-    vidx = np.array([r.vidx for r in rows])
-    views = np.array(source["views"])[slots]
+def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Frames:
+    """rows: (N, 3) view, GT row, image number."""
+    views, vidx, numbers = rows.T
+    slots = np.array([job.views.index(v) for v in views])
     n = len(rows)
-    columns: dict[str, object] = {}
-    joints_2d, intrinsics = {}, np.zeros((n, 4))
+    joints_2d = {side: np.zeros((n, 21, 2)) for side in ("right", "left")}
+    intrinsics = np.zeros((n, 4))
     for view in np.unique(views):
         sel = views == view
-        to_stored = _to_stored(int(view), gt["bbox"][vidx[sel], slots[sel]], source["image_set"])
+        to_stored = _to_stored(int(view), gt["bbox"][vidx[sel], slots[sel]], job.image_set)
         for side in ("right", "left"):
-            joints_2d.setdefault(side, np.zeros((n, 21, 2)))[sel] = to_stored.points(
-                gt[f"joints_2d_{side}"][vidx[sel], slots[sel]])
+            joints_2d[side][sel] = to_stored.points(gt[f"joints_2d_{side}"][vidx[sel], slots[sel]])
         if view == EGO_VIEW:
             k_full = geometry.intrinsics_from_matrix(gt["K_ego"][vidx[sel]])
-        else:
-            k_full = geometry.intrinsics_from_matrix(np.asarray(source["subject"]["intris_mat"][int(view) - 1]))
+        else:  # misc.json intris_mat[i] is view i + 1
+            k_full = geometry.intrinsics_from_matrix(np.asarray(job.subject.intris_mat[int(view) - 1]))
         intrinsics[sel] = to_stored.intrinsics(k_full)
     is_valid = gt["is_valid"][vidx, slots].astype(bool)
+    hands = {}
     for side in ("right", "left"):
+        # ARCTIC and WildHands: joints_valid = ones(21) * side_valid * is_valid (no per-joint validity)
         valid = gt[f"valid_{side}"][vidx, slots].astype(bool) & is_valid
-        joints_3d = gt[f"joints_3d_{side}"][vidx, slots]
-        bad = valid & ~(np.isfinite(joints_3d).all((1, 2)) & np.isfinite(joints_2d[side]).all((1, 2)))
-        for i in np.flatnonzero(bad & keep):
-            ctx.error(HanddataError(source.get("gt") or source.get("processed"), f"{source['seq']} row {vidx[i]}",
-                                    f"{side} hand is valid but its joints are not finite"))
-        keep &= ~bad
-        bbox, has_bbox = geometry.bbox_from_points(joints_2d[side], np.repeat(valid[:, None], 21, axis=1))
-        columns[f"{side}_valid"] = valid
-        columns[f"{side}_joints_2d"] = joints_2d[side].astype(np.float32)
-        columns[f"{side}_joints_3d"] = joints_3d.astype(np.float32)
-        columns[f"{side}_joints_valid"] = np.repeat(valid[:, None], 21, axis=1)
-        columns[f"{side}_bbox"] = [b if h else None for b, h in zip(bbox, has_bbox)]
         rot = gt[f"rot_cam_{side}"][vidx, slots]
-        columns[f"{side}_mano_pose"] = np.concatenate([rot, gt[f"pose_{side}"][vidx]], axis=1).astype(np.float32)
-        columns[f"{side}_mano_shape"] = gt[f"shape_{side}"][vidx].astype(np.float32)
+        hands[side] = Hand(valid=valid, joints_2d=joints_2d[side], joints_valid=np.repeat(valid[:, None], 21, axis=1),
+                           joints_3d=gt[f"joints_3d_{side}"][vidx, slots],
+                           mano_pose=np.concatenate([rot, gt[f"pose_{side}"][vidx]], axis=1),
+                           mano_shape=gt[f"shape_{side}"][vidx])
     ego = views == EGO_VIEW
-    columns["intrinsics"] = intrinsics.astype(np.float32)
-    columns["distortion"] = [gt["dist"][v].astype(np.float32) if e else None for v, e in zip(vidx, ego)]
-    columns["distortion_model"] = ["opencv" if e else None for e in ego]
-    numbers = [r.number for r in rows]
-    columns.update({
-        "sample_id": [f"{DATASET}/{source['seq']}/{v}/{k}" for v, k in zip(views, numbers)],
-        "dataset": [DATASET] * n,
-        "split": [source["split"]] * n,
-        "sequence": [source["seq"]] * n,
-        "camera": [str(v) for v in views],
-        "frame": np.array(numbers, dtype=np.int64),
-        "image": loaded.column,
-        "image_width": np.array([info.width for info in loaded.infos], dtype=np.int32),
-        "image_height": np.array([info.height for info in loaded.infos], dtype=np.int32),
-        "meta": [json.dumps({"vidx": int(v), "is_valid": int(gt["is_valid"][v, s]),
-                             "right_valid": int(gt["valid_right"][v, s]), "left_valid": int(gt["valid_left"][v, s]),
-                             **({"joints_2d": "undistorted"} if e else {})}, sort_keys=True)
-                 for v, s, e in zip(vidx, slots, ego)],
-    })
-    batch = frame_schema().batch(columns, n)
-    yield batch if keep.all() else batch.filter(pa.array(keep))
+    image_dir = IMAGE_DIRS[job.image_set]
+    rels = [f"{image_dir}/{job.seq}/{v}/{k:05d}.jpg" for v, k in zip(views, numbers)]
+    return Frames(
+        dataset=DATASET, split=job.split, sequence=job.seq, camera=[str(v) for v in views], frame=numbers,
+        images=[ImageRef(rel, file=job.root / rel) for rel in rels], hands=hands, intrinsics=intrinsics,
+        distortion=[gt["dist"][v] if e else None for v, e in zip(vidx, ego)],
+        distortion_model=["opencv" if e else None for e in ego],
+        meta=[{"vidx": int(v), "is_valid": int(gt["is_valid"][v, s]), "right_valid": int(gt["valid_right"][v, s]),
+               "left_valid": int(gt["valid_left"][v, s]), **({"joints_2d": "undistorted"} if e else {})}
+              for v, s, e in zip(vidx, slots, ego)],
+        expected_size=np.array([_stored_size(int(v), job) for v in views]),
+        expected_size_note=f"for --image-set {job.image_set}", label_file=job.gt or job.processed)

@@ -34,15 +34,15 @@ from typing import Iterator
 
 import ijson
 import numpy as np
-import pyarrow as pa
 
 from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
+from handdata.frames import Frames, Hand, ImageRef
 from handdata.joints import ASSEMBLYHANDS_TO_MANO21
 from handdata.jsonfiles import streaming
-from handdata.media import load_images
-from handdata.schema import SIDES, frame_schema
+from handdata.options import SourceOptions, option
+from handdata.schema import SIDES
 
 DATASET = "assemblyhands"
 ANNOTATION_VERSION = "v1-1"
@@ -51,7 +51,6 @@ NUM_JOINTS = 42
 SIDE_JOINTS = {"right": slice(0, 21), "left": slice(21, 42)}
 MM_PER_M = 1000.0
 IMAGE_KEYS = ("id", "file_name", "seq_name", "camera", "frame_idx", "width", "height")
-BATCH_ROWS = 256
 
 
 class Split(str, Enum):
@@ -62,8 +61,21 @@ class Split(str, Enum):
 
 
 @dataclass(frozen=True)
-class Options:
-    split: Split = Split.train
+class Options(SourceOptions):
+    split: Split = option(Split.train, "Split to convert.")
+
+
+@dataclass(frozen=True)
+class AssemblyHandsUnit:
+    """One (sequence, camera): its extracts, written at discovery from the three annotation files."""
+
+    root: Path
+    split: str
+    seq: str
+    camera: str  # HMC_<serial>, without the calibration's _mono10bit suffix
+    ego: Path  # <unit>.ego.npz: frame_idx, image_id, file_name, size, box, joint_valid
+    calib: Path  # <unit>.calib.npz: intrinsics (3, 3), extrinsics (N, 3, 4) world -> camera, mm
+    joints: Path | None  # <sequence>.joints.npz: frame_idx, world (M, 42, 3) mm, valid_3d (M, 42)
 
 
 def annotation_path(root: Path, split: str, kind: str) -> Path:
@@ -76,20 +88,21 @@ def annotation_path(root: Path, split: str, kind: str) -> Path:
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     """One unit per (sequence, camera). Each annotation file is streamed once (ijson: one sequence in memory at a
-    time, never the whole file as Python objects) and its part of every unit is written to ctx.scratch at once:
-    <unit>.ego.npz, <unit>.calib.npz, and <sequence>.joints.npz (3D joints once per frame, shared by the
-    sequence's cameras). Workers read only their unit's extracts."""
-    split = Split(options.split).value
-    frames = _read_ego_data(annotation_path(root, split, "ego_data"), ctx)
-    _read_calibration(annotation_path(root, split, "ego_calib"), frames, ctx)
-    _read_joints(annotation_path(root, split, "joint_3d"), frames, ctx)
+    time, never the whole file as Python objects) and its part of every unit this run converts is written to
+    ctx.scratch: <unit>.ego.npz, <unit>.calib.npz, and <sequence>.joints.npz (3D joints once per frame, shared
+    by the sequence's cameras). Workers read only their unit's extracts."""
+    split = options.split.value
+    frames, wanted = _read_ego_data(annotation_path(root, split, "ego_data"), ctx)
+    needed = {key: frame_idx for key, frame_idx in frames.items() if unit_id(*key) in wanted}
+    _read_calibration(annotation_path(root, split, "ego_calib"), needed, ctx)
+    _read_joints(annotation_path(root, split, "joint_3d"), needed, ctx)
     out = []
     for (seq, camera), frame_idx in sorted(frames.items()):
         uid = unit_id(seq, camera)
         joints = ctx.scratch / f"{unit_id(seq)}.joints.npz"
-        out.append(Unit(uid, {"root": str(root), "split": split, "seq": seq, "camera": camera,
-                              "ego": str(ctx.scratch / f"{uid}.ego.npz"), "calib": str(ctx.scratch / f"{uid}.calib.npz"),
-                              "joints": str(joints) if joints.exists() else None}, frames=len(frame_idx)))
+        payload = AssemblyHandsUnit(root, split, seq, camera, ego=ctx.scratch / f"{uid}.ego.npz",
+                                    calib=ctx.scratch / f"{uid}.calib.npz", joints=joints if joints.exists() else None)
+        out.append(Unit(uid, payload, frames=len(frame_idx)))
     return out
 
 
@@ -136,9 +149,10 @@ class _Annotations:
                 np.frombuffer(self.boxes, np.float64).reshape(n, 2, 4))
 
 
-def _read_ego_data(path: Path, ctx: Context) -> dict[tuple[str, str], np.ndarray]:
+def _read_ego_data(path: Path, ctx: Context) -> tuple[dict[tuple[str, str], np.ndarray], set[str]]:
     """Two streaming passes: annotations (compact, by image id), then images joined to them and grouped by
-    unit. Writes <unit>.ego.npz; returns each unit's frame numbers (sorted)."""
+    unit. Writes <unit>.ego.npz for the units this run converts; returns every unit's frame numbers (sorted)
+    and the ids of the units this run converts."""
     annotations = _Annotations()
     with streaming(path, "annotation file") as f:
         for ann in ijson.items(f, "annotations.item", use_float=True):
@@ -169,18 +183,21 @@ def _read_ego_data(path: Path, ctx: Context) -> dict[tuple[str, str], np.ndarray
     if len(annotations.row_of) > used:
         ctx.skip("annotation_without_image", len(annotations.row_of) - used)
     frames = {}
+    wanted = ctx.wanted(unit_id(*key) for key in units)
     for key in sorted(units):
         unit = units.pop(key)
         frame_idx = np.frombuffer(unit["frame_idx"], np.int64)
         order = np.argsort(frame_idx, kind="stable")
+        frames[key] = frame_idx[order]
+        if unit_id(*key) not in wanted:
+            continue
         rows = np.frombuffer(unit["row"], np.int64)[order]
         np.savez(ctx.scratch / f"{unit_id(*key)}.ego.npz", frame_idx=frame_idx[order],
                  image_id=np.frombuffer(unit["image_id"], np.int64)[order],
                  file_name=np.array(unit["file_name"], dtype=str)[order],
                  size=np.frombuffer(unit["size"], np.int64).reshape(-1, 2)[order],
                  box=boxes[rows], joint_valid=joint_valid[rows])
-        frames[key] = frame_idx[order]
-    return frames
+    return frames, wanted
 
 
 def _annotation_row(image: dict, annotations: _Annotations, path: Path, ctx: Context) -> int | None:
@@ -298,23 +315,24 @@ def _read_joints(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Con
 # ------------------------------------------------------------------------------------------------ convert
 
 
-def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
-    source = unit.source
-    with np.load(source["ego"]) as ego, np.load(source["calib"]) as calib:
-        per_frame = {k: ego[k] for k in ego.files}
-        K, per_frame["extrinsics"] = calib["intrinsics"], calib["extrinsics"]
-    n = len(per_frame["frame_idx"])
-    per_frame["world"] = np.full((n, NUM_JOINTS, 3), np.nan)
-    per_frame["valid_3d"] = np.zeros((n, NUM_JOINTS), dtype=bool)
-    if source["joints"]:
-        with np.load(source["joints"]) as joints:
-            rows = np.searchsorted(joints["frame_idx"], per_frame["frame_idx"])  # every unit frame is in there
-            per_frame["world"], per_frame["valid_3d"] = joints["world"][rows], joints["valid_3d"][rows]
+def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
+    """The unit's frames: boxes from ego_data, 3D joints from joint_3d moved into this camera, 2D by projection."""
+    job: AssemblyHandsUnit = unit.payload
+    with np.load(job.ego) as ego, np.load(job.calib) as calib:
+        data = {k: ego[k] for k in ego.files}
+        K, data["extrinsics"] = calib["intrinsics"], calib["extrinsics"]
+    n = len(data["frame_idx"])
+    data["world"] = np.full((n, NUM_JOINTS, 3), np.nan)
+    data["valid_3d"] = np.zeros((n, NUM_JOINTS), dtype=bool)
+    if job.joints is not None:
+        with np.load(job.joints) as joints:
+            rows = np.searchsorted(joints["frame_idx"], data["frame_idx"])  # every unit frame is in there
+            data["world"], data["valid_3d"] = joints["world"][rows], joints["valid_3d"][rows]
     if not np.isfinite(K).all():
-        raise HanddataError(annotation_path(Path(source["root"]), source["split"], "ego_calib"),
-                            f"{source['seq']} {source['camera']}", "no intrinsics for this camera")
-    for start in range(0, n, BATCH_ROWS):
-        yield from _batch({k: v[start : start + BATCH_ROWS] for k, v in per_frame.items()}, K, unit, ctx)
+        raise HanddataError(annotation_path(job.root, job.split, "ego_calib"), f"{job.seq} {job.camera}",
+                            "no intrinsics for this camera")
+    if n:
+        yield _frames(data, K, job, ctx)
 
 
 def camera_frame_joints(world_mm: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
@@ -323,25 +341,9 @@ def camera_frame_joints(world_mm: np.ndarray, extrinsics: np.ndarray) -> np.ndar
     return (np.einsum("nij,nkj->nki", R, world_mm) + t[:, None, :]) / MM_PER_M
 
 
-def _batch(data: dict[str, np.ndarray], K: np.ndarray, unit: Unit, ctx: Context) -> Iterator[pa.RecordBatch]:
-    """Rows for a slice of the unit's frames (`data`: per-frame arrays; K: the camera's 3x3 intrinsics)."""
-    root = Path(unit.source["root"])
-    rels = [f"images/{name}" for name in data["file_name"]]
-    loaded = load_images([(root / rel, rel) for rel in rels], ctx.images)
-    for exc in loaded.errors:
-        ctx.error(exc)
-    ok = loaded.ok
-    if not ok.any():
-        return
-    rels = [rel for rel, loaded_ok in zip(rels, ok) if loaded_ok]
-    data = {k: v[ok] for k, v in data.items()}
-    n = int(ok.sum())
-    keep = np.ones(n, dtype=bool)
-    for i, (info, size) in enumerate(zip(loaded.infos, data["size"])):
-        if size[0] > 0 and (info.width, info.height) != tuple(size):
-            keep[i] = False
-            ctx.error(HanddataError(root / rels[i], None, f"image is {info.width}x{info.height}, "
-                                    f"ego_data says {size[0]}x{size[1]} (the intrinsics are for the latter)"))
+def _frames(data: dict[str, np.ndarray], K: np.ndarray, job: AssemblyHandsUnit, ctx: Context) -> Frames:
+    """Frames of the unit (`data`: per-frame arrays; K: the camera's 3x3 intrinsics, rectified images)."""
+    n = len(data["frame_idx"])
     k4 = geometry.intrinsics_from_matrix(K)
     has_pose = np.isfinite(data["extrinsics"]).all((1, 2))
     has_3d = np.isfinite(data["world"]).all((1, 2))
@@ -349,34 +351,24 @@ def _batch(data: dict[str, np.ndarray], K: np.ndarray, unit: Unit, ctx: Context)
     ctx.skip("joints_no_joint_3d", int((~has_3d).sum()))
     joints_cam = camera_frame_joints(np.nan_to_num(data["world"]), np.nan_to_num(data["extrinsics"]))
     joints_cam[~(has_pose & has_3d)] = np.nan
-    columns: dict[str, object] = {}
+    hands = {}
     for side in SIDES:
         part = SIDE_JOINTS[side]
         j3 = joints_cam[:, part][:, ASSEMBLYHANDS_TO_MANO21]  # 42 -> this side's 21 -> mano21
         in_front = j3[..., 2] > 0
         j2 = np.where(in_front[..., None], geometry.project(np.where(in_front[..., None], j3, 1.0), k4), np.nan)
         box = data["box"][:, SIDES.index(side)]
-        present = np.isfinite(box).all(1)
+        present = np.isfinite(box).all(1)  # a null box: this side is not annotated
         valid = (data["joint_valid"][:, part][:, ASSEMBLYHANDS_TO_MANO21] > 0) \
             & data["valid_3d"][:, part][:, ASSEMBLYHANDS_TO_MANO21] & in_front & present[:, None]
-        columns[f"{side}_valid"] = present
-        columns[f"{side}_joints_2d"] = j2.astype(np.float32)
-        columns[f"{side}_joints_3d"] = [j.astype(np.float32) if p else None for j, p in zip(j3, has_pose & has_3d)]
-        columns[f"{side}_joints_valid"] = valid
-        columns[f"{side}_bbox"] = [b.astype(np.float32) if p else None for b, p in zip(box, present)]
-    seq, camera = unit.source["seq"], unit.source["camera"]
-    frames = data["frame_idx"]
-    columns.update({
-        "sample_id": [f"{DATASET}/{seq}/{camera}/{f}" for f in frames],
-        "dataset": [DATASET] * n, "split": [unit.source["split"]] * n, "sequence": [seq] * n,
-        "camera": [camera] * n, "frame": frames.astype(np.int64), "image": loaded.column,
-        "image_width": np.array([i.width for i in loaded.infos], np.int32),
-        "image_height": np.array([i.height for i in loaded.infos], np.int32),
-        "intrinsics": np.repeat(k4[None].astype(np.float32), n, axis=0),
-        "meta": [json.dumps({"image_id": int(image_id), "channels": info.channels,
-                             "joint_valid": jv.astype(int).tolist(), "joint_valid_3d": v3.astype(int).tolist()})
-                 for image_id, info, jv, v3 in zip(data["image_id"], loaded.infos, data["joint_valid"],
-                                                   data["valid_3d"])],
-    })
-    batch = frame_schema().batch(columns, n)
-    yield batch if keep.all() else batch.filter(pa.array(keep))
+        hands[side] = Hand(valid=present, joints_2d=j2, joints_valid=valid, joints_3d=j3, bbox=box)
+    rels = [f"images/{name}" for name in data["file_name"]]
+    return Frames(
+        dataset=DATASET, split=job.split, sequence=job.seq, camera=job.camera, frame=data["frame_idx"],
+        images=[ImageRef(rel, file=job.root / rel) for rel in rels], hands=hands,
+        intrinsics=np.repeat(k4[None], n, axis=0),
+        meta=[{"image_id": int(image_id), "joint_valid": jv.astype(int).tolist(), "joint_valid_3d": v3.astype(int).tolist()}
+              for image_id, jv, v3 in zip(data["image_id"], data["joint_valid"], data["valid_3d"])],
+        meta_channels=True, expected_size=data["size"],
+        expected_size_note="(the size ego_data gives; the intrinsics are for it)",
+        label_file=annotation_path(job.root, job.split, "ego_data"))

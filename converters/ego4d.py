@@ -28,13 +28,13 @@ from typing import Iterator
 import cv2
 import ijson
 import numpy as np
-import pyarrow as pa
 
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError, ImageMode
+from handdata.frames import Frames, ImageRef
 from handdata.jsonfiles import streaming
-from handdata.media import images_from_bytes
-from handdata.schema import SIDES, frame_schema
+from handdata.media import encode_jpeg
+from handdata.options import SourceOptions, option
 
 log = logging.getLogger(__name__)
 
@@ -42,19 +42,34 @@ DATASET = "ego4d"
 CAMERA = "0"
 JPEG_QUALITY = 95
 SEQUENTIAL_GAP = 60  # frames: read through a gap this short instead of seeking (a seek decodes from a keyframe)
-BATCH_ROWS = 64
+FRAMES_PER_BATCH = 64  # decoded frames held at once
 # formats §3.5: the kitchen and food-preparation scenarios, exact strings (U+2019 in "BBQ’ing/picnics").
 KITCHEN_SCENARIOS = ("Cooking", "Making a salad/sandwich", "Making coffee", "Baker", "Pastry chef", "chef",
                      "Outdoor cooking", "Preparing hopot", "BBQ’ing/picnics")
 
 
 @dataclass(frozen=True)
-class Options:
-    frames: Path | None = None  # CSV of video_uid, frame
-    scenarios: tuple[str, ...] = ()
-    kitchen: bool = False
-    every: float = 1.0  # seconds between sampled frames
-    max_per_video: int | None = None
+class Options(SourceOptions):
+    frames: Path | None = option(None, "CSV of video_uid,frame (0-based canonical index).")
+    scenarios: tuple[str, ...] = option((), "A scenario name (repeatable), exact.")
+    kitchen: bool = option(False, "The kitchen and food-preparation scenarios.")
+    every: float = option(1.0, "Seconds between frames sampled by scenario.", min=0.001)
+    max_per_video: int | None = option(None, "At most N frames a video, spread evenly.", min=1)
+
+
+@dataclass(frozen=True)
+class Ego4DUnit:
+    """One canonical video and the frames chosen from it."""
+
+    root: Path
+    uid: str
+    video: Path
+    video_rel: str  # relative to ROOT
+    frames: tuple[int, ...]  # 0-based canonical indices, increasing
+    fps: float
+    num_frames: int  # as ego4d.json says
+    scenarios: tuple[str, ...]
+    size: tuple  # (w, h) as ego4d.json says (may be None)
 
 
 def normalise_scenario(name: str) -> str:
@@ -153,10 +168,9 @@ def _video_unit(root: Path, meta_path: Path, video: dict, requested: dict | None
         kept = [kept[i] for i in picks]
     if not kept:
         return None
-    return Unit(unit_id(uid), {
-        "root": str(root), "uid": uid, "video": str(path), "video_rel": str(path.relative_to(root)),
-        "frames": kept, "fps": fps, "num_frames": num_frames, "scenarios": list(video.get("scenarios") or []),
-        "size": (meta.get("display_resolution_width"), meta.get("display_resolution_height"))}, frames=len(kept))
+    size = (meta.get("display_resolution_width"), meta.get("display_resolution_height"))
+    return Unit(unit_id(uid), Ego4DUnit(root, uid, path, str(path.relative_to(root)), tuple(kept), fps, num_frames,
+                                        tuple(video.get("scenarios") or []), size), frames=len(kept))
 
 
 def _redacted(intervals: list[dict], fps: float) -> list[tuple[int, int]]:
@@ -205,53 +219,37 @@ class FrameReader:
         self.capture.release()
 
 
-def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
-    source = unit.source
-    reader = FrameReader(source["video"])
+def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
+    """The chosen frames, decoded once each and encoded as JPEG, in batches of FRAMES_PER_BATCH."""
+    job: Ego4DUnit = unit.payload
+    reader = FrameReader(job.video)
     warned = False
-    pending: list[tuple[int, bytes | None, str]] = []
+    pending: list[tuple[int, bytes]] = []
     try:
-        for frame in source["frames"]:
+        for frame in job.frames:
             image = reader.read(frame)
-            where = f"{source['video']}: frame {frame}"
             if image is None:
-                ctx.error(HanddataError(source["video"], f"frame {frame}", f"past the end of the video (the metadata "
-                                        f"says {source['num_frames']} frames; decoding stopped before {frame})"))
+                ctx.error(HanddataError(job.video, f"frame {frame}", f"past the end of the video (the metadata says "
+                                        f"{job.num_frames} frames; decoding stopped before {frame})"))
                 continue
             h, w = image.shape[:2]
-            if not warned and source["size"][0] and (w, h) != tuple(source["size"]):
-                log.warning("%s: decoded frames are %dx%d, ego4d.json says %sx%s", source["video"], w, h, *source["size"])
+            if not warned and job.size[0] and (w, h) != tuple(job.size):
+                log.warning("%s: decoded frames are %dx%d, ego4d.json says %sx%s", job.video, w, h, *job.size)
                 warned = True
-            data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])[1].tobytes()
-            pending.append((frame, data, where))
-            if len(pending) == BATCH_ROWS:
-                yield from _batch(pending, source, ctx)
+            pending.append((frame, encode_jpeg(image, JPEG_QUALITY)))
+            if len(pending) == FRAMES_PER_BATCH:
+                yield _frames(pending, job)
                 pending = []
         if pending:
-            yield from _batch(pending, source, ctx)
+            yield _frames(pending, job)
     finally:
         reader.close()
 
 
-def _batch(rows: list[tuple[int, bytes | None, str]], source: dict, ctx: Context) -> Iterator[pa.RecordBatch]:
-    loaded = images_from_bytes([(data, f"{source['video_rel']}#frame={frame}", where) for frame, data, where in rows])
-    for exc in loaded.errors:
-        ctx.error(exc)
-    frames = [frame for (frame, _, _), ok in zip(rows, loaded.ok) if ok]
-    n = len(frames)
-    if not n:
-        return
-    uid = source["uid"]
-    columns = {
-        "sample_id": [f"{DATASET}/{uid}/{CAMERA}/{f}" for f in frames], "dataset": [DATASET] * n,
-        # Ego4D's splits are per benchmark; these frames feed training (pseudo-labels)
-        "split": ["train"] * n, "sequence": [uid] * n, "camera": [CAMERA] * n, "frame": np.array(frames, np.int64),
-        "image": loaded.column, "image_width": np.array([i.width for i in loaded.infos], np.int32),
-        "image_height": np.array([i.height for i in loaded.infos], np.int32),
-        "meta": [json.dumps({"scenarios": source["scenarios"], "time_sec": round(f / source["fps"], 6)})
-                 for f in frames],
-        **{f"{s}_valid": np.zeros(n, bool) for s in SIDES},
-        **{f"{s}_joints_2d": np.full((n, 21, 2), np.nan, np.float32) for s in SIDES},
-        **{f"{s}_joints_valid": np.zeros((n, 21), bool) for s in SIDES},
-    }
-    yield frame_schema().batch(columns, n)
+def _frames(decoded: list[tuple[int, bytes]], job: Ego4DUnit) -> Frames:
+    """Frames without hands or intrinsics: pixels for the pseudo-label stages."""
+    numbers = np.array([frame for frame, _ in decoded], np.int64)
+    # Ego4D's splits are per benchmark; these frames feed training (pseudo-labels)
+    return Frames(dataset=DATASET, split="train", sequence=job.uid, camera=CAMERA, frame=numbers,
+                  images=[ImageRef(f"{job.video_rel}#frame={frame}", data=data) for frame, data in decoded],
+                  meta=[{"scenarios": list(job.scenarios), "time_sec": round(f / job.fps, 6)} for f in numbers])

@@ -31,14 +31,14 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
-import pyarrow as pa
 
-from handdata import masks
 from handdata.converter import Unit, unit_id
-from handdata.errors import Context, HanddataError, ImageMode
+from handdata.errors import Context, HanddataError
+from handdata.frames import Frames, Hand, ImageRef, Polygons
 from handdata.jsonfiles import read_json
-from handdata.media import LoadedImages, images_from_bytes, load_images
-from handdata.schema import SIDES, frame_schema
+from handdata.media import ZipArchive
+from handdata.options import SourceOptions, option
+from handdata.schema import SIDES
 
 DATASET = "visor"
 SPARSE = "GroundTruth-SparseAnnotations"
@@ -50,7 +50,6 @@ ON_HAND_TYPOS = {"rigth hand": "right hand"}  # 13 train images (VISOR-HOS READM
 NOT_IN_CONTACT = frozenset({"hand-not-in-contact", "glove-not-in-contact"})
 INCONCLUSIVE = frozenset({"none-of-the-above", "inconclusive"})
 FRAME_NAME = re.compile(r"^(?P<video>P\d+_\d+)_frame_(?P<frame>\d+)\.jpg$")
-BATCH_ROWS = 64
 MAX_CHAIN = 4  # hand -> glove -> object; a longer chain is a loop
 
 
@@ -60,17 +59,31 @@ class Split(str, Enum):
 
 
 @dataclass(frozen=True)
-class Options:
-    split: Split = Split.train
-    correct: Path | None = None  # VISOR-HOS's correct.json
-    classes: Path | None = None  # EPIC_100_noun_classes_v2.csv; default ROOT/EPIC_100_noun_classes_v2.csv
+class Options(SourceOptions):
+    split: Split = option(Split.train, "Split to convert.")
+    correct: Path | None = option(None, "VISOR-HOS's correct.json (fixes of in_contact_object).")
+    classes: Path | None = option(None, "EPIC_100_noun_classes_v2.csv (default: ROOT/EPIC_100_noun_classes_v2.csv).")
+
+
+@dataclass(frozen=True)
+class VisorUnit:
+    """One video: its annotation file, where its frames are, and what discovery read for it."""
+
+    root: Path
+    split: str
+    video: str  # PXX_YY
+    annotations: Path
+    frames_dir: Path | None  # the extracted frames, or
+    frames_zip: Path | None  # the shipped zip
+    corrections: dict  # image name -> {hand name: object id}, this video's part of correct.json
+    classes: dict  # class id -> key
 
 
 # ---------------------------------------------------------------------------------------------- discovery
 
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
-    split = Split(options.split).value
+    split = options.split.value
     folder = root / SPARSE / "annotations" / split
     paths = sorted(folder.glob("*.json"))
     if not paths:
@@ -89,11 +102,10 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
                       unit=unit_id(video))
             continue
         prefix = f"{video}_frame_"
-        out.append(Unit(unit_id(video), {
-            "root": str(root), "split": split, "video": video, "annotations": str(path),
-            "frames_dir": str(frames_dir) if frames_dir.is_dir() else None,
-            "frames_zip": str(frames_zip) if not frames_dir.is_dir() else None,
-            "corrections": {k: v for k, v in corrections.items() if k.startswith(prefix)}, "classes": classes}))
+        out.append(Unit(unit_id(video), VisorUnit(
+            root, split, video, path, frames_dir=frames_dir if frames_dir.is_dir() else None,
+            frames_zip=None if frames_dir.is_dir() else frames_zip,
+            corrections={k: v for k, v in corrections.items() if k.startswith(prefix)}, classes=classes)))
     return out
 
 
@@ -120,7 +132,7 @@ def load_classes(path: Path) -> dict[int, str]:
 
 
 @dataclass
-class Hand:
+class VisorHand:
     """One side of one frame: its polygons (hand + on-hand gloves), contact and the ids behind them."""
 
     entity_id: str | None = None  # None: the glove stands for a hand that is not annotated
@@ -140,11 +152,11 @@ def on_which_hand(entity: dict) -> set[str]:
     return hands & set(HANDS)
 
 
-def frame_hands(entities: list[dict], corrections: dict[str, str], counts: dict[str, int]) -> dict[str, Hand]:
+def frame_hands(entities: list[dict], corrections: dict[str, str], counts: dict[str, int]) -> dict[str, VisorHand]:
     """The two sides of a frame from its entities (VISOR-HOS semantics; see the module docstring)."""
     by_id = {e.get("id"): e for e in entities}
     gloves = [e for e in entities if e.get("name") in GLOVES]
-    hands: dict[str, Hand] = {}
+    hands: dict[str, VisorHand] = {}
     for entity in entities:
         name = entity.get("name")
         if name not in HANDS:
@@ -152,7 +164,7 @@ def frame_hands(entities: list[dict], corrections: dict[str, str], counts: dict[
         side = HANDS[name]
         if side in hands:
             counts["duplicate_hand_entity"] = counts.get("duplicate_hand_entity", 0) + 1
-        hand = hands.setdefault(side, Hand(entity_id=entity.get("id"), exhaustive=entity.get("exhaustive")))
+        hand = hands.setdefault(side, VisorHand(entity_id=entity.get("id"), exhaustive=entity.get("exhaustive")))
         hand.polygons += list(entity.get("segments") or [])
         on_this = [g for g in gloves if name in on_which_hand(g)]
         for glove in on_this:
@@ -166,7 +178,7 @@ def frame_hands(entities: list[dict], corrections: dict[str, str], counts: dict[
             side = HANDS[name]
             if side in hands and hands[side].entity_id is not None:
                 continue
-            hand = hands.setdefault(side, Hand(exhaustive=glove.get("exhaustive")))
+            hand = hands.setdefault(side, VisorHand(exhaustive=glove.get("exhaustive")))
             hand.glove_ids.append(glove.get("id"))
             hand.polygons += list(glove.get("segments") or [])
             hand.contact, hand.target = _resolve(glove.get("in_contact_object"), set(), by_id, counts)
@@ -195,108 +207,62 @@ def _resolve(value, on_hand_gloves: set, by_id: dict, counts: dict[str, int]) ->
 # ------------------------------------------------------------------------------------------------ convert
 
 
-class _Frames:
-    """The frames of one video, from the extracted folder or straight from the zip (members by base name)."""
-
-    def __init__(self, source: dict):
-        self.dir = Path(source["frames_dir"]) if source["frames_dir"] else None
-        self.zip = zipfile.ZipFile(source["frames_zip"]) if source["frames_zip"] else None
-        self.zip_path = source["frames_zip"]
-        self.members = {Path(n).name: n for n in self.zip.namelist()} if self.zip else {}
-
-    def load(self, names: list[str], rels: list[str], mode: ImageMode) -> LoadedImages:
-        if self.dir is not None:
-            return load_images([(self.dir / n, r) for n, r in zip(names, rels)], mode)
-        if mode is ImageMode.reference:
-            raise HanddataError(self.zip_path, None, "--images reference needs extracted frames (zip members have "
-                                "no path of their own)")
-        items = []
-        for name, rel in zip(names, rels):
-            where = f"{self.zip_path}: {name}"
-            member = self.members.get(name)
-            try:
-                data = self.zip.read(member) if member else None
-            except (zipfile.BadZipFile, OSError) as exc:
-                raise HanddataError(self.zip_path, name, f"unreadable zip member ({exc})") from None
-            items.append((data, rel, where))
-        return images_from_bytes(items)
-
-    def close(self) -> None:
-        if self.zip:
-            self.zip.close()
-
-
-def convert(unit: Unit, options: Options, ctx: Context) -> Iterator[pa.RecordBatch]:
-    source = unit.source
-    path = Path(source["annotations"])
-    data = read_json(path, "annotation file")
+def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
+    """The video's annotated frames, in frame order: per side the hand's polygons (with its on-hand gloves) as a
+    mask in the 1920x1080 annotation space, its contact, and the entity ids behind them in meta."""
+    job: VisorUnit = unit.payload
+    data = read_json(job.annotations, "annotation file")
     if not isinstance(data, dict) or not isinstance(data.get("video_annotations"), list):
-        raise HanddataError(path, None, "missing key 'video_annotations'")
-    frames = data["video_annotations"]
+        raise HanddataError(job.annotations, None, "missing key 'video_annotations'")
     rows = []
-    for frame in frames:
+    for frame in data["video_annotations"]:
         name = (frame.get("image") or {}).get("name", "")
         match = FRAME_NAME.match(name)
         if not match:
-            ctx.error(HanddataError(path, name or "an image", "image name is not PXX_YY_frame_NNNNNNNNNN.jpg"))
+            ctx.error(HanddataError(job.annotations, name or "an image", "image name is not PXX_YY_frame_NNNNNNNNNN.jpg"))
             continue
         rows.append((int(match["frame"]), name, frame))
     rows.sort(key=lambda r: r[0])
-    reader = _Frames(source)
-    try:
-        for start in range(0, len(rows), BATCH_ROWS):
-            yield from _batch(rows[start : start + BATCH_ROWS], reader, source, ctx)
-    finally:
-        reader.close()
-
-
-def _batch(rows: list[tuple[int, str, dict]], reader: _Frames, source: dict, ctx: Context) -> Iterator[pa.RecordBatch]:
-    participant = source["video"].split("_")[0]
-    base = f"{SPARSE}/rgb_frames/{source['split']}/{participant}/{source['video']}"
-    loaded = reader.load([r[1] for r in rows], [f"{base}/{r[1]}" for r in rows], ctx.images)
-    for exc in loaded.errors:
-        ctx.error(exc)
-    rows = [r for r, ok in zip(rows, loaded.ok) if ok]
     if not rows:
         return
-    n = len(rows)
-    columns: dict[str, list] = {f"{s}_{c}": [] for s in SIDES for c in ("valid", "mask", "bbox", "contact")}
+    archive = ZipArchive(job.frames_zip) if job.frames_zip is not None else None
+    try:
+        yield _frames(rows, job, archive, ctx)
+    finally:
+        if archive is not None:
+            archive.close()
+
+
+def _frames(rows: list[tuple[int, str, dict]], job: VisorUnit, archive: ZipArchive | None, ctx: Context) -> Frames:
+    participant = job.video.split("_")[0]
+    base = f"{SPARSE}/rgb_frames/{job.split}/{participant}/{job.video}"
+    images = [ImageRef(f"{base}/{name}", file=None if archive else job.frames_dir / name, archive=archive)
+              for _, name, _ in rows]
+    per_side: dict[str, dict[str, list]] = {s: {"valid": [], "mask": [], "contact": []} for s in SIDES}
     metas = []
-    for (_, name, frame), info in zip(rows, loaded.infos):
+    for _, name, frame in rows:
         counts: dict[str, int] = {}
-        hands = frame_hands(frame.get("annotations") or [], source["corrections"].get(name, {}), counts)
-        scale = (info.width / SPARSE_SIZE[0], info.height / SPARSE_SIZE[1])
+        hands = frame_hands(frame.get("annotations") or [], job.corrections.get(name, {}), counts)
         meta = {"image_path": frame["image"].get("image_path"), "subsequence": frame["image"].get("subsequence")}
         for side in SIDES:
             hand = hands.get(side)
-            rle, dropped = masks.polygons_to_rle(hand.polygons, info.height, info.width, scale) if hand else (None, 0)
-            counts["polygon_under_3_points"] = counts.get("polygon_under_3_points", 0) + dropped
-            box = masks.bbox(rle) if rle else None
-            columns[f"{side}_valid"].append(hand is not None)
-            columns[f"{side}_mask"].append(rle)
-            columns[f"{side}_bbox"].append(None if box is None else box.astype(np.float32))
-            columns[f"{side}_contact"].append(hand.contact if hand else None)
+            per_side[side]["valid"].append(hand is not None)
+            # polygons are in the 1920x1080 space of the sparse annotations, rasterised at the stored size
+            per_side[side]["mask"].append(Polygons(hand.polygons, SPARSE_SIZE) if hand else None)
+            per_side[side]["contact"].append(hand.contact if hand else None)
             if hand:
-                meta[side] = _hand_meta(hand, source["classes"])
+                meta[side] = _hand_meta(hand, job.classes)
         for reason, count in counts.items():
             ctx.skip(reason, count)
-        metas.append(json.dumps(meta, sort_keys=True))
-    numbers = [r[0] for r in rows]
-    nan_joints = np.full((n, 21, 2), np.nan, np.float32)
-    columns.update({
-        "sample_id": [f"{DATASET}/{source['video']}/{CAMERA}/{k}" for k in numbers],
-        "dataset": [DATASET] * n, "split": [source["split"]] * n, "sequence": [source["video"]] * n,
-        "camera": [CAMERA] * n, "frame": np.array(numbers, np.int64), "image": loaded.column,
-        "image_width": np.array([i.width for i in loaded.infos], np.int32),
-        "image_height": np.array([i.height for i in loaded.infos], np.int32), "meta": metas,
-        **{f"{s}_joints_2d": nan_joints for s in SIDES},
-        **{f"{s}_joints_valid": np.zeros((n, 21), bool) for s in SIDES},
-    })
-    columns.update({f"{s}_valid": np.array(columns[f"{s}_valid"], bool) for s in SIDES})
-    yield frame_schema().batch(columns, n)
+        metas.append(meta)
+    hands = {side: Hand(valid=np.array(v["valid"], bool), mask=v["mask"], contact=v["contact"])
+             for side, v in per_side.items()}
+    return Frames(dataset=DATASET, split=job.split, sequence=job.video, camera=CAMERA,
+                  frame=np.array([r[0] for r in rows], np.int64), images=images, hands=hands, meta=metas,
+                  label_file=job.annotations)
 
 
-def _hand_meta(hand: Hand, classes: dict[int, str]) -> dict:
+def _hand_meta(hand: VisorHand, classes: dict[int, str]) -> dict:
     meta = {"entity_id": hand.entity_id, "glove_ids": hand.glove_ids, "exhaustive": hand.exhaustive}
     if hand.target is not None:
         class_id = hand.target.get("class_id")

@@ -2,33 +2,37 @@
 
 A converter is a module in `converters/` with:
 - `DATASET`: its name in the registry and in the `dataset` column;
-- `Options`: a dataclass of its source options (every field with a default);
-- `units(root, options, ctx) -> list[Unit]`: discovery, sorted, each unit with a stable id. It may read one
-  monolithic annotation file once and leave per-unit extracts in `ctx.scratch`, so that no worker loads it;
-- `convert(unit, options, ctx) -> Iterator[pyarrow.RecordBatch]`: reads only that unit's files and yields
-  batches in the frame schema. No writing, no printing, no global state; bad items go to `ctx.error`.
+- `Options`: a `handdata.options.SourceOptions` dataclass of its source options (every field with a default);
+- `units(root, options, ctx) -> list[Unit]`: discovery, sorted, each unit with a stable id and a typed payload
+  (the converter's own frozen dataclass: paths and small values). It may read one monolithic annotation file
+  once and leave per-unit extracts in `ctx.scratch`, for the units `ctx.wanted(ids)` returns only, so that a
+  resume or a `--limit` run extracts no more than it converts;
+- `convert(unit, ctx) -> Iterator[handdata.frames.Frames]`: reads only that unit's source files and says what
+  the dataset knows. No image loading, no columns, no batching (`frames.assemble`), no writing (`run.py`);
+  bad items go to `ctx.error`, expected gaps to `ctx.skip`.
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Iterator, Protocol
 
-import pyarrow as pa
-
 from handdata.errors import Context
+from handdata.frames import Frames
+from handdata.options import SourceOptions
 
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 
 @dataclass(frozen=True)
 class Unit:
-    """An independent piece of work: `id` names its shard files; `source` is what convert() needs (paths and
-    small values, picklable); `frames` is the expected row count, for progress only (0 when unknown)."""
+    """An independent piece of work: `id` names its shard files; `payload` is what convert() needs (the
+    converter's own dataclass, picklable); `frames` is the expected row count, for progress only (0: unknown)."""
 
     id: str
-    source: dict[str, Any] = field(default_factory=dict, compare=False)
+    payload: Any
     frames: int = 0
 
 
@@ -39,8 +43,8 @@ def unit_id(*parts: object) -> str:
 
 class Converter(Protocol):
     DATASET: str
-    Options: type
+    Options: type[SourceOptions]
 
-    def units(self, root, options, ctx: Context) -> list[Unit]: ...
+    def units(self, root: Path, options: SourceOptions, ctx: Context) -> list[Unit]: ...
 
-    def convert(self, unit: Unit, options, ctx: Context) -> Iterator[pa.RecordBatch]: ...
+    def convert(self, unit: Unit, ctx: Context) -> Iterator[Frames]: ...

@@ -14,6 +14,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
+from typing import Callable, Iterable
 
 
 class HanddataError(Exception):
@@ -49,8 +50,9 @@ class ImageMode(str, Enum):
 
 @dataclass
 class Context:
-    """What a converter needs from the runner besides its options: the error policy, the image mode, and a
-    scratch folder where discovery may leave per-unit extracts of monolithic source files."""
+    """What a converter needs from the runner besides its options: the error policy, the image mode, a
+    scratch folder where discovery may leave per-unit extracts of monolithic source files, and `wanted`, which
+    of the discovered unit ids this run converts (a resume and --limit leave the others alone)."""
 
     on_error: OnError = OnError.fail
     images: ImageMode = ImageMode.embed
@@ -58,6 +60,12 @@ class Context:
     unit: str | None = None
     errors: list[dict] = field(default_factory=list)
     skipped: Counter = field(default_factory=Counter)
+    select: Callable[[list[str]], set[str]] | None = None
+
+    def wanted(self, unit_ids: Iterable[str]) -> set[str]:
+        """The ids, among all the discovered `unit_ids`, that this run will convert."""
+        ids = sorted(unit_ids)
+        return set(ids) if self.select is None else self.select(ids)
 
     def error(self, exc: HanddataError, unit: str | None = None) -> None:
         """Raise under `fail`; record and return under `skip` (the caller then drops the item or unit)."""
@@ -68,4 +76,5 @@ class Context:
 
     def skip(self, reason: str, n: int = 1) -> None:
         """Count `n` items left out for an expected reason (not an error)."""
-        self.skipped[reason] += n
+        if n:
+            self.skipped[reason] += n

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import os
 import struct
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +25,7 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
 # Start-of-frame markers (baseline, progressive, lossless, arithmetic); C4 DHT, C8 JPG and CC DAC are not SOFs.
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+MAX_IMAGE_BYTES = 256 << 20  # a zip member declaring more than this is not a frame (a zip bomb, or damage)
 _HEADER_READ = 1 << 16  # bytes read for a header from disk (--images reference)
 _HEADER_WINDOW = 1 << 12  # bytes first copied for a header from memory
 
@@ -231,6 +234,54 @@ def _probe_buffer(view: memoryview, path: Path) -> ImageInfo:
 
 def _has_end_marker(fmt: str, tail: bytes) -> bool:
     return tail.rstrip(b"\x00").endswith(b"\xff\xd9") if fmt == "jpeg" else tail.endswith(_PNG_IEND)
+
+
+class ZipArchive:
+    """The members of one zip by base name (VISOR ships a video's frames flat in PXX_YY.zip), read without
+    unpacking. A member is read only after its declared size is checked, and any damage (a truncated archive, a
+    bad CRC, a bad deflate stream) is a HanddataError naming the zip and the member."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self._zip = zipfile.ZipFile(self.path)
+        except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+            raise HanddataError(self.path, None, f"unreadable zip ({exc})") from None
+        self._members = {Path(info.filename).name: info for info in self._zip.infolist() if not info.is_dir()}
+
+    def names(self) -> set[str]:
+        return set(self._members)
+
+    def size(self, name: str) -> int:
+        info = self._members.get(name)
+        return info.file_size if info else 0
+
+    def read(self, name: str) -> bytes:
+        info = self._members.get(name)
+        if info is None:
+            raise HanddataError(self.path, name, "missing zip member")
+        if info.file_size > MAX_IMAGE_BYTES:
+            raise HanddataError(self.path, name, f"zip member declares {info.file_size} bytes, more than an image "
+                                f"can be ({MAX_IMAGE_BYTES})")
+        try:
+            with self._zip.open(info) as member:
+                data = member.read(MAX_IMAGE_BYTES + 1)
+        except (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error, NotImplementedError) as exc:
+            raise HanddataError(self.path, name, f"unreadable zip member ({exc})") from None
+        if len(data) > MAX_IMAGE_BYTES:
+            raise HanddataError(self.path, name, "zip member inflates past its declared size")
+        return data
+
+    def close(self) -> None:
+        self._zip.close()
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 95) -> bytes:
+    """Encode a decoded frame (BGR) once, as JPEG: for sources whose images are not files (video frames)."""
+    ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {image.shape} frame as JPEG")
+    return data.tobytes()
 
 
 def decode(data: bytes, reduce: int = 1, color: bool = True) -> np.ndarray | None:

@@ -22,9 +22,9 @@ import shutil
 import time
 from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Callable, Iterable
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -33,6 +33,8 @@ from tqdm import tqdm
 from handdata import __version__
 from handdata.converter import Unit
 from handdata.errors import Context, HanddataError, ImageMode, OnError
+from handdata.frames import assemble
+from handdata.options import SourceOptions
 from handdata.schema import SIDES, frame_schema
 from handdata.shards import (FORMAT, MANIFEST, SHARDS_DIR, WORK_DIR, ROW_GROUP_BYTES, FILE_BYTES, ShardInfo,
                              ShardWriter, read_manifest, write_json_atomic)
@@ -51,6 +53,10 @@ class RunSummary:
     @property
     def errors(self) -> list[dict]:
         return self.manifest["errors"]
+
+    @property
+    def counts(self) -> dict:
+        return self.manifest["counts"]
 
 
 @dataclass
@@ -71,7 +77,6 @@ class UnitResult:
 class _Job:
     converter: str
     unit: Unit
-    options: Any
     on_error: OnError
     images: ImageMode
     out: Path
@@ -132,11 +137,12 @@ def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> Un
     writer = ShardWriter(job.out, job.unit.id, schema, row_group_bytes=job.row_group_bytes,
                          file_bytes=job.file_bytes)
     try:
-        for batch in converter.convert(job.unit, job.options, ctx):
-            schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
-            count_batch(batch, result.counts)
-            writer.write(batch)
-            on_rows(batch.num_rows)
+        for frames in converter.convert(job.unit, ctx):
+            for batch in assemble(frames, ctx):
+                schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
+                count_batch(batch, result.counts)
+                writer.write(batch)
+                on_rows(batch.num_rows)
         result.shards = writer.close()
     except HanddataError as exc:
         writer.abort()
@@ -179,24 +185,6 @@ class OutputLock:
             os.close(self._fd)
 
 
-def _options_record(options: Any) -> dict:
-    if options is None:
-        return {}
-    if not is_dataclass(options):
-        raise TypeError(f"converter options must be a dataclass, got {type(options).__name__}")
-    return {f.name: _plain(getattr(options, f.name)) for f in fields(options)}
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, Path):
-        return str(value)
-    if hasattr(value, "value") and isinstance(value.value, str):  # str enums
-        return value.value
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    return value
-
-
 def _prepare_out(out: Path, source: dict, overwrite: bool) -> dict[str, dict]:
     """Check OUT against this run; return the unit records of earlier finished work, keyed by unit id."""
     manifest_path = out / MANIFEST
@@ -228,7 +216,6 @@ def _prepare_out(out: Path, source: dict, overwrite: bool) -> dict[str, dict]:
                             "use --overwrite to replace it, or another OUT")
     shutil.rmtree(work / "tmp", ignore_errors=True)
     (work / "units").mkdir(parents=True, exist_ok=True)
-    write_json_atomic(run_path, {"source": source})
     for path in sorted((work / "units").glob("*.json")):
         record = json.loads(path.read_text())
         records[record["id"]] = record
@@ -279,7 +266,8 @@ def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_s
 # ------------------------------------------------------------------------------------------------ convert
 
 
-def convert(source: str, root: str | Path, out: str | Path, options: Any = None, *, workers: int | None = None,
+def convert(source: str, root: str | Path, out: str | Path, options: SourceOptions | None = None, *,
+            workers: int | None = None,
             executor: str = "local", images: str | ImageMode = "embed", on_error: str | OnError = "fail",
             overwrite: bool = False, limit: int | None = None, progress: bool = False,
             row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES) -> RunSummary:
@@ -292,6 +280,8 @@ def convert(source: str, root: str | Path, out: str | Path, options: Any = None,
 
     converter = get(source)
     options = options if options is not None else converter.Options()
+    if not isinstance(options, converter.Options):
+        raise TypeError(f"options for {source} must be {converter.__name__}.Options, got {type(options).__name__}")
     images, on_error = ImageMode(images), OnError(on_error)
     if executor != "local":
         raise HanddataError(None, None, f"--executor {executor}: only the local process pool is available in "
@@ -301,23 +291,23 @@ def convert(source: str, root: str | Path, out: str | Path, options: Any = None,
         raise HanddataError(root, None, "dataset root is not a folder")
     workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
     source_record = {"dataset": converter.DATASET, "root": str(root.resolve()),
-                     "options": _options_record(options), "images": images.value, "limit": limit}
+                     "options": options.record(), "images": images.value, "limit": limit}
     out.mkdir(parents=True, exist_ok=True)
     if workers > 1:  # the fork server imports handdata while discovery runs
         worker_context()
         multiprocessing.forkserver.ensure_running()
     with OutputLock(out):
         done = _prepare_out(out, source_record, overwrite)
-        ctx = Context(on_error, images, scratch=out / WORK_DIR / "scratch")
+        selection = _Selection(done, limit)
+        ctx = Context(on_error, images, scratch=out / WORK_DIR / "scratch", select=selection)
         ctx.scratch.mkdir(parents=True, exist_ok=True)
         started = time.perf_counter()
         units = converter.units(root, options, ctx)
         discovered = time.perf_counter()
-        if limit is not None:
-            units = units[:limit]
-        todo = [u for u in units if u.id not in done]
+        write_json_atomic(out / WORK_DIR / "run.json", {"source": source_record})  # after a discovery that worked
+        units, todo = selection.apply(units)
         log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
-        jobs = [_Job(source, u, options, on_error, images, out, row_group_bytes, file_bytes) for u in todo]
+        jobs = [_Job(source, u, on_error, images, out, row_group_bytes, file_bytes) for u in todo]
         failures: list[dict] = []
         bar = tqdm(total=sum(u.frames for u in todo) or None, unit="frame", desc=f"{source} units 0/{len(todo)}",
                    disable=None if progress else True, dynamic_ncols=True)
@@ -356,6 +346,27 @@ def convert(source: str, root: str | Path, out: str | Path, options: Any = None,
     seconds = {"discovery": discovered - started, "conversion": converted - discovered,
                "total": time.perf_counter() - started}
     return RunSummary(out, manifest, converted=len(jobs), resumed=len(units) - len(jobs), seconds=seconds)
+
+
+class _Selection:
+    """Which units a run converts: the first `limit` discovered (sorted by id), less those already done. A
+    converter that extracts per-unit data at discovery asks first (ctx.wanted) and is then held to the answer."""
+
+    def __init__(self, done: dict, limit: int | None):
+        self.done, self.limit = done, limit
+        self.chosen: set[str] | None = None  # the units of this run
+        self.todo: set[str] = set()  # of those, the ones not done yet
+
+    def __call__(self, unit_ids: list[str]) -> set[str]:
+        self.chosen = set(unit_ids[: self.limit] if self.limit is not None else unit_ids)
+        self.todo = self.chosen - set(self.done)
+        return set(self.todo)
+
+    def apply(self, units: list[Unit]) -> tuple[list[Unit], list[Unit]]:
+        """(the units of this run, those of them to convert now), in discovery order."""
+        if self.chosen is None:  # the converter did not ask: decide on what it found
+            self(sorted(u.id for u in units))
+        return [u for u in units if u.id in self.chosen], [u for u in units if u.id in self.todo]
 
 
 def worker_context() -> multiprocessing.context.BaseContext:

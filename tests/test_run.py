@@ -44,15 +44,16 @@ KILLER = textwrap.dedent("""
     import os, sys
     from handdata.converters import arctic
     from handdata import run
-    real_convert = arctic.convert
+    real_assemble = run.assemble
 
-    def dying(unit, options, ctx):  # dies abruptly inside the second unit, after writing part of it
-        for i, batch in enumerate(real_convert(unit, options, ctx)):
-            yield batch
-            if unit.id == "s01_laptop_use_02_p1" and i == 0:
-                os._exit(137)
+    def dying(frames, ctx):  # dies abruptly inside the second unit, after writing part of it
+        for batch in real_assemble(frames, ctx):
+            for i in range(batch.num_rows):
+                yield batch.slice(i, 1)
+                if frames.sequence == "s01/laptop_use_02" and i == 2:
+                    os._exit(137)
 
-    arctic.convert = dying
+    run.assemble = dying
     run.convert("arctic", sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
 """)
 

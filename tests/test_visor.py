@@ -141,7 +141,7 @@ def test_bad_input(sample, tmp_path, cli):
     assert result.exit_code == 1 and read_manifest(tmp_path / "b")["errors"][0]["unit"] == "P03_101"
     shutil.rmtree(root / "GroundTruth-SparseAnnotations/rgb_frames/train/P01/P01_01")  # only the zip is left
     result = cli("convert", "visor", root, tmp_path / "c", "--on-error", "skip", "--images", "reference")
-    assert result.exit_code == 1 and "--images reference needs extracted frames" in result.stderr
+    assert result.exit_code == 1 and "--images reference needs image files of their own" in result.stderr
     (root / "GroundTruth-SparseAnnotations/annotations/train/P02_03.json").write_text("{oops")
     result = cli("convert", "visor", root, tmp_path / "d", "--on-error", "skip")
     assert result.exit_code == 1
