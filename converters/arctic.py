@@ -40,6 +40,8 @@ from handdata.lazynpy import LazyNpy
 from handdata.options import SourceOptions, option
 
 DATASET = "arctic"
+ROOT_HELP = "ARCTIC's arctic_data/data folder (meta/, splits/, cropped_images/ or images/)."
+LICENSE = "ARCTIC is distributed under its own licence for non-commercial scientific research (https://arctic.is.tue.mpg.de/license.html), MANO under the MANO licence; both bind these shards."
 EGO_VIEW = 0
 EGO_IMAGE_SCALE = 0.3  # scripts_data/crop_images.py EGO_IMAGE_SCALE
 EGO_FULL_SIZE = (2800, 2000)  # (w, h); processing.py ego_cx = 2800/2, ego_cy = 2000/2

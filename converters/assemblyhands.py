@@ -45,6 +45,8 @@ from handdata.options import SourceOptions, option
 from handdata.schema import SIDES
 
 DATASET = "assemblyhands"
+ROOT_HELP = "The folder holding annotations/ and images/."
+LICENSE = "AssemblyHands (Assembly101) is distributed for non-commercial research under CC BY-NC 4.0 (https://assemblyhands.github.io); it binds these shards."
 ANNOTATION_VERSION = "v1-1"
 CALIB_SUFFIX = "_mono10bit"
 NUM_JOINTS = 42

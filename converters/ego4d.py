@@ -39,6 +39,8 @@ from handdata.options import SourceOptions, option
 log = logging.getLogger(__name__)
 
 DATASET = "ego4d"
+ROOT_HELP = "The folder holding ego4d.json and full_scale/ (the Ego4D CLI's v2/)."
+LICENSE = "Ego4D is distributed under the Ego4D licence agreement (https://ego4ddataset.com), which every user signs; it binds these shards."
 CAMERA = "0"
 JPEG_QUALITY = 95
 SEQUENTIAL_GAP = 60  # frames: read through a gap this short instead of seeking (a seek decodes from a keyframe)

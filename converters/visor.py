@@ -41,6 +41,8 @@ from handdata.options import SourceOptions, option
 from handdata.schema import SIDES
 
 DATASET = "visor"
+ROOT_HELP = "The folder holding GroundTruth-SparseAnnotations/."
+LICENSE = "EPIC-KITCHENS VISOR is distributed under CC BY-NC 4.0 (https://epic-kitchens.github.io/VISOR); it binds these shards."
 SPARSE = "GroundTruth-SparseAnnotations"
 SPARSE_SIZE = (1920, 1080)  # (w, h) of the sparse polygons' pixel space
 CAMERA = "0"  # the head-mounted camera, the only one

@@ -6,21 +6,23 @@ the file and what was wrong); 3 an internal error (a bug: rerun with --debug for
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import inspect
 import json
 import logging
+import typing
 from pathlib import Path
 from typing import Annotated, Callable, List, Optional
 
 import typer
+import typer.core
 
-from handdata.converters import arctic, assemblyhands, ego4d, visor
 from handdata.errors import HanddataError, ImageMode, OnError
+from handdata.options import field_type, flag_name
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
                   help="Egocentric hand-pose datasets as one kind of Parquet shard.")
-convert_app = typer.Typer(no_args_is_help=True, help="Convert a source dataset into handdata shards.")
-app.add_typer(convert_app, name="convert")
 
 _state = {"debug": False}
 
@@ -58,12 +60,82 @@ def _handles_errors(command: Callable) -> Callable:
 # ------------------------------------------------------------------------------------------------ convert
 
 Workers = Annotated[Optional[int], typer.Option("--workers", min=1, help="Worker processes (default: all cores).")]
-Executor = Annotated[str, typer.Option("--executor", help="local (process pool) or ray.")]
-RayAddress = Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster address (with --executor ray).")]
-Images = Annotated[ImageMode, typer.Option("--images", help="embed the source bytes, or reference ROOT paths.")]
-OnErrorOpt = Annotated[OnError, typer.Option("--on-error", help="fail at the first bad item, or skip and record it.")]
-Overwrite = Annotated[bool, typer.Option("--overwrite", help="Replace a dataset already in OUT.")]
-Limit = Annotated[Optional[int], typer.Option("--limit", min=1, help="Convert only the first N units (a quick look).")]
+RUN_OPTIONS = {  # the runner's options, the same for every source: name -> (annotation, default)
+    "workers": (Workers, None),
+    "executor": (Annotated[str, typer.Option("--executor", help="local (process pool) or ray.")], "local"),
+    "ray_address": (Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster address (with "
+                                                           "--executor ray).")], None),
+    "images": (Annotated[ImageMode, typer.Option("--images", help="embed the source bytes, or reference ROOT "
+                                                  "paths.")], ImageMode.embed),
+    "on_error": (Annotated[OnError, typer.Option("--on-error", help="fail at the first bad item, or skip and record "
+                                                  "it.")], OnError.fail),
+    "overwrite": (Annotated[bool, typer.Option("--overwrite", help="Replace a dataset already in OUT.")], False),
+    "limit": (Annotated[Optional[int], typer.Option("--limit", min=1, help="Convert only the first N units (a quick "
+                                                     "look).")], None),
+}
+
+
+class _SourceGroup(typer.core.TyperGroup):
+    """`handdata convert SOURCE`: an unknown SOURCE gets the registry's message (the known sources)."""
+
+    def resolve_command(self, ctx, args):
+        if args and args[0] not in self.commands and not args[0].startswith("-"):
+            from handdata.converters import get
+
+            try:
+                get(args[0])
+            except HanddataError as exc:
+                ctx.fail(str(exc))
+        return super().resolve_command(ctx, args)
+
+
+convert_app = typer.Typer(no_args_is_help=True, cls=_SourceGroup, help="Convert a source dataset into handdata "
+                          "shards.")
+app.add_typer(convert_app, name="convert")
+
+
+def _option_parameter(options_cls: type, field: dataclasses.Field) -> inspect.Parameter:
+    """A typer option for one field of a converter's Options (its type, default, help and bounds)."""
+    typ, optional = field_type(options_cls, field)
+    extra = {} if field.metadata.get("min") is None else {"min": field.metadata["min"]}
+    default = field.default
+    if typing.get_origin(typ) is tuple:  # a repeatable option
+        typ, default, optional = List[str], None, True
+    annotation = Optional[typ] if optional else typ
+    info = typer.Option(flag_name(field), help=field.metadata.get("help", ""), **extra)
+    return inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=default,
+                             annotation=Annotated[annotation, info])
+
+
+def _convert_command(name: str, module) -> Callable:
+    """The `handdata convert NAME ROOT OUT` command, made from the converter's Options."""
+    fields = dataclasses.fields(module.Options)
+    repeatable = {f.name for f in fields if typing.get_origin(field_type(module.Options, f)[0]) is tuple}
+
+    def command(root: Path, out: Path, **values) -> None:
+        run_values = {key: values.pop(key) for key in RUN_OPTIONS}
+        values.update({key: tuple(values[key] or ()) for key in repeatable})  # typer gives a list or None
+        _convert(name, root, out, module.Options(**values), **run_values)
+
+    parameters = [
+        inspect.Parameter("root", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help=module.ROOT_HELP)]),
+        inspect.Parameter("out", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help="Output dataset folder.")]),
+        *(_option_parameter(module.Options, f) for f in fields),
+        *(inspect.Parameter(key, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation)
+          for key, (annotation, default) in RUN_OPTIONS.items()),
+    ]
+    command.__signature__ = inspect.Signature(parameters)
+    command.__doc__ = (module.__doc__ or name).strip().splitlines()[0]
+    return _handles_errors(command)
+
+
+def _register_converters() -> None:
+    from handdata.converters import CONVERTERS
+
+    for name, module in CONVERTERS.items():
+        convert_app.command(name)(_convert_command(name, module))
 
 
 def _convert(source: str, root: Path, out: Path, options, workers, executor, ray_address, images, on_error,
@@ -92,74 +164,7 @@ def _convert(source: str, root: Path, out: Path, options, workers, executor, ray
         raise typer.Exit(1)
 
 
-@convert_app.command("arctic")
-@_handles_errors
-def convert_arctic(
-    root: Annotated[Path, typer.Argument(help="ARCTIC's arctic_data/data folder.")],
-    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
-    protocol: Annotated[arctic.Protocol, typer.Option(help="p2: egocentric view 0; p1: allocentric views 1-8.")] = arctic.Protocol.p2,
-    split: Annotated[arctic.Split, typer.Option(help="Split to convert.")] = arctic.Split.train,
-    image_set: Annotated[arctic.ImageSet, typer.Option(help="cropped (what WildHands trains on) or full resolution.")] = arctic.ImageSet.cropped,
-    processed: Annotated[Optional[Path], typer.Option(help="Folder of processed sequences <sid>/<seq>.npy, read when there is no split file.")] = None,
-    workers: Workers = None, executor: Executor = "local", ray_address: RayAddress = None,
-    images: Images = ImageMode.embed, on_error: OnErrorOpt = OnError.fail, overwrite: Overwrite = False,
-    limit: Limit = None,
-) -> None:
-    """ARCTIC: both hands, 2D + 3D joints, MANO, intrinsics; one row per image and view."""
-    options = arctic.Options(protocol=protocol, split=split, image_set=image_set, processed=processed)
-    _convert("arctic", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
-
-
-@convert_app.command("assemblyhands")
-@_handles_errors
-def convert_assemblyhands(
-    root: Annotated[Path, typer.Argument(help="The folder holding annotations/ and images/.")],
-    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
-    split: Annotated[assemblyhands.Split, typer.Option(help="Split to convert.")] = assemblyhands.Split.train,
-    workers: Workers = None, executor: Executor = "local", ray_address: RayAddress = None,
-    images: Images = ImageMode.embed, on_error: OnErrorOpt = OnError.fail, overwrite: Overwrite = False,
-    limit: Limit = None,
-) -> None:
-    """AssemblyHands egocentric: both hands, 2D + 3D joints, intrinsics; one row per image."""
-    options = assemblyhands.Options(split=split)
-    _convert("assemblyhands", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
-
-
-@convert_app.command("visor")
-@_handles_errors
-def convert_visor(
-    root: Annotated[Path, typer.Argument(help="The folder holding GroundTruth-SparseAnnotations/.")],
-    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
-    split: Annotated[visor.Split, typer.Option(help="Split to convert.")] = visor.Split.train,
-    correct: Annotated[Optional[Path], typer.Option(help="VISOR-HOS's correct.json (fixes of in_contact_object).")] = None,
-    classes: Annotated[Optional[Path], typer.Option(help="EPIC_100_noun_classes_v2.csv (default: ROOT/EPIC_100_noun_classes_v2.csv).")] = None,
-    workers: Workers = None, executor: Executor = "local", ray_address: RayAddress = None,
-    images: Images = ImageMode.embed, on_error: OnErrorOpt = OnError.fail, overwrite: Overwrite = False,
-    limit: Limit = None,
-) -> None:
-    """EPIC-KITCHENS VISOR: hand masks (on-hand gloves merged) and contact; one row per annotated frame."""
-    options = visor.Options(split=split, correct=correct, classes=classes)
-    _convert("visor", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
-
-
-@convert_app.command("ego4d")
-@_handles_errors
-def convert_ego4d(
-    root: Annotated[Path, typer.Argument(help="The folder holding ego4d.json and full_scale/ (the CLI's v2/).")],
-    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
-    frames: Annotated[Optional[Path], typer.Option(help="CSV of video_uid,frame (0-based canonical index).")] = None,
-    scenarios: Annotated[Optional[List[str]], typer.Option("--scenarios", help="A scenario name (repeatable), exact.")] = None,
-    kitchen: Annotated[bool, typer.Option("--kitchen", help="The kitchen and food-preparation scenarios.")] = False,
-    every: Annotated[float, typer.Option(min=0.001, help="Seconds between frames sampled by scenario.")] = 1.0,
-    max_per_video: Annotated[Optional[int], typer.Option(min=1, help="At most N frames a video, spread evenly.")] = None,
-    workers: Workers = None, executor: Executor = "local", ray_address: RayAddress = None,
-    images: Images = ImageMode.embed, on_error: OnErrorOpt = OnError.fail, overwrite: Overwrite = False,
-    limit: Limit = None,
-) -> None:
-    """Ego4D: frames of the canonical videos (JPEG q95), for pseudo-labelling; no hands, no intrinsics."""
-    options = ego4d.Options(frames=frames, scenarios=tuple(scenarios or ()), kitchen=kitchen, every=every,
-                            max_per_video=max_per_video)
-    _convert("ego4d", root, out, options, workers, executor, ray_address, images, on_error, overwrite, limit)
+_register_converters()
 
 
 @app.command("export-images")

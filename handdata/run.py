@@ -11,8 +11,6 @@ Same inputs and options give byte-identical shards: units and rows are sorted, a
 
 from __future__ import annotations
 
-import fcntl
-import json
 import logging
 import multiprocessing
 import multiprocessing.forkserver
@@ -33,11 +31,14 @@ from tqdm import tqdm
 from handdata import __version__
 from handdata.converter import Unit
 from handdata.errors import Context, HanddataError, ImageMode, OnError
+from handdata.card import write_card
 from handdata.frames import assemble
 from handdata.options import SourceOptions
 from handdata.schema import SIDES, frame_schema
-from handdata.shards import (FORMAT, MANIFEST, SHARDS_DIR, WORK_DIR, ROW_GROUP_BYTES, FILE_BYTES, ShardInfo,
-                             ShardWriter, read_manifest, write_json_atomic)
+from handdata.outdir import (OutputLock, OutState, clear, clear_work, inspect_out, unit_records,
+                             write_run_file)
+from handdata.shards import (FILE_BYTES, FORMAT, MANIFEST, ROW_GROUP_BYTES, WORK_DIR, ShardInfo, ShardWriter,
+                             write_json_atomic)
 
 log = logging.getLogger(__name__)
 
@@ -158,71 +159,26 @@ def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> Un
 # ------------------------------------------------------------------------------------------ the run state
 
 
-class OutputLock:
-    """Exclusive lock on a dataset folder; a second writer is refused with a clear message."""
-
-    def __init__(self, out: Path):
-        self.path = out / WORK_DIR / "lock"
-        self._fd: int | None = None
-
-    def __enter__(self) -> "OutputLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(self._fd)
-            holder = self.path.read_text().strip() or "another process"
-            raise HanddataError(self.path.parent.parent, None,
-                                f"another handdata run ({holder}) is writing here; wait for it or use another OUT") from None
-        os.ftruncate(self._fd, 0)
-        os.write(self._fd, f"pid {os.getpid()}".encode())
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._fd is not None:
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-
-
 def _prepare_out(out: Path, source: dict, overwrite: bool) -> dict[str, dict]:
-    """Check OUT against this run; return the unit records of earlier finished work, keyed by unit id."""
-    manifest_path = out / MANIFEST
-    work = out / WORK_DIR
-    run_path = work / "run.json"
-    if overwrite:
-        for name in (MANIFEST,):
-            (out / name).unlink(missing_ok=True)
-        for name in (SHARDS_DIR, "labels"):
-            shutil.rmtree(out / name, ignore_errors=True)
-        for child in work.iterdir():
-            if child.name != "lock":
-                shutil.rmtree(child) if child.is_dir() else child.unlink()
-    known = {p.name for p in out.iterdir()} - {WORK_DIR}
-    previous: dict | None = None
-    records: dict[str, dict] = {}
-    if manifest_path.exists():
-        previous = read_manifest(out)
-        for unit in previous.get("units", []):
-            records[unit["id"]] = unit
-    elif run_path.exists():
-        previous = json.loads(run_path.read_text())
-    elif known - {SHARDS_DIR}:
-        raise HanddataError(out, None, f"not empty and not a handdata dataset (holds {sorted(known)[:3]}); "
-                            "use an empty or new folder")
-    if previous is not None and previous.get("source") != source:
-        diff = _describe_difference(previous.get("source", {}), source)
+    """Under the lock: check OUT against this run (--overwrite first clears what handdata wrote there); return
+    the unit records of earlier finished work, keyed by unit id."""
+    state = inspect_out(out)
+    if overwrite and state.kind != "new":
+        clear(out, state)
+        state = OutState("new")
+    previous = state.manifest or state.run
+    if previous is not None and _comparable(previous.get("source")) != _comparable(source):
+        diff = _describe_difference(_comparable(previous.get("source") or {}), _comparable(source))
         raise HanddataError(out, None, f"holds a conversion with other options ({diff}); "
                             "use --overwrite to replace it, or another OUT")
-    shutil.rmtree(work / "tmp", ignore_errors=True)
-    (work / "units").mkdir(parents=True, exist_ok=True)
-    for path in sorted((work / "units").glob("*.json")):
-        record = json.loads(path.read_text())
-        records[record["id"]] = record
-    # A record counts only while every shard it names is there with its size.
-    return {uid: r for uid, r in records.items()
-            if all((out / s["path"]).is_file() and (out / s["path"]).stat().st_size == s["bytes"]
-                   for s in r["shards"])}
+    shutil.rmtree(out / WORK_DIR / "tmp", ignore_errors=True)
+    (out / WORK_DIR / "units").mkdir(parents=True, exist_ok=True)
+    return unit_records(out, state)
+
+
+def _comparable(source: dict | None) -> dict | None:
+    """What a resumed run must share with the earlier one: all but --limit (a quick look, then the whole run)."""
+    return None if source is None else {k: v for k, v in source.items() if k != "limit"}
 
 
 def _describe_difference(old: dict, new: dict) -> str:
@@ -256,6 +212,7 @@ def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_s
         "source": source,
         "shards": sorted(shards, key=lambda s: s["path"]),
         "layers": {},
+        "card": "README.md",
         "counts": counts,
         "units": [{"id": r["id"], "shards": r["shards"], "counts": r["counts"], "skipped": r["skipped"],
                    "errors": r["errors"]} for r in records],
@@ -267,8 +224,8 @@ def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_s
 
 
 def convert(source: str, root: str | Path, out: str | Path, options: SourceOptions | None = None, *,
-            workers: int | None = None,
-            executor: str = "local", images: str | ImageMode = "embed", on_error: str | OnError = "fail",
+            workers: int | None = None, executor: str = "local", ray_address: str | None = None,
+            images: str | ImageMode = "embed", on_error: str | OnError = "fail",
             overwrite: bool = False, limit: int | None = None, progress: bool = False,
             row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES) -> RunSummary:
     """Convert a source dataset at `root` into a handdata dataset at `out` (see DESIGN.md §3, §4, §8).
@@ -296,6 +253,11 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     if workers > 1:  # the fork server imports handdata while discovery runs
         worker_context()
         multiprocessing.forkserver.ensure_running()
+    inspect_out(out)  # a folder that is not ours is refused before anything in it changes
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HanddataError(out, None, f"cannot create the output folder ({exc.strerror})") from None
     with OutputLock(out):
         done = _prepare_out(out, source_record, overwrite)
         selection = _Selection(done, limit)
@@ -304,7 +266,7 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
         started = time.perf_counter()
         units = converter.units(root, options, ctx)
         discovered = time.perf_counter()
-        write_json_atomic(out / WORK_DIR / "run.json", {"source": source_record})  # after a discovery that worked
+        write_run_file(out, source_record)  # only after a discovery that worked (a failed one locks no options)
         units, todo = selection.apply(units)
         log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
         jobs = [_Job(source, u, on_error, images, out, row_group_bytes, file_bytes) for u in todo]
@@ -336,10 +298,9 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
         errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
         errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
         manifest = _manifest(source_record, records, errors, ctx.skipped)
+        write_card(out, manifest, converter)
         write_json_atomic(out / MANIFEST, manifest)
-        for child in (out / WORK_DIR).iterdir():
-            if child.name != "lock":
-                shutil.rmtree(child) if child.is_dir() else child.unlink()
+        clear_work(out)
     shutil.rmtree(out / WORK_DIR, ignore_errors=True)
     log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
              len(manifest["shards"]), len(errors))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Iterator
@@ -22,10 +22,11 @@ import pyarrow.parquet as pq
 from handdata.errors import HanddataError
 from handdata.schema import TableSchema
 
-ROW_GROUP_BYTES = 96 << 20  # uncompressed Arrow bytes per row group (HF: 100 MB; fairseq2: 50-500 MB)
+ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
 FILE_BYTES = 1 << 30  # start a new file once a shard holds this many bytes
 MANIFEST = "manifest.json"
 SHARDS_DIR = "shards"
+LABELS_DIR = "labels"
 WORK_DIR = "_work"
 FORMAT = "handdata"
 UNIQUE_STRINGS = frozenset({"sample_id", "meta"})  # one value per row: a dictionary would only cost
@@ -40,6 +41,7 @@ class ShardInfo:
     bytes: int
     sha256: str
     unit: str
+    row_groups: list[int] = field(default_factory=list)  # rows of each row group, in order: the random-access index
 
 
 class _HashingFile:
@@ -99,6 +101,7 @@ def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",
         "write_statistics": [p for p in scalars if not pa.types.is_binary(top[p].type)],
         "column_encoding": {p: "PLAIN" for p, b in zip(leaves, is_bytes) if b},
         "write_page_index": True,
+        "data_page_version": "1.0",  # handdata.pages reads the image places from v1 page headers
     }
 
 
@@ -118,6 +121,7 @@ class ShardWriter:
         self._writer: pq.ParquetWriter | None = None
         self._file: _HashingFile | None = None
         self._file_rows = 0
+        self._group_rows: list[int] = []
         self._tmp_paths: list[Path] = []
         self.shards: list[ShardInfo] = []
 
@@ -154,6 +158,7 @@ class ShardWriter:
             self._writer = pq.ParquetWriter(self._file, self.schema.arrow, **self._options)
         self._writer.write_table(table, row_group_size=table.num_rows)
         self._file_rows += table.num_rows
+        self._group_rows.append(table.num_rows)
         if self._file.size >= self.file_bytes:
             self._finish_file()
 
@@ -162,8 +167,9 @@ class ShardWriter:
         self._file.close()
         tmp = self._tmp_paths[-1]
         rel = f"{self.dest}/{tmp.name}"
-        self.shards.append(ShardInfo(rel, self._file_rows, self._file.size, self._file.hexdigest, self.unit))
-        self._writer, self._file, self._file_rows = None, None, 0
+        self.shards.append(ShardInfo(rel, self._file_rows, self._file.size, self._file.hexdigest, self.unit,
+                                     list(self._group_rows)))
+        self._writer, self._file, self._file_rows, self._group_rows = None, None, 0, []
 
     def close(self) -> list[ShardInfo]:
         """Flush, then move every finished file into place (os.replace: atomic on one file system)."""

@@ -1,0 +1,18 @@
+"""Paths read from source files: they name files under a root and must stay there (untrusted input)."""
+
+from __future__ import annotations
+
+from pathlib import Path, PurePosixPath, PureWindowsPath
+
+from handdata.errors import HanddataError
+
+
+def inside(root: Path, rel: str, named_in: str | Path | None, item: object = None) -> Path:
+    """`root / rel` for a relative path that stays inside `root` (no `..`, not absolute, no drive); otherwise a
+    HanddataError naming the file the path was read from (`named_in`)."""
+    if not isinstance(rel, str) or not rel:
+        raise HanddataError(named_in, item, f"expected a relative file path, got {rel!r}")
+    posix = PurePosixPath(rel.replace("\\", "/"))
+    if posix.is_absolute() or PureWindowsPath(rel).drive or ".." in posix.parts or "\x00" in rel:
+        raise HanddataError(named_in, item, f"path {rel!r} leaves the dataset root (absolute, or with '..')")
+    return Path(root) / posix
