@@ -22,7 +22,6 @@ Follows ARCTIC's own loader (src/datasets/arctic_dataset.py) and WildHands' (han
 
 from __future__ import annotations
 
-import json
 from collections import defaultdict
 from dataclasses import dataclass
 from enum import Enum

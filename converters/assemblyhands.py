@@ -24,7 +24,6 @@ facebookresearch/assemblyhands-toolkit src/dataset/AssemblyHands-Ego/dataset.py)
 
 from __future__ import annotations
 
-import json
 from array import array
 from collections import defaultdict
 from dataclasses import dataclass

@@ -18,7 +18,6 @@ of the video (shorter than its metadata) is an error for that frame.
 from __future__ import annotations
 
 import csv
-import json
 import logging
 from collections import defaultdict
 from dataclasses import dataclass

@@ -22,9 +22,7 @@ No intrinsics, no joints: VISOR supervises masks and, through the label stage, g
 from __future__ import annotations
 
 import csv
-import json
 import re
-import zipfile
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path

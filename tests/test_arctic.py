@@ -8,17 +8,18 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
+
+import handdata
 
 from handdata.converters.arctic import Options
 from handdata.run import convert
 from handdata.schema import fixed_list_to_numpy
-from handdata.shards import read_manifest, shard_paths
+from handdata.shards import read_manifest
 
 
 def read_table(out: Path) -> pa.Table:
-    return pa.concat_tables([pq.read_table(p) for p in shard_paths(out)])
+    return handdata.open(out).to_table()
 
 
 def col(table: pa.Table, name: str) -> np.ndarray:

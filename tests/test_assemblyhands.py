@@ -7,13 +7,14 @@ import shutil
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
+
+import handdata
 
 from handdata.run import convert
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.schema import fixed_list_to_numpy
-from handdata.shards import read_manifest, shard_paths
+from handdata.shards import read_manifest
 from handdata.validate import validate
 
 # formats/joints.md: canonical[i] = source[MAP[i]], per hand (left hand: the same MAP into joints 21..41)
@@ -34,7 +35,7 @@ def out(sample, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def table(out) -> pa.Table:
-    return pa.concat_tables([pq.read_table(p) for p in shard_paths(out)])
+    return handdata.open(out).to_table()
 
 
 def raw(sample):
@@ -133,7 +134,7 @@ def test_calibration_keys_without_the_suffix(sample, tmp_path, table):
                 frame[key.replace("_mono10bit", "")] = frame.pop(key)
     path.write_text(json.dumps(calib))
     convert("assemblyhands", root, tmp_path / "out", workers=1)
-    other = pa.concat_tables([pq.read_table(p) for p in shard_paths(tmp_path / "out")])
+    other = handdata.open(tmp_path / "out").to_table()
     assert other.column("right_joints_3d").to_pylist() == table.column("right_joints_3d").to_pylist()
 
 

@@ -8,13 +8,14 @@ import logging
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
+
+import handdata
 
 from handdata.converters.ego4d import Options
 from handdata.run import convert
 from handdata.samples.ego4d import write_ego4d_sample
-from handdata.shards import read_manifest, shard_paths
+from handdata.shards import read_manifest
 from handdata.validate import validate
 
 
@@ -24,7 +25,7 @@ def sample(tmp_path_factory):
 
 
 def table(out) -> pa.Table:
-    return pa.concat_tables([pq.read_table(p) for p in shard_paths(out)])
+    return handdata.open(out).to_table()
 
 
 def independent_frames(path, wanted: set[int]) -> dict[int, np.ndarray]:

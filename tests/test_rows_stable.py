@@ -14,79 +14,22 @@ import hashlib
 import json
 import math
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from cases import CASES, convert_case
+
 DIGESTS = Path(__file__).parent / "data" / "row_digests.json"
 
 
-@dataclass(frozen=True)
-class Case:
-    source: str
-    write: Callable[[Path], Any]
-    options: dict
-    images: str = "embed"
-    on_error: str = "fail"
-    root_in: str = ""  # the converter's ROOT below the written tree
-
-
-def _arctic(**kw):
-    from handdata.samples.arctic import write_arctic_sample
-
-    return lambda root: write_arctic_sample(root, num_frames=24, **kw)
-
-
-def _arctic_processed_only(root):
-    sample = _arctic(protocols=("p2",), image_sets=("cropped",), processed=True)(root)
-    (root / "splits" / "p2_val.npy").unlink()  # no split file: the processed sequences are read
-    return sample
-
-
-def _assemblyhands(root):
-    from handdata.samples.assemblyhands import write_assemblyhands_sample
-
-    return write_assemblyhands_sample(root)
-
-
-def _visor(root):
-    from handdata.samples.visor import write_visor_sample
-
-    real = Path(__file__).resolve().parents[2] / "shared" / "real"
-    corrections = json.loads((real / "visor" / "correct.json").read_text())
-    return write_visor_sample(root, corrections=corrections)
-
-
-def _visor_zip_only(root):
-    from handdata.samples.visor import write_visor_sample
-
-    return write_visor_sample(root, extracted=False)
-
-
-def _ego4d(root):
-    from handdata.samples.ego4d import write_ego4d_sample
-
-    return write_ego4d_sample(root)
-
-
-CASES = {
-    "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
-    "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
-    "arctic_p2_full_reference": Case("arctic", _arctic(protocols=("p2",), image_sets=("full",)),
-                                     {"protocol": "p2", "image_set": "full"}, images="reference"),
-    "arctic_processed_val": Case("arctic", _arctic_processed_only,
-                                 {"protocol": "p2", "split": "val", "processed": "{root}/processed"}),
-    "assemblyhands": Case("assemblyhands", _assemblyhands, {}),
-    "visor": Case("visor", _visor, {"correct": "{real}/visor/correct.json",
-                                    "classes": "{real}/visor/EPIC_100_noun_classes_v2.csv"}),
-    "visor_val_zip": Case("visor", lambda root: _visor_zip_only(root), {"split": "val"}),
-    "ego4d": Case("ego4d", _ego4d, {"scenarios": ("Cooking", "Making coffee"), "every": 0.5},
-                  on_error="skip"),  # the coffee video is shorter than its metadata: those frames are skipped
-}
+def read_with_pyarrow(out: Path) -> pa.Table:
+    """The dataset read with plain pyarrow, independently of handdata's reader."""
+    manifest = json.loads((out / "manifest.json").read_text())
+    return pa.concat_tables([pq.read_table(out / s["path"]) for s in manifest["shards"]])
 
 
 def _canonical(value: Any) -> Any:
@@ -113,27 +56,11 @@ def table_digest(table: pa.Table) -> dict[str, str]:
     return digests
 
 
-def convert_case(name: str, tmp: Path, real: Path) -> tuple[pa.Table, Path]:
-    from handdata.run import convert
-    from handdata.shards import shard_paths
-    from handdata.converters import get
-
-    case = CASES[name]
-    root = tmp / "root"
-    case.write(root)
-    options = {k: (v.format(root=root, real=real) if isinstance(v, str) else v) for k, v in case.options.items()}
-    converter = get(case.source)
-    out = tmp / "out"
-    convert(case.source, root, out, converter.Options(**options), workers=1, images=case.images,
-            on_error=case.on_error)
-    table = pa.concat_tables([pq.read_table(p) for p in shard_paths(out)])
-    return table, root
-
-
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_rows_are_unchanged(name, tmp_path, real_dir):
     recorded = json.loads(DIGESTS.read_text())[name]
-    table, root = convert_case(name, tmp_path, real_dir)
+    out, root = convert_case(name, tmp_path, real_dir)
+    table = read_with_pyarrow(out)
     assert table.num_rows == recorded["rows"]
     digest = table_digest(table)
     changed = sorted(c for c in set(digest) | set(recorded["columns"]) if digest.get(c) != recorded["columns"].get(c))
@@ -157,11 +84,13 @@ def _source_bytes(root: Path, rel: str) -> bytes:
 def _record(names: list[str]) -> None:
     import tempfile
 
-    real = Path(__file__).resolve().parents[2] / "shared" / "real"
+    from cases import REAL as real
+
     recorded = json.loads(DIGESTS.read_text()) if DIGESTS.exists() else {}
     for name in names:
         with tempfile.TemporaryDirectory() as tmp:
-            table, _ = convert_case(name, Path(tmp), real)
+            out, _ = convert_case(name, Path(tmp), real)
+            table = read_with_pyarrow(out)
             recorded[name] = {"rows": table.num_rows, "columns": table_digest(table)}
             print(f"{name}: {table.num_rows} rows")
     DIGESTS.parent.mkdir(exist_ok=True)

@@ -6,9 +6,9 @@ import json
 import shutil
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
+
+import handdata
 from skimage.draw import polygon as fill_polygon
 
 from handdata import masks
@@ -16,7 +16,7 @@ from handdata.converters.visor import Options
 from handdata.run import convert
 from handdata.samples.visor import write_visor_sample
 from handdata.schema import fixed_list_to_numpy
-from handdata.shards import read_manifest, shard_paths
+from handdata.shards import read_manifest
 from handdata.validate import validate
 
 
@@ -40,7 +40,7 @@ def out(sample, real_dir, tmp_path_factory):
 
 
 def rows(out) -> dict[str, dict]:
-    table = pa.concat_tables([pq.read_table(p) for p in shard_paths(out)])
+    table = handdata.open(out).to_table()
     return {r["sample_id"]: r for r in table.to_pylist()}
 
 
@@ -111,7 +111,7 @@ def test_the_real_correct_json_is_applied(sample, out, tmp_path, corrections):
 
 
 def test_no_geometry_beyond_masks(out):
-    table = pa.concat_tables([pq.read_table(p) for p in shard_paths(out)])
+    table = handdata.open(out).to_table()
     assert table.column("intrinsics").null_count == table.num_rows
     assert table.column("right_joints_3d").null_count == table.num_rows
     assert np.isnan(fixed_list_to_numpy(table.column("left_joints_2d"))).all()

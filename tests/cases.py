@@ -1,0 +1,89 @@
+"""Sample datasets of every converter, written in their sources' real layouts and converted (shared by tests)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+REAL = Path(os.environ.get("HANDDATA_REAL", Path(__file__).resolve().parents[2] / "shared" / "real"))
+
+
+@dataclass(frozen=True)
+class Case:
+    source: str
+    write: Callable[[Path], Any]
+    options: dict
+    images: str = "embed"
+    on_error: str = "fail"
+
+
+def _arctic(**kw):
+    from handdata.samples.arctic import write_arctic_sample
+
+    return lambda root: write_arctic_sample(root, num_frames=24, **kw)
+
+
+def _arctic_processed_only(root):
+    sample = _arctic(protocols=("p2",), image_sets=("cropped",), processed=True)(root)
+    (root / "splits" / "p2_val.npy").unlink()  # no split file: the processed sequences are read
+    return sample
+
+
+def _assemblyhands(root):
+    from handdata.samples.assemblyhands import write_assemblyhands_sample
+
+    return write_assemblyhands_sample(root)
+
+
+def _visor(root):
+    from handdata.samples.visor import write_visor_sample
+
+    corrections = json.loads((REAL / "visor" / "correct.json").read_text())
+    return write_visor_sample(root, corrections=corrections)
+
+
+def _visor_zip_only(root):
+    from handdata.samples.visor import write_visor_sample
+
+    return write_visor_sample(root, extracted=False)
+
+
+def _ego4d(root):
+    from handdata.samples.ego4d import write_ego4d_sample
+
+    return write_ego4d_sample(root)
+
+
+CASES = {
+    "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
+    "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
+    "arctic_p2_full_reference": Case("arctic", _arctic(protocols=("p2",), image_sets=("full",)),
+                                     {"protocol": "p2", "image_set": "full"}, images="reference"),
+    "arctic_processed_val": Case("arctic", _arctic_processed_only,
+                                 {"protocol": "p2", "split": "val", "processed": "{root}/processed"}),
+    "assemblyhands": Case("assemblyhands", _assemblyhands, {}),
+    "visor": Case("visor", _visor, {"correct": "{real}/visor/correct.json",
+                                    "classes": "{real}/visor/EPIC_100_noun_classes_v2.csv"}),
+    "visor_val_zip": Case("visor", lambda root: _visor_zip_only(root), {"split": "val"}),
+    "ego4d": Case("ego4d", _ego4d, {"scenarios": ("Cooking", "Making coffee"), "every": 0.5},
+                  on_error="skip"),  # the coffee video is shorter than its metadata: those frames are skipped
+}
+
+
+def convert_case(name: str, tmp: Path, real: Path = REAL) -> tuple[Path, Path]:
+    """Write case `name`'s sample tree under tmp/root and convert it to tmp/out; returns (out, root)."""
+    from handdata.converters import get
+    from handdata.run import convert
+
+    case = CASES[name]
+    root = tmp / "root"
+    case.write(root)
+    options = {k: (v.format(root=root, real=real) if isinstance(v, str) else v) for k, v in case.options.items()}
+    converter = get(case.source)
+    out = tmp / "out"
+    convert(case.source, root, out, converter.Options(**options), workers=1, images=case.images,
+            on_error=case.on_error)
+    return out, root
