@@ -22,6 +22,7 @@ Follows ARCTIC's own loader (src/datasets/arctic_dataset.py) and WildHands' (han
 
 from __future__ import annotations
 
+import re
 from collections import defaultdict
 from dataclasses import dataclass
 from enum import Enum
@@ -50,6 +51,8 @@ BBOX_UNIT_PX = 200.0  # ARCTIC box side = scale * 200 px
 SPLIT_MARGIN = 10  # split.py: "ignore first 10 and last 10 frames as images may be entirely black"
 PROTOCOL_VIEWS = {"p1": tuple(range(1, 9)), "p2": (EGO_VIEW,)}
 IMAGE_DIRS = {"cropped": "cropped_images", "full": "images"}
+SUBJECT = re.compile(r"s\d+")  # s01 .. s10
+SEQUENCE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")  # box_grab_01, microwave_use_01_retake: one plain component
 
 # Arrays with a view axis, read from a sequence dict: extract name -> key path. Points have 10 view slots
 # (slot 9 = distorted ego), rotations / validity / boxes 9 (formats §0.1); slots 0-8 are the same views.
@@ -149,10 +152,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 def _open_split(path: Path) -> LazyNpy:
     """A split file or processed sequence (np.save of a dict) with its arrays left on disk: a split is many GB,
     a processed sequence with --export_verts too; only the arrays a unit needs are read."""
-    try:
-        lazy = LazyNpy(path)
-    except Exception as exc:  # a bad file raises pickle, EOF or value errors
-        raise HanddataError(path, None, f"not a readable ARCTIC .npy file ({type(exc).__name__}: {exc})") from None
+    lazy = LazyNpy(path)
     if not isinstance(lazy.value, dict):
         lazy.close()
         raise HanddataError(path, None, f"expected a pickled dict, found {type(lazy.value).__name__}")
@@ -232,6 +232,8 @@ def _parse_imgname(name: str, where: Path) -> tuple[str, int, int]:
     parts = str(name).replace("\\", "/").split("/")
     try:
         sid, seq, view, fname = parts[-4:]
+        if not (SUBJECT.fullmatch(sid) and SEQUENCE.fullmatch(seq)):
+            raise ValueError
         return f"{sid}/{seq}", int(view), int(Path(fname).stem)
     except ValueError:
         raise HanddataError(where, name, "imgname is not <sid>/<seq>/<view>/<number>.jpg") from None
@@ -381,7 +383,8 @@ def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Fra
     rels = [f"{image_dir}/{job.seq}/{v}/{k:05d}.jpg" for v, k in zip(views, numbers)]
     return Frames(
         dataset=DATASET, split=job.split, sequence=job.seq, camera=[str(v) for v in views], frame=numbers,
-        images=[ImageRef(rel, file=job.root / rel) for rel in rels], hands=hands, intrinsics=intrinsics,
+        images=[ImageRef.under(job.root, rel, job.gt or job.processed) for rel in rels], hands=hands,
+        intrinsics=intrinsics,
         distortion=[gt["dist"][v] if e else None for v, e in zip(vidx, ego)],
         distortion_model=["opencv" if e else None for e in ego],
         meta=[{"vidx": int(v), "is_valid": int(gt["is_valid"][v, s]), "right_valid": int(gt["valid_right"][v, s]),

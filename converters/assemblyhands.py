@@ -363,13 +363,16 @@ def _frames(data: dict[str, np.ndarray], K: np.ndarray, job: AssemblyHandsUnit, 
         valid = (data["joint_valid"][:, part][:, ASSEMBLYHANDS_TO_MANO21] > 0) \
             & data["valid_3d"][:, part][:, ASSEMBLYHANDS_TO_MANO21] & in_front & present[:, None]
         hands[side] = Hand(valid=present, joints_2d=j2, joints_valid=valid, joints_3d=j3, bbox=box)
-    rels = [f"images/{name}" for name in data["file_name"]]
+    ego_data = annotation_path(job.root, job.split, "ego_data")
+    images = [ImageRef.under(job.root / "images", name, ego_data, f"image {image_id}")
+              for name, image_id in zip(data["file_name"], data["image_id"])]
+    images = [ImageRef(f"images/{ref.rel}", file=ref.file, problem=ref.problem) for ref in images]
     return Frames(
         dataset=DATASET, split=job.split, sequence=job.seq, camera=job.camera, frame=data["frame_idx"],
-        images=[ImageRef(rel, file=job.root / rel) for rel in rels], hands=hands,
+        images=images, hands=hands,
         intrinsics=np.repeat(k4[None], n, axis=0),
         meta=[{"image_id": int(image_id), "joint_valid": jv.astype(int).tolist(), "joint_valid_3d": v3.astype(int).tolist()}
               for image_id, jv, v3 in zip(data["image_id"], data["joint_valid"], data["valid_3d"])],
         meta_channels=True, expected_size=data["size"],
         expected_size_note="(the size ego_data gives; the intrinsics are for it)",
-        label_file=annotation_path(job.root, job.split, "ego_data"))
+        label_file=ego_data)

@@ -28,7 +28,8 @@ import pyarrow as pa
 from handdata import geometry, masks
 from handdata.errors import Context, HanddataError, ImageMode
 from handdata.joints import NUM_JOINTS
-from handdata.media import ImageInfo, LoadedImages, ZipArchive, images_from_bytes, load_images
+from handdata.media import IMAGE_TYPE, ImageInfo, LoadedImages, ZipArchive, images_from_bytes, load_images
+from handdata.paths import inside
 from handdata.schema import SIDES, frame_schema
 
 BATCH_BYTES = 32 << 20  # image bytes per assembled batch (the shard writer regroups rows by its own target)
@@ -43,8 +44,19 @@ class ImageRef:
     file: Path | None = None
     archive: ZipArchive | None = None
     data: bytes | None = None
+    problem: HanddataError | None = None  # the reference itself is bad (a path leaving ROOT): an error for the row
+
+    @classmethod
+    def under(cls, root: Path, rel: str, named_in: str | Path, item: object = None) -> "ImageRef":
+        """A file named by a label file (`named_in`): it must stay inside `root` (no `..`, not absolute)."""
+        try:
+            return cls(rel, file=inside(root, rel, named_in, item))
+        except HanddataError as exc:
+            return cls(str(rel), problem=exc)
 
     def size_hint(self) -> int:
+        if self.problem is not None:
+            return 0
         if self.data is not None:
             return len(self.data)
         if self.archive is not None:
@@ -136,7 +148,15 @@ def _check_shapes(frames: Frames) -> None:
 
 
 def _load(frames: Frames, rows: np.ndarray, ctx: Context) -> LoadedImages:
+    """The image column for `rows`; `ok` says which rows got one (the others' errors are in `errors`)."""
     refs = [frames.images[i] for i in rows]
+    bad = np.array([r.problem is not None for r in refs])
+    if bad.any():
+        good = _load(frames, rows[~bad], ctx) if (~bad).any() else LoadedImages(
+            pa.array([], type=IMAGE_TYPE), [], np.zeros(0, bool), [])
+        ok = np.zeros(len(refs), bool)
+        ok[~bad] = good.ok
+        return LoadedImages(good.column, good.infos, ok, [r.problem for r in refs if r.problem] + good.errors)
     if all(r.file is not None for r in refs):
         return load_images([(r.file, r.rel) for r in refs], ctx.images)
     if ctx.images is ImageMode.reference:
@@ -188,11 +208,11 @@ def _assemble_rows(frames: Frames, rows: np.ndarray, ctx: Context) -> pa.RecordB
     columns: dict[str, object] = {}
     for side in SIDES:
         hand = frames.hands.get(side)
-        side_columns, bad = _side_columns(hand, rows, infos, ctx)
-        for k in np.flatnonzero(bad & keep):
-            ctx.error(HanddataError(frames.label_file, _item(frames, rows[k]),
-                                    f"{side} hand has joints marked valid that are not finite"))
-        keep &= ~bad
+        side_columns, problems = _side_columns(hand, rows, infos, ctx)
+        for k, reason in sorted(problems.items()):
+            if keep[k]:
+                ctx.error(HanddataError(frames.label_file, _item(frames, rows[k]), f"{side} hand: {reason}"))
+            keep[k] = False
         columns.update({f"{side}_{name}": value for name, value in side_columns.items()})
     camera = [frames.camera] * n if isinstance(frames.camera, str) else [str(frames.camera[i]) for i in rows]
     numbers = np.asarray(frames.frame, dtype=np.int64)[rows]
@@ -242,12 +262,12 @@ def _rows_or_null(values: np.ndarray, rows: np.ndarray) -> list:
 
 
 def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], ctx: Context
-                  ) -> tuple[dict[str, object], np.ndarray]:
-    """The columns of one side for `rows`, and which rows break 'valid joints are finite'."""
+                  ) -> tuple[dict[str, object], dict[int, str]]:
+    """The columns of one side for `rows`, and the rows (positions in `rows`) that are errors, with why."""
     n = len(rows)
     if hand is None:  # not annotated: the schema's defaults
         return {"valid": np.zeros(n, bool), "joints_2d": np.full((n, NUM_JOINTS, 2), np.nan, np.float32),
-                "joints_valid": np.zeros((n, NUM_JOINTS), bool)}, np.zeros(n, bool)
+                "joints_valid": np.zeros((n, NUM_JOINTS), bool)}, {}
     valid = np.asarray(hand.valid, dtype=bool)[rows]
     joints_2d = (np.full((n, NUM_JOINTS, 2), np.nan) if hand.joints_2d is None
                  else np.asarray(hand.joints_2d, dtype=np.float64)[rows])
@@ -261,7 +281,8 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
         has_3d = ~np.isnan(joints_3d).all((1, 2))
         bad |= has_3d & (joints_valid & ~np.isfinite(joints_3d).all(-1)).any(-1)
         columns["joints_3d"] = _rows_or_null(joints_3d, np.arange(n))
-    rles = _masks(hand.mask, rows, infos, ctx) if hand.mask is not None else None
+    problems = {int(k): "joints marked valid are not finite" for k in np.flatnonzero(bad)}
+    rles = _masks(hand.mask, rows, infos, ctx, problems) if hand.mask is not None else None
     if rles is not None:
         columns["mask"] = rles
     columns["bbox"] = _boxes(hand.bbox, rles, joints_2d, joints_valid, rows)
@@ -270,17 +291,24 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
             columns[name] = _rows_or_null(getattr(hand, name), rows)
     if hand.contact is not None:
         columns["contact"] = [hand.contact[i] for i in rows]
-    return columns, bad
+    return columns, problems
 
 
-def _masks(given: list, rows: np.ndarray, infos: list[ImageInfo], ctx: Context) -> list[dict | None]:
+def _masks(given: list, rows: np.ndarray, infos: list[ImageInfo], ctx: Context, problems: dict[int, str]
+           ) -> list[dict | None]:
+    """RLE masks for `rows`; a row with a malformed polygon goes into `problems` (an error for that row)."""
     out = []
-    for row, info in zip(rows, infos):
+    for k, (row, info) in enumerate(zip(rows, infos)):
         mask = given[row]
         if isinstance(mask, Polygons):
             scale = (1.0, 1.0) if mask.size is None else (info.width / mask.size[0], info.height / mask.size[1])
-            mask, dropped = masks.polygons_to_rle(mask.polygons, info.height, info.width, scale)
-            ctx.skip("polygon_under_3_points", dropped)
+            try:
+                mask, dropped = masks.polygons_to_rle(mask.polygons, info.height, info.width, scale)
+            except masks.BadPolygon as exc:
+                problems.setdefault(k, str(exc))
+                mask = None
+            else:
+                ctx.skip("polygon_under_3_points", dropped)
         out.append(mask)
     return out
 

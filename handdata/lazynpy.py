@@ -4,7 +4,8 @@ ARCTIC's split files (`splits/p1_train.npy`, many GB) are one pickled dict; `np.
 it in memory. Here the pickle is read by a subclass of the pure-Python unpickler that leaves every large byte
 string where it is in the file (recording its offset and length), so arrays come back as `LazyArray`s whose
 data is read only when `materialize` is called. The structure (dicts, keys, small arrays, `imgnames`) is
-loaded as usual. Protocols 2-4 (np.save writes 3 or 4); anything else falls back to np.load.
+loaded as usual, through the same restricted global lookup as every pickle handdata reads (safepickle.py): a
+split file whose pickle names any other global (an `os.system` in a `__reduce__`) is refused before it runs.
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ from pathlib import Path
 from struct import unpack
 
 import numpy as np
+
+from handdata.errors import HanddataError
+from handdata.safepickle import RefusedGlobal, check_global
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +56,7 @@ class _LazyUnpickler(pickle._Unpickler):  # the pure-Python unpickler: its opcod
     def find_class(self, module, name):
         if (module, name) in _RECONSTRUCT:
             return LazyArray
+        check_global(module, name)
         return super().find_class(module, name)
 
     def _bytes(self, length: int):
@@ -80,21 +85,44 @@ class LazyNpy:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self._file = open(self.path, "rb")
+        try:
+            self._file = open(self.path, "rb")
+        except OSError as exc:
+            raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
+        try:
+            self.value = self._load()
+        except RefusedGlobal as exc:
+            self._file.close()
+            raise HanddataError(path, None, f"refused to unpickle {exc.module}.{exc.name}: a data file may hold only "
+                                "arrays and containers (it could run code)") from None
+        except Exception as exc:  # a damaged file raises pickle, EOF, value, type, memory or recursion errors
+            self._file.close()
+            raise HanddataError(path, None, f"not a readable .npy file ({type(exc).__name__}: {exc})") from None
+
+    def _load(self):
         version = np.lib.format.read_magic(self._file)
         read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
         _, _, dtype = read_header(self._file)
         if dtype != np.dtype(object):
-            raise ValueError(f"{path}: not a pickled object array")
+            raise ValueError("not a pickled object array")
         value = _LazyUnpickler(self._file).load()  # np.save wrote a 0-d object array holding the object
         if isinstance(value, LazyArray) and value.dtype == object and value.shape == ():
             value = value.data[0]
-        self.value = value
+        return value
 
     def materialize(self, value):
-        """A LazyArray -> np.ndarray (reading its bytes from the file); anything else as it is."""
+        """A LazyArray -> np.ndarray (reading its bytes from the file); anything else as it is. An array whose
+        recorded shape, dtype and byte count disagree is a HanddataError naming the file."""
         if not isinstance(value, LazyArray):
             return value
+        try:
+            return self._materialize(value)
+        except (ValueError, TypeError, OSError, MemoryError, AttributeError) as exc:
+            raise HanddataError(self.path, None, f"damaged array {value.shape} {value.dtype} ({exc})") from None
+
+    def _materialize(self, value: LazyArray) -> np.ndarray:
+        if not isinstance(value.dtype, np.dtype):
+            raise TypeError(f"dtype is {type(value.dtype).__name__}")
         if value.dtype == object:  # the state holds the objects themselves
             return np.array(value.data, dtype=object).reshape(value.shape)
         if isinstance(value.data, _FileBytes):

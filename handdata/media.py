@@ -25,6 +25,7 @@ _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}
 # Start-of-frame markers (baseline, progressive, lossless, arithmetic); C4 DHT, C8 JPG and CC DAC are not SOFs.
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+MAX_PIXELS = 1 << 27  # 134 Mpx: larger is a damaged or hostile header (ARCTIC's largest frames are 5.6 Mpx)
 MAX_IMAGE_BYTES = 256 << 20  # a zip member declaring more than this is not a frame (a zip bomb, or damage)
 _HEADER_READ = 1 << 16  # bytes read for a header from disk (--images reference)
 _HEADER_WINDOW = 1 << 12  # bytes first copied for a header from memory
@@ -39,20 +40,28 @@ class ImageInfo:
 
 
 def probe(data: bytes, where: str | Path, check_end: bool = True) -> ImageInfo:
-    """Format and size of an encoded image; HanddataError(where, ...) when it is not a whole JPEG or PNG."""
+    """Format and size of an encoded image; HanddataError(where, ...) when it is not a whole JPEG or PNG, or
+    when its header claims more than MAX_PIXELS (nothing is decoded before this check)."""
     if data.startswith(b"\xff\xd8"):
         info = _probe_jpeg(data, where)
         if check_end and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
             raise HanddataError(where, None, "truncated JPEG (no end-of-image marker)")
-        return info
+        return _bounded(info, where)
     if data.startswith(_PNG_SIGNATURE):
         info = _probe_png(data, where)
         if check_end and not data.endswith(_PNG_IEND):
             raise HanddataError(where, None, "truncated PNG (no IEND chunk)")
-        return info
+        return _bounded(info, where)
     if not data:
         raise HanddataError(where, None, "empty image file")
     raise HanddataError(where, None, "not a JPEG or PNG file")
+
+
+def _bounded(info: ImageInfo, where: str | Path) -> ImageInfo:
+    if info.width * info.height > MAX_PIXELS:
+        raise HanddataError(where, None, f"image header claims {info.width}x{info.height} pixels, more than "
+                            f"{MAX_PIXELS} (a damaged header?)")
+    return info
 
 
 def _probe_jpeg(data: bytes, where: str | Path) -> ImageInfo:
@@ -86,6 +95,8 @@ def _probe_png(data: bytes, where: str | Path) -> ImageInfo:
     if len(data) < 29 or data[12:16] != b"IHDR":
         raise HanddataError(where, None, "truncated or corrupt PNG header (no IHDR)")
     width, height = struct.unpack_from(">II", data, 16)
+    if width == 0 or height == 0:
+        raise HanddataError(where, None, f"PNG header gives size {width}x{height}")
     color_type = data[25]
     return ImageInfo("png", width, height, _PNG_CHANNELS.get(color_type, 3))
 

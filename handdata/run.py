@@ -20,6 +20,7 @@ import shutil
 import time
 from collections import Counter
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
@@ -339,25 +340,48 @@ def worker_context() -> multiprocessing.context.BaseContext:
 
 
 def _execute(jobs: list[_Job], workers: int, on_rows: Callable[[int], None]) -> Iterable[UnitResult]:
-    """Yield unit results as they finish: in this process for one worker, else from a spawn process pool."""
+    """Yield unit results as they finish: in this process for one worker, else from a process pool. A worker
+    that dies (a C library crashing on its input) breaks the pool: the units it left unfinished are then run
+    one at a time, each in a pool of its own, so that the one that kills its worker again is reported as a
+    failure of that unit and the others complete."""
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
             yield run_unit(job, on_rows)
         return
+    unfinished = yield from _pool(jobs, min(workers, len(jobs)), on_rows)
+    for job in unfinished:
+        left = yield from _pool([job], 1, on_rows)
+        if left:
+            failure = HanddataError(None, job.unit.id, "the worker process converting this unit died (a crash "
+                                    "in a C library on its input?); the other units were converted")
+            yield UnitResult(job.unit.id, failure=failure)
+
+
+def _pool(jobs: list[_Job], workers: int, on_rows: Callable[[int], None]):
+    """Run jobs in a process pool, yielding results; return the jobs left unfinished when a worker died."""
     mp = worker_context()
     progress_queue = mp.Queue()
-    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp, initializer=_init_worker,
-                               initargs=(progress_queue,))
+    pool = ProcessPoolExecutor(workers, mp_context=mp, initializer=_init_worker, initargs=(progress_queue,))
+    pending = {pool.submit(run_unit, job): job for job in jobs}
+    broken: list[_Job] = []
     try:
-        pending = {pool.submit(run_unit, job) for job in jobs}
         while pending:
-            finished, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+            finished, _ = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
             _drain(progress_queue, on_rows)
             for future in finished:
-                yield future.result()
+                job = pending.pop(future)
+                try:
+                    result = future.result()
+                except BrokenProcessPool:
+                    broken.append(job)
+                    continue
+                yield result
         _drain(progress_queue, on_rows)
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
+    if broken:
+        log.warning("a worker process died; %d unit(s) left unfinished are retried one by one", len(broken))
+    return sorted(broken, key=lambda j: j.unit.id)
 
 
 def _drain(progress_queue, on_rows: Callable[[int], None]) -> None:

@@ -6,6 +6,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
+from handdata.errors import HanddataError
 from handdata.lazynpy import LazyArray, LazyNpy
 
 
@@ -64,8 +65,49 @@ def test_arrays_that_are_not_asked_for_are_not_read(tmp_path):
 
 def test_not_an_object_array(tmp_path):
     np.save(tmp_path / "plain.npy", np.zeros(3))
-    with pytest.raises(ValueError, match="not a pickled object array"):
+    with pytest.raises(HanddataError, match="plain.npy: not a readable .npy file .*not a pickled object array"):
         LazyNpy(tmp_path / "plain.npy")
     (tmp_path / "bad.npy").write_bytes(b"\x93NUMPY garbage")
-    with pytest.raises((ValueError, pickle.UnpicklingError, EOFError)):
+    with pytest.raises(HanddataError, match="bad.npy: not a readable .npy file"):
         LazyNpy(tmp_path / "bad.npy")
+
+
+class _RunsCode:
+    """Unpickling this calls os.system (a malicious split file)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return (os.system, (f"touch {self.marker}",))
+
+
+def test_a_pickle_that_would_run_code_is_refused(tmp_path, arctic_copy, cli):
+    marker = tmp_path / "ran"
+    np.save(tmp_path / "evil.npy", {"data_dict": {}, "imgnames": [], "x": _RunsCode(marker)}, allow_pickle=True)
+    with pytest.raises(HanddataError, match="refused to unpickle posix.system"):
+        LazyNpy(tmp_path / "evil.npy")
+    assert not marker.exists()
+    # the same file as an ARCTIC split, through the CLI: exit 2 naming the file and the global, nothing ran
+    split = arctic_copy / "splits" / "p2_train.npy"
+    split.write_bytes((tmp_path / "evil.npy").read_bytes())
+    result = cli("convert", "arctic", arctic_copy, tmp_path / "out")
+    assert result.exit_code == 2 and f"{split}: refused to unpickle posix.system" in result.stderr
+    assert not marker.exists()
+
+
+def test_the_whole_file_unpickler_refuses_code_too(tmp_path):
+    from handdata import safepickle
+
+    marker = tmp_path / "ran"
+    (tmp_path / "grasp.pkl").write_bytes(pickle.dumps({"a.jpg": _RunsCode(marker)}))
+    with pytest.raises(HanddataError, match="grasp.pkl: refused to unpickle posix.system"):
+        safepickle.load_path(tmp_path / "grasp.pkl")
+    assert not marker.exists()
+    plain = {"a.jpg": {"right_bbox": (1.0, 2.0, 3.0, 4.0), "right_grasp": "Pow-Pris", "left_grasp": None},
+             "b.jpg": {"mask": np.zeros((4, 3), np.uint8)}}
+    (tmp_path / "ok.pkl").write_bytes(pickle.dumps(plain, protocol=4))
+    loaded = safepickle.load_path(tmp_path / "ok.pkl")
+    assert loaded["a.jpg"] == plain["a.jpg"] and loaded["b.jpg"]["mask"].shape == (4, 3)
