@@ -18,6 +18,9 @@ Follows ARCTIC's own loader (src/datasets/arctic_dataset.py) and WildHands' (han
   on) with `params.dist` (OpenCV's 8 rational coefficients); views 1-8 have no distortion.
 - valid = `{right,left}_valid[vidx, view] * is_valid[vidx, view]`; ARCTIC has no per-joint validity, so all 21
   joints share the hand's flag. 3D joints are kept for invalid hands too (mocap is real outside the view).
+- meta carries ARCTIC's flags and its own box `bbox` (cx, cy, scale; side = 200 * scale px) carried into the
+  stored image, as its p1 loader uses it (the ego box becomes (420, 300, 4.2) at x0.3).
+- `--split test` is refused: the public release keeps the test ground truth hidden (leaderboard only).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import numpy as np
 from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
+from handdata.fields import MAX_FRAME, Array, Int, ListOf, Optional, Record, Str, check
 from handdata.frames import Frames, Hand, ImageRef
 from handdata.jsonfiles import read_json
 from handdata.lazynpy import LazyNpy
@@ -54,19 +58,26 @@ IMAGE_DIRS = {"cropped": "cropped_images", "full": "images"}
 SUBJECT = re.compile(r"s\d+")  # s01 .. s10
 SEQUENCE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")  # box_grab_01, microwave_use_01_retake: one plain component
 
+# misc.json, per subject (the keys the converter reads; others are ignored)
+MISC_SUBJECT = Record(
+    ioi_offset=Int(-100_000, 100_000),  # image number = GT row + ioi_offset
+    intris_mat=Array(((8, 3, 3),)),  # allocentric K of views 1-8, full-resolution px
+    image_size=Optional(Array(((9, 2),), integer=True, min=1, max=100_000)),  # [w, h] of views 0-8
+)
+SPLITS_JSON = Record(train=ListOf(Str()), val=ListOf(Str()), test=ListOf(Str()))
 # Arrays with a view axis, read from a sequence dict: extract name -> key path. Points have 10 view slots
 # (slot 9 = distorted ego), rotations / validity / boxes 9 (formats §0.1); slots 0-8 are the same views.
-VIEW_ARRAYS = {
-    "joints_3d_right": ("cam_coord", "joints.right"),  # (T, 10, 21, 3) metres, camera frame
-    "joints_3d_left": ("cam_coord", "joints.left"),
-    "joints_2d_right": ("2d", "joints.right"),  # (T, 10, 21, 2) full-resolution pixels
-    "joints_2d_left": ("2d", "joints.left"),
-    "rot_cam_right": ("cam_coord", "rot_r_cam"),  # (T, 9, 3) axis-angle, camera frame
-    "rot_cam_left": ("cam_coord", "rot_l_cam"),
-    "valid_right": ("cam_coord", "right_valid"),  # (T, 9) int64
-    "valid_left": ("cam_coord", "left_valid"),
-    "is_valid": ("cam_coord", "is_valid"),
-    "bbox": ("bbox",),  # (T, 9, 3) cx, cy, scale (side = scale * 200 px)
+VIEW_ARRAYS = {  # extract name -> (key path, shape of one frame and view)
+    "joints_3d_right": (("cam_coord", "joints.right"), (21, 3)),  # (T, 10, 21, 3) metres, camera frame
+    "joints_3d_left": (("cam_coord", "joints.left"), (21, 3)),
+    "joints_2d_right": (("2d", "joints.right"), (21, 2)),  # (T, 10, 21, 2) full-resolution pixels
+    "joints_2d_left": (("2d", "joints.left"), (21, 2)),
+    "rot_cam_right": (("cam_coord", "rot_r_cam"), (3,)),  # (T, 9, 3) axis-angle, camera frame
+    "rot_cam_left": (("cam_coord", "rot_l_cam"), (3,)),
+    "valid_right": (("cam_coord", "right_valid"), ()),  # (T, 9) int64
+    "valid_left": (("cam_coord", "left_valid"), ()),
+    "is_valid": (("cam_coord", "is_valid"), ()),
+    "bbox": (("bbox",), (3,)),  # (T, 9, 3) cx, cy, scale (side = scale * 200 px)
 }
 # Per-frame arrays: extract name -> (key path, shape of one frame). A constant may be stored once.
 FRAME_ARRAYS = {
@@ -125,6 +136,7 @@ class ArcticUnit:
     subject: Subject
     image_set: str
     split: str
+    source_file: Path  # the split file or processed sequence the GT comes from (named in errors)
     gt: Path | None = None  # extract written at discovery from the split file
     processed: Path | None = None  # a processed sequence, read by the worker
     images: tuple[tuple[int, int], ...] | None = None  # (view, image number); None: ARCTIC's split rule
@@ -136,6 +148,9 @@ class ArcticUnit:
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     """One unit per sequence and the protocol's views (id `<sid>_<seq>_<protocol>`), from the split file or
     from processed sequences."""
+    if options.split is Split.test:  # docs/data/processing.md: "the test set ground truth is hidden"
+        raise HanddataError(None, None, "--split test: ARCTIC keeps its test ground truth hidden (evaluation runs on "
+                            "its leaderboard); convert train or val")
     views = PROTOCOL_VIEWS[options.protocol.value]
     misc_path = root / "meta" / "misc.json"
     misc = read_json(misc_path)
@@ -162,9 +177,12 @@ def _open_split(path: Path) -> LazyNpy:
 def _units_from_split(root: Path, split_path: Path, lazy: LazyNpy, misc: dict, misc_path: Path,
                       views: tuple[int, ...], options: Options, ctx: Context) -> list[Unit]:
     split = lazy.value
-    for key in ("data_dict", "imgnames"):
+    for key, kind in (("data_dict", dict), ("imgnames", (list, tuple))):
         if key not in split:
-            raise HanddataError(split_path, None, f"missing key {key!r} (has {sorted(split)})")
+            raise HanddataError(split_path, None, f"missing key {key!r} (has {sorted(map(str, split))[:8]})")
+        if not isinstance(split[key], kind):
+            raise HanddataError(split_path, key, f"expected a {'dict' if kind is dict else 'list'}, found "
+                                f"{type(split[key]).__name__}")
     images: dict[str, list[tuple[int, int]]] = defaultdict(list)
     for name in split["imgnames"]:
         seq, view, number = _parse_imgname(name, split_path)
@@ -188,8 +206,8 @@ def _units_from_split(root: Path, split_path: Path, lazy: LazyNpy, misc: dict, m
         except HanddataError as exc:
             ctx.error(exc, unit=uid)
             continue
-        payload = ArcticUnit(root, seq, views, subject, options.image_set.value, options.split.value, gt=gt_path,
-                             images=tuple(sorted(images[seq])))
+        payload = ArcticUnit(root, seq, views, subject, options.image_set.value, options.split.value, split_path,
+                             gt=gt_path, images=tuple(sorted(images[seq])))
         units_out.append(Unit(uid, payload, frames=len(images[seq])))
     return units_out
 
@@ -210,16 +228,17 @@ def _units_from_processed(root: Path, misc: dict, misc_path: Path, views: tuple[
         except HanddataError as exc:
             ctx.error(exc, unit=uid)
             continue
-        payload = ArcticUnit(root, seq, views, subject, options.image_set.value, options.split.value, processed=path)
+        payload = ArcticUnit(root, seq, views, subject, options.image_set.value, options.split.value, path,
+                             processed=path)
         units_out.append(Unit(uid, payload))
     return units_out
 
 
 def _sequences_of_split(splits: dict, split: str, where: Path) -> list[str]:
     """ARCTIC's split.py::get_selected_seqs: train is every listed sequence not in val or test."""
-    for key in ("train", "val", "test"):
-        if key not in splits:
-            raise HanddataError(where, None, f"missing key {key!r}")
+    splits = check(SPLITS_JSON, splits, where)
+    for seq in splits[split]:
+        _parse_imgname(f"{seq}/0/00000.jpg", where)  # a sequence name must be sXX/<name>
     held_out = set(splits["val"]) | set(splits["test"])
     if split == "train":
         return [s for s in splits["train"] if s not in held_out]
@@ -228,28 +247,30 @@ def _sequences_of_split(splits: dict, split: str, where: Path) -> list[str]:
 
 def _parse_imgname(name: str, where: Path) -> tuple[str, int, int]:
     """'./arctic_data/data/images/s01/box_grab_01/0/00010.jpg' -> ('s01/box_grab_01', 0, 10). Only the last
-    four parts are read, as ARCTIC's loaders do, so either release prefix works."""
-    parts = str(name).replace("\\", "/").split("/")
+    four parts are read, as ARCTIC's loaders do, so any release prefix works."""
     try:
-        sid, seq, view, fname = parts[-4:]
-        if not (SUBJECT.fullmatch(sid) and SEQUENCE.fullmatch(seq)):
+        if not isinstance(name, str):
             raise ValueError
-        return f"{sid}/{seq}", int(view), int(Path(fname).stem)
+        sid, seq, view, fname = name.replace("\\", "/").split("/")[-4:]
+        view, number = int(view), int(Path(fname).stem)
+        if not (SUBJECT.fullmatch(sid) and SEQUENCE.fullmatch(seq)) or not 0 <= view <= 9 \
+                or not 0 <= number < MAX_FRAME:
+            raise ValueError
+        return f"{sid}/{seq}", view, number
     except ValueError:
         raise HanddataError(where, name, "imgname is not <sid>/<seq>/<view>/<number>.jpg") from None
 
 
 def _subject(misc: dict, misc_path: Path, seq: str) -> Subject:
     sid = seq.split("/")[0]
+    if not isinstance(misc, dict):
+        raise HanddataError(misc_path, None, "expected an object keyed by subject (s01, ...)")
     if sid not in misc:
-        raise HanddataError(misc_path, f"subject {sid}", f"missing (misc.json has {', '.join(sorted(misc))})")
-    entry = misc[sid]
-    for key in ("ioi_offset", "intris_mat"):
-        if key not in entry:
-            raise HanddataError(misc_path, f"subject {sid}", f"missing key {key!r}")
-    sizes = entry.get("image_size")
-    return Subject(int(entry["ioi_offset"]), tuple(tuple(map(tuple, m)) for m in entry["intris_mat"]),
-                   None if sizes is None else tuple(tuple(s) for s in sizes))
+        raise HanddataError(misc_path, f"subject {sid}", f"missing (misc.json has {', '.join(sorted(misc)[:10])})")
+    entry = check(MISC_SUBJECT, misc[sid], misc_path, f"subject {sid}")
+    sizes = entry["image_size"]
+    return Subject(entry["ioi_offset"], tuple(tuple(map(tuple, m)) for m in entry["intris_mat"].tolist()),
+                   None if sizes is None else tuple(tuple(s) for s in sizes.tolist()))
 
 
 # ----------------------------------------------------------------------------------------- GT extraction
@@ -265,18 +286,22 @@ def extract_sequence(data: dict, views: tuple[int, ...], where: str, materialize
             if not isinstance(value, dict) or key not in value:
                 raise HanddataError(where, None, f"missing key {'.'.join(path[: i + 1])}")
             value = value[key]
-        return np.asarray(materialize(value))
+        array = np.asarray(materialize(value))
+        if array.dtype.kind not in "biuf":
+            raise HanddataError(where, None, f"{'.'.join(path)} holds {array.dtype} values, expected numbers")
+        return array
 
     first = get(FRAME_ARRAYS["pose_right"][0])
     num_frames = first.shape[0] if first.ndim == 2 else 0
     if num_frames == 0:
         raise HanddataError(where, None, f"params.pose_r has shape {first.shape}, expected (T, 45)")
     out: dict[str, np.ndarray] = {}
-    for name, path in VIEW_ARRAYS.items():
+    for name, (path, shape) in VIEW_ARRAYS.items():
         array = get(path)
-        if array.ndim < 2 or array.shape[0] != num_frames or array.shape[1] <= max(views):
+        if array.ndim != 2 + len(shape) or array.shape[0] != num_frames or array.shape[1] <= max(views) \
+                or array.shape[2:] != shape:
             raise HanddataError(where, None, f"{'.'.join(path)} has shape {array.shape}, expected (T={num_frames}, "
-                                f"views > {max(views)}, ...)")
+                                f"views > {max(views)}{''.join(f', {d}' for d in shape)})")
         out[name] = array[:, list(views)]
     per_frame = dict(FRAME_ARRAYS, **(EGO_ARRAYS if EGO_VIEW in views else {}))
     for name, (path, shape) in per_frame.items():
@@ -287,6 +312,9 @@ def extract_sequence(data: dict, views: tuple[int, ...], where: str, materialize
             raise HanddataError(where, None, f"{'.'.join(path)} has shape {array.shape}, expected "
                                 f"{(num_frames, *shape)} or {shape}")
         out[name] = np.ascontiguousarray(array)
+    for name in ("K_ego", "dist"):
+        if name in out and not np.isfinite(out[name]).all():
+            raise HanddataError(where, None, f"params.{name} holds NaN or infinite values")
     return out
 
 
@@ -314,6 +342,11 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
         vidx = number - job.subject.ioi_offset  # arctic_dataset.py: vidx = image number - ioi_offset
         if not 0 <= vidx < num_frames:
             ctx.skip("no_gt_row")
+            continue
+        box = gt["bbox"][vidx, job.views.index(view)]
+        if view != EGO_VIEW and job.image_set == ImageSet.cropped.value and not (np.isfinite(box).all() and box[2] > 0):
+            ctx.error(HanddataError(job.source_file, f"{job.seq} view {view} image {number}",
+                                    f"bbox (cx, cy, scale) {box.tolist()} cannot place the crop"))
             continue
         rows.append((view, vidx, number))
     if rows:
@@ -358,9 +391,13 @@ def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Fra
     n = len(rows)
     joints_2d = {side: np.zeros((n, 21, 2)) for side in ("right", "left")}
     intrinsics = np.zeros((n, 4))
+    boxes = np.zeros((n, 3))  # ARCTIC's own box (cx, cy, scale; side = 200 scale px) in stored-image pixels
     for view in np.unique(views):
         sel = views == view
-        to_stored = _to_stored(int(view), gt["bbox"][vidx[sel], slots[sel]], job.image_set)
+        raw_boxes = gt["bbox"][vidx[sel], slots[sel]]
+        to_stored = _to_stored(int(view), raw_boxes, job.image_set)
+        boxes[sel, :2] = to_stored.points(raw_boxes[:, None, :2])[:, 0]
+        boxes[sel, 2] = raw_boxes[:, 2] * np.broadcast_to(np.asarray(to_stored.scale_x, float), (int(sel.sum()),))
         for side in ("right", "left"):
             joints_2d[side][sel] = to_stored.points(gt[f"joints_2d_{side}"][vidx[sel], slots[sel]])
         if view == EGO_VIEW:
@@ -383,12 +420,12 @@ def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Fra
     rels = [f"{image_dir}/{job.seq}/{v}/{k:05d}.jpg" for v, k in zip(views, numbers)]
     return Frames(
         dataset=DATASET, split=job.split, sequence=job.seq, camera=[str(v) for v in views], frame=numbers,
-        images=[ImageRef.under(job.root, rel, job.gt or job.processed) for rel in rels], hands=hands,
+        images=[ImageRef.under(job.root, rel, job.source_file) for rel in rels], hands=hands,
         intrinsics=intrinsics,
         distortion=[gt["dist"][v] if e else None for v, e in zip(vidx, ego)],
         distortion_model=["opencv" if e else None for e in ego],
         meta=[{"vidx": int(v), "is_valid": int(gt["is_valid"][v, s]), "right_valid": int(gt["valid_right"][v, s]),
-               "left_valid": int(gt["valid_left"][v, s]), **({"joints_2d": "undistorted"} if e else {})}
-              for v, s, e in zip(vidx, slots, ego)],
+               "left_valid": int(gt["valid_left"][v, s]), "bbox": [round(float(b), 4) for b in box],
+               **({"joints_2d": "undistorted"} if e else {})} for v, s, e, box in zip(vidx, slots, ego, boxes)],
         expected_size=np.array([_stored_size(int(v), job) for v in views]),
-        expected_size_note=f"for --image-set {job.image_set}", label_file=job.gt or job.processed)
+        expected_size_note=f"for --image-set {job.image_set}", label_file=job.source_file)

@@ -15,8 +15,11 @@ facebookresearch/assemblyhands-toolkit src/dataset/AssemblyHands-Ego/dataset.py)
 - 42 joints: right 0-20, left 21-41, each hand in the InterHand2.6M layout; remapped to mano21.
 - Camera frame: X_cam = R @ X_world + t (mm), then / 1000 -> metres; 2D = the pinhole projection with K.
 - Calibration keys carry the `_mono10bit` suffix that `images[].camera` lacks (either form is accepted).
-- A side whose box is null is absent. A joint is valid when both the annotation's and the 3D joint_valid say so
-  (both raw arrays are kept in meta) and it lies in front of the camera.
+- A side whose box is null is absent. A joint is valid when ego_data's `annotations[].joint_valid` says so, as the
+  toolkit's dataset.py and WildHands read it, and it lies in front of the camera (the joint_3d file's own
+  `joint_valid`, which only the toolkit's visualizer reads, is kept in meta beside it; joints where the two
+  disagree are counted in the manifest, `counts.observed.joint_valid_3d_disagrees`). The frame's 3x4 world ->
+  camera extrinsics (mm) are in meta too: WildHands' test mode reads them.
 - An image whose frame has no extrinsics for its camera, or no 3D joints, keeps its boxes but has no joints;
   it is counted (`joints_no_extrinsics`, `joints_no_joint_3d`). The toolkit's own filter (>= 10 valid joints per crop) is a
   training choice and is not applied.
@@ -37,6 +40,7 @@ import numpy as np
 from handdata import geometry
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
+from handdata.fields import MAX_FRAME, AnyOf, Array, Choice, Int, Invalid, Optional, Record, Str, check
 from handdata.frames import Frames, Hand, ImageRef
 from handdata.joints import ASSEMBLYHANDS_TO_MANO21
 from handdata.jsonfiles import streaming
@@ -51,7 +55,15 @@ CALIB_SUFFIX = "_mono10bit"
 NUM_JOINTS = 42
 SIDE_JOINTS = {"right": slice(0, 21), "left": slice(21, 42)}
 MM_PER_M = 1000.0
-IMAGE_KEYS = ("id", "file_name", "seq_name", "camera", "frame_idx", "width", "height")
+NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"  # a sequence or camera name: one plain path component
+# What the three annotation files hold (the fields read; others are ignored). formats/assemblyhands_egoexo4d_h2o.md §1
+BOX = Optional(AnyOf((Choice(("None",)), Array(((4,),))), "[x0, y0, x1, y1] or null"))  # x0, y0, x1, y1 px; null or "None": side absent
+IMAGE = Record(id=Int(), file_name=Str(), seq_name=Str(NAME), camera=Str(NAME), frame_idx=Int(0, MAX_FRAME),
+               width=Optional(Int(1, 100_000)), height=Optional(Int(1, 100_000)))
+ANNOTATION = Record(image_id=Int(), joint_valid=Array(((NUM_JOINTS,), (NUM_JOINTS, 1))), bbox=Record(right=BOX, left=BOX))
+JOINTS_3D = Record(world_coord=Array(((NUM_JOINTS, 3),)), joint_valid=Optional(Array(((NUM_JOINTS,), (NUM_JOINTS, 1)))))
+INTRINSICS = Array(((3, 3),))
+EXTRINSICS = Array(((3, 4),))  # world -> camera, mm
 
 
 class Split(str, Enum):
@@ -107,42 +119,38 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     return out
 
 
-def _box(value, where: Path, item: str) -> np.ndarray:
-    if value is None or value == "None":
-        return np.full(4, np.nan)
-    box = np.asarray(value, dtype=np.float64).reshape(-1)
-    if box.shape != (4,) or not np.isfinite(box).all():
-        raise HanddataError(where, item, f"bbox is not [x0, y0, x1, y1]: {value!r}")
-    return box
-
-
 class _Annotations:
     """Every annotation of ego_data in compact columns (about 110 bytes each, no per-item Python objects):
-    joint_valid as 42 bytes, boxes as 8 doubles (NaN = null side). A malformed one is kept raw, to be reported
-    with its image's name."""
+    joint_valid as 42 bytes, boxes as 8 doubles (NaN = null side). A malformed one keeps only why, to be
+    reported with its image's name."""
 
-    def __init__(self):
-        self.row_of: dict[int, int] = {}  # image id -> row (-1: more than one annotation)
+    def __init__(self, path: Path):
+        self.path = path
+        self.row_of: dict[int, int] = {}  # image id -> row (-1: more than one annotation; -2: malformed)
         self.joint_valid = bytearray()
         self.boxes = array("d")
-        self.malformed: dict[int, tuple] = {}
+        self.malformed: dict[int, str] = {}
 
-    def add(self, image_id, joint_valid, bbox) -> None:
+    def add(self, index: int, ann, ctx: Context) -> None:
+        try:
+            image_id = Int()(ann.get("image_id") if isinstance(ann, dict) else ann, "image_id")
+        except Invalid as exc:  # no image to report it with
+            ctx.error(HanddataError(self.path, f"annotation {index}", str(exc)))
+            return
         if image_id in self.row_of:
             self.row_of[image_id] = -1
             return
         try:
-            valid = np.asarray(joint_valid, dtype=np.float64).reshape(-1)
-            if valid.shape != (NUM_JOINTS,):
-                raise ValueError
-            boxes = np.stack([_box((bbox or {}).get(side), Path(), "") for side in SIDES])
-        except (HanddataError, TypeError, ValueError, AttributeError):
-            self.malformed[image_id] = (joint_valid, bbox)
+            value = ANNOTATION(ann)
+        except Invalid as exc:
+            self.malformed[image_id] = str(exc)
             self.row_of[image_id] = -2
             return
+        boxes = [np.full(4, np.nan) if isinstance(b, str) or b is None else b for b in
+                 (value["bbox"]["right"], value["bbox"]["left"])]  # null or "None": the side is absent
         self.row_of[image_id] = len(self.boxes) // 8
-        self.joint_valid += (valid > 0).astype(np.uint8).tobytes()
-        self.boxes.extend(boxes.reshape(-1).tolist())
+        self.joint_valid += (value["joint_valid"].reshape(-1) > 0).astype(np.uint8).tobytes()
+        self.boxes.extend(np.concatenate(boxes).tolist())
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         n = len(self.boxes) // 8
@@ -154,29 +162,29 @@ def _read_ego_data(path: Path, ctx: Context) -> tuple[dict[tuple[str, str], np.n
     """Two streaming passes: annotations (compact, by image id), then images joined to them and grouped by
     unit. Writes <unit>.ego.npz for the units this run converts; returns every unit's frame numbers (sorted)
     and the ids of the units this run converts."""
-    annotations = _Annotations()
+    annotations = _Annotations(path)
     with streaming(path, "annotation file") as f:
-        for ann in ijson.items(f, "annotations.item", use_float=True):
-            annotations.add(ann.get("image_id"), ann.get("joint_valid"), ann.get("bbox"))
+        for index, ann in enumerate(ijson.items(f, "annotations.item", use_float=True)):
+            annotations.add(index, ann, ctx)
     joint_valid, boxes = annotations.arrays()
     units: dict[tuple[str, str], dict[str, list | array]] = {}
-    seen = 0
-    used = 0
+    seen = used = 0
     with streaming(path, "annotation file") as f:
-        for image in ijson.items(f, "images.item", use_float=True):
+        for index, raw in enumerate(ijson.items(f, "images.item", use_float=True)):
             seen += 1
-            row = _annotation_row(image, annotations, path, ctx)
-            if row is None:
+            found = _image_and_row(index, raw, annotations, ctx)
+            if found is None:
                 continue
+            image, row = found
             used += 1
             key = (image["seq_name"], _camera_name(image["camera"]))
             if key not in units:
                 units[key] = {"frame_idx": array("q"), "image_id": array("q"), "size": array("q"),
                               "row": array("q"), "file_name": []}
             unit = units[key]
-            unit["frame_idx"].append(int(image["frame_idx"]))
-            unit["image_id"].append(int(image["id"]))
-            unit["size"].extend((int(image.get("width") or -1), int(image.get("height") or -1)))
+            unit["frame_idx"].append(image["frame_idx"])
+            unit["image_id"].append(image["id"])
+            unit["size"].extend((image["width"] or -1, image["height"] or -1))
             unit["row"].append(row)
             unit["file_name"].append(image["file_name"])
     if not seen:
@@ -189,6 +197,8 @@ def _read_ego_data(path: Path, ctx: Context) -> tuple[dict[tuple[str, str], np.n
         unit = units.pop(key)
         frame_idx = np.frombuffer(unit["frame_idx"], np.int64)
         order = np.argsort(frame_idx, kind="stable")
+        if len(np.unique(frame_idx)) != len(frame_idx):
+            raise HanddataError(path, f"{key[0]} {key[1]}", "two images of one camera share a frame_idx")
         frames[key] = frame_idx[order]
         if unit_id(*key) not in wanted:
             continue
@@ -201,12 +211,13 @@ def _read_ego_data(path: Path, ctx: Context) -> tuple[dict[tuple[str, str], np.n
     return frames, wanted
 
 
-def _annotation_row(image: dict, annotations: _Annotations, path: Path, ctx: Context) -> int | None:
-    """The annotation row of an image, or None (no annotation: counted; bad: reported)."""
+def _image_and_row(index: int, raw, annotations: _Annotations, ctx: Context) -> tuple[dict, int] | None:
+    """An image record checked against IMAGE, and its annotation row; None when there is none (counted) or
+    either is bad (reported)."""
+    path = annotations.path
+    name = raw.get("id", index) if isinstance(raw, dict) else index
     try:
-        for key in IMAGE_KEYS[:5]:
-            if image.get(key) is None:
-                raise HanddataError(path, f"image {image.get('id')}", f"missing key {key!r}")
+        image = check(IMAGE, raw, path, f"image {name}")
         item = f"image {image['id']} ({image['file_name']})"
         row = annotations.row_of.get(image["id"])
         if row is None:
@@ -215,13 +226,12 @@ def _annotation_row(image: dict, annotations: _Annotations, path: Path, ctx: Con
         if row == -1:
             raise HanddataError(path, item, "several annotations for one image, expected 1")
         if row == -2:
-            joint_valid, bbox = annotations.malformed[image["id"]]
-            for side in SIDES:  # raises the box's own error when a box is the malformed part
-                _box((bbox if isinstance(bbox, dict) else {}).get(side), path, item)
-            raise HanddataError(path, item, f"joint_valid is not 42 numbers: {str(joint_valid)[:60]}")
-        return row
+            raise HanddataError(path, item, f"its annotation: {annotations.malformed[image['id']]}")
+        return image, row
     except HanddataError as exc:
-        ctx.error(exc, unit=unit_id(image.get("seq_name") or "?", image.get("camera") or "?"))
+        seq, camera = (raw.get("seq_name"), raw.get("camera")) if isinstance(raw, dict) else (None, None)
+        unit = unit_id(seq, _camera_name(camera)) if isinstance(seq, str) and isinstance(camera, str) else None
+        ctx.error(exc, unit=unit)
         return None
 
 
@@ -230,20 +240,12 @@ def _camera_name(camera: str) -> str:
     return camera[: -len(CALIB_SUFFIX)] if camera.endswith(CALIB_SUFFIX) else camera
 
 
-def _calib_entry(table: dict, camera: str) -> tuple[str, object]:
+def _calib_entry(table, camera: str) -> tuple[str, object]:
     """(key, value) of a camera in a calibration dict, under its `_mono10bit` key or, failing that, the short one."""
+    if not isinstance(table, dict):
+        return camera, None
     key = camera + CALIB_SUFFIX if camera + CALIB_SUFFIX in table else camera
     return key, table.get(key)
-
-
-def _matrix(value, shape: tuple[int, int], path: Path, item: str) -> np.ndarray:
-    try:
-        matrix = np.asarray(value, dtype=np.float64).reshape(shape)
-    except (TypeError, ValueError):
-        raise HanddataError(path, item, f"expected a {shape[0]}x{shape[1]} matrix, got {str(value)[:60]}") from None
-    if not np.isfinite(matrix).all():
-        raise HanddataError(path, item, f"{shape[0]}x{shape[1]} matrix is not finite")
-    return matrix
 
 
 def _units_by_sequence(frames: dict[tuple[str, str], np.ndarray]) -> dict[str, list[tuple[str, np.ndarray]]]:
@@ -260,22 +262,25 @@ def _read_calibration(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx
     written = set()
     with streaming(path, "annotation file") as f:
         for seq, seq_calib in ijson.kvitems(f, "calibration", use_float=True):
+            if not isinstance(seq_calib, dict):
+                seq_calib = {}
             for camera, frame_idx in by_seq.get(seq, []):
                 K = np.full((3, 3), np.nan)
                 extrinsics = np.full((len(frame_idx), 3, 4), np.nan)
-                try:
-                    key, value = _calib_entry(seq_calib.get("intrinsics", {}), camera)
-                    if value is not None:
-                        K = _matrix(value, (3, 3), path, f"{seq} intrinsics {key}")
-                except HanddataError as exc:
-                    ctx.error(exc, unit=unit_id(seq, camera))
-                per_frame = seq_calib.get("extrinsics", {})
+                key, value = _calib_entry(seq_calib.get("intrinsics"), camera)
+                if value is not None:
+                    try:
+                        K = check(INTRINSICS, value, path, f"{seq} intrinsics {key}")
+                    except HanddataError as exc:
+                        ctx.error(exc, unit=unit_id(seq, camera))
+                per_frame = seq_calib.get("extrinsics")
+                per_frame = per_frame if isinstance(per_frame, dict) else {}
                 for i, frame in enumerate(frame_idx):
-                    key, Rt = _calib_entry(per_frame.get(f"{frame:06d}", {}), camera)
+                    key, Rt = _calib_entry(per_frame.get(f"{frame:06d}"), camera)
                     if Rt is None:
                         continue
                     try:
-                        extrinsics[i] = _matrix(Rt, (3, 4), path, f"{seq} extrinsics {frame:06d} {key}")
+                        extrinsics[i] = check(EXTRINSICS, Rt, path, f"{seq} extrinsics {frame:06d} {key}")
                     except HanddataError as exc:  # under skip the frame keeps its boxes, without joints
                         ctx.error(exc, unit=unit_id(seq, camera))
                 np.savez(ctx.scratch / f"{unit_id(seq, camera)}.calib.npz", intrinsics=K, extrinsics=extrinsics)
@@ -293,6 +298,7 @@ def _read_joints(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Con
         for seq, seq_joints in ijson.kvitems(f, "annotations", use_float=True):
             if seq not in by_seq:
                 continue
+            seq_joints = seq_joints if isinstance(seq_joints, dict) else {}
             needed = np.unique(np.concatenate([frame_idx for _, frame_idx in by_seq[seq]]))
             world = np.full((len(needed), NUM_JOINTS, 3), np.nan)
             valid_3d = np.zeros((len(needed), NUM_JOINTS), dtype=bool)
@@ -301,15 +307,13 @@ def _read_joints(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Con
                 if entry is None:
                     continue
                 try:
-                    world[i] = _matrix(entry.get("world_coord"), (NUM_JOINTS, 3), path, f"{seq} frame {frame:06d}")
-                    # joint_valid is stored as (42,) or (42, 1) (UNVERIFIED): reshape(-1) reads both.
-                    valid = np.asarray(entry.get("joint_valid", np.ones(NUM_JOINTS)), dtype=np.float64).reshape(-1)
-                    if valid.size != NUM_JOINTS:
-                        raise HanddataError(path, f"{seq} frame {frame:06d}", f"joint_valid has {valid.size} values")
-                    valid_3d[i] = valid > 0
+                    entry = check(JOINTS_3D, entry, path, f"{seq} frame {frame:06d}")
                 except HanddataError as exc:
-                    world[i] = np.nan
                     ctx.error(exc, unit=unit_id(seq, by_seq[seq][0][0]))
+                    continue
+                world[i] = entry["world_coord"]
+                # joint_valid is stored as (42,) or (42, 1) (UNVERIFIED): reshape(-1) reads both
+                valid_3d[i] = True if entry["joint_valid"] is None else entry["joint_valid"].reshape(-1) > 0
             np.savez(ctx.scratch / f"{unit_id(seq)}.joints.npz", frame_idx=needed, world=world, valid_3d=valid_3d)
 
 
@@ -360,9 +364,14 @@ def _frames(data: dict[str, np.ndarray], K: np.ndarray, job: AssemblyHandsUnit, 
         j2 = np.where(in_front[..., None], geometry.project(np.where(in_front[..., None], j3, 1.0), k4), np.nan)
         box = data["box"][:, SIDES.index(side)]
         present = np.isfinite(box).all(1)  # a null box: this side is not annotated
-        valid = (data["joint_valid"][:, part][:, ASSEMBLYHANDS_TO_MANO21] > 0) \
-            & data["valid_3d"][:, part][:, ASSEMBLYHANDS_TO_MANO21] & in_front & present[:, None]
-        hands[side] = Hand(valid=present, joints_2d=j2, joints_valid=valid, joints_3d=j3, bbox=box)
+        annotated = data["joint_valid"][:, part][:, ASSEMBLYHANDS_TO_MANO21] & present[:, None]
+        # The toolkit (dataset.py) and WildHands (assembly_dataset.py) take validity from ego_data alone; the 3D
+        # file's joint_valid is kept in meta, and where the two disagree it is counted.
+        with_3d = annotated & (has_pose & has_3d)[:, None]
+        ctx.observe("joint_valid_3d_disagrees", int((with_3d != (data["valid_3d"][:, part][:, ASSEMBLYHANDS_TO_MANO21]
+                                                               & with_3d)).sum()))
+        ctx.observe("joints_behind_camera", int((with_3d & ~in_front).sum()))  # not projectable: invalid
+        hands[side] = Hand(valid=present, joints_2d=j2, joints_valid=annotated & in_front, joints_3d=j3, bbox=box)
     ego_data = annotation_path(job.root, job.split, "ego_data")
     images = [ImageRef.under(job.root / "images", name, ego_data, f"image {image_id}")
               for name, image_id in zip(data["file_name"], data["image_id"])]
@@ -371,8 +380,9 @@ def _frames(data: dict[str, np.ndarray], K: np.ndarray, job: AssemblyHandsUnit, 
         dataset=DATASET, split=job.split, sequence=job.seq, camera=job.camera, frame=data["frame_idx"],
         images=images, hands=hands,
         intrinsics=np.repeat(k4[None], n, axis=0),
-        meta=[{"image_id": int(image_id), "joint_valid": jv.astype(int).tolist(), "joint_valid_3d": v3.astype(int).tolist()}
-              for image_id, jv, v3 in zip(data["image_id"], data["joint_valid"], data["valid_3d"])],
+        meta=[{"image_id": int(image_id), "joint_valid": jv.astype(int).tolist(), "joint_valid_3d": v3.astype(int).tolist(),
+               "extrinsics_mm": None if not np.isfinite(rt).all() else rt.tolist()}  # 3x4 world -> camera
+              for image_id, jv, v3, rt in zip(data["image_id"], data["joint_valid"], data["valid_3d"], data["extrinsics"])],
         meta_channels=True, expected_size=data["size"],
         expected_size_note="(the size ego_data gives; the intrinsics are for it)",
         label_file=ego_data)

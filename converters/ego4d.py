@@ -30,6 +30,7 @@ import numpy as np
 
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError, ImageMode
+from handdata.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, Str, check
 from handdata.frames import Frames, ImageRef
 from handdata.jsonfiles import streaming
 from handdata.media import encode_jpeg
@@ -44,6 +45,17 @@ CAMERA = "0"
 JPEG_QUALITY = 95
 SEQUENTIAL_GAP = 60  # frames: read through a gap this short instead of seeking (a seek decodes from a keyframe)
 FRAMES_PER_BATCH = 64  # decoded frames held at once
+MAX_SAMPLED = 1_000_000  # frames sampled from one video: more is a mistake in --every or in the metadata
+UID = r"[A-Za-z0-9][A-Za-z0-9_-]*"  # video_uid: a lowercase uuid4 in the release; one plain path component
+# What ego4d.json says of a video (the fields read; EGO4D/docs docs/data/metadata.md)
+INTERVAL = Record(start_sec=Optional(Num(min=0)), end_sec=Optional(Num(min=0)),
+                  start_frame=Optional(Int(0, MAX_FRAME)), end_frame=Optional(Int(0, MAX_FRAME)))
+VIDEO = Record(
+    video_uid=Str(UID), scenarios=Optional(ListOf(Str())), redacted_intervals=Optional(ListOf(INTERVAL)),
+    video_metadata=Record(fps=Num(above=0, max=1000), num_frames=Int(0, MAX_FRAME),
+                          display_resolution_width=Optional(Int(1, 100_000)),
+                          display_resolution_height=Optional(Int(1, 100_000))),
+)
 # formats §3.5: the kitchen and food-preparation scenarios, exact strings (U+2019 in "BBQ’ing/picnics").
 KITCHEN_SCENARIOS = ("Cooking", "Making a salad/sandwich", "Making coffee", "Baker", "Pastry chef", "chef",
                      "Outdoor cooking", "Preparing hopot", "BBQ’ing/picnics")
@@ -107,15 +119,22 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     found = set()
     out = []
     with streaming(meta_path, "file") as f:
-        for video in ijson.items(f, "videos.item", use_float=True):
-            uid = video.get("video_uid")
+        for index, video in enumerate(ijson.items(f, "videos.item", use_float=True)):
+            uid = video.get("video_uid") if isinstance(video, dict) else None
+            scenarios = video.get("scenarios") if isinstance(video, dict) else None
             if requested is not None:
-                if uid not in requested:
+                if not isinstance(uid, str) or uid not in requested:
                     continue
-            elif not wanted_scenarios & {normalise_scenario(s) for s in video.get("scenarios") or []}:
+            elif not isinstance(scenarios, list) or not wanted_scenarios & {
+                    normalise_scenario(s) for s in scenarios if isinstance(s, str)}:
                 continue
             found.add(uid)
-            unit = _video_unit(root, meta_path, video, requested, options, ctx)
+            try:
+                unit = _video_unit(root, meta_path, check(VIDEO, video, meta_path, uid or f"videos[{index}]"),
+                                   requested, options, ctx)
+            except HanddataError as exc:
+                ctx.error(exc, unit=unit_id(uid) if isinstance(uid, str) else None)
+                continue
             if unit is not None:
                 out.append(unit)
     for uid in sorted(set(requested or ()) - found):
@@ -127,63 +146,64 @@ def read_frames_csv(path: Path) -> dict[str, list[int]]:
     """video_uid, frame rows (a header line is allowed) -> uid -> sorted frame numbers."""
     frames: dict[str, set[int]] = defaultdict(set)
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8") as f:
             for line, row in enumerate(csv.reader(f), start=1):
                 if not row or (line == 1 and row[0].strip() == "video_uid"):
                     continue
                 try:
-                    uid, frame = row[0].strip(), int(row[1])
-                    if frame < 0:
-                        raise ValueError
+                    uid = Str(UID)(row[0].strip())
+                    frame = Int(0, MAX_FRAME)(int(row[1]))
                 except (IndexError, ValueError):
                     raise HanddataError(path, f"line {line}", f"expected video_uid,frame (0-based), got {row}") from None
                 frames[uid].add(frame)
     except FileNotFoundError:
         raise HanddataError(path, None, "missing file (--frames)") from None
+    except UnicodeDecodeError as exc:
+        raise HanddataError(path, None, f"not UTF-8 text (byte {exc.start})") from None
+    except (OSError, csv.Error) as exc:
+        raise HanddataError(path, None, f"unreadable CSV ({exc})") from None
     return {uid: sorted(v) for uid, v in frames.items()}
 
 
 def _video_unit(root: Path, meta_path: Path, video: dict, requested: dict | None, options: Options,
                 ctx: Context) -> Unit | None:
-    uid = video["video_uid"]
-    meta = video.get("video_metadata") or {}
-    try:
-        fps, num_frames = float(meta["fps"]), int(meta["num_frames"])
-    except (KeyError, TypeError, ValueError):
-        ctx.error(HanddataError(meta_path, uid, "video_metadata lacks fps or num_frames"), unit=unit_id(uid))
-        return None
+    uid, meta = video["video_uid"], video["video_metadata"]
+    fps, num_frames = meta["fps"], meta["num_frames"]
     path = video_path(root, uid)
     if path is None:
         ctx.error(HanddataError(root / "full_scale" / f"{uid}.mp4", None, "missing video"), unit=unit_id(uid))
         return None
     if requested is not None:
-        frames = requested[uid]
+        frames = np.array(requested[uid], dtype=np.int64)
     else:
         step = max(1, int(round(options.every * fps)))
-        frames = list(range(0, num_frames, step))
-    redacted = _redacted(video.get("redacted_intervals") or [], fps)
-    kept = [f for f in frames if not any(a <= f < b for a, b in redacted)]
-    ctx.skip("redacted", len(frames) - len(kept))
+        if num_frames // step > MAX_SAMPLED:
+            raise HanddataError(meta_path, uid, f"--every {options.every} would take {num_frames // step} frames of "
+                                f"this video (more than {MAX_SAMPLED}); sample less often or set --max-per-video")
+        frames = np.arange(0, num_frames, step, dtype=np.int64)
+    redacted = np.zeros(len(frames), dtype=bool)
+    for start, end in _redacted(video["redacted_intervals"] or [], fps):
+        redacted |= (frames >= start) & (frames < end)
+    kept = frames[~redacted]
+    ctx.skip("redacted", int(redacted.sum()))
     if options.max_per_video is not None and len(kept) > options.max_per_video:
-        picks = np.linspace(0, len(kept) - 1, options.max_per_video).round().astype(int)
-        kept = [kept[i] for i in picks]
-    if not kept:
+        kept = kept[np.linspace(0, len(kept) - 1, options.max_per_video).round().astype(int)]
+    if not len(kept):
         return None
-    size = (meta.get("display_resolution_width"), meta.get("display_resolution_height"))
-    return Unit(unit_id(uid), Ego4DUnit(root, uid, path, str(path.relative_to(root)), tuple(kept), fps, num_frames,
-                                        tuple(video.get("scenarios") or []), size), frames=len(kept))
+    size = (meta["display_resolution_width"], meta["display_resolution_height"])
+    return Unit(unit_id(uid), Ego4DUnit(root, uid, path, str(path.relative_to(root)), tuple(kept.tolist()), fps,
+                                        num_frames, tuple(video["scenarios"] or []), size), frames=len(kept))
 
 
 def _redacted(intervals: list[dict], fps: float) -> list[tuple[int, int]]:
     """[start, end) frame ranges of the redacted intervals (frames if given, else seconds x fps)."""
     out = []
     for interval in intervals:
-        start = interval.get("start_frame")
-        end = interval.get("end_frame")
+        start, end = interval["start_frame"], interval["end_frame"]
         if start is None or end is None:
-            start = int(np.floor(float(interval.get("start_sec", 0)) * fps))
-            end = int(np.ceil(float(interval.get("end_sec", 0)) * fps))
-        out.append((int(start), int(end)))
+            start = int(np.floor((interval["start_sec"] or 0.0) * fps))
+            end = int(np.ceil((interval["end_sec"] or 0.0) * fps))
+        out.append((start, end))
     return out
 
 

@@ -9,13 +9,16 @@ epic-kitchens/VISOR-HOS data_preparation/gen_coco_format.py):
   correct.json (--correct)                                        VISOR-HOS's fixes: {image name: {hand: object id}}
   EPIC_100_noun_classes_v2.csv (--classes, or ROOT/...)           class ids -> keys ("hand:left", "knife", ...)
 
-One unit per video, one row per annotated frame. Per hand (`left hand` / `right hand` entities):
-- mask: all its polygons (in 1920x1080 px, scaled to the stored image) as one RLE, plus those of every glove on
-  that hand (`on_which_hand`, the `rigth hand` typo fixed, a missing key read as None); a glove whose hand is
-  not annotated counts as that hand (VISOR-HOS). Polygons with fewer than 3 points are dropped and counted.
-- contact: `object` when `in_contact_object` is an entity of the frame (through an on-hand glove to the glove's
-  own contact), `none` for hand/glove-not-in-contact, `inconclusive` for none-of-the-above, inconclusive, None
-  or an id not in the frame (counted). The contacted entity's id, name and class are in meta.
+One unit per video, one row per annotated frame. Per hand (`left hand` / `right hand` entities), as VISOR-HOS's
+gen_coco_format.py builds its hands (checked by running it beside this converter):
+- mask: all its polygons (in 1920x1080 px, scaled to the stored image) as one RLE, plus those of the glove it is
+  in: a glove is merged into a hand only when the hand's `in_contact_object` is that glove and the glove's
+  `on_which_hand` lists the hand (the `rigth hand` typo fixed, a missing key read as None). A glove that lists
+  hands of which none is annotated stands in for one hand: the left if listed, else the right. Polygons with
+  fewer than 3 points are dropped and counted; a malformed polygon is an error for its frame.
+- contact: `object` when `in_contact_object` is an entity of the frame (for a hand in a glove, the glove's own
+  contact), `none` for hand/glove-not-in-contact, `inconclusive` for none-of-the-above, inconclusive, None or an
+  id not in the frame (counted). The contacted entity's id, name and class are in meta.
 No intrinsics, no joints: VISOR supervises masks and, through the label stage, grasp.
 """
 
@@ -32,6 +35,7 @@ import numpy as np
 
 from handdata.converter import Unit, unit_id
 from handdata.errors import Context, HanddataError
+from handdata.fields import AnyOf, Int, ListOf, MapOf, Optional, Record, Spec, Str, check
 from handdata.frames import Frames, Hand, ImageRef, Polygons
 from handdata.jsonfiles import read_json
 from handdata.media import ZipArchive
@@ -49,8 +53,27 @@ GLOVES = frozenset({"oven glove", "gloves", "rubber glove", "left glove", "right
 ON_HAND_TYPOS = {"rigth hand": "right hand"}  # 13 train images (VISOR-HOS README)
 NOT_IN_CONTACT = frozenset({"hand-not-in-contact", "glove-not-in-contact"})
 INCONCLUSIVE = frozenset({"none-of-the-above", "inconclusive"})
-FRAME_NAME = re.compile(r"^(?P<video>P\d+_\d+)_frame_(?P<frame>\d+)\.jpg$")
-MAX_CHAIN = 4  # hand -> glove -> object; a longer chain is a loop
+FRAME_NAME = re.compile(r"^(?P<video>P\d+_\d+)_frame_(?P<frame>\d{1,10})\.jpg$")
+
+
+class _Any(Spec):
+    def __call__(self, value, path=""):
+        return value
+
+
+# What an annotation file holds (formats/visor_hands23_ego4d.md §1.2); polygons are checked in handdata.masks.
+ENTITY = Record(
+    defaults={"segments": []},
+    id=Optional(Str()), name=Optional(Str()), class_id=Optional(Int()), segments=Optional(ListOf(_Any())),
+    exhaustive=Optional(Str()), in_contact_object=Optional(Str()),
+    on_which_hand=Optional(AnyOf((ListOf(Str()), Str()), "a list of hand names")),
+)
+FRAME = Record(
+    defaults={"annotations": []},
+    image=Record(name=Str(), image_path=Optional(Str()), subsequence=Optional(Str())),
+    annotations=Optional(ListOf(ENTITY)),
+)
+CORRECTIONS = MapOf(Str(), MapOf(Str(), Str()))  # correct.json
 
 
 class Split(str, Enum):
@@ -110,22 +133,30 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 
 
 def load_corrections(path: Path) -> dict[str, dict[str, str]]:
-    value = read_json(path, "file (--correct)")
-    if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
-        raise HanddataError(path, None, "expected {image name: {hand name: object id}}")
-    return value
+    """VISOR-HOS's correct.json: {image name: {hand name: object id}}."""
+    return check(CORRECTIONS, read_json(path, "file (--correct)"), path)
 
 
 def load_classes(path: Path) -> dict[int, str]:
     """EPIC_100_noun_classes_v2.csv: id -> key (e.g. 300 -> 'hand:left')."""
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.DictReader(f))
     except FileNotFoundError:
         raise HanddataError(path, None, "missing file (--classes)") from None
+    except UnicodeDecodeError as exc:
+        raise HanddataError(path, None, f"not UTF-8 text (byte {exc.start})") from None
+    except (OSError, csv.Error) as exc:
+        raise HanddataError(path, None, f"unreadable CSV ({exc})") from None
     if not rows or not {"id", "key"} <= set(rows[0]):
         raise HanddataError(path, None, "expected the columns id, key, instances, category")
-    return {int(r["id"]): r["key"] for r in rows}
+    classes = {}
+    for line, row in enumerate(rows, start=2):
+        try:
+            classes[int(row["id"])] = check(Str(), row["key"], path, f"line {line}")
+        except (TypeError, ValueError):
+            raise HanddataError(path, f"line {line}", f"id is not a whole number: {row['id']!r}") from None
+    return classes
 
 
 # ----------------------------------------------------------------------------------------- hand semantics
@@ -153,9 +184,14 @@ def on_which_hand(entity: dict) -> set[str]:
 
 
 def frame_hands(entities: list[dict], corrections: dict[str, str], counts: dict[str, int]) -> dict[str, VisorHand]:
-    """The two sides of a frame from its entities (VISOR-HOS semantics; see the module docstring)."""
+    """The two sides of a frame from its entities, as VISOR-HOS's gen_coco_format.py builds them:
+    - a hand whose `in_contact_object` is a glove that lists that hand in `on_which_hand` is in that glove: the
+      glove's polygons join the hand's, and the glove's own `in_contact_object` is the hand's contact;
+    - a glove that lists hands of which none is annotated stands in for one hand: the left if it lists the left
+      hand, else the right (a second stand-in for the same side is merged into the first, and counted);
+    - any other glove is an object like any other (a hand may be in contact with it)."""
     by_id = {e.get("id"): e for e in entities}
-    gloves = [e for e in entities if e.get("name") in GLOVES]
+    present = {e.get("name") for e in entities if e.get("name") in HANDS}
     hands: dict[str, VisorHand] = {}
     for entity in entities:
         name = entity.get("name")
@@ -166,42 +202,38 @@ def frame_hands(entities: list[dict], corrections: dict[str, str], counts: dict[
             counts["duplicate_hand_entity"] = counts.get("duplicate_hand_entity", 0) + 1
         hand = hands.setdefault(side, VisorHand(entity_id=entity.get("id"), exhaustive=entity.get("exhaustive")))
         hand.polygons += list(entity.get("segments") or [])
-        on_this = [g for g in gloves if name in on_which_hand(g)]
-        for glove in on_this:
-            if glove.get("id") not in hand.glove_ids:
-                hand.glove_ids.append(glove.get("id"))
-                hand.polygons += list(glove.get("segments") or [])
         value = corrections.get(name, entity.get("in_contact_object"))
-        hand.contact, hand.target = _resolve(value, {g.get("id") for g in on_this}, by_id, counts)
-    for glove in gloves:  # a glove whose hand is not annotated counts as that hand
-        for name in sorted(on_which_hand(glove)):
-            side = HANDS[name]
-            if side in hands and hands[side].entity_id is not None:
-                continue
-            hand = hands.setdefault(side, VisorHand(exhaustive=glove.get("exhaustive")))
+        glove = by_id.get(value) if isinstance(value, str) else None
+        if glove is not None and glove.get("name") in GLOVES and name in on_which_hand(glove):
             hand.glove_ids.append(glove.get("id"))
             hand.polygons += list(glove.get("segments") or [])
-            hand.contact, hand.target = _resolve(glove.get("in_contact_object"), set(), by_id, counts)
+            value = glove.get("in_contact_object")  # hand in glove: the glove's own contact decides
+        hand.contact, hand.target = _resolve(value, by_id, counts)
+    for glove in entities:
+        listed = on_which_hand(glove) if glove.get("name") in GLOVES else set()
+        if not listed or listed & present:  # not on a hand, or its hand is annotated (and merged above, if in it)
+            continue
+        side = "left" if "left hand" in listed else "right"
+        if side in hands:
+            counts["glove_stand_ins_merged"] = counts.get("glove_stand_ins_merged", 0) + 1
+        hand = hands.setdefault(side, VisorHand(exhaustive=glove.get("exhaustive")))
+        hand.glove_ids.append(glove.get("id"))
+        hand.polygons += list(glove.get("segments") or [])
+        hand.contact, hand.target = _resolve(glove.get("in_contact_object"), by_id, counts)
     return hands
 
 
-def _resolve(value, on_hand_gloves: set, by_id: dict, counts: dict[str, int]) -> tuple[str, dict | None]:
-    """Follow in_contact_object from a hand (through its on-hand glove) to object / none / inconclusive."""
-    for _ in range(MAX_CHAIN):
-        if value in NOT_IN_CONTACT:
-            return "none", None
-        if value is None or value in INCONCLUSIVE or not isinstance(value, str):
-            return "inconclusive", None
-        target = by_id.get(value)
-        if target is None:
-            counts["contact_target_missing"] = counts.get("contact_target_missing", 0) + 1
-            return "inconclusive", None
-        if value in on_hand_gloves:  # hand in glove: the glove's own contact decides
-            on_hand_gloves = on_hand_gloves - {value}
-            value = target.get("in_contact_object")
-            continue
-        return "object", target
-    return "inconclusive", None
+def _resolve(value, by_id: dict, counts: dict[str, int]) -> tuple[str, dict | None]:
+    """in_contact_object -> object (with the entity) / none / inconclusive (VISOR-HOS: 1 / 0 / -1)."""
+    if value in NOT_IN_CONTACT:
+        return "none", None
+    if value is None or value in INCONCLUSIVE or not isinstance(value, str):
+        return "inconclusive", None
+    target = by_id.get(value)
+    if target is None:
+        counts["contact_target_missing"] = counts.get("contact_target_missing", 0) + 1
+        return "inconclusive", None
+    return "object", target
 
 
 # ------------------------------------------------------------------------------------------------ convert
@@ -214,13 +246,20 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
     data = read_json(job.annotations, "annotation file")
     if not isinstance(data, dict) or not isinstance(data.get("video_annotations"), list):
         raise HanddataError(job.annotations, None, "missing key 'video_annotations'")
-    rows = []
-    for frame in data["video_annotations"]:
-        name = (frame.get("image") or {}).get("name", "")
-        match = FRAME_NAME.match(name)
-        if not match:
-            ctx.error(HanddataError(job.annotations, name or "an image", "image name is not PXX_YY_frame_NNNNNNNNNN.jpg"))
+    rows, seen = [], set()
+    for index, raw in enumerate(data["video_annotations"]):
+        try:
+            frame = check(FRAME, raw, job.annotations, f"video_annotations[{index}]")
+            name = frame["image"]["name"]
+            match = FRAME_NAME.match(name)
+            if not match or match["video"] != job.video:
+                raise HanddataError(job.annotations, name, f"image name is not {job.video}_frame_NNNNNNNNNN.jpg")
+            if int(match["frame"]) in seen:
+                raise HanddataError(job.annotations, name, "annotated twice in this file")
+        except HanddataError as exc:
+            ctx.error(exc)
             continue
+        seen.add(int(match["frame"]))
         rows.append((int(match["frame"]), name, frame))
     rows.sort(key=lambda r: r[0])
     if not rows:
@@ -242,7 +281,7 @@ def _frames(rows: list[tuple[int, str, dict]], job: VisorUnit, archive: ZipArchi
     metas = []
     for _, name, frame in rows:
         counts: dict[str, int] = {}
-        hands = frame_hands(frame.get("annotations") or [], job.corrections.get(name, {}), counts)
+        hands = frame_hands(frame["annotations"] or [], job.corrections.get(name, {}), counts)
         meta = {"image_path": frame["image"].get("image_path"), "subsequence": frame["image"].get("subsequence")}
         for side in SIDES:
             hand = hands.get(side)

@@ -60,6 +60,7 @@ class Context:
     unit: str | None = None
     errors: list[dict] = field(default_factory=list)
     skipped: Counter = field(default_factory=Counter)
+    observed: Counter = field(default_factory=Counter)
     select: Callable[[list[str]], set[str]] | None = None
 
     def wanted(self, unit_ids: Iterable[str]) -> set[str]:
@@ -73,6 +74,11 @@ class Context:
             raise exc
         self.errors.append(exc.record(unit or self.unit))
         self.skipped["error"] += 1
+
+    def observe(self, what: str, n: int = 1) -> None:
+        """Count something noticed in the source that changed no row (e.g. two validity flags that disagree)."""
+        if n:
+            self.observed[what] += n
 
     def skip(self, reason: str, n: int = 1) -> None:
         """Count `n` items left out for an expected reason (not an error)."""

@@ -67,12 +67,13 @@ class UnitResult:
     shards: list[ShardInfo] = field(default_factory=list)
     counts: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)
+    observed: dict = field(default_factory=dict)
     errors: list[dict] = field(default_factory=list)
     failure: HanddataError | None = None
 
     def record(self) -> dict:
         return {"id": self.unit, "shards": [asdict(s) for s in self.shards], "counts": self.counts,
-                "skipped": self.skipped, "errors": self.errors}
+                "skipped": self.skipped, "observed": self.observed, "errors": self.errors}
 
 
 @dataclass(frozen=True)
@@ -153,6 +154,7 @@ def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> Un
         writer.abort()
         raise
     result.skipped = dict(ctx.skipped)
+    result.observed = dict(ctx.observed)
     result.errors = ctx.errors
     return result
 
@@ -198,12 +200,15 @@ def _describe_difference(old: dict, new: dict) -> str:
 def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_skipped: Counter) -> dict:
     counts = empty_counts()
     skipped: Counter = Counter(discovery_skipped)  # items left out while discovering units
+    observed: Counter = Counter()
     shards: list[dict] = []
     for record in records:
         add_counts(counts, record["counts"])
         skipped.update(record["skipped"])
+        observed.update(record.get("observed", {}))
         shards.extend(record["shards"])
     counts["skipped"] = dict(sorted(skipped.items()))
+    counts["observed"] = dict(sorted(observed.items()))
     schema = frame_schema()
     return {
         "format": FORMAT,
@@ -216,7 +221,7 @@ def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_s
         "card": "README.md",
         "counts": counts,
         "units": [{"id": r["id"], "shards": r["shards"], "counts": r["counts"], "skipped": r["skipped"],
-                   "errors": r["errors"]} for r in records],
+                   "observed": r.get("observed", {}), "errors": r["errors"]} for r in records],
         "errors": errors,
     }
 

@@ -71,6 +71,8 @@ def test_p2_values_match_the_split_file(arctic_sample, p2_out):
         ioi = misc[seq.split("/")[0]]["ioi_offset"]
         vidx = number - ioi
         assert ioi > 0 and json.loads(row["meta"])["vidx"] == vidx
+        # ARCTIC's ego box is fixed (1400, 1000, 14); at x0.3 it is (420, 300, 4.2) (dataset_utils.py)
+        np.testing.assert_allclose(json.loads(row["meta"])["bbox"], [420, 300, 4.2], atol=1e-4)
         assert (row["camera"], row["split"], row["dataset"]) == ("0", "train", "arctic")
         assert (row["image_width"], row["image_height"]) == (840, 600)
         path = f"cropped_images/{seq}/0/{number:05d}.jpg"
@@ -139,6 +141,8 @@ def test_p1_allocentric_views_through_the_crop(arctic_sample, p1_out):
         np.testing.assert_allclose(k[i], [K[0, 0] * f, K[1, 1] * f, (K[0, 2] - x0) * f, (K[1, 2] - y0) * f], rtol=1e-5)
         assert (row["image_width"], row["image_height"]) == (1000, 1000)
         assert row["distortion"] is None and row["distortion_model"] is None
+        # crop_images.py centres the 1.5x crop on ARCTIC's box: in the 1000x1000 crop it is (500, 500, 1000/300)
+        np.testing.assert_allclose(json.loads(row["meta"])["bbox"], [500, 500, 1000 / 300], atol=1e-3)
         assert row["left_valid"] is bool(data["cam_coord"]["left_valid"][vidx, view] * data["cam_coord"]["is_valid"][vidx, view])
     # and the carried-through intrinsics still project the 3D joints onto the stored 2D joints
     u = k[:, None, 0] * j3[..., 0] / j3[..., 2] + k[:, None, 2]

@@ -78,24 +78,46 @@ def test_joints_match_an_independent_computation(sample, table):
             uv = np.stack([K[0, 0] * expected[:, 0] / expected[:, 2] + K[0, 2],
                            K[1, 1] * expected[:, 1] / expected[:, 2] + K[1, 2]], -1)
             np.testing.assert_allclose(j2[side][i], uv, atol=1e-3)
+            # validity is ego_data's alone, as the toolkit's dataset.py reads it (not the 3D file's)
             valid_2d = np.array(anns[image["id"]]["joint_valid"])[offset : offset + 21][DOC_MAP] > 0
-            valid_3d = np.array(frame["joint_valid"]).reshape(-1)[offset : offset + 21][DOC_MAP] > 0
-            assert row[f"{side}_joints_valid"] == list(valid_2d & valid_3d & (box is not None))
+            assert row[f"{side}_joints_valid"] == list(valid_2d & (box is not None))
             assert meta["joint_valid"] == anns[image["id"]]["joint_valid"]  # both raw arrays kept
+            assert meta["joint_valid_3d"] == np.array(frame["joint_valid"]).reshape(-1).astype(int).tolist()
+            assert meta["extrinsics_mm"] == Rt
             checked += 1
     assert checked > 40
 
 
-def test_reprojection(table):
-    k = fixed_list_to_numpy(table.column("intrinsics"))
-    for side in ("right", "left"):
-        j3 = fixed_list_to_numpy(table.column(f"{side}_joints_3d"))
-        j2 = fixed_list_to_numpy(table.column(f"{side}_joints_2d"))
-        has = np.isfinite(j3).all((1, 2))
-        u = k[has, None, 0] * j3[has, :, 0] / j3[has, :, 2] + k[has, None, 2]
-        v = k[has, None, 1] * j3[has, :, 1] / j3[has, :, 2] + k[has, None, 3]
-        np.testing.assert_allclose(np.stack([u, v], -1), j2[has], atol=1e-3)
-        assert np.isnan(j2[~has]).all()  # no 3D, no 2D: NaN, never 0
+def test_2d_joints_are_opencv_projections_of_the_raw_world_joints(sample, table):
+    """Independent of handdata's geometry: cv2.projectPoints of the raw world joints (mm) with the raw K, R, t."""
+    import cv2
+
+    ego, joints, calib = raw(sample)
+    images = {im["id"]: im for im in ego["images"]}
+    checked = 0
+    for row in table.to_pylist():
+        image = images[json.loads(row["meta"])["image_id"]]
+        seq, key, cam = image["seq_name"], f"{image['frame_idx']:06d}", image["camera"] + "_mono10bit"
+        Rt, frame = calib["calibration"][seq]["extrinsics"][key].get(cam), joints["annotations"][seq].get(key)
+        if Rt is None or frame is None:
+            assert np.isnan(np.array(row["right_joints_2d"], float)).all()  # no 3D, no 2D: NaN, never 0
+            continue
+        Rt, K = np.array(Rt), np.array(calib["calibration"][seq]["intrinsics"][cam])
+        rvec = cv2.Rodrigues(Rt[:, :3])[0]
+        uv = cv2.projectPoints(np.array(frame["world_coord"], np.float64), rvec, Rt[:, 3], K, None)[0][:, 0]
+        for side, offset in (("right", 0), ("left", 21)):
+            np.testing.assert_allclose(np.array(row[f"{side}_joints_2d"]), uv[offset : offset + 21][DOC_MAP], atol=1e-2)
+            checked += 1
+    assert checked > 40
+
+
+def test_the_3d_files_own_validity_is_kept_and_counted(sample, table, out):
+    seq, key, joints_off = sample.valid_3d_disagrees
+    rows = [r for r in table.to_pylist() if r["sequence"] == seq and r["frame"] == int(key)]
+    mano = [DOC_MAP.index(j) for j in joints_off]  # the AssemblyHands joints 5, 6 in mano21
+    assert len(rows) == 4 and all(r["right_joints_valid"][m] for r in rows for m in mano)
+    assert all(json.loads(r["meta"])["joint_valid_3d"][j] == 0 for r in rows for j in joints_off)
+    assert read_manifest(out)["counts"]["observed"]["joint_valid_3d_disagrees"] == 2 * 4
 
 
 def test_edge_cases_are_counted(sample, table, out):
@@ -149,7 +171,7 @@ def test_bad_input(sample, tmp_path, cli):
     calib["calibration"][seq]["extrinsics"][key][cam] = [[1, 2, 3]]
     calib_path.write_text(json.dumps(calib))
     result = cli("convert", "assemblyhands", root, tmp_path / "a")
-    assert result.exit_code == 2 and "expected a 3x4 matrix" in result.stderr and str(calib_path) in result.stderr
+    assert result.exit_code == 2 and "expected shape (3, 4), got (1, 3)" in result.stderr and str(calib_path) in result.stderr
     result = cli("convert", "assemblyhands", root, tmp_path / "b", "--on-error", "skip")
     assert result.exit_code == 1
     assert read_manifest(tmp_path / "b")["errors"][0]["item"] == f"{seq} extrinsics {key} {cam}"
@@ -160,8 +182,9 @@ def test_bad_input(sample, tmp_path, cli):
     ego_path.write_text(json.dumps(ego))
     result = cli("convert", "assemblyhands", root, tmp_path / "d", "--on-error", "skip")
     reasons = sorted(e["reason"] for e in read_manifest(tmp_path / "d")["errors"])
-    assert result.exit_code == 1 and reasons[0].startswith("bbox is not [x0, y0, x1, y1]")
-    assert reasons[-1].startswith("joint_valid is not 42 numbers")
+    assert result.exit_code == 1 and reasons == [
+        "its annotation: bbox.right: expected [x0, y0, x1, y1] or null, got [1, 2, 3]",
+        "its annotation: joint_valid: expected shape (42,) or (42, 1), got (21,)"]
     ego_path.write_text(json.dumps(ego)[:-50])
     result = cli("convert", "assemblyhands", root, tmp_path / "e")
     assert result.exit_code == 2 and "ego_data_v1-1.json: malformed JSON" in result.stderr

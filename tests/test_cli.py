@@ -9,7 +9,7 @@ def test_demo(tmp_path, cli):
     result = cli("demo", tmp_path / "demo", "--workers", "2")
     assert result.exit_code == 0, result.output
     assert "arctic_p2: 20 frames" in result.stdout and "arctic_p1: 160 frames" in result.stdout
-    assert "assemblyhands: 32 frames" in result.stdout and "visor: 9 frames" in result.stdout
+    assert "assemblyhands: 32 frames" in result.stdout and "visor: 11 frames" in result.stdout
     assert result.stdout.count("validate: ok") == 4
     for name in ("arctic_p2", "arctic_p1", "assemblyhands", "visor"):
         assert read_manifest(tmp_path / "demo" / name)["errors"] == []

@@ -66,6 +66,8 @@ def test_masks_match_an_independent_rasterisation(sample, out):
         ("P01_01_frame_0000000305.jpg", "right"): [("right hand",), ("oven glove",)],  # typo 'rigth hand'
         ("P01_01_frame_0000000388.jpg", "right"): [("right hand",)],  # glove without on_which_hand: not merged
         ("P01_01_frame_0000000451.jpg", "right"): [("glove",)],  # the glove stands for the unannotated hand
+        ("P01_01_frame_0000000530.jpg", "left"): [("left hand",)],  # lists the hand, not in contact: not merged
+        ("P01_01_frame_0000000602.jpg", "left"): [("oven glove",)],  # on both hands, none annotated: one, the left
     }
     for (name, side), parts in cases.items():
         polygons = [p for (part,) in parts for p in entity(sample, name, part)["segments"]]
@@ -90,11 +92,14 @@ def test_contact_and_gloves(sample, out):
     assert row(212)["right_contact"] == "inconclusive"  # none-of-the-above
     assert (row(305)["left_contact"], row(305)["right_contact"]) == ("none", "none")  # glove-not-in-contact
     assert meta(305)["right"]["glove_ids"] == meta(305)["left"]["glove_ids"] != []
-    assert row(388)["right_contact"] == "object" and meta(388)["right"]["contact_class"] == "glove:right"
+    assert row(388)["right_contact"] == "object" and meta(388)["right"]["contact_class"] == "glove"
     assert row(388)["left_contact"] == "inconclusive"
     assert row(451)["right_valid"] and meta(451)["right"]["entity_id"] is None  # glove-only hand
     assert row(451)["right_contact"] == "object" and meta(451)["right"]["contact_name"] == "pan"
     assert row(451)["left_contact"] == "inconclusive"  # None
+    assert row(530)["left_contact"] == "none" and meta(530)["left"]["glove_ids"] == []
+    assert row(530)["right_contact"] == "object" and meta(530)["right"]["contact_name"] == "rubber glove"
+    assert row(602)["left_valid"] and not row(602)["right_valid"] and row(602)["left_contact"] == "none"
     assert meta(140)["subsequence"] == "P01_01_seq_00000"
     assert read_manifest(out)["counts"]["skipped"]["polygon_under_3_points"] == 6  # 2 per copy of frame 140
 

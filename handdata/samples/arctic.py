@@ -31,7 +31,8 @@ EGO_SIZE = (2800, 2000)  # (w, h) ARCTIC's egocentric frames
 ALLO_SIZE = (1280, 960)  # (w, h) sample allocentric size (the real one is read from misc.json)
 NUM_VIEWS = 9  # 0 ego, 1-8 allocentric; point arrays add slot 9 (distorted ego)
 EGO_DIST = np.array([-0.28, 0.09, 0.0006, -0.0004, -0.012, 0.0, 0.0, 0.0])  # k1 k2 p1 p2 k3 k4 k5 k6
-IMGNAME_PREFIXES = ("./arctic_data/data/images", "./data/arctic_data/data/images")  # both seen (UNVERIFIED)
+# imgname prefixes: build_split's, the downloaded files' (UNVERIFIED), and the released p1_val's
+IMGNAME_PREFIXES = ("./arctic_data/data/images", "./data/arctic_data/data/images", "./arctic_data/images")
 
 
 @dataclass
@@ -244,6 +245,7 @@ def write_arctic_sample(root: str | Path, *, num_frames: int = 36, splits: dict[
     quality = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
     written: set[str] = set()
     for protocol in protocols:
+        written_sequences = 0
         views = [0] if protocol == "p2" else list(range(1, 9))
         for split, seqs in splits.items():
             if split == "test":  # the test GT is hidden in the real release
@@ -252,7 +254,8 @@ def write_arctic_sample(root: str | Path, *, num_frames: int = 36, splits: dict[
             for k, seq in enumerate(seqs):
                 sid = seq.split("/")[0]
                 T = sample.sequences[seq]["params"]["pose_r"].shape[0]
-                prefix = IMGNAME_PREFIXES[k % 2]
+                prefix = IMGNAME_PREFIXES[written_sequences % len(IMGNAME_PREFIXES)]  # each form in turn
+                written_sequences += 1
                 for number in range(10, T - 10):  # split.py::glob_fnames
                     for view in views:
                         imgnames.append(f"{prefix}/{seq}/{view}/{number:05d}.jpg")

@@ -5,7 +5,7 @@ Layout (formats/assemblyhands_egoexo4d_h2o.md §1.1-1.6):
   images/ego_images_rectified/{split}/<seq>/HMC_<serial>_mono10bit/<frame:06d>.jpg
 Both headsets (HMC_2117* and HMC_8434* cameras) appear, 4 cameras each; frame keys step by 2 on the 60 fps grid
 (one sequence on odd numbers); one frame lacks one camera's extrinsics; one frame is missing from joint_3d; one
-hand has partly invalid joints; one box is null; the two sequences store 3D joint_valid as (42,) and (42, 1),
+hand has partly invalid joints; one box is null; in one frame the 3D file's joint_valid disagrees with ego_data's; the two sequences store 3D joint_valid as (42,) and (42, 1),
 and their JPEGs as 1-channel and 3-channel (both UNVERIFIED readings). Images show the projected skeleton.
 """
 
@@ -44,6 +44,7 @@ class AssemblyHandsSample:
     dropped_joint_3d: tuple[str, str] = ("", "")  # (seq, frame key) missing from joint_3d
     partial_validity: tuple[int, str] = (0, "")  # (image id, side) with some joints invalid
     null_box: tuple[int, str] = (0, "")  # (image id, side) whose box is null
+    valid_3d_disagrees: tuple = ("", "", [])  # (seq, frame key, joints) marked invalid in joint_3d only
 
 
 def _world_hands(t: float) -> np.ndarray:
@@ -88,6 +89,9 @@ def write_assemblyhands_sample(root: str | Path, split: str = "train", frames_pe
             t = 0.3 * f
             world = _world_hands(t)
             valid_3d = np.ones(42)
+            if seq == first_seq and f == 0:  # the 3D file's own flags disagree with ego_data's for two joints
+                valid_3d[[5, 6]] = 0
+                sample.valid_3d_disagrees = (seq, key, [5, 6])
             joint_3d[seq][key] = {"world_coord": world.round(3).tolist(),
                                   "joint_valid": (valid_3d[:, None] if nested_valid else valid_3d).tolist()}
             calib[seq]["extrinsics"][key] = {}

@@ -5,7 +5,8 @@ and rgb_frames/{split}/PXX/PXX_YY.zip (flat members) and/or the extracted PXX_YY
 PXX_YY_frame_NNNNNNNNNN.jpg, with each hand and object painted where its polygons are.
 The frames cover: a hand of two polygons plus an empty and a 2-point polygon; contact by id; a hand in a glove
 whose own contact decides; a glove on both hands with the `rigth hand` typo; a glove without `on_which_hand`;
-a glove whose hand is not annotated; not in contact, none-of-the-above, inconclusive and None; and, given
+a glove whose hand is not annotated; a glove listing a hand that is not in it; a glove on both hands, neither
+annotated; not in contact, none-of-the-above, inconclusive and None; and, given
 VISOR-HOS's correct.json, the frames it names with the entity ids it points to (written with the wrong contact,
 so that applying the fix shows).
 """
@@ -24,7 +25,7 @@ import numpy as np
 SPARSE = "GroundTruth-SparseAnnotations"
 SIZE = (1920, 1080)
 CLASS_IDS = {"left hand": 300, "right hand": 301, "knife": 4, "plate": 2, "pan": 5, "sponge": 9, "cup": 13,
-             "rubber glove": 60, "oven glove": 60, "glove": 304}
+             "rubber glove": 60, "oven glove": 60, "glove": 60}  # EPIC_100_noun_classes_v2.csv: 60 glove
 
 
 @dataclass
@@ -93,6 +94,18 @@ def _scenes(video: str) -> dict[int, list[dict]]:
         pan,
         _entity(video, f, "left hand", [_blob(500, 700, 100, 130)], in_contact_object=None),
     ]
+    f = 530  # a glove listing the left hand, which does not point at it: not merged; the right hand touches it
+    plate = _entity(video, f, "plate", [_blob(900, 300, 200, 80)])
+    glove = _entity(video, f, "rubber glove", [_blob(600, 500, 100, 80)], on_which_hand=["left hand"],
+                    in_contact_object=plate["id"])
+    scenes[f] = [
+        _entity(video, f, "left hand", [_blob(500, 750, 100, 120)], in_contact_object="hand-not-in-contact"),
+        glove, plate,
+        _entity(video, f, "right hand", [_blob(1300, 700, 110, 140)], in_contact_object=glove["id"]),
+    ]
+    f = 602  # a glove on both hands, neither annotated: it stands in for one hand, the left
+    scenes[f] = [_entity(video, f, "oven glove", [_blob(960, 650, 280, 120)], on_which_hand=["left hand", "right hand"],
+                         in_contact_object="glove-not-in-contact")]
     return scenes
 
 
