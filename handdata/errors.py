@@ -30,12 +30,22 @@ class HanddataError(Exception):
         parts = [p for p in (self.path, self.item) if p]
         return ": ".join(parts + [self.reason])
 
-    def __reduce__(self):  # keep the three fields across process boundaries
-        return (HanddataError, (self.path, self.item, self.reason))
+    def __reduce__(self):  # keep the class and its three fields across process boundaries
+        return (type(self), (self.path, self.item, self.reason))
 
     def record(self, unit: str | None) -> dict:
         """The manifest's `errors` entry."""
         return {"unit": unit, "file": self.path, "item": self.item, "reason": self.reason}
+
+
+class EnvironmentFailure(HanddataError):
+    """The machine, not the input: OUT cannot be written (disk full, read-only, permission). It stops a run under
+    any --on-error (every later unit would fail the same way); a rerun after fixing it resumes."""
+
+    @classmethod
+    def from_os_error(cls, exc: OSError, fallback: str | Path) -> "EnvironmentFailure":
+        return cls(exc.filename or fallback, None, f"cannot write ({exc.strerror or exc}); fix it and run the same "
+                   "command again to resume")
 
 
 class OnError(str, Enum):

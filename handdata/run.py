@@ -31,15 +31,16 @@ from tqdm import tqdm
 
 from handdata import __version__
 from handdata.converter import Unit
-from handdata.errors import Context, HanddataError, ImageMode, OnError
+from handdata.errors import Context, EnvironmentFailure, HanddataError, ImageMode, OnError
 from handdata.card import write_card
 from handdata.frames import assemble
 from handdata.options import SourceOptions
+from handdata.procs import die_with_parent
 from handdata.schema import SIDES, frame_schema
 from handdata.outdir import (OutputLock, OutState, clear, clear_work, inspect_out, unit_records,
                              write_run_file)
 from handdata.shards import (FILE_BYTES, FORMAT, MANIFEST, ROW_GROUP_BYTES, WORK_DIR, ShardInfo, ShardWriter,
-                             write_json_atomic)
+                             place_shards, write_json_atomic)
 
 log = logging.getLogger(__name__)
 
@@ -120,6 +121,7 @@ _progress_queue = None
 
 def _init_worker(progress_queue) -> None:
     global _progress_queue
+    die_with_parent()  # the fork server; it dies with the run (handdata._preload)
     _progress_queue = progress_queue
     logging.basicConfig(level=logging.WARNING)
 
@@ -150,6 +152,9 @@ def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> Un
     except HanddataError as exc:
         writer.abort()
         result.failure = exc
+    except OSError as exc:  # converters turn read errors into HanddataErrors: this is the output side
+        writer.abort()
+        result.failure = EnvironmentFailure.from_os_error(exc, job.out)
     except BaseException:
         writer.abort()
         raise
@@ -265,48 +270,53 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     except OSError as exc:
         raise HanddataError(out, None, f"cannot create the output folder ({exc.strerror})") from None
     with OutputLock(out):
-        done = _prepare_out(out, source_record, overwrite)
-        selection = _Selection(done, limit)
-        ctx = Context(on_error, images, scratch=out / WORK_DIR / "scratch", select=selection)
-        ctx.scratch.mkdir(parents=True, exist_ok=True)
-        started = time.perf_counter()
-        units = converter.units(root, options, ctx)
-        discovered = time.perf_counter()
-        write_run_file(out, source_record)  # only after a discovery that worked (a failed one locks no options)
-        units, todo = selection.apply(units)
-        log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
-        jobs = [_Job(source, u, on_error, images, out, row_group_bytes, file_bytes) for u in todo]
-        failures: list[dict] = []
-        bar = tqdm(total=sum(u.frames for u in todo) or None, unit="frame", desc=f"{source} units 0/{len(todo)}",
-                   disable=None if progress else True, dynamic_ncols=True)
-        finished = 0
         try:
-            for result in _execute(jobs, workers, bar.update):
-                finished += 1
-                bar.set_description(f"{source} units {finished}/{len(todo)}")
-                if result.failure is not None:
-                    if on_error is OnError.fail:
-                        raise result.failure
-                    failures.append(result.failure.record(result.unit))
-                    continue
-                record = result.record()
-                write_json_atomic(out / WORK_DIR / "units" / f"{result.unit}.json", record)
-                done[result.unit] = record
-        finally:
-            bar.close()
-        converted = time.perf_counter()
-        frames = sum(done[j.unit.id]["counts"]["frames"] for j in jobs if j.unit.id in done)
-        log.info("%s: discovery %.2f s; %d frames converted in %.2f s (%.0f frames/s, %d workers)", source,
-                 discovered - started, frames, converted - discovered, frames / max(converted - discovered, 1e-9),
-                 workers)
-        unit_ids = [u.id for u in units]
-        records = [done[uid] for uid in unit_ids if uid in done]
-        errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
-        errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
-        manifest = _manifest(source_record, records, errors, ctx.skipped)
-        write_card(out, manifest, converter)
-        write_json_atomic(out / MANIFEST, manifest)
-        clear_work(out)
+            done = _prepare_out(out, source_record, overwrite)
+            selection = _Selection(done, limit)
+            ctx = Context(on_error, images, scratch=out / WORK_DIR / "scratch", select=selection)
+            ctx.scratch.mkdir(parents=True, exist_ok=True)
+            started = time.perf_counter()
+            units = converter.units(root, options, ctx)
+            discovered = time.perf_counter()
+            write_run_file(out, source_record)  # only after a discovery that worked (a failed one locks no options)
+            units, todo = selection.apply(units)
+            log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
+            jobs = [_Job(source, u, on_error, images, out, row_group_bytes, file_bytes) for u in todo]
+            failures: list[dict] = []
+            bar = tqdm(total=sum(u.frames for u in todo) or None, unit="frame", desc=f"{source} units 0/{len(todo)}",
+                       disable=None if progress else True, dynamic_ncols=True)
+            finished = 0
+            try:
+                for result in _execute(jobs, workers, bar.update):
+                    finished += 1
+                    bar.set_description(f"{source} units {finished}/{len(todo)}")
+                    if result.failure is not None:
+                        if on_error is OnError.fail or isinstance(result.failure, EnvironmentFailure):
+                            raise result.failure
+                        failures.append(result.failure.record(result.unit))
+                        continue
+                    place_shards(out, result.shards)  # here, under the lock: a worker never places a file
+                    record = result.record()
+                    write_json_atomic(out / WORK_DIR / "units" / f"{result.unit}.json", record)
+                    done[result.unit] = record
+            finally:
+                bar.close()
+            converted = time.perf_counter()
+            frames = sum(done[j.unit.id]["counts"]["frames"] for j in jobs if j.unit.id in done)
+            log.info("%s: discovery %.2f s; %d frames converted in %.2f s (%.0f frames/s, %d workers)", source,
+                     discovered - started, frames, converted - discovered, frames / max(converted - discovered, 1e-9),
+                     workers)
+            unit_ids = [u.id for u in units]
+            records = [done[uid] for uid in unit_ids if uid in done]
+            errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
+            errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
+            manifest = _manifest(source_record, records, errors, ctx.skipped)
+            write_card(out, manifest, converter)
+            write_json_atomic(out / MANIFEST, manifest)
+            clear_work(out)
+        except OSError as exc:  # reading errors are HanddataErrors by now: this is writing OUT
+            raise EnvironmentFailure.from_os_error(exc, out) from None
+
     shutil.rmtree(out / WORK_DIR, ignore_errors=True)
     log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
              len(manifest["shards"]), len(errors))

@@ -172,12 +172,11 @@ class ShardWriter:
         self._writer, self._file, self._file_rows, self._group_rows = None, None, 0, []
 
     def close(self) -> list[ShardInfo]:
-        """Flush, then move every finished file into place (os.replace: atomic on one file system)."""
+        """Flush and finish every file under OUT/_work/tmp; `place_shards` (by the process holding the lock) moves
+        them into place."""
         self._flush_row_groups(final=True)
         if self._writer is not None:
             self._finish_file()
-        for tmp, shard in zip(self._tmp_paths, self.shards):
-            os.replace(tmp, self.out / shard.path)
         return self.shards
 
     def abort(self) -> None:
@@ -186,6 +185,12 @@ class ShardWriter:
             self._file.close()
         for tmp in self._tmp_paths:
             tmp.unlink(missing_ok=True)
+
+
+def place_shards(out: Path, shards: list[ShardInfo]) -> None:
+    """Move a unit's finished files from OUT/_work/tmp into place (os.replace: atomic on one file system)."""
+    for shard in shards:
+        os.replace(out / WORK_DIR / "tmp" / Path(shard.path).name, out / shard.path)
 
 
 def sha256_file(path: Path) -> str:
