@@ -260,15 +260,14 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
     source_record = {"dataset": converter.DATASET, "root": str(root.resolve()),
                      "options": options.record(), "images": images.value, "limit": limit}
-    out.mkdir(parents=True, exist_ok=True)
-    if workers > 1:  # the fork server imports handdata while discovery runs
-        worker_context()
-        multiprocessing.forkserver.ensure_running()
     inspect_out(out)  # a folder that is not ours is refused before anything in it changes
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise HanddataError(out, None, f"cannot create the output folder ({exc.strerror})") from None
+    if workers > 1:  # the fork server imports handdata while discovery runs
+        worker_context()
+        multiprocessing.forkserver.ensure_running()
     with OutputLock(out):
         try:
             done = _prepare_out(out, source_record, overwrite)

@@ -41,6 +41,10 @@ def _assemblyhands(root):
 def _visor(root):
     from handdata.samples.visor import write_visor_sample
 
+    if not (REAL / "visor" / "correct.json").is_file():
+        import pytest
+
+        pytest.skip(f"VISOR-HOS's correct.json is not here (HANDDATA_REAL={REAL}); CI sets it")
     corrections = json.loads((REAL / "visor" / "correct.json").read_text())
     return write_visor_sample(root, corrections=corrections)
 

@@ -51,17 +51,40 @@ def test_remap_is_a_permutation_that_keeps_the_tree(name):
     assert mapped_edges == source_edges
 
 
+# formats/joints.md, written out as the documents list the joints (anatomical names, not handdata's):
+DOC_MANO21 = ["wrist", "index MCP", "index PIP", "index DIP", "middle MCP", "middle PIP", "middle DIP", "pinky MCP",
+              "pinky PIP", "pinky DIP", "ring MCP", "ring PIP", "ring DIP", "thumb CMC", "thumb MCP", "thumb IP",
+              "thumb tip", "index tip", "middle tip", "ring tip", "pinky tip"]
+# AssemblyHands per hand: "0 thumb tip, 1 thumb IP, 2 thumb MCP, 3 thumb CMC, 4 index tip, 5 DIP, 6 PIP, 7 MCP,
+# 8-11 middle tip->MCP, 12-15 ring tip->MCP, 16-19 pinky tip->MCP, 20 wrist"
+DOC_ASSEMBLYHANDS_NAMES = ["thumb tip", "thumb IP", "thumb MCP", "thumb CMC"] + [
+    f"{finger} {joint}" for finger in ("index", "middle", "ring", "pinky") for joint in ("tip", "DIP", "PIP", "MCP")
+] + ["wrist"]
+# OpenPose / Ego-Exo4D / H2O: "0 wrist, 1-4 thumb CMC->tip, 5-8 index MCP->tip, 9-12 middle, 13-16 ring, 17-20 pinky"
+DOC_OPENPOSE_NAMES = ["wrist", "thumb CMC", "thumb MCP", "thumb IP", "thumb tip"] + [
+    f"{finger} {joint}" for finger in ("index", "middle", "ring", "pinky") for joint in ("MCP", "PIP", "DIP", "tip")]
+DOCUMENTED = {"interhand": DOC_ASSEMBLYHANDS_NAMES, "openpose": DOC_OPENPOSE_NAMES}
+
+
+@pytest.mark.parametrize("name", sorted(DOCUMENTED))
+def test_remaps_follow_the_documented_joint_lists(name):
+    """MAP[i] = where the source stores the joint that mano21 has at i, both by the documents' own names."""
+    source = DOCUMENTED[name]
+    assert sorted(source) == sorted(DOC_MANO21)
+    expected = [source.index(joint) for joint in DOC_MANO21]
+    assert REMAPS[name][1].tolist() == expected
+
+
 @settings(max_examples=50, deadline=None)
 @given(hand=arrays(np.float64, (21, 3), elements=st.floats(-1, 1)), name=st.sampled_from(sorted(REMAPS)))
 def test_remap_keeps_bone_lengths(hand, name):
-    order, index = REMAPS[name]
-    canonical = hand  # a hand in mano21 order ...
-    source = np.empty_like(canonical)
-    for i, joint_name in enumerate(order):  # ... written out in the source's order by name
-        source[i] = canonical[joints.MANO21_NAMES.index(joint_name)]
-    remapped = joints.remap(source, index)
-    np.testing.assert_array_equal(remapped, canonical)
-    np.testing.assert_allclose(joints.bone_lengths(remapped), joints.bone_lengths(canonical))
+    """A hand written out in the source's documented order comes back as the same mano21 hand."""
+    source = np.empty_like(hand)
+    for i, joint in enumerate(DOCUMENTED[name]):
+        source[i] = hand[DOC_MANO21.index(joint)]
+    remapped = joints.remap(source, REMAPS[name][1])
+    np.testing.assert_array_equal(remapped, hand)
+    np.testing.assert_allclose(joints.bone_lengths(remapped), joints.bone_lengths(hand))
 
 
 def test_remap_handles_batches_and_rejects_wrong_counts():

@@ -88,6 +88,8 @@ def test_sigkill_of_the_cli_then_rerun(arctic_sample, tmp_path):
         time.sleep(0.002)
     os.killpg(proc.pid, signal.SIGKILL)  # the CLI and its pool workers, mid-run
     proc.wait()
+    assert proc.returncode == -signal.SIGKILL and not (out / "manifest.json").exists()  # the kill landed mid-run
+    assert (out / "_work").is_dir()
     for path in (out / "shards").glob("*.parquet"):  # whatever is visible is a whole file
         assert pq.ParquetFile(path).metadata.num_rows == 48
     rerun = subprocess.run(command(out), capture_output=True, text=True)
