@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import os
 import struct
+import tempfile
 import zipfile
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -311,3 +313,34 @@ def decode(data: bytes, reduce: int = 1, color: bool = True) -> np.ndarray | Non
     if (reduce, color) not in flags:
         raise ValueError(f"reduce must be 1, 2, 4 or 8, got {reduce}")
     return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags[(reduce, color)])
+
+
+@contextmanager
+def _captured_stderr():
+    """What C libraries write to file descriptor 2 meanwhile (libjpeg reports corrupt scan data only as a
+    warning there; OpenCV then returns the image anyway). A file, not a pipe: a long report cannot block."""
+    sink = tempfile.TemporaryFile()
+    saved = os.dup(2)
+    os.dup2(sink.fileno(), 2)
+    lines: list[str] = []
+    try:
+        yield lines
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        sink.seek(0)
+        lines.extend(sink.read().decode("utf-8", "replace").splitlines())
+        sink.close()
+
+
+def decode_strict(data: bytes, where: str | Path, reduce: int = 1) -> np.ndarray:
+    """decode(), but any warning the decoder prints (corrupt JPEG data, a premature end, a bad PNG chunk) is an
+    error: HanddataError naming `where` and the decoder's first line."""
+    info = probe(data, where)
+    with _captured_stderr() as messages:
+        pixels = decode(data, reduce=reduce if info.format == "jpeg" else 1, color=False)
+    if pixels is None:
+        raise HanddataError(where, None, f"{info.format.upper()} does not decode")
+    if messages:
+        raise HanddataError(where, None, f"corrupt {info.format.upper()} data ({messages[0].strip()})")
+    return pixels

@@ -3,6 +3,7 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from handdata.errors import HanddataError
 from handdata.media import decode, probe, probe_file, read_image
@@ -83,3 +84,51 @@ def test_real_detector_masks_are_pngs(real_dir):
         info = probe_file(path)
         decoded = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         assert info.format == "png" and (info.height, info.width) == decoded.shape[:2]
+
+
+def _with_exif_thumbnail(main: bytes, thumbnail: bytes) -> bytes:
+    """A camera-style JPEG: SOI, an APP1 Exif segment holding a TIFF header and a whole thumbnail JPEG (with its
+    own SOF, which a naive scan for FFC0 would take for the image's), then the main image's segments."""
+    import struct
+
+    tiff = b"II*\x00" + struct.pack("<I", 8) + struct.pack("<H", 0) + struct.pack("<I", 0)
+    payload = b"Exif\x00\x00" + tiff + thumbnail
+    return main[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + main[2:]
+
+
+def test_a_camera_jpeg_with_an_exif_thumbnail_gives_the_main_size():
+    data = _with_exif_thumbnail(_jpeg(640, 480), _jpeg(160, 120))
+    assert cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR).shape == (480, 640, 3)  # a valid file
+    info = probe(data, "camera.jpg")
+    assert (info.width, info.height) == (640, 480)
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data(), kind=st.sampled_from(["jpeg", "progressive", "png", "exif"]))
+def test_the_header_reader_never_fails_on_damaged_headers(data, kind):
+    """Truncated or mutated headers: probe gives a size within bounds or a HanddataError, nothing else."""
+    from handdata.media import MAX_PIXELS
+
+    original = {"jpeg": lambda: _jpeg(64, 48), "progressive": lambda: _jpeg(64, 48, True),
+                "png": lambda: cv2.imencode(".png", np.zeros((7, 9, 3), np.uint8))[1].tobytes(),
+                "exif": lambda: _with_exif_thumbnail(_jpeg(64, 48), _jpeg(16, 12))}[kind]()
+    damaged = bytearray(original[: data.draw(st.integers(0, min(len(original), 700)))]) \
+        if data.draw(st.booleans()) else bytearray(original)
+    for _ in range(data.draw(st.integers(0, 6))):
+        if damaged:
+            damaged[data.draw(st.integers(0, min(len(damaged), 400) - 1))] = data.draw(st.integers(0, 255))
+    try:
+        info = probe(bytes(damaged), "damaged")
+    except HanddataError as exc:
+        assert str(exc).startswith("damaged: ")
+        return
+    assert 0 < info.width * info.height <= MAX_PIXELS
+
+
+def test_a_header_claiming_a_huge_image_is_refused():
+    import struct
+
+    png = bytearray(cv2.imencode(".png", np.zeros((7, 9, 3), np.uint8))[1].tobytes())
+    struct.pack_into(">II", png, 16, 100_000, 100_000)
+    with pytest.raises(HanddataError, match="claims 100000x100000 pixels"):
+        probe(bytes(png), "huge.png")

@@ -3,10 +3,15 @@
 import json
 import shutil
 
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from handdata.converters.arctic import Options
 from handdata.run import convert
+from handdata.schema import frame_schema
+from handdata.shards import sha256_file, writer_options
 from handdata.validate import validate
 
 
@@ -43,7 +48,7 @@ def test_manifest_counts_and_duplicate_rows_are_caught(dataset):
     (dataset / "manifest.json").write_text(json.dumps(manifest))
     problems = validate(dataset, workers=1).problems
     assert any("duplicate sample_id arctic/s01/box_grab_01/0/10" in p for p in problems)
-    assert any("counts.frames is 12, the shards hold 18 rows" in p for p in problems)
+    assert any("counts frames 12 != 18" in p for p in problems)
 
 
 def test_a_broken_referenced_image_is_caught(arctic_copy, tmp_path):
@@ -69,3 +74,141 @@ def test_info(dataset, cli):
     assert "12 frames in 2 shards" in result.stdout
     summary = json.loads(cli("info", dataset, "--json").stdout)
     assert summary["rows"] == 12 and summary["counts"]["right"]["valid"] == summary["counts"]["right"]["with_3d"]
+
+
+def _rewrite(dataset, change, schema=None):
+    """Apply `change(table) -> table` to the first shard, then seal the manifest again (size, sha256), so that
+    only the check aimed at the change can notice it."""
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    entry = manifest["shards"][0]
+    path = dataset / entry["path"]
+    table = change(pq.read_table(path))
+    schema = schema or table.schema
+    with pq.ParquetWriter(path, schema, **writer_options(schema)) as writer:
+        writer.write_table(table, row_group_size=table.num_rows)
+    entry.update(bytes=path.stat().st_size, sha256=sha256_file(path), row_groups=[table.num_rows])
+    (dataset / "manifest.json").write_text(json.dumps(manifest))
+    return manifest
+
+
+def _set(table, name, values):
+    i = table.schema.get_field_index(name)
+    return table.set_column(i, table.schema.field(i), pa.array(values, type=table.schema.field(i).type))
+
+
+def _only(dataset, fragment):
+    problems = validate(dataset, workers=1).problems
+    assert len(problems) == 1 and fragment in problems[0], problems
+    return problems[0]
+
+
+def test_schema_mismatch(dataset):
+    _rewrite(dataset, lambda t: t.drop_columns(["right_contact"]))
+    problems = validate(dataset, workers=1).problems  # the shard is not read further: its rows are not counted
+    assert "schema differs from frame v1 in ['right_contact']" in problems[0] and "counts frames" in problems[1]
+
+
+def test_missing_huggingface_metadata(dataset):
+    _rewrite(dataset, lambda t: t.replace_schema_metadata(None))
+    _only(dataset, "no huggingface features metadata")
+
+
+def test_row_count_and_row_groups_against_the_manifest(dataset):
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    manifest["shards"][0]["row_groups"] = [1, 5]
+    (dataset / "manifest.json").write_text(json.dumps(manifest))
+    _only(dataset, "row groups of [6] rows, manifest says [1, 5]")
+    manifest["shards"][0]["rows"] = 7
+    manifest["shards"][0]["row_groups"] = [6]
+    (dataset / "manifest.json").write_text(json.dumps(manifest))
+    _only(dataset, "6 rows, manifest says 7")
+
+
+def test_a_corrupt_scan_that_libjpeg_only_warns_about(dataset):
+    def corrupt(table):
+        images = table.column("image").to_pylist()
+        data = bytearray(images[2]["bytes"])
+        data[len(data) // 2 : len(data) // 2 + 64] = b"\x55" * 64
+        images[2]["bytes"] = bytes(data)
+        return _set(table, "image", images)
+
+    _rewrite(dataset, corrupt)
+    assert "corrupt JPEG data" in _only(dataset, "arctic/s01/box_grab_01/0/12")
+
+
+def test_an_image_that_does_not_decode(dataset):
+    def garbage(table):
+        images = table.column("image").to_pylist()
+        images[0]["bytes"] = images[0]["bytes"][:200] + b"\x00" * 500 + b"\xff\xd9"
+        return _set(table, "image", images)
+
+    _rewrite(dataset, garbage)
+    _only(dataset, "row arctic/s01/box_grab_01/0/10")
+
+
+def test_an_image_of_another_size_than_its_columns(dataset):
+    _rewrite(dataset, lambda t: _set(t, "image_width", [840] * 5 + [640]))
+    _only(dataset, "columns say 640x600")
+
+
+def test_non_finite_joints_where_valid(dataset):
+    def nan_joint(table):
+        joints = np.array(table.column("left_joints_3d").to_pylist(), dtype=np.float32)
+        valid = np.array(table.column("left_joints_valid").to_pylist())
+        row = int(np.flatnonzero(valid.all(1))[0])
+        joints[row, 3] = np.nan
+        return _set(table, "left_joints_3d", joints.tolist())
+
+    _rewrite(dataset, nan_joint)
+    _only(dataset, "left joints not finite where valid")
+
+
+def test_a_box_out_of_order(dataset):
+    def flip(table):
+        boxes = table.column("right_bbox").to_pylist()
+        row = next(i for i, b in enumerate(boxes) if b is not None)
+        x0, y0, x1, y1 = boxes[row]
+        boxes[row] = [x1, y0, x0, y1]
+        return _set(table, "right_bbox", boxes)
+
+    _rewrite(dataset, flip)
+    _only(dataset, "right_bbox is not x0 <= x1, y0 <= y1")
+
+
+def test_meta_that_is_not_a_json_object(dataset):
+    _rewrite(dataset, lambda t: _set(t, "meta", ["[1, 2]"] + t.column("meta").to_pylist()[1:]))
+    _only(dataset, "meta is not a JSON object")
+
+
+def test_a_null_in_a_required_column(dataset):
+    _rewrite(dataset, lambda t: _set(t, "camera", [None] + t.column("camera").to_pylist()[1:]),
+             schema=frame_schema().arrow)
+    _only(dataset, "1 null value(s) in required column camera")
+
+
+def test_counts_recomputed_from_the_rows(dataset):
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    manifest["counts"]["left"]["valid"] += 1
+    (dataset / "manifest.json").write_text(json.dumps(manifest))
+    _only(dataset, "left.valid")
+
+
+def test_a_file_the_manifest_does_not_list(dataset):
+    shutil.copy(next((dataset / "shards").iterdir()), dataset / "shards" / "stray.parquet")
+    _only(dataset, "stray.parquet: not listed in the manifest")
+
+
+def test_a_shard_of_another_size(dataset):
+    path = next((dataset / "shards").iterdir())
+    path.write_bytes(path.read_bytes() + b"\0")
+    assert "bytes, manifest says" in validate(dataset, workers=1).problems[0]
+
+
+@pytest.mark.parametrize("key", ["shards", "counts", "source"])
+def test_a_manifest_missing_keys_is_exit_2(dataset, cli, key):
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    del manifest[key]
+    (dataset / "manifest.json").write_text(json.dumps(manifest))
+    for command in ("validate", "info"):
+        result = cli(command, dataset)
+        assert result.exit_code == 2 and f"{key}: missing" in result.stderr and "Traceback" not in result.output
