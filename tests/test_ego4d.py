@@ -13,6 +13,7 @@ import pytest
 import handdata
 
 from handdata.converters.ego4d import Options
+from handdata.errors import HanddataError
 from handdata.run import convert
 from handdata.samples.ego4d import write_ego4d_sample
 from handdata.shards import read_manifest
@@ -148,3 +149,23 @@ def test_export_images(sample, tmp_path, cli):
         assert name.count(".") == 1 and name.endswith(".jpg") and "/" not in name  # Hands23 cuts at the first dot
         assert ids[name] == row["sample_id"]
         assert (tmp_path / "exported" / name).read_bytes() == row["image"]["bytes"]
+
+
+def test_export_names_are_unique_and_stable():
+    from handdata.export import export_names
+
+    ids = ["visor/P01_01/0/140", "visor__P01_01__0__140", "visor/P01_01/0/141"]
+    names = export_names(ids)
+    assert names["visor/P01_01/0/140"] == "visor__P01_01__0__140"  # readable when it is unique
+    assert names["visor__P01_01__0__140"].startswith("visor__P01_01__0__140-")  # the second gets a hash
+    assert len(set(names.values())) == 3 and export_names(ids) == names and all("." not in n for n in names.values())
+    with pytest.raises(HanddataError, match="an empty sample_id"):
+        export_names(["a", ""])
+
+
+def test_export_images_refuses_a_file_for_a_folder(sample, tmp_path, cli):
+    out = tmp_path / "out"
+    convert("ego4d", sample.root, out, Options(scenarios=("Car mechanic",), every=1.0), workers=1)
+    (tmp_path / "file").write_text("x")
+    result = cli("export-images", out, tmp_path / "file")
+    assert result.exit_code == 2 and "is a file, not a folder" in result.stderr

@@ -212,3 +212,23 @@ def test_a_manifest_missing_keys_is_exit_2(dataset, cli, key):
     for command in ("validate", "info"):
         result = cli(command, dataset)
         assert result.exit_code == 2 and f"{key}: missing" in result.stderr and "Traceback" not in result.output
+
+
+def test_a_referenced_path_leaving_the_root_is_refused_everywhere(arctic_sample, tmp_path, cli):
+    import handdata
+    from handdata.errors import HanddataError
+
+    out = tmp_path / "ref"
+    convert("arctic", arctic_sample.root, out, workers=1, images="reference")
+
+    def escape(table):
+        images = table.column("image").to_pylist()
+        images[0]["path"] = "../../../../etc/hostname"
+        return _set(table, "image", images)
+
+    _rewrite(out, escape)
+    _only(out, "path '../../../../etc/hostname' leaves the dataset root")
+    result = cli("export-images", out, tmp_path / "exported")
+    assert result.exit_code == 2 and "leaves the dataset root" in result.stderr
+    with pytest.raises(HanddataError, match="leaves the dataset root"):
+        handdata.open(out)[0]
