@@ -169,3 +169,30 @@ def test_export_images_refuses_a_file_for_a_folder(sample, tmp_path, cli):
     (tmp_path / "file").write_text("x")
     result = cli("export-images", out, tmp_path / "file")
     assert result.exit_code == 2 and "is a file, not a folder" in result.stderr
+
+
+@pytest.mark.parametrize("codec", ["vp9", "h264"])
+def test_every_requested_frame_is_the_frame_at_that_index(codec, tmp_path):
+    """Canonical Ego4D videos are VP9 with key frames far apart (and hidden alt-ref frames); H.264 adds B-frames and
+    a non-zero start time. Each stored frame must carry its own index, also after a seek across a long gap."""
+    import av
+
+    from handdata.samples.ego4d import read_barcode
+
+    root = tmp_path / "v2"
+    sample = write_ego4d_sample(root, codec=codec, videos=[(["Cooking"], (320, 240), 600, 600, (320, 240), [])])
+    uid = sample.videos[0]["video_uid"]
+    with av.open(str(root / "full_scale" / f"{uid}.mp4")) as container:
+        stream = container.streams.video[0]
+        keys = [p.pts for p in container.demux(stream) if p.is_keyframe and p.pts is not None]
+        start = stream.start_time
+    assert len(keys) <= 3  # key frames 240 apart: most requested frames need decoding from far back
+    assert (start > 0) == (codec == "h264")
+    wanted = [0, 1, 2, 5, 100, 101, 250, 251, 479, 480, 481, 599]
+    (tmp_path / "frames.csv").write_text("video_uid,frame\n" + "".join(f"{uid},{f}\n" for f in reversed(wanted)))
+    out = tmp_path / "out"
+    convert("ego4d", root, out, Options(frames=tmp_path / "frames.csv"), workers=1)
+    ds = handdata.open(out)
+    assert [ds[i]["frame"] for i in range(len(ds))] == wanted
+    for i in range(len(ds)):
+        assert read_barcode(ds[i]["image"]) == ds[i]["frame"]
