@@ -57,13 +57,14 @@ SIDE_JOINTS = {"right": slice(0, 21), "left": slice(21, 42)}
 MM_PER_M = 1000.0
 NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"  # a sequence or camera name: one plain path component
 # What the three annotation files hold (the fields read; others are ignored). formats/assemblyhands_egoexo4d_h2o.md §1
-BOX = Optional(AnyOf((Choice(("None",)), Array(((4,),))), "[x0, y0, x1, y1] or null"))  # x0, y0, x1, y1 px; null or "None": side absent
+BOX = Optional(AnyOf((Choice(("None",)), Array(((4,),), min=-1e6, max=1e6)), "[x0, y0, x1, y1] or null"))  # x0, y0, x1, y1 px; null or "None": side absent
 IMAGE = Record(id=Int(), file_name=Str(), seq_name=Str(NAME), camera=Str(NAME), frame_idx=Int(0, MAX_FRAME),
                width=Optional(Int(1, 100_000)), height=Optional(Int(1, 100_000)))
 ANNOTATION = Record(image_id=Int(), joint_valid=Array(((NUM_JOINTS,), (NUM_JOINTS, 1))), bbox=Record(right=BOX, left=BOX))
-JOINTS_3D = Record(world_coord=Array(((NUM_JOINTS, 3),)), joint_valid=Optional(Array(((NUM_JOINTS,), (NUM_JOINTS, 1)))))
-INTRINSICS = Array(((3, 3),))
-EXTRINSICS = Array(((3, 4),))  # world -> camera, mm
+JOINTS_3D = Record(world_coord=Array(((NUM_JOINTS, 3),), min=-1e7, max=1e7),  # mm: within 10 km of the origin
+                   joint_valid=Optional(Array(((NUM_JOINTS,), (NUM_JOINTS, 1)))))
+INTRINSICS = Array(((3, 3),), min=-1e6, max=1e6)
+EXTRINSICS = Array(((3, 4),), min=-1e7, max=1e7)  # world -> camera, mm
 
 
 class Split(str, Enum):

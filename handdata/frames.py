@@ -252,9 +252,15 @@ def _meta(frames: Frames, rows: np.ndarray, infos: list[ImageInfo]) -> list[str]
     return out
 
 
+def _float32(values) -> np.ndarray:
+    """As stored: float32, where a value past its range becomes infinite (and so fails the finite checks)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.asarray(values, dtype=np.float64).astype(np.float32)
+
+
 def _rows_or_null(values: np.ndarray, rows: np.ndarray) -> list:
     """Rows of an (N, ...) float array as float32 arrays; a row that is all NaN becomes null."""
-    values = np.asarray(values)[rows]
+    values = _float32(np.asarray(values)[rows])
     given = ~np.isnan(values.reshape(len(rows), -1)).all(1)
     if given.all():
         return values.astype(np.float32)
@@ -271,15 +277,15 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
     valid = np.asarray(hand.valid, dtype=bool)[rows]
     joints_2d = (np.full((n, NUM_JOINTS, 2), np.nan) if hand.joints_2d is None
                  else np.asarray(hand.joints_2d, dtype=np.float64)[rows])
+    stored_2d = _float32(joints_2d)
     joints_valid = (np.zeros((n, NUM_JOINTS), bool) if hand.joints_valid is None
                     else np.asarray(hand.joints_valid, dtype=bool)[rows])
-    bad = (joints_valid & ~np.isfinite(joints_2d).all(-1)).any(-1)
-    columns: dict[str, object] = {"valid": valid, "joints_2d": joints_2d.astype(np.float32),
-                                  "joints_valid": joints_valid}
+    bad = (joints_valid & ~np.isfinite(stored_2d).all(-1)).any(-1)
+    columns: dict[str, object] = {"valid": valid, "joints_2d": stored_2d, "joints_valid": joints_valid}
     if hand.joints_3d is not None:
         joints_3d = np.asarray(hand.joints_3d, dtype=np.float64)[rows]
         has_3d = ~np.isnan(joints_3d).all((1, 2))
-        bad |= has_3d & (joints_valid & ~np.isfinite(joints_3d).all(-1)).any(-1)
+        bad |= has_3d & (joints_valid & ~np.isfinite(_float32(joints_3d)).all(-1)).any(-1)
         columns["joints_3d"] = _rows_or_null(joints_3d, np.arange(n))
     problems = {int(k): "joints marked valid are not finite" for k in np.flatnonzero(bad)}
     rles = _masks(hand.mask, rows, infos, ctx, problems) if hand.mask is not None else None
@@ -319,10 +325,10 @@ def _boxes(source: np.ndarray | None, rles: list | None, joints_2d: np.ndarray, 
     n = len(rows)
     boxes: list = [None] * n
     if source is not None:
-        src = np.asarray(source, dtype=np.float64)[rows]
+        src = _float32(np.asarray(source, dtype=np.float64)[rows])
         for k in range(n):
             if np.isfinite(src[k]).all():
-                boxes[k] = src[k].astype(np.float32)
+                boxes[k] = src[k]
     if rles is not None:
         for k in range(n):
             if boxes[k] is None and rles[k] is not None:

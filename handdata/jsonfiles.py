@@ -14,6 +14,17 @@ import ijson
 from handdata.errors import HanddataError
 
 
+def _yajl_reason(exc: Exception) -> str:
+    """One line from a yajl error (bytes, several lines, with a caret drawing)."""
+    detail = exc.args[0] if exc.args else ""
+    if isinstance(detail, bytes):
+        detail = detail.decode("utf-8", "replace")
+    first = str(detail).strip().splitlines()[0].strip() if str(detail).strip() else type(exc).__name__
+    if "invalid bytes in UTF8" in first:
+        return "not UTF-8 text"
+    return f"malformed JSON ({first})"
+
+
 def read_json(path: str | Path, what: str = "file") -> Any:
     """The parsed file; HanddataError('missing <what>' / 'malformed JSON (...)' / 'not UTF-8') naming it."""
     try:
@@ -124,8 +135,7 @@ def streaming(path: str | Path, what: str = "file") -> Iterator[BinaryIO]:
         with f:
             yield io.BufferedReader(NonFiniteAsNull(f))
     except ijson.JSONError as exc:
-        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__  # yajl: several lines
-        raise HanddataError(path, None, f"malformed JSON ({detail})") from None
+        raise HanddataError(path, None, _yajl_reason(exc)) from None
     except UnicodeDecodeError as exc:
         raise HanddataError(path, None, f"not UTF-8 text (byte {exc.start})") from None
     except OSError as exc:

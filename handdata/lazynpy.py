@@ -95,7 +95,10 @@ class LazyNpy:
             self._file.close()
             raise HanddataError(path, None, f"refused to unpickle {exc.module}.{exc.name}: a data file may hold only "
                                 "arrays and containers (it could run code)") from None
-        except Exception as exc:  # a damaged file raises pickle, EOF, value, type, memory or recursion errors
+        except EOFError:
+            self._file.close()
+            raise HanddataError(path, None, "not a readable .npy file (truncated: the pickle ends early)") from None
+        except Exception as exc:  # a damaged file raises pickle, value, type, memory or recursion errors
             self._file.close()
             raise HanddataError(path, None, f"not a readable .npy file ({type(exc).__name__}: {exc})") from None
 

@@ -1,0 +1,241 @@
+"""Fuzzing the converters: seeded mutations of each source's annotation files, each run under --on-error fail and
+skip. Every run must end as exit 0, 1 or 2 would: a summary, or one HanddataError naming a file, never another
+exception (a traceback), a crash or a hang. The runs are in-process through the library, a few through the CLI.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pytest
+
+from handdata.converters import arctic, assemblyhands, ego4d, visor
+from handdata.errors import HanddataError
+from handdata.run import convert
+
+# each under both policies: 2 x 200 x 4 = 1,600 conversions in CI; HANDDATA_FUZZ_RUNS for a longer local search
+RUNS_PER_SOURCE = int(os.environ.get("HANDDATA_FUZZ_RUNS", 200))
+
+
+@dataclass
+class Target:
+    write: Callable[[Path], Any]
+    files: Callable[[Path], list[Path]]  # the annotation files to mutate
+    options: Callable[[Path], Any]
+
+
+def _arctic(root: Path) -> None:
+    from handdata.samples.arctic import write_arctic_sample
+
+    write_arctic_sample(root, num_frames=22, splits={"train": ["s01/box_grab_01"], "val": [], "test": []},
+                        protocols=("p2",), image_sets=("cropped",))
+
+
+def _assemblyhands(root: Path) -> None:
+    from handdata.samples.assemblyhands import write_assemblyhands_sample
+
+    write_assemblyhands_sample(root, frames_per_sequence=2)
+
+
+def _visor(root: Path) -> None:
+    from handdata.samples.visor import write_visor_sample
+
+    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
+    (root / "correct.json").write_text(json.dumps({"P01_01_frame_0000000140.jpg": {"left hand": "abc"}}))
+
+
+def _ego4d(root: Path) -> None:
+    from handdata.samples.ego4d import write_ego4d_sample
+
+    write_ego4d_sample(root, videos=[(["Cooking"], (64, 48), 30, 30, (64, 48), [(0.2, 0.4)])])
+    uid = json.loads((root / "ego4d.json").read_text())["videos"][0]["video_uid"]
+    (root / "frames.csv").write_text(f"video_uid,frame\n{uid},3\n{uid},20\n")
+
+
+TARGETS = {
+    "arctic": Target(_arctic, lambda r: [r / "meta/misc.json", r / "splits/p2_train.npy"], lambda r: arctic.Options()),
+    "assemblyhands": Target(_assemblyhands, lambda r: sorted((r / "annotations/train").glob("*.json")),
+                            lambda r: assemblyhands.Options()),
+    "visor": Target(_visor, lambda r: [*sorted(r.glob("GroundTruth-SparseAnnotations/annotations/train/*.json")),
+                                       r / "correct.json"], lambda r: visor.Options(correct=r / "correct.json")),
+    "ego4d": Target(_ego4d, lambda r: [r / "ego4d.json", r / "frames.csv"],
+                    lambda r: ego4d.Options(frames=r / "frames.csv")),
+}
+
+REPLACEMENTS = [None, "abc", "None", "", float("nan"), float("inf"), -1, 0, 1e300, 2**70, -(2**70), 1e11, [], {},
+                [1, 2, 3, 4, 5], [[1, 2]] * 3, True, "x" * 5000, [[[[[[1]]]]]], {"a": None}, 0.5, "../../x.jpg"]
+
+
+def _nodes(value: Any, path: tuple = ()) -> list[tuple]:
+    """Every (path) of a nested value, up to a bound."""
+    out = [path]
+    if isinstance(value, dict):
+        for key, child in list(value.items())[:12]:
+            out += _nodes(child, path + (key,))
+    elif isinstance(value, (list, tuple)):
+        for i, child in enumerate(value[:6]):
+            out += _nodes(child, path + (i,))
+    elif isinstance(value, np.ndarray) and value.dtype != object and value.size:
+        out.append(path + ("<array>",))
+    return out
+
+
+def _replace(value: Any, path: tuple, new: Any) -> Any:
+    if not path:
+        return new
+    head, rest = path[0], path[1:]
+    if head == "<array>":
+        return new
+    if isinstance(value, tuple):
+        value = list(value)
+    if isinstance(value, (dict, list)):
+        if new is _DELETE and not rest:
+            del value[head]
+        else:
+            value[head] = _replace(value[head], rest, new)
+    return value
+
+
+_DELETE = object()
+
+
+def _array_mutation(rng: random.Random, array: np.ndarray) -> Any:
+    choice = rng.randrange(6)
+    if choice == 0:
+        return array.reshape(-1)[: max(1, array.size // 2)]  # a wrong shape
+    if choice == 1:
+        damaged = array.astype(np.float64).copy()
+        damaged.reshape(-1)[rng.randrange(damaged.size)] = rng.choice([np.nan, np.inf, 1e30])
+        return damaged
+    if choice == 2:
+        return array.astype(str)
+    if choice == 3:
+        return np.zeros((0,) + array.shape[1:])
+    if choice == 4:
+        return array[..., :-1] if array.ndim else array
+    return rng.choice(REPLACEMENTS)
+
+
+def mutate(path: Path, rng: random.Random) -> str:
+    """Damage one file in place; returns what was done (for the failure message)."""
+    data = path.read_bytes()
+    roll = rng.random()
+    if roll < 0.12:
+        cut = rng.randrange(len(data))
+        path.write_bytes(data[:cut])
+        return f"truncated at {cut}"
+    if roll < 0.2:
+        at = rng.randrange(len(data))
+        path.write_bytes(data[:at] + b"\xff\xfe\xc3" + data[at:])
+        return f"invalid UTF-8 at {at}"
+    if path.suffix == ".csv":
+        lines = data.decode().splitlines()
+        i = rng.randrange(len(lines))
+        lines[i] = rng.choice(["", "x", "a,b,c", ",", "uid,-5", "uid,99999999999999999999", "\x00,1", "a," + "9" * 40])
+        path.write_text("\n".join(lines))
+        return f"csv line {i} -> {lines[i]!r}"
+    if path.suffix == ".npy":
+        value = np.load(path, allow_pickle=True).item()  # our own sample file, read to be damaged
+    else:
+        value = json.loads(data)
+    nodes = _nodes(value)
+    where = rng.choice(nodes)
+    current: Any = value
+    for key in where:
+        current = current if key == "<array>" else current[key]
+    if isinstance(current, np.ndarray) and current.dtype != object:
+        new = _array_mutation(rng, current)
+    elif rng.random() < 0.15 and where:
+        new = _DELETE
+    else:
+        new = rng.choice(REPLACEMENTS)
+    value = _replace(value, where, new)
+    if path.suffix == ".npy":
+        np.save(path, value, allow_pickle=True)
+    else:
+        path.write_text(json.dumps(value))  # NaN and Infinity as Python's json writes them
+    shown = "deleted" if new is _DELETE else (repr(new)[:40] if not isinstance(new, np.ndarray) else f"array {new.shape}")
+    return f"{'.'.join(map(str, where)) or '<root>'} -> {shown}"
+
+
+@pytest.fixture(scope="module", params=sorted(TARGETS))
+def target(request, tmp_path_factory):
+    root = tmp_path_factory.mktemp(f"fuzz_{request.param}") / "root"
+    TARGETS[request.param].write(root)
+    return request.param, root
+
+
+def test_mutated_annotations_end_in_a_summary_or_one_named_error(target, tmp_path):
+    source, root = target
+    spec = TARGETS[source]
+    rng = random.Random(f"handdata-fuzz-{source}-{os.environ.get('HANDDATA_FUZZ_SEED', '')}")
+    outcomes = {"done": 0, "skipped items": 0, "refused": 0}
+    for run in range(RUNS_PER_SOURCE):
+        path = rng.choice(spec.files(root))
+        original = path.read_bytes()
+        try:
+            what = mutate(path, rng)
+            for policy in ("fail", "skip"):
+                out = tmp_path / f"out_{run}_{policy}"
+                try:
+                    summary = convert(source, root, out, spec.options(root), workers=1, on_error=policy)
+                except HanddataError as exc:
+                    message = str(exc)
+                    assert message and not any(bad in message for bad in ("\n", "\\n", "(right here)", ": )")), \
+                        f"{source} run {run} ({path.name}: {what}): {message!r}"
+                    outcomes["refused"] += 1
+                except Exception as exc:  # noqa: BLE001 - the point of the test
+                    raise AssertionError(f"{source} run {run}, --on-error {policy} ({path.name}: {what}): "
+                                         f"{type(exc).__name__}: {exc}") from exc
+                else:
+                    outcomes["skipped items" if summary.errors else "done"] += 1
+                    assert policy == "skip" or not summary.errors
+                shutil.rmtree(out, ignore_errors=True)
+        finally:
+            path.write_bytes(original)
+    print(f"\n  {source}: {2 * RUNS_PER_SOURCE} runs: {outcomes}")
+    assert sum(outcomes.values()) == 2 * RUNS_PER_SOURCE and outcomes["refused"] and outcomes["done"]
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_mutated_annotations_through_the_cli(target, tmp_path, cli, seed):
+    source, root = target
+    spec = TARGETS[source]
+    rng = random.Random(f"handdata-cli-{source}-{seed}")
+    path = rng.choice(spec.files(root))
+    original = path.read_bytes()
+    try:
+        what = mutate(path, rng)
+        options = {"visor": ["--correct", root / "correct.json"], "ego4d": ["--frames", root / "frames.csv"]}
+        for policy in ("fail", "skip"):
+            result = cli("convert", source, root, tmp_path / policy, "--on-error", policy, *options.get(source, []))
+            assert result.exit_code in (0, 1, 2), (what, result.output)
+            assert "Traceback" not in result.output and "internal error" not in result.output, (what, result.output)
+            if result.exit_code == 2:
+                assert len(result.stderr.strip().splitlines()) == 1, (what, result.stderr)
+    finally:
+        path.write_bytes(original)
+
+
+def test_the_mutations_cover_every_kind():
+    """The mutator reaches truncation, invalid UTF-8, type swaps, nulls, NaN and huge numbers (seeded)."""
+    rng = random.Random(0)
+    seen = set()
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "a.json"
+        for _ in range(400):
+            path.write_text(json.dumps({"images": [{"id": 1, "w": 2.5, "name": "x"}], "n": 3}))
+            what = mutate(path, rng)
+            seen.add(what.split(" ")[0] if what.startswith(("truncated", "invalid")) else what.split("-> ")[-1])
+    assert {"truncated", "invalid", "None", "'abc'", "nan", "1e+300", "deleted"} <= seen
+    assert any(math.isfinite(float(s)) and abs(float(s)) > 1e20 for s in seen if s.lstrip("-").isdigit())
