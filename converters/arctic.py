@@ -111,10 +111,16 @@ class ImageSet(str, Enum):
 @dataclass(frozen=True)
 class Options(SourceOptions):
     protocol: Protocol = option(Protocol.p2, "p2: egocentric view 0; p1: allocentric views 1-8.")
-    split: Split = option(Split.train, "Split to convert.")
+    split: Split = option(Split.train, "Split to convert (train or val; test has no public ground truth).")
     image_set: ImageSet = option(ImageSet.cropped, "cropped (what WildHands trains on) or full resolution.")
     processed: Path | None = option(None, "Folder of processed sequences <sid>/<seq>.npy, read when there is no "
                                           "split file.")
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.split is Split.test:  # docs/data/processing.md: the test set ground truth is hidden
+            raise HanddataError(None, None, "--split test: ARCTIC keeps its test ground truth hidden (evaluation "
+                                "runs on its leaderboard); convert train or val")
 
 
 @dataclass(frozen=True)
@@ -148,9 +154,6 @@ class ArcticUnit:
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     """One unit per sequence and the protocol's views (id `<sid>_<seq>_<protocol>`), from the split file or
     from processed sequences."""
-    if options.split is Split.test:  # docs/data/processing.md: "the test set ground truth is hidden"
-        raise HanddataError(None, None, "--split test: ARCTIC keeps its test ground truth hidden (evaluation runs on "
-                            "its leaderboard); convert train or val")
     views = PROTOCOL_VIEWS[options.protocol.value]
     misc_path = root / "meta" / "misc.json"
     misc = read_json(misc_path)

@@ -175,3 +175,15 @@ def _shards_present(out: Path, record: dict) -> bool:
         return all(path.is_file() and path.stat().st_size == size for path, size in paths)
     except (HanddataError, KeyError, TypeError, OSError):
         return False
+
+
+def discard_unfinished(out: Path, created: bool) -> None:
+    """After a failed run in a folder that was new: when no unit finished (nothing to resume), remove the scratch
+    space, and OUT itself when this run created it and it is empty again. Finished units stay for a resume."""
+    work = out / WORK_DIR
+    if any((work / "units").glob("*.json")) or any((out / SHARDS_DIR).glob("*")):
+        return
+    shutil.rmtree(work, ignore_errors=True)
+    _remove_empty(out / SHARDS_DIR)
+    if created:
+        _remove_empty(out)

@@ -12,6 +12,7 @@ def inside(root: Path, rel: str, named_in: str | Path | None, item: object = Non
     HanddataError naming the file the path was read from (`named_in`)."""
     if not isinstance(rel, str) or not rel:
         raise HanddataError(named_in, item, f"expected a relative file path, got {rel!r}")
+    rel = str(rel)  # a numpy string prints as np.str_(...)
     posix = PurePosixPath(rel.replace("\\", "/"))
     if posix.is_absolute() or PureWindowsPath(rel).drive or ".." in posix.parts or "\x00" in rel:
         raise HanddataError(named_in, item, f"path {rel!r} leaves the dataset root (absolute, or with '..')")

@@ -37,8 +37,8 @@ from handdata.frames import assemble
 from handdata.options import SourceOptions
 from handdata.procs import die_with_parent
 from handdata.schema import SIDES, frame_schema
-from handdata.outdir import (OutputLock, OutState, clear, clear_work, inspect_out, unit_records,
-                             write_run_file)
+from handdata.outdir import (OutputLock, OutState, clear, clear_work, discard_unfinished, inspect_out,
+                             unit_records, write_run_file)
 from handdata.shards import (FILE_BYTES, FORMAT, MANIFEST, ROW_GROUP_BYTES, WORK_DIR, ShardInfo, ShardWriter,
                              place_shards, write_json_atomic)
 
@@ -260,7 +260,8 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
     source_record = {"dataset": converter.DATASET, "root": str(root.resolve()),
                      "options": options.record(), "images": images.value, "limit": limit}
-    inspect_out(out)  # a folder that is not ours is refused before anything in it changes
+    was_new = inspect_out(out).kind == "new"  # a folder that is not ours is refused before anything changes
+    created = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -268,6 +269,21 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     if workers > 1:  # the fork server imports handdata while discovery runs
         worker_context()
         multiprocessing.forkserver.ensure_running()
+    manifest, summary_args = _run_locked(out, source, root, converter, options, source_record, workers, images,
+                                         on_error, overwrite, limit, progress, row_group_bytes, file_bytes,
+                                         discard_on_failure=was_new, created=created)
+    shutil.rmtree(out / WORK_DIR, ignore_errors=True)
+    log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
+             len(manifest["shards"]), len(manifest["errors"]))
+    return RunSummary(out, manifest, **summary_args)
+
+
+def _run_locked(out: Path, source: str, root: Path, converter, options: SourceOptions, source_record: dict,
+                workers: int, images: ImageMode, on_error: OnError, overwrite: bool, limit: int | None,
+                progress: bool, row_group_bytes: int, file_bytes: int, discard_on_failure: bool,
+                created: bool) -> tuple[dict, dict]:
+    """Discovery, conversion and the manifest, under the lock; returns the manifest and the summary's figures.
+    A failure in a folder that was new, before any unit finished, leaves nothing behind (discard_unfinished)."""
     with OutputLock(out):
         try:
             done = _prepare_out(out, source_record, overwrite)
@@ -314,14 +330,17 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
             write_json_atomic(out / MANIFEST, manifest)
             clear_work(out)
         except OSError as exc:  # reading errors are HanddataErrors by now: this is writing OUT
+            if discard_on_failure:
+                discard_unfinished(out, created)
             raise EnvironmentFailure.from_os_error(exc, out) from None
+        except BaseException:
+            if discard_on_failure:
+                discard_unfinished(out, created)
+            raise
 
-    shutil.rmtree(out / WORK_DIR, ignore_errors=True)
-    log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
-             len(manifest["shards"]), len(errors))
     seconds = {"discovery": discovered - started, "conversion": converted - discovered,
                "total": time.perf_counter() - started}
-    return RunSummary(out, manifest, converted=len(jobs), resumed=len(units) - len(jobs), seconds=seconds)
+    return manifest, {"converted": len(jobs), "resumed": len(units) - len(jobs), "seconds": seconds}
 
 
 class _Selection:

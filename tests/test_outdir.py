@@ -180,3 +180,28 @@ def test_kill_9_of_the_main_process_leaves_no_process_and_places_nothing(tmp_pat
     assert not (out / "manifest.json").exists()
     time.sleep(0.5)
     assert (sorted(p.name for p in (out / "shards").glob("*")) if (out / "shards").exists() else []) == placed
+
+
+def test_a_run_that_finished_nothing_leaves_nothing(arctic_copy, tmp_path):
+    (arctic_copy / "meta" / "misc.json").write_text("{")
+    out = tmp_path / "new" / "out"
+    with pytest.raises(HanddataError, match="misc.json: malformed JSON"):
+        convert("arctic", arctic_copy, out, workers=1)
+    assert not out.exists()
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    with pytest.raises(HanddataError):
+        convert("arctic", arctic_copy, existing, workers=1)
+    assert existing.is_dir() and not any(existing.iterdir())  # ours to leave, not to delete
+
+
+def test_a_refused_second_writer_leaves_the_first_ones_work(arctic_sample, tmp_path):
+    from handdata.outdir import OutputLock
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with OutputLock(out):
+        (out / "_work" / "units").mkdir()
+        with pytest.raises(HanddataError, match="another handdata run"):
+            convert("arctic", arctic_sample.root, out, workers=1)
+        assert (out / "_work" / "lock").exists() and (out / "_work" / "units").is_dir()
