@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 import handdata
-from handdata.converters.arctic import Options
 from handdata.errors import HanddataError
 from handdata.run import convert
 
