@@ -167,6 +167,55 @@ def _convert(source: str, root: Path, out: Path, options, workers, executor, ray
 _register_converters()
 
 
+label_app = typer.Typer(no_args_is_help=True, help="Add a label layer (pseudo-labels) to a dataset.")
+app.add_typer(label_app, name="label")
+Dataset = Annotated[Path, typer.Argument(help="A handdata dataset folder.")]
+LabelOnError = Annotated[OnError, typer.Option("--on-error", help="fail at the first bad item, or skip and record it.")]
+
+
+def _print_layer(summary) -> None:
+    counts = summary.counts
+    sides = ", ".join(f"{s}: {counts.get(f'{s}_matched', counts.get(f'{s}_labels', 0))} labelled"
+                      for s in ("right", "left"))
+    typer.echo(f"layer {summary.name} of {summary.dataset}: {sides}; " + ", ".join(
+        f"{k} {v}" for k, v in counts.items() if not isinstance(v, list) and not k.startswith(("right", "left"))))
+    if summary.entry.get("errors"):
+        for error in summary.entry["errors"][:10]:
+            typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)
+        raise typer.Exit(1)
+
+
+@label_app.command("hands23")
+@_handles_errors
+def label_hands23_command(
+    dataset: Dataset,
+    detections: Annotated[Path, typer.Option("--detections", help="The Hands23 detector's result.json.")],
+    masks: Annotated[Optional[Path], typer.Option("--masks", help="Its masks folder (default: masks/ beside result.json).")] = None,
+    name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "hands23",
+    min_iou: Annotated[float, typer.Option("--min-iou", help="Box IoU a detection needs with a ground-truth hand.")] = 0.5,
+    on_error: LabelOnError = OnError.fail,
+) -> None:
+    """Hands23 detections (grasp, hand box and mask, contact) as a label layer, matched to each row's hands."""
+    from handdata.labels.hands23 import label_hands23
+
+    _print_layer(label_hands23(dataset, detections, masks, name=name, min_iou=min_iou, on_error=on_error.value))
+
+
+@label_app.command("wildhands")
+@_handles_errors
+def label_wildhands_command(
+    dataset: Dataset,
+    grasp: Annotated[Path, typer.Option("--grasp", help="grasp_visor_train.pkl or grasp_ego.pkl (WildHands).")],
+    masks: Annotated[Optional[Path], typer.Option("--masks", help="visor_pred_masks_train.npz or ego_blur_pred_masks.npz.")] = None,
+    name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "wildhands",
+    on_error: LabelOnError = OnError.fail,
+) -> None:
+    """WildHands' released grasp labels, hand boxes and masks as a label layer."""
+    from handdata.labels.wildhands import label_wildhands
+
+    _print_layer(label_wildhands(dataset, grasp, masks, name=name, on_error=on_error.value))
+
+
 @app.command("export-images")
 @_handles_errors
 def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
@@ -204,6 +253,10 @@ def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata datase
         typer.echo(f"  {side}: {c['valid']} valid, {c['with_3d']} with 3D, {c['with_mask']} with mask")
     if counts.get("skipped"):
         typer.echo("  skipped: " + ", ".join(f"{k} {v}" for k, v in counts["skipped"].items()))
+    for name, layer in summary["layers"].items():
+        counts = layer.get("counts", {})
+        shown = ", ".join(f"{k} {v}" for k, v in counts.items() if not isinstance(v, list))
+        typer.echo(f"  layer {name} ({layer.get('stage')}): {shown}")
     typer.echo(f"  layers: {', '.join(summary['layers']) or 'none'}; errors recorded: {summary['errors']}")
 
 

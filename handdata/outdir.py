@@ -116,8 +116,8 @@ def clear(out: Path, state: OutState) -> None:
             if path.parent == out / SHARDS_DIR:
                 path.unlink(missing_ok=True)
         for name, layer in (state.manifest.get("layers") or {}).items():
-            for rel in layer.get("files", []):
-                path = inside(out, rel, manifest_path)
+            for shard in layer.get("shards", []):
+                path = inside(out, shard.get("path"), manifest_path)
                 if path.parent == out / LABELS_DIR / name:
                     path.unlink(missing_ok=True)
             _remove_empty(out / LABELS_DIR / name)

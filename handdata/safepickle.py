@@ -64,3 +64,63 @@ def load_path(path: str | Path) -> Any:
     except OSError as exc:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
     return load(io.BytesIO(data), path)
+
+
+class SafeNpz:
+    """An .npz read member by member, on demand: numeric members with allow_pickle=False, object members (WildHands
+    saves dicts of arrays) through the restricted unpickler. Member sizes are checked before reading."""
+
+    MAX_MEMBER = 1 << 31
+
+    def __init__(self, path: str | Path):
+        import zipfile
+
+        self.path = Path(path)
+        try:
+            self._zip = zipfile.ZipFile(self.path)
+        except FileNotFoundError:
+            raise HanddataError(path, None, "missing file") from None
+        except (zipfile.BadZipFile, OSError, ValueError) as exc:
+            raise HanddataError(path, None, f"not a readable .npz ({exc})") from None
+        self._members = {n[: -len(".npy")] if n.endswith(".npy") else n: n for n in self._zip.namelist()}
+
+    def keys(self) -> list[str]:
+        return sorted(self._members)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._members
+
+    def __getitem__(self, key: str):
+        import zipfile
+        import zlib
+
+        import numpy as np
+
+        member = self._members[key]
+        info = self._zip.getinfo(member)
+        if info.file_size > self.MAX_MEMBER:
+            raise HanddataError(self.path, key, f"member declares {info.file_size} bytes")
+        try:
+            with self._zip.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, fortran, dtype = header(f)
+                if dtype.hasobject:
+                    value = load(f, f"{self.path}: {key}")
+                    if isinstance(value, np.ndarray) and value.dtype == object and value.shape == ():
+                        value = value.item()  # np.savez of a dict: a 0-d object array holding it
+                    elif isinstance(value, np.ndarray):
+                        value = value.reshape(shape, order="F" if fortran else "C")
+                    return value
+                count = int(np.prod(shape, dtype=np.int64))
+                raw = f.read(count * dtype.itemsize + 1)
+                if len(raw) != count * dtype.itemsize:
+                    raise ValueError(f"{len(raw)} bytes for shape {shape} of {dtype}")
+                return np.frombuffer(raw, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+        except HanddataError:
+            raise
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, TypeError) as exc:
+            raise HanddataError(self.path, key, f"damaged member ({exc})") from None
+
+    def close(self) -> None:
+        self._zip.close()

@@ -110,6 +110,7 @@ def validate(dataset: str | Path, workers: int | None = None) -> ValidationRepor
     recorded = {key: manifest["counts"][key] for key in counts}
     if recorded != counts:
         problems.append(f"{dataset / MANIFEST}: counts {_differences(recorded, counts)} (manifest, then rows)")
+    problems += check_layers(dataset, manifest)
     rows = sum(c.rows for c in checks)
     return ValidationReport(dataset, len(checks), rows, sum(c.images for c in checks), problems)
 
@@ -227,6 +228,52 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
                 raise ValueError
         except (TypeError, ValueError):
             check_.problem(f"row {ids[row]}: meta is not a JSON object")
+
+
+def check_layers(dataset: Path, manifest: dict) -> list[str]:
+    """Each label layer: its files as the manifest lists them (size, sha256), the labels schema, and row for row
+    and row group for row group in step with the frame shards (sample_id equal)."""
+    from handdata.schema import load
+
+    problems = []
+    schema = load("labels")
+    for name, layer in (manifest.get("layers") or {}).items():
+        listed = layer.get("shards") or []
+        if [Path(s["path"]).name for s in listed] != [Path(s["path"]).name for s in manifest["shards"]]:
+            problems.append(f"layer {name}: its files are not one per frame shard, in order")
+            continue
+        for frame_shard, shard in zip(manifest["shards"], listed):
+            try:
+                path = inside(dataset, shard["path"], dataset / MANIFEST)
+            except HanddataError as exc:
+                problems.append(str(exc))
+                continue
+            where = f"layer {name}: {shard['path']}"
+            if not path.is_file():
+                problems.append(f"{where}: missing")
+            elif path.stat().st_size != shard["bytes"] or sha256_file(path) != shard["sha256"]:
+                problems.append(f"{where}: size or sha256 differs from the manifest (changed since the stage wrote it)")
+            else:
+                problems += _check_layer_file(path, dataset / frame_shard["path"], schema, where)
+    return problems
+
+
+def _check_layer_file(path: Path, frame_path: Path, schema, where: str) -> list[str]:
+    try:
+        layer, frames = pq.ParquetFile(path), pq.ParquetFile(frame_path)
+    except (pa.ArrowException, OSError) as exc:
+        return [f"{where}: not readable ({exc})"]
+    if layer.schema_arrow.remove_metadata() != schema.arrow.remove_metadata():
+        return [f"{where}: schema differs from labels v{schema.version}"]
+    groups = [layer.metadata.row_group(i).num_rows for i in range(layer.num_row_groups)]
+    frame_groups = [frames.metadata.row_group(i).num_rows for i in range(frames.num_row_groups)]
+    if groups != frame_groups:
+        return [f"{where}: row groups of {groups} rows, the frame shard has {frame_groups}"]
+    for k in range(len(groups)):
+        ids = layer.read_row_group(k, columns=["sample_id"]).column("sample_id")
+        if not ids.equals(frames.read_row_group(k, columns=["sample_id"]).column("sample_id")):
+            return [f"{where}: row group {k} is out of step with its frame shard (sample_id differs)"]
+    return []
 
 
 def info(dataset: str | Path) -> dict:

@@ -173,3 +173,30 @@ def write_visor_sample(root: str | Path, *, corrections: dict | None = None, zip
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps({"video_annotations": records}))
     return sample
+
+
+def write_visor_from_images(root: str | Path, images: dict[str, tuple[bytes, dict[str, list]]], split: str = "val"
+                            ) -> VisorSample:
+    """A VISOR sparse tree (extracted frames) holding the given images: {frame name: (JPEG bytes, {"left hand" |
+    "right hand": polygon})}, e.g. real EPIC frames with hands drawn where a detector found them."""
+    root = Path(root)
+    sample = VisorSample(root)
+    by_video: dict[str, list] = {}
+    for name, (data, hands) in sorted(images.items()):
+        video = name.split("_frame_")[0]
+        frame = int(name.split("_frame_")[1][:-4])
+        entities = [_entity(video, frame, hand, [polygon], in_contact_object="hand-not-in-contact")
+                    for hand, polygon in sorted(hands.items())]
+        record = {"image": {"name": name, "video": video, "subsequence": f"{video}_seq_00000",
+                            "image_path": f"{video}/Part_001/{video}_seq_00000/frame_{frame:010d}/{name}"},
+                  "annotations": entities}
+        by_video.setdefault(video, []).append(record)
+        sample.frames[name] = record
+        folder = root / SPARSE / "rgb_frames" / split / video.split("_")[0] / video
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / name).write_bytes(data)
+    for video, records in by_video.items():
+        path = root / SPARSE / "annotations" / split / f"{video}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"video_annotations": records}))
+    return sample

@@ -1,0 +1,51 @@
+"""Which frame row an image name from a detector or a released label file refers to.
+
+Names are matched, in this order: as the row's image path relative to ROOT; by base name (also with the
+Hands23 dataset's `EK_NNNN_` prefix taken off, which it puts before VISOR frame names); by the file names that
+`handdata export-images` writes (the detector's usual input). A name that fits two rows is an error: a label
+never lands on a row by chance.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import defaultdict
+from pathlib import PurePosixPath
+
+from handdata.errors import HanddataError
+from handdata.export import export_names
+
+HANDS23_EPIC_PREFIX = re.compile(r"^EK_\d{4}_(?=P\d+_\d+_frame_\d+\.jpg$)")  # formats §2.1: EK_0010_P04_101_frame_...
+
+
+def base_names(name: str) -> list[str]:
+    """The base names a detector's image name may stand for (its own, and without a Hands23 subset prefix)."""
+    base = PurePosixPath(name.replace("\\", "/")).name
+    stripped = HANDS23_EPIC_PREFIX.sub("", base)
+    return [base] if stripped == base else [base, stripped]
+
+
+class RowIndex:
+    """Image names of a dataset's rows (row numbers in dataset order)."""
+
+    def __init__(self, sample_ids: list[str], paths: list[str | None]):
+        self.by_path: dict[str, list[int]] = defaultdict(list)
+        self.by_base: dict[str, list[int]] = defaultdict(list)
+        for row, path in enumerate(paths):
+            if path:
+                self.by_path[path].append(row)
+                self.by_base[PurePosixPath(path).name].append(row)
+        self.by_export = {name: row for row, name in enumerate(export_names(sample_ids).values())}
+        self.sample_ids = sample_ids
+
+    def find(self, name: str, where: str) -> int | None:
+        """The row `name` refers to, or None; HanddataError naming `where` when it fits several rows."""
+        for rows in (self.by_path.get(name), *(self.by_base.get(b) for b in base_names(name))):
+            if rows:
+                if len(rows) > 1:
+                    shown = ", ".join(self.sample_ids[r] for r in rows[:3])
+                    raise HanddataError(where, name, f"fits {len(rows)} rows ({shown}); name the images by path or "
+                                        "by the names export-images writes")
+                return rows[0]
+        stem = PurePosixPath(name).name.split(".")[0]
+        return self.by_export.get(stem)

@@ -1,0 +1,124 @@
+"""`handdata label wildhands`: WildHands' released pseudo-labels (grasp classes, hand boxes, hand masks) as a layer.
+
+Reads (formats/arctic_and_wildhands.md §8.6-8.8; ap229997/hands src/datasets/epic_grasp_dataset.py,
+epic_seg_dataset.py, ego_grasp_dataset.py):
+  grasp_visor_train.pkl | grasp_ego.pkl   {image name: {"right_bbox": (x0, y0, x1, y1) | None, "left_bbox": ...,
+                                          "right_grasp": "Pow-Pris" | None, "left_grasp": ...}}, pixels of the image
+  visor_pred_masks_train.npz | ego_blur_pred_masks.npz   {image name: H x W x 3 uint8}; channel 0: 255 = right
+                                          hand, 127 = left hand (the masks predicted by an off-the-shelf model)
+Both are pickles from a drive: read with handdata.safepickle (a pickle is code). Image names are joined to rows
+by `labels.join`. A side has a label where its box is not None; the grasp string is the Hands23 class (None: no
+grasp, which WildHands' loader turns into class 8). The box IoU with the row's ground-truth box is kept.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from handdata import masks
+from handdata.errors import Context, HanddataError, OnError
+from handdata.fields import AnyOf, Array, Choice, Optional, Record, check
+from handdata.labels.hands23 import GRASP_NAMES, GRASPS, box_iou
+from handdata.labels.join import RowIndex
+from handdata.labels.layer import LayerSummary, input_record, read_frame_columns, write_layer
+from handdata.safepickle import SafeNpz, load_path
+from handdata.schema import SIDES, fixed_list_to_numpy
+from handdata.shards import read_manifest
+
+MASK_VALUES = {"right": 255, "left": 127}  # epic_seg_dataset.py: channel 0
+BOX = Optional(Array(((4,),), min=-1e5, max=1e5))
+ENTRY = Record(right_bbox=BOX, left_bbox=BOX, right_grasp=Optional(AnyOf((Choice(tuple(GRASP_NAMES) + ("None",)),),
+                                                                          f"a grasp name ({', '.join(GRASPS)})")),
+               left_grasp=Optional(AnyOf((Choice(tuple(GRASP_NAMES) + ("None",)),), f"a grasp name ({', '.join(GRASPS)})")))
+
+
+def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Path | None = None,
+                    name: str = "wildhands", on_error: str = "fail") -> LayerSummary:
+    dataset, grasp = Path(dataset), Path(grasp)
+    ctx = Context(OnError(on_error))
+    entries = load_path(grasp)
+    if not isinstance(entries, dict) or not all(isinstance(k, str) for k in entries):
+        raise HanddataError(grasp, None, "expected {image name: {right_bbox, left_bbox, right_grasp, left_grasp}}")
+    npz = SafeNpz(masks_file) if masks_file is not None else None
+    manifest = read_manifest(dataset)
+    ids, paths = [], []
+    for _, _, table in read_frame_columns(dataset, manifest):
+        ids += table.column("sample_id").to_pylist()
+        paths += table.column("image_path").to_pylist()
+    index = RowIndex(ids, paths)
+    rows: dict[int, tuple[str, dict]] = {}
+    unmatched = []
+    for key in sorted(entries):
+        try:
+            entry = check(ENTRY, entries[key], grasp, key)
+            row = index.find(key, str(grasp))
+        except HanddataError as exc:
+            ctx.error(exc)
+            continue
+        if row is None:
+            unmatched.append(key)
+        elif row in rows:
+            ctx.error(HanddataError(grasp, key, f"a second entry for row {ids[row]} (also {rows[row][0]})"))
+        else:
+            rows[row] = (key, entry)
+    counts: Counter = Counter({"right_labels": 0, "left_labels": 0})
+    counts.update(entries=len(entries), entries_matched=len(rows), entries_not_in_dataset=len(unmatched))
+    offset = [0]
+
+    def labels(table) -> dict:
+        n = table.num_rows
+        columns: dict[str, list] = {f"{s}_{c}": [None] * n for s in SIDES for c in ("grasp", "det_bbox", "det_mask",
+                                                                                     "match_iou")}
+        sizes = list(zip(table.column("image_width").to_pylist(), table.column("image_height").to_pylist()))
+        gt = {s: (np.array(table.column(f"{s}_valid").to_pylist(), bool), fixed_list_to_numpy(table.column(f"{s}_bbox")))
+              for s in SIDES}
+        for k in range(n):
+            found = rows.get(offset[0] + k)
+            if found is None:
+                continue
+            key, entry = found
+            channel = _mask_channel(npz, key, sizes[k], ctx) if npz is not None else None
+            for side in SIDES:
+                box = entry[f"{side}_bbox"]
+                if box is None:
+                    continue
+                counts[f"{side}_labels"] += 1
+                grasp_name = entry[f"{side}_grasp"]
+                columns[f"{side}_grasp"][k] = None if grasp_name in (None, "None") else GRASP_NAMES[grasp_name]
+                columns[f"{side}_det_bbox"][k] = box.astype(np.float32)
+                valid, boxes = gt[side]
+                if valid[k] and np.isfinite(boxes[k]).all():
+                    columns[f"{side}_match_iou"][k] = box_iou(box, boxes[k])
+                if channel is not None:
+                    columns[f"{side}_det_mask"][k] = masks.encode(channel == MASK_VALUES[side])
+        offset[0] += n
+        return columns
+
+    counts = dict(sorted(counts.items()))
+    record = {"stage": "wildhands", "options": {},
+              "inputs": [input_record(grasp)] + ([input_record(masks_file)] if masks_file else []),
+              "counts": counts, "errors": ctx.errors, "entries_not_in_dataset_names": unmatched[:20]}
+    try:
+        return write_layer(dataset, name, labels, record)
+    finally:
+        if npz is not None:
+            npz.close()
+
+
+def _mask_channel(npz: SafeNpz, key: str, size: tuple[int, int], ctx: Context) -> np.ndarray | None:
+    """Channel 0 of the image's mask array, checked against the stored image's (w, h); None when absent."""
+    if key not in npz:
+        return None
+    try:
+        array = npz[key]
+        if not isinstance(array, np.ndarray) or array.dtype != np.uint8 or array.ndim != 3 \
+                or array.shape[:2] != (size[1], size[0]):
+            shown = f"{array.dtype} {array.shape}" if isinstance(array, np.ndarray) else type(array).__name__
+            raise HanddataError(npz.path, key, f"expected a {size[1]}x{size[0]}x3 uint8 mask, got {shown}")
+    except HanddataError as exc:
+        ctx.error(exc)
+        return None
+    return array[:, :, 0]
