@@ -17,7 +17,7 @@ import numpy as np
 from handdata import masks
 from handdata.labels.layer import read_frame_columns
 from handdata.samples.hands23 import RESULT_GRASP_NAMES
-from handdata.schema import SIDES, fixed_list_to_numpy
+from handdata.schema import fixed_list_to_numpy
 from handdata.shards import read_manifest
 
 
