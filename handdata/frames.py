@@ -89,6 +89,7 @@ class Hand:
     mano_pose: np.ndarray | None = None  # (N, 48) camera-frame global orient + 45 articulation
     mano_shape: np.ndarray | None = None  # (N, 10)
     contact: list | None = None  # N of: "object", "none", "inconclusive", None
+    eval_box: np.ndarray | None = None  # (N, 4) EpicHands' square evaluation crop, px; a NaN row: none
 
 
 @dataclass
@@ -137,7 +138,8 @@ def _check_shapes(frames: Frames) -> None:
         if side not in SIDES:
             raise ValueError(f"unknown side {side!r}")
         for name, shape in (("valid", ()), ("joints_2d", (NUM_JOINTS, 2)), ("joints_valid", (NUM_JOINTS,)),
-                            ("joints_3d", (NUM_JOINTS, 3)), ("bbox", (4,)), ("mano_pose", (48,)), ("mano_shape", (10,))):
+                            ("joints_3d", (NUM_JOINTS, 3)), ("bbox", (4,)), ("mano_pose", (48,)), ("mano_shape", (10,)),
+                            ("eval_box", (4,))):
             value = getattr(hand, name)
             if value is not None and np.shape(value) != (n, *shape):
                 raise ValueError(f"{side}.{name}: shape {np.shape(value)}, expected {(n, *shape)}")
@@ -297,6 +299,8 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
             columns[name] = _rows_or_null(getattr(hand, name), rows)
     if hand.contact is not None:
         columns["contact"] = [hand.contact[i] for i in rows]
+    if hand.eval_box is not None:
+        columns["eval_box"] = _rows_or_null(hand.eval_box, rows)
     return columns, problems
 
 

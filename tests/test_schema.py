@@ -15,6 +15,7 @@ DESIGN_COLUMNS = (
     ["sample_id", "dataset", "split", "sequence", "camera", "frame", "image", "image_width", "image_height",
      "intrinsics", "distortion", "distortion_model"]
     + [f"right_{c}" for c in PER_SIDE] + [f"left_{c}" for c in PER_SIDE] + ["meta"]
+    + ["right_eval_box", "left_eval_box"]  # EpicHands only, after meta as DESIGN.md §5 lists them
 )
 
 
