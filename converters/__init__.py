@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from handdata.converters import arctic, assemblyhands, ego4d, visor
+from handdata.converters import arctic, assemblyhands, ego4d, epichands, visor
 from handdata.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
@@ -12,6 +12,7 @@ CONVERTERS: dict[str, ModuleType] = {
     assemblyhands.DATASET: assemblyhands,
     visor.DATASET: visor,
     ego4d.DATASET: ego4d,
+    epichands.DATASET: epichands,
 }
 
 

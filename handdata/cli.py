@@ -216,6 +216,62 @@ def label_wildhands_command(
     _print_layer(label_wildhands(dataset, grasp, masks, name=name, on_error=on_error.value))
 
 
+epichands_app = typer.Typer(no_args_is_help=True, help="Build and audit EpicHands, the 2D keypoint test set.")
+app.add_typer(epichands_app, name="epichands")
+
+
+@epichands_app.command("build")
+@_handles_errors
+def epichands_build_command(
+    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
+    keypoints: Annotated[Path, typer.Option("--keypoints", help="WildHands' hands_5000.pkl.")],
+    visor_root: Annotated[Path, typer.Option("--visor", help="VISOR's root (GroundTruth-SparseAnnotations/ inside).")],
+    detections: Annotated[Optional[Path], typer.Option("--detections", help="Hands23 result.json on those frames.")] = None,
+    min_visible: Annotated[int, typer.Option("--min-visible", min=1, help="Valid joints a hand needs (paper 3; "
+                                             "WildHands' loader 4).")] = 3,
+    min_iou: Annotated[float, typer.Option("--min-iou", help="Box IoU a detection needs with the hand.")] = 0.3,
+    correct: Annotated[Optional[Path], typer.Option("--correct", help="VISOR-HOS's correct.json.")] = None,
+    workers: Workers = None,
+    on_error: LabelOnError = OnError.fail,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a dataset already in OUT.")] = False,
+) -> None:
+    """EpicHands from WildHands' keypoints on VISOR val frames, with the paper's filter, counted."""
+    from handdata.epichands import build, filter_counts
+
+    summary = build(out, keypoints, visor_root, detections, min_visible, min_iou, correct, workers, on_error.value,
+                    overwrite, progress=True)
+    _print_filter(filter_counts(summary.manifest))
+    typer.echo(f"epichands: {summary.counts['frames']} frames at {out}")
+    if summary.errors:
+        for error in summary.errors[:10]:
+            typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)
+        raise typer.Exit(1)
+
+
+def _print_filter(counts: dict) -> None:
+    rules = sorted({k for side in counts.values() for k in side} - {"annotated", "remaining"})
+    typer.echo("  filter (hands)   " + "  ".join(f"{k:>12}" for k in ["annotated", *rules, "remaining"]))
+    for side, values in counts.items():
+        typer.echo(f"  {side:<16} " + "  ".join(f"{values.get(k, 0):>12}" for k in ["annotated", *rules, "remaining"]))
+
+
+@epichands_app.command("audit")
+@_handles_errors
+def epichands_audit_command(
+    dataset: Dataset,
+    report: Annotated[Path, typer.Option("--report", help="Folder for flags.parquet, summary.json, report.html.")],
+    min_visible: Annotated[int, typer.Option("--min-visible", min=1, help="Flag hands with fewer valid joints "
+                                             "(default 4: WildHands' loader).")] = 4,
+) -> None:
+    """Check every hand's 2D keypoints (outside image or mask, side swap, duplicates, bones, finger order)."""
+    from handdata.audit import audit_dataset
+
+    result = audit_dataset(dataset, report, min_visible=min_visible)
+    typer.echo(f"{result.hands} hands checked, {result.flagged} flagged: " + ", ".join(
+        f"{code} {c['hands']}" for code, c in result.counts.items() if c["hands"]))
+    typer.echo(f"report: {result.report}")
+
+
 @app.command("export-images")
 @_handles_errors
 def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
@@ -253,6 +309,10 @@ def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata datase
         typer.echo(f"  {side}: {c['valid']} valid, {c['with_3d']} with 3D, {c['with_mask']} with mask")
     if counts.get("skipped"):
         typer.echo("  skipped: " + ", ".join(f"{k} {v}" for k, v in counts["skipped"].items()))
+    if summary["source"].get("dataset") == "epichands":
+        from handdata.epichands import filter_counts
+
+        _print_filter(filter_counts(read_manifest_for_info(dataset)))
     for name, layer in summary["layers"].items():
         counts = layer.get("counts", {})
         shown = ", ".join(f"{k} {v}" for k, v in counts.items() if not isinstance(v, list))
@@ -295,6 +355,12 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
     typer.echo(f"next: handdata info {directory / 'arctic_p2'}")
     if not all(r.ok for r in result.reports.values()):
         raise typer.Exit(2)
+
+
+def read_manifest_for_info(dataset: Path) -> dict:
+    from handdata.shards import read_manifest
+
+    return read_manifest(dataset)
 
 
 def main() -> None:

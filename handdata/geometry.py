@@ -73,3 +73,12 @@ def bbox_from_points(uv: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.
         boxes[has_box, :2] = np.nanmin(masked[has_box], axis=1)
         boxes[has_box, 2:] = np.nanmax(masked[has_box], axis=1)
     return boxes.astype(np.float32), has_box
+
+
+def crop_box(bbox: np.ndarray, scale: float = 1.5) -> np.ndarray:
+    """The square crop around a hand box, as WildHands takes it (common/data_utils.py crop_and_pad): side
+    scale x max(w, h) of the box, centred on the box's centre. bbox (..., 4) x0, y0, x1, y1 px -> (..., 4)."""
+    bbox = np.asarray(bbox, dtype=np.float64)
+    centre = (bbox[..., :2] + bbox[..., 2:]) / 2
+    half = scale * np.maximum(bbox[..., 2] - bbox[..., 0], bbox[..., 3] - bbox[..., 1]) / 2
+    return np.concatenate([centre - half[..., None], centre + half[..., None]], axis=-1)

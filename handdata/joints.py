@@ -92,3 +92,24 @@ def bone_lengths(joints: np.ndarray) -> np.ndarray:
     parents = np.array([p for p, _ in SKELETON_EDGES])
     children = np.array([c for _, c in SKELETON_EDGES])
     return np.linalg.norm(joints[..., children, :] - joints[..., parents, :], axis=-1)
+
+
+TYPICAL_BONE_MM: dict[tuple[str, str], float] = {
+    ("wrist", "thumb1"): 32, ("thumb1", "thumb2"): 40, ("thumb2", "thumb3"): 32, ("thumb3", "thumb4"): 28,
+    ("wrist", "index1"): 80, ("index1", "index2"): 40, ("index2", "index3"): 24, ("index3", "index4"): 20,
+    ("wrist", "middle1"): 78, ("middle1", "middle2"): 44, ("middle2", "middle3"): 28, ("middle3", "middle4"): 22,
+    ("wrist", "ring1"): 72, ("ring1", "ring2"): 40, ("ring2", "ring3"): 27, ("ring3", "ring4"): 21,
+    ("wrist", "pinky1"): 67, ("pinky1", "pinky2"): 32, ("pinky2", "pinky3"): 20, ("pinky3", "pinky4"): 19,
+}
+"""An adult hand's bone lengths in mm (anthropometric averages, rounded): only their proportions are used, to
+judge a bone against the rest of its own hand (handdata.audit)."""
+
+
+def typical_bone_lengths() -> np.ndarray:
+    """TYPICAL_BONE_MM in SKELETON_EDGES order."""
+    return np.array([TYPICAL_BONE_MM[(MANO21_NAMES[p], MANO21_NAMES[c])] for p, c in SKELETON_EDGES], dtype=np.float64)
+
+
+def finger_chains() -> list[list[int]]:
+    """Each finger as mano21 indices from the wrist to the tip (thumb first)."""
+    return [[0] + [MANO21_NAMES.index(f"{finger}{k}") for k in (1, 2, 3, 4)] for finger in FINGERS]

@@ -9,12 +9,13 @@ from typing import Any, Callable
 
 import pytest
 
-from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, visor
+from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, epichands, visor
 from handdata.errors import HanddataError
 from handdata.run import convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.samples.ego4d import write_ego4d_sample
+from handdata.samples.epichands import write_epichands_sample
 from handdata.samples.visor import write_visor_sample
 from handdata.shards import read_manifest
 from handdata.validate import validate
@@ -23,8 +24,9 @@ from handdata.validate import validate
 @dataclass(frozen=True)
 class Case:
     write: Callable[[Path], Any]  # writes a sample tree at the given root
-    options: Any
+    options: Any  # the source's Options, or a function of the root giving them
     corrupt: Callable[[Path], Path]  # damages one source file of the tree, returns it
+    root: Callable[[Path], Path] = lambda r: r  # the converter's ROOT within the written tree
 
 
 def _truncate(path: Path) -> Path:
@@ -47,7 +49,16 @@ CASES = {
                   lambda r: _truncate(next((r / "GroundTruth-SparseAnnotations" / "rgb_frames").rglob("*.jpg")))),
     "ego4d": Case(write_ego4d_sample, ego4d.Options(scenarios=("Car mechanic", "Cooking"), every=1.0),
                   lambda r: _truncate(_cooking_video(r))),
+    "epichands": Case(lambda r: write_epichands_sample(r, frames_per_video=4),
+                      lambda r: epichands.Options(keypoints=r.parent / "epic_hands" / "hands_5000.pkl",
+                                                  detections=r.parent / "hands23" / "result.json"),
+                      lambda r: _truncate(next((r / "GroundTruth-SparseAnnotations" / "rgb_frames").rglob("*.jpg"))),
+                      root=lambda r: r / "visor"),
 }
+
+
+def _options(case: Case, root: Path):
+    return case.options(root) if callable(case.options) else case.options
 
 
 def test_every_registered_converter_has_a_case():
@@ -58,22 +69,22 @@ def test_every_registered_converter_has_a_case():
 def tree(request, tmp_path_factory):
     root = tmp_path_factory.mktemp(request.param) / "root"
     CASES[request.param].write(root)
-    return request.param, root
+    return request.param, CASES[request.param].root(root)
 
 
 def test_contract(tree, tmp_path):
     source, root = tree
     case = CASES[source]
-    first = convert(source, root, tmp_path / "a", case.options, workers=2)
+    first = convert(source, root, tmp_path / "a", _options(case, root), workers=2)
     manifest = first.manifest
     assert manifest["counts"]["frames"] > 0 and not first.errors
     assert manifest["source"]["dataset"] == source and manifest["joint_convention"] == "mano21"
     report = validate(tmp_path / "a", workers=1)  # schema, checksums, images, ids, finite joints
     assert report.ok, report.problems
     assert report.rows == manifest["counts"]["frames"] == sum(s["rows"] for s in manifest["shards"])
-    second = convert(source, root, tmp_path / "b", case.options, workers=1)  # determinism across worker counts
+    second = convert(source, root, tmp_path / "b", _options(case, root), workers=1)  # determinism across worker counts
     assert [s["sha256"] for s in second.manifest["shards"]] == [s["sha256"] for s in manifest["shards"]]
-    again = convert(source, root, tmp_path / "a", case.options, workers=2)  # resume: nothing left to do
+    again = convert(source, root, tmp_path / "a", _options(case, root), workers=2)  # resume: nothing left to do
     assert again.converted == 0 and read_manifest(tmp_path / "a") == manifest
 
 
@@ -82,11 +93,11 @@ def test_a_corrupted_file_is_named(tree, tmp_path):
 
     source, root = tree
     case = CASES[source]
-    copy = tmp_path / "root"
-    shutil.copytree(root, copy)
+    copy = tmp_path / "tree" / root.name
+    shutil.copytree(root.parent, copy.parent)
     damaged = case.corrupt(copy)
     with pytest.raises(HanddataError) as failure:
-        convert(source, copy, tmp_path / "a", case.options, workers=1)
+        convert(source, copy, tmp_path / "a", _options(case, copy), workers=1)
     assert str(damaged) in str(failure.value)
-    skipped = convert(source, copy, tmp_path / "b", case.options, workers=1, on_error="skip")
+    skipped = convert(source, copy, tmp_path / "b", _options(case, copy), workers=1, on_error="skip")
     assert skipped.errors and skipped.errors[0]["file"] == str(damaged)

@@ -161,8 +161,10 @@ def assign(detections: list[Detection], side: str, gt_box: np.ndarray | None, mi
 
 
 def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | Path | None = None,
-                  name: str = "hands23", min_iou: float = MIN_IOU, on_error: str = "fail") -> LayerSummary:
-    """Write the `name` layer of `dataset` from a Hands23 result.json (and its masks)."""
+                  name: str = "hands23", min_iou: float = MIN_IOU, on_error: str = "fail",
+                  assign_without_gt: bool = True) -> LayerSummary:
+    """Write the `name` layer of `dataset` from a Hands23 result.json (and its masks). `assign_without_gt=False`
+    labels only the sides with a ground-truth hand (EpicHands: a hand its filter removed gets no detection)."""
     dataset, detections = Path(dataset), Path(detections)
     if masks_dir is None and (detections.parent / "masks").is_dir():
         masks_dir = detections.parent / "masks"
@@ -202,7 +204,7 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
                 gt = boxes[k] if valid[k] and np.isfinite(boxes[k]).all() else None
                 counts[f"{side}_rows_with_gt"] += gt is not None
                 image = by_row.get(row0 + k)
-                if image is None:
+                if image is None or (gt is None and not assign_without_gt):
                     continue
                 det, iou = assign(image.detections, side, gt, min_iou)
                 if det is None:
@@ -240,6 +242,7 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
 
     counts = dict(sorted(counts.items()))
     counts["images_not_in_dataset_names"] = sorted(unmatched_images)[:20]
-    entry = {"stage": "hands23", "options": {"min_iou": min_iou, "masks": str(masks_dir) if masks_dir else None},
+    entry = {"stage": "hands23", "options": {"min_iou": min_iou, "masks": str(masks_dir) if masks_dir else None,
+                                             "assign_without_gt": assign_without_gt},
              "inputs": [input_record(detections)], "counts": counts, "errors": ctx.errors}
     return write_layer(dataset, name, labels, entry)
