@@ -20,7 +20,8 @@ __all__ = ["HanddataError", "__version__", "convert", "open"]
 
 def convert(source: str, root: str | Path, out: str | Path, *, workers: int | None = None, executor: str = "local",
             ray_address: str | None = None, images: str = "embed", on_error: str = "fail", overwrite: bool = False,
-            limit: int | None = None, progress: bool = False, **options):
+            limit: int | None = None, progress: bool = False, row_group_bytes: int | None = None,
+            file_bytes: int | None = None, **options):
     """Convert the `source` dataset at `root` into a handdata dataset at `out` (the CLI's `handdata convert`).
 
     `options` are the source's own (e.g. protocol="p1" for ARCTIC), checked against its Options: an unknown
@@ -30,9 +31,12 @@ def convert(source: str, root: str | Path, out: str | Path, *, workers: int | No
     from handdata.converters import get
     from handdata.run import convert as run_convert
 
+    from handdata.shards import FILE_BYTES, ROW_GROUP_BYTES
+
     typed = get(source).Options.from_kwargs(**options)
     return run_convert(source, root, out, typed, workers=workers, executor=executor, ray_address=ray_address,
-                       images=images, on_error=on_error, overwrite=overwrite, limit=limit, progress=progress)
+                       images=images, on_error=on_error, overwrite=overwrite, limit=limit, progress=progress,
+                       row_group_bytes=row_group_bytes or ROW_GROUP_BYTES, file_bytes=file_bytes or FILE_BYTES)
 
 
 def open(dataset: str | Path, layers: Sequence[str] | None = None, decode: bool = True):  # noqa: A001

@@ -193,17 +193,21 @@ class Dataset:
             names += [n for n in load(kind).names if n != "sample_id"]
         return names
 
+    def image_bytes(self, value: dict) -> bytes:
+        """The encoded bytes of a row's `image` value: stored, or (reference mode) read from the source root the
+        manifest names, under a path that must stay inside it."""
+        if value["bytes"] is not None:
+            return value["bytes"]
+        path = inside(self._root, value["path"], self.path / "manifest.json")
+        try:
+            return path.read_bytes()
+        except OSError as exc:
+            raise HanddataError(path, None, f"referenced image is not readable ({exc.strerror})") from None
+
     def image(self, value: dict, reduce: int = 1) -> np.ndarray:
-        """Decode a row's `image` value ({"bytes", "path"}) to RGB uint8 (H, W, 3); reference-mode rows are
-        read from the source root the manifest names, at most at 1/reduce of the size (JPEG DCT scaling)."""
-        data = value["bytes"]
-        if data is None:
-            path = inside(self._root, value["path"], self.path / "manifest.json")
-            try:
-                data = path.read_bytes()
-            except OSError as exc:
-                raise HanddataError(path, None, f"referenced image is not readable ({exc.strerror})") from None
-        pixels = decode(data, reduce=reduce)
+        """Decode a row's `image` value ({"bytes", "path"}) to RGB uint8 (H, W, 3), at 1/reduce of the size
+        (JPEG DCT scaling)."""
+        pixels = decode(self.image_bytes(value), reduce=reduce)
         if pixels is None:
             raise HanddataError(value["path"], None, "image does not decode")
         return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB)

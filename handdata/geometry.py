@@ -82,3 +82,78 @@ def crop_box(bbox: np.ndarray, scale: float = 1.5) -> np.ndarray:
     centre = (bbox[..., :2] + bbox[..., 2:]) / 2
     half = scale * np.maximum(bbox[..., 2] - bbox[..., 0], bbox[..., 3] - bbox[..., 1]) / 2
     return np.concatenate([centre - half[..., None], centre + half[..., None]], axis=-1)
+
+
+def crop_transform(box: np.ndarray, size: int = 224) -> ImageTransform:
+    """The transform from image pixels into a size x size crop of the square `box` (x0, y0, x1, y1):
+    u' = (u - x0) * size / (x1 - x0). Joints go through `.points`, intrinsics through `.intrinsics`."""
+    box = np.asarray(box, dtype=np.float64)
+    scale = size / (box[..., 2] - box[..., 0])
+    return ImageTransform(box[..., 0], box[..., 1], scale, scale)
+
+
+def invert(transform: ImageTransform) -> ImageTransform:
+    """The inverse of an axis-aligned transform: stored = (source - origin) * scale  ->  source."""
+    sx, sy = np.asarray(transform.scale_x, float), np.asarray(transform.scale_y, float)
+    ox, oy = np.asarray(transform.origin_x, float), np.asarray(transform.origin_y, float)
+    return ImageTransform(-ox * sx, -oy * sy, 1.0 / sx, 1.0 / sy)
+
+
+def kpe_angles(box: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """WildHands' KPE angles of a crop box (hands_light_dataset.py `pos_enc`): atan((x - cx) / fx) and
+    atan((y - cy) / fy) of the box centre, then of its corners (x0, y0), (x0, y1), (x1, y0), (x1, y1).
+    box (..., 4) and intrinsics (..., 4) in the pixels of one image -> (..., 10) radians. Resizing or cropping
+    the image and its intrinsics together leaves them unchanged."""
+    box = np.asarray(box, dtype=np.float64)
+    k = np.asarray(intrinsics, dtype=np.float64)
+    x0, y0, x1, y1 = (box[..., i] for i in range(4))
+    xs = np.stack([(x0 + x1) / 2, x0, x0, x1, x1], -1)
+    ys = np.stack([(y0 + y1) / 2, y0, y1, y0, y1], -1)
+    ax = np.arctan((xs - k[..., None, 2]) / k[..., None, 0])
+    ay = np.arctan((ys - k[..., None, 3]) / k[..., None, 1])
+    return np.stack([ax, ay], -1).reshape(*box.shape[:-1], 10)
+
+
+def kpe_encoding(angles: np.ndarray, n_freq: int = 4) -> np.ndarray:
+    """The sinusoidal encoding WildHands' model applies (model.py compute_center_pos_enc / compute_corner_pos_enc):
+    for the centre's 2 angles, then the corners' 8, sin and cos of 2^l * angle for l < n_freq, laid out as
+    (l, angle, sin|cos). (..., 10) -> (..., 5 * 4 * n_freq): 80 values for n_freq = 4."""
+    angles = np.asarray(angles, dtype=np.float64)
+    freq = 2.0 ** np.arange(n_freq)
+
+    def encode(part: np.ndarray) -> np.ndarray:
+        product = freq[:, None] * part[..., None, :]  # (..., L, C)
+        return np.stack([np.sin(product), np.cos(product)], -1).reshape(*part.shape[:-1], -1)
+
+    return np.concatenate([encode(angles[..., :2]), encode(angles[..., 2:])], -1)
+
+
+def kpe_dense(box: np.ndarray, intrinsics: np.ndarray, size: int = 224) -> np.ndarray:
+    """The dense variant: the two angles of every pixel centre of the size x size crop of `box`, (2, size, size)."""
+    box = np.asarray(box, dtype=np.float64)
+    k = np.asarray(intrinsics, dtype=np.float64)
+    step = (box[2] - box[0]) / size
+    centres = box[0] + (np.arange(size) + 0.5) * step, box[1] + (np.arange(size) + 0.5) * step
+    ax = np.arctan((centres[0] - k[2]) / k[0])
+    ay = np.arctan((centres[1] - k[3]) / k[1])
+    return np.stack([np.broadcast_to(ax[None, :], (size, size)), np.broadcast_to(ay[:, None], (size, size))])
+
+
+def kpe_normalized(box: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """The fallback without intrinsics (WildHands' `sinusoidal_cc`): the same 10 points as kpe_angles, as
+    coordinates in [-1, 1] of the image letterboxed into a square of side max(w, h), centred:
+    2 (x - w/2) / max(w, h)."""
+    box = np.asarray(box, dtype=np.float64)
+    w, h = image_size
+    side = max(w, h)
+    x0, y0, x1, y1 = (box[..., i] for i in range(4))
+    xs = np.stack([(x0 + x1) / 2, x0, x0, x1, x1], -1)
+    ys = np.stack([(y0 + y1) / 2, y0, y1, y0, y1], -1)
+    return np.stack([2 * (xs - w / 2) / side, 2 * (ys - h / 2) / side], -1).reshape(*box.shape[:-1], 10)
+
+
+def weak_perspective_intrinsics(image_size: tuple[int, int], focal: float = 1000.0) -> np.ndarray:
+    """What WildHands assumes for images without intrinsics (get_wp_intrix: f = 1000 px at full resolution,
+    the principal point at the centre): (fx, fy, cx, cy)."""
+    w, h = image_size
+    return np.array([focal, focal, w / 2, h / 2])

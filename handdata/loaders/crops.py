@@ -1,0 +1,166 @@
+"""Hand-crop samples (numpy): one per valid hand, its crop at 224 px, joints and camera carried into the crop, KPE.
+
+The crop follows WildHands (formats/arctic_and_wildhands.md §8.2, §8.10): a square of side scale x max(w, h) of
+the hand box (`{side}_bbox`; scale 1.5, 1.75 for AssemblyHands), resized to `size`. The image is decoded at the
+smallest libjpeg scale (1/2, 1/4, 1/8) that still gives at least `size` pixels across the crop, and the crop is
+cut from those pixels in one affine warp (WildHands cuts it from its 224 px full-image patch: the same region,
+here with the original detail). Coordinates use pixel centres on integers throughout; a pixel j of an image
+decoded at 1/r covers original pixels j*r .. j*r + r - 1, its centre at (j + 0.5) r - 0.5.
+Every array of a sample has one shape whatever the hand has (absent values are zeros with a `has_*` flag), so
+that batches collate without special cases.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from handdata import geometry, masks
+from handdata.dataset import Dataset
+from handdata.errors import HanddataError
+from handdata.media import decode, probe
+from handdata.schema import SIDES
+
+SIZE = 224
+CROP_SCALE = {"assemblyhands": 1.75}  # assembly_dataset.py: 1.75; every other WildHands dataset: 1.5
+DEFAULT_CROP_SCALE = 1.5
+NO_GRASP = 8  # WildHands' class for "no grasp label"
+HAND_COLUMNS = ("valid", "joints_2d", "joints_valid", "joints_3d", "bbox", "mano_pose", "mano_shape", "mask")
+LAYER_COLUMNS = ("grasp", "det_mask")
+
+
+def decode_scale(crop_side: float, size: int = SIZE) -> int:
+    """The largest libjpeg reduction r in (1, 2, 4, 8) with crop_side / r >= size."""
+    for r in (8, 4, 2):
+        if crop_side / r >= size:
+            return r
+    return 1
+
+
+def crop_image(data: bytes, box: np.ndarray, size: int = SIZE, reduced: bool = True, where: str = "image",
+               interpolation: int = cv2.INTER_LINEAR) -> tuple[np.ndarray, int]:
+    """The size x size RGB crop of `box` (x0, y0, x1, y1 original px, square) and the decode reduction used."""
+    info = probe(data, where, check_end=False)
+    r = decode_scale(box[2] - box[0], size) if reduced and info.format == "jpeg" else 1
+    pixels = decode(data, reduce=r)
+    if pixels is None:
+        raise HanddataError(where, None, "image does not decode")
+    s = size / (box[2] - box[0])
+    # crop px = (original - box origin) * s, original = (reduced + 0.5) r - 0.5
+    matrix = np.array([[r * s, 0, (0.5 * r - 0.5 - box[0]) * s], [0, r * s, (0.5 * r - 0.5 - box[1]) * s]])
+    crop = cv2.warpAffine(pixels, matrix, (size, size), flags=interpolation, borderMode=cv2.BORDER_CONSTANT)
+    return cv2.cvtColor(crop, cv2.COLOR_BGR2RGB), r
+
+
+def crop_mask(rle: dict, box: np.ndarray, size: int = SIZE) -> np.ndarray:
+    """The size x size crop of a mask (nearest neighbour), uint8 0/1."""
+    s = size / (box[2] - box[0])
+    matrix = np.array([[s, 0, -box[0] * s], [0, s, -box[1] * s]])
+    return cv2.warpAffine(masks.decode(rle), matrix, (size, size), flags=cv2.INTER_NEAREST,
+                          borderMode=cv2.BORDER_CONSTANT)
+
+
+class HandCrops:
+    """One sample per valid hand (with a box) of one or more datasets, in dataset then row order.
+
+    `layers` are read with each dataset that has them (grasp classes; a detected mask where there is no
+    ground-truth one). `kpe_fallback` for rows without intrinsics: "normalized" (the points' coordinates in
+    [-1, 1], WildHands' sinusoidal_cc) or "weak_perspective" (angles with f = 1000 px, what WildHands' EPIC and
+    Ego4D loaders assume). `jitter` moves the box centre by up to that fraction of its size (training)."""
+
+    def __init__(self, datasets: Dataset | str | Path | Sequence, layers: Sequence[str] = (), size: int = SIZE,
+                 scale: float | None = None, reduced_decode: bool = True, jitter: float = 0.0,
+                 kpe_fallback: str = "normalized", seed: int = 0):
+        if kpe_fallback not in ("normalized", "weak_perspective"):
+            raise ValueError(f"kpe_fallback must be normalized or weak_perspective, got {kpe_fallback!r}")
+        sources = datasets if isinstance(datasets, (list, tuple)) else [datasets]
+        self.datasets = [self._open(d, layers) for d in sources]
+        self.size, self.scale, self.reduced, self.jitter = size, scale, reduced_decode, jitter
+        self.kpe_fallback, self.seed, self.epoch = kpe_fallback, seed, 0
+        self.index = self._index()
+
+    @staticmethod
+    def _open(dataset, layers: Sequence[str]) -> Dataset:
+        base = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
+        have = [layer for layer in layers if layer in base.manifest.get("layers", {})]
+        columns = ["sample_id", "dataset", "image", "image_width", "image_height", "intrinsics"] + [
+            f"{s}_{c}" for s in SIDES for c in HAND_COLUMNS]
+        opened = Dataset(base.path, layers=have, decode=False)
+        layer_columns = [f"{s}_{c}" for s in SIDES for c in LAYER_COLUMNS] if have else []
+        return opened.select(columns + layer_columns)
+
+    def _index(self) -> np.ndarray:
+        """(n, 3) int64: dataset, row, side (0 right, 1 left) of every valid hand with a box."""
+        parts = []
+        for d, ds in enumerate(self.datasets):
+            table = ds.to_table(columns=[f"{s}_{c}" for s in SIDES for c in ("valid", "bbox")])
+            for side_index, side in enumerate(SIDES):
+                valid = table.column(f"{side}_valid").to_numpy(zero_copy_only=False)
+                has_box = table.column(f"{side}_bbox").is_valid().to_numpy(zero_copy_only=False)
+                rows = np.flatnonzero(valid & has_box)
+                parts.append(np.stack([np.full(len(rows), d), rows, np.full(len(rows), side_index)], 1))
+        index = np.concatenate(parts) if parts else np.zeros((0, 3), np.int64)
+        return index[np.lexsort((index[:, 2], index[:, 1], index[:, 0]))].astype(np.int64)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def set_epoch(self, epoch: int) -> None:
+        """The jitter draws from (seed, epoch, item): the same epoch gives the same crops."""
+        self.epoch = epoch
+
+    def __getitem__(self, i: int) -> dict:
+        d, row, side = (int(v) for v in self.index[i])
+        rng = np.random.default_rng([self.seed, self.epoch, i]) if self.jitter else None
+        return self.sample(self.datasets[d][row], SIDES[side], rng, self.datasets[d])
+
+    def crop_box(self, row: dict, side: str, rng: np.random.Generator | None = None) -> np.ndarray:
+        box = np.asarray(row[f"{side}_bbox"], dtype=np.float64)
+        if rng is not None:
+            extent = box[2:] - box[:2]
+            box = box + np.tile(rng.uniform(-self.jitter, self.jitter, 2) * extent, 2)
+        return geometry.crop_box(box, self.scale or CROP_SCALE.get(row["dataset"], DEFAULT_CROP_SCALE))
+
+    def sample(self, row: dict, side: str, rng: np.random.Generator | None = None, dataset: Dataset | None = None
+               ) -> dict:
+        """The sample of one hand of a row (a dict as a Dataset gives it, images not decoded)."""
+        box = self.crop_box(row, side, rng)
+        size = (row["image_width"], row["image_height"])
+        data = (dataset or self.datasets[0]).image_bytes(row["image"])
+        image, reduce = crop_image(data, box, self.size, self.reduced, row["sample_id"])
+        to_crop = geometry.crop_transform(box, self.size)
+        joints_2d = to_crop.points(row[f"{side}_joints_2d"].astype(np.float64))
+        valid = row[f"{side}_joints_valid"].astype(bool)
+        has_k = row["intrinsics"] is not None
+        k = np.asarray(row["intrinsics"], np.float64) if has_k else geometry.weak_perspective_intrinsics(size)
+        if has_k or self.kpe_fallback == "weak_perspective":
+            angles = geometry.kpe_angles(box, k)
+        else:
+            angles = geometry.kpe_normalized(box, size)
+        mask, has_mask = row.get(f"{side}_mask"), True
+        if mask is None:
+            mask = row.get(f"{side}_det_mask")
+        if mask is None:
+            has_mask = False
+        grasp = row.get(f"{side}_grasp")
+        joints_3d, mano_pose, mano_shape = row[f"{side}_joints_3d"], row[f"{side}_mano_pose"], row[f"{side}_mano_shape"]
+        return {
+            "sample_id": row["sample_id"], "dataset": row["dataset"], "side": side, "is_right": side == "right",
+            "image": image, "decode_reduce": reduce, "box": box.astype(np.float32),
+            "joints_2d": np.where(valid[:, None], joints_2d, 0).astype(np.float32),
+            "joints_2d_norm": np.where(valid[:, None], 2 * joints_2d / self.size - 1, 0).astype(np.float32),
+            "joints_valid": valid,
+            "joints_3d": np.zeros((21, 3), np.float32) if joints_3d is None else np.nan_to_num(joints_3d),
+            "has_3d": joints_3d is not None,
+            "mano_pose": np.zeros(48, np.float32) if mano_pose is None else np.array(mano_pose, np.float32),
+            "mano_shape": np.zeros(10, np.float32) if mano_shape is None else np.array(mano_shape, np.float32),
+            "has_mano": mano_pose is not None,
+            "intrinsics": to_crop.intrinsics(k).astype(np.float32), "has_intrinsics": has_k,
+            "kpe_angles": angles.astype(np.float32), "kpe": geometry.kpe_encoding(angles).astype(np.float32),
+            "mask": crop_mask(mask, box, self.size) if has_mask else np.zeros((self.size, self.size), np.uint8),
+            "has_mask": has_mask,
+            "grasp": np.int64(NO_GRASP if grasp is None else grasp), "has_grasp": grasp is not None,
+        }
