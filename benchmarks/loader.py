@@ -1,0 +1,130 @@
+"""Benchmark: hand-crop samples per second from shards, against the loose-file loading WildHands does.
+
+Writes an ARCTIC p2 tree of full-resolution ego frames (2800x2000 textured JPEGs, where a hand crop of ~600 px
+lets the decoder work at 1/2), converts it, and times, for the same hands and the same crop boxes:
+- baseline: cv2.imread of the loose JPEG (a full decode) + the same affine crop to 224 + BGR->RGB, as a torch
+  Dataset in a DataLoader (what WildHands' dataset classes do);
+- map-style: HandCropDataset in random order (a DataLoader with shuffle), reduced decode on and off;
+- streaming: FrameStream (row groups in a seeded order), reduced decode on and off;
+each with 1 and 2 workers, and the floor: decoding the same JPEG bytes at the scale the loader uses, nothing
+else. It prints samples/s, the ratios, and the peak RSS of the main process and the workers.
+Run: python benchmarks/loader.py [--frames 600]
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def write_dataset(folder: Path, frames: int) -> Path:
+    import handdata
+    from handdata.samples.arctic import write_arctic_sample
+
+    per_sequence = 100
+    splits = {"train": [f"s01/box_grab_{i:02d}" for i in range(-(-frames // per_sequence))], "val": [], "test": []}
+    root = folder / "arctic_data" / "data"
+    write_arctic_sample(root, num_frames=per_sequence + 20, splits=splits, protocols=("p2",), image_sets=("full",),
+                        texture=True, jpeg_quality=90, seed=2)
+    handdata.convert("arctic", root, folder / "out", image_set="full", workers=2)
+    return folder / "out"
+
+
+def rate(loader) -> float:
+    start, n = time.perf_counter(), 0
+    for batch in loader:
+        n += len(batch["image"])
+    return n / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=600)
+    parser.add_argument("--batch-size", type=int, default=32)
+    args = parser.parse_args()
+    import torch
+    from torch.utils.data import DataLoader, Dataset
+
+    import handdata
+    from handdata.loaders.crops import HandCrops, decode_scale
+    from handdata.loaders.torch import FrameStream, HandCropDataset, StreamLoader
+
+    with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
+        out = write_dataset(Path(tmp), args.frames)
+        crops = HandCrops(out)
+        ds = handdata.open(out, decode=False)
+        root = Path(ds.manifest["source"]["root"])
+        hands = []  # (loose file, crop box) of every hand, the boxes as the loader computes them
+        for d, row, side in crops.index:
+            r = ds[int(row)]
+            hands.append((root / r["image"]["path"], crops.crop_box(r, "right" if side == 0 else "left")))
+        sides = [b[2] - b[0] for _, b in hands]
+        print(f"{len(hands)} hands in {len(ds)} frames of {ds[0]['image_width']}x{ds[0]['image_height']}; crop side "
+              f"{np.median(sides):.0f} px median; decode scale {np.bincount([decode_scale(s) for s in sides]).nonzero()[0].tolist()}")
+        for path, _ in hands:
+            path.read_bytes()  # warm the page cache for both sides
+
+        class Loose(Dataset):  # WildHands' way: read the file, decode all of it, crop
+            def __len__(self):
+                return len(hands)
+
+            def __getitem__(self, i):
+                path, box = hands[i]
+                image = cv2.imread(str(path))
+                s = 224 / (box[2] - box[0])
+                crop = cv2.warpAffine(image, np.array([[s, 0, -box[0] * s], [0, s, -box[1] * s]]), (224, 224))
+                return {"image": cv2.cvtColor(crop, cv2.COLOR_BGR2RGB)}
+
+        flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                 8: cv2.IMREAD_REDUCED_COLOR_8}
+        decoding = 0.0
+        for (d, row, side), s in zip(crops.index, sides):  # one image in memory at a time: only decoding is timed
+            data = ds[int(row)]["image"]["bytes"]
+            start = time.perf_counter()
+            cv2.imdecode(np.frombuffer(data, np.uint8), flags[decode_scale(s)])
+            decoding += time.perf_counter() - start
+        floor = len(sides) / decoding
+        del crops
+        before = int([line for line in Path("/proc/self/status").read_text().splitlines()
+                      if line.startswith("VmRSS")][0].split()[1]) / 1024
+        rows = []
+        for workers in (1, 2):
+            kw = {"batch_size": args.batch_size, "num_workers": workers}
+            baseline = rate(DataLoader(Loose(), shuffle=True, **kw))
+            figures = {"baseline": baseline}
+            for reduced in (True, False):
+                tag = "reduced" if reduced else "full decode"
+                figures[f"map {tag}"] = rate(DataLoader(HandCropDataset(out, reduced_decode=reduced), shuffle=True, **kw))
+                figures[f"stream {tag}"] = rate(StreamLoader(FrameStream(out, batch_size=args.batch_size,
+                                                                         reduced_decode=reduced), num_workers=workers))
+            rows.append((workers, figures))
+        children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        main_rss = int([line for line in Path("/proc/self/status").read_text().splitlines()
+                        if line.startswith("VmHWM")][0].split()[1]) / 1024
+        print(f"floor: decoding the same JPEGs at the scale used, one process: {floor:.0f} /s")
+        for workers, figures in rows:
+            base = figures["baseline"]
+            print(f"\n{workers} worker(s): baseline {base:.0f} samples/s")
+            for name, value in figures.items():
+                if name != "baseline":
+                    print(f"  {name:<20} {value:7.0f} samples/s  {value / base:5.2f}x baseline")
+            print(f"  loader / floor (1 process equivalent): stream reduced {figures['stream reduced'] / workers / floor:.2f}"
+                  f" of the decode-only rate")
+        status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+        print(f"\npeak RSS: main {main_rss:.0f} MB ({before:.0f} MB before the loaders started; now "
+              f"{int(status['RssAnon'].split()[0]) / 1024:.0f} MB anonymous, {int(status['RssFile'].split()[0]) / 1024:.0f} MB "
+              f"file-backed: the memory-mapped shards, page cache that the kernel reclaims), largest worker "
+              f"{children:.0f} MB (forked from the main process: its pages count too)")
+        print("targets: stream >= 1.5x baseline with the reduced decode, never slower without it; map-style >= 0.8x; "
+              "loader within 1.25x of the decode floor (loader/floor >= 0.8)")
+        torch.set_num_threads(1)
+
+
+if __name__ == "__main__":
+    main()
