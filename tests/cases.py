@@ -61,6 +61,12 @@ def _ego4d(root):
     return write_ego4d_sample(root)
 
 
+def _h2o(root):
+    from handdata.samples.h2o import write_h2o_sample
+
+    return write_h2o_sample(root)
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -74,6 +80,7 @@ CASES = {
     "visor_val_zip": Case("visor", lambda root: _visor_zip_only(root), {"split": "val"}),
     "ego4d": Case("ego4d", _ego4d, {"scenarios": ("Cooking", "Making coffee"), "every": 0.5},
                   on_error="skip"),  # the coffee video is shorter than its metadata: those frames are skipped
+    "h2o_val": Case("h2o", _h2o, {"split": "val"}),
 }
 
 

@@ -9,13 +9,14 @@ from typing import Any, Callable
 
 import pytest
 
-from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, epichands, visor
+from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, epichands, h2o, visor
 from handdata.errors import HanddataError
 from handdata.run import convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.samples.ego4d import write_ego4d_sample
 from handdata.samples.epichands import write_epichands_sample
+from handdata.samples.h2o import write_h2o_sample
 from handdata.samples.visor import write_visor_sample
 from handdata.shards import read_manifest
 from handdata.validate import validate
@@ -54,6 +55,8 @@ CASES = {
                                                   detections=r.parent / "hands23" / "result.json"),
                       lambda r: _truncate(next((r / "GroundTruth-SparseAnnotations" / "rgb_frames").rglob("*.jpg"))),
                       root=lambda r: r / "visor"),
+    "h2o": Case(lambda r: write_h2o_sample(r, frames_per_take=3), h2o.Options(),
+                lambda r: _truncate(next((r / "subject3_ego").rglob("rgb/*.png")))),
 }
 
 

@@ -17,7 +17,7 @@ from typing import Any, Callable
 import numpy as np
 import pytest
 
-from handdata.converters import arctic, assemblyhands, ego4d, visor
+from handdata.converters import arctic, assemblyhands, ego4d, h2o, visor
 from handdata.errors import HanddataError
 from handdata.run import convert
 
@@ -60,6 +60,12 @@ def _ego4d(root: Path) -> None:
     (root / "frames.csv").write_text(f"video_uid,frame\n{uid},3\n{uid},20\n")
 
 
+def _h2o(root: Path) -> None:
+    from handdata.samples.h2o import write_h2o_sample
+
+    write_h2o_sample(root, frames_per_take=2)
+
+
 TARGETS = {
     "arctic": Target(_arctic, lambda r: [r / "meta/misc.json", r / "splits/p2_train.npy"], lambda r: arctic.Options()),
     "assemblyhands": Target(_assemblyhands, lambda r: sorted((r / "annotations/train").glob("*.json")),
@@ -68,6 +74,9 @@ TARGETS = {
                                        r / "correct.json"], lambda r: visor.Options(correct=r / "correct.json")),
     "ego4d": Target(_ego4d, lambda r: [r / "ego4d.json", r / "frames.csv"],
                     lambda r: ego4d.Options(frames=r / "frames.csv")),
+    "h2o": Target(_h2o, lambda r: [r / "label_split/pose_val.txt", *sorted((r / "subject3_ego/k2/0/cam4").glob("*/*.txt")),
+                                   r / "subject3_ego/k2/0/cam4/cam_intrinsics.txt"],
+                  lambda r: h2o.Options(split=h2o.Split.val)),
 }
 
 REPLACEMENTS = [None, "abc", "None", "", float("nan"), float("inf"), -1, 0, 1e300, 2**70, -(2**70), 1e11, [], {},
@@ -142,6 +151,18 @@ def mutate(path: Path, rng: random.Random) -> str:
         lines[i] = rng.choice(["", "x", "a,b,c", ",", "uid,-5", "uid,99999999999999999999", "\x00,1", "a," + "9" * 40])
         path.write_text("\n".join(lines))
         return f"csv line {i} -> {lines[i]!r}"
+    if path.suffix == ".txt":  # whitespace-separated numbers (H2O)
+        tokens = data.decode().split()
+        i = rng.randrange(len(tokens))
+        roll = rng.random()
+        if roll < 0.2:
+            del tokens[i]
+        elif roll < 0.3:
+            tokens.insert(i, "7")
+        else:
+            tokens[i] = rng.choice(["nan", "inf", "-inf", "abc", "1e400", "0x10", "1,5", "2", "-1", "\x00", "../x"])
+        path.write_text(" ".join(tokens) + rng.choice(["", "\n", "\r\n"]))
+        return f"token {i} of {len(tokens)}"
     if path.suffix == ".npy":
         value = np.load(path, allow_pickle=True).item()  # our own sample file, read to be damaged
     else:
