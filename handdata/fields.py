@@ -151,8 +151,11 @@ class Array(Spec):
     integer: bool = False
     min: float | None = None
     max: float | None = None
+    nulls: bool = False  # a null (or NaN) number is a value the source left out: NaN; infinities are refused
 
     def __call__(self, value, path=""):
+        if self.nulls:
+            value = _null_as_nan(value)
         try:
             array = np.asarray(value)
         except (ValueError, TypeError, OverflowError, RecursionError):
@@ -163,7 +166,7 @@ class Array(Spec):
                    for s in self.shapes):
             raise Invalid(path, f"expected shape {self._shapes()}, got {array.shape}")
         array = array.astype(np.float64)
-        if self.finite and not np.isfinite(array).all():
+        if self.finite and not (np.isfinite(array) | (self.nulls & np.isnan(array))).all():
             raise Invalid(path, "holds NaN or infinite values")
         if self.integer and not (array[np.isfinite(array)] == np.round(array[np.isfinite(array)])).all():
             raise Invalid(path, "expected whole numbers")
@@ -174,6 +177,15 @@ class Array(Spec):
 
     def _shapes(self) -> str:
         return " or ".join(str(tuple("N" if a is None else a for a in s)).replace("'", "") for s in self.shapes)
+
+
+def _null_as_nan(value: Any, depth: int = 0) -> Any:
+    """Nested lists with None -> the same with NaN (tuples and arrays pass through; 6 levels at most)."""
+    if value is None:
+        return math.nan
+    if isinstance(value, list) and depth < 6:
+        return [_null_as_nan(v, depth + 1) for v in value]
+    return value
 
 
 @dataclass(frozen=True)

@@ -202,10 +202,11 @@ def _describe_difference(old: dict, new: dict) -> str:
     return "; ".join(parts)
 
 
-def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_skipped: Counter) -> dict:
+def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_skipped: Counter,
+              discovery_observed: Counter) -> dict:
     counts = empty_counts()
     skipped: Counter = Counter(discovery_skipped)  # items left out while discovering units
-    observed: Counter = Counter()
+    observed: Counter = Counter(discovery_observed)  # and what discovery noticed (e.g. which route a source took)
     shards: list[dict] = []
     for record in records:
         add_counts(counts, record["counts"])
@@ -325,7 +326,7 @@ def _run_locked(out: Path, source: str, root: Path, converter, options: SourceOp
             records = [done[uid] for uid in unit_ids if uid in done]
             errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
             errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
-            manifest = _manifest(source_record, records, errors, ctx.skipped)
+            manifest = _manifest(source_record, records, errors, ctx.skipped, ctx.observed)
             write_card(out, manifest, converter)
             write_json_atomic(out / MANIFEST, manifest)
             clear_work(out)

@@ -67,6 +67,18 @@ def _h2o(root):
     return write_h2o_sample(root)
 
 
+def _egoexo4d(root):
+    from handdata.samples.egoexo4d import write_egoexo4d_sample
+
+    return write_egoexo4d_sample(root)
+
+
+def _egoexo4d_raw(root):
+    sample = _egoexo4d(root)
+    (root / "annotation" / "manual" / "ego_pose_gt_anno_val_public.json").unlink()
+    return sample
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -81,6 +93,8 @@ CASES = {
     "ego4d": Case("ego4d", _ego4d, {"scenarios": ("Cooking", "Making coffee"), "every": 0.5},
                   on_error="skip"),  # the coffee video is shorter than its metadata: those frames are skipped
     "h2o_val": Case("h2o", _h2o, {"split": "val"}),
+    "egoexo4d_processed": Case("egoexo4d", _egoexo4d, {}),
+    "egoexo4d_raw": Case("egoexo4d", _egoexo4d_raw, {}),
 }
 
 

@@ -9,12 +9,13 @@ from typing import Any, Callable
 
 import pytest
 
-from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, epichands, h2o, visor
+from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, visor
 from handdata.errors import HanddataError
 from handdata.run import convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.samples.ego4d import write_ego4d_sample
+from handdata.samples.egoexo4d import write_egoexo4d_sample
 from handdata.samples.epichands import write_epichands_sample
 from handdata.samples.h2o import write_h2o_sample
 from handdata.samples.visor import write_visor_sample
@@ -57,6 +58,8 @@ CASES = {
                       root=lambda r: r / "visor"),
     "h2o": Case(lambda r: write_h2o_sample(r, frames_per_take=3), h2o.Options(),
                 lambda r: _truncate(next((r / "subject3_ego").rglob("rgb/*.png")))),
+    "egoexo4d": Case(write_egoexo4d_sample, egoexo4d.Options(),
+                     lambda r: _truncate(next((r / "image" / "undistorted").rglob("*.jpg")))),
 }
 
 

@@ -17,7 +17,7 @@ from typing import Any, Callable
 import numpy as np
 import pytest
 
-from handdata.converters import arctic, assemblyhands, ego4d, h2o, visor
+from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, visor
 from handdata.errors import HanddataError
 from handdata.run import convert
 
@@ -30,6 +30,7 @@ class Target:
     write: Callable[[Path], Any]
     files: Callable[[Path], list[Path]]  # the annotation files to mutate
     options: Callable[[Path], Any]
+    source: str | None = None  # the converter, when the key names a variant
 
 
 def _arctic(root: Path) -> None:
@@ -66,6 +67,17 @@ def _h2o(root: Path) -> None:
     write_h2o_sample(root, frames_per_take=2)
 
 
+def _egoexo4d(root: Path) -> None:
+    from handdata.samples.egoexo4d import write_egoexo4d_sample
+
+    write_egoexo4d_sample(root)
+
+
+def _egoexo4d_raw(root: Path) -> None:
+    _egoexo4d(root)
+    (root / "annotation/manual/ego_pose_gt_anno_val_public.json").unlink()
+
+
 TARGETS = {
     "arctic": Target(_arctic, lambda r: [r / "meta/misc.json", r / "splits/p2_train.npy"], lambda r: arctic.Options()),
     "assemblyhands": Target(_assemblyhands, lambda r: sorted((r / "annotations/train").glob("*.json")),
@@ -77,6 +89,12 @@ TARGETS = {
     "h2o": Target(_h2o, lambda r: [r / "label_split/pose_val.txt", *sorted((r / "subject3_ego/k2/0/cam4").glob("*/*.txt")),
                                    r / "subject3_ego/k2/0/cam4/cam_intrinsics.txt"],
                   lambda r: h2o.Options(split=h2o.Split.val)),
+    "egoexo4d": Target(_egoexo4d, lambda r: [r / "takes.json", r / "annotation/manual/ego_pose_gt_anno_val_public.json",
+                                             *sorted((r / "annotations/ego_pose/val/camera_pose").glob("*.json"))],
+                       lambda r: egoexo4d.Options()),
+    "egoexo4d_raw": Target(_egoexo4d_raw, lambda r: [*sorted((r / "annotations/ego_pose/val").rglob("*.json")),
+                                                     r / "annotations/splits.json"],
+                           lambda r: egoexo4d.Options(), source="egoexo4d"),
 }
 
 REPLACEMENTS = [None, "abc", "None", "", float("nan"), float("inf"), -1, 0, 1e300, 2**70, -(2**70), 1e11, [], {},
@@ -195,9 +213,10 @@ def target(request, tmp_path_factory):
 
 
 def test_mutated_annotations_end_in_a_summary_or_one_named_error(target, tmp_path):
-    source, root = target
-    spec = TARGETS[source]
-    rng = random.Random(f"handdata-fuzz-{source}-{os.environ.get('HANDDATA_FUZZ_SEED', '')}")
+    name, root = target
+    spec = TARGETS[name]
+    source = spec.source or name
+    rng = random.Random(f"handdata-fuzz-{name}-{os.environ.get('HANDDATA_FUZZ_SEED', '')}")
     outcomes = {"done": 0, "skipped items": 0, "refused": 0}
     for run in range(RUNS_PER_SOURCE):
         path = rng.choice(spec.files(root))
@@ -228,8 +247,9 @@ def test_mutated_annotations_end_in_a_summary_or_one_named_error(target, tmp_pat
 
 @pytest.mark.parametrize("seed", range(3))
 def test_mutated_annotations_through_the_cli(target, tmp_path, cli, seed):
-    source, root = target
-    spec = TARGETS[source]
+    name, root = target
+    spec = TARGETS[name]
+    source = spec.source or name
     rng = random.Random(f"handdata-cli-{source}-{seed}")
     path = rng.choice(spec.files(root))
     original = path.read_bytes()
