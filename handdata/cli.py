@@ -12,6 +12,7 @@ import inspect
 import json
 import logging
 import typing
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Callable, List, Optional
 
@@ -270,6 +271,62 @@ def epichands_audit_command(
     typer.echo(f"{result.hands} hands checked, {result.flagged} flagged: " + ", ".join(
         f"{code} {c['hands']}" for code, c in result.counts.items() if c["hands"]))
     typer.echo(f"report: {result.report}")
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+
+
+class ExportFormat(str, Enum):
+    egoexo4d = "egoexo4d"
+
+
+@app.command("eval")
+@_handles_errors
+def eval_command(
+    dataset: Annotated[Path, typer.Argument(help="The converted evaluation dataset.")],
+    predictions: Annotated[Path, typer.Argument(help="Parquet file or folder: sample_id, {right,left}_joints_3d "
+                                                "(21x3 m, camera frame, mano21) and/or {right,left}_joints_2d (21x2 px).")],
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
+    by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence or per camera.")] = None,
+    export: Annotated[Optional[ExportFormat], typer.Option("--export", help="Also write the predictions in this "
+                                                           "benchmark's own format (with FILE).")] = None,
+    export_file: Annotated[Optional[Path], typer.Argument(help="Where --export writes.", show_default=False)] = None,
+) -> None:
+    """Score predictions with WildHands' metrics: MPJPE, PA-MPJPE, MRRPE, 2D L2 at 224, PCK and AUC."""
+    from handdata.evaluate import evaluate, export_egoexo4d
+    from handdata.shards import write_json_atomic
+
+    if (export is None) != (export_file is None):
+        raise HanddataError(None, None, "--export needs a FILE after the predictions (handdata eval DATASET "
+                                        "PREDICTIONS --export egoexo4d FILE), and FILE needs --export")
+    report = evaluate(dataset, predictions, by=by)
+    _print_report(report)
+    if json_path is not None:
+        write_json_atomic(json_path, report)
+        typer.echo(f"report: {json_path}")
+    if export is ExportFormat.egoexo4d:
+        hands = export_egoexo4d(dataset, predictions, export_file)
+        typer.echo(f"{hands} hands in Ego-Exo4D's format: {export_file} (score with handpose/evaluation/evaluate.py)")
+
+
+def _print_report(report: dict) -> None:
+    counts = report["counts"]
+    typer.echo(f"{report['dataset']}: {counts['hands']} hands, {counts['hands_predicted']} predicted, "
+               f"{counts['hands_missing']} without a prediction (left out)")
+    typer.echo(f"  {'metric':<20} {'right':>9} {'left':>9} {'all':>9}")
+    for name, value in report["metrics"].items():
+        if isinstance(value, dict):
+            cells = [value.get(k) for k in ("right", "left", "all")]
+        else:
+            cells = [None, None, value]
+        typer.echo(f"  {name:<20} " + " ".join(f"{c:>9.3f}" if c is not None else f"{'-':>9}" for c in cells))
+    if "mrrpe_mm" in report["metrics"]:
+        typer.echo(f"  (MRRPE over {counts['frames_mrrpe']} frames with both wrists)")
+    for group, part in report.get("by", {}).items():
+        metrics = part["metrics"]
+        shown = ", ".join(f"{k} {v['all']:.2f}" for k, v in metrics.items() if isinstance(v, dict) and v.get("all")
+                          is not None and k in ("mpjpe_mm", "pa_mpjpe_mm", "l2_224_px"))
+        typer.echo(f"  {group}: {part['counts']['hands']} hands; {shown or 'no scored hands'}")
 
 
 @app.command("export-images")
