@@ -183,7 +183,7 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray) -> n
     pred0, gt0 = np.nan_to_num(pred), np.nan_to_num(gt)
     mu_p, mu_g = (w * pred0).sum(1, keepdims=True) / count, (w * gt0).sum(1, keepdims=True) / count
     p, g = (pred0 - mu_p) * w, (gt0 - mu_g) * w
-    cov = np.einsum("nji,njk->nik", g, p)  # sum_j g_j p_j^T
+    cov = np.matmul(g.transpose(0, 2, 1), p)  # sum_j g_j p_j^T
     u, sigma, vt = np.linalg.svd(cov)
     d = np.sign(np.linalg.det(u @ vt))  # no reflections
     fix = np.ones_like(sigma)
@@ -191,7 +191,7 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray) -> n
     rotation = u @ (fix[:, :, None] * vt)
     var_p = (p ** 2).sum((1, 2))
     scale = (sigma * fix).sum(1) / np.where(var_p > 0, var_p, 1)
-    aligned = scale[:, None, None] * np.einsum("nik,njk->nji", rotation, pred0 - mu_p) + mu_g
+    aligned = scale[:, None, None] * np.matmul(pred0 - mu_p, rotation.transpose(0, 2, 1)) + mu_g
     aligned[~enough] = np.nan
     return aligned
 
@@ -201,9 +201,9 @@ def pck_curve(errors: np.ndarray, valid: np.ndarray, thresholds: np.ndarray) -> 
     joint indices that have any. errors, valid (N, J) -> (T,)."""
     per_joint = []
     for j in range(errors.shape[1]):
-        e = errors[valid[:, j], j]
+        e = np.sort(errors[valid[:, j], j])
         if len(e):
-            per_joint.append((e[:, None] <= thresholds[None, :]).mean(0))
+            per_joint.append(np.searchsorted(e, thresholds, side="right") / len(e))  # the share <= each threshold
     return np.mean(per_joint, 0) if per_joint else np.full(len(thresholds), np.nan)
 
 
