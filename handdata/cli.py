@@ -329,6 +329,43 @@ def _print_report(report: dict) -> None:
         typer.echo(f"  {group}: {part['counts']['hands']} hands; {shown or 'no scored hands'}")
 
 
+@app.command("overlap", context_settings={"ignore_unknown_options": True})
+@_handles_errors
+def overlap_command(
+    items: Annotated[List[str], typer.Argument(help="TRAIN... --against EVAL...: handdata dataset folders.",
+                                               metavar="DATASET... --against DATASET...")],
+    out: Annotated[Path, typer.Option("--out", help="Parquet file of the shared sample ids.")] = Path("overlap.parquet"),
+    max_hamming: Annotated[int, typer.Option("--max-hamming", min=0, max=4, help="Perceptual-hash distance (bits) "
+                                             "of a re-encoded copy.")] = 4,
+    workers: Workers = None,
+) -> None:
+    """Frames training datasets share with evaluation datasets: same source frame, same bytes, same picture."""
+    from handdata.overlap import overlap
+
+    if items.count("--against") != 1:
+        raise HanddataError(None, None, "usage: handdata overlap TRAIN... --against EVAL... (one --against)")
+    split = items.index("--against")
+    train, evaluation = items[:split], items[split + 1:]
+    unknown = [x for x in items if x.startswith("--") and x != "--against"]
+    if unknown:
+        raise HanddataError(None, None, f"unknown option {unknown[0]}")
+    report = overlap(train, evaluation, out=out, workers=workers, max_hamming=max_hamming)
+    typer.echo(f"  {'train':<28} {'eval':<28} {'rows':>13} {'same frame':>10} {'bytes':>6} {'picture':>7} "
+               f"{'eval shared':>11}")
+    for pair in report.pairs:
+        rows = f"{pair.train_rows}/{pair.eval_rows}"
+        share = f"{pair.eval_rows_shared} ({100 * pair.eval_rows_shared / max(pair.eval_rows, 1):.1f}%)"
+        typer.echo(f"  {_short(pair.train):<28} {_short(pair.eval):<28} {rows:>13} {pair.counts['identity']:>10} "
+                   f"{pair.counts['bytes']:>6} {pair.counts['perceptual']:>7} {share:>11}")
+    typer.echo(f"shared ids: {report.out}" if report.overlaps else "no shared frames")
+    if report.overlaps:
+        raise typer.Exit(1)
+
+
+def _short(path: str, width: int = 28) -> str:
+    return path if len(path) <= width else "..." + path[-(width - 3):]
+
+
 @app.command("export-images")
 @_handles_errors
 def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
