@@ -3,8 +3,10 @@
 For each size it writes an ARCTIC tree (p2 split file, 840x600 textured JPEGs at quality 75, PIL's default,
 which ARCTIC's crop_images.py saves with),
 then, with the page cache warm for both, times `cp -r cropped_images` (the baseline) and a conversion with
---images embed, each in its own process. It prints frames/s, MB/s of JPEG bytes, the ratio to cp, and the peak
-RSS of the main process and of the largest pool worker. Run: python benchmarks/convert_arctic.py [--sizes ...]
+--images embed, each in its own process: with the local process pool, and with --executor ray (a local Ray head on
+the same CPUs, started by the run: its start-up is in the total, not in the conversion phase). It prints frames/s,
+MB/s of JPEG bytes, the ratio to cp, Ray's time over the local pool's, and the peak RSS of the main process and of
+the largest worker. Run: python benchmarks/convert_arctic.py [--sizes ...] [--no-ray]
 """
 
 from __future__ import annotations
@@ -47,11 +49,11 @@ def poll_worker_peak(peak, stop):  # pool workers are children of the fork serve
         time.sleep(0.02)
 
 if __name__ == "__main__":
-    root, out, workers = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    root, out, workers, executor = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     peak, stop = [0.0], threading.Event()
     threading.Thread(target=poll_worker_peak, args=(peak, stop), daemon=True).start()
     start = time.perf_counter()
-    summary = convert("arctic", root, out, Options(), workers=workers)
+    summary = convert("arctic", root, out, Options(), workers=workers, executor=executor)
     seconds = time.perf_counter() - start
     stop.set()
     # VmHWM, not ru_maxrss: Linux keeps ru_maxrss across execve, so a child would report its parent's peak.
@@ -90,7 +92,9 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[2000, 6000], help="frames per tree")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeat", type=int, default=3, help="timed runs per size (best is reported)")
+    parser.add_argument("--no-ray", action="store_true", help="skip the --executor ray column")
     args = parser.parse_args()
+    executors = ["local"] + ([] if args.no_ray else ["ray"])
     rows = []
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
         for size in args.sizes:
@@ -99,37 +103,49 @@ def main() -> None:
             jpeg_bytes = write_tree(root, size)
             print(f"[{size}] wrote the tree in {time.perf_counter() - t:.1f} s: {jpeg_bytes / 1e6:.0f} MB of JPEG")
             read_all(root / "cropped_images")
-            best_cp, best = float("inf"), None
+            best_cp, bests = float("inf"), {e: None for e in executors}
             for i in range(args.repeat):
                 best_cp = min(best_cp, time_cp(root / "cropped_images", Path(tmp) / f"cp_{size}_{i}"))
                 shutil.rmtree(Path(tmp) / f"cp_{size}_{i}")
-                out = Path(tmp) / f"out_{size}_{i}"
-                os.sync()
-                proc = subprocess.run([sys.executable, "-c", MEASURE, str(root), str(out), str(args.workers)],
-                                      check=True, capture_output=True, text=True)
-                run = json.loads(proc.stdout)
-                shutil.rmtree(out)
-                if best is None or run["seconds"] < best["seconds"]:
-                    best = run
+                for executor in executors:
+                    out = Path(tmp) / f"out_{size}_{i}_{executor}"
+                    os.sync()
+                    proc = subprocess.run([sys.executable, "-c", MEASURE, str(root), str(out), str(args.workers),
+                                           executor], check=True, capture_output=True, text=True)
+                    run = json.loads(proc.stdout.strip().splitlines()[-1])
+                    shutil.rmtree(out)
+                    if bests[executor] is None or run["seconds"] < bests[executor]["seconds"]:
+                        bests[executor] = run
+            best, ray_run = bests["local"], bests.get("ray")
             mb = jpeg_bytes / 1e6
             row = {"frames": best["frames"], "MB": mb, "convert_s": best["seconds"], "pool_s": best["conversion_s"],
                    "cp_s": best_cp, "frames_per_s": best["frames"] / best["seconds"], "MB_per_s": mb / best["seconds"],
                    "pool_MB_per_s": mb / best["conversion_s"], "cp_MB_per_s": mb / best_cp,
                    "ratio": best_cp / best["seconds"], "pool_ratio": best_cp / best["conversion_s"],
                    "main_rss_mb": best["main_rss_mb"], "worker_rss_mb": best["worker_rss_mb"]}
+            if ray_run is not None:
+                row.update(ray_s=ray_run["seconds"], ray_pool_s=ray_run["conversion_s"],
+                           ray_overhead=ray_run["seconds"] / best["seconds"],
+                           ray_phase_overhead=ray_run["conversion_s"] / best["conversion_s"])
             rows.append(row)
             print(f"[{size}] {row['frames']} frames, {mb:.0f} MB: convert {row['convert_s']:.2f} s "
                   f"({row['frames_per_s']:.0f} frames/s, {row['MB_per_s']:.0f} MB/s; conversion phase "
                   f"{row['pool_s']:.2f} s, {row['pool_MB_per_s']:.0f} MB/s) | cp -r {best_cp:.2f} s "
                   f"({row['cp_MB_per_s']:.0f} MB/s) | ratio {row['ratio']:.2f} of cp ({row['pool_ratio']:.2f} for the "
                   f"conversion phase) | peak RSS main {row['main_rss_mb']:.0f} MB, worker {row['worker_rss_mb']:.0f} MB")
+            if ray_run is not None:
+                print(f"[{size}] --executor ray: {row['ray_s']:.2f} s ({row['frames'] / row['ray_s']:.0f} frames/s; "
+                      f"conversion phase {row['ray_pool_s']:.2f} s) | ray / local {row['ray_overhead']:.2f} "
+                      f"({row['ray_phase_overhead']:.2f} for the conversion phase)")
     print("\nsummary (workers=%d; 'phase' excludes discovery and worker start-up)" % args.workers)
     print(f"{'frames':>7} {'MB':>6} {'frames/s':>9} {'MB/s':>6} {'phase MB/s':>11} {'cp MB/s':>8} {'ratio':>6} "
-          f"{'phase ratio':>12} {'RSS main':>9} {'RSS worker':>11}")
+          f"{'phase ratio':>12} {'RSS main':>9} {'RSS worker':>11} {'ray s':>7} {'ray/local':>10} {'phase':>6}")
     for r in rows:
+        ray_cells = (f"{r['ray_s']:>7.2f} {r['ray_overhead']:>10.2f} {r['ray_phase_overhead']:>6.2f}" if "ray_s" in r
+                     else f"{'-':>7} {'-':>10} {'-':>6}")
         print(f"{r['frames']:>7} {r['MB']:>6.0f} {r['frames_per_s']:>9.0f} {r['MB_per_s']:>6.0f} "
               f"{r['pool_MB_per_s']:>11.0f} {r['cp_MB_per_s']:>8.0f} {r['ratio']:>6.2f} {r['pool_ratio']:>12.2f} "
-              f"{r['main_rss_mb']:>8.0f}M {r['worker_rss_mb']:>10.0f}M")
+              f"{r['main_rss_mb']:>8.0f}M {r['worker_rss_mb']:>10.0f}M {ray_cells}")
     if len(rows) >= 2:  # the difference between two sizes cancels fixed costs (worker start-up, manifest)
         a, b = rows[0], rows[-1]
         if b["convert_s"] > a["convert_s"] and b["cp_s"] > a["cp_s"]:

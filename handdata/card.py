@@ -6,7 +6,6 @@ the source dataset, which the shards inherit: they hold its images and labels.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from types import ModuleType
 
@@ -75,8 +74,10 @@ One row per stored image, both hands as columns (`schemas/frame.json`, version {
 """
 
 
-def write_card(out: Path, manifest: dict, converter: ModuleType | None = None) -> None:
-    """Write OUT/README.md atomically (it is rewritten with the manifest, e.g. when a layer is added)."""
-    tmp = out / ".README.md.tmp"
-    tmp.write_text(card_text(manifest, converter))
-    os.replace(tmp, out / "README.md")
+def write_card(out, manifest: dict, converter: ModuleType | None = None) -> None:
+    """Write OUT/README.md atomically (it is rewritten with the manifest, e.g. when a layer is added); `out` is a
+    folder or a handdata.store Store."""
+    from handdata.store import LocalStore
+
+    store = out if hasattr(out, "write_atomic") else LocalStore(Path(out))
+    store.write_atomic("README.md", card_text(manifest, converter).encode())

@@ -61,11 +61,14 @@ def _handles_errors(command: Callable) -> Callable:
 # ------------------------------------------------------------------------------------------------ convert
 
 Workers = Annotated[Optional[int], typer.Option("--workers", min=1, help="Worker processes (default: all cores).")]
+Executor = Annotated[str, typer.Option("--executor", help="local (process pool) or ray (a Ray cluster; "
+                                       "pip install 'handdata[ray]').")]
+RayAddress = Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster address, e.g. ray://head:10001 "
+                                                   "or head:6379 (with --executor ray; default: a local Ray).")]
 RUN_OPTIONS = {  # the runner's options, the same for every source: name -> (annotation, default)
     "workers": (Workers, None),
-    "executor": (Annotated[str, typer.Option("--executor", help="local (process pool) or ray.")], "local"),
-    "ray_address": (Annotated[Optional[str], typer.Option("--ray-address", help="Ray cluster address (with "
-                                                           "--executor ray).")], None),
+    "executor": (Executor, "local"),
+    "ray_address": (RayAddress, None),
     "images": (Annotated[ImageMode, typer.Option("--images", help="embed the source bytes, or reference ROOT "
                                                   "paths.")], ImageMode.embed),
     "on_error": (Annotated[OnError, typer.Option("--on-error", help="fail at the first bad item, or skip and record "
@@ -74,6 +77,11 @@ RUN_OPTIONS = {  # the runner's options, the same for every source: name -> (ann
     "limit": (Annotated[Optional[int], typer.Option("--limit", min=1, help="Convert only the first N units (a quick "
                                                      "look).")], None),
 }
+
+
+def _check_executor(executor: str, ray_address: str | None) -> None:
+    if ray_address is not None and executor != "ray":
+        raise HanddataError(None, None, "--ray-address goes with --executor ray")
 
 
 class _SourceGroup(typer.core.TyperGroup):
@@ -143,8 +151,7 @@ def _convert(source: str, root: Path, out: Path, options, workers, executor, ray
              overwrite, limit) -> None:
     from handdata.run import convert
 
-    if ray_address is not None and executor != "ray":
-        raise HanddataError(None, None, "--ray-address goes with --executor ray")
+    _check_executor(executor, ray_address)
     summary = convert(source, root, out, options, workers=workers, executor=executor, images=images,
                       on_error=on_error, overwrite=overwrite, limit=limit, progress=True)
     manifest = summary.manifest
@@ -195,11 +202,16 @@ def label_hands23_command(
     name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "hands23",
     min_iou: Annotated[float, typer.Option("--min-iou", help="Box IoU a detection needs with a ground-truth hand.")] = 0.5,
     on_error: LabelOnError = OnError.fail,
+    workers: Workers = None,
+    executor: Executor = "local",
+    ray_address: RayAddress = None,
 ) -> None:
     """Hands23 detections (grasp, hand box and mask, contact) as a label layer, matched to each row's hands."""
     from handdata.labels.hands23 import label_hands23
 
-    _print_layer(label_hands23(dataset, detections, masks, name=name, min_iou=min_iou, on_error=on_error.value))
+    _check_executor(executor, ray_address)
+    _print_layer(label_hands23(dataset, detections, masks, name=name, min_iou=min_iou, on_error=on_error.value,
+                               executor=executor, workers=workers, ray_address=ray_address))
 
 
 @label_app.command("wildhands")
@@ -210,11 +222,16 @@ def label_wildhands_command(
     masks: Annotated[Optional[Path], typer.Option("--masks", help="visor_pred_masks_train.npz or ego_blur_pred_masks.npz.")] = None,
     name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "wildhands",
     on_error: LabelOnError = OnError.fail,
+    workers: Workers = None,
+    executor: Executor = "local",
+    ray_address: RayAddress = None,
 ) -> None:
     """WildHands' released grasp labels, hand boxes and masks as a label layer."""
     from handdata.labels.wildhands import label_wildhands
 
-    _print_layer(label_wildhands(dataset, grasp, masks, name=name, on_error=on_error.value))
+    _check_executor(executor, ray_address)
+    _print_layer(label_wildhands(dataset, grasp, masks, name=name, on_error=on_error.value, executor=executor,
+                                 workers=workers, ray_address=ray_address))
 
 
 epichands_app = typer.Typer(no_args_is_help=True, help="Build and audit EpicHands, the 2D keypoint test set.")

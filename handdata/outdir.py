@@ -14,11 +14,11 @@ import json
 import os
 import shutil
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 from handdata.errors import HanddataError
 from handdata.paths import inside
-from handdata.shards import LABELS_DIR, MANIFEST, SHARDS_DIR, WORK_DIR, read_manifest, write_json_atomic
+from handdata.shards import LABELS_DIR, MANIFEST, SHARDS_DIR, WORK_DIR, parse_manifest
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "handdata-run"
@@ -33,47 +33,43 @@ class OutState:
     run: dict | None = None
 
 
-def inspect_out(out: Path) -> OutState:
-    """What OUT holds, read without changing anything; HanddataError when it is not ours."""
-    if out.exists() and not out.is_dir():
+def inspect_out(store) -> OutState:
+    """What OUT (a handdata.store Store) holds, read without changing anything; HanddataError when not ours."""
+    out = store.display
+    kind = store.kind()
+    if kind == "file":
         raise HanddataError(out, None, "is a file, not a folder: give a folder for the dataset")
-    if not out.exists():
+    if kind == "missing":
         return OutState("new")
-    try:
-        children = {p.name for p in out.iterdir()}
-    except PermissionError:
-        raise HanddataError(out, None, "cannot list the folder (permission denied)") from None
+    children = set(store.listdir())
     if not children:
         return OutState("new")
     if MANIFEST in children:
-        manifest = read_manifest(out)
-        stray = _stray_shards(out, manifest)
+        manifest = parse_manifest(store.read_bytes(MANIFEST), f"{out}/{MANIFEST}")
+        stray = _stray_shards(store, manifest)
         if stray:
-            raise HanddataError(out / SHARDS_DIR, None, f"holds files the manifest does not list ({', '.join(stray[:3])}"
-                                f"{' ...' if len(stray) > 3 else ''}); remove them (readers of shards/*.parquet "
-                                "would take them for rows)")
+            raise HanddataError(f"{out}/{SHARDS_DIR}", None, f"holds files the manifest does not list "
+                                f"({', '.join(stray[:3])}{' ...' if len(stray) > 3 else ''}); remove them (readers "
+                                "of shards/*.parquet would take them for rows)")
         return OutState("dataset", manifest=manifest)
-    run_path = out / WORK_DIR / RUN_FILE
-    if run_path.is_file():
+    data = store.read_bytes(f"{WORK_DIR}/{RUN_FILE}")
+    if data is not None:
         try:
-            run = json.loads(run_path.read_text())
-        except (ValueError, OSError, UnicodeDecodeError):
+            run = json.loads(data)
+        except (ValueError, UnicodeDecodeError):
             run = None
         if isinstance(run, dict) and run.get("format") == RUN_FORMAT and isinstance(run.get("source"), dict):
             return OutState("unfinished", run=run)
-    if children == {WORK_DIR} and set(os.listdir(out / WORK_DIR)) <= WORK_ENTRIES:
+    if children == {WORK_DIR} and set(store.listdir(WORK_DIR)) <= WORK_ENTRIES:
         return OutState("new")  # a run whose discovery failed: only its own scratch space is there
     shown = ", ".join(sorted(children)[:3]) + (" ..." if len(children) > 3 else "")
     raise HanddataError(out, None, f"not empty and not a handdata dataset (holds {shown}); use an empty or new "
                         "folder (nothing here was changed)")
 
 
-def _stray_shards(out: Path, manifest: dict) -> list[str]:
-    folder = out / SHARDS_DIR
-    if not folder.is_dir():
-        return []
+def _stray_shards(store, manifest: dict) -> list[str]:
     listed = {Path(s.get("path", "")).name for s in manifest.get("shards", []) if isinstance(s, dict)}
-    return sorted(p.name for p in folder.iterdir() if p.name not in listed)
+    return [name for name in store.listdir(SHARDS_DIR) if name not in listed]
 
 
 class OutputLock:
@@ -107,83 +103,82 @@ class OutputLock:
             os.close(self._fd)
 
 
-def clear(out: Path, state: OutState) -> None:
+def clear(store, state: OutState) -> None:
     """--overwrite: delete what handdata wrote in OUT (under the lock), leaving OUT as a new folder would be."""
+    manifest_path = f"{store.display}/{MANIFEST}"
     if state.kind == "dataset":
-        manifest_path = out / MANIFEST
         for shard in state.manifest.get("shards", []):
-            path = inside(out, shard.get("path"), manifest_path)
-            if path.parent == out / SHARDS_DIR:
-                path.unlink(missing_ok=True)
+            rel = _listed(shard.get("path"), manifest_path)
+            if PurePosixPath(rel).parent == PurePosixPath(SHARDS_DIR):
+                store.delete(rel)
         for name, layer in (state.manifest.get("layers") or {}).items():
             for shard in layer.get("shards", []):
-                path = inside(out, shard.get("path"), manifest_path)
-                if path.parent == out / LABELS_DIR / name:
-                    path.unlink(missing_ok=True)
-            _remove_empty(out / LABELS_DIR / name)
+                rel = _listed(shard.get("path"), manifest_path)
+                if PurePosixPath(rel).parent == PurePosixPath(LABELS_DIR) / name:
+                    store.delete(rel)
+            store.remove_if_empty(f"{LABELS_DIR}/{name}")
         if state.manifest.get("card"):
-            (out / CARD).unlink(missing_ok=True)
-        manifest_path.unlink()
+            store.delete(CARD)
+        store.delete(MANIFEST)
     elif state.kind == "unfinished":  # the run file proves these are ours
-        for path in (out / SHARDS_DIR).glob("*.parquet"):
-            path.unlink()
-        (out / CARD).unlink(missing_ok=True)
+        for name in store.listdir(SHARDS_DIR):
+            if name.endswith(".parquet"):
+                store.delete(f"{SHARDS_DIR}/{name}")
+        store.delete(CARD)
     for name in (SHARDS_DIR, LABELS_DIR):
-        _remove_empty(out / name)
-    clear_work(out)
+        store.remove_if_empty(name)
+    clear_work(store)
 
 
-def _remove_empty(folder: Path) -> None:
-    try:
-        folder.rmdir()
-    except OSError:  # absent, or holds what is not ours
-        pass
+def _listed(rel, named_in: str) -> str:
+    """A path the manifest lists, relative to OUT and inside it (HanddataError otherwise)."""
+    return inside(Path("/"), rel, named_in).relative_to("/").as_posix()
 
 
-def clear_work(out: Path) -> None:
+def clear_work(store) -> None:
     """Empty OUT/_work but for the lock (scratch space, unit records, the run file)."""
-    work = out / WORK_DIR
-    if not work.is_dir():
-        return
-    for child in work.iterdir():
-        if child.name != "lock":
-            shutil.rmtree(child) if child.is_dir() else child.unlink()
+    for name in store.listdir(WORK_DIR):
+        if name != "lock":
+            rel = f"{WORK_DIR}/{name}"
+            store.remove_tree(rel) if store.kind(rel) == "dir" else store.delete(rel)
+    shutil.rmtree(store.tmp_dir, ignore_errors=True)
+    shutil.rmtree(store.scratch_dir, ignore_errors=True)
 
 
-def write_run_file(out: Path, source: dict) -> None:
-    write_json_atomic(out / WORK_DIR / RUN_FILE, {"format": RUN_FORMAT, "source": source})
+def write_run_file(store, source: dict) -> None:
+    store.write_json(f"{WORK_DIR}/{RUN_FILE}", {"format": RUN_FORMAT, "source": source})
 
 
-def unit_records(out: Path, state: OutState) -> dict[str, dict]:
+def unit_records(store, state: OutState) -> dict[str, dict]:
     """Finished units of earlier runs (the manifest's and OUT/_work/units/), each kept only while every shard it
     names is there with its size."""
     records: dict[str, dict] = {}
     if state.manifest is not None:
         records.update({u["id"]: u for u in state.manifest.get("units", []) if isinstance(u, dict) and "id" in u})
-    for path in sorted((out / WORK_DIR / "units").glob("*.json")):
+    for name in store.listdir(f"{WORK_DIR}/units"):
+        if not name.endswith(".json"):
+            continue
         try:
-            record = json.loads(path.read_text())
+            record = json.loads(store.read_bytes(f"{WORK_DIR}/units/{name}"))
             records[record["id"]] = record
         except (ValueError, KeyError, TypeError, OSError):
             continue  # a torn or foreign record: that unit is converted again
-    return {uid: r for uid, r in records.items() if _shards_present(out, r)}
+    return {uid: r for uid, r in records.items() if _shards_present(store, r)}
 
 
-def _shards_present(out: Path, record: dict) -> bool:
+def _shards_present(store, record: dict) -> bool:
     try:
-        paths = [(inside(out, s["path"], None), s["bytes"]) for s in record["shards"]]
-        return all(path.is_file() and path.stat().st_size == size for path, size in paths)
+        return all(store.size(_listed(s["path"], None)) == s["bytes"] for s in record["shards"])
     except (HanddataError, KeyError, TypeError, OSError):
         return False
 
 
-def discard_unfinished(out: Path, created: bool) -> None:
+def discard_unfinished(store, created: bool) -> None:
     """After a failed run in a folder that was new: when no unit finished (nothing to resume), remove the scratch
     space, and OUT itself when this run created it and it is empty again. Finished units stay for a resume."""
-    work = out / WORK_DIR
-    if any((work / "units").glob("*.json")) or any((out / SHARDS_DIR).glob("*")):
+    if store.listdir(f"{WORK_DIR}/units") or store.listdir(SHARDS_DIR):
         return
-    shutil.rmtree(work, ignore_errors=True)
-    _remove_empty(out / SHARDS_DIR)
+    store.remove_tree(WORK_DIR)
+    store.remove_if_empty(SHARDS_DIR)
     if created:
-        _remove_empty(out)
+        store.remove_if_empty()

@@ -11,6 +11,7 @@ Same inputs and options give byte-identical shards: units and rows are sorted, a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing
 import multiprocessing.forkserver
@@ -37,17 +38,18 @@ from handdata.frames import assemble
 from handdata.options import SourceOptions
 from handdata.procs import die_with_parent
 from handdata.schema import SIDES, frame_schema
-from handdata.outdir import (OutputLock, OutState, clear, clear_work, discard_unfinished, inspect_out,
+from handdata.outdir import (OutputLock, OutState, clear, clear_work, discard_unfinished, inspect_out,  # noqa: F401
                              unit_records, write_run_file)
-from handdata.shards import (FILE_BYTES, FORMAT, MANIFEST, ROW_GROUP_BYTES, WORK_DIR, ShardInfo, ShardWriter,
-                             place_shards, write_json_atomic)
+from handdata.shards import FILE_BYTES, FORMAT, MANIFEST, ROW_GROUP_BYTES, WORK_DIR, ShardInfo, ShardWriter, place_shards
+from handdata.store import local_root, open_store
 
 log = logging.getLogger(__name__)
+EXECUTORS = ("local", "ray")  # a process pool on this machine; Ray tasks on a cluster (handdata.cluster)
 
 
 @dataclass
 class RunSummary:
-    out: Path
+    out: Path | str  # a folder, or the URI of OUT on another file system
     manifest: dict
     converted: int  # units converted by this call (the rest were already done)
     resumed: int  # units found finished by an earlier call
@@ -83,7 +85,7 @@ class _Job:
     unit: Unit
     on_error: OnError
     images: ImageMode
-    out: Path
+    tmp_dir: Path  # a local folder where the unit's shard files are written before they are put in place
     row_group_bytes: int
     file_bytes: int
 
@@ -139,7 +141,7 @@ def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> Un
     schema = frame_schema()
     ctx = Context(job.on_error, job.images, unit=job.unit.id)
     result = UnitResult(job.unit.id, counts=empty_counts())
-    writer = ShardWriter(job.out, job.unit.id, schema, row_group_bytes=job.row_group_bytes,
+    writer = ShardWriter(job.tmp_dir, job.unit.id, schema, row_group_bytes=job.row_group_bytes,
                          file_bytes=job.file_bytes)
     try:
         for frames in converter.convert(job.unit, ctx):
@@ -154,7 +156,7 @@ def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> Un
         result.failure = exc
     except OSError as exc:  # converters turn read errors into HanddataErrors: this is the output side
         writer.abort()
-        result.failure = EnvironmentFailure.from_os_error(exc, job.out)
+        result.failure = EnvironmentFailure.from_os_error(exc, job.tmp_dir)
     except BaseException:
         writer.abort()
         raise
@@ -167,21 +169,24 @@ def run_unit(job: _Job, on_rows: Callable[[int], None] = _report_progress) -> Un
 # ------------------------------------------------------------------------------------------ the run state
 
 
-def _prepare_out(out: Path, source: dict, overwrite: bool) -> dict[str, dict]:
+def _prepare_out(store, source: dict, overwrite: bool) -> dict[str, dict]:
     """Under the lock: check OUT against this run (--overwrite first clears what handdata wrote there); return
     the unit records of earlier finished work, keyed by unit id."""
-    state = inspect_out(out)
+    out = store.display
+    state = inspect_out(store)
     if overwrite and state.kind != "new":
-        clear(out, state)
+        clear(store, state)
         state = OutState("new")
     previous = state.manifest or state.run
     if previous is not None and _comparable(previous.get("source")) != _comparable(source):
         diff = _describe_difference(_comparable(previous.get("source") or {}), _comparable(source))
         raise HanddataError(out, None, f"holds a conversion with other options ({diff}); "
                             "use --overwrite to replace it, or another OUT")
-    shutil.rmtree(out / WORK_DIR / "tmp", ignore_errors=True)
-    (out / WORK_DIR / "units").mkdir(parents=True, exist_ok=True)
-    return unit_records(out, state)
+    shutil.rmtree(store.tmp_dir, ignore_errors=True)
+    store.makedirs(f"{WORK_DIR}/units")
+    for folder in (store.tmp_dir, store.scratch_dir):
+        folder.mkdir(parents=True, exist_ok=True)
+    return unit_records(store, state)
 
 
 def _comparable(source: dict | None) -> dict | None:
@@ -252,58 +257,66 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     if not isinstance(options, converter.Options):
         raise TypeError(f"options for {source} must be {converter.__name__}.Options, got {type(options).__name__}")
     images, on_error = ImageMode(images), OnError(on_error)
-    if executor != "local":
-        raise HanddataError(None, None, f"--executor {executor}: only the local process pool is available in "
-                            "this version")
-    root, out = Path(root), Path(out)
+    if executor not in EXECUTORS:
+        raise HanddataError(None, None, f"--executor {executor!r}: expected one of {', '.join(EXECUTORS)}")
+    if executor == "ray":
+        from handdata.cluster import require_ray
+
+        require_ray()
+    root, store = local_root(root), open_store(out)
     if not root.is_dir():
         raise HanddataError(root, None, "dataset root is not a folder")
     workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
     source_record = {"dataset": converter.DATASET, "root": str(root.resolve()),
                      "options": options.record(), "images": images.value, "limit": limit}
-    was_new = inspect_out(out).kind == "new"  # a folder that is not ours is refused before anything changes
-    created = not out.exists()
+    was_new = inspect_out(store).kind == "new"  # a folder that is not ours is refused before anything changes
+    created = store.kind() == "missing"
     try:
-        out.mkdir(parents=True, exist_ok=True)
+        store.makedirs()
     except OSError as exc:
-        raise HanddataError(out, None, f"cannot create the output folder ({exc.strerror})") from None
-    if workers > 1:  # the fork server imports handdata while discovery runs
+        raise HanddataError(store.display, None, f"cannot create the output folder ({exc.strerror})") from None
+    if workers > 1 and executor == "local":  # the fork server imports handdata while discovery runs
         worker_context()
         multiprocessing.forkserver.ensure_running()
-    manifest, summary_args = _run_locked(out, source, root, converter, options, source_record, workers, images,
-                                         on_error, overwrite, limit, progress, row_group_bytes, file_bytes,
-                                         discard_on_failure=was_new, created=created)
-    shutil.rmtree(out / WORK_DIR, ignore_errors=True)
+    try:
+        manifest, summary_args = _run_locked(store, source, root, converter, options, source_record, workers,
+                                             images, on_error, overwrite, limit, progress, row_group_bytes,
+                                             file_bytes, discard_on_failure=was_new, created=created,
+                                             executor=executor, ray_address=ray_address)
+        store.remove_tree(WORK_DIR)
+    finally:
+        store.close()
     log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
              len(manifest["shards"]), len(manifest["errors"]))
-    return RunSummary(out, manifest, **summary_args)
+    return RunSummary(store.display, manifest, **summary_args)
 
 
-def _run_locked(out: Path, source: str, root: Path, converter, options: SourceOptions, source_record: dict,
+def _run_locked(store, source: str, root: Path, converter, options: SourceOptions, source_record: dict,
                 workers: int, images: ImageMode, on_error: OnError, overwrite: bool, limit: int | None,
                 progress: bool, row_group_bytes: int, file_bytes: int, discard_on_failure: bool,
-                created: bool) -> tuple[dict, dict]:
+                created: bool, executor: str = "local", ray_address: str | None = None) -> tuple[dict, dict]:
     """Discovery, conversion and the manifest, under the lock; returns the manifest and the summary's figures.
     A failure in a folder that was new, before any unit finished, leaves nothing behind (discard_unfinished)."""
-    with OutputLock(out):
+    with store.lock():
         try:
-            done = _prepare_out(out, source_record, overwrite)
+            done = _prepare_out(store, source_record, overwrite)
             selection = _Selection(done, limit)
-            ctx = Context(on_error, images, scratch=out / WORK_DIR / "scratch", select=selection)
-            ctx.scratch.mkdir(parents=True, exist_ok=True)
+            ctx = Context(on_error, images, scratch=store.scratch_dir, select=selection)
             started = time.perf_counter()
             units = converter.units(root, options, ctx)
             discovered = time.perf_counter()
-            write_run_file(out, source_record)  # only after a discovery that worked (a failed one locks no options)
+            write_run_file(store, source_record)  # only after a discovery that worked (a failed one locks no options)
             units, todo = selection.apply(units)
             log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
-            jobs = [_Job(source, u, on_error, images, out, row_group_bytes, file_bytes) for u in todo]
+            jobs = [_Job(source, u, on_error, images, store.tmp_dir, row_group_bytes, file_bytes) for u in todo]
             failures: list[dict] = []
             bar = tqdm(total=sum(u.frames for u in todo) or None, unit="frame", desc=f"{source} units 0/{len(todo)}",
                        disable=None if progress else True, dynamic_ncols=True)
             finished = 0
             try:
-                for result in _execute(jobs, workers, bar.update):
+                results = (_execute(jobs, workers, bar.update) if executor == "local" else
+                           _execute_ray(jobs, ctx.scratch, store.tmp_dir, ray_address, bar.update))
+                for result in results:
                     finished += 1
                     bar.set_description(f"{source} units {finished}/{len(todo)}")
                     if result.failure is not None:
@@ -311,9 +324,9 @@ def _run_locked(out: Path, source: str, root: Path, converter, options: SourceOp
                             raise result.failure
                         failures.append(result.failure.record(result.unit))
                         continue
-                    place_shards(out, result.shards)  # here, under the lock: a worker never places a file
+                    place_shards(store, result.shards)  # here, under the lock: a worker never places a file
                     record = result.record()
-                    write_json_atomic(out / WORK_DIR / "units" / f"{result.unit}.json", record)
+                    store.write_json(f"{WORK_DIR}/units/{result.unit}.json", record)
                     done[result.unit] = record
             finally:
                 bar.close()
@@ -327,16 +340,16 @@ def _run_locked(out: Path, source: str, root: Path, converter, options: SourceOp
             errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
             errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
             manifest = _manifest(source_record, records, errors, ctx.skipped, ctx.observed)
-            write_card(out, manifest, converter)
-            write_json_atomic(out / MANIFEST, manifest)
-            clear_work(out)
+            write_card(store, manifest, converter)
+            store.write_json(MANIFEST, manifest)
+            clear_work(store)
         except OSError as exc:  # reading errors are HanddataErrors by now: this is writing OUT
             if discard_on_failure:
-                discard_unfinished(out, created)
-            raise EnvironmentFailure.from_os_error(exc, out) from None
+                discard_unfinished(store, created)
+            raise EnvironmentFailure.from_os_error(exc, store.display) from None
         except BaseException:
             if discard_on_failure:
-                discard_unfinished(out, created)
+                discard_unfinished(store, created)
             raise
 
     seconds = {"discovery": discovered - started, "conversion": converted - discovered,
@@ -416,6 +429,27 @@ def _pool(jobs: list[_Job], workers: int, on_rows: Callable[[int], None]):
     if broken:
         log.warning("a worker process died; %d unit(s) left unfinished are retried one by one", len(broken))
     return sorted(broken, key=lambda j: j.unit.id)
+
+
+class _UnitTask:
+    """A unit as a Ray task (handdata.cluster): converted into the task's own folder; the files travel back."""
+
+    def __call__(self, job: _Job, folder: Path) -> tuple[UnitResult, list[str]]:
+        result = run_unit(dataclasses.replace(job, tmp_dir=folder), on_rows=lambda rows: None)
+        return result, [Path(s.path).name for s in result.shards]
+
+    @staticmethod
+    def failure(job: _Job, message: str) -> UnitResult:
+        return UnitResult(job.unit.id, failure=HanddataError(None, job.unit.id, message))
+
+
+def _execute_ray(jobs: list[_Job], scratch: Path, tmp_dir: Path, address: str | None,
+                 on_rows: Callable[[int], None]) -> Iterable[UnitResult]:
+    from handdata.cluster import run_tasks
+
+    for _, result in run_tasks(_UnitTask(), jobs, lambda j: j.unit.id, scratch, tmp_dir, address,
+                               on_done=lambda r: on_rows(r.counts.get("frames", 0))):
+        yield result
 
 
 def _drain(progress_queue, on_rows: Callable[[int], None]) -> None:

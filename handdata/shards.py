@@ -108,13 +108,13 @@ def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",
 class ShardWriter:
     """Writes one unit's batches into files `<unit>-NNNNN.parquet`, placed in `dest` only when complete."""
 
-    def __init__(self, out: Path, unit: str, schema: TableSchema, dest: str = SHARDS_DIR,
+    def __init__(self, tmp_dir: Path, unit: str, schema: TableSchema, dest: str = SHARDS_DIR,
                  row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES):
-        self.out, self.unit, self.schema, self.dest = out, unit, schema, dest
+        """Files are written in `tmp_dir` (a local folder); their records name them `dest/<file>`."""
+        self.unit, self.schema, self.dest = unit, schema, dest
         self.row_group_bytes, self.file_bytes = row_group_bytes, file_bytes
-        self.tmp_dir = out / WORK_DIR / "tmp"
+        self.tmp_dir = Path(tmp_dir)
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
-        (out / dest).mkdir(parents=True, exist_ok=True)
         self._options = writer_options(schema.arrow)
         self._pending: list[pa.RecordBatch] = []
         self._pending_bytes = 0
@@ -172,8 +172,8 @@ class ShardWriter:
         self._writer, self._file, self._file_rows, self._group_rows = None, None, 0, []
 
     def close(self) -> list[ShardInfo]:
-        """Flush and finish every file under OUT/_work/tmp; `place_shards` (by the process holding the lock) moves
-        them into place."""
+        """Flush and finish every file in tmp_dir; `place_shards` (by the process holding the lock) puts them in
+        place."""
         self._flush_row_groups(final=True)
         if self._writer is not None:
             self._finish_file()
@@ -187,10 +187,12 @@ class ShardWriter:
             tmp.unlink(missing_ok=True)
 
 
-def place_shards(out: Path, shards: list[ShardInfo]) -> None:
-    """Move a unit's finished files from OUT/_work/tmp into place (os.replace: atomic on one file system)."""
+def place_shards(store, shards: list[ShardInfo]) -> None:
+    """Put a unit's finished files from the store's tmp_dir into place (handdata.store: atomic either way)."""
+    for folder in sorted({str(Path(s.path).parent) for s in shards}):
+        store.makedirs(folder)
     for shard in shards:
-        os.replace(out / WORK_DIR / "tmp" / Path(shard.path).name, out / shard.path)
+        store.put(store.tmp_dir / Path(shard.path).name, shard.path)
 
 
 def sha256_file(path: Path) -> str:
@@ -216,14 +218,23 @@ def read_manifest(dataset: str | Path) -> dict:
     """The manifest of a dataset folder; HanddataError when it is missing or not a handdata manifest."""
     path = Path(dataset) / MANIFEST
     try:
-        manifest = json.loads(path.read_text())
+        data = path.read_bytes()
     except FileNotFoundError:
         hint = " (the conversion has not finished: re-run it to resume)" if (Path(dataset) / WORK_DIR).exists() else ""
         raise HanddataError(path, None, f"no manifest: not a handdata dataset{hint}") from None
+    return parse_manifest(data, path)
+
+
+def parse_manifest(data: bytes, path: str | Path) -> dict:
+    try:
+        manifest = json.loads(data)
     except json.JSONDecodeError as exc:
         raise HanddataError(path, None, f"malformed JSON ({exc.msg} at line {exc.lineno})") from None
-    if manifest.get("format") != FORMAT:
-        raise HanddataError(path, None, f"format is {manifest.get('format')!r}, expected {FORMAT!r}")
+    except UnicodeDecodeError:
+        raise HanddataError(path, None, "not UTF-8 text") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise HanddataError(path, None, f"format is {found!r}, expected {FORMAT!r}")
     return manifest
 
 

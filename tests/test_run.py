@@ -167,8 +167,12 @@ def test_reference_images(arctic_sample, tmp_path, cli):
     assert validate(out, workers=1).ok  # reads the referenced files from the source root
 
 
-def test_limit_and_unsupported_executor(arctic_sample, tmp_path, cli):
+def test_limit_and_unknown_executor(arctic_sample, tmp_path, cli, monkeypatch):
     result = cli("convert", "arctic", arctic_sample.root, tmp_path / "one", "--limit", "1")
     assert result.exit_code == 0 and json.loads((tmp_path / "one" / "manifest.json").read_text())["counts"]["frames"] == 6
+    result = cli("convert", "arctic", arctic_sample.root, tmp_path / "dask", "--executor", "dask")
+    assert result.exit_code == 2 and "expected one of local, ray" in result.stderr
+    monkeypatch.setitem(sys.modules, "ray", None)  # the extra not installed: import ray raises ImportError
     result = cli("convert", "arctic", arctic_sample.root, tmp_path / "ray", "--executor", "ray")
-    assert result.exit_code == 2 and "only the local process pool" in result.stderr
+    assert result.exit_code == 2 and "pip install 'handdata[ray]'" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "ray").exists()

@@ -162,9 +162,11 @@ def assign(detections: list[Detection], side: str, gt_box: np.ndarray | None, mi
 
 def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | Path | None = None,
                   name: str = "hands23", min_iou: float = MIN_IOU, on_error: str = "fail",
-                  assign_without_gt: bool = True) -> LayerSummary:
+                  assign_without_gt: bool = True, executor: str = "local", workers: int | None = None,
+                  ray_address: str | None = None) -> LayerSummary:
     """Write the `name` layer of `dataset` from a Hands23 result.json (and its masks). `assign_without_gt=False`
-    labels only the sides with a ground-truth hand (EpicHands: a hand its filter removed gets no detection)."""
+    labels only the sides with a ground-truth hand (EpicHands: a hand its filter removed gets no detection).
+    The masks are read by the jobs (`executor` local or ray): on a cluster, at the same path on every node."""
     dataset, detections = Path(dataset), Path(detections)
     if masks_dir is None and (detections.parent / "masks").is_dir():
         masks_dir = detections.parent / "masks"
@@ -214,18 +216,34 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
                 counts[f"{side}_matched" if gt is not None else f"{side}_assigned_without_gt"] += 1
         row0 += table.num_rows
     counts["detections_unassigned"] = counts["detections"] - len(chosen)  # a detection has one image and one side
-    offset = [0]
+    counts = dict(sorted(counts.items()))
+    counts["images_not_in_dataset_names"] = sorted(unmatched_images)[:20]
+    entry = {"stage": "hands23", "options": {"min_iou": min_iou, "masks": str(masks_dir) if masks_dir else None,
+                                             "assign_without_gt": assign_without_gt},
+             "inputs": [input_record(detections)], "counts": counts, "errors": ctx.errors}
+    return write_layer(dataset, name, Hands23Labels(chosen), entry, on_error=on_error, executor=executor,
+                       workers=workers, ray_address=ray_address)
 
-    def labels(table) -> dict:  # pass 2: the columns, masks decoded once
+
+@dataclass
+class Hands23Labels:
+    """The layer's columns from the detection chosen for each (dataset row, side); masks are read here, in the job."""
+
+    chosen: dict  # (row, side) -> (Detection, iou or None)
+
+    def part(self, row0: int, rows: int) -> "Hands23Labels":
+        return Hands23Labels({key: v for key, v in self.chosen.items() if row0 <= key[0] < row0 + rows})
+
+    def __call__(self, table, row0: int, ctx: Context) -> dict:
         n = table.num_rows
         columns: dict[str, list] = {f"{s}_{c}": [None] * n for s in SIDES for c in
                                     ("grasp", "grasp_scores", "det_bbox", "det_score", "det_mask", "contact_state",
                                      "match_iou")}
         sizes = list(zip(table.column("image_width").to_pylist(), table.column("image_height").to_pylist()))
         for k, side in ((k, side) for k in range(n) for side in SIDES):
-            if (offset[0] + k, side) not in chosen:
+            if (row0 + k, side) not in self.chosen:
                 continue
-            det, iou = chosen[(offset[0] + k, side)]
+            det, iou = self.chosen[(row0 + k, side)]
             columns[f"{side}_grasp"][k] = det.grasp
             columns[f"{side}_grasp_scores"][k] = det.grasp_scores
             columns[f"{side}_det_bbox"][k] = det.box.astype(np.float32)
@@ -237,12 +255,4 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
                     columns[f"{side}_det_mask"][k] = read_mask(det.mask, sizes[k])
                 except HanddataError as exc:
                     ctx.error(exc)
-        offset[0] += n
         return columns
-
-    counts = dict(sorted(counts.items()))
-    counts["images_not_in_dataset_names"] = sorted(unmatched_images)[:20]
-    entry = {"stage": "hands23", "options": {"min_iou": min_iou, "masks": str(masks_dir) if masks_dir else None,
-                                             "assign_without_gt": assign_without_gt},
-             "inputs": [input_record(detections)], "counts": counts, "errors": ctx.errors}
-    return write_layer(dataset, name, labels, entry)

@@ -1,10 +1,13 @@
 """Writing a label layer: files aligned row for row and row group for row group with the frame shards.
 
-A stage (hands23.py, wildhands.py) gives a function from the frame columns it reads (never the image bytes) to
-its label columns, one frame row group at a time. `write_layer` writes OUT/labels/<name>/<shard file name> with
-the same row groups, under the dataset's lock, into a fresh folder that then takes the old layer's place in one
-step (renameat2 RENAME_EXCHANGE on Linux), and records the layer in the manifest: its stage, options, the
-checksums of its input files, its shard files' checksums, and its counts. Re-running a stage replaces its layer.
+A stage (hands23.py, wildhands.py) gives a `Labeler`: a picklable object that makes the label columns of one
+frame row group from the frame columns it reads (never the image bytes) and the row's place in the dataset.
+`write_layer` runs it one frame shard at a time, as a job of the local process pool or a Ray task (--executor
+ray; the frame columns travel in the job, the stage's input files are read where they are, so on a cluster they
+sit on a shared file system), writes OUT/labels/<name>/<shard file name> with the same row groups, under the
+dataset's lock, into a fresh folder that then takes the old layer's place in one step (renameat2
+RENAME_EXCHANGE on Linux), and records the layer in the manifest: its stage, options, the checksums of its input
+files, its shard files' checksums, and its counts. Re-running a stage replaces its layer.
 """
 
 from __future__ import annotations
@@ -15,15 +18,17 @@ import os
 import re
 import shutil
 import sys
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Iterator, Mapping, Protocol
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.card import write_card
-from handdata.errors import EnvironmentFailure, HanddataError
+from handdata.errors import Context, EnvironmentFailure, HanddataError, OnError
 from handdata.outdir import OutputLock
 from handdata.schema import load
 from handdata.shards import LABELS_DIR, MANIFEST, read_manifest, sha256_file, write_json_atomic, writer_options
@@ -33,7 +38,14 @@ LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 FRAME_COLUMNS = ("sample_id", "dataset", "sequence", "camera", "frame", "image.path", "image_width", "image_height",
                  "right_valid", "right_bbox", "right_mask", "left_valid", "left_bbox", "left_mask")
 
-RowGroupLabels = Callable[[pa.Table], Mapping[str, object]]
+
+class Labeler(Protocol):
+    def __call__(self, table: pa.Table, row0: int, ctx: Context) -> Mapping[str, object]:
+        """The label columns of a row group whose first row is row `row0` of the dataset; problems go to ctx
+        (ctx.error), what is counted to ctx.observe (added to the layer's counts)."""
+
+    def part(self, row0: int, rows: int) -> "Labeler":
+        """The same labeler holding only what rows row0 .. row0 + rows - 1 need (what a job carries)."""
 
 
 @dataclass
@@ -66,9 +78,10 @@ def read_frame_columns(dataset: Path, manifest: dict):
             yield s, k, table.set_column(i, "image_path", paths)
 
 
-def write_layer(dataset: str | Path, name: str, labels: RowGroupLabels, entry: dict) -> LayerSummary:
-    """Write layer `name` of `dataset` with `labels` (frame row group -> label columns); `entry` is what the
-    manifest records besides the files (stage, options, inputs, counts), filled in while `labels` runs."""
+def write_layer(dataset: str | Path, name: str, labeler: Labeler, entry: dict, on_error: str = "fail",
+                executor: str = "local", workers: int | None = None, ray_address: str | None = None) -> LayerSummary:
+    """Write layer `name` of `dataset` with `labeler`; `entry` is what the manifest records besides the files
+    (stage, options, inputs, counts, errors); the jobs' counts and errors are added to it."""
     dataset = Path(dataset)
     if not LAYER_NAME.fullmatch(name):
         raise HanddataError(None, None, f"--name {name!r}: a layer name is lowercase letters, digits and _")
@@ -80,7 +93,9 @@ def write_layer(dataset: str | Path, name: str, labels: RowGroupLabels, entry: d
         try:
             shutil.rmtree(fresh, ignore_errors=True)
             fresh.mkdir(parents=True)
-            shards = _write_files(dataset, manifest, fresh, labels, schema)
+            results = _run_jobs(_jobs(dataset, manifest, labeler, OnError(on_error)), fresh, executor, workers,
+                                ray_address)
+            shards = [_shard_record(fresh / r.shard, r.row_groups) for r in results]
             _take_place(fresh, folder)
         except OSError as exc:
             shutil.rmtree(fresh, ignore_errors=True)
@@ -89,7 +104,14 @@ def write_layer(dataset: str | Path, name: str, labels: RowGroupLabels, entry: d
             shutil.rmtree(fresh, ignore_errors=True)
             raise
         shutil.rmtree(fresh, ignore_errors=True)  # the old layer, after the exchange
+        counts = Counter(entry.get("counts", {}))
+        errors = list(entry.get("errors", []))
+        for r in results:
+            counts.update(r.observed)
+            errors += r.errors
         entry = {"schema": schema.name, "schema_version": schema.version, **entry,
+                 "counts": {k: counts[k] for k in sorted(counts, key=_count_order(entry.get("counts", {})))},
+                 "errors": errors,
                  "shards": [dict(s, path=f"{LABELS_DIR}/{name}/{s['path']}") for s in shards]}
         manifest.setdefault("layers", {})[name] = entry
         manifest["layers"] = dict(sorted(manifest["layers"].items()))
@@ -98,28 +120,103 @@ def write_layer(dataset: str | Path, name: str, labels: RowGroupLabels, entry: d
     return LayerSummary(dataset, name, entry)
 
 
-def _write_files(dataset: Path, manifest: dict, folder: Path, labels: RowGroupLabels, schema) -> list[dict]:
-    options = writer_options(schema.arrow, image_columns=())
-    out: list[dict] = []
-    writer, current, groups, path = None, None, [], None
-    for s, k, table in read_frame_columns(dataset, manifest):
-        if s != current:
-            if writer is not None:
-                writer.close()
-                out.append(_shard_record(path, groups))
-            current, groups = s, []
-            path = folder / Path(manifest["shards"][s]["path"]).name
-            writer = pq.ParquetWriter(path, schema.arrow, **options)
-        columns = dict(labels(table))
-        columns["sample_id"] = table.column("sample_id")
-        batch = schema.batch(columns, table.num_rows)
-        schema.check(batch, f"label layer row group {k} of {manifest['shards'][s]['path']}")
-        writer.write_table(pa.Table.from_batches([batch]), row_group_size=max(table.num_rows, 1))
-        groups.append(table.num_rows)
-    if writer is not None:
-        writer.close()
-        out.append(_shard_record(path, groups))
-    return out
+def _count_order(first: dict):
+    """The stage's own counts in their order, then what the jobs added, by name."""
+    keys = list(first)
+    return lambda k: (0, keys.index(k), "") if k in first else (1, 0, k)
+
+
+@dataclass
+class _ShardJob:
+    shard: str  # the frame shard's file name, which the layer file takes
+    row0: int  # the dataset row of its first row
+    tables: list  # its row groups' frame columns
+    labeler: Labeler
+    on_error: OnError
+
+
+@dataclass
+class _ShardResult:
+    shard: str
+    row_groups: list[int]
+    errors: list[dict]
+    observed: dict
+
+
+def _jobs(dataset: Path, manifest: dict, labeler: Labeler, on_error: OnError) -> Iterator[_ShardJob]:
+    row0, current, tables = 0, None, []
+    for s, _, table in read_frame_columns(dataset, manifest):
+        if s != current and tables:
+            yield _job(manifest, current, row0, tables, labeler, on_error)
+            row0 += sum(t.num_rows for t in tables)
+            tables = []
+        current = s
+        tables.append(table)
+    if tables:
+        yield _job(manifest, current, row0, tables, labeler, on_error)
+
+
+def _job(manifest: dict, s: int, row0: int, tables: list, labeler: Labeler, on_error: OnError) -> _ShardJob:
+    rows = sum(t.num_rows for t in tables)
+    return _ShardJob(Path(manifest["shards"][s]["path"]).name, row0, tables, labeler.part(row0, rows), on_error)
+
+
+class _LabelTask:
+    """One frame shard's layer file, written in `folder`."""
+
+    def __call__(self, job: _ShardJob, folder: Path) -> tuple[_ShardResult, list[str]]:
+        schema = load("labels")
+        ctx = Context(job.on_error)
+        folder.mkdir(parents=True, exist_ok=True)
+        writer = pq.ParquetWriter(folder / job.shard, schema.arrow, **writer_options(schema.arrow, image_columns=()))
+        row0, groups = job.row0, []
+        try:
+            for k, table in enumerate(job.tables):
+                columns = dict(job.labeler(table, row0, ctx))
+                columns["sample_id"] = table.column("sample_id")
+                batch = schema.batch(columns, table.num_rows)
+                schema.check(batch, f"label layer row group {k} of {job.shard}")
+                writer.write_table(pa.Table.from_batches([batch]), row_group_size=max(table.num_rows, 1))
+                groups.append(table.num_rows)
+                row0 += table.num_rows
+        finally:
+            writer.close()
+        return _ShardResult(job.shard, groups, ctx.errors, dict(ctx.observed)), [job.shard]
+
+    @staticmethod
+    def failure(job: _ShardJob, message: str):
+        raise HanddataError(None, job.shard, message)
+
+
+def _label_in_process(job: _ShardJob, folder: str) -> _ShardResult:
+    return _LabelTask()(job, Path(folder))[0]
+
+
+def _run_jobs(jobs: Iterator[_ShardJob], folder: Path, executor: str, workers: int | None,
+              ray_address: str | None) -> list[_ShardResult]:
+    """Every job's layer file in `folder`; the results in the frame shards' order."""
+    if executor == "ray":
+        from handdata.cluster import run_tasks
+
+        order: list[str] = []
+        listed = (order.append(job.shard) or job for job in jobs)
+        done = {r.shard: r for _, r in run_tasks(_LabelTask(), listed, lambda j: j.shard, None, folder, ray_address)}
+        return [done[shard] for shard in order]  # in the frame shards' order, whatever order they finished in
+    if executor != "local":
+        raise HanddataError(None, None, f"--executor {executor!r}: expected one of local, ray")
+    workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
+    if workers == 1:
+        return [_label_in_process(job, str(folder)) for job in jobs]
+    from handdata.run import worker_context
+
+    results, pending = [], []
+    with ProcessPoolExecutor(workers, mp_context=worker_context()) as pool:
+        for job in jobs:  # at most 2 x workers shards' frame columns in flight
+            pending.append(pool.submit(_label_in_process, job, str(folder)))
+            if len(pending) >= 2 * workers:
+                results.append(pending.pop(0).result())
+        results += [f.result() for f in pending]
+    return results
 
 
 def _shard_record(path: Path, groups: list[int]) -> dict:

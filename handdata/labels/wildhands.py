@@ -14,6 +14,7 @@ grasp, which WildHands' loader turns into class 8). The box IoU with the row's g
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,13 +37,15 @@ ENTRY = Record(right_bbox=BOX, left_bbox=BOX, right_grasp=Optional(AnyOf((Choice
 
 
 def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Path | None = None,
-                    name: str = "wildhands", on_error: str = "fail") -> LayerSummary:
+                    name: str = "wildhands", on_error: str = "fail", executor: str = "local",
+                    workers: int | None = None, ray_address: str | None = None) -> LayerSummary:
     dataset, grasp = Path(dataset), Path(grasp)
     ctx = Context(OnError(on_error))
     entries = load_path(grasp)
     if not isinstance(entries, dict) or not all(isinstance(k, str) for k in entries):
         raise HanddataError(grasp, None, "expected {image name: {right_bbox, left_bbox, right_grasp, left_grasp}}")
-    npz = SafeNpz(masks_file) if masks_file is not None else None
+    if masks_file is not None:
+        SafeNpz(masks_file).close()  # refused here, once, if it is not a safe npz
     manifest = read_manifest(dataset)
     ids, paths = [], []
     for _, _, table in read_frame_columns(dataset, manifest):
@@ -66,46 +69,58 @@ def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Pa
             rows[row] = (key, entry)
     counts: Counter = Counter({"right_labels": 0, "left_labels": 0})
     counts.update(entries=len(entries), entries_matched=len(rows), entries_not_in_dataset=len(unmatched))
-    offset = [0]
+    counts = dict(sorted(counts.items()))
+    record = {"stage": "wildhands", "options": {},
+              "inputs": [input_record(grasp)] + ([input_record(masks_file)] if masks_file else []),
+              "counts": counts, "errors": ctx.errors, "entries_not_in_dataset_names": unmatched[:20]}
+    labeler = WildHandsLabels(rows, Path(masks_file) if masks_file is not None else None)
+    return write_layer(dataset, name, labeler, record, on_error=on_error, executor=executor, workers=workers,
+                       ray_address=ray_address)
 
-    def labels(table) -> dict:
+
+@dataclass
+class WildHandsLabels:
+    """The layer's columns from each matched row's entry; the masks npz is opened by the job that needs it."""
+
+    rows: dict  # dataset row -> (image name, checked entry)
+    masks_file: Path | None
+
+    def part(self, row0: int, rows: int) -> "WildHandsLabels":
+        return WildHandsLabels({r: v for r, v in self.rows.items() if row0 <= r < row0 + rows}, self.masks_file)
+
+    def __call__(self, table, row0: int, ctx: Context) -> dict:
         n = table.num_rows
         columns: dict[str, list] = {f"{s}_{c}": [None] * n for s in SIDES for c in ("grasp", "det_bbox", "det_mask",
                                                                                      "match_iou")}
         sizes = list(zip(table.column("image_width").to_pylist(), table.column("image_height").to_pylist()))
         gt = {s: (np.array(table.column(f"{s}_valid").to_pylist(), bool), fixed_list_to_numpy(table.column(f"{s}_bbox")))
               for s in SIDES}
-        for k in range(n):
-            found = rows.get(offset[0] + k)
-            if found is None:
-                continue
-            key, entry = found
-            channel = _mask_channel(npz, key, sizes[k], ctx) if npz is not None else None
-            for side in SIDES:
-                box = entry[f"{side}_bbox"]
-                if box is None:
+        npz = SafeNpz(self.masks_file) if self.masks_file is not None and any(
+            row0 + k in self.rows for k in range(n)) else None
+        try:
+            for k in range(n):
+                found = self.rows.get(row0 + k)
+                if found is None:
                     continue
-                counts[f"{side}_labels"] += 1
-                grasp_name = entry[f"{side}_grasp"]
-                columns[f"{side}_grasp"][k] = None if grasp_name in (None, "None") else GRASP_NAMES[grasp_name]
-                columns[f"{side}_det_bbox"][k] = box.astype(np.float32)
-                valid, boxes = gt[side]
-                if valid[k] and np.isfinite(boxes[k]).all():
-                    columns[f"{side}_match_iou"][k] = box_iou(box, boxes[k])
-                if channel is not None:
-                    columns[f"{side}_det_mask"][k] = masks.encode(channel == MASK_VALUES[side])
-        offset[0] += n
+                key, entry = found
+                channel = _mask_channel(npz, key, sizes[k], ctx) if npz is not None else None
+                for side in SIDES:
+                    box = entry[f"{side}_bbox"]
+                    if box is None:
+                        continue
+                    ctx.observe(f"{side}_labels")
+                    grasp_name = entry[f"{side}_grasp"]
+                    columns[f"{side}_grasp"][k] = None if grasp_name in (None, "None") else GRASP_NAMES[grasp_name]
+                    columns[f"{side}_det_bbox"][k] = box.astype(np.float32)
+                    valid, boxes = gt[side]
+                    if valid[k] and np.isfinite(boxes[k]).all():
+                        columns[f"{side}_match_iou"][k] = box_iou(box, boxes[k])
+                    if channel is not None:
+                        columns[f"{side}_det_mask"][k] = masks.encode(channel == MASK_VALUES[side])
+        finally:
+            if npz is not None:
+                npz.close()
         return columns
-
-    counts = dict(sorted(counts.items()))
-    record = {"stage": "wildhands", "options": {},
-              "inputs": [input_record(grasp)] + ([input_record(masks_file)] if masks_file else []),
-              "counts": counts, "errors": ctx.errors, "entries_not_in_dataset_names": unmatched[:20]}
-    try:
-        return write_layer(dataset, name, labels, record)
-    finally:
-        if npz is not None:
-            npz.close()
 
 
 def _mask_channel(npz: SafeNpz, key: str, size: tuple[int, int], ctx: Context) -> np.ndarray | None:
