@@ -3,8 +3,10 @@
 A task gets everything it needs in its arguments: the unit's payload, with the per-unit extracts discovery wrote
 (files under the scratch folder, e.g. an AssemblyHands camera's annotations) shipped as bytes and landed in the
 task's own temporary folder, so no worker reads a path only the head has. ROOT must be readable at the same path
-on every node (a shared file system). The task writes its shard files locally and returns their bytes; the head
-alone writes OUT (placing, recording, the manifest), exactly as in a local run, so the output is the same bytes.
+on every node (a shared file system). On another node the task writes its shard files locally and returns their
+bytes; on the head's node it writes them into the head's temporary folder directly. Either way the head alone
+puts files in OUT and records them (placing, unit records, the manifest), exactly as in a local run, so the
+output is the same bytes.
 At most `2 x the cluster's CPUs` tasks are in flight (the results' bytes are bounded by that). Ray is imported
 only here, only when asked for.
 """
@@ -28,6 +30,7 @@ from handdata.errors import EnvironmentFailure, HanddataError
 
 log = logging.getLogger(__name__)
 IN_FLIGHT_PER_CPU = 2
+WRITE_IN_PLACE_ON_HEAD_NODE = True  # False: every task returns its files' bytes, as on a node without the head's disk
 
 
 def require_ray():
@@ -151,11 +154,18 @@ def _map(v: Any, fn: Callable[[Any], Any]) -> Any:
     return v
 
 
-def _run_shipped(task: Callable, job: Any, files: dict[str, bytes]) -> tuple[Any, dict[str, bytes]]:
-    """In a Ray worker: land the job's files, run `task(job, tmp_dir)`, return (its result, its output files)."""
+def _run_shipped(task: Callable, job: Any, files: dict[str, bytes], home: tuple[str, str]):
+    """In a Ray worker: land the job's files, run `task(job, folder)`, return (its result, its output files' bytes).
+    On the head's own node (`home`: its node id and out_dir) the task writes into out_dir directly, as a local pool
+    worker would, and None comes back for the files."""
+    import ray
+
+    here = ray.get_runtime_context().get_node_id() == home[0]
     with tempfile.TemporaryDirectory(prefix="handdata-task-") as folder:
         folder = Path(folder)
         job = land(job, files, folder / "scratch")
+        if here:
+            return task(job, Path(home[1]))[0], None
         result, outputs = task(job, folder / "out")
         return result, {name: (folder / "out" / name).read_bytes() for name in outputs}
 
@@ -170,6 +180,7 @@ def run_tasks(task: Callable, jobs: Iterable, names: Callable[[Any], str], scrat
         remote = ray.remote(max_retries=1, num_cpus=1)(_run_shipped)
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
         limit = IN_FLIGHT_PER_CPU * cpus
+        home = (ray.get_runtime_context().get_node_id() if WRITE_IN_PLACE_ON_HEAD_NODE else "", str(out_dir))
         queue = iter(jobs)  # pulled as capacity frees: at most `limit` jobs' arguments exist at once
         pending: dict = {}
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -181,7 +192,7 @@ def run_tasks(task: Callable, jobs: Iterable, names: Callable[[Any], str], scrat
                     more = False
                     break
                 shipped, files = ship(job, scratch) if scratch is not None else (job, {})
-                pending[remote.remote(task, shipped, files)] = job
+                pending[remote.remote(task, shipped, files, home)] = job
             if not pending:
                 break
             ready, _ = ray.wait(list(pending), num_returns=1)
@@ -199,7 +210,7 @@ def run_tasks(task: Callable, jobs: Iterable, names: Callable[[Any], str], scrat
                     if isinstance(cause, (HanddataError, EnvironmentFailure)):
                         raise cause from None
                     raise
-                for name, data in outputs.items():
+                for name, data in (outputs or {}).items():  # None: written in place on this node
                     (out_dir / name).write_bytes(data)
                 if on_done is not None:
                     on_done(result)

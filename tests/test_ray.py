@@ -41,7 +41,12 @@ def local_reference(arctic_sample, tmp_path_factory):
     return out
 
 
-def test_ray_output_is_the_local_executors(cluster, arctic_sample, local_reference, tmp_path):
+@pytest.mark.parametrize("in_place", [True, False], ids=["head-node", "other-node"])
+def test_ray_output_is_the_local_executors(cluster, arctic_sample, local_reference, tmp_path, monkeypatch, in_place):
+    """On the head's node a task writes into the head's folder; elsewhere its files come back as bytes."""
+    from handdata import cluster as cluster_module
+
+    monkeypatch.setattr(cluster_module, "WRITE_IN_PLACE_ON_HEAD_NODE", in_place)
     summary = convert("arctic", arctic_sample.root, tmp_path / "ray", arctic.Options(protocol="p1"), executor="ray",
                       row_group_bytes=1)
     assert summary.converted == 2 and len(shard_bytes(tmp_path / "ray")) == 2
@@ -192,9 +197,12 @@ def test_ship_and_land_carry_scratch_files_only(tmp_path):
     assert landed.parts[0].read_bytes() == b"B" and payload.extract == scratch / "a.npz"  # the original untouched
 
 
-def test_label_stages_on_ray_write_the_local_layers(cluster, tmp_path):
+def test_label_stages_on_ray_write_the_local_layers(cluster, tmp_path, monkeypatch):
     import shutil
 
+    from handdata import cluster as cluster_module
+
+    monkeypatch.setattr(cluster_module, "WRITE_IN_PLACE_ON_HEAD_NODE", False)  # the layer files come back as bytes
     from handdata.labels.hands23 import label_hands23
     from handdata.labels.wildhands import label_wildhands
     from handdata.samples.hands23 import write_hands23_result
