@@ -63,6 +63,7 @@ MISC_SUBJECT = Record(
     ioi_offset=Int(-100_000, 100_000),  # image number = GT row + ioi_offset
     intris_mat=Array(((8, 3, 3),)),  # allocentric K of views 1-8, full-resolution px
     image_size=Optional(Array(((9, 2),), integer=True, min=1, max=100_000)),  # [w, h] of views 0-8
+    world2cam=Optional(Array(((8, 4, 4),), min=-1e4, max=1e4)),  # views 1-8, world -> camera, metres
 )
 SPLITS_JSON = Record(train=ListOf(Str()), val=ListOf(Str()), test=ListOf(Str()))
 # Arrays with a view axis, read from a sequence dict: extract name -> key path. Points have 10 view slots
@@ -90,6 +91,13 @@ EGO_ARRAYS = {
     "K_ego": (("params", "K_ego"), (3, 3)),  # (T, 3, 3), the same matrix repeated; or (3, 3)
     "dist": (("params", "dist"), (8,)),  # (T, 8) k1, k2, p1, p2, k3, k4, k5, k6; or (8,)
 }
+# The object's pose (formats §3.3, §4.4), carried into each row's meta when the file has it (split files do):
+OBJECT_ARRAYS = {
+    "obj_arti": (("params", "obj_arti"), ()),  # (T,) rad, the top part about z = (0, 0, -1)
+    "obj_trans": (("params", "obj_trans"), (3,)),  # (T, 3) world, MILLIMETRES
+    "world2ego": (("params", "world2ego"), (4, 4)),  # (T, 4, 4) world -> ego camera, metres
+}
+OBJECT_VIEW_ARRAYS = {"obj_rot_cam": (("cam_coord", "obj_rot_cam"), (3,))}  # (T, 9, 3) axis-angle, camera frame
 
 
 class Protocol(str, Enum):
@@ -130,6 +138,7 @@ class Subject:
     ioi_offset: int  # image number = GT row + ioi_offset
     intris_mat: tuple  # 8 allocentric 3x3 matrices, full-resolution px
     image_size: tuple | None  # 9 x (w, h): ego, then views 1-8
+    world2cam: tuple | None = None  # 8 allocentric 4x4 world -> camera (m), views 1-8
 
 
 @dataclass(frozen=True)
@@ -271,9 +280,10 @@ def _subject(misc: dict, misc_path: Path, seq: str) -> Subject:
     if sid not in misc:
         raise HanddataError(misc_path, f"subject {sid}", f"missing (misc.json has {', '.join(sorted(misc)[:10])})")
     entry = check(MISC_SUBJECT, misc[sid], misc_path, f"subject {sid}")
-    sizes = entry["image_size"]
+    sizes, world2cam = entry["image_size"], entry["world2cam"]
     return Subject(entry["ioi_offset"], tuple(tuple(map(tuple, m)) for m in entry["intris_mat"].tolist()),
-                   None if sizes is None else tuple(tuple(s) for s in sizes.tolist()))
+                   None if sizes is None else tuple(tuple(s) for s in sizes.tolist()),
+                   None if world2cam is None else tuple(tuple(map(tuple, m)) for m in world2cam.tolist()))
 
 
 # ----------------------------------------------------------------------------------------- GT extraction
@@ -318,7 +328,28 @@ def extract_sequence(data: dict, views: tuple[int, ...], where: str, materialize
     for name in ("K_ego", "dist"):
         if name in out and not np.isfinite(out[name]).all():
             raise HanddataError(where, None, f"params.{name} holds NaN or infinite values")
+    if all(_has(data, path) for path, _ in [*OBJECT_ARRAYS.values(), *OBJECT_VIEW_ARRAYS.values()]):
+        for name, (path, shape) in OBJECT_ARRAYS.items():
+            array = get(path)
+            if array.shape != (num_frames, *shape):
+                raise HanddataError(where, None, f"{'.'.join(path)} has shape {array.shape}, expected "
+                                    f"{(num_frames, *shape)}")
+            out[name] = np.ascontiguousarray(array)
+        for name, (path, shape) in OBJECT_VIEW_ARRAYS.items():
+            array = get(path)
+            if array.shape[:1] != (num_frames,) or array.shape[1] <= max(views) or array.shape[2:] != shape:
+                raise HanddataError(where, None, f"{'.'.join(path)} has shape {array.shape}, expected (T={num_frames}"
+                                    f", views > {max(views)}, {', '.join(map(str, shape))})")
+            out[name] = array[:, list(views)]
     return out
+
+
+def _has(data: dict, path: tuple[str, ...]) -> bool:
+    for key in path:
+        if not isinstance(data, dict) or key not in data:
+            return False
+        data = data[key]
+    return True
 
 
 def _load_unit_gt(unit: ArcticUnit) -> dict[str, np.ndarray]:
@@ -387,6 +418,28 @@ def _to_stored(view: int, slot_boxes: np.ndarray, image_set: str) -> geometry.Im
     return geometry.ImageTransform(slot_boxes[:, 0] - side / 2, slot_boxes[:, 1] - side / 2, scale, scale)
 
 
+def _object_poses(gt: dict, views: np.ndarray, vidx: np.ndarray, slots: np.ndarray, job: ArcticUnit) -> list:
+    """Per row, the object's pose in that row's camera frame, or None: {name, articulation_rad, rot_cam (axis-angle),
+    trans_cam_m}: X_cam = R(rot_cam) @ (the articulated template in metres) + trans_cam_m, as common/object_tensors.py
+    poses it; trans_cam_m = R_w2c @ obj_trans / 1000 + t_w2c (world2ego for view 0, misc.json world2cam else)."""
+    if "obj_arti" not in gt:
+        return [None] * len(views)
+    name = job.seq.split("/")[1].split("_")[0]  # ARCTIC: the object is the sequence name's first word
+    out = []
+    for view, v, slot in zip(views, vidx, slots):
+        if view == EGO_VIEW:
+            world2cam = gt["world2ego"][v]
+        elif job.subject.world2cam is not None:
+            world2cam = np.asarray(job.subject.world2cam[int(view) - 1])
+        else:
+            out.append(None)
+            continue
+        trans = world2cam[:3, :3] @ (gt["obj_trans"][v] / 1000.0) + world2cam[:3, 3]
+        out.append({"name": name, "articulation_rad": float(gt["obj_arti"][v]),
+                    "rot_cam": [float(x) for x in gt["obj_rot_cam"][v, slot]], "trans_cam_m": [float(x) for x in trans]})
+    return out
+
+
 def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Frames:
     """rows: (N, 3) view, GT row, image number."""
     views, vidx, numbers = rows.T
@@ -429,6 +482,7 @@ def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Fra
         distortion_model=["opencv" if e else None for e in ego],
         meta=[{"vidx": int(v), "is_valid": int(gt["is_valid"][v, s]), "right_valid": int(gt["valid_right"][v, s]),
                "left_valid": int(gt["valid_left"][v, s]), "bbox": [round(float(b), 4) for b in box],
-               **({"joints_2d": "undistorted"} if e else {})} for v, s, e, box in zip(vidx, slots, ego, boxes)],
+               **({"joints_2d": "undistorted"} if e else {}), **({"object": o} if o else {})}
+              for v, s, e, box, o in zip(vidx, slots, ego, boxes, _object_poses(gt, views, vidx, slots, job))],
         expected_size=np.array([_stored_size(int(v), job) for v in views]),
         expected_size_note=f"for --image-set {job.image_set}", label_file=job.source_file)

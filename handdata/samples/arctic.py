@@ -101,8 +101,11 @@ def make_misc(rng: np.random.Generator) -> dict:
     return misc
 
 
-def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator, tiled_shape: bool) -> dict:
-    """A processed sequence dict (processing.py::process_seq output minus world_coord) with real keys and shapes."""
+def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator, tiled_shape: bool,
+                  object_name: str = "box", object_rng: np.random.Generator | None = None) -> dict:
+    """A processed sequence dict (processing.py::process_seq output minus world_coord) with real keys and shapes.
+    The object moves too (its own generator, so the hands' draws stay as they were): params obj_arti, obj_rot,
+    obj_trans (mm), cam_coord.obj_rot_cam and bbox3d are consistent with the template of `object_name`."""
     T = num_frames
     t = np.linspace(0, 1, T)[:, None]
     K_ego = _camera_matrix(1450 + 30 * rng.random(), EGO_SIZE, rng.normal(0, 10, 2))
@@ -140,8 +143,8 @@ def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator,
     for key, count in (("bbox3d", 16), ("kp3d", 32), ("joints.smplx", 127)):
         cam_coord[key] = rng.normal(0, 0.1, (T, 10, count, 3)).astype(np.float32)
         two_d[key] = rng.normal(500, 100, (T, 10, count, 2)).astype(np.float32)
-    for key in ("rot_r_cam", "rot_l_cam", "obj_rot_cam"):
-        cam_coord[key] = rng.normal(0, 1, (T, NUM_VIEWS, 3)).astype(np.float32)
+    for key in ("rot_r_cam", "rot_l_cam", "obj_rot_cam"):  # obj_rot_cam (and bbox3d, obj_*) are replaced by
+        cam_coord[key] = rng.normal(0, 1, (T, NUM_VIEWS, 3)).astype(np.float32)  # _move_object: drawn to keep the draws
     for key in ("is_valid", "right_valid", "left_valid"):
         flags = np.ones((T, NUM_VIEWS), dtype=np.int64)
         flags[rng.random((T, NUM_VIEWS)) < (0.08 if key == "is_valid" else 0.15)] = 0
@@ -173,7 +176,76 @@ def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator,
         "world2ego": world2ego, "dist": np.tile(EGO_DIST, (T, 1)), "K_ego": np.repeat(K_ego[None], T, axis=0),
     }
     params = {k: np.asarray(v, dtype=np.float32) for k, v in params.items()}
+    _move_object(object_template(object_name), t[:, 0], cams, to_px, distorted_px, cam_coord, two_d, params,
+                 object_rng or np.random.default_rng(0))
     return {"cam_coord": cam_coord, "2d": two_d, "bbox": bbox, "params": params}
+
+
+def object_template(name: str) -> dict:
+    """A two-part articulated template in ARCTIC's layout (mm): a base and a lid, the lid turning about z.
+    parts: True for a base vertex, False for a lid vertex (common/object_tensors.py: parts + 1 == 1 is the top)."""
+    size = {"box": (120, 80, 50), "laptop": (300, 200, 15), "mixer": (90, 90, 160)}.get(name, (100, 100, 60))
+    w, d, h = (x / 2 for x in size)
+
+    def cuboid(z0, z1, x0=-w, x1=w):
+        corners = np.array([[x, y, z] for z in (z0, z1) for y in (-d, d) for x in (x0, x1)], float)
+        quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+        faces = [f for a, b, c, e in quads for f in ((a, b, c), (a, c, e))]
+        return corners, np.array(faces)
+
+    bottom, faces = cuboid(-2 * h, 0.0)
+    top, _ = cuboid(0.0, 0.25 * h, x0=-w, x1=w * 0.9)
+    vertices = np.concatenate([top, bottom])
+    return {"name": name, "vertices": vertices, "faces": np.concatenate([faces, faces + 8]),
+            "parts": [False] * 8 + [True] * 8, "bbox_top": top, "bbox_bottom": bottom}
+
+
+def _arti_rotation(angle: float) -> np.ndarray:
+    return _rotation(np.array([0.0, 0.0, -1.0]) * angle)  # about z = (0, 0, -1) (object_tensors.py z_axis)
+
+
+def _move_object(template: dict, t: np.ndarray, cams: list, to_px, distorted_px, cam_coord: dict, two_d: dict,
+                 params: dict, rng: np.random.Generator) -> None:
+    """Object motion in the world, then what ARCTIC's processing makes of it per view (formats §3.3, §4.1)."""
+    T = len(t)
+    arti = 0.3 + 0.5 * (0.5 + 0.5 * np.sin(2 * np.pi * t + rng.uniform(0, 6)))
+    rot = rng.normal(0, 0.4, 3)[None] + np.outer(t, rng.normal(0, 0.5, 3))
+    trans_mm = np.array([0.0, 80.0, 520.0])[None] + 30 * np.sin(4 * t[:, None] + np.arange(3))
+    corners = np.zeros((T, 16, 3))
+    rot_cam = np.zeros((T, NUM_VIEWS, 3))
+    for i in range(T):
+        R = _rotation(rot[i])
+        lid = template["bbox_top"] @ _arti_rotation(arti[i]).T
+        corners[i] = (np.concatenate([lid, template["bbox_bottom"]]) @ R.T + trans_mm[i]) / 1000  # world, m
+        for v in range(NUM_VIEWS):
+            rot_cam[i, v] = cv2.Rodrigues(cams[v][i, :3, :3] @ R)[0][:, 0]
+    per_view = [np.einsum("tij,tkj->tki", cams[v][:, :3, :3], corners) + cams[v][:, None, :3, 3]
+                for v in range(NUM_VIEWS)]
+    cam_coord["bbox3d"] = np.stack(per_view + [per_view[0]], axis=1).astype(np.float32)
+    two_d["bbox3d"] = np.stack([to_px(per_view[v], v) for v in range(NUM_VIEWS)] + [distorted_px(per_view[0])],
+                               axis=1).astype(np.float32)
+    cam_coord["obj_rot_cam"] = rot_cam.astype(np.float32)
+    params.update(obj_arti=arti.astype(np.float32), obj_rot=rot.astype(np.float32),
+                  obj_trans=trans_mm.astype(np.float32))
+
+
+def write_object_templates(root: Path, names: set[str]) -> None:
+    """meta/object_vtemplates/<name>/{mesh.obj, parts.json, object_params.json} and meta/object_meta.json."""
+    meta = {}
+    for name in sorted(names):
+        template = object_template(name)
+        folder = root / "meta" / "object_vtemplates" / name
+        folder.mkdir(parents=True, exist_ok=True)
+        lines = [f"v {x:.3f} {y:.3f} {z:.3f}" for x, y, z in template["vertices"]]
+        lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in template["faces"]]
+        (folder / "mesh.obj").write_text("\n".join(lines) + "\n")
+        (folder / "parts.json").write_text(json.dumps(template["parts"]))
+        (folder / "object_params.json").write_text(json.dumps({
+            "bbox_top": template["bbox_top"].tolist(), "bbox_bottom": template["bbox_bottom"].tolist(),
+            "keypoints_top": template["bbox_top"].tolist(), "keypoints_bottom": template["bbox_bottom"].tolist(),
+            "mocap_top": template["bbox_top"][:4].tolist(), "mocap_bottom": template["bbox_bottom"][:4].tolist()}))
+        meta[name] = {"diameter": float(np.linalg.norm(np.ptp(template["vertices"], axis=0)) / 1000)}
+    (root / "meta" / "object_meta.json").write_text(json.dumps(meta))
 
 
 @functools.cache
@@ -234,9 +306,13 @@ def write_arctic_sample(root: str | Path, *, num_frames: int = 36, splits: dict[
     (root / "splits_json").mkdir(exist_ok=True)
     for protocol in ("p1", "p2"):
         (root / "splits_json" / f"protocol_{protocol}.json").write_text(json.dumps(splits))
-    for i, seq in enumerate(sorted({s for seqs in splits.values() for s in seqs})):
-        sid = seq.split("/")[0]
-        sample.sequences[seq] = make_sequence(sample.misc[sid], num_frames, rng, tiled_shape=i % 2 == 0)
+    sequences = sorted({s for seqs in splits.values() for s in seqs})
+    for i, seq in enumerate(sequences):
+        sid, name = seq.split("/")
+        sample.sequences[seq] = make_sequence(sample.misc[sid], num_frames, rng, tiled_shape=i % 2 == 0,
+                                              object_name=name.split("_")[0],
+                                              object_rng=np.random.default_rng([seed, i]))
+    write_object_templates(root, {seq.split("/")[1].split("_")[0] for seq in sequences})
     if processed:
         for seq, data in sample.sequences.items():
             path = root / "processed" / f"{seq}.npy"
