@@ -451,20 +451,31 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
 @_handles_errors
 def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write the demo.")] = Path("demo"),
                  workers: Workers = None) -> None:
-    """Write sample ARCTIC, AssemblyHands and VISOR trees, convert them, validate, and draw previews."""
+    """Every source on sample data: convert, label, EpicHands and its audit, eval, loader, validate."""
     from handdata.demo import run_demo
 
-    result = run_demo(directory, workers=workers, progress=True)
-    typer.echo(f"sample raw trees: {result.raw}")
-    for name, summary in result.runs.items():
-        counts = summary.manifest["counts"]
-        report = result.reports[name]
-        typer.echo(f"{name}: {counts['frames']} frames, right {counts['right']['valid']} / left "
-                   f"{counts['left']['valid']} hands ({counts['right']['with_3d'] + counts['left']['with_3d']} with 3D) "
-                   f"-> {summary.out}; validate: "
-                   f"{'ok' if report.ok else report.problems}; preview: {result.previews[name]}")
-    typer.echo(f"next: handdata info {directory / 'arctic_p2'}")
-    if not all(r.ok for r in result.reports.values()):
+    result = run_demo(directory, workers=workers, progress=False)
+    typer.echo(f"{'dataset':<18} {'frames':>7} {'hands':>6} {'with 3D':>8} {'with mask':>10} {'with grasp':>11} "
+               f"{'MB':>7} {'seconds':>8}  validate")
+    for line in result.lines:
+        typer.echo(f"{line.name:<18} {line.frames:>7} {line.hands:>6} {line.with_3d:>8} {line.with_mask:>10} "
+                   f"{line.with_grasp:>11} {line.megabytes:>7.1f} {line.seconds:>8.1f}  "
+                   f"{'ok' if line.valid else '; '.join(line.problems[:2])}")
+    typer.echo("baseline (the mean training hand at the GT wrist), handdata eval:")
+    for name, report in result.evaluations.items():
+        metrics = report["metrics"]
+        shown = [f"{key} {metrics[key]['all']:.1f}" for key in ("mpjpe_mm", "pa_mpjpe_mm", "l2_224_px")
+                 if key in metrics and metrics[key]["all"] is not None]
+        counts = report["counts"]
+        scored = counts["hands_predicted"] if name.endswith("unflagged") else counts["hands"]
+        typer.echo(f"  {name:<20} {', '.join(shown)} ({scored} hands) -> "
+                   f"{directory / 'eval' / (name + '_mean_hand.json')}")
+    typer.echo(f"torch loader: {result.loader}")
+    typer.echo(f"EpicHands audit report: {result.audit_report}")
+    typer.echo(f"previews: {directory / 'previews'}; raw sample trees: {directory / 'raw'}; "
+               f"{result.seconds:.0f} s in all")
+    typer.echo(f"next: handdata info {directory / 'arctic_p2'}; notebooks/explore_shards.ipynb")
+    if not result.ok:
         raise typer.Exit(2)
 
 

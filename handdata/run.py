@@ -98,14 +98,15 @@ def empty_counts() -> dict:
 
 
 def count_batch(batch: pa.RecordBatch, counts: dict) -> None:
-    """Add a batch's frames and per-side hands (valid; valid with 3D joints; with a mask) to `counts`."""
+    """Add a batch's frames and per-side hands (valid; valid with 3D joints; valid with a mask) to `counts`."""
     counts["frames"] += batch.num_rows
     for side in SIDES:
         valid = batch.column(f"{side}_valid").fill_null(False)
         has_3d = pc.and_(valid, pc.is_valid(batch.column(f"{side}_joints_3d")))
         counts[side]["valid"] += pc.sum(valid).as_py() or 0
         counts[side]["with_3d"] += pc.sum(has_3d).as_py() or 0
-        counts[side]["with_mask"] += pc.sum(pc.is_valid(batch.column(f"{side}_mask"))).as_py() or 0
+        has_mask = pc.and_(valid, pc.is_valid(batch.column(f"{side}_mask")))
+        counts[side]["with_mask"] += pc.sum(has_mask).as_py() or 0
 
 
 def add_counts(total: dict, part: dict) -> None:

@@ -1,0 +1,112 @@
+"""`handdata demo` end to end: its printed table against the manifests and layer files, the reports it names,
+a re-run that finds everything done, and both notebooks executed against its output (nbclient)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pyarrow.parquet as pq
+import pytest
+
+from handdata.shards import read_manifest
+
+REPO = Path(__file__).resolve().parents[1]
+NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "epichands"]
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("demo") / "demo"
+    result = subprocess.run([sys.executable, "-m", "handdata.cli", "demo", str(directory), "--workers", "2"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return directory, result.stdout
+
+
+def _table(stdout: str) -> dict[str, dict]:
+    rows = {}
+    for line in stdout.splitlines():
+        parts = line.split()
+        if parts and parts[0] in NAMES and len(parts) >= 9 and re.fullmatch(r"\d+", parts[1]):
+            rows[parts[0]] = dict(zip(["frames", "hands", "with_3d", "with_mask", "with_grasp"], map(int, parts[1:6])),
+                                  MB=float(parts[6]), validate=parts[8])
+    return rows
+
+
+def test_the_table_counts_are_the_manifests(demo):
+    directory, stdout = demo
+    table = _table(stdout)
+    assert sorted(table) == sorted(NAMES)
+    for name, row in table.items():
+        manifest = read_manifest(directory / name)
+        counts = manifest["counts"]
+        assert row["frames"] == counts["frames"] == sum(s["rows"] for s in manifest["shards"]) > 0
+        assert row["hands"] == counts["right"]["valid"] + counts["left"]["valid"]
+        assert row["with_3d"] == counts["right"]["with_3d"] + counts["left"]["with_3d"]
+        assert row["with_mask"] == counts["right"]["with_mask"] + counts["left"]["with_mask"]
+        grasp = 0  # hands with a grasp in a layer file, read with pyarrow alone
+        if manifest["layers"]:
+            layer_rows = [pq.read_table(directory / name / s["path"]).to_pylist()
+                          for s in manifest["layers"]["hands23"]["shards"]]
+            grasp = sum(r[f"{side}_grasp"] is not None for rows in layer_rows for r in rows for side in ("right", "left"))
+        assert row["with_grasp"] == grasp
+        assert row["validate"] == "ok"
+        size = sum(s["bytes"] for s in manifest["shards"]) + sum(s["bytes"] for layer in manifest["layers"].values()
+                                                                for s in layer["shards"])
+        assert abs(row["MB"] - size / 1e6) < 0.051
+    assert table["visor"]["with_grasp"] > 0 and table["ego4d"]["with_grasp"] > 0  # the Hands23 stage ran on both
+    assert table["arctic_p2"]["with_3d"] > 0 and table["visor"]["with_mask"] > 0
+
+
+def test_the_reports_it_names_exist(demo):
+    directory, stdout = demo
+    report = directory / "epichands_audit" / "report.html"
+    assert f"EpicHands audit report: {report}" in stdout and report.stat().st_size > 1000
+    for name in ("h2o", "assemblyhands_val", "epichands", "epichands_unflagged"):
+        result = json.loads((directory / "eval" / f"{name}_mean_hand.json").read_text())
+        assert str(directory / "eval" / f"{name}_mean_hand.json") in stdout
+        metric = "mpjpe_mm" if name in ("h2o", "assemblyhands_val") else "l2_224_px"
+        value = result["metrics"][metric]["all"]
+        assert value > 0 and f"{metric} {value:.1f}" in stdout
+    assert "torch loader: 3 batches of 8 crops 224x224" in stdout  # the test extras include torch
+    for name in NAMES:
+        preview = cv2.imread(str(directory / "previews" / f"{name}.jpg"))
+        assert preview is not None and preview.shape[1] == 4 * 320
+
+
+def test_a_second_run_finds_everything_done(demo):
+    directory, first = demo
+    before = {p: p.read_bytes() for name in NAMES for p in sorted((directory / name / "shards").glob("*.parquet"))}
+    again = subprocess.run([sys.executable, "-m", "handdata.cli", "demo", str(directory)], capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert {p: p.read_bytes() for p in before} == before
+    assert _table(again.stdout) == {k: dict(v) for k, v in _table(first).items()}
+
+
+@pytest.mark.parametrize("notebook", ["explore_shards.ipynb", "audit_epichands.ipynb"])
+def test_the_notebooks_run_on_the_demo_output(demo, notebook, tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+
+    directory, _ = demo
+    monkeypatch.setenv("HANDDATA_DEMO", str(directory))  # the kernel inherits it
+    nb = nbformat.read(REPO / "notebooks" / notebook, as_version=4)
+    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    errors = [o for cell in nb.cells if cell.cell_type == "code" for o in cell.get("outputs", [])
+              if o.get("output_type") == "error"]
+    assert not errors
+    figures = sorted(p.name for p in tmp_path.glob("*.png"))
+    if notebook == "explore_shards.ipynb":
+        assert figures == ["arctic_row_3d.png", "joints_on_images.png"]
+        import trimesh
+
+        glb = trimesh.load(tmp_path / "arctic_row.glb")
+        assert "object" in glb.geometry and len(glb.geometry) == 1 + 2 * 41
+    else:
+        assert figures == ["audit_checks.png", "audit_flagged.png", "audit_values.png"]
