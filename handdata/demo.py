@@ -225,7 +225,14 @@ def score_baseline(directory: Path) -> dict[str, dict]:
         for label, table in runs.items():
             path = directory / "eval" / f"{label}_mean_hand.parquet"
             pq.write_table(table, path)
-            report = evaluate(directory / name, path)
+            quiet = logging.getLogger("handdata.evaluate")
+            level = quiet.level
+            if label != name:  # the flagged hands are left out on purpose: their "missing" warning is expected
+                quiet.setLevel(logging.ERROR)
+            try:
+                report = evaluate(directory / name, path)
+            finally:
+                quiet.setLevel(level)
             write_json_atomic(directory / "eval" / f"{label}_mean_hand.json", report)
             out[label] = report
     return out
