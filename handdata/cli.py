@@ -310,19 +310,20 @@ def eval_command(
     export_file: Annotated[Optional[Path], typer.Argument(help="Where --export writes.", show_default=False)] = None,
 ) -> None:
     """Score predictions with WildHands' metrics: MPJPE, PA-MPJPE, MRRPE, 2D L2 at 224, PCK and AUC."""
-    from handdata.evaluate import evaluate, export_egoexo4d
+    from handdata.evaluate import export_egoexo4d, load_inputs, report as score_report
     from handdata.shards import write_json_atomic
 
     if (export is None) != (export_file is None):
         raise HanddataError(None, None, "--export needs a FILE after the predictions (handdata eval DATASET "
                                         "PREDICTIONS --export egoexo4d FILE), and FILE needs --export")
-    report = evaluate(dataset, predictions, by=by)
+    inputs = load_inputs(dataset, predictions)  # read once, for the scores and the export
+    report = score_report(inputs, by=by)
     _print_report(report)
     if json_path is not None:
         write_json_atomic(json_path, report)
         typer.echo(f"report: {json_path}")
     if export is ExportFormat.egoexo4d:
-        hands = export_egoexo4d(dataset, predictions, export_file)
+        hands = export_egoexo4d(inputs, export_file)
         typer.echo(f"{hands} hands in Ego-Exo4D's format: {export_file} (score with handpose/evaluation/evaluate.py)")
 
 

@@ -108,9 +108,10 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     seconds: dict[str, float] = {}
     for name, (source, root, options, write) in _sources(raw).items():
         t = time.perf_counter()
-        if not (root / ".written").exists() or (name == "assemblyhands_val" and not (root / "annotations" / "val").exists()):
+        marker = raw / f".{name}.written"  # one per demo dataset: two of them share AssemblyHands' tree
+        if not marker.exists():
             write()
-            (root / ".written").touch()
+            marker.touch()
         convert(source, root, directory / name, options, workers=workers, progress=progress)
         seconds[name] = time.perf_counter() - t
     for name in ("visor", "ego4d"):  # pseudo-labels: detections generated for the converted images
@@ -120,9 +121,9 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
         seconds[name] += time.perf_counter() - t
     t = time.perf_counter()
     epic = raw / "epichands"
-    if not (epic / ".written").exists():
+    if not (raw / ".epichands.written").exists():
         write_epichands_sample(epic)
-        (epic / ".written").touch()
+        (raw / ".epichands.written").touch()
     build(directory / "epichands", epic / "epic_hands" / "hands_5000.pkl", epic / "visor",
           detections=epic / "hands23" / "result.json", workers=workers, progress=progress)
     audit = audit_dataset(directory / "epichands", directory / "epichands_audit")

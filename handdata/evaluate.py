@@ -241,7 +241,6 @@ def hand_errors(gt: GroundTruth, pred: Predictions, side: str) -> HandErrors:
         pa_error = np.linalg.norm(aligned - g3, axis=-1) * MM_PER_M
     scored_3d = valid_3d & pred_3d[:, None]
     valid_2d = valid & np.isfinite(g2).all(-1)
-    gt_2d = valid_2d.any(1)
     pred_2d = np.isfinite(p2).all((1, 2))
     crop = np.where(np.isfinite(gt.eval_box[side]).all(1, keepdims=True), gt.eval_box[side],
                     geometry.crop_box(gt.bbox[side], 1.5))
@@ -342,40 +341,52 @@ def _mrrpe(gt: GroundTruth, pred: Predictions, rows: np.ndarray) -> tuple[float 
 # ------------------------------------------------------------------------------------------------ the command
 
 
-def evaluate(dataset, predictions: str | Path | pa.Table, by: str | None = None) -> dict[str, Any]:
-    """The JSON report: {"dataset", "predictions", "metrics", "counts"} (+ "by": {group: {metrics, counts}})."""
+@dataclass
+class EvalInputs:
+    """A dataset's ground truth and the predictions aligned to its rows, read once (for scoring and exporting)."""
+
+    dataset: str
+    gt: GroundTruth
+    pred: Predictions
+
+
+def load_inputs(dataset, predictions: str | Path | pa.Table) -> EvalInputs:
     from handdata import open as open_dataset
 
     data = dataset if hasattr(dataset, "to_table") else open_dataset(dataset)
     source = str(predictions) if not isinstance(predictions, pa.Table) else "<table>"
     table = predictions if isinstance(predictions, pa.Table) else read_predictions(predictions)
     gt = load_ground_truth(data)
-    pred = align_predictions(table, gt, source)
-    report = {"dataset": str(getattr(data, "path", dataset)), "predictions": source, **score(gt, pred)}
+    return EvalInputs(str(getattr(data, "path", dataset)), gt, align_predictions(table, gt, source))
+
+
+def evaluate(dataset, predictions: str | Path | pa.Table, by: str | None = None) -> dict[str, Any]:
+    """The JSON report: {"dataset", "predictions", "metrics", "counts"} (+ "by": {group: {metrics, counts}})."""
+    return report(load_inputs(dataset, predictions), by)
+
+
+def report(inputs: EvalInputs, by: str | None = None) -> dict[str, Any]:
+    gt, pred = inputs.gt, inputs.pred
+    result = {"dataset": inputs.dataset, "predictions": pred.source, **score(gt, pred)}
     if by is not None:
         if by not in GROUPS:
             raise HanddataError(None, None, f"--by {by!r}: expected one of {', '.join(GROUPS)}")
         keys = gt.groups[by]
-        report["by"] = {str(k): score(gt, pred, keys == k) for k in sorted(set(keys.tolist()))}
-    counts = report["counts"]
+        result["by"] = {str(k): score(gt, pred, keys == k) for k in sorted(set(keys.tolist()))}
+    counts = result["counts"]
     if counts["hands_missing"]:
         log.warning("%d of %d hands have no prediction; they are left out of the means", counts["hands_missing"],
                     counts["hands"])
-    return report
+    return result
 
 
-def export_egoexo4d(dataset, predictions: str | Path | pa.Table, path: str | Path) -> int:
+def export_egoexo4d(inputs: EvalInputs, path: str | Path) -> int:
     """Predictions in Ego-Exo4D's evaluation format, {take_uid: {frame: {"right_hand_3d", "left_hand_3d"}}} (21 x 3,
     metres, Aria camera frame, the OpenPose joint order its evaluate.py compares), for the official script.
     Returns the number of hands written."""
-    from handdata import open as open_dataset
     from handdata.shards import write_json_atomic
 
-    data = dataset if hasattr(dataset, "to_table") else open_dataset(dataset)
-    gt = load_ground_truth(data)
-    source = str(predictions) if not isinstance(predictions, pa.Table) else "<table>"
-    pred = align_predictions(predictions if isinstance(predictions, pa.Table) else read_predictions(predictions),
-                             gt, source)
+    gt, pred, source = inputs.gt, inputs.pred, inputs.pred.source
     if "3d" not in pred.kinds:
         raise HanddataError(source, None, "--export egoexo4d needs {right,left}_joints_3d predictions")
     to_openpose = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[to_openpose[k]]
@@ -384,7 +395,7 @@ def export_egoexo4d(dataset, predictions: str | Path | pa.Table, path: str | Pat
     for i, meta in enumerate(gt.meta):
         take = json.loads(meta).get("take_uid") if meta else None
         if take is None:
-            raise HanddataError(getattr(data, "path", None), gt.sample_id[i], "no take_uid in meta: not an Ego-Exo4D dataset")
+            raise HanddataError(inputs.dataset, gt.sample_id[i], "no take_uid in meta: not an Ego-Exo4D dataset")
         for side in SIDES:
             joints = pred.joints[(side, "3d")][i]
             if np.isfinite(joints).all():

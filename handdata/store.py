@@ -84,9 +84,7 @@ class LocalStore:
     def listdir(self, rel: str = "") -> list[str]:
         try:
             return sorted(os.listdir(self._p(rel)))
-        except FileNotFoundError:
-            return []
-        except NotADirectoryError:
+        except (FileNotFoundError, NotADirectoryError):
             return []
         except PermissionError:
             raise HanddataError(self._p(rel), None, "cannot list the folder (permission denied)") from None
@@ -216,9 +214,6 @@ class ArrowStore:
     def remove_tree(self, rel: str) -> None:
         if self.kind(rel) == "dir":
             self.fs.delete_dir(self._p(rel))
-        if self._tmp is not None and rel == WORK_DIR:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            self._tmp = None
 
     def remove_if_empty(self, rel: str = "") -> None:
         if self.kind(rel) == "dir" and not self.listdir(rel):

@@ -175,11 +175,8 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
     ctx = Context(OnError(on_error))
     images = parse_result(detections, masks_dir, ctx)
     manifest = read_manifest(dataset)
-    ids, paths = [], []
-    for _, _, table in read_frame_columns(dataset, manifest):
-        ids += table.column("sample_id").to_pylist()
-        paths += table.column("image_path").to_pylist()
-    index = RowIndex(ids, paths)
+    index = RowIndex.of_dataset(dataset, manifest)
+    ids = index.sample_ids
     by_row: dict[int, ImageDetections] = {}
     counts: Counter = Counter({f"{side}_{key}": 0 for side in SIDES for key in
                                ("rows_with_gt", "matched", "gt_without_match", "assigned_without_gt")})

@@ -38,6 +38,17 @@ class RowIndex:
         self.by_export = {name: row for row, name in enumerate(export_names(sample_ids).values())}
         self.sample_ids = sample_ids
 
+    @classmethod
+    def of_dataset(cls, dataset, manifest: dict) -> "RowIndex":
+        """The index of a dataset's rows, from its frame columns (sample ids and image paths only)."""
+        from handdata.labels.layer import read_frame_columns
+
+        ids, paths = [], []
+        for _, _, table in read_frame_columns(dataset, manifest):
+            ids += table.column("sample_id").to_pylist()
+            paths += table.column("image_path").to_pylist()
+        return cls(ids, paths)
+
     def find(self, name: str, where: str) -> int | None:
         """The row `name` refers to, or None; HanddataError naming `where` when it fits several rows."""
         for rows in (self.by_path.get(name), *(self.by_base.get(b) for b in base_names(name))):

@@ -18,7 +18,6 @@ import os
 import re
 import shutil
 import sys
-from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,26 +103,19 @@ def write_layer(dataset: str | Path, name: str, labeler: Labeler, entry: dict, o
             shutil.rmtree(fresh, ignore_errors=True)
             raise
         shutil.rmtree(fresh, ignore_errors=True)  # the old layer, after the exchange
-        counts = Counter(entry.get("counts", {}))
+        counts = dict(entry.get("counts", {}))  # the stage's own, in its order; what the jobs counted added in
         errors = list(entry.get("errors", []))
         for r in results:
-            counts.update(r.observed)
+            for key, n in sorted(r.observed.items()):
+                counts[key] = counts.get(key, 0) + n
             errors += r.errors
-        entry = {"schema": schema.name, "schema_version": schema.version, **entry,
-                 "counts": {k: counts[k] for k in sorted(counts, key=_count_order(entry.get("counts", {})))},
-                 "errors": errors,
+        entry = {"schema": schema.name, "schema_version": schema.version, **entry, "counts": counts, "errors": errors,
                  "shards": [dict(s, path=f"{LABELS_DIR}/{name}/{s['path']}") for s in shards]}
         manifest.setdefault("layers", {})[name] = entry
         manifest["layers"] = dict(sorted(manifest["layers"].items()))
         write_card(dataset, manifest, _converter(manifest))
         write_json_atomic(dataset / MANIFEST, manifest)
     return LayerSummary(dataset, name, entry)
-
-
-def _count_order(first: dict):
-    """The stage's own counts in their order, then what the jobs added, by name."""
-    keys = list(first)
-    return lambda k: (0, keys.index(k), "") if k in first else (1, 0, k)
 
 
 @dataclass

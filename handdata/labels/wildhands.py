@@ -24,7 +24,7 @@ from handdata.errors import Context, HanddataError, OnError
 from handdata.fields import AnyOf, Array, Choice, Optional, Record, check
 from handdata.labels.hands23 import GRASP_NAMES, GRASPS, box_iou
 from handdata.labels.join import RowIndex
-from handdata.labels.layer import LayerSummary, input_record, read_frame_columns, write_layer
+from handdata.labels.layer import LayerSummary, input_record, write_layer
 from handdata.safepickle import SafeNpz, load_path
 from handdata.schema import SIDES, fixed_list_to_numpy
 from handdata.shards import read_manifest
@@ -47,11 +47,8 @@ def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Pa
     if masks_file is not None:
         SafeNpz(masks_file).close()  # refused here, once, if it is not a safe npz
     manifest = read_manifest(dataset)
-    ids, paths = [], []
-    for _, _, table in read_frame_columns(dataset, manifest):
-        ids += table.column("sample_id").to_pylist()
-        paths += table.column("image_path").to_pylist()
-    index = RowIndex(ids, paths)
+    index = RowIndex.of_dataset(dataset, manifest)
+    ids = index.sample_ids
     rows: dict[int, tuple[str, dict]] = {}
     unmatched = []
     for key in sorted(entries):
