@@ -361,8 +361,7 @@ def _frames(data: dict[str, np.ndarray], K: np.ndarray, job: AssemblyHandsUnit, 
     for side in SIDES:
         part = SIDE_JOINTS[side]
         j3 = joints_cam[:, part][:, ASSEMBLYHANDS_TO_MANO21]  # 42 -> this side's 21 -> mano21
-        in_front = j3[..., 2] > 0
-        j2 = np.where(in_front[..., None], geometry.project(np.where(in_front[..., None], j3, 1.0), k4), np.nan)
+        j2, in_front = geometry.project_in_front(j3, k4)
         box = data["box"][:, SIDES.index(side)]
         present = np.isfinite(box).all(1)  # a null box: this side is not annotated
         annotated = data["joint_valid"][:, part][:, ASSEMBLYHANDS_TO_MANO21] & present[:, None]

@@ -142,9 +142,7 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
         valid = np.array([pose[offset] == 1 for _, pose, _, _ in rows])
         joints_3d = np.stack([pose[offset + 1 : offset + 64].reshape(21, 3)[OPENPOSE21_TO_MANO21] for _, pose, _, _ in rows])
         joints_3d[~valid] = np.nan  # a hand whose flag is 0: no joints (what the file holds there is unverified)
-        in_front = joints_3d[..., 2] > 0
-        joints_2d = np.where(in_front[..., None], geometry.project(np.where(in_front[..., None], joints_3d, 1.0), k),
-                             np.nan)
+        joints_2d, in_front = geometry.project_in_front(joints_3d, k)
         shape = np.full((n, 10), np.nan)
         for i, (_, _, _, mano) in enumerate(rows):
             if mano is not None and mano[mano_offset] == 1:

@@ -18,6 +18,15 @@ def intrinsics_from_matrix(K: np.ndarray) -> np.ndarray:
     return np.stack([K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]], axis=-1)
 
 
+def project_in_front(points: np.ndarray, intrinsics: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pixels (..., N, 2), in_front (..., N)): the projection of the points in front of the camera (z > 0); the
+    others (and NaN points) come out NaN and False: they have no image position."""
+    points = np.asarray(points, dtype=np.float64)
+    in_front = points[..., 2] > 0
+    uv = project(np.where(in_front[..., None], points, 1.0), intrinsics)
+    return np.where(in_front[..., None], uv, np.nan), in_front
+
+
 def project(points: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     """Pinhole projection of camera-frame points (..., N, 3) with intrinsics (..., 4) -> pixels (..., N, 2)."""
     points = np.asarray(points, dtype=np.float64)
