@@ -28,7 +28,8 @@ Two routes, named in the manifest (counts.observed: takes_from_processed_gt or t
   valid-pixel mask, which needs the device calibration and projectaria's distortion model.
 Joints are in the OpenPose order (wrist, then each finger _1 proximal to _4 tip) and remapped to mano21. 2D joints
 are the annotation's in the 512x512 image; a valid joint whose 2D annotation is missing (the wrist can be) gets its
-projection, counted as `joints_2d_projected`. Frames whose image is missing are counted (`image_missing`).
+projection, counted as `joints_2d_projected`; `{side}_joints_2d_valid` says which joints have a 2D annotation (a
+joint can be annotated in 2D and invalid in 3D). Frames whose image is missing are counted (`image_missing`).
 """
 
 from __future__ import annotations
@@ -508,6 +509,9 @@ def _frames(data: dict, job: EgoExoUnit, ctx: Context) -> Iterator[Frames]:
         j3 = data["j3"][:, s][:, OPENPOSE21_TO_MANO21]
         j2 = data["j2"][:, s][:, OPENPOSE21_TO_MANO21].copy()
         valid = data["valid"][:, s][:, OPENPOSE21_TO_MANO21] & np.isfinite(j3).all(-1)
+        # 2D validity of its own: a joint annotated in 2D whose 3D is invalid is still a 2D target (WildHands'
+        # ego_exo_dataset.py:96-120 reads j2d by name, apart from j3d)
+        annotated_2d = np.isfinite(j2).all(-1) & data["present"][:, s][:, None]
         missing_2d = valid & ~np.isfinite(j2).all(-1)
         if missing_2d.any():  # a valid joint without its 2D annotation (the wrist is exempt from the 2D test)
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -516,7 +520,7 @@ def _frames(data: dict, job: EgoExoUnit, ctx: Context) -> Iterator[Frames]:
             ctx.observe("joints_2d_projected", int(missing_2d.sum()))
         valid &= np.isfinite(j2).all(-1)
         hands[side] = Hand(valid=data["present"][:, s], joints_2d=j2, joints_valid=valid, joints_3d=j3,
-                           bbox=data["bbox"][:, s])
+                           bbox=data["bbox"][:, s], joints_2d_valid=annotated_2d)
     base, prefix = _image_base(job.root, job.processed)
     images = [ImageRef.under(base, str(Path(prefix) / folder / name), job.source) for name, ok in zip(names, exists) if ok]
     yield Frames(

@@ -8,10 +8,12 @@ Reads (formats/arctic_and_wildhands.md §8.5; ap229997/hands src/datasets/epic_d
 
 Image-name keys are matched to VISOR val frames by base name. Per side, the paper's protocol as an explicit,
 counted filter: a side the pickle does not annotate is not a hand (`<side>_no_annotation`); one with fewer than
-`--min-visible` valid joints is removed (`<side>_removed_fewer_than_<k>_visible`: the paper says "at least 3";
-WildHands' loader keeps `joints_valid.sum() > 3`, i.e. `--min-visible 4`); with --detections, one that no
-same-side Hands23 detection overlaps by `--min-iou` is removed (`<side>_removed_no_detection`). A removed hand
-keeps its row with `<side>_valid = false`; a frame with no hand left has no row. The hands that remain are
+`--min-visible` valid joints is removed (`<side>_removed_fewer_than_<k>_visible`; the default 4 is WildHands' own
+rule, `joints_valid.sum() > 3` (epic_dataset.py:499-500), where the paper says "at least 3"); with --detections, one
+that no same-side Hands23 detection overlaps by `--min-iou` is removed (`<side>_removed_no_detection`). A removed
+hand keeps its row with `<side>_valid = false` and its joints and `<side>_joints_valid` as the pickle gives them
+(WildHands' own loader and `handdata eval --protocol wildhands` read them so); a frame with no hand left has no
+row. The hands that remain are
 `counts.<side>.valid`. Each remaining hand has `<side>_eval_box`: the square crop of 1.5 x its valid joints' box
 (geometry.crop_box) in which 2D error is scored at 224 px, stored so that every model is scored on the same crops.
 Joints are remapped AssemblyHands -> mano21; masks and contact are VISOR's (as the VISOR converter reads them);
@@ -42,6 +44,7 @@ from handdata.options import SourceOptions, option
 from handdata.safepickle import load_path
 from handdata.schema import SIDES
 
+MIN_VISIBLE = 4  # WildHands keeps joints_valid.sum() > 3 (epic_dataset.py:499-500), the build and audit default
 DATASET = "epichands"
 ROOT_HELP = "VISOR's root (the folder holding GroundTruth-SparseAnnotations/), val split."
 LICENSE = visor.LICENSE + " The EpicHands keypoints are WildHands' (github.com/ap229997/hands)."
@@ -59,7 +62,8 @@ ENTRY = Record(right=Optional(SIDE_KEYPOINTS), left=Optional(SIDE_KEYPOINTS))
 class Options(SourceOptions):
     keypoints: Path | None = option(None, "WildHands' hands_5000.pkl (EpicHands' keypoints).")
     detections: Path | None = option(None, "Hands23 result.json on the frames: keep only the hands it detects.")
-    min_visible: int = option(3, "Hands need at least this many valid joints (the paper: 3; WildHands' loader: 4).",
+    min_visible: int = option(MIN_VISIBLE, "Hands need at least this many valid joints (default 4: WildHands' "
+                              "loader keeps sum > 3; the paper says 3).",
                               min=1)
     min_iou: float = option(0.3, "Box IoU a detection needs with the hand to count as detecting it.", min=0.0)
     correct: Path | None = option(None, "VISOR-HOS's correct.json (fixes of in_contact_object).")
@@ -194,7 +198,7 @@ def _row(name: str, key: str, entry: dict, frame: dict, job: EpicHandsUnit, ctx:
             ctx.observe(f"{side}_removed_{removed}")
         joint_box = _joints_box(joints, valid)
         row["hands"][side] = {
-            "joints": joints, "valid": valid & (removed is None), "kept": removed is None, "box": box,
+            "joints": joints, "valid": valid, "kept": removed is None, "box": box,
             "eval_box": geometry.crop_box(joint_box, EVAL_CROP_SCALE) if removed is None and joint_box is not None
             else np.full(4, np.nan),
             "mask": Polygons(hand.polygons, visor.SPARSE_SIZE) if hand else None,

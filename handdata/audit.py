@@ -10,8 +10,8 @@ Per hand and joint (only joints marked valid are judged; a hand's size is its va
                    (foreshortening only shortens bones in 2D, so only long ones are flagged)   value: the ratio
   finger_order     a finger doubling back: two consecutive bones pointing in opposite directions (cosine below
                    -0.8), as when two joints of a finger are swapped                 value: the cosine
-  too_few_visible  fewer valid joints than --min-visible (default 4: WildHands' loader keeps sum > 3, where the
-                   paper says at least 3, the build's default)                value: valid joints (hand level)
+  too_few_visible  fewer valid joints than --min-visible (default 4, the build's: WildHands' loader keeps sum > 3;
+                   a set built with a lower minimum shows its extra hands here)   value: valid joints (hand level)
 Writes DIR/flags.parquet (sample_id, side, joint (-1 for a hand), code, value), DIR/summary.json and
 DIR/report.html: counts per check, a histogram of each check's measure over all hands, and a gallery of the
 flagged hands' crops with the skeleton drawn (mano21 bones, a colour per finger, flagged joints ringed in red),
@@ -162,11 +162,13 @@ def _distances(mask: np.ndarray, joints: np.ndarray) -> np.ndarray:
     return field_[clipped[:, 1] - lo[1], clipped[:, 0] - lo[0]] + np.linalg.norm(joints - clipped, axis=1)
 
 
-def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int = 4,
+def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int | None = None,
                   gallery: int = GALLERY_LIMIT) -> AuditResult:
     """Audit every valid hand of a dataset (EpicHands, or any with 2D joints) and write the report."""
+    from handdata.converters.epichands import MIN_VISIBLE
     from handdata.dataset import Dataset
 
+    min_visible = MIN_VISIBLE if min_visible is None else min_visible
     report_dir = Path(report_dir)
     if report_dir.exists() and not report_dir.is_dir():
         raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")

@@ -15,11 +15,12 @@ from handdata.shards import read_manifest
 
 
 def build(out: str | Path, keypoints: str | Path, visor: str | Path, detections: str | Path | None = None,
-          min_visible: int = 3, min_iou: float = 0.3, correct: str | Path | None = None, workers: int | None = None,
+          min_visible: int | None = None, min_iou: float = 0.3, correct: str | Path | None = None, workers: int | None = None,
           on_error: str = "fail", overwrite: bool = False, progress: bool = False) -> RunSummary:
     from handdata.converters import epichands
     from handdata.labels.hands23 import label_hands23
 
+    min_visible = epichands.MIN_VISIBLE if min_visible is None else min_visible
     options = epichands.Options(keypoints=keypoints, detections=detections, min_visible=min_visible, min_iou=min_iou,
                                 correct=correct)
     summary = convert("epichands", visor, out, options, workers=workers, on_error=on_error, overwrite=overwrite,

@@ -90,6 +90,8 @@ class Hand:
     mano_shape: np.ndarray | None = None  # (N, 10)
     contact: list | None = None  # N of: "object", "none", "inconclusive", None
     eval_box: np.ndarray | None = None  # (N, 4) EpicHands' square evaluation crop, px; a NaN row: none
+    joints_2d_valid: np.ndarray | None = None  # (N, 21) bool: 2D annotated, where it differs from joints_valid
+    occluded: np.ndarray | None = None  # (N, 21) bool: the source's per-joint occlusion label (HInt)
 
 
 @dataclass
@@ -106,6 +108,8 @@ class Frames:
     intrinsics: np.ndarray | None = None  # (N, 4) fx, fy, cx, cy in stored-image px; a NaN row: unknown
     distortion: list | None = None  # N of: coefficients (OpenCV order) or None
     distortion_model: str | Sequence[str | None] | None = None
+    camera_model: str | Sequence[str] = "pinhole"  # or "fisheye624" (with camera_params)
+    camera_params: list | None = None  # N of: the camera model's parameters (fisheye624: 15 or 16) or None
     meta: list[dict] | None = None  # N JSON objects of source extras
     expected_size: np.ndarray | None = None  # (N, 2) (w, h) the labels assume; -1: unknown
     expected_size_note: str = ""  # why, for the error message
@@ -139,7 +143,7 @@ def _check_shapes(frames: Frames) -> None:
             raise ValueError(f"unknown side {side!r}")
         for name, shape in (("valid", ()), ("joints_2d", (NUM_JOINTS, 2)), ("joints_valid", (NUM_JOINTS,)),
                             ("joints_3d", (NUM_JOINTS, 3)), ("bbox", (4,)), ("mano_pose", (48,)), ("mano_shape", (10,)),
-                            ("eval_box", (4,))):
+                            ("eval_box", (4,)), ("joints_2d_valid", (NUM_JOINTS,)), ("occluded", (NUM_JOINTS,))):
             value = getattr(hand, name)
             if value is not None and np.shape(value) != (n, *shape):
                 raise ValueError(f"{side}.{name}: shape {np.shape(value)}, expected {(n, *shape)}")
@@ -238,6 +242,11 @@ def _assemble_rows(frames: Frames, rows: np.ndarray, ctx: Context) -> pa.RecordB
     if frames.distortion_model is not None:
         model = frames.distortion_model
         columns["distortion_model"] = [model] * n if isinstance(model, str) else [model[i] for i in rows]
+    model = frames.camera_model
+    columns["camera_model"] = [model] * n if isinstance(model, str) else [str(model[i]) for i in rows]
+    if frames.camera_params is not None:
+        columns["camera_params"] = [None if frames.camera_params[i] is None
+                                    else np.asarray(frames.camera_params[i], np.float32) for i in rows]
     batch = frame_schema().batch(columns, n)
     if keep.all():
         return batch
@@ -289,6 +298,12 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
         has_3d = ~np.isnan(joints_3d).all((1, 2))
         bad |= has_3d & (joints_valid & ~np.isfinite(_float32(joints_3d)).all(-1)).any(-1)
         columns["joints_3d"] = _rows_or_null(joints_3d, np.arange(n))
+    if hand.joints_2d_valid is not None:
+        valid_2d = np.asarray(hand.joints_2d_valid, dtype=bool)[rows]
+        bad |= (valid_2d & ~np.isfinite(stored_2d).all(-1)).any(-1)
+        columns["joints_2d_valid"] = valid_2d
+    if hand.occluded is not None:
+        columns["joints_occluded"] = np.asarray(hand.occluded, dtype=bool)[rows]
     problems = {int(k): "joints marked valid are not finite" for k in np.flatnonzero(bad)}
     rles = _masks(hand.mask, rows, infos, ctx, problems) if hand.mask is not None else None
     if rles is not None:

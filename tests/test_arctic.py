@@ -106,9 +106,18 @@ def test_p2_values_match_the_split_file(arctic_sample, p2_out):
     assert counts["right"]["with_3d"] == counts["right"]["valid"] and counts["right"]["with_mask"] == 0
 
 
-def test_both_shape_readings_were_exercised(arctic_sample):
-    shapes = {np.asarray(d["params"]["shape_r"]).ndim for d in arctic_sample.sequences.values()}
-    assert shapes == {1, 2}  # (10,) per sequence and (T, 10) tiled
+def test_a_processed_sequence_with_one_shape_vector_reads_as_the_tiled_one(arctic_copy, tmp_path):
+    """Processed sequences tile the betas (T, 10); raw_seqs' mano.npy has one (10,): both readings give the rows."""
+    root = Path(arctic_copy)
+    path = next((root / "processed").rglob("*.npy"))
+    data = np.load(path, allow_pickle=True).item()
+    assert np.asarray(data["params"]["shape_r"]).ndim == 2
+    tiled = handdata.convert("arctic", root, tmp_path / "tiled", processed=root / "processed", workers=1)
+    for side in ("r", "l"):
+        data["params"][f"shape_{side}"] = data["params"][f"shape_{side}"][0]
+    np.save(path, data)
+    single = handdata.convert("arctic", root, tmp_path / "single", processed=root / "processed", workers=1)
+    assert [s["sha256"] for s in tiled.manifest["shards"]] == [s["sha256"] for s in single.manifest["shards"]]
 
 
 def test_ego_joints_project_with_the_stored_intrinsics(p2_out):

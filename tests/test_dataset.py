@@ -160,7 +160,7 @@ def test_an_other_schema_version_is_refused(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["schema_version"] = 99
     (out / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(HanddataError, match="written with schema version 99; this handdata reads version 2"):
+    with pytest.raises(HanddataError, match="written with schema version 99; this handdata reads version 3"):
         handdata.open(out)
 
 

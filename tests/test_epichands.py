@@ -44,7 +44,8 @@ def test_the_filter_is_counted_per_rule_and_side(sample, built):
         expected = {k: v for k, v in sample.expected_filter[side].items() if v or k in ("annotated", "remaining",
                                                                                          "no_annotation")}
         assert counts[side] == expected, side
-    assert counts["left"]["removed_fewer_than_3_visible"] == 1 and counts["left"]["removed_no_detection"] == 1
+    assert counts["left"]["removed_fewer_than_4_visible"] == 1 and counts["left"]["removed_no_detection"] == 1
+    assert counts["right"]["removed_fewer_than_4_visible"] == 1  # the hand with 3 valid joints (WildHands: sum > 3)
 
 
 def test_rows_hold_the_pickles_joints_in_mano21_and_the_eval_crop(sample, built):
@@ -64,9 +65,9 @@ def test_rows_hold_the_pickles_joints_in_mano21_and_the_eval_crop(sample, built)
             joints = np.array(entry["joints"])[DOC_MAP]
             valid = np.array(entry["joints_valid"])[DOC_MAP] > 0
             np.testing.assert_allclose(row[f"{side}_joints_2d"], joints, rtol=1e-6)
+            assert (row[f"{side}_joints_valid"] == valid).all()  # as the pickle gives them, removed or kept
             if meta[side]["removed"]:
-                assert not row[f"{side}_valid"] and not row[f"{side}_joints_valid"].any()
-                assert row[f"{side}_eval_box"] is None
+                assert not row[f"{side}_valid"] and row[f"{side}_eval_box"] is None
                 continue
             assert row[f"{side}_valid"] and (row[f"{side}_joints_valid"] == valid).all()
             lo, hi = joints[valid].min(0), joints[valid].max(0)
@@ -74,7 +75,7 @@ def test_rows_hold_the_pickles_joints_in_mano21_and_the_eval_crop(sample, built)
             np.testing.assert_allclose(row[f"{side}_eval_box"], [*(centre - half), *(centre + half)], rtol=1e-5)
             assert row[f"{side}_mask"] is not None and row[f"{side}_contact"] == "none"
             checked += 1
-    assert checked == 25
+    assert checked == 24  # 27 annotated hands: 2 with too few valid joints and 1 undetected removed
 
 
 def test_the_detection_layer_labels_only_the_hands_kept(built):
@@ -101,9 +102,12 @@ def test_unmatched_keys_are_listed(sample, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def report(built, tmp_path_factory):
+def report(sample, tmp_path_factory):
+    """The audit of a set built with the paper's looser minimum (3), so that its check of WildHands' 4 is seen."""
+    built = tmp_path_factory.mktemp("epichands_3") / "out"
+    build(built, sample.keypoints, sample.visor_root, sample.detections, min_visible=3, workers=2)
     folder = tmp_path_factory.mktemp("report")
-    audit_dataset(built, folder, min_visible=4)
+    audit_dataset(built, folder)
     return folder
 
 
@@ -149,4 +153,4 @@ def test_the_cli_builds_audits_and_info_prints_the_filter(sample, tmp_path, cli)
     info = cli("info", out)
     assert "filter (hands)" in info.stdout and "layer hands23 (hands23)" in info.stdout
     audited = cli("epichands", "audit", out, "--report", tmp_path / "report")
-    assert audited.exit_code == 0 and "25 hands checked, 8 flagged" in audited.stdout
+    assert audited.exit_code == 0 and "24 hands checked, 7 flagged" in audited.stdout  # the 3-joint hand is removed (> 3)

@@ -16,6 +16,10 @@ DESIGN_COLUMNS = (
      "intrinsics", "distortion", "distortion_model"]
     + [f"right_{c}" for c in PER_SIDE] + [f"left_{c}" for c in PER_SIDE] + ["meta"]
     + ["right_eval_box", "left_eval_box"]  # EpicHands only, after meta as DESIGN.md §5 lists them
+    # v3 (DESIGN.md §5 contract notes): 2D validity where it differs from 3D (Ego-Exo4D), HInt's occlusion
+    # labels, and the camera model (pinhole, or HOT3D's fisheye624 with its parameters)
+    + ["right_joints_2d_valid", "left_joints_2d_valid", "right_joints_occluded", "left_joints_occluded",
+       "camera_model", "camera_params"]
 )
 
 
@@ -50,7 +54,7 @@ def _minimal_columns(n: int) -> dict:
     return {
         "sample_id": [f"x/s/0/{i}" for i in range(n)], "dataset": ["x"] * n, "split": ["train"] * n,
         "sequence": ["s"] * n, "camera": ["0"] * n, "frame": np.arange(n), "image": [{"bytes": b"j", "path": "p"}] * n,
-        "image_width": np.full(n, 4, np.int32), "image_height": np.full(n, 3, np.int32), "meta": ["{}"] * n,
+        "image_width": np.full(n, 4, np.int32), "image_height": np.full(n, 3, np.int32), "meta": ["{}"] * n, "camera_model": ["pinhole"] * n,
         **{f"{s}_{c}": v for s in ("right", "left") for c, v in (
             ("valid", np.zeros(n, bool)), ("joints_2d", np.full((n, 21, 2), np.nan, np.float32)),
             ("joints_valid", np.zeros((n, 21), bool)))},

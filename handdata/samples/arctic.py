@@ -101,7 +101,7 @@ def make_misc(rng: np.random.Generator) -> dict:
     return misc
 
 
-def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator, tiled_shape: bool,
+def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator, tiled_shape: bool = True,
                   object_name: str = "box", object_rng: np.random.Generator | None = None) -> dict:
     """A processed sequence dict (processing.py::process_seq output minus world_coord) with real keys and shapes.
     The object moves too (its own generator, so the hands' draws stay as they were): params obj_arti, obj_rot,
@@ -309,7 +309,8 @@ def write_arctic_sample(root: str | Path, *, num_frames: int = 36, splits: dict[
     sequences = sorted({s for seqs in splits.values() for s in seqs})
     for i, seq in enumerate(sequences):
         sid, name = seq.split("/")
-        sample.sequences[seq] = make_sequence(sample.misc[sid], num_frames, rng, tiled_shape=i % 2 == 0,
+        # shape_r/shape_l (T, 10), as processing.py tiles them (the official loaders index them by frame)
+        sample.sequences[seq] = make_sequence(sample.misc[sid], num_frames, rng,
                                               object_name=name.split("_")[0],
                                               object_rng=np.random.default_rng([seed, i]))
     write_object_templates(root, {seq.split("/")[1].split("_")[0] for seq in sequences})

@@ -1,12 +1,16 @@
 """Writes a tiny AssemblyHands egocentric tree in the release's layout, for tests and the demo.
 
 Layout (formats/assemblyhands_egoexo4d_h2o.md §1.1-1.6):
+  annotations/skeleton.txt                     `name joint_id parent_id` lines (InterHand2.6M's naming), as the
+                                               toolkit's and WildHands' loaders read it (load_skeleton)
   annotations/{split}/assemblyhands_{split}_{ego_data,joint_3d,ego_calib}_v1-1.json
   images/ego_images_rectified/{split}/<seq>/HMC_<serial>_mono10bit/<frame:06d>.jpg
 Both headsets (HMC_2117* and HMC_8434* cameras) appear, 4 cameras each; frame keys step by 2 on the 60 fps grid
 (one sequence on odd numbers); one frame lacks one camera's extrinsics; one frame is missing from joint_3d; one
-hand has partly invalid joints; one box is null; in one frame the 3D file's joint_valid disagrees with ego_data's; the two sequences store 3D joint_valid as (42,) and (42, 1),
-and their JPEGs as 1-channel and 3-channel (both UNVERIFIED readings). Images show the projected skeleton.
+hand has partly invalid joints; one box is null; in one frame the 3D file's joint_valid disagrees with ego_data's;
+the two sequences store 3D joint_valid as (42,) and (42, 1), and their JPEGs as 1-channel and 3-channel (both
+UNVERIFIED readings). Images show the projected skeleton. ego_data is COCO as pycocotools reads it: with
+`categories`, every annotation has a `category_id` (COCO's index requires it; both official loaders use COCO).
 """
 
 from __future__ import annotations
@@ -115,8 +119,8 @@ def write_assemblyhands_sample(root: str | Path, split: str = "train", frames_pe
                 file_name = f"ego_images_rectified/{split}/{seq}/{cam}{CALIB_SUFFIX}/{key}.jpg"
                 images.append({"id": image_id, "file_name": file_name, "width": IMAGE_SIZE[0],
                                "height": IMAGE_SIZE[1], "seq_name": seq, "camera": cam, "frame_idx": frame})
-                annotations.append({"id": image_id, "image_id": image_id, "joint_valid": joint_valid.tolist(),
-                                    "bbox": boxes})
+                annotations.append({"id": image_id, "image_id": image_id, "category_id": 1,
+                                    "joint_valid": joint_valid.tolist(), "bbox": boxes})
                 _write_image(root / "images" / file_name, uv, grey)
     # A camera without extrinsics in one frame; a frame without 3D joints.
     seq_b = list(SEQUENCES)[1]
@@ -133,9 +137,22 @@ def write_assemblyhands_sample(root: str | Path, split: str = "train", frames_pe
     sample.calib = {"calibration": calib}
     folder = root / "annotations" / split
     folder.mkdir(parents=True, exist_ok=True)
+    (root / "annotations" / "skeleton.txt").write_text(skeleton_text())
     for kind, value in (("ego_data", sample.ego_data), ("joint_3d", sample.joint_3d), ("ego_calib", sample.calib)):
         (folder / f"assemblyhands_{split}_{kind}_v1-1.json").write_text(json.dumps(value))
     return sample
+
+
+def skeleton_text() -> str:
+    """annotations/skeleton.txt: the 42 joints (right 0-20, left 21-41) in InterHand2.6M's naming (`r_thumb4` ...
+    `r_wrist`), each with its parent's id (a finger's joint -> the next one towards the wrist; the wrist -1)."""
+    lines = ["# joint_name joint_id parent_joint_id"]
+    wrist = INTERHAND21_ORDER.index("wrist")
+    for offset, prefix in ((0, "r"), (21, "l")):
+        for i, name in enumerate(INTERHAND21_ORDER):
+            parent = -1 if name == "wrist" else offset + (wrist if name.endswith("1") else i + 1)
+            lines.append(f"{prefix}_{name} {offset + i} {parent}")
+    return "\n".join(lines) + "\n"
 
 
 def _write_image(path: Path, uv_assembly: np.ndarray, grey: bool) -> None:

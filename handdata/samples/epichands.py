@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.converters.epichands import MIN_VISIBLE
 from handdata.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 from handdata.samples.visor import SIZE, SPARSE, _entity
@@ -94,8 +95,8 @@ def write_epichands_sample(root: str | Path, frames_per_video: int = 7, seed: in
     cases = iter([("filter", "absent"), ("filter", "two_valid"), ("filter", "undetected")]
                  + [("planted", code) for code in PLANTED])
     keypoints, images = {}, []
-    expected = {s: {"annotated": 0, "no_annotation": 0, "removed_fewer_than_3_visible": 0, "removed_no_detection": 0,
-                    "remaining": 0} for s in ("right", "left")}
+    expected = {s: {"annotated": 0, "no_annotation": 0, f"removed_fewer_than_{MIN_VISIBLE}_visible": 0,
+                    "removed_no_detection": 0, "remaining": 0} for s in ("right", "left")}
     for v, video in enumerate(VIDEOS):
         records = []
         for f in range(frames_per_video):
@@ -131,8 +132,8 @@ def write_epichands_sample(root: str | Path, frames_per_video: int = 7, seed: in
                     expected[side]["no_annotation"] += 1
                     continue
                 expected[side]["annotated"] += 1
-                if valid.sum() < 3:
-                    expected[side]["removed_fewer_than_3_visible"] += 1
+                if valid.sum() < MIN_VISIBLE:
+                    expected[side][f"removed_fewer_than_{MIN_VISIBLE}_visible"] += 1
                 elif not detected:
                     expected[side]["removed_no_detection"] += 1
                 else:
