@@ -220,6 +220,8 @@ def label_wildhands_command(
     dataset: Dataset,
     grasp: Annotated[Path, typer.Option("--grasp", help="grasp_visor_train.pkl or grasp_ego.pkl (WildHands).")],
     masks: Annotated[Optional[Path], typer.Option("--masks", help="visor_pred_masks_train.npz or ego_blur_pred_masks.npz.")] = None,
+    modal: Annotated[Optional[Path], typer.Option("--modal", help="modal_amodal_annot.pkl (VISOR: which hands are "
+                                                  "unoccluded; WildHands trains masks on those only).")] = None,
     name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "wildhands",
     on_error: LabelOnError = OnError.fail,
     workers: Workers = None,
@@ -230,8 +232,8 @@ def label_wildhands_command(
     from handdata.labels.wildhands import label_wildhands
 
     _check_executor(executor, ray_address)
-    _print_layer(label_wildhands(dataset, grasp, masks, name=name, on_error=on_error.value, executor=executor,
-                                 workers=workers, ray_address=ray_address))
+    _print_layer(label_wildhands(dataset, grasp, masks, name=name, modal=modal, on_error=on_error.value,
+                                 executor=executor, workers=workers, ray_address=ray_address))
 
 
 epichands_app = typer.Typer(no_args_is_help=True, help="Build and audit EpicHands, the 2D keypoint test set.")
@@ -245,8 +247,8 @@ def epichands_build_command(
     keypoints: Annotated[Path, typer.Option("--keypoints", help="WildHands' hands_5000.pkl.")],
     visor_root: Annotated[Path, typer.Option("--visor", help="VISOR's root (GroundTruth-SparseAnnotations/ inside).")],
     detections: Annotated[Optional[Path], typer.Option("--detections", help="Hands23 result.json on those frames.")] = None,
-    min_visible: Annotated[int, typer.Option("--min-visible", min=1, help="Valid joints a hand needs (paper 3; "
-                                             "WildHands' loader 4).")] = 3,
+    min_visible: Annotated[int, typer.Option("--min-visible", min=1, help="Valid joints a hand needs (default 4: "
+                                             "WildHands' loader keeps sum > 3; the paper says 3).")] = 4,
     min_iou: Annotated[float, typer.Option("--min-iou", help="Box IoU a detection needs with the hand.")] = 0.3,
     correct: Annotated[Optional[Path], typer.Option("--correct", help="VISOR-HOS's correct.json.")] = None,
     workers: Workers = None,

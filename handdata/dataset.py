@@ -58,6 +58,7 @@ class Dataset:
             if layer not in self.manifest.get("layers", {}):
                 known = ", ".join(self.manifest.get("layers", {})) or "none"
                 raise HanddataError(self.path, None, f"no label layer {layer!r} (layers: {known})")
+            _check_layer_version(self.path, layer, self.manifest["layers"][layer])
         self.decode = decode
         self._columns = list(columns) if columns is not None else None
         self._rows = rows
@@ -371,6 +372,16 @@ class _Group:
             else:
                 out[name] = value[k]
         return out
+
+
+def _check_layer_version(path: Path, name: str, entry: dict) -> None:
+    from handdata.schema import load
+
+    schema = load(entry.get("schema", "labels"))
+    if entry.get("schema_version") != schema.version:
+        raise HanddataError(path / "manifest.json", f"layer {name}", f"written with {schema.name} schema version "
+                            f"{entry.get('schema_version')}; this handdata reads version {schema.version} (run the "
+                            "label stage again)")
 
 
 def _check_version(path: Path, manifest: dict) -> None:

@@ -137,15 +137,21 @@ def kpe_encoding(angles: np.ndarray, n_freq: int = 4) -> np.ndarray:
     return np.concatenate([encode(angles[..., :2]), encode(angles[..., 2:])], -1)
 
 
-def kpe_dense(box: np.ndarray, intrinsics: np.ndarray, size: int = 224) -> np.ndarray:
-    """The dense variant: the two angles of every pixel centre of the size x size crop of `box`, (2, size, size)."""
-    box = np.asarray(box, dtype=np.float64)
-    k = np.asarray(intrinsics, dtype=np.float64)
-    step = (box[2] - box[0]) / size
-    centres = box[0] + (np.arange(size) + 0.5) * step, box[1] + (np.arange(size) + 0.5) * step
-    ax = np.arctan((centres[0] - k[2]) / k[0])
-    ay = np.arctan((centres[1] - k[3]) / k[1])
-    return np.stack([np.broadcast_to(ax[None, :], (size, size)), np.broadcast_to(ay[:, None], (size, size))])
+def kpe_dense(box: np.ndarray, intrinsics: np.ndarray, size: int = 224) -> tuple[np.ndarray, np.ndarray]:
+    """WildHands' dense KPE (hands_light_dataset.py:281-299, `pos_enc="dense"`): the two angles
+    atan((x - cx) / fx), atan((y - cy) / fy) of every integer pixel x0..x1, y0..y1 of an integer box, x first
+    (angles[:, i, j] is pixel (x0 + i, y0 + j)), zero-padded to (2, size, size), and the (size, size) mask of the
+    filled part. box: x0, y0, x1, y1 and intrinsics (fx, fy, cx, cy) in the pixels of one image (WildHands': the
+    224 px letterbox)."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1), indexing="ij")
+    angles = np.stack([np.arctan2(xs - cx, fx), np.arctan2(ys - cy, fy)])[:, :size, :size]
+    out = np.zeros((2, size, size), np.float32)
+    out[:, : angles.shape[1], : angles.shape[2]] = angles
+    mask = np.zeros((size, size), np.float32)
+    mask[: angles.shape[1], : angles.shape[2]] = 1
+    return out, mask
 
 
 def kpe_normalized(box: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:

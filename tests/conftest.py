@@ -40,6 +40,17 @@ def real_dir() -> Path:
     return path
 
 
+@pytest.fixture(scope="session")
+def demo_dir(tmp_path_factory) -> Path:
+    """`handdata demo`'s folder, made once per session; read it, or copy what a test changes."""
+    from handdata.demo import run_demo
+
+    directory = tmp_path_factory.mktemp("shared_demo") / "demo"
+    result = run_demo(directory, workers=2)
+    assert result.ok, [line.problems for line in result.lines]
+    return directory
+
+
 @pytest.fixture
 def cli():
     runner = CliRunner()

@@ -181,16 +181,25 @@ def test_wildhands_files_become_the_same_kind_of_layer(tmp_path):
     out = tmp_path / "out"
     convert("visor", root, out, workers=1)
     sample = write_wildhands_files(out, tmp_path / "wildhands")
-    summary = label_wildhands(out, sample.grasp, sample.masks)
+    summary = label_wildhands(out, sample.grasp, sample.masks, modal=sample.modal)
     assert summary.counts["entries_matched"] == summary.counts["entries"] == len(handdata.open(out))
+    assert summary.counts["modal_entries_matched"] == summary.counts["modal_entries"] == len(handdata.open(out))
     grasps = pickle.loads(sample.grasp.read_bytes())  # the file as written, read independently
+    modal = pickle.loads(sample.modal.read_bytes())
+    occluded = unlisted = 0
     checked = 0
     for row in handdata.open(out, layers=["wildhands"], decode=False):
-        entry = grasps[row["image"]["path"].rsplit("/", 1)[1]]
+        name = row["image"]["path"].rsplit("/", 1)[1]
+        entry = grasps[name]
         for side in ("right", "left"):
             if entry[f"{side}_bbox"] is None:
                 assert row[f"{side}_det_bbox"] is None and row[f"{side}_grasp"] is None
+                assert row[f"{side}_unoccluded"] is None
                 continue
+            # 1 = unoccluded; a side the file does not list is occluded, as epic_seg_dataset.py:82-85 reads it
+            assert row[f"{side}_unoccluded"] == (modal[name].get(side) == 1)
+            occluded += modal[name].get(side) == 0
+            unlisted += side not in modal[name]
             grasp = entry[f"{side}_grasp"]
             assert row[f"{side}_grasp"] == (None if grasp is None else DOC_GRASP_ORDER.index(grasp))
             np.testing.assert_allclose(row[f"{side}_det_bbox"], entry[f"{side}_bbox"], rtol=1e-6)
@@ -200,7 +209,7 @@ def test_wildhands_files_become_the_same_kind_of_layer(tmp_path):
                 expected &= ~masks.decode(row["right_mask"]).astype(bool)
             np.testing.assert_array_equal(masks.decode(row[f"{side}_det_mask"]).astype(bool), expected)
             checked += 1
-    assert checked >= 10 and handdata.open(out).validate().ok
+    assert checked >= 10 and occluded and unlisted and handdata.open(out).validate().ok
 
 
 def test_a_wildhands_pickle_that_would_run_code_is_refused(tmp_path, cli):

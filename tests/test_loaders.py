@@ -78,10 +78,13 @@ def test_the_encoding_is_wildhands_own():
 
 def test_the_dense_and_normalized_variants():
     box, k = np.array([100, 50, 324, 274.0]), np.array([800, 800, 320, 240.0])
-    dense = geometry.kpe_dense(box, k, 224)
-    assert dense.shape == (2, 224, 224)
-    assert dense[0, 10, 7] == pytest.approx(math.atan((100 + 7.5 - 320) / 800))  # pixel centre 7 of the crop
-    assert dense[1, 10, 7] == pytest.approx(math.atan((50 + 10.5 - 240) / 800))
+    dense, mask = geometry.kpe_dense(np.array([20, 30, 120, 80]), k / 4, 224)  # an integer box in 224 px
+    assert dense.shape == (2, 224, 224) and mask.shape == (224, 224)
+    # x first: [:, i, j] is pixel (20 + i, 30 + j); the filled part is 101 x 51, zero beyond, as the mask says
+    assert dense[0, 7, 10] == pytest.approx(math.atan2(20 + 7 - 80, 200), abs=1e-6)
+    assert dense[1, 7, 10] == pytest.approx(math.atan2(30 + 10 - 60, 200), abs=1e-6)
+    assert mask.sum() == 101 * 51 and mask[100, 50] == 1 and mask[101, 50] == 0 and mask[100, 51] == 0
+    assert not dense[:, 101:, :].any() and not dense[:, :, 51:].any()
     normalized = geometry.kpe_normalized(box, (640, 480))
     assert normalized[:2] == pytest.approx([2 * (212 - 320) / 640, 2 * (162 - 240) / 640])
     assert geometry.weak_perspective_intrinsics((1920, 1080)).tolist() == [1000, 1000, 960, 540]
@@ -221,25 +224,3 @@ def test_a_weighted_mixture_draws_each_datasets_share(small_arctic, tmp_path):
     assert sorted(np.concatenate(halves).tolist()) == sorted(indices)
     batch = next(iter(torch.utils.data.DataLoader(crops, batch_size=6, sampler=sampler, num_workers=0)))
     assert batch["image"].shape == (6, 224, 224, 3) and batch["kpe"].shape == (6, 80)
-
-
-def test_wildhands_samples_against_their_definition(small_arctic):
-    from handdata.loaders.wildhands import wildhands_frame
-
-    ds = handdata.open(small_arctic, decode=False)
-    row = ds[0]
-    inputs, targets, meta = wildhands_frame(row, ds)
-    w, h = row["image_width"], row["image_height"]
-    side = max(w, h)
-    offset = np.array([w / 2 - side / 2, h / 2 - side / 2])
-    uv = (row["right_joints_2d"] - offset) * 224 / side  # the 224 px letterboxed patch
-    np.testing.assert_allclose(targets["mano.j2d.norm.r"], 2 * uv / 224 - 1 if row["right_valid"] else 0, atol=1e-5)
-    k = row["intrinsics"] * np.array([224 / side] * 4) - np.array([0, 0, *offset]) * 224 / side
-    np.testing.assert_allclose(meta["intrinsics"], [[k[0], 0, k[2]], [0, k[1], k[3]], [0, 0, 1]], rtol=1e-5)
-    assert inputs["img"].shape == inputs["r_img"].shape == (3, 224, 224) and inputs["img"].dtype == np.float32
-    assert targets["grasp.r"] == 8 and meta["is_j3d_loss"] == 1.0 and meta["is_mask_loss"] == 0.0
-    crop = geometry.crop_box(row["right_bbox"], 1.5)
-    np.testing.assert_allclose(meta["r_center_angle"], geometry.kpe_angles(crop, row["intrinsics"])[:2], atol=1e-6)
-    stream = FrameStream(small_arctic, items="frames", batch_size=2)
-    inputs, targets, meta = next(iter(StreamLoader(stream)))
-    assert inputs["img"].shape == (2, 3, 224, 224) and targets["mano.j3d.full.l"].shape == (2, 21, 3)

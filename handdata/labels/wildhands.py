@@ -6,9 +6,14 @@ epic_seg_dataset.py, ego_grasp_dataset.py):
                                           "right_grasp": "Pow-Pris" | None, "left_grasp": ...}}, pixels of the image
   visor_pred_masks_train.npz | ego_blur_pred_masks.npz   {image name: H x W x 3 uint8}; channel 0: 255 = right
                                           hand, 127 = left hand (the masks predicted by an off-the-shelf model)
+  modal_amodal_annot.pkl                  {image name: {"left": 0 | 1, "right": 0 | 1}}: 1 = the hand is unoccluded
+                                          (epic_seg_dataset.py:33-35, 81-85: a side not listed counts as 0); VISOR only
 Both are pickles from a drive: read with handdata.safepickle (a pickle is code). Image names are joined to rows
 by `labels.join`. A side has a label where its box is not None; the grasp string is the Hands23 class (None: no
-grasp, which WildHands' loader turns into class 8). The box IoU with the row's ground-truth box is kept.
+grasp, which WildHands' loader turns into class 8). The box IoU with the row's ground-truth box is kept. With
+the modal file, `{side}_unoccluded` holds its label for every labelled image it lists (false for a side it does
+not list, as WildHands reads it); images it does not list keep null: WildHands leaves them out of its mask
+training set, and handdata's WildHands adapter gives them no mask supervision.
 """
 
 from __future__ import annotations
@@ -31,14 +36,16 @@ from handdata.shards import read_manifest
 
 MASK_VALUES = {"right": 255, "left": 127}  # epic_seg_dataset.py: channel 0
 BOX = Optional(Array(((4,),), min=-1e5, max=1e5))
+MODAL = Record(right=Optional(Choice((0, 1))), left=Optional(Choice((0, 1))))
 ENTRY = Record(right_bbox=BOX, left_bbox=BOX, right_grasp=Optional(AnyOf((Choice(tuple(GRASP_NAMES) + ("None",)),),
                                                                           f"a grasp name ({', '.join(GRASPS)})")),
                left_grasp=Optional(AnyOf((Choice(tuple(GRASP_NAMES) + ("None",)),), f"a grasp name ({', '.join(GRASPS)})")))
 
 
 def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Path | None = None,
-                    name: str = "wildhands", on_error: str = "fail", executor: str = "local",
-                    workers: int | None = None, ray_address: str | None = None) -> LayerSummary:
+                    name: str = "wildhands", modal: str | Path | None = None, on_error: str = "fail",
+                    executor: str = "local", workers: int | None = None,
+                    ray_address: str | None = None) -> LayerSummary:
     dataset, grasp = Path(dataset), Path(grasp)
     ctx = Context(OnError(on_error))
     entries = load_path(grasp)
@@ -46,6 +53,7 @@ def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Pa
         raise HanddataError(grasp, None, "expected {image name: {right_bbox, left_bbox, right_grasp, left_grasp}}")
     if masks_file is not None:
         SafeNpz(masks_file).close()  # refused here, once, if it is not a safe npz
+    modal_labels = _read_modal(Path(modal), ctx) if modal is not None else {}
     manifest = read_manifest(dataset)
     index = RowIndex.of_dataset(dataset, manifest)
     ids = index.sample_ids
@@ -63,12 +71,16 @@ def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Pa
         elif row in rows:
             ctx.error(HanddataError(grasp, key, f"a second entry for row {ids[row]} (also {rows[row][0]})"))
         else:
-            rows[row] = (key, entry)
+            rows[row] = (key, {**entry, "modal": modal_labels.get(key)})
     counts: Counter = Counter({"right_labels": 0, "left_labels": 0})
     counts.update(entries=len(entries), entries_matched=len(rows), entries_not_in_dataset=len(unmatched))
+    if modal is not None:
+        counts.update(modal_entries=len(modal_labels),
+                      modal_entries_matched=sum(entry["modal"] is not None for _, entry in rows.values()))
     counts = dict(sorted(counts.items()))
     record = {"stage": "wildhands", "options": {},
-              "inputs": [input_record(grasp)] + ([input_record(masks_file)] if masks_file else []),
+              "inputs": [input_record(grasp)] + ([input_record(masks_file)] if masks_file else []) +
+                        ([input_record(modal)] if modal else []),
               "counts": counts, "errors": ctx.errors, "entries_not_in_dataset_names": unmatched[:20]}
     labeler = WildHandsLabels(rows, Path(masks_file) if masks_file is not None else None)
     return write_layer(dataset, name, labeler, record, on_error=on_error, executor=executor, workers=workers,
@@ -88,7 +100,7 @@ class WildHandsLabels:
     def __call__(self, table, row0: int, ctx: Context) -> dict:
         n = table.num_rows
         columns: dict[str, list] = {f"{s}_{c}": [None] * n for s in SIDES for c in ("grasp", "det_bbox", "det_mask",
-                                                                                     "match_iou")}
+                                                                                     "match_iou", "unoccluded")}
         sizes = list(zip(table.column("image_width").to_pylist(), table.column("image_height").to_pylist()))
         gt = {s: (np.array(table.column(f"{s}_valid").to_pylist(), bool), fixed_list_to_numpy(table.column(f"{s}_bbox")))
               for s in SIDES}
@@ -114,10 +126,26 @@ class WildHandsLabels:
                         columns[f"{side}_match_iou"][k] = box_iou(box, boxes[k])
                     if channel is not None:
                         columns[f"{side}_det_mask"][k] = masks.encode(channel == MASK_VALUES[side])
+                    if entry["modal"] is not None:  # a side the file does not list is occluded (epic_seg_dataset.py:82-85)
+                        columns[f"{side}_unoccluded"][k] = entry["modal"].get(side) == 1
         finally:
             if npz is not None:
                 npz.close()
         return columns
+
+
+def _read_modal(path: Path, ctx: Context) -> dict[str, dict]:
+    """modal_amodal_annot.pkl checked entry by entry: {image name: {"left": 0 | 1, "right": 0 | 1}}."""
+    data = load_path(path)
+    if not isinstance(data, dict) or not all(isinstance(k, str) for k in data):
+        raise HanddataError(path, None, 'expected {image name: {"left": 0 or 1, "right": 0 or 1}}')
+    out = {}
+    for key in sorted(data):
+        try:
+            out[key] = check(MODAL, data[key], path, key)
+        except HanddataError as exc:
+            ctx.error(exc)
+    return out
 
 
 def _mask_channel(npz: SafeNpz, key: str, size: tuple[int, int], ctx: Context) -> np.ndarray | None:

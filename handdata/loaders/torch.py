@@ -89,7 +89,8 @@ class FrameStream(IterableDataset):
     """Streaming over one or more datasets, exactly once per epoch (see the module docstring and loaders.plan).
 
     `items`: "hands" (a HandCrops sample per valid hand) or "frames" (`transform(row, dataset)` per row; by
-    default WildHands' (inputs, targets, meta_info)). `batch_size` must be the DataLoader's: batches, not
+    default WildHands' (inputs, targets, meta_info) of the pose task; a transform with `wants_rng` also gets a
+    generator seeded by (seed, epoch, item), for augmentation). `batch_size` must be the DataLoader's: batches, not
     samples, are what workers take turns on. Each sample carries `padding` (a repeat that evens out the ranks)
     and `position` (its place in the rank's epoch)."""
 
@@ -167,7 +168,10 @@ class FrameStream(IterableDataset):
                 rng = np.random.default_rng([self.seed, self.epoch, item]) if self.crops.jitter else None
                 sample = self.crops.sample(dataset[row], SIDES[side], rng, dataset)
             else:
-                sample = (self.transform or _wildhands)(dataset[row], dataset)
+                transform = self.transform or _default_frames_transform()
+                rng = np.random.default_rng([self.seed, self.epoch, item]) if getattr(transform, "wants_rng", False) \
+                    else None
+                sample = transform(dataset[row], dataset, rng) if rng is not None else transform(dataset[row], dataset)
             if isinstance(sample, dict):
                 sample["padding"], sample["position"] = bool(plan.padding[position]), int(position)
             else:  # (inputs, targets, meta_info): the markers go with meta_info
@@ -175,10 +179,10 @@ class FrameStream(IterableDataset):
             yield sample
 
 
-def _wildhands(row: dict, dataset: Dataset):
-    from handdata.loaders.wildhands import wildhands_frame
+def _default_frames_transform():
+    from handdata.loaders.wildhands import WildHandsTransform
 
-    return wildhands_frame(row, dataset)
+    return WildHandsTransform(task="pose")
 
 
 class StreamLoader(DataLoader):
