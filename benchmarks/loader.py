@@ -8,7 +8,12 @@ lets the decoder work at 1/2), converts it, and times, for the same hands and th
 - streaming: FrameStream (row groups in a seeded order), reduced decode on and off;
 each with 1 and 2 workers, and the floor: decoding the same JPEG bytes at the scale the loader uses, nothing
 else. It prints samples/s, the ratios, and the peak RSS of the main process and the workers.
-Run: python benchmarks/loader.py [--frames 600]
+Then WildHands frames (`handdata.loaders.wildhands`: the 224 px letterbox and both hands' crops per frame), for
+the same frames: the baseline is WildHands' own loading of the loose JPEG (read_img: cv2.imread, RGB, float32;
+rgb_processing: the full-resolution blur and the letterbox warp; crop_and_pad twice), and a bare one (cv2.imread
+and three warps, no blur); the adapter in both fidelities, map-style and streaming (FrameStream, items="frames");
+the floor: the one decode per frame the sharp fidelity makes.
+Run: python benchmarks/loader.py [--frames 600] [--skip-crops]
 """
 
 from __future__ import annotations
@@ -47,7 +52,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=600)
     parser.add_argument("--batch-size", type=int, default=32)
+    parser.add_argument("--skip-crops", action="store_true", help="only the WildHands frames")
     args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
+        out = write_dataset(Path(tmp), args.frames)
+        if not args.skip_crops:
+            crop_rates(out, args)
+        wildhands_rates(out, args)
+
+
+def crop_rates(out: Path, args) -> None:
     import torch
     from torch.utils.data import DataLoader, Dataset
 
@@ -55,8 +69,7 @@ def main() -> None:
     from handdata.loaders.crops import HandCrops, decode_scale
     from handdata.loaders.torch import FrameStream, HandCropDataset, StreamLoader
 
-    with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
-        out = write_dataset(Path(tmp), args.frames)
+    if True:
         crops = HandCrops(out)
         ds = handdata.open(out, decode=False)
         root = Path(ds.manifest["source"]["root"])
@@ -124,6 +137,97 @@ def main() -> None:
         print("targets: stream >= 1.5x baseline with the reduced decode, never slower without it; map-style >= 0.8x; "
               "loader within 1.25x of the decode floor (loader/floor >= 0.8)")
         torch.set_num_threads(1)
+
+
+def frame_rate(loader) -> float:
+    start, n = time.perf_counter(), 0
+    for inputs, _, _ in loader:
+        n += len(inputs["img"])
+    return n / (time.perf_counter() - start)
+
+
+def wildhands_rates(out: Path, args) -> None:
+    """WildHands frames per second: the letterbox and both crops of every frame."""
+    from torch.utils.data import DataLoader, Dataset
+
+    import handdata
+    from handdata.loaders.crops import decode_scale
+    from handdata.loaders.torch import FrameStream, StreamLoader
+    from handdata.loaders.wildhands import WildHandsFrames, WildHandsTransform
+
+    frames = {f: WildHandsFrames(out, fidelity=f) for f in ("official", "sharp")}
+    ds = handdata.open(out, decode=False)
+    root = Path(ds.manifest["source"]["root"])
+    jobs = []  # (loose file, the letterbox's and the crops' image -> 224 px affines), from the sharp samples
+    for i in range(len(ds)):
+        inputs, _, meta = frames["sharp"][i]
+        row = ds[i]
+        w, h = row["image_width"], row["image_height"]
+        side = max(w, h)
+        letterbox = np.array([[224 / side, 0, 112 - 112 * w / side], [0, 224 / side, 112 - 112 * h / side]])
+        boxes = [inputs[f"{s}_bbox"].astype(float) for s in ("r", "l")]
+        jobs.append((root / row["image"]["path"], letterbox, boxes, side))
+    for path, *_ in jobs:
+        path.read_bytes()
+
+    class Loose(Dataset):  # the official classes' loading (common/data_utils.py), on the loose file
+        def __len__(self):
+            return len(jobs)
+
+        def __getitem__(self, i):
+            path, letterbox, boxes, side = jobs[i]
+            image = cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB).astype(np.float32)  # read_img
+            patch = cv2.warpAffine(cv2.GaussianBlur(image, (5, 5), 8.0), letterbox.astype(np.float32), (224, 224),
+                                   flags=cv2.INTER_CUBIC) / 255  # rgb_processing
+            out_images = [patch]
+            for x0, y0, x1, y1 in boxes:  # crop_and_pad, from the 224 px image
+                s = 224 / max(x1 - x0, 1)
+                m = np.array([[s, 0, -x0 * s], [0, s, -y0 * s]], np.float32)
+                out_images.append(cv2.warpAffine(patch, m, (224, 224), flags=cv2.INTER_CUBIC))
+            return {"img": np.stack(out_images)}, {}, {}
+
+    class Bare(Dataset):  # the least a loose-file loader does: decode all of it, three warps
+        def __len__(self):
+            return len(jobs)
+
+        def __getitem__(self, i):
+            path, letterbox, boxes, side = jobs[i]
+            image = cv2.imread(str(path))
+            out_images = [cv2.warpAffine(image, letterbox, (224, 224))]
+            for x0, y0, x1, y1 in boxes:  # the crop box in 224 px -> the image
+                s = 224 / max(x1 - x0, 1) * 224 / side
+                offset = np.array([x0, y0]) * side / 224 - (side - np.array(image.shape[1::-1])) / 2
+                m = np.array([[s, 0, -offset[0] * s], [0, s, -offset[1] * s]])
+                out_images.append(cv2.warpAffine(image, m, (224, 224)))
+            return {"img": np.stack(out_images)}, {}, {}
+
+    decoding = 0.0
+    for i in range(len(ds)):
+        data = ds[i]["image"]["bytes"]
+        path, letterbox, boxes, side = jobs[i]
+        r = min([decode_scale(side)] + [decode_scale((b[2] - b[0]) * side / 224) for b in boxes])
+        start = time.perf_counter()
+        cv2.imdecode(np.frombuffer(data, np.uint8), {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
+                                                     4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[r])
+        decoding += time.perf_counter() - start
+    floor = len(ds) / decoding
+    print(f"\nWildHands frames (letterbox + 2 crops), {len(ds)} frames; floor (the sharp fidelity's decodes): "
+          f"{floor:.0f} frames/s")
+    for workers in (1, 2):
+        kw = {"batch_size": args.batch_size, "num_workers": workers}
+        figures = {"baseline": frame_rate(DataLoader(Loose(), shuffle=True, **kw)),
+                   "bare loose (no blur)": frame_rate(DataLoader(Bare(), shuffle=True, **kw))}
+        for fidelity in ("sharp", "official"):
+            figures[f"map {fidelity}"] = frame_rate(DataLoader(frames[fidelity], shuffle=True, **kw))
+            stream = FrameStream(out, items="frames", batch_size=args.batch_size,
+                                 transform=WildHandsTransform(fidelity=fidelity))
+            figures[f"stream {fidelity}"] = frame_rate(StreamLoader(stream, num_workers=workers))
+        base = figures.pop("baseline")
+        print(f"{workers} worker(s): baseline (WildHands' loading of the loose file) {base:.0f} frames/s")
+        for name, value in figures.items():
+            print(f"  {name:<20} {value:7.0f} frames/s  {value / base:5.2f}x baseline")
+        print(f"  loader / floor (1 process equivalent): stream sharp {figures['stream sharp'] / workers / floor:.2f}")
+    print("targets: stream sharp >= 1.5x baseline; within 1.25x of the decode floor (loader/floor >= 0.8)")
 
 
 if __name__ == "__main__":

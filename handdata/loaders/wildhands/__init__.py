@@ -204,16 +204,13 @@ def wildhands_sample(row: dict, dataset: Dataset, spec: OfficialClass, options: 
         if rng is not None else official.Augmentation()
     centre = (size[0] // 2, size[1] // 2) if spec.integer_centre else (size[0] / 2, size[1] / 2)
     matrix = official.letterbox_matrix(size, aug.rot, centre)
-    data = dataset.image_bytes(row["image"])
     sharp = options.fidelity == "sharp"
-    image224 = (_sharp_letterbox(data, size, matrix, aug.pn, row["sample_id"]) if sharp else
-                official.letterbox_image(_decode_rgb(data, row["sample_id"]), size, aug.rot, aug.pn, centre))
     has_k = spec.intrinsics == "row" and row.get("intrinsics") is not None
     k224 = official.intrinsics_224(np.asarray(row["intrinsics"]) if has_k else None, size)
-    inputs: dict = {"img": official.normalise_image(image224)}
+    inputs: dict = {}
     targets: dict = {}
     meta: dict = {"imgname": row["sample_id"], "intrinsics": k224}
-    crops, valid = {}, {}
+    boxes, valid = {}, {}
     is_valid = float((row.get("meta") or {}).get("is_valid", 1)) if spec.name == "hands" else 1.0  # ARCTIC's flag
     for side, s in SHORT.items():
         layer = {f: row.get(f"{side}_{f}") for f in LAYER_FIELDS} if from_layer else {}
@@ -229,16 +226,28 @@ def wildhands_sample(row: dict, dataset: Dataset, spec: OfficialClass, options: 
             corners = np.array([box[0], box[1], box[0] + box[2], box[1] + box[3]]).astype(np.int16).clip(0, 223)
             if corners[2] == corners[0] or corners[3] == corners[1]:
                 box = None
-        crops[side] = _crop(image224, data, size, matrix, box, spec.crop_scale, sharp, row["sample_id"])
+        boxes[side] = box
         targets.update(_hand_targets(spec, hand, s, valid[s], j2d_norm, aug, options, size, centre))
         inputs[f"{s}_bbox_og"] = bbox_og
+    data = dataset.image_bytes(row["image"])
+    if sharp:  # one decode, at the detail the finest of the letterbox and the two crops needs
+        native = _Native(data, row["sample_id"])
+        native.need([max(size)] + [spec.crop_scale * max(b[2], b[3]) * max(size) / official.RES  # image px across
+                                   for b in boxes.values() if b is not None])
+        image224 = native.warp(np.vstack([matrix, [0, 0, 1]]), float(max(size)))  # BGR uint8
+    else:
+        native = None
+        image224 = official.letterbox_image(_decode_rgb(data, row["sample_id"]), size, aug.rot, aug.pn, centre)
+    normalise = (lambda image: _normalise_bgr8(image, aug.pn)) if sharp else official.normalise_image
+    inputs["img"] = normalise(image224)
+    crops = {side: _crop(image224, native, size, matrix, box, spec.crop_scale) for side, box in boxes.items()}
     if aug.flip:
         crops = {"right": _mirrored(crops["left"]), "left": _mirrored(crops["right"])}
         inputs["img"] = inputs["img"][:, :, ::-1].copy()
     k_kpe = k224 if not aug.flip else _mirrored_camera(k224)
     for side, s in SHORT.items():
         crop_image, crop_box, kpe_box = crops[side]
-        inputs[f"{s}_img"] = official.normalise_image(crop_image)
+        inputs[f"{s}_img"] = normalise(crop_image)
         inputs[f"{s}_bbox"] = crop_box
         centre_angle, corner_angle = official.kpe_angles(kpe_box, k_kpe)
         inputs[f"{s}_center_angle"], inputs[f"{s}_corner_angle"] = centre_angle, corner_angle
@@ -342,9 +351,10 @@ def _hand_box(spec: OfficialClass, hand, j2d_norm: np.ndarray, matrix: np.ndarra
     return (xywh if sharp else og), og
 
 
-def _crop(image224: np.ndarray, data: bytes, size, matrix: np.ndarray, box, scale: float, sharp: bool, where: str):
-    """(crop (224, 224, 3) in [0, 1], r_bbox int16, the box its KPE angles are of)."""
-    if not sharp or box is None:
+def _crop(image224: np.ndarray, native: "_Native | None", size, matrix: np.ndarray, box, scale: float):
+    """(crop (224, 224, 3) in [0, 1], r_bbox int16, the box its KPE angles are of); `native` for the sharp
+    fidelity (cut from the native pixels), None for the official one (cut from the 224 px letterbox)."""
+    if native is None or box is None:
         crop, crop_box = official.crop_and_pad(image224, box, scale)
         return crop, crop_box, crop_box.astype(np.float64)
     square = official.crop_square(box, scale)  # 224 px, continuous
@@ -352,29 +362,58 @@ def _crop(image224: np.ndarray, data: bytes, size, matrix: np.ndarray, box, scal
     to_crop = np.array([[official.RES / side, 0, -square[0] * official.RES / side],
                         [0, official.RES / side, -square[1] * official.RES / side], [0, 0, 1]])
     image_to_crop = to_crop @ np.vstack([matrix, [0, 0, 1]])  # image px -> crop px
-    crop = _warp_native(data, image_to_crop, side * max(size) / official.RES, where)
+    crop = native.warp(image_to_crop, side * max(size) / official.RES)
     r_bbox = np.round(square).clip(0, official.RES - 1).astype(np.int16)
     return crop, r_bbox, square
 
 
-def _sharp_letterbox(data: bytes, size, matrix: np.ndarray, pn, where: str) -> np.ndarray:
-    image = _warp_native(data, np.vstack([matrix, [0, 0, 1]]), float(max(size)), where)
-    return np.clip(image * np.asarray(pn, np.float32), 0.0, 1.0).astype(np.float32)
+def _normalise_bgr8(bgr: np.ndarray, pn) -> np.ndarray:
+    """A BGR uint8 (224, 224, 3) image with WildHands' colour gains -> (3, 224, 224) float32, RGB, ImageNet-normalised
+    (the sharp fidelity's images): one 256-entry table per channel, looked up."""
+    values = np.arange(256, dtype=np.float32)
+    table = (np.minimum(values[None, :] * np.asarray(pn, np.float32)[:, None], 255.0) / 255.0
+             - official.IMAGENET_MEAN[:, None]) / official.IMAGENET_STD[:, None]  # (3 RGB, 256)
+    return np.stack([table[c].take(bgr[:, :, 2 - c]) for c in range(3)]).astype(np.float32, copy=False)
 
 
-def _warp_native(data: bytes, image_to_out: np.ndarray, extent_px: float, where: str) -> np.ndarray:
-    """The 224 px output of an image-px -> output-px affine, sampled from the smallest JPEG decode whose pixels
-    still cover it (`extent_px` image pixels across the output), RGB float32 in [0, 1]."""
-    info = probe(data, where, check_end=False)
-    r = decode_scale(extent_px) if info.format == "jpeg" else 1
-    pixels = decode(data, reduce=r)
-    if pixels is None:
-        raise HanddataError(where, None, "image does not decode")
-    # original = (reduced + 0.5) r - 0.5 (pixel centres on integers)
-    from_reduced = np.array([[r, 0, 0.5 * r - 0.5], [0, r, 0.5 * r - 0.5], [0, 0, 1]])
-    m = (image_to_out @ from_reduced)[:2]
-    out = cv2.warpAffine(pixels, m, (official.RES, official.RES), flags=cv2.INTER_LINEAR)
-    return cv2.cvtColor(out, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+class _Native:
+    """A frame's encoded bytes, decoded once, at the JPEG reduction the most detailed output needs (`need`); an output
+    that needs less detail (the letterbox) is sampled from an area-averaged copy at its own reduction (entropy
+    decoding, the bulk of a JPEG decode, is paid once per frame)."""
+
+    def __init__(self, data: bytes, where: str):
+        self.data, self.where = data, where
+        self.jpeg = probe(data, where, check_end=False).format == "jpeg"
+        self.reduced: dict[int, np.ndarray] = {}
+        self.finest: int | None = None
+
+    def need(self, extents_px) -> None:
+        """Decode for outputs covering these image-pixel extents (call before warp)."""
+        r = min(decode_scale(e) for e in extents_px) if self.jpeg else 1
+        pixels = decode(self.data, reduce=r)
+        if pixels is None:
+            raise HanddataError(self.where, None, "image does not decode")
+        self.finest, self.reduced = r, {r: pixels}
+
+    def _pixels(self, r: int) -> np.ndarray:
+        if r not in self.reduced:
+            finest = self.reduced[self.finest]
+            k = r // self.finest  # whole blocks of k x k: pixel j covers k j .. k j + k - 1, as a JPEG reduction
+            h, w = finest.shape[0] // k, finest.shape[1] // k
+            self.reduced[r] = cv2.resize(finest[: h * k, : w * k], (w, h), interpolation=cv2.INTER_AREA)
+        return self.reduced[r]
+
+    def warp(self, image_to_out: np.ndarray, extent_px: float) -> np.ndarray:
+        """The 224 px output of an image-px -> output-px affine, sampled at the coarsest reduction that still covers
+        it (`extent_px` image pixels across the output), BGR uint8."""
+        if self.finest is None:
+            self.need([extent_px])
+        r = max(decode_scale(extent_px) if self.jpeg else 1, self.finest)
+        # original = (reduced + 0.5) r - 0.5 (pixel centres on integers)
+        from_reduced = np.array([[r, 0, 0.5 * r - 0.5], [0, r, 0.5 * r - 0.5], [0, 0, 1]])
+        m = (image_to_out @ from_reduced)[:2]
+        out = cv2.warpAffine(self._pixels(r), m, (official.RES, official.RES), flags=cv2.INTER_LINEAR)
+        return out
 
 
 def _decode_rgb(data: bytes, where: str) -> np.ndarray:

@@ -169,7 +169,7 @@ def hand_source(spec: OfficialClass, row: dict, side: str, box_layer_columns: di
     if spec.pose == "row" and row.get(f"{side}_mano_pose") is not None:
         hand.pose = np.asarray(row[f"{side}_mano_pose"], np.float64)
     if spec.beta == "row" and row.get(f"{side}_mano_shape") is not None:
-        hand.beta = np.asarray(row[f"{side}_mano_shape"], np.float32)
+        hand.beta = np.array(row[f"{side}_mano_shape"], np.float32)  # a copy: row arrays may be read-only views
     if spec.pose == "h2o":  # H2O's own fit (flat_hand_mean=True), as h2o_dataset.py:86-95 reads it
         fit = meta.get(f"{side}_mano_flat_hand_mean")
         if fit is not None:
