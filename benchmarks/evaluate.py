@@ -1,7 +1,8 @@
-"""Benchmark: `handdata.evaluate.score` on 100,000 hands (50,000 two-hand frames, 3D and 2D predictions), against
-a per-hand loop written the way the official scripts score (Ego-Exo4D's handpose/evaluation/evaluate.py: one
-hand at a time, MPJPE and a Procrustes SVD each), run in the same process on a tenth of the hands and scaled.
-The ground truth is synthetic (no dataset is read): the time is the metric code's. Run on one core:
+"""Benchmark: every `handdata eval` protocol on 100,000 hands (50,000 two-hand frames with 3D and 2D predictions, the
+arrays of tests/evaluation_fixture.py at scale), through the real scoring path (`align`, then `score` reading the
+GT columns batch by batch from Arrow), against a per-hand loop written the way the official scripts score
+(Ego-Exo4D's evaluate.py: one hand at a time, MPJPE and a Procrustes SVD each), run in the same process on a
+tenth of the hands and scaled. No Parquet is read: the time is the metric code's. Run on one core:
 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/evaluate.py
 """
 
@@ -9,7 +10,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -17,79 +20,102 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
 
-from handdata.evaluate import GroundTruth, align_predictions, score  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from evaluation_fixture import hands as fixture_hands  # noqa: E402
+
+from handdata.evaluation import PROTOCOLS  # noqa: E402
+from handdata.evaluation.inputs import align  # noqa: E402
+from handdata.evaluation.protocol import score  # noqa: E402
+
+SIDES = ("right", "left")
+DATASET_OF = {"wildhands": "egoexo4d", "arctic": "arctic", "egoexo4d": "egoexo4d", "assemblyhands": "assemblyhands",
+              "freihand": "h2o", "hamer": "h2o", "handdata": "h2o"}
 
 
-def ground_truth(frames: int, rng: np.random.Generator) -> GroundTruth:
-    j3, j2, valid, bbox = {}, {}, {}, {}
-    for side, x in (("right", 0.1), ("left", -0.1)):
-        j3[side] = np.array([x, 0.0, 0.5]) + rng.normal(0, 0.03, (frames, 21, 3))
-        j2[side] = 600 * j3[side][..., :2] / j3[side][..., 2:] + 400
-        valid[side] = rng.random((frames, 21)) > 0.1
-        bbox[side] = np.concatenate([j2[side].min(1), j2[side].max(1)], 1)
-    ids = np.array([f"bench/seq{i // 1000}/cam/{i}" for i in range(frames)], dtype=object)
-    return GroundTruth(sample_id=ids, groups={"sequence": np.array([i.split("/")[1] for i in ids], dtype=object),
-                                              "camera": np.full(frames, "cam", dtype=object)},
-                       joints_3d=j3, joints_2d=j2, joints_valid=valid, present={s: np.ones(frames, bool) for s in j3},
-                       bbox=bbox, eval_box={s: np.full((frames, 4), np.nan) for s in j3}, meta=[], frame=np.arange(frames))
+def _fixed(values: np.ndarray, mask: np.ndarray | None = None) -> pa.Array:
+    array = pa.array(values.reshape(-1))
+    for k, size in enumerate(reversed(values.shape[1:])):
+        last = k == len(values.shape) - 2
+        array = pa.FixedSizeListArray.from_arrays(array, size, mask=pa.array(mask) if last and mask is not None else None)
+    return array
 
 
-def loop_baseline(gt: GroundTruth, pred: dict, hands: int) -> tuple[float, float]:
-    """MPJPE and PA-MPJPE hand by hand (the official scripts' shape of computation)."""
-    mpjpe, pa = [], []
-    done = 0
-    for i in range(len(gt.sample_id)):
-        for side in ("right", "left"):
-            if done == hands:
-                return float(np.mean(mpjpe)), float(np.mean(pa))
-            v = gt.joints_valid[side][i]
-            g = (gt.joints_3d[side][i] - gt.joints_3d[side][i, 0])[v] * 1000
-            p = (pred[side][i] - pred[side][i, 0])[v] * 1000
-            mpjpe.append(np.linalg.norm(p - g, axis=1).mean())
-            mu_g, mu_p = g.mean(0), p.mean(0)
-            g0, p0 = g - mu_g, p - mu_p
+class TableDataset:
+    """What the scorer reads of a dataset (column names, record batches), over an in-memory Arrow table."""
+
+    def __init__(self, table: pa.Table):
+        self.table, self.column_names = table, table.column_names
+
+    def iter_batches(self, columns):
+        yield from self.table.select(columns).to_batches(max_chunksize=65_536)
+
+
+def tables(fx: dict, dataset: str) -> tuple[TableDataset, pa.Table]:
+    n = len(fx["size"])
+    ids = [f"{dataset}/seq{i // 1000}/cam/{i}" for i in range(n)]
+    gt = {"sample_id": pa.array(ids), "dataset": pa.array([dataset] * n), "sequence": pa.array([i.split("/")[1] for i in ids]),
+          "camera": pa.array(["cam"] * n), "frame": pa.array(np.arange(n)), "image_width": pa.array(fx["size"][:, 0]),
+          "image_height": pa.array(fx["size"][:, 1]), "intrinsics": _fixed(fx["intrinsics"]), "meta": pa.array(["{}"] * n)}
+    pred = {"sample_id": pa.array(ids)}
+    for side in SIDES:
+        h = fx[side]
+        gt[f"{side}_valid"] = pa.array(h["present"])
+        for name in ("joints_3d", "joints_2d", "bbox"):
+            gt[f"{side}_{name}"] = _fixed(h[name])
+        gt[f"{side}_joints_valid"] = _fixed(h["joints_valid"])
+        gt[f"{side}_joints_2d_valid"] = _fixed(h["joints_2d_valid"] & h["present"][:, None])
+        gt[f"{side}_joints_occluded"] = _fixed(h["occluded"])
+        for kind in ("3d", "2d"):
+            values = h[f"pred_{kind}"]
+            pred[f"{side}_joints_{kind}"] = _fixed(np.nan_to_num(values), ~np.isfinite(values).all((1, 2)))
+    return TableDataset(pa.table(gt)), pa.table(pred)
+
+
+def loop_baseline(fx: dict, hands: int) -> float:
+    """MPJPE and PA-MPJPE hand by hand (the official scripts' shape of computation); seconds for `hands` hands."""
+    start, done = time.perf_counter(), 0
+    for i in range(len(fx["size"])):
+        for side in SIDES:
+            h = fx[side]
+            v = h["joints_valid"][i]
+            if v.sum() < 3 or not np.isfinite(h["pred_3d"][i]).all():
+                continue
+            g, p = h["joints_3d"][i][v] * 1000, h["pred_3d"][i][v] * 1000
+            np.linalg.norm(p - g, axis=1).mean()
+            g0, p0 = g - g.mean(0), p - p.mean(0)
             u, s, vt = np.linalg.svd(g0.T @ p0)
-            d = np.sign(np.linalg.det(u @ vt))
-            D = np.diag([1, 1, d])
-            R = u @ D @ vt
-            scale = (s * np.diag(D)).sum() / (p0 ** 2).sum()
-            pa.append(np.linalg.norm(scale * p0 @ R.T + mu_g - g, axis=1).mean())
+            d = np.diag([1, 1, np.sign(np.linalg.det(u @ vt))])
+            scale = (s * np.diag(d)).sum() / (p0 ** 2).sum()
+            np.linalg.norm(scale * p0 @ (u @ d @ vt).T + g.mean(0) - g, axis=1).mean()
             done += 1
-    return float(np.mean(mpjpe)), float(np.mean(pa))
+            if done == hands:
+                return time.perf_counter() - start
+    return time.perf_counter() - start
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=50_000)
+    parser.add_argument("--frames", type=int, default=66_000)
     args = parser.parse_args()
-    rng = np.random.default_rng(0)
-    gt = ground_truth(args.frames, rng)
-    pred3 = {s: gt.joints_3d[s] + rng.normal(0, 0.01, gt.joints_3d[s].shape) for s in ("right", "left")}
-    pred2 = {s: gt.joints_2d[s] + rng.normal(0, 4, gt.joints_2d[s].shape) for s in ("right", "left")}
-    table = pa.table({"sample_id": gt.sample_id.tolist(),
-                      **{f"{s}_joints_3d": pa.FixedSizeListArray.from_arrays(pa.FixedSizeListArray.from_arrays(
-                          pa.array(pred3[s].reshape(-1)), 3), 21) for s in pred3},
-                      **{f"{s}_joints_2d": pa.FixedSizeListArray.from_arrays(pa.FixedSizeListArray.from_arrays(
-                          pa.array(pred2[s].reshape(-1)), 2), 21) for s in pred2}})
-    hands = 2 * args.frames
-    start = time.perf_counter()
-    pred = align_predictions(table, gt, "<bench>")
-    aligned = time.perf_counter()
-    report = score(gt, pred)
-    scored = time.perf_counter()
-    sample = hands // 10
-    start_loop = time.perf_counter()
-    loop_mpjpe, loop_pa = loop_baseline(gt, pred3, sample)
-    loop = (time.perf_counter() - start_loop) * hands / sample
-    m = report["metrics"]
-    print(f"{hands:,} hands, 3D + 2D predictions, one core")
-    print(f"  align predictions to the GT rows: {aligned - start:6.2f} s")
-    print(f"  score (all metrics):              {scored - aligned:6.2f} s  ({hands / (scored - aligned):,.0f} hands/s)")
-    print(f"  per-hand loop, MPJPE + PA only:   {loop:6.2f} s  (timed on {sample:,} hands, scaled)")
-    print(f"  ratio loop / handdata (total):    {loop / (scored - start):6.1f}x")
-    print(f"  MPJPE {m['mpjpe_mm']['all']:.3f} mm (loop on its subset {loop_mpjpe:.3f}), PA-MPJPE "
-          f"{m['pa_mpjpe_mm']['all']:.3f} mm (loop {loop_pa:.3f}), MRRPE {m['mrrpe_mm']:.3f} mm, "
-          f"2D L2 {m['l2_224_px']['all']:.3f} px at 224")
+    made = time.perf_counter()
+    fx = fixture_hands(0, n=args.frames, missing=False)  # egoexo4d refuses a scored hand without a prediction
+    hands = int(fx["right"]["present"].sum() + fx["left"]["present"].sum())
+    print(f"{args.frames:,} frames, {hands:,} GT hands, 3D + 2D predictions, one core "
+          f"(arrays made in {time.perf_counter() - made:.1f} s)")
+    loop = loop_baseline(fx, hands // 10) * 10
+    print(f"  per-hand loop (MPJPE + PA only, timed on a tenth, scaled): {loop:6.2f} s")
+    for name, protocol in PROTOCOLS.items():
+        dataset, predictions = tables(fx, DATASET_OF[name])
+        start = time.perf_counter()
+        aligned = align(predictions, dataset.table.column("sample_id").combine_chunks(), "<bench>")
+        result = score(dataset, aligned, [protocol])[name]
+        took = time.perf_counter() - start
+        label, path = protocol.headline[0]
+        value = result["metrics"]
+        for key in path:
+            value = value[key]
+        print(f"  {name:<14} on {DATASET_OF[name]:<14} {took:6.2f} s  ({hands / took:9,.0f} hands/s, "
+              f"{loop / took:5.1f}x the loop)  {label} {value:.3f}")
 
 
 if __name__ == "__main__":

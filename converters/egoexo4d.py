@@ -23,8 +23,9 @@ Two routes, named in the manifest (counts.observed: takes_from_processed_gt or t
 - raw: the baseline's rules applied to the raw files (dataloader.py, written here independently): a manual 3D joint
   needs num_views_for_3d >= 3; a hand without its wrist has nothing; joints failing the bone-length and angle check
   are dropped; world -> camera with the frame's extrinsics; a joint is valid when it projects inside the 512x512
-  image, in front of the camera, within 30 px of its 2D annotation (the wrist is exempt from that test); a hand
-  needs 10 valid joints; its box is the valid projections padded by 20 px. One rule is not applied: the Aria
+  image (as the baseline tests it: a joint behind the camera can, counted as joints_behind_camera_kept; the option
+  in_front_only drops them, skipped joint_behind_camera), within 30 px of its 2D annotation (the wrist is exempt
+  from that test); a hand needs 10 valid joints; its box is the valid projections padded by 20 px. One rule is not applied: the Aria
   valid-pixel mask, which needs the device calibration and projectaria's distortion model.
 Joints are in the OpenPose order (wrist, then each finger _1 proximal to _4 tip) and remapped to mano21. 2D joints
 are the annotation's in the 512x512 image; a valid joint whose 2D annotation is missing (the wrist can be) gets its
@@ -98,6 +99,8 @@ class Options(SourceOptions):
     annotations: Annotations = option(Annotations.manual, "Manual annotations, or the automatic (pseudo) ones.")
     processed: Path | None = option(None, "The hand-pose baseline's output folder DIR (annotation/, image/); "
                                           "default ROOT.")
+    in_front_only: bool = option(False, "Raw route: a joint must also be in front of the camera (the baseline keeps "
+                                        "a joint behind it whose projection lands in the image).")
 
 
 @dataclass(frozen=True)
@@ -112,6 +115,7 @@ class EgoExoUnit:
     source: Path  # the processed file (its extract is `extract`) or the take's raw annotation file
     extract: Path | None
     auto: bool
+    in_front_only: bool = False
 
 
 def _paths(root: Path, options: Options) -> tuple[Path, Path, Path]:
@@ -151,7 +155,8 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 
     def unit(uid: str, route: str, source: Path, extract: Path | None = None, frames: int = 0) -> Unit:
         name, camera = takes[uid]
-        return Unit(unit_id(name), EgoExoUnit(root, processed, split, uid, name, camera, route, source, extract, auto),
+        return Unit(unit_id(name), EgoExoUnit(root, processed, split, uid, name, camera, route, source, extract, auto,
+                                                options.in_front_only),
                     frames=frames)
 
     if gt.is_file():
@@ -418,7 +423,13 @@ def _raw_arrays(job: EgoExoUnit, cameras: _CameraPose, ctx: Context) -> dict[str
     cam = np.einsum("nij,nhkj->nhki", extrinsics[:, :, :3], world) + extrinsics[:, None, None, :, 3]
     with np.errstate(invalid="ignore", divide="ignore"):
         projected = geometry.project(cam, K[:, None, :])
-    in_image = _in_image(projected) & (cam[..., 2] > 0)
+    in_image = _in_image(projected)  # the baseline's test: a joint behind the camera can pass it (z < 0 flips x, y)
+    behind = in_image & (cam[..., 2] <= 0)
+    if job.in_front_only:
+        ctx.skip("joint_behind_camera", int(behind.sum()))
+        in_image &= ~behind
+    else:
+        ctx.observe("joints_behind_camera_kept", int(behind.sum()))
     anno_2d = np.where(_in_image(anno_2d)[..., None], anno_2d, np.nan)
     error = np.linalg.norm(projected - anno_2d, axis=-1)
     close = error <= REPROJECTION_PX  # NaN (no 2D annotation) is not close

@@ -295,58 +295,120 @@ def epichands_audit_command(
 # --------------------------------------------------------------------------------------------- evaluation
 
 
-class ExportFormat(str, Enum):
-    egoexo4d = "egoexo4d"
-
-
 @app.command("eval")
 @_handles_errors
 def eval_command(
     dataset: Annotated[Path, typer.Argument(help="The converted evaluation dataset.")],
-    predictions: Annotated[Path, typer.Argument(help="Parquet file or folder: sample_id, {right,left}_joints_3d "
-                                                "(21x3 m, camera frame, mano21) and/or {right,left}_joints_2d (21x2 px).")],
+    predictions: Annotated[Path, typer.Argument(help="Parquet file or folder (handdata.write_predictions): sample_id, "
+                                                "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
+                                                "{right,left}_joints_2d (21x2 px).")],
+    protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
+                                          "assemblyhands, freihand, hamer, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
-    by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence or per camera.")] = None,
-    export: Annotated[Optional[ExportFormat], typer.Option("--export", help="Also write the predictions in this "
-                                                           "benchmark's own format (with FILE).")] = None,
-    export_file: Annotated[Optional[Path], typer.Argument(help="Where --export writes.", show_default=False)] = None,
+    by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera or dataset.")] = None,
 ) -> None:
-    """Score predictions with WildHands' metrics: MPJPE, PA-MPJPE, MRRPE, 2D L2 at 224, PCK and AUC."""
-    from handdata.evaluate import export_egoexo4d, load_inputs, report as score_report
-    from handdata.shards import write_json_atomic
+    """Score predictions under a benchmark's own protocol (the report names its source and choices)."""
+    from handdata.atomic import write_json_atomic
+    from handdata.evaluation import evaluate
 
-    if (export is None) != (export_file is None):
-        raise HanddataError(None, None, "--export needs a FILE after the predictions (handdata eval DATASET "
-                                        "PREDICTIONS --export egoexo4d FILE), and FILE needs --export")
-    inputs = load_inputs(dataset, predictions)  # read once, for the scores and the export
-    report = score_report(inputs, by=by)
-    _print_report(report)
+    report = evaluate(dataset, predictions, protocol=protocol, by=by)
+    if protocol == "all":
+        _print_protocols(report)
+    else:
+        _print_report(report)
     if json_path is not None:
         write_json_atomic(json_path, report)
         typer.echo(f"report: {json_path}")
-    if export is ExportFormat.egoexo4d:
-        hands = export_egoexo4d(inputs, export_file)
-        typer.echo(f"{hands} hands in Ego-Exo4D's format: {export_file} (score with handpose/evaluation/evaluate.py)")
+
+
+def _value(metrics: dict, path: tuple[str, ...]):
+    value = metrics
+    for part in path:
+        value = value.get(part) if isinstance(value, dict) else None
+    return value if isinstance(value, (int, float)) else None
 
 
 def _print_report(report: dict) -> None:
-    counts = report["counts"]
-    typer.echo(f"{report['dataset']}: {counts['hands']} hands, {counts['hands_predicted']} predicted, "
-               f"{counts['hands_missing']} without a prediction (left out)")
-    typer.echo(f"  {'metric':<20} {'right':>9} {'left':>9} {'all':>9}")
-    for name, value in report["metrics"].items():
+    from handdata.evaluation import PROTOCOLS
+
+    protocol = PROTOCOLS[report["protocol"]["name"]]
+    typer.echo(f"{report['dataset']} under {protocol.name} ({protocol.title})")
+    typer.echo(f"  source: {protocol.source}")
+    counts = ", ".join(f"{k} {v}" for k, v in report["counts"].items())
+    typer.echo(f"  counts: {counts}")
+    metrics = report["metrics"]
+    sided = {k: v for k, v in metrics.items() if isinstance(v, dict) and set(v) <= {"right", "left", "all"}}
+    if sided:
+        typer.echo(f"  {'metric':<22} {'right':>9} {'left':>9} {'all':>9}")
+        for name, value in sided.items():
+            typer.echo(f"  {name:<22} " + " ".join(f"{value.get(k):>9.3f}" if value.get(k) is not None else f"{'-':>9}"
+                                                  for k in ("right", "left", "all")))
+    for name, value in metrics.items():
+        if name in sided:
+            continue
         if isinstance(value, dict):
-            cells = [value.get(k) for k in ("right", "left", "all")]
-        else:
-            cells = [None, None, value]
-        typer.echo(f"  {name:<20} " + " ".join(f"{c:>9.3f}" if c is not None else f"{'-':>9}" for c in cells))
-    if "mrrpe_mm" in report["metrics"]:
-        typer.echo(f"  (MRRPE over {counts['frames_mrrpe']} frames with both wrists)")
+            shown = ", ".join(f"{k} {v:.4g}" for k, v in value.items() if isinstance(v, float) and "kpAvg" in k)
+            if shown:
+                typer.echo(f"  {name:<22} {shown}")
+        elif value is not None and isinstance(value, float):
+            typer.echo(f"  {name:<22} {value:9.3f}")
+    if protocol.reproduces:
+        typer.echo("  reproduces: " + "; ".join(protocol.reproduces))
     for group, part in report.get("by", {}).items():
-        metrics = part["metrics"]
-        shown = ", ".join(f"{k} {v['all']:.2f}" for k, v in metrics.items() if isinstance(v, dict) and v.get("all")
-                          is not None and k in ("mpjpe_mm", "pa_mpjpe_mm", "l2_224_px"))
-        typer.echo(f"  {group}: {part['counts']['hands']} hands; {shown or 'no scored hands'}")
+        shown = ", ".join(f"{label} {_value(part['metrics'], key):.2f}" for label, key in protocol.headline
+                          if _value(part["metrics"], key) is not None)
+        typer.echo(f"  {group}: {shown or 'nothing scored'}")
+
+
+def _print_protocols(report: dict) -> None:
+    from handdata.evaluation import PROTOCOLS
+
+    typer.echo(f"{report['dataset']}: every protocol that applies, one line each (why papers disagree)")
+    for name, part in report["protocols"].items():
+        protocol = PROTOCOLS[name]
+        shown = "  ".join(f"{label} {_value(part['metrics'], key):.3f}" for label, key in protocol.headline
+                          if _value(part["metrics"], key) is not None)
+        typer.echo(f"  {name:<14} {shown or '-'}")
+    for name, why in report["not_applicable"].items():
+        typer.echo(f"  {name:<14} not applicable: {why}")
+
+
+@app.command("submit")
+@_handles_errors
+def submit_command(
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands or arctic.")] = None,
+    dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
+    predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
+    offset: Annotated[bool, typer.Option("--offset", help="egoexo4d: wrist-relative joints, for evaluate.py "
+                                         "--offset (default: absolute joints).")] = False,
+    check_file: Annotated[Optional[Path], typer.Option("--check", help="Check this submission file instead "
+                                                       "(with DATASET: that it covers every scored hand).")] = None,
+) -> None:
+    """Write a benchmark's submission file, or check one before upload."""
+    from handdata.evaluation.submit import check, submit
+
+    if check_file is not None:
+        known = {"egoexo4d", "assemblyhands", "arctic"}
+        if benchmark is not None and benchmark not in known and dataset is None:
+            benchmark, dataset = None, Path(benchmark)  # handdata submit --check FILE DATASET
+        result = check(check_file, benchmark, dataset, offset if offset else None)
+        for fact in result.facts:
+            typer.echo(f"  {fact}")
+        for problem in result.problems[:20]:
+            typer.echo(f"problem: {problem}", err=True)
+        typer.echo(f"{check_file}: {result.benchmark} submission " + ("ok" if result.ok else
+                                                                       f"{len(result.problems)} problem(s)"))
+        if not result.ok:
+            raise typer.Exit(1)
+        return
+    if benchmark is None or dataset is None or predictions is None or out is None:
+        raise HanddataError(None, None, "usage: handdata submit BENCHMARK DATASET PREDICTIONS --out FILE, or "
+                                        "handdata submit --check FILE [BENCHMARK] [DATASET]")
+    summary = submit(benchmark, dataset, predictions, out, offset=offset)
+    typer.echo(f"{summary.hands} hands in {summary.frames} frames: {summary.out}")
+    for note in summary.notes:
+        typer.echo(f"  {note}")
 
 
 @app.command("overlap", context_settings={"ignore_unknown_options": True})
@@ -464,12 +526,15 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         typer.echo(f"{line.name:<18} {line.frames:>7} {line.hands:>6} {line.with_3d:>8} {line.with_mask:>10} "
                    f"{line.with_grasp:>11} {line.megabytes:>7.1f} {line.seconds:>8.1f}  "
                    f"{'ok' if line.valid else '; '.join(line.problems[:2])}")
-    typer.echo("baseline (the mean training hand at the GT wrist), handdata eval:")
+    typer.echo("baseline (the mean training hand at the GT wrist), handdata eval --protocol all:")
     for name, report in result.evaluations.items():
-        metrics = report["metrics"]
-        shown = [f"{key} {metrics[key]['all']:.1f}" for key in ("mpjpe_mm", "pa_mpjpe_mm", "l2_224_px")
+        own, wildhands = report["protocols"]["handdata"], report["protocols"].get("wildhands")
+        metrics = own["metrics"]
+        shown = [f"{key} {metrics[key]['all']:.1f}" for key in ("mpjpe_mm", "pa_mpjpe_mm", "l2_crop224_px")
                  if key in metrics and metrics[key]["all"] is not None]
-        counts = report["counts"]
+        if wildhands is not None and wildhands["metrics"].get("pix_err/h") is not None:
+            shown.append(f"wildhands pix_err {wildhands['metrics']['pix_err/h']:.2f}")
+        counts = own["counts"]
         scored = counts["hands_predicted"] if name.endswith("unflagged") else counts["hands"]
         typer.echo(f"  {name:<20} {', '.join(shown)} ({scored} hands) -> "
                    f"{directory / 'eval' / (name + '_mean_hand.json')}")

@@ -30,7 +30,7 @@ from handdata.shards import read_manifest, shard_paths
 log = logging.getLogger(__name__)
 PREVIEW_TILE = 320
 TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
-EVALUATED = ("h2o", "assemblyhands_val", "epichands")
+EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "epichands")
 
 
 @dataclass
@@ -212,8 +212,9 @@ def baseline_predictions(dataset: Path, mean_3d: dict, mean_2d: dict) -> pa.Tabl
 
 
 def score_baseline(directory: Path) -> dict[str, dict]:
-    from handdata.evaluate import evaluate
-    from handdata.shards import write_json_atomic
+    """Each evaluation set's baseline scored under every protocol that applies (protocol "all")."""
+    from handdata.atomic import write_json_atomic
+    from handdata.evaluation import evaluate
 
     mean_3d, mean_2d = mean_hands(directory)
     out = {}
@@ -226,12 +227,12 @@ def score_baseline(directory: Path) -> dict[str, dict]:
         for label, table in runs.items():
             path = directory / "eval" / f"{label}_mean_hand.parquet"
             pq.write_table(table, path)
-            quiet = logging.getLogger("handdata.evaluate")
+            quiet = logging.getLogger("handdata.evaluation")
             level = quiet.level
             if label != name:  # the flagged hands are left out on purpose: their "missing" warning is expected
                 quiet.setLevel(logging.ERROR)
             try:
-                report = evaluate(directory / name, path)
+                report = evaluate(directory / name, path, protocol="all")
             finally:
                 quiet.setLevel(level)
             write_json_atomic(directory / "eval" / f"{label}_mean_hand.json", report)

@@ -67,12 +67,14 @@ def test_the_reports_it_names_exist(demo):
     directory, stdout = demo
     report = directory / "epichands_audit" / "report.html"
     assert f"EpicHands audit report: {report}" in stdout and report.stat().st_size > 1000
-    for name in ("h2o", "assemblyhands_val", "epichands", "epichands_unflagged"):
+    for name in ("h2o", "assemblyhands_val", "egoexo4d", "epichands", "epichands_unflagged"):
         result = json.loads((directory / "eval" / f"{name}_mean_hand.json").read_text())
         assert str(directory / "eval" / f"{name}_mean_hand.json") in stdout
-        metric = "mpjpe_mm" if name in ("h2o", "assemblyhands_val") else "l2_224_px"
-        value = result["metrics"][metric]["all"]
+        metric = "mpjpe_mm" if name in ("h2o", "assemblyhands_val", "egoexo4d") else "l2_crop224_px"
+        value = result["protocols"]["handdata"]["metrics"][metric]["all"]
         assert value > 0 and f"{metric} {value:.1f}" in stdout
+        pix = result["protocols"]["wildhands"]["metrics"]["pix_err/h"]  # WildHands' own 2D measure, beside it
+        assert pix > 0 and f"wildhands pix_err {pix:.2f}" in stdout
     assert "torch loader: 3 batches of 8 crops 224x224" in stdout  # the test extras include torch
     for name in NAMES:
         preview = cv2.imread(str(directory / "previews" / f"{name}.jpg"))

@@ -249,3 +249,46 @@ def test_implausible_joints_follow_the_baselines_thresholds():
     missing = straight.copy()
     missing[10] = np.nan
     assert not egoexo4d.implausible_joints(missing).any()  # a missing joint flags nothing
+
+
+def _extrinsics(pose: dict, aria: str, frame: int) -> np.ndarray:
+    """World -> camera of a frame, in either camera_pose layout (read here, independently of the converter)."""
+    entry = pose[aria]["camera_extrinsics"][str(frame)] if aria in pose else pose[str(frame)][aria]["camera_extrinsics"]
+    return np.array(entry, float)
+
+
+def test_the_raw_route_keeps_joints_behind_the_camera_as_the_baseline_does(tmp_path):
+    """A hand mirrored through the camera centre (X_cam -> -X_cam) projects where it did, with the same bones: the
+    baseline's in-image test (dataloader.py one_hand_kpts_valid_check) keeps it; in_front_only drops it."""
+    sample = write_egoexo4d_sample(tmp_path / "egoexo")
+    (sample.root / "annotation/manual/ego_pose_gt_anno_val_public.json").unlink()
+    uid = sample.uids["cmu_bike01_2"]
+    ego_pose = sample.root / "annotations/ego_pose/val"
+    pose = json.loads((ego_pose / "camera_pose" / f"{uid}.json").read_text())
+    path = ego_pose / "hand/annotation" / f"{uid}.json"
+    data = json.loads(path.read_text())
+    E = _extrinsics(pose, "aria01", 0)
+    moved = 0
+    for name, point in data["0"][0]["annotation3D"].items():
+        if name.startswith("right_"):
+            world = np.array([point["x"], point["y"], point["z"]])
+            cam = E[:, :3] @ world + E[:, 3]
+            point["x"], point["y"], point["z"] = (E[:, :3].T @ (-cam - E[:, 3])).tolist()
+            moved += 1
+    path.write_text(json.dumps(data))
+    expected_valid = sample.valid[("cmu_bike01_2", 0)]["right"][DOC_MAP]
+    assert moved == 21 and expected_valid.sum() >= 10
+
+    summary = convert("egoexo4d", sample.root, tmp_path / "baseline", workers=1)
+    table, rows = _rows(tmp_path / "baseline")
+    i, row = rows["egoexo4d/cmu_bike01_2/aria01/0"]
+    assert row["right_valid"] and (np.array(row["right_joints_valid"]) == expected_valid).all()
+    truth = sample.truth[("cmu_bike01_2", 0)]["right"][DOC_MAP]
+    got = _array(table, "right_joints_3d", i)
+    np.testing.assert_allclose(got[expected_valid], -truth[expected_valid], atol=1e-6)  # behind: z < 0
+    assert summary.manifest["counts"]["observed"]["joints_behind_camera_kept"] == int(expected_valid[1:].sum()) + 1
+
+    strict = convert("egoexo4d", sample.root, tmp_path / "strict", egoexo4d.Options(in_front_only=True), workers=1)
+    _, rows = _rows(tmp_path / "strict")
+    assert rows["egoexo4d/cmu_bike01_2/aria01/0"][1]["right_valid"] is False
+    assert strict.manifest["counts"]["skipped"]["joint_behind_camera"] >= 10

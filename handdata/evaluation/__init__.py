@@ -1,0 +1,142 @@
+"""`handdata eval`: predictions scored against a converted dataset, under one of the benchmarks' own protocols.
+
+Protocols (`PROTOCOLS`, one module each): `handdata` (the default: one definition per metric for every dataset),
+`wildhands`, `arctic`, `egoexo4d`, `assemblyhands`, `freihand`, `hamer`; each reproduces its official code (its
+record names the repository, commit, file and lines, every choice that changes the number, and the official bugs
+it reproduces). `evaluate(dataset, predictions, protocol="all")` scores every protocol that applies, in one pass.
+Predictions are written with `write_predictions` (the Parquet schema is described there).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from handdata.errors import HanddataError
+from handdata.evaluation import arctic, assemblyhands, egoexo4d, freihand, hamer, handdata_protocol, wildhands
+from handdata.evaluation.inputs import PREDICTION_COLUMNS, Predictions, align, batches, read_predictions
+from handdata.evaluation.protocol import Protocol, score
+from handdata.joints import NUM_JOINTS
+
+log = logging.getLogger(__name__)
+PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
+    handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer)}
+UNITS_FACTOR = 10.0  # a prediction's hands this many times larger or smaller than the GT's: the wrong unit
+
+
+def open_inputs(dataset, predictions) -> tuple[Any, Predictions]:
+    """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table."""
+    from handdata.dataset import Dataset
+
+    data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
+    source = "<table>" if isinstance(predictions, pa.Table) else str(predictions)
+    table = predictions if isinstance(predictions, pa.Table) else read_predictions(predictions)
+    ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
+    return data, align(table, ids, source)
+
+
+def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None) -> dict[str, Any]:
+    """The report: {"dataset", "predictions", "protocol", "metrics", "counts"[, "by"]}, or with protocol="all"
+    {"dataset", "predictions", "protocols": {name: {...}}, "not_applicable": {name: why}}."""
+    data, pred = open_inputs(dataset, predictions)
+    return report(data, pred, protocol, by)
+
+
+def report(data, pred: Predictions, protocol: str = "handdata", by: str | None = None) -> dict[str, Any]:
+    names = list(PROTOCOLS) if protocol == "all" else [protocol]
+    unknown = [n for n in names if n not in PROTOCOLS]
+    if unknown:
+        raise HanddataError(None, None, f"--protocol {unknown[0]!r}: expected one of {', '.join(PROTOCOLS)} or all")
+    datasets = {data.manifest["source"]["dataset"]}
+    chosen, skipped = [], {}
+    for name in names:
+        why = PROTOCOLS[name].applies(pred.kinds, datasets)
+        if why is None:
+            chosen.append(PROTOCOLS[name])
+        else:
+            skipped[name] = why
+    if not chosen:
+        raise HanddataError(pred.source, None, f"--protocol {protocol}: {skipped[names[0]]}")
+    check_units(data, pred)
+    scores = score(data, pred, chosen, by)
+    head = {"dataset": str(data.path), "predictions": pred.source}
+    if protocol != "all":
+        result = {**head, "protocol": chosen[0].record(), **scores[chosen[0].name]}
+        _warn_missing(result)
+        return result
+    return {**head, "protocols": {p.name: {"protocol": p.record(), **scores[p.name]} for p in chosen},
+            "not_applicable": skipped}
+
+
+def _warn_missing(result: dict) -> None:
+    missing = sum(v for k, v in result["counts"].items() if k.startswith("hands_missing"))
+    if missing:
+        log.warning("%d GT hands have no prediction; they are left out of the means (counts: hands_missing)", missing)
+
+
+def check_units(data, pred: Predictions) -> None:
+    """Predictions in another unit than the GT's (mm for m; normalised coordinates for pixels) are refused: the
+    median ratio of predicted to GT hand size (the joints' extent) over the first predicted hands."""
+    ratios: dict[str, list[float]] = {"3d": [], "2d": []}
+    for batch in batches(data, pred, batch_rows=4096):
+        for (side, kind), values in batch.pred.items():
+            gt = batch.hands[side].joints_3d if kind == "3d" else batch.hands[side].joints_2d
+            valid = batch.hands[side].joints_valid
+            given = np.isfinite(values).all((1, 2)) & (valid.sum(1) >= 2)
+            for i in np.flatnonzero(given)[:200]:
+                g, p = gt[i][valid[i]], values[i][valid[i]]
+                if np.isfinite(g).all() and np.ptp(g, 0).max() > 0:
+                    ratios[kind].append(float(np.ptp(p, 0).max() / np.ptp(g, 0).max()))
+        if min(len(r) for k, r in ratios.items() if k in pred.kinds) >= 50:
+            break
+    for kind, values in ratios.items():
+        if len(values) >= 3:
+            factor = float(np.median(values))
+            if factor > UNITS_FACTOR or factor < 1 / UNITS_FACTOR:
+                unit = "metres in the camera frame" if kind == "3d" else "pixels of the stored image"
+                raise HanddataError(pred.source, None, f"the {kind.upper()} predictions' hands are {factor:.3g}x the "
+                                    f"size of the ground truth's: a units error? ({kind.upper()} joints are {unit})")
+
+
+def write_predictions(path: str | Path, sample_ids: Sequence[str], right_joints_3d=None, left_joints_3d=None,
+                      right_joints_2d=None, left_joints_2d=None) -> Path:
+    """Write a predictions file for `handdata eval`: Parquet with `sample_id` (string) and any of
+    `{right,left}_joints_3d` (fixed_size_list<fixed_size_list<float32>[3]>[21]: metres, the dataset's camera
+    frame, mano21 order) and `{right,left}_joints_2d` (the same with [2]: pixels of the stored image). Each array is
+    (n, 21, 3) or (n, 21, 2) in the order of `sample_ids`; a hand of all NaN (or None in a list) is "no
+    prediction" (a null in the file)."""
+    from handdata.atomic import write_atomic
+
+    n = len(sample_ids)
+    columns = {"sample_id": pa.array([str(s) for s in sample_ids], pa.string())}
+    given = {"right_joints_3d": right_joints_3d, "left_joints_3d": left_joints_3d,
+             "right_joints_2d": right_joints_2d, "left_joints_2d": left_joints_2d}
+    for name, values in given.items():
+        if values is None:
+            continue
+        dims = 3 if name.endswith("3d") else 2
+        if isinstance(values, list):
+            values = [np.full((NUM_JOINTS, dims), np.nan) if v is None else v for v in values]
+        array = np.asarray(values, np.float64)
+        if array.shape != (n, NUM_JOINTS, dims):
+            raise HanddataError(path, name, f"expected shape ({n}, {NUM_JOINTS}, {dims}), got {array.shape}")
+        missing = np.isnan(array).all((1, 2))
+        if (~np.isfinite(array[~missing])).any():
+            first = int(np.flatnonzero(~missing & ~np.isfinite(array).all((1, 2)))[0])
+            raise HanddataError(path, f"{name} of {sample_ids[first]}", "not finite (NaN for all 21 joints is 'no "
+                                "prediction'; anything else must be a number)")
+        flat = pa.array(array.astype(np.float32).reshape(-1))
+        inner = pa.FixedSizeListArray.from_arrays(flat, dims)
+        columns[name] = pa.FixedSizeListArray.from_arrays(inner, NUM_JOINTS, mask=pa.array(missing))
+    if len(columns) == 1:
+        raise HanddataError(path, None, f"no predictions given (any of {', '.join(PREDICTION_COLUMNS)})")
+    table = pa.table(columns)
+    return write_atomic(Path(path), lambda f: pq.write_table(table, f))
+
+
+__all__ = ["PROTOCOLS", "Protocol", "evaluate", "report", "open_inputs", "write_predictions", "read_predictions"]

@@ -1,0 +1,96 @@
+"""Fixed arrays for the evaluation protocols' parity tests: a few hundred hands, the same ones the official scorers
+were run on out of tree (tests/test_protocols.py holds the numbers they gave).
+
+`hands(seed, n, size)` gives per side: GT 3D joints (metres, camera frame, mano21), their projection (pixels),
+joint validity (a few joints invalid, a few hands with under 10 valid joints), presence (missing hands, frames
+with one hand), boxes, and predictions (GT plus noise, some hands without one); image sizes vary (non-square).
+Everything is drawn from numpy's seeded generator: anyone gets the same arrays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SIDES = ("right", "left")
+# A right hand at rest, mano21 order (metres, wrist at the origin; fingers along +x)
+BASE = np.array([
+    [0.0, 0.0, 0.0], [0.095, 0.022, 0.0], [0.125, 0.025, 0.0], [0.150, 0.027, 0.0],
+    [0.095, 0.0, 0.0], [0.128, 0.0, 0.0], [0.155, 0.0, 0.0], [0.080, -0.040, 0.0], [0.100, -0.045, 0.0],
+    [0.115, -0.048, 0.0], [0.090, -0.020, 0.0], [0.120, -0.022, 0.0], [0.145, -0.024, 0.0], [0.025, 0.030, 0.0],
+    [0.045, 0.050, 0.0], [0.065, 0.065, 0.0], [0.085, 0.078, 0.0], [0.172, 0.028, 0.0], [0.180, 0.0, 0.0],
+    [0.168, -0.025, 0.0], [0.130, -0.050, 0.0]])
+SIZES = np.array([[1920, 1080], [1280, 720], [636, 480], [512, 512], [840, 600]])
+
+
+def _rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def hands(seed: int = 0, n: int = 160, missing: bool = True, all_valid: bool = False) -> dict:
+    """`missing`: some present hands get no prediction; `all_valid`: every joint of a present hand is valid (as
+    FreiHAND's ground truth is)."""
+    rng = np.random.default_rng(seed)
+    size = SIZES[rng.integers(len(SIZES), size=n)].astype(np.int32)
+    f = rng.uniform(0.6, 1.1, n) * size.max(1)
+    k = np.stack([f, f * rng.uniform(0.98, 1.02, n), size[:, 0] / 2 + rng.normal(0, 6, n),
+                  size[:, 1] / 2 + rng.normal(0, 6, n)], 1)
+    out = {"size": size, "intrinsics": k}
+    for s, side in enumerate(SIDES):
+        mirror = np.array([1.0, 1.0, 1.0]) if side == "right" else np.array([-1.0, 1.0, 1.0])
+        j3 = np.zeros((n, 21, 3))
+        for i in range(n):
+            scale = rng.uniform(0.8, 1.15)
+            centre = np.array([(-0.12 if side == "right" else 0.12) + rng.normal(0, 0.05),
+                               rng.normal(0.05, 0.04), rng.uniform(0.3, 0.7)])
+            j3[i] = (BASE * mirror * scale) @ _rotation(rng).T + centre
+        uv = j3[..., :2] / j3[..., 2:] * k[:, None, :2] + k[:, None, 2:]
+        present = rng.random(n) < 0.85
+        present[rng.random(n) < 0.1] = False  # more one-hand frames
+        valid = rng.random((n, 21)) < 0.93
+        few = rng.random(n) < 0.06  # hands with under 10 valid joints (AssemblyHands' toolkit skips them)
+        valid[few] = rng.random((few.sum(), 21)) < 0.3
+        valid &= present[:, None]
+        if all_valid:
+            valid = np.repeat(present[:, None], 21, 1)
+        valid_2d = valid | ((rng.random((n, 21)) < 0.15) & present[:, None])  # Ego-Exo4D: 2D annotated, 3D not
+        occluded = (rng.random((n, 21)) < 0.25) & present[:, None]
+        box = np.concatenate([uv.min(1) - rng.uniform(5, 25, (n, 2)), uv.max(1) + rng.uniform(5, 25, (n, 2))], 1)
+        noise3 = rng.normal(0, 0.012, (n, 21, 3)) + rng.normal(0, 0.02, (n, 1, 3))
+        p3 = j3 + noise3
+        p2 = uv + rng.normal(0, 6, (n, 21, 2)) + rng.normal(0, 4, (n, 1, 2))
+        predicted = present & ((rng.random(n) < 0.95) | (not missing))
+        p3[~predicted], p2[~predicted] = np.nan, np.nan
+        gt3 = np.where(present[:, None, None], j3, np.nan)
+        gt2 = np.where(present[:, None, None], uv, np.nan)
+        out[side] = {"present": present, "joints_3d": gt3, "joints_2d": gt2, "joints_valid": valid,
+                     "joints_2d_valid": valid_2d, "occluded": occluded, "bbox": np.where(present[:, None], box, np.nan),
+                     "pred_3d": p3, "pred_2d": p2}
+    return out
+
+
+def batch(fixture: dict, dataset: str, with_occlusion: bool = False):
+    """The fixture as the protocols read a dataset: one `handdata.evaluation.inputs.Batch`."""
+    from handdata.evaluation.inputs import Batch, Hands
+    import pyarrow as pa
+
+    n = len(fixture["size"])
+    hand = {}
+    for side in SIDES:
+        h = fixture[side]
+        hand[side] = Hands(present=h["present"], joints_3d=h["joints_3d"], joints_2d=h["joints_2d"],
+                           joints_valid=h["joints_valid"], joints_2d_valid=h["joints_2d_valid"] & h["present"][:, None],
+                           occluded=h["occluded"] if with_occlusion else np.zeros((n, 21), bool),
+                           has_occlusion=h["present"] & with_occlusion, bbox=h["bbox"], eval_box=np.full((n, 4), np.nan),
+                           annotated=h["joints_valid"])
+    pred = {(side, kind): fixture[side][f"pred_{kind}"] for side in SIDES for kind in ("3d", "2d")}
+    ids = np.array([f"{dataset}/s/0/{i}" for i in range(n)], dtype=object)
+    return Batch(start=0, sample_id=ids, dataset=np.array([dataset] * n, dtype=object),
+                 groups={"sequence": np.array(["s"] * n, dtype=object), "camera": np.array(["0"] * n, dtype=object),
+                         "dataset": np.array([dataset] * n, dtype=object)},
+                 frame=np.arange(n), size=fixture["size"], intrinsics=fixture["intrinsics"],
+                 meta=pa.array(["{}"] * n), hands=hand, pred=pred)
