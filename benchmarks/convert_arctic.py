@@ -25,7 +25,7 @@ MEASURE = r"""
 import json, os, sys, threading, time
 from pathlib import Path
 from handdata.converters.arctic import Options
-from handdata.run import convert
+from handdata.execution.convert import convert
 
 def descendants(pid):
     kids = []

@@ -21,9 +21,9 @@ import cv2
 import numpy as np
 from pycocotools import mask as coco_mask
 
-from handdata import masks
+from handdata.core import masks
 from handdata.converters.visor import frame_hands
-from handdata.run import convert
+from handdata.execution.convert import convert
 from handdata.samples.visor import SPARSE, _blob, _entity, _paint
 
 

@@ -42,10 +42,10 @@ def main() -> None:
     parser.add_argument("--row-group-bytes", type=int, default=None, help="override the shard layout")
     args = parser.parse_args()
     import handdata
-    from handdata import dataset as dataset_module
+    from handdata.dataset import open as dataset_module
     from handdata.converters.arctic import Options
-    from handdata.run import convert
-    from handdata.shards import ROW_GROUP_BYTES
+    from handdata.execution.convert import convert
+    from handdata.dataset.shards import ROW_GROUP_BYTES
 
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
         root = Path(tmp) / "arctic_data" / "data"

@@ -1,11 +1,11 @@
-"""The converter registry: source name -> converter module (see handdata/converter.py for the protocol)."""
+"""The converter registry: source name -> converter module (see handdata/core/converter.py for the protocol)."""
 
 from __future__ import annotations
 
 from types import ModuleType
 
 from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, visor
-from handdata.errors import HanddataError
+from handdata.io.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
     arctic.DATASET: arctic,

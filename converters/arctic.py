@@ -34,14 +34,14 @@ from typing import Iterator
 
 import numpy as np
 
-from handdata import geometry
-from handdata.converter import Unit, unit_id
-from handdata.errors import Context, HanddataError
-from handdata.fields import MAX_FRAME, Array, Int, ListOf, Optional, Record, Str, check
-from handdata.frames import Frames, Hand, ImageRef
-from handdata.jsonfiles import read_json
-from handdata.lazynpy import LazyNpy
-from handdata.options import SourceOptions, option
+from handdata.core import geometry
+from handdata.core.converter import Unit, unit_id
+from handdata.io.errors import Context, HanddataError
+from handdata.io.fields import MAX_FRAME, Array, Int, ListOf, Optional, Record, Str, check
+from handdata.core.frames import Frames, Hand, ImageRef
+from handdata.io.jsonfiles import read_json
+from handdata.io.lazynpy import LazyNpy
+from handdata.core.options import SourceOptions, option
 
 DATASET = "arctic"
 ROOT_HELP = "ARCTIC's arctic_data/data folder (meta/, splits/, cropped_images/ or images/)."

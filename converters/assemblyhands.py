@@ -37,15 +37,15 @@ from typing import Iterator
 import ijson
 import numpy as np
 
-from handdata import geometry
-from handdata.converter import Unit, unit_id
-from handdata.errors import Context, HanddataError
-from handdata.fields import MAX_FRAME, AnyOf, Array, Choice, Int, Invalid, Optional, Record, Str, check
-from handdata.frames import Frames, Hand, ImageRef
-from handdata.joints import ASSEMBLYHANDS_TO_MANO21
-from handdata.jsonfiles import streaming
-from handdata.options import SourceOptions, option
-from handdata.schema import SIDES
+from handdata.core import geometry
+from handdata.core.converter import Unit, unit_id
+from handdata.io.errors import Context, HanddataError
+from handdata.io.fields import MAX_FRAME, AnyOf, Array, Choice, Int, Invalid, Optional, Record, Str, check
+from handdata.core.frames import Frames, Hand, ImageRef
+from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21
+from handdata.io.jsonfiles import streaming
+from handdata.core.options import SourceOptions, option
+from handdata.core.schema import SIDES
 
 DATASET = "assemblyhands"
 ROOT_HELP = "The folder holding annotations/ and images/."

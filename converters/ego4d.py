@@ -28,13 +28,13 @@ import cv2
 import ijson
 import numpy as np
 
-from handdata.converter import Unit, unit_id
-from handdata.errors import Context, HanddataError, ImageMode
-from handdata.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, Str, check
-from handdata.frames import Frames, ImageRef
-from handdata.jsonfiles import streaming
-from handdata.media import encode_jpeg
-from handdata.options import SourceOptions, option
+from handdata.core.converter import Unit, unit_id
+from handdata.io.errors import Context, HanddataError, ImageMode
+from handdata.io.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, Str, check
+from handdata.core.frames import Frames, ImageRef
+from handdata.io.jsonfiles import streaming
+from handdata.io.media import encode_jpeg
+from handdata.core.options import SourceOptions, option
 
 log = logging.getLogger(__name__)
 

@@ -44,15 +44,15 @@ from typing import Any, Iterator
 import ijson
 import numpy as np
 
-from handdata import geometry
-from handdata.converter import Unit, unit_id
-from handdata.errors import Context, HanddataError, ImageMode
-from handdata.fields import MAX_FRAME, Array, Int, Invalid, ListOf, Num, Optional, Record, Str, check
-from handdata.frames import Frames, Hand, ImageRef
-from handdata.joints import OPENPOSE21_TO_MANO21
-from handdata.jsonfiles import read_json, streaming
-from handdata.options import SourceOptions, option
-from handdata.schema import SIDES
+from handdata.core import geometry
+from handdata.core.converter import Unit, unit_id
+from handdata.io.errors import Context, HanddataError, ImageMode
+from handdata.io.fields import MAX_FRAME, Array, Int, Invalid, ListOf, Num, Optional, Record, Str, check
+from handdata.core.frames import Frames, Hand, ImageRef
+from handdata.core.joints import OPENPOSE21_TO_MANO21
+from handdata.io.jsonfiles import read_json, streaming
+from handdata.core.options import SourceOptions, option
+from handdata.core.schema import SIDES
 
 DATASET = "egoexo4d"
 ROOT_HELP = "The Ego-Exo4D download (takes.json, annotations/ego_pose/...)."

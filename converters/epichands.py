@@ -29,20 +29,20 @@ from typing import Iterator
 
 import numpy as np
 
-from handdata import geometry
-from handdata.converter import Unit, unit_id
+from handdata.core import geometry
+from handdata.core.converter import Unit, unit_id
 from handdata.converters import visor
-from handdata.errors import Context, HanddataError
-from handdata.fields import Array, Optional, Record, check
-from handdata.frames import Frames, Hand, ImageRef, Polygons
-from handdata.joints import EPICHANDS_TO_MANO21
-from handdata.jsonfiles import read_json
+from handdata.io.errors import Context, HanddataError
+from handdata.io.fields import Array, Optional, Record, check
+from handdata.core.frames import Frames, Hand, ImageRef, Polygons
+from handdata.core.joints import EPICHANDS_TO_MANO21
+from handdata.io.jsonfiles import read_json
 from handdata.labels.hands23 import Detection, assign, parse_result
 from handdata.labels.join import base_names
-from handdata.media import ZipArchive
-from handdata.options import SourceOptions, option
-from handdata.safepickle import load_path
-from handdata.schema import SIDES
+from handdata.io.media import ZipArchive
+from handdata.core.options import SourceOptions, option
+from handdata.io.safepickle import load_path
+from handdata.core.schema import SIDES
 
 MIN_VISIBLE = 4  # WildHands keeps joints_valid.sum() > 3 (epic_dataset.py:499-500), the build and audit default
 DATASET = "epichands"

@@ -28,12 +28,12 @@ from typing import Iterator
 
 import numpy as np
 
-from handdata import geometry
-from handdata.converter import Unit, unit_id
-from handdata.errors import Context, HanddataError
-from handdata.frames import Frames, Hand, ImageRef
-from handdata.joints import OPENPOSE21_TO_MANO21
-from handdata.options import SourceOptions, option
+from handdata.core import geometry
+from handdata.core.converter import Unit, unit_id
+from handdata.io.errors import Context, HanddataError
+from handdata.core.frames import Frames, Hand, ImageRef
+from handdata.core.joints import OPENPOSE21_TO_MANO21
+from handdata.core.options import SourceOptions, option
 
 DATASET = "h2o"
 ROOT_HELP = "The folder holding label_split/ and subjectN/ (or subjectN_ego/)."

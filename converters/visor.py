@@ -33,14 +33,14 @@ from typing import Iterator
 
 import numpy as np
 
-from handdata.converter import Unit, unit_id
-from handdata.errors import Context, HanddataError
-from handdata.fields import AnyOf, Int, ListOf, MapOf, Optional, Record, Spec, Str, check
-from handdata.frames import Frames, Hand, ImageRef, Polygons
-from handdata.jsonfiles import read_json
-from handdata.media import ZipArchive
-from handdata.options import SourceOptions, option
-from handdata.schema import SIDES
+from handdata.core.converter import Unit, unit_id
+from handdata.io.errors import Context, HanddataError
+from handdata.io.fields import AnyOf, Int, ListOf, MapOf, Optional, Record, Spec, Str, check
+from handdata.core.frames import Frames, Hand, ImageRef, Polygons
+from handdata.io.jsonfiles import read_json
+from handdata.io.media import ZipArchive
+from handdata.core.options import SourceOptions, option
+from handdata.core.schema import SIDES
 
 DATASET = "visor"
 ROOT_HELP = "The folder holding GroundTruth-SparseAnnotations/."
@@ -61,7 +61,7 @@ class _Any(Spec):
         return value
 
 
-# What an annotation file holds (formats/visor_hands23_ego4d.md §1.2); polygons are checked in handdata.masks.
+# What an annotation file holds (formats/visor_hands23_ego4d.md §1.2); polygons are checked in handdata.core.masks.
 ENTITY = Record(
     defaults={"segments": []},
     id=Optional(Str()), name=Optional(Str()), class_id=Optional(Int()), segments=Optional(ListOf(_Any())),

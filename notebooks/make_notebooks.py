@@ -67,7 +67,7 @@ sample = hf.with_format("numpy")[0]
 print(len(hf), sample["right_joints_3d"].shape, hf.features["image"])"""),
     new_markdown_cell("## Joints on the stored images"),
     new_code_cell("""\
-from handdata.joints import SKELETON_EDGES
+from handdata.core.joints import SKELETON_EDGES
 
 def draw(ax, row, title):
     image = row["image"]
@@ -80,7 +80,7 @@ def draw(ax, row, title):
             if np.isfinite(uv[[a, b]]).all():
                 ax.plot(uv[[a, b], 0], uv[[a, b], 1], color=color, lw=1)
         if row[f"{side}_mask"] is not None:
-            from handdata import masks
+            from handdata.core import masks
             ax.contour(masks.decode(row[f"{side}_mask"]), levels=[0.5], colors=[color], linewidths=1)
     ax.set_title(title, fontsize=8)
     ax.axis("off")
@@ -97,7 +97,7 @@ fig.savefig("joints_on_images.png", dpi=80)"""),
                       "as GLB beside the notebook and drawn here with matplotlib."),
     new_code_cell("""\
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-from handdata.scene import row_scene
+from handdata.tools.scene import row_scene
 
 arctic_root = DEMO / "raw" / "arctic" / "arctic_data" / "data"
 row = next(r for r in handdata.open(DEMO / "arctic_p2", decode=False) if r["right_valid"] and r["left_valid"])
@@ -136,8 +136,8 @@ AUDIT = [
     new_code_cell(SETUP),
     new_code_cell("""\
 import pandas as pd
-from handdata.epichands import filter_counts
-from handdata.shards import read_manifest
+from handdata.quality.epichands_testset import filter_counts
+from handdata.dataset.shards import read_manifest
 
 audit_dir = DEMO / "epichands_audit"
 summary = json.loads((audit_dir / "summary.json").read_text())
@@ -166,7 +166,7 @@ fig.tight_layout()
 fig.savefig("audit_values.png", dpi=80)"""),
     new_markdown_cell("## Flagged hands, with their joints and the flagged ones circled"),
     new_code_cell("""\
-from handdata.joints import SKELETON_EDGES
+from handdata.core.joints import SKELETON_EDGES
 
 data = handdata.open(DEMO / "epichands")
 row_of = {sid: i for i, sid in enumerate(data.to_table(columns=["sample_id"]).column("sample_id").to_pylist())}

@@ -101,7 +101,7 @@ CASES = {
 def convert_case(name: str, tmp: Path, real: Path = REAL) -> tuple[Path, Path]:
     """Write case `name`'s sample tree under tmp/root and convert it to tmp/out; returns (out, root)."""
     from handdata.converters import get
-    from handdata.run import convert
+    from handdata.execution.convert import convert
 
     case = CASES[name]
     root = tmp / "root"

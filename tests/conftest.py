@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from handdata.cli import app
+from handdata.cli.app import app
 from handdata.samples.arctic import write_arctic_sample
 
 REPO = Path(__file__).resolve().parents[1]
@@ -43,7 +43,7 @@ def real_dir() -> Path:
 @pytest.fixture(scope="session")
 def demo_dir(tmp_path_factory) -> Path:
     """`handdata demo`'s folder, made once per session; read it, or copy what a test changes."""
-    from handdata.demo import run_demo
+    from handdata.tools.demo import run_demo
 
     directory = tmp_path_factory.mktemp("shared_demo") / "demo"
     result = run_demo(directory, workers=2)

@@ -13,9 +13,9 @@ import pytest
 import handdata
 
 from handdata.converters.arctic import Options
-from handdata.run import convert
-from handdata.schema import fixed_list_to_numpy
-from handdata.shards import read_manifest
+from handdata.execution.convert import convert
+from handdata.core.schema import fixed_list_to_numpy
+from handdata.dataset.shards import read_manifest
 
 
 def read_table(out: Path) -> pa.Table:

@@ -11,11 +11,11 @@ import pytest
 
 import handdata
 
-from handdata.run import convert
+from handdata.execution.convert import convert
 from handdata.samples.assemblyhands import write_assemblyhands_sample
-from handdata.schema import fixed_list_to_numpy
-from handdata.shards import read_manifest
-from handdata.validate import validate
+from handdata.core.schema import fixed_list_to_numpy
+from handdata.dataset.shards import read_manifest
+from handdata.quality.validate import validate
 
 # formats/joints.md: canonical[i] = source[MAP[i]], per hand (left hand: the same MAP into joints 21..41)
 DOC_MAP = [20, 7, 6, 5, 11, 10, 9, 19, 18, 17, 15, 14, 13, 3, 2, 1, 0, 4, 8, 12, 16]

@@ -10,8 +10,8 @@ from typing import Any, Callable
 import pytest
 
 from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, visor
-from handdata.errors import HanddataError
-from handdata.run import convert
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.samples.ego4d import write_ego4d_sample
@@ -19,8 +19,8 @@ from handdata.samples.egoexo4d import write_egoexo4d_sample
 from handdata.samples.epichands import write_epichands_sample
 from handdata.samples.h2o import write_h2o_sample
 from handdata.samples.visor import write_visor_sample
-from handdata.shards import read_manifest
-from handdata.validate import validate
+from handdata.dataset.shards import read_manifest
+from handdata.quality.validate import validate
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ from hypothesis import given, settings, strategies as st
 
 import handdata
 from cases import CASES, convert_case
-from handdata.errors import HanddataError
-from handdata.pages import image_column_index, image_offsets
+from handdata.io.errors import HanddataError
+from handdata.dataset.pages import image_column_index, image_offsets
 from test_rows_stable import read_with_pyarrow, table_digest
 
 
@@ -106,7 +106,7 @@ def test_views_and_scans(converted):
 
 
 def test_image_places_agree_with_the_column(converted):
-    """handdata.pages finds every image where pyarrow does (or says None for reference-mode shards)."""
+    """handdata.dataset.pages finds every image where pyarrow does (or says None for reference-mode shards)."""
     name, out, _ = converted
     manifest = json.loads((out / "manifest.json").read_text())
     for shard in manifest["shards"]:

@@ -13,7 +13,7 @@ import cv2
 import pyarrow.parquet as pq
 import pytest
 
-from handdata.shards import read_manifest
+from handdata.dataset.shards import read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
 NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "epichands"]

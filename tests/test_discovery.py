@@ -6,9 +6,9 @@ import time
 
 import pytest
 
-from handdata import run
+from handdata.execution import convert as run
 from handdata.converters import arctic, assemblyhands
-from handdata.run import convert
+from handdata.execution.convert import convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 

@@ -13,11 +13,11 @@ import pytest
 import handdata
 
 from handdata.converters.ego4d import Options
-from handdata.errors import HanddataError
-from handdata.run import convert
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import convert
 from handdata.samples.ego4d import write_ego4d_sample
-from handdata.shards import read_manifest
-from handdata.validate import validate
+from handdata.dataset.shards import read_manifest
+from handdata.quality.validate import validate
 
 
 @pytest.fixture(scope="module")
@@ -152,7 +152,7 @@ def test_export_images(sample, tmp_path, cli):
 
 
 def test_export_names_are_unique_and_stable():
-    from handdata.export import export_names
+    from handdata.tools.export import export_names
 
     ids = ["visor/P01_01/0/140", "visor__P01_01__0__140", "visor/P01_01/0/141"]
     names = export_names(ids)

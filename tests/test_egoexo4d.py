@@ -12,11 +12,11 @@ import pytest
 
 import handdata
 from handdata.converters import egoexo4d
-from handdata.errors import HanddataError
-from handdata.run import convert
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import convert
 from handdata.samples.egoexo4d import K, write_egoexo4d_sample
-from handdata.schema import fixed_list_to_numpy
-from handdata.shards import read_manifest
+from handdata.core.schema import fixed_list_to_numpy
+from handdata.dataset.shards import read_manifest
 
 # formats/joints.md, the OpenPose row (Ego-Exo4D): canonical[i] = source[MAP[i]]
 DOC_MAP = [0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3, 4, 8, 12, 16, 20]

@@ -14,8 +14,8 @@ import pyarrow.parquet as pq
 import pytest
 
 import handdata
-from handdata.audit import audit_dataset
-from handdata.epichands import build, filter_counts
+from handdata.quality.audit import audit_dataset
+from handdata.quality.epichands_testset import build, filter_counts
 from handdata.samples.epichands import write_epichands_sample
 
 DOC_MAP = [20, 7, 6, 5, 11, 10, 9, 19, 18, 17, 15, 14, 13, 3, 2, 1, 0, 4, 8, 12, 16]  # formats/joints.md

@@ -12,12 +12,12 @@ import pyarrow.parquet as pq
 import pytest
 
 import handdata
-from handdata.errors import HanddataError
+from handdata.io.errors import HanddataError
 from handdata.evaluation import PROTOCOLS, evaluate
 from handdata.evaluation.inputs import align
 from handdata.evaluation.protocol import score
-from handdata.run import convert
-from handdata.schema import fixed_list_to_numpy
+from handdata.execution.convert import convert
+from handdata.core.schema import fixed_list_to_numpy
 
 N = 6
 SIDES = ("right", "left")

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, visor
-from handdata.errors import HanddataError
-from handdata.run import convert
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import convert
 
 # each under both policies: 2 x 200 x 4 = 1,600 conversions in CI; HANDDATA_FUZZ_RUNS for a longer local search
 RUNS_PER_SOURCE = int(os.environ.get("HANDDATA_FUZZ_RUNS", 200))

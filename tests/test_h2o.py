@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import handdata
-from handdata.errors import HanddataError
+from handdata.io.errors import HanddataError
 from handdata.converters import h2o
-from handdata.run import convert
+from handdata.execution.convert import convert
 from handdata.samples.h2o import K, write_h2o_sample
-from handdata.schema import fixed_list_to_numpy
+from handdata.core.schema import fixed_list_to_numpy
 
 # formats/joints.md, the OpenPose / MediaPipe row (H2O): canonical[i] = source[MAP[i]]
 DOC_MAP = [0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3, 4, 8, 12, 16, 20]

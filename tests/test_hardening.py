@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import handdata
-from handdata.errors import HanddataError
-from handdata.run import convert
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import convert
 
 
 def test_an_assemblyhands_file_name_leaving_the_root_is_an_item_error(tmp_path):
@@ -61,9 +61,9 @@ CRASHING = textwrap.dedent('''
     """A converter whose second unit kills its worker with SIGSEGV (a C library crashing on its input)."""
     import os, signal
     import numpy as np
-    from handdata.converter import Unit
-    from handdata.frames import Frames, ImageRef
-    from handdata.options import SourceOptions
+    from handdata.core.converter import Unit
+    from handdata.core.frames import Frames, ImageRef
+    from handdata.core.options import SourceOptions
     from dataclasses import dataclass
     from pathlib import Path
 
@@ -90,15 +90,15 @@ CRASHING = textwrap.dedent('''
 RUNNER = textwrap.dedent('''
     import sys
     import crashing  # registers itself
-    from handdata import run
-    real = run.worker_context
+    from handdata.execution import convert as run, jobs
+    real = jobs.worker_context
 
     def with_plugin():
         mp = real()
-        mp.set_forkserver_preload(["handdata._preload", "crashing"])
+        mp.set_forkserver_preload(["handdata.execution.preload", "crashing"])
         return mp
 
-    run.worker_context = with_plugin
+    jobs.worker_context = with_plugin
     summary = run.convert("crashing", sys.argv[1], sys.argv[2], workers=2, on_error=sys.argv[3])
     print(summary.counts["frames"], [e["unit"] for e in summary.errors], summary.errors[0]["reason"])
 ''')
@@ -118,9 +118,9 @@ def test_a_worker_that_crashes_does_not_abort_the_run(tmp_path, policy):
     if policy == "skip":
         assert proc.returncode == 0, proc.stderr
         frames, units, reason = proc.stdout.split(" ", 2)
-        assert frames == "3" and units == "['u1']" and "worker process converting this unit died" in reason
+        assert frames == "3" and units == "['u1']" and "u1" not in reason and "its worker process died" in reason
     else:
-        assert proc.returncode == 1 and "u1: the worker process converting this unit died" in proc.stderr
+        assert proc.returncode == 1 and "u1: its worker process died" in proc.stderr
 
 
 def test_a_non_finite_arctic_joint_names_the_split_file_not_scratch(arctic_copy, tmp_path):

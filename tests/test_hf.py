@@ -5,8 +5,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from handdata.converters.arctic import Options
-from handdata.run import convert
-from handdata.shards import shard_paths
+from handdata.execution.convert import convert
+from handdata.dataset.shards import shard_paths
 
 
 def test_load_dataset_parquet(arctic_sample, tmp_path):

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from handdata import joints
+from handdata.core import joints
 
 REMAPS = {
     "interhand": (joints.INTERHAND21_ORDER, joints.INTERHAND21_TO_MANO21),

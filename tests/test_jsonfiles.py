@@ -10,8 +10,8 @@ import ijson
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from handdata.errors import HanddataError
-from handdata.jsonfiles import NonFiniteAsNull, read_json, streaming
+from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import NonFiniteAsNull, read_json, streaming
 
 tricky_text = st.lists(st.sampled_from(list('aN"\\I -é{}[],:') + ["NaN", "Infinity", "-Infinity", "\\\\"]),
                        max_size=8).map("".join)

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import handdata
-from handdata import masks
-from handdata.errors import Context, HanddataError
+from handdata.core import masks
+from handdata.io.errors import Context, HanddataError
 from handdata.labels.hands23 import label_hands23, parse_result
 from handdata.labels.wildhands import label_wildhands
-from handdata.run import convert
+from handdata.execution.convert import convert
 from handdata.samples.hands23 import write_hands23_result
 from handdata.samples.visor import write_visor_from_images, write_visor_sample
 from handdata.samples.wildhands import write_wildhands_files

@@ -6,8 +6,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from handdata.errors import HanddataError
-from handdata.lazynpy import LazyArray, LazyNpy
+from handdata.io.errors import HanddataError
+from handdata.io.lazynpy import LazyArray, LazyNpy
 
 
 def sample_object(rng):
@@ -99,7 +99,7 @@ def test_a_pickle_that_would_run_code_is_refused(tmp_path, arctic_copy, cli):
 
 
 def test_the_whole_file_unpickler_refuses_code_too(tmp_path):
-    from handdata import safepickle
+    from handdata.io import safepickle
 
     marker = tmp_path / "ran"
     (tmp_path / "grasp.pkl").write_bytes(pickle.dumps({"a.jpg": _RunsCode(marker)}))

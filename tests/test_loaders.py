@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import handdata
-from handdata import geometry
+from handdata.core import geometry
 from handdata.loaders.crops import HandCrops, decode_scale
 from handdata.loaders.plan import epoch_order, rank_plan, worker_positions
 from handdata.samples.arctic import write_arctic_sample

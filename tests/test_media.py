@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from handdata.errors import HanddataError
-from handdata.media import decode, probe, probe_file, read_image
+from handdata.io.errors import HanddataError
+from handdata.io.media import decode, probe, probe_file, read_image
 
 
 def _jpeg(w=64, h=48, progressive=False, channels=3) -> bytes:
@@ -107,7 +107,7 @@ def test_a_camera_jpeg_with_an_exif_thumbnail_gives_the_main_size():
 @given(data=st.data(), kind=st.sampled_from(["jpeg", "progressive", "png", "exif"]))
 def test_the_header_reader_never_fails_on_damaged_headers(data, kind):
     """Truncated or mutated headers: probe gives a size within bounds or a HanddataError, nothing else."""
-    from handdata.media import MAX_PIXELS
+    from handdata.io.media import MAX_PIXELS
 
     original = {"jpeg": lambda: _jpeg(64, 48), "progressive": lambda: _jpeg(64, 48, True),
                 "png": lambda: cv2.imencode(".png", np.zeros((7, 9, 3), np.uint8))[1].tobytes(),

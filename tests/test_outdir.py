@@ -14,10 +14,10 @@ from pathlib import Path
 
 import pytest
 
-from handdata import shards
+from handdata.dataset import shards
 from handdata.converters.arctic import Options
-from handdata.errors import EnvironmentFailure, HanddataError
-from handdata.run import convert
+from handdata.io.errors import EnvironmentFailure, HanddataError
+from handdata.execution.convert import convert
 
 
 def tree(folder: Path) -> dict[str, bytes]:
@@ -196,7 +196,7 @@ def test_a_run_that_finished_nothing_leaves_nothing(arctic_copy, tmp_path):
 
 
 def test_a_refused_second_writer_leaves_the_first_ones_work(arctic_sample, tmp_path):
-    from handdata.outdir import OutputLock
+    from handdata.dataset.outdir import OutputLock
 
     out = tmp_path / "out"
     out.mkdir()

@@ -9,8 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from handdata.converters import epichands, visor
-from handdata.overlap import overlap, perceptual_hash
-from handdata.run import convert
+from handdata.evaluation.overlap import overlap, perceptual_hash
+from handdata.execution.convert import convert
 from handdata.samples.epichands import write_epichands_sample
 from handdata.samples.visor import write_visor_sample
 

@@ -13,12 +13,12 @@ from pathlib import Path
 import pyarrow.fs as pafs
 import pytest
 
-from handdata import store as store_module
+from handdata.dataset import store as store_module
 from handdata.converters import arctic, assemblyhands
-from handdata.errors import HanddataError
-from handdata.run import convert
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import convert
 from handdata.samples.assemblyhands import write_assemblyhands_sample
-from handdata.shards import read_manifest
+from handdata.dataset.shards import read_manifest
 
 ray = pytest.importorskip("ray")  # the [ray] extra; CI installs it (the README's test command)
 
@@ -44,7 +44,7 @@ def local_reference(arctic_sample, tmp_path_factory):
 @pytest.mark.parametrize("in_place", [True, False], ids=["head-node", "other-node"])
 def test_ray_output_is_the_local_executors(cluster, arctic_sample, local_reference, tmp_path, monkeypatch, in_place):
     """On the head's node a task writes into the head's folder; elsewhere its files come back as bytes."""
-    from handdata import cluster as cluster_module
+    from handdata.execution import cluster as cluster_module
 
     monkeypatch.setattr(cluster_module, "WRITE_IN_PLACE_ON_HEAD_NODE", in_place)
     summary = convert("arctic", arctic_sample.root, tmp_path / "ray", arctic.Options(protocol="p1"), executor="ray",
@@ -58,7 +58,7 @@ def test_ray_output_is_the_local_executors(cluster, arctic_sample, local_referen
 KILLED_DRIVER = textwrap.dedent("""
     import os, sys
     import ray
-    from handdata import run
+    from handdata.execution import convert as run
     from handdata.converters import arctic
     real_place = run.place_shards
     placed = []
@@ -144,7 +144,7 @@ def test_a_root_uri_must_be_a_mounted_folder():
 
 
 def test_a_killed_cli_run_leaves_no_ray_process_and_resumes(arctic_sample, tmp_path):
-    """Without --ray-address the run starts its own Ray head (handdata._raykeeper): a kill -9 of the run takes
+    """Without --ray-address the run starts its own Ray head (handdata.execution.raykeeper): a kill -9 of the run takes
     every process of that Ray with it; the rerun resumes."""
     import signal
     import time
@@ -153,7 +153,7 @@ def test_a_killed_cli_run_leaves_no_ray_process_and_resumes(arctic_sample, tmp_p
     command = [sys.executable, "-m", "handdata.cli", "convert", "arctic", str(arctic_sample.root), str(out),
                "--protocol", "p1", "--executor", "ray"]
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    keeper = f"handdata._raykeeper {proc.pid}"
+    keeper = f"handdata.execution.raykeeper {proc.pid}"
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         if any((out / "_work").glob("scratch")) and subprocess.run(["pgrep", "-f", keeper]).returncode == 0:
@@ -175,7 +175,7 @@ def test_a_killed_cli_run_leaves_no_ray_process_and_resumes(arctic_sample, tmp_p
 def test_ship_and_land_carry_scratch_files_only(tmp_path):
     from dataclasses import dataclass
 
-    from handdata.cluster import _Shipped, land, ship
+    from handdata.execution.cluster import _Shipped, land, ship
 
     @dataclass(frozen=True)
     class Payload:
@@ -200,7 +200,7 @@ def test_ship_and_land_carry_scratch_files_only(tmp_path):
 def test_label_stages_on_ray_write_the_local_layers(cluster, tmp_path, monkeypatch):
     import shutil
 
-    from handdata import cluster as cluster_module
+    from handdata.execution import cluster as cluster_module
 
     monkeypatch.setattr(cluster_module, "WRITE_IN_PLACE_ON_HEAD_NODE", False)  # the layer files come back as bytes
     from handdata.labels.hands23 import label_hands23

@@ -14,10 +14,12 @@ from pathlib import Path
 import pyarrow.parquet as pq
 import pytest
 
+import handdata
 from handdata.converters.arctic import Options
-from handdata.run import OutputLock, convert
-from handdata.shards import iter_batches, read_manifest
-from handdata.validate import validate
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import OutputLock, convert
+from handdata.dataset.shards import iter_batches, read_manifest
+from handdata.quality.validate import validate
 
 
 def shard_bytes(out: Path) -> dict[str, bytes]:
@@ -43,7 +45,7 @@ def test_same_inputs_give_byte_identical_shards(arctic_sample, reference, tmp_pa
 KILLER = textwrap.dedent("""
     import os, sys
     from handdata.converters import arctic
-    from handdata import run
+    from handdata.execution import convert as run
     real_assemble = run.assemble
 
     def dying(frames, ctx):  # dies abruptly inside the second unit, after writing part of it
@@ -171,7 +173,10 @@ def test_limit_and_unknown_executor(arctic_sample, tmp_path, cli, monkeypatch):
     result = cli("convert", "arctic", arctic_sample.root, tmp_path / "one", "--limit", "1")
     assert result.exit_code == 0 and json.loads((tmp_path / "one" / "manifest.json").read_text())["counts"]["frames"] == 6
     result = cli("convert", "arctic", arctic_sample.root, tmp_path / "dask", "--executor", "dask")
-    assert result.exit_code == 2 and "expected one of local, ray" in result.stderr
+    flat = " ".join(result.stderr.replace("│", " ").split())  # typer's usage box, unwrapped
+    assert result.exit_code == 2 and "'dask' is not one of 'local', 'ray'" in flat
+    with pytest.raises(HanddataError, match="--executor: 'dask' is not one of local, ray"):
+        handdata.convert("arctic", arctic_sample.root, tmp_path / "dask", executor="dask")
     monkeypatch.setitem(sys.modules, "ray", None)  # the extra not installed: import ray raises ImportError
     result = cli("convert", "arctic", arctic_sample.root, tmp_path / "ray", "--executor", "ray")
     assert result.exit_code == 2 and "pip install 'handdata[ray]'" in result.stderr

@@ -1,4 +1,4 @@
-"""handdata.scene: ARCTIC's object posed per row against the split file's own bbox3d, hands as trimesh scenes."""
+"""handdata.tools.scene: ARCTIC's object posed per row against the split file's own bbox3d, hands as trimesh scenes."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import trimesh
 
 import handdata
 from handdata.converters import arctic
-from handdata.errors import HanddataError
-from handdata.run import convert
-from handdata.scene import arctic_object, hand_meshes, pose_arctic_points, row_scene
+from handdata.io.errors import HanddataError
+from handdata.execution.convert import convert
+from handdata.tools.scene import arctic_object, hand_meshes, pose_arctic_points, row_scene
 
 
 def _meta(row) -> dict:

@@ -6,8 +6,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from handdata.errors import HanddataError
-from handdata.schema import fixed_list_to_numpy, frame_schema
+from handdata.io.errors import HanddataError
+from handdata.core.schema import fixed_list_to_numpy, frame_schema
 
 # DESIGN.md §5, in order: training code depends on these names.
 PER_SIDE = ["valid", "joints_2d", "joints_3d", "joints_valid", "bbox", "mano_pose", "mano_shape", "mask", "contact"]

@@ -22,9 +22,9 @@ import pytest
 import handdata
 from handdata.evaluation import evaluate
 from handdata.evaluation.submit import check
-from handdata.joints import ASSEMBLYHANDS_TO_MANO21, OPENPOSE21_TO_MANO21
-from handdata.run import convert
-from handdata.schema import fixed_list_to_numpy
+from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21, OPENPOSE21_TO_MANO21
+from handdata.execution.convert import convert
+from handdata.core.schema import fixed_list_to_numpy
 
 SIDES = ("right", "left")
 OFFICIAL_EGOEXO4D = {  # evaluate.py's two np.mean values, at full precision

@@ -9,10 +9,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from handdata.converters.arctic import Options
-from handdata.run import convert
-from handdata.schema import frame_schema
-from handdata.shards import sha256_file, writer_options
-from handdata.validate import validate
+from handdata.execution.convert import convert
+from handdata.core.schema import frame_schema
+from handdata.dataset.shards import writer_options
+from handdata.io.atomic import sha256_file
+from handdata.quality.validate import validate
 
 
 @pytest.fixture
@@ -216,7 +217,7 @@ def test_a_manifest_missing_keys_is_exit_2(dataset, cli, key):
 
 def test_a_referenced_path_leaving_the_root_is_refused_everywhere(arctic_sample, tmp_path, cli):
     import handdata
-    from handdata.errors import HanddataError
+    from handdata.io.errors import HanddataError
 
     out = tmp_path / "ref"
     convert("arctic", arctic_sample.root, out, workers=1, images="reference")

@@ -11,13 +11,13 @@ import pytest
 import handdata
 from skimage.draw import polygon as fill_polygon
 
-from handdata import masks
+from handdata.core import masks
 from handdata.converters.visor import Options
-from handdata.run import convert
+from handdata.execution.convert import convert
 from handdata.samples.visor import write_visor_sample
-from handdata.schema import fixed_list_to_numpy
-from handdata.shards import read_manifest
-from handdata.validate import validate
+from handdata.core.schema import fixed_list_to_numpy
+from handdata.dataset.shards import read_manifest
+from handdata.quality.validate import validate
 
 
 @pytest.fixture(scope="module")

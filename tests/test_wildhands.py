@@ -22,9 +22,9 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import handdata  # noqa: E402
-from handdata import masks  # noqa: E402
-from handdata.errors import HanddataError  # noqa: E402
-from handdata.export import export_names  # noqa: E402
+from handdata.core import masks  # noqa: E402
+from handdata.io.errors import HanddataError  # noqa: E402
+from handdata.tools.export import export_names  # noqa: E402
 from handdata.labels.wildhands import label_wildhands  # noqa: E402
 from handdata.loaders.wildhands import WildHandsFrames, WildHandsTransform  # noqa: E402
 from handdata.samples.wildhands import write_wildhands_files  # noqa: E402

@@ -17,11 +17,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.errors import HanddataError
+from handdata.io.errors import HanddataError
 from handdata.evaluation import arctic, assemblyhands, egoexo4d, freihand, hamer, handdata_protocol, wildhands
 from handdata.evaluation.inputs import PREDICTION_COLUMNS, Predictions, align, batches, read_predictions
 from handdata.evaluation.protocol import Protocol, score
-from handdata.joints import NUM_JOINTS
+from handdata.core.joints import NUM_JOINTS
 
 log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
@@ -31,7 +31,7 @@ UNITS_FACTOR = 10.0  # a prediction's hands this many times larger or smaller th
 
 def open_inputs(dataset, predictions) -> tuple[Any, Predictions]:
     """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table."""
-    from handdata.dataset import Dataset
+    from handdata.dataset.open import Dataset
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
     source = "<table>" if isinstance(predictions, pa.Table) else str(predictions)
@@ -110,7 +110,7 @@ def write_predictions(path: str | Path, sample_ids: Sequence[str], right_joints_
     frame, mano21 order) and `{right,left}_joints_2d` (the same with [2]: pixels of the stored image). Each array is
     (n, 21, 3) or (n, 21, 2) in the order of `sample_ids`; a hand of all NaN (or None in a list) is "no
     prediction" (a null in the file)."""
-    from handdata.atomic import write_atomic
+    from handdata.io.atomic import write_atomic
 
     n = len(sample_ids)
     columns = {"sample_id": pa.array([str(s) for s in sample_ids], pa.string())}

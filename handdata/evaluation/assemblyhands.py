@@ -18,7 +18,7 @@ import numpy as np
 from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
-from handdata.schema import SIDES
+from handdata.core.schema import SIDES
 
 MM = 1000.0
 MIN_VALID = 10

@@ -16,11 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from handdata.errors import HanddataError
+from handdata.io.errors import HanddataError
 from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
-from handdata.schema import SIDES
+from handdata.core.schema import SIDES
 
 MM = 1000.0
 

@@ -19,7 +19,7 @@ import numpy as np
 from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
-from handdata.schema import SIDES
+from handdata.core.schema import SIDES
 
 THRESHOLDS_M = np.linspace(0.0, 0.05, 100)  # get_measures(0.0, 0.05, 100)
 CM = 100.0

@@ -18,8 +18,8 @@ import numpy as np
 
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
-from handdata.joints import OPENPOSE21_TO_MANO21
-from handdata.schema import SIDES
+from handdata.core.joints import OPENPOSE21_TO_MANO21
+from handdata.core.schema import SIDES
 
 THRESHOLDS = (0.05, 0.1, 0.15)
 

@@ -24,11 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from handdata import geometry
+from handdata.core import geometry
 from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
-from handdata.schema import SIDES
+from handdata.core.schema import SIDES
 
 MM = 1000.0
 THRESHOLDS_MM = np.linspace(0.0, 50.0, 100)

@@ -22,9 +22,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from handdata.errors import HanddataError
-from handdata.joints import NUM_JOINTS
-from handdata.schema import SIDES, fixed_list_to_numpy
+from handdata.io.errors import HanddataError
+from handdata.core.joints import NUM_JOINTS
+from handdata.core.schema import SIDES, fixed_list_to_numpy
 
 log = logging.getLogger(__name__)
 BATCH_ROWS = 1 << 16

@@ -15,7 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from handdata.errors import HanddataError
+from handdata.io.errors import HanddataError
 from handdata.evaluation.inputs import GROUPS, Batch, Predictions, batches
 
 log = logging.getLogger(__name__)

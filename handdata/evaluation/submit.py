@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from handdata.atomic import check_target, write_atomic, write_json_atomic
-from handdata.errors import HanddataError
+from handdata.io.atomic import write_atomic, write_json_atomic
+from handdata.io.errors import HanddataError
 from handdata.evaluation.inputs import batches
-from handdata.joints import ASSEMBLYHANDS_TO_MANO21, MANO21_PARENTS, OPENPOSE21_ORDER, OPENPOSE21_TO_MANO21
-from handdata.schema import SIDES
+from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21, MANO21_PARENTS, OPENPOSE21_ORDER, OPENPOSE21_TO_MANO21
+from handdata.core.schema import SIDES
 
 BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic")
 TO_OPENPOSE = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[TO_OPENPOSE[k]]
@@ -149,7 +149,7 @@ def _assemblyhands(data, pred, out: Path, offset: bool) -> SubmitSummary:
 def _arctic(dataset, predictions, out: Path) -> SubmitSummary:
     import torch
 
-    from handdata.dataset import Dataset
+    from handdata.dataset.open import Dataset
     from handdata.evaluation.inputs import read_predictions
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
@@ -175,8 +175,12 @@ def _arctic(dataset, predictions, out: Path) -> SubmitSummary:
         row = by_id[sample]
         sid, seq = row["sequence"].split("/")
         groups.setdefault(f"{sid}_{seq}_{row['camera']}", []).append(k)
-    check_target(out)
-    with zipfile.ZipFile(_partial(out), "w", zipfile.ZIP_STORED) as archive:
+    write_atomic(out, lambda f: _write_arctic_zip(f, groups, by_id, ids, values, task, torch))
+    return SubmitSummary("arctic", out, 2 * len(ids), len(ids), [f"task {task}: upload the zip on the leaderboard"])
+
+
+def _write_arctic_zip(f, groups: dict, by_id: dict, ids: list, values: dict, task: str, torch) -> None:
+    with zipfile.ZipFile(f, "w", zipfile.ZIP_STORED) as archive:
         for folder, members in sorted(groups.items()):
             names = [f"./data/arctic_data/data/{by_id[ids[k]]['image']['path']}" for k in members]
             order = np.argsort(names)  # std_interface sorts by image name
@@ -192,14 +196,8 @@ def _arctic(dataset, predictions, out: Path) -> SubmitSummary:
             tensors["preds/pred.object.cam_t"] = torch.from_numpy(values["object_cam_t"][members]).float().half()
             tensors["preds/pred.object.radian"] = torch.from_numpy(values["object_radian"][members][:, 0]).float().half()
             for name, tensor in tensors.items():
-                with archive.open(f"{base}/{name}.pt", "w") as f:
-                    torch.save(tensor, f)
-    _partial(out).replace(out)
-    return SubmitSummary("arctic", out, 2 * len(ids), len(ids), [f"task {task}: upload the zip on the leaderboard"])
-
-
-def _partial(out: Path) -> Path:
-    return out.with_name(f".{out.name}.partial")
+                with archive.open(f"{base}/{name}.pt", "w") as member:
+                    torch.save(tensor, member)
 
 
 def _rotation_matrices(axis_angle: np.ndarray) -> np.ndarray:
@@ -232,7 +230,7 @@ def check(file: str | Path, benchmark: str | None = None, dataset=None, offset: 
 
 
 def _load_json(file: Path) -> Any:
-    from handdata.jsonfiles import read_json
+    from handdata.io.jsonfiles import read_json
 
     return read_json(file)
 
@@ -306,7 +304,7 @@ def _check_egoexo4d(file: Path, dataset, offset: bool | None) -> CheckReport:
 
 
 def _egoexo4d_coverage(value: dict, dataset) -> list[str]:
-    from handdata.dataset import Dataset
+    from handdata.dataset.open import Dataset
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
     columns = ["sample_id", "frame", "meta"] + [f"{s}_{c}" for s in SIDES for c in ("valid", "joints_3d")]
@@ -351,7 +349,7 @@ def _check_assemblyhands(file: Path, dataset) -> CheckReport:
                                         "expected")
     facts.append(f"{n} frames")
     if dataset is not None:
-        from handdata.dataset import Dataset
+        from handdata.dataset.open import Dataset
 
         data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
         table = data.to_table(columns=["sequence", "frame"])

@@ -32,7 +32,6 @@ import numpy as np
 from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
-from handdata.schema import SIDES
 
 MM = 1000.0
 RES = 224

@@ -22,15 +22,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata import masks
-from handdata.errors import Context, HanddataError, OnError
-from handdata.fields import AnyOf, Choice, Int, Invalid, ListOf, MapOf, Num, Optional, Record, Spec, Str, check
-from handdata.jsonfiles import read_json
+from handdata.core import masks
+from handdata.core.options import RunOptions
+from handdata.io.errors import Context, HanddataError
+from handdata.io.fields import AnyOf, Choice, Int, Invalid, ListOf, MapOf, Num, Optional, Record, Spec, Str, check
+from handdata.io.jsonfiles import read_json
 from handdata.labels.join import RowIndex
 from handdata.labels.layer import LayerSummary, input_record, read_frame_columns, write_layer
-from handdata.media import probe
-from handdata.schema import SIDES, fixed_list_to_numpy
-from handdata.shards import read_manifest
+from handdata.io.media import probe
+from handdata.core.schema import SIDES, fixed_list_to_numpy
+from handdata.dataset.shards import read_manifest
 
 GRASPS = ("NP-Palm", "NP-Fin", "Pow-Pris", "Pre-Pris", "Pow-Circ", "Pre-Circ", "Lat", "Other")  # the model's order
 GRASP_NAMES = {name: i for i, name in enumerate(GRASPS)} | {"Later": 6, "other": 7}  # demo.py writes "Later"
@@ -161,9 +162,8 @@ def assign(detections: list[Detection], side: str, gt_box: np.ndarray | None, mi
 
 
 def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | Path | None = None,
-                  name: str = "hands23", min_iou: float = MIN_IOU, on_error: str = "fail",
-                  assign_without_gt: bool = True, executor: str = "local", workers: int | None = None,
-                  ray_address: str | None = None) -> LayerSummary:
+                  name: str = "hands23", min_iou: float = MIN_IOU, assign_without_gt: bool = True,
+                  run: RunOptions | None = None, **run_options) -> LayerSummary:
     """Write the `name` layer of `dataset` from a Hands23 result.json (and its masks). `assign_without_gt=False`
     labels only the sides with a ground-truth hand (EpicHands: a hand its filter removed gets no detection).
     The masks are read by the jobs (`executor` local or ray): on a cluster, at the same path on every node."""
@@ -172,7 +172,8 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
         masks_dir = detections.parent / "masks"
     if not 0 <= min_iou <= 1:
         raise HanddataError(None, None, f"--min-iou: must be in [0, 1], got {min_iou}")
-    ctx = Context(OnError(on_error))
+    run = RunOptions.of(run, run_options)
+    ctx = Context(run.on_error)
     images = parse_result(detections, masks_dir, ctx)
     manifest = read_manifest(dataset)
     index = RowIndex.of_dataset(dataset, manifest)
@@ -218,8 +219,7 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
     entry = {"stage": "hands23", "options": {"min_iou": min_iou, "masks": str(masks_dir) if masks_dir else None,
                                              "assign_without_gt": assign_without_gt},
              "inputs": [input_record(detections)], "counts": counts, "errors": ctx.errors}
-    return write_layer(dataset, name, Hands23Labels(chosen), entry, on_error=on_error, executor=executor,
-                       workers=workers, ray_address=ray_address)
+    return write_layer(dataset, name, Hands23Labels(chosen), entry, run)
 
 
 @dataclass

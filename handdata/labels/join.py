@@ -12,8 +12,8 @@ import re
 from collections import defaultdict
 from pathlib import PurePosixPath
 
-from handdata.errors import HanddataError
-from handdata.export import export_names
+from handdata.io.errors import HanddataError
+from handdata.tools.export import export_names
 
 HANDS23_EPIC_PREFIX = re.compile(r"^EK_\d{4}_(?=P\d+_\d+_frame_\d+\.jpg$)")  # formats §2.1: EK_0010_P04_101_frame_...
 

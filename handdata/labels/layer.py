@@ -18,7 +18,6 @@ import os
 import re
 import shutil
 import sys
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping, Protocol
@@ -26,11 +25,14 @@ from typing import Iterator, Mapping, Protocol
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.card import write_card
-from handdata.errors import Context, EnvironmentFailure, HanddataError, OnError
-from handdata.outdir import OutputLock
-from handdata.schema import load
-from handdata.shards import LABELS_DIR, MANIFEST, read_manifest, sha256_file, write_json_atomic, writer_options
+from handdata.dataset.card import write_card
+from handdata.core.options import RunOptions
+from handdata.execution.jobs import run_jobs
+from handdata.io.errors import Context, EnvironmentFailure, HanddataError, OnError
+from handdata.dataset.outdir import OutputLock
+from handdata.core.schema import load
+from handdata.dataset.shards import LABELS_DIR, MANIFEST, read_manifest, writer_options
+from handdata.io.atomic import sha256_file, write_json_atomic
 
 LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 # The frame columns a stage may read (image.path is the image's name; its bytes are never read).
@@ -77,11 +79,13 @@ def read_frame_columns(dataset: Path, manifest: dict):
             yield s, k, table.set_column(i, "image_path", paths)
 
 
-def write_layer(dataset: str | Path, name: str, labeler: Labeler, entry: dict, on_error: str = "fail",
-                executor: str = "local", workers: int | None = None, ray_address: str | None = None) -> LayerSummary:
+def write_layer(dataset: str | Path, name: str, labeler: Labeler, entry: dict,
+                run: RunOptions | None = None) -> LayerSummary:
     """Write layer `name` of `dataset` with `labeler`; `entry` is what the manifest records besides the files
-    (stage, options, inputs, counts, errors); the jobs' counts and errors are added to it."""
+    (stage, options, inputs, counts, errors); the jobs' counts and errors are added to it. `run`: how the jobs
+    run and the error policy (RunOptions)."""
     dataset = Path(dataset)
+    run = run if run is not None else RunOptions()
     if not LAYER_NAME.fullmatch(name):
         raise HanddataError(None, None, f"--name {name!r}: a layer name is lowercase letters, digits and _")
     schema = load("labels")
@@ -92,8 +96,7 @@ def write_layer(dataset: str | Path, name: str, labeler: Labeler, entry: dict, o
         try:
             shutil.rmtree(fresh, ignore_errors=True)
             fresh.mkdir(parents=True)
-            results = _run_jobs(_jobs(dataset, manifest, labeler, OnError(on_error)), fresh, executor, workers,
-                                ray_address)
+            results = _run_jobs(_jobs(dataset, manifest, labeler, run.on_error), fresh, run)
             shards = [_shard_record(fresh / r.shard, r.row_groups) for r in results]
             _take_place(fresh, folder)
         except OSError as exc:
@@ -180,35 +183,12 @@ class _LabelTask:
         raise HanddataError(None, job.shard, message)
 
 
-def _label_in_process(job: _ShardJob, folder: str) -> _ShardResult:
-    return _LabelTask()(job, Path(folder))[0]
-
-
-def _run_jobs(jobs: Iterator[_ShardJob], folder: Path, executor: str, workers: int | None,
-              ray_address: str | None) -> list[_ShardResult]:
-    """Every job's layer file in `folder`; the results in the frame shards' order."""
-    if executor == "ray":
-        from handdata.cluster import run_tasks
-
-        order: list[str] = []
-        listed = (order.append(job.shard) or job for job in jobs)
-        done = {r.shard: r for _, r in run_tasks(_LabelTask(), listed, lambda j: j.shard, None, folder, ray_address)}
-        return [done[shard] for shard in order]  # in the frame shards' order, whatever order they finished in
-    if executor != "local":
-        raise HanddataError(None, None, f"--executor {executor!r}: expected one of local, ray")
-    workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
-    if workers == 1:
-        return [_label_in_process(job, str(folder)) for job in jobs]
-    from handdata.run import worker_context
-
-    results, pending = [], []
-    with ProcessPoolExecutor(workers, mp_context=worker_context()) as pool:
-        for job in jobs:  # at most 2 x workers shards' frame columns in flight
-            pending.append(pool.submit(_label_in_process, job, str(folder)))
-            if len(pending) >= 2 * workers:
-                results.append(pending.pop(0).result())
-        results += [f.result() for f in pending]
-    return results
+def _run_jobs(jobs: Iterator[_ShardJob], folder: Path, run: RunOptions) -> list[_ShardResult]:
+    """Every job's layer file in `folder`; the results in the frame shards' order, whatever order they finished in."""
+    order: list[str] = []
+    listed = (order.append(job.shard) or job for job in jobs)
+    done = {r.shard: r for _, r in run_jobs(_LabelTask(), listed, run, name=lambda j: j.shard, folder=folder)}
+    return [done[shard] for shard in order]
 
 
 def _shard_record(path: Path, groups: list[int]) -> dict:

@@ -8,7 +8,7 @@ epic_seg_dataset.py, ego_grasp_dataset.py):
                                           hand, 127 = left hand (the masks predicted by an off-the-shelf model)
   modal_amodal_annot.pkl                  {image name: {"left": 0 | 1, "right": 0 | 1}}: 1 = the hand is unoccluded
                                           (epic_seg_dataset.py:33-35, 81-85: a side not listed counts as 0); VISOR only
-Both are pickles from a drive: read with handdata.safepickle (a pickle is code). Image names are joined to rows
+Both are pickles from a drive: read with handdata.io.safepickle (a pickle is code). Image names are joined to rows
 by `labels.join`. A side has a label where its box is not None; the grasp string is the Hands23 class (None: no
 grasp, which WildHands' loader turns into class 8). The box IoU with the row's ground-truth box is kept. With
 the modal file, `{side}_unoccluded` holds its label for every labelled image it lists (false for a side it does
@@ -24,15 +24,16 @@ from pathlib import Path
 
 import numpy as np
 
-from handdata import masks
-from handdata.errors import Context, HanddataError, OnError
-from handdata.fields import AnyOf, Array, Choice, Optional, Record, check
+from handdata.core import masks
+from handdata.core.options import RunOptions
+from handdata.io.errors import Context, HanddataError
+from handdata.io.fields import AnyOf, Array, Choice, Optional, Record, check
 from handdata.labels.hands23 import GRASP_NAMES, GRASPS, box_iou
 from handdata.labels.join import RowIndex
 from handdata.labels.layer import LayerSummary, input_record, write_layer
-from handdata.safepickle import SafeNpz, load_path
-from handdata.schema import SIDES, fixed_list_to_numpy
-from handdata.shards import read_manifest
+from handdata.io.safepickle import SafeNpz, load_path
+from handdata.core.schema import SIDES, fixed_list_to_numpy
+from handdata.dataset.shards import read_manifest
 
 MASK_VALUES = {"right": 255, "left": 127}  # epic_seg_dataset.py: channel 0
 BOX = Optional(Array(((4,),), min=-1e5, max=1e5))
@@ -43,11 +44,11 @@ ENTRY = Record(right_bbox=BOX, left_bbox=BOX, right_grasp=Optional(AnyOf((Choice
 
 
 def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Path | None = None,
-                    name: str = "wildhands", modal: str | Path | None = None, on_error: str = "fail",
-                    executor: str = "local", workers: int | None = None,
-                    ray_address: str | None = None) -> LayerSummary:
+                    name: str = "wildhands", modal: str | Path | None = None, run: RunOptions | None = None,
+                    **run_options) -> LayerSummary:
     dataset, grasp = Path(dataset), Path(grasp)
-    ctx = Context(OnError(on_error))
+    run = RunOptions.of(run, run_options)
+    ctx = Context(run.on_error)
     entries = load_path(grasp)
     if not isinstance(entries, dict) or not all(isinstance(k, str) for k in entries):
         raise HanddataError(grasp, None, "expected {image name: {right_bbox, left_bbox, right_grasp, left_grasp}}")
@@ -83,8 +84,7 @@ def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Pa
                         ([input_record(modal)] if modal else []),
               "counts": counts, "errors": ctx.errors, "entries_not_in_dataset_names": unmatched[:20]}
     labeler = WildHandsLabels(rows, Path(masks_file) if masks_file is not None else None)
-    return write_layer(dataset, name, labeler, record, on_error=on_error, executor=executor, workers=workers,
-                       ray_address=ray_address)
+    return write_layer(dataset, name, labeler, record, run)
 
 
 @dataclass

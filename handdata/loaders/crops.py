@@ -18,11 +18,13 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from handdata import geometry, masks
-from handdata.dataset import Dataset
-from handdata.errors import HanddataError
-from handdata.media import decode, probe
-from handdata.schema import SIDES
+from handdata.core import geometry
+
+from handdata.core import masks
+from handdata.dataset.open import Dataset
+from handdata.io.errors import HanddataError
+from handdata.io.media import decode, probe
+from handdata.core.schema import SIDES
 
 SIZE = 224
 CROP_SCALE = {"assemblyhands": 1.75}  # assembly_dataset.py: 1.75; every other WildHands dataset: 1.5

@@ -21,10 +21,10 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset as TorchDataset, IterableDataset, Sampler, get_worker_info
 
-from handdata.dataset import Dataset
+from handdata.dataset.open import Dataset
 from handdata.loaders.crops import HandCrops
 from handdata.loaders.plan import epoch_order, rank_plan, worker_positions
-from handdata.schema import SIDES
+from handdata.core.schema import SIDES
 
 
 def distributed_rank_and_size() -> tuple[int, int]:

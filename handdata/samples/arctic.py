@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.joints import MANO21_NAMES, SKELETON_EDGES
+from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES
 
 SAMPLE_SPLITS = {
     "train": ["s01/box_grab_01", "s01/laptop_use_02"],

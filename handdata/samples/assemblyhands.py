@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
+from handdata.core.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
 HEADSETS = {

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
+from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
 K = np.array([[150.0, 0.0, 255.5], [0.0, 150.0, 255.5], [0.0, 0.0, 1.0]])  # the undistorted 512x512 Aria camera

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from handdata.converters.epichands import MIN_VISIBLE
-from handdata.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
+from handdata.core.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 from handdata.samples.visor import SIZE, SPARSE, _entity
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
+from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
 SIZE = (1280, 720)

@@ -18,12 +18,12 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 import pyarrow.parquet as pq
 
-from handdata import masks
-from handdata.export import export_names
+from handdata.core import masks
+from handdata.tools.export import export_names
 from handdata.labels.layer import read_frame_columns
 from handdata.samples.hands23 import RESULT_GRASP_NAMES
-from handdata.schema import SIDES, fixed_list_to_numpy
-from handdata.shards import LABELS_DIR, read_manifest
+from handdata.core.schema import SIDES, fixed_list_to_numpy
+from handdata.dataset.shards import LABELS_DIR, read_manifest
 
 NAMES = {"visor": ("grasp_visor_train.pkl", "visor_pred_masks_train.npz"),
          "ego4d": ("grasp_ego.pkl", "ego_blur_pred_masks.npz")}

@@ -58,15 +58,15 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from handdata import geometry
-from handdata.dataset import Dataset
-from handdata.errors import HanddataError
+from handdata.core import geometry
+from handdata.dataset.open import Dataset
+from handdata.io.errors import HanddataError
 from handdata.loaders.crops import decode_scale
 from handdata.loaders.wildhands import official
 from handdata.loaders.wildhands.classes import (MEAN_BETA, NO_GRASP, SWITCHES, OfficialClass, hand_source,
                                                 official_class)
-from handdata.media import decode, probe
-from handdata.schema import SIDES
+from handdata.io.media import decode, probe
+from handdata.core.schema import SIDES
 
 SHORT = {"right": "r", "left": "l"}
 FIDELITIES = ("official", "sharp")
@@ -310,7 +310,7 @@ def _hand_targets(spec: OfficialClass, hand, s: str, valid: float, j2d_norm: np.
         unoccluded = bool(hand.unoccluded) or not options.unoccluded_filter
         mask = None
         if hand.mask is not None and hand.box is not None:
-            from handdata import masks
+            from handdata.core import masks
 
             box_int = np.asarray(hand.box).astype(np.int16)  # the box in image pixels, int16 (r_bbox_og)
             mask = official.mask_224(masks.decode(hand.mask).astype(np.float32), box_int, size, aug.rot, centre)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from handdata.joints import ASSEMBLYHANDS_TO_MANO21
+from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21
 
 TASKS = ("pose", "grasp", "mask")
 NO_GRASP = 8  # "no grasp": the classifier's ninth class (epic_grasp_dataset.py:430-436)

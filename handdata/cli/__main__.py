@@ -1,0 +1,3 @@
+from handdata.cli.app import main
+
+main()

@@ -1,0 +1,549 @@
+"""The `handdata` command (DESIGN.md §3): each command parses options, calls one library function, prints.
+
+Exit codes: 0 done; 1 done, but items were skipped under --on-error skip; 2 bad input or usage (one line naming
+the file and what was wrong); 3 an internal error (a bug: rerun with --debug for the traceback).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import inspect
+import json
+import logging
+import typing
+from pathlib import Path
+from typing import Annotated, Callable, List, Optional
+
+import typer
+import typer.core
+
+from handdata.io.errors import HanddataError, OnError
+from handdata.core.options import RunOptions, field_type, flag_name
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                  help="Egocentric hand-pose datasets as one kind of Parquet shard.")
+
+_state = {"debug": False}
+
+
+@app.callback()
+def _main(debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks.")] = False,
+          verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False) -> None:
+    _state["debug"] = debug
+    logging.basicConfig(level=logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def _handles_errors(command: Callable) -> Callable:
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        try:
+            return command(*args, **kwargs)
+        except HanddataError as exc:
+            if _state["debug"]:
+                raise
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        except (typer.Exit, typer.Abort, KeyboardInterrupt):
+            raise
+        except Exception as exc:
+            if _state["debug"]:
+                raise
+            typer.echo(f"internal error ({type(exc).__name__}: {exc}); this is a bug: rerun with --debug and "
+                       "report the traceback", err=True)
+            raise typer.Exit(3) from None
+
+    return wrapper
+
+
+# ------------------------------------------------------------------------------------------------ convert
+
+def _run_flag(name: str):
+    """The typer annotation of RunOptions field `name`: its flag, help and bounds, from the field itself."""
+    field = next(f for f in dataclasses.fields(RunOptions) if f.name == name)
+    typ, optional = field_type(RunOptions, field)
+    extra = {} if field.metadata.get("min") is None else {"min": field.metadata["min"]}
+    info = typer.Option(flag_name(field), help=field.metadata.get("help", ""), **extra)
+    return Annotated[Optional[typ] if optional else typ, info], field.default
+
+
+RUN_OPTIONS = {f.name: _run_flag(f.name) for f in dataclasses.fields(RunOptions) if f.metadata.get("cli", True)}
+EXECUTION = ("workers", "executor", "ray_address")  # how a stage runs its jobs: every parallel stage takes them
+Workers, Executor, RayAddress = (RUN_OPTIONS[k][0] for k in EXECUTION)
+
+
+class _SourceGroup(typer.core.TyperGroup):
+    """`handdata convert SOURCE`: an unknown SOURCE gets the registry's message (the known sources)."""
+
+    def resolve_command(self, ctx, args):
+        if args and args[0] not in self.commands and not args[0].startswith("-"):
+            from handdata.converters import get
+
+            try:
+                get(args[0])
+            except HanddataError as exc:
+                ctx.fail(str(exc))
+        return super().resolve_command(ctx, args)
+
+
+convert_app = typer.Typer(no_args_is_help=True, cls=_SourceGroup, help="Convert a source dataset into handdata "
+                          "shards.")
+app.add_typer(convert_app, name="convert")
+
+
+def _option_parameter(options_cls: type, field: dataclasses.Field) -> inspect.Parameter:
+    """A typer option for one field of a converter's Options (its type, default, help and bounds)."""
+    typ, optional = field_type(options_cls, field)
+    extra = {} if field.metadata.get("min") is None else {"min": field.metadata["min"]}
+    default = field.default
+    if typing.get_origin(typ) is tuple:  # a repeatable option
+        typ, default, optional = List[str], None, True
+    annotation = Optional[typ] if optional else typ
+    info = typer.Option(flag_name(field), help=field.metadata.get("help", ""), **extra)
+    return inspect.Parameter(field.name, inspect.Parameter.KEYWORD_ONLY, default=default,
+                             annotation=Annotated[annotation, info])
+
+
+def _convert_command(name: str, module) -> Callable:
+    """The `handdata convert NAME ROOT OUT` command, made from the converter's Options."""
+    fields = dataclasses.fields(module.Options)
+    repeatable = {f.name for f in fields if typing.get_origin(field_type(module.Options, f)[0]) is tuple}
+
+    def command(root: Path, out: Path, **values) -> None:
+        run_values = {key: values.pop(key) for key in RUN_OPTIONS}
+        values.update({key: tuple(values[key] or ()) for key in repeatable})  # typer gives a list or None
+        _convert(name, root, out, module.Options(**values), **run_values)
+
+    parameters = [
+        inspect.Parameter("root", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help=module.ROOT_HELP)]),
+        inspect.Parameter("out", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                          annotation=Annotated[Path, typer.Argument(help="Output dataset folder.")]),
+        *(_option_parameter(module.Options, f) for f in fields),
+        *(inspect.Parameter(key, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation)
+          for key, (annotation, default) in RUN_OPTIONS.items()),
+    ]
+    command.__signature__ = inspect.Signature(parameters)
+    command.__doc__ = (module.__doc__ or name).strip().splitlines()[0]
+    return _handles_errors(command)
+
+
+def _register_converters() -> None:
+    from handdata.converters import CONVERTERS
+
+    for name, module in CONVERTERS.items():
+        convert_app.command(name)(_convert_command(name, module))
+
+
+def _convert(source: str, root: Path, out: Path, options, **run_values) -> None:
+    from handdata.execution.convert import convert
+
+    summary = convert(source, root, out, options, RunOptions(**run_values, progress=True))
+    manifest = summary.manifest
+    counts = manifest["counts"]
+    size_mb = sum(s["bytes"] for s in manifest["shards"]) / 1e6
+    typer.echo(f"{source}: {counts['frames']} frames in {len(manifest['shards'])} shards ({size_mb:.1f} MB) at "
+               f"{out}; units: {summary.converted} converted, {summary.resumed} already done")
+    hands = ", ".join(f"{side} {counts[side]['valid']} valid / {counts[side]['with_3d']} 3D / "
+                      f"{counts[side]['with_mask']} mask" for side in ("right", "left"))
+    typer.echo(f"hands: {hands}")
+    if counts["skipped"]:
+        typer.echo("skipped: " + ", ".join(f"{k} {v}" for k, v in counts["skipped"].items()))
+    if summary.errors:
+        for error in summary.errors[:10]:
+            typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)
+        if len(summary.errors) > 10:
+            typer.echo(f"... and {len(summary.errors) - 10} more (manifest.json 'errors')", err=True)
+        raise typer.Exit(1)
+
+
+_register_converters()
+
+
+label_app = typer.Typer(no_args_is_help=True, help="Add a label layer (pseudo-labels) to a dataset.")
+app.add_typer(label_app, name="label")
+Dataset = Annotated[Path, typer.Argument(help="A handdata dataset folder.")]
+LabelOnError = RUN_OPTIONS["on_error"][0]
+
+
+def _print_layer(summary) -> None:
+    counts = summary.counts
+    sides = ", ".join(f"{s}: {counts.get(f'{s}_matched', counts.get(f'{s}_labels', 0))} labelled"
+                      for s in ("right", "left"))
+    typer.echo(f"layer {summary.name} of {summary.dataset}: {sides}; " + ", ".join(
+        f"{k} {v}" for k, v in counts.items() if not isinstance(v, list) and not k.startswith(("right", "left"))))
+    if summary.entry.get("errors"):
+        for error in summary.entry["errors"][:10]:
+            typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)
+        raise typer.Exit(1)
+
+
+@label_app.command("hands23")
+@_handles_errors
+def label_hands23_command(
+    dataset: Dataset,
+    detections: Annotated[Path, typer.Option("--detections", help="The Hands23 detector's result.json.")],
+    masks: Annotated[Optional[Path], typer.Option("--masks", help="Its masks folder (default: masks/ beside result.json).")] = None,
+    name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "hands23",
+    min_iou: Annotated[float, typer.Option("--min-iou", help="Box IoU a detection needs with a ground-truth hand.")] = 0.5,
+    on_error: LabelOnError = OnError.fail,
+    workers: Workers = None,
+    executor: Executor = RUN_OPTIONS["executor"][1],
+    ray_address: RayAddress = None,
+) -> None:
+    """Hands23 detections (grasp, hand box and mask, contact) as a label layer, matched to each row's hands."""
+    from handdata.labels.hands23 import label_hands23
+
+    run = RunOptions(on_error=on_error, workers=workers, executor=executor, ray_address=ray_address)
+    _print_layer(label_hands23(dataset, detections, masks, name=name, min_iou=min_iou, run=run))
+
+
+@label_app.command("wildhands")
+@_handles_errors
+def label_wildhands_command(
+    dataset: Dataset,
+    grasp: Annotated[Path, typer.Option("--grasp", help="grasp_visor_train.pkl or grasp_ego.pkl (WildHands).")],
+    masks: Annotated[Optional[Path], typer.Option("--masks", help="visor_pred_masks_train.npz or ego_blur_pred_masks.npz.")] = None,
+    modal: Annotated[Optional[Path], typer.Option("--modal", help="modal_amodal_annot.pkl (VISOR: which hands are "
+                                                  "unoccluded; WildHands trains masks on those only).")] = None,
+    name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "wildhands",
+    on_error: LabelOnError = OnError.fail,
+    workers: Workers = None,
+    executor: Executor = RUN_OPTIONS["executor"][1],
+    ray_address: RayAddress = None,
+) -> None:
+    """WildHands' released grasp labels, hand boxes and masks as a label layer."""
+    from handdata.labels.wildhands import label_wildhands
+
+    run = RunOptions(on_error=on_error, workers=workers, executor=executor, ray_address=ray_address)
+    _print_layer(label_wildhands(dataset, grasp, masks, name=name, modal=modal, run=run))
+
+
+epichands_app = typer.Typer(no_args_is_help=True, help="Build and audit EpicHands, the 2D keypoint test set.")
+app.add_typer(epichands_app, name="epichands")
+
+
+@epichands_app.command("build")
+@_handles_errors
+def epichands_build_command(
+    out: Annotated[Path, typer.Argument(help="Output dataset folder.")],
+    keypoints: Annotated[Path, typer.Option("--keypoints", help="WildHands' hands_5000.pkl.")],
+    visor_root: Annotated[Path, typer.Option("--visor", help="VISOR's root (GroundTruth-SparseAnnotations/ inside).")],
+    detections: Annotated[Optional[Path], typer.Option("--detections", help="Hands23 result.json on those frames.")] = None,
+    min_visible: Annotated[int, typer.Option("--min-visible", min=1, help="Valid joints a hand needs (default 4: "
+                                             "WildHands' loader keeps sum > 3; the paper says 3).")] = 4,
+    min_iou: Annotated[float, typer.Option("--min-iou", help="Box IoU a detection needs with the hand.")] = 0.3,
+    correct: Annotated[Optional[Path], typer.Option("--correct", help="VISOR-HOS's correct.json.")] = None,
+    workers: Workers = None,
+    on_error: LabelOnError = OnError.fail,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a dataset already in OUT.")] = False,
+) -> None:
+    """EpicHands from WildHands' keypoints on VISOR val frames, with the paper's filter, counted."""
+    from handdata.quality.epichands_testset import build, filter_counts
+
+    summary = build(out, keypoints, visor_root, detections, min_visible, min_iou, correct, workers, on_error.value,
+                    overwrite, progress=True)
+    _print_filter(filter_counts(summary.manifest))
+    typer.echo(f"epichands: {summary.counts['frames']} frames at {out}")
+    if summary.errors:
+        for error in summary.errors[:10]:
+            typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)
+        raise typer.Exit(1)
+
+
+def _print_filter(counts: dict) -> None:
+    rules = sorted({k for side in counts.values() for k in side} - {"annotated", "remaining"})
+    typer.echo("  filter (hands)   " + "  ".join(f"{k:>12}" for k in ["annotated", *rules, "remaining"]))
+    for side, values in counts.items():
+        typer.echo(f"  {side:<16} " + "  ".join(f"{values.get(k, 0):>12}" for k in ["annotated", *rules, "remaining"]))
+
+
+@epichands_app.command("audit")
+@_handles_errors
+def epichands_audit_command(
+    dataset: Dataset,
+    report: Annotated[Path, typer.Option("--report", help="Folder for flags.parquet, summary.json, report.html.")],
+    min_visible: Annotated[int, typer.Option("--min-visible", min=1, help="Flag hands with fewer valid joints "
+                                             "(default 4: WildHands' loader).")] = 4,
+) -> None:
+    """Check every hand's 2D keypoints (outside image or mask, side swap, duplicates, bones, finger order)."""
+    from handdata.quality.audit import audit_dataset
+
+    result = audit_dataset(dataset, report, min_visible=min_visible)
+    typer.echo(f"{result.hands} hands checked, {result.flagged} flagged: " + ", ".join(
+        f"{code} {c['hands']}" for code, c in result.counts.items() if c["hands"]))
+    typer.echo(f"report: {result.report}")
+
+
+# --------------------------------------------------------------------------------------------- evaluation
+
+
+@app.command("eval")
+@_handles_errors
+def eval_command(
+    dataset: Annotated[Path, typer.Argument(help="The converted evaluation dataset.")],
+    predictions: Annotated[Path, typer.Argument(help="Parquet file or folder (handdata.write_predictions): sample_id, "
+                                                "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
+                                                "{right,left}_joints_2d (21x2 px).")],
+    protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
+                                          "assemblyhands, freihand, hamer, or all (one line each).")] = "handdata",
+    json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
+    by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera or dataset.")] = None,
+) -> None:
+    """Score predictions under a benchmark's own protocol (the report names its source and choices)."""
+    from handdata.io.atomic import write_json_atomic
+    from handdata.evaluation import evaluate
+
+    report = evaluate(dataset, predictions, protocol=protocol, by=by)
+    if protocol == "all":
+        _print_protocols(report)
+    else:
+        _print_report(report)
+    if json_path is not None:
+        write_json_atomic(json_path, report)
+        typer.echo(f"report: {json_path}")
+
+
+def _value(metrics: dict, path: tuple[str, ...]):
+    value = metrics
+    for part in path:
+        value = value.get(part) if isinstance(value, dict) else None
+    return value if isinstance(value, (int, float)) else None
+
+
+def _print_report(report: dict) -> None:
+    from handdata.evaluation import PROTOCOLS
+
+    protocol = PROTOCOLS[report["protocol"]["name"]]
+    typer.echo(f"{report['dataset']} under {protocol.name} ({protocol.title})")
+    typer.echo(f"  source: {protocol.source}")
+    counts = ", ".join(f"{k} {v}" for k, v in report["counts"].items())
+    typer.echo(f"  counts: {counts}")
+    metrics = report["metrics"]
+    sided = {k: v for k, v in metrics.items() if isinstance(v, dict) and set(v) <= {"right", "left", "all"}}
+    if sided:
+        typer.echo(f"  {'metric':<22} {'right':>9} {'left':>9} {'all':>9}")
+        for name, value in sided.items():
+            typer.echo(f"  {name:<22} " + " ".join(f"{value.get(k):>9.3f}" if value.get(k) is not None else f"{'-':>9}"
+                                                  for k in ("right", "left", "all")))
+    for name, value in metrics.items():
+        if name in sided:
+            continue
+        if isinstance(value, dict):
+            shown = ", ".join(f"{k} {v:.4g}" for k, v in value.items() if isinstance(v, float) and "kpAvg" in k)
+            if shown:
+                typer.echo(f"  {name:<22} {shown}")
+        elif value is not None and isinstance(value, float):
+            typer.echo(f"  {name:<22} {value:9.3f}")
+    if protocol.reproduces:
+        typer.echo("  reproduces: " + "; ".join(protocol.reproduces))
+    for group, part in report.get("by", {}).items():
+        shown = ", ".join(f"{label} {_value(part['metrics'], key):.2f}" for label, key in protocol.headline
+                          if _value(part["metrics"], key) is not None)
+        typer.echo(f"  {group}: {shown or 'nothing scored'}")
+
+
+def _print_protocols(report: dict) -> None:
+    from handdata.evaluation import PROTOCOLS
+
+    typer.echo(f"{report['dataset']}: every protocol that applies, one line each (why papers disagree)")
+    for name, part in report["protocols"].items():
+        protocol = PROTOCOLS[name]
+        shown = "  ".join(f"{label} {_value(part['metrics'], key):.3f}" for label, key in protocol.headline
+                          if _value(part["metrics"], key) is not None)
+        typer.echo(f"  {name:<14} {shown or '-'}")
+    for name, why in report["not_applicable"].items():
+        typer.echo(f"  {name:<14} not applicable: {why}")
+
+
+@app.command("submit")
+@_handles_errors
+def submit_command(
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands or arctic.")] = None,
+    dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
+    predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
+    offset: Annotated[bool, typer.Option("--offset", help="egoexo4d: wrist-relative joints, for evaluate.py "
+                                         "--offset (default: absolute joints).")] = False,
+    check_file: Annotated[Optional[Path], typer.Option("--check", help="Check this submission file instead "
+                                                       "(with DATASET: that it covers every scored hand).")] = None,
+) -> None:
+    """Write a benchmark's submission file, or check one before upload."""
+    from handdata.evaluation.submit import check, submit
+
+    if check_file is not None:
+        known = {"egoexo4d", "assemblyhands", "arctic"}
+        if benchmark is not None and benchmark not in known and dataset is None:
+            benchmark, dataset = None, Path(benchmark)  # handdata submit --check FILE DATASET
+        result = check(check_file, benchmark, dataset, offset if offset else None)
+        for fact in result.facts:
+            typer.echo(f"  {fact}")
+        for problem in result.problems[:20]:
+            typer.echo(f"problem: {problem}", err=True)
+        typer.echo(f"{check_file}: {result.benchmark} submission " + ("ok" if result.ok else
+                                                                       f"{len(result.problems)} problem(s)"))
+        if not result.ok:
+            raise typer.Exit(1)
+        return
+    if benchmark is None or dataset is None or predictions is None or out is None:
+        raise HanddataError(None, None, "usage: handdata submit BENCHMARK DATASET PREDICTIONS --out FILE, or "
+                                        "handdata submit --check FILE [BENCHMARK] [DATASET]")
+    summary = submit(benchmark, dataset, predictions, out, offset=offset)
+    typer.echo(f"{summary.hands} hands in {summary.frames} frames: {summary.out}")
+    for note in summary.notes:
+        typer.echo(f"  {note}")
+
+
+@app.command("overlap", context_settings={"ignore_unknown_options": True})
+@_handles_errors
+def overlap_command(
+    items: Annotated[List[str], typer.Argument(help="TRAIN... --against EVAL...: handdata dataset folders.",
+                                               metavar="DATASET... --against DATASET...")],
+    out: Annotated[Path, typer.Option("--out", help="Parquet file of the shared sample ids.")] = Path("overlap.parquet"),
+    max_hamming: Annotated[int, typer.Option("--max-hamming", min=0, max=4, help="Perceptual-hash distance (bits) "
+                                             "of a re-encoded copy.")] = 4,
+    workers: Workers = None,
+    executor: Executor = RUN_OPTIONS["executor"][1],
+    ray_address: RayAddress = None,
+) -> None:
+    """Frames training datasets share with evaluation datasets: same source frame, same bytes, same picture."""
+    from handdata.evaluation.overlap import overlap
+
+    if items.count("--against") != 1:
+        raise HanddataError(None, None, "usage: handdata overlap TRAIN... --against EVAL... (one --against)")
+    split = items.index("--against")
+    train, evaluation = items[:split], items[split + 1:]
+    unknown = [x for x in items if x.startswith("--") and x != "--against"]
+    if unknown:
+        raise HanddataError(None, None, f"unknown option {unknown[0]}")
+    run = RunOptions(workers=workers, executor=executor, ray_address=ray_address)
+    report = overlap(train, evaluation, out=out, max_hamming=max_hamming, run=run)
+    typer.echo(f"  {'train':<28} {'eval':<28} {'rows':>13} {'same frame':>10} {'bytes':>6} {'picture':>7} "
+               f"{'eval shared':>11}")
+    for pair in report.pairs:
+        rows = f"{pair.train_rows}/{pair.eval_rows}"
+        share = f"{pair.eval_rows_shared} ({100 * pair.eval_rows_shared / max(pair.eval_rows, 1):.1f}%)"
+        typer.echo(f"  {_short(pair.train):<28} {_short(pair.eval):<28} {rows:>13} {pair.counts['identity']:>10} "
+                   f"{pair.counts['bytes']:>6} {pair.counts['perceptual']:>7} {share:>11}")
+    typer.echo(f"shared ids: {report.out}" if report.overlaps else "no shared frames")
+    if report.overlaps:
+        raise typer.Exit(1)
+
+
+def _short(path: str, width: int = 28) -> str:
+    return path if len(path) <= width else "..." + path[-(width - 3):]
+
+
+@app.command("export-images")
+@_handles_errors
+def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+                          directory: Annotated[Path, typer.Argument(help="Where to write the images.")]) -> None:
+    """Write the images as files named by sample_id, with image_list.txt (a detector's input)."""
+    from handdata.tools.export import export_images
+
+    summary = export_images(dataset, directory)
+    typer.echo(f"{summary.images} images ({summary.bytes / 1e6:.1f} MB) in {directory}; list: "
+               f"{directory / 'image_list.txt'}, ids: {directory / 'sample_ids.tsv'}")
+
+
+# ---------------------------------------------------------------------------------------- inspect, check
+
+
+@app.command("info")
+@_handles_errors
+def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+                 as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False) -> None:
+    """Summarize a dataset: source, rows, shards, counts, layers, errors."""
+    from handdata.quality.validate import info
+
+    summary = info(dataset)
+    if as_json:
+        typer.echo(json.dumps(summary, indent=1))
+        return
+    source = summary["source"]
+    options = ", ".join(f"{k}={v}" for k, v in source.get("options", {}).items() if v is not None)
+    typer.echo(f"{summary['dataset']}: {source['dataset']} ({options}), images {source['images']}")
+    typer.echo(f"  {summary['rows']} frames in {summary['shards']} shards, {summary['bytes'] / 1e6:.1f} MB, "
+               f"schema v{summary['schema_version']}, handdata {summary['handdata_version']}")
+    counts = summary["counts"]
+    for side in ("right", "left"):
+        c = counts[side]
+        typer.echo(f"  {side}: {c['valid']} valid, {c['with_3d']} with 3D, {c['with_mask']} with mask")
+    if counts.get("skipped"):
+        typer.echo("  skipped: " + ", ".join(f"{k} {v}" for k, v in counts["skipped"].items()))
+    if summary["source"].get("dataset") == "epichands":
+        from handdata.quality.epichands_testset import filter_counts
+
+        _print_filter(filter_counts(read_manifest_for_info(dataset)))
+    for name, layer in summary["layers"].items():
+        counts = layer.get("counts", {})
+        shown = ", ".join(f"{k} {v}" for k, v in counts.items() if not isinstance(v, list))
+        typer.echo(f"  layer {name} ({layer.get('stage')}): {shown}")
+    typer.echo(f"  layers: {', '.join(summary['layers']) or 'none'}; errors recorded: {summary['errors']}")
+
+
+@app.command("validate")
+@_handles_errors
+def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+                     workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
+                     ray_address: RayAddress = None) -> None:
+    """Check shards against the manifest and the schema; decode every image."""
+    from handdata.quality.validate import validate
+
+    report = validate(dataset, RunOptions(workers=workers, executor=executor, ray_address=ray_address))
+    for problem in report.problems:
+        typer.echo(problem, err=True)
+    status = "ok" if report.ok else f"{len(report.problems)} problem(s)"
+    typer.echo(f"{dataset}: {report.rows} rows, {report.images} images decoded, {report.shards} shards: {status}")
+    if not report.ok:
+        raise typer.Exit(2)
+
+
+@app.command("demo")
+@_handles_errors
+def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write the demo.")] = Path("demo"),
+                 workers: Workers = None) -> None:
+    """Every source on sample data: convert, label, EpicHands and its audit, eval, loader, validate."""
+    from handdata.tools.demo import run_demo
+
+    result = run_demo(directory, workers=workers, progress=False)
+    typer.echo(f"{'dataset':<18} {'frames':>7} {'hands':>6} {'with 3D':>8} {'with mask':>10} {'with grasp':>11} "
+               f"{'MB':>7} {'seconds':>8}  validate")
+    for line in result.lines:
+        typer.echo(f"{line.name:<18} {line.frames:>7} {line.hands:>6} {line.with_3d:>8} {line.with_mask:>10} "
+                   f"{line.with_grasp:>11} {line.megabytes:>7.1f} {line.seconds:>8.1f}  "
+                   f"{'ok' if line.valid else '; '.join(line.problems[:2])}")
+    typer.echo("baseline (the mean training hand at the GT wrist), handdata eval --protocol all:")
+    for name, report in result.evaluations.items():
+        own, wildhands = report["protocols"]["handdata"], report["protocols"].get("wildhands")
+        metrics = own["metrics"]
+        shown = [f"{key} {metrics[key]['all']:.1f}" for key in ("mpjpe_mm", "pa_mpjpe_mm", "l2_crop224_px")
+                 if key in metrics and metrics[key]["all"] is not None]
+        if wildhands is not None and wildhands["metrics"].get("pix_err/h") is not None:
+            shown.append(f"wildhands pix_err {wildhands['metrics']['pix_err/h']:.2f}")
+        counts = own["counts"]
+        scored = counts["hands_predicted"] if name.endswith("unflagged") else counts["hands"]
+        typer.echo(f"  {name:<20} {', '.join(shown)} ({scored} hands) -> "
+                   f"{directory / 'eval' / (name + '_mean_hand.json')}")
+    typer.echo(f"torch loader: {result.loader}")
+    typer.echo(f"EpicHands audit report: {result.audit_report}")
+    typer.echo(f"previews: {directory / 'previews'}; raw sample trees: {directory / 'raw'}; "
+               f"{result.seconds:.0f} s in all")
+    typer.echo(f"next: handdata info {directory / 'arctic_p2'}; notebooks/explore_shards.ipynb")
+    if not result.ok:
+        raise typer.Exit(2)
+
+
+def read_manifest_for_info(dataset: Path) -> dict:
+    from handdata.dataset.shards import read_manifest
+
+    return read_manifest(dataset)
+
+
+def main() -> None:
+    app(prog_name="handdata")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,388 @@
+"""`handdata.open`: a dataset folder as a map-style dataset of frames (numpy) and as column scans.
+
+Random access goes through a row-group index built from the manifest: `ds[i]` reads the label columns of the
+row group that holds row i (only the columns asked for, from a kept-open file; row groups stay in a cache
+bounded in bytes), and slices the row's image bytes straight out of the memory-mapped file (`handdata.dataset.pages`:
+the bytes are stored verbatim), so a random row costs about what reading a loose JPEG does. A row comes back
+with fixed-size lists as numpy arrays ((21, 2) float32 joints, (21,) bool validity, ...), nulls as None, `meta`
+as a dict, and the image as an RGB uint8 array (H, W, 3), or with `decode=False` as `{"bytes", "path"}`. Label layers (`layers=[...]`) are files aligned row for row and row
+group for row group with the frame shards; they are read in step, never joined on strings.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import logging
+import mmap
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from handdata.io.errors import HanddataError
+from handdata.io.media import decode
+from handdata.dataset.pages import image_column_index, image_offsets
+from handdata.io.paths import read_under
+from handdata.core.schema import fixed_list_to_numpy, frame_schema
+from handdata.dataset.shards import LABELS_DIR, read_manifest
+
+log = logging.getLogger(__name__)
+
+GROUP_CACHE_BYTES = 256 << 20  # label columns of row groups kept in memory (per process), image bytes excluded
+OPEN_FILES = 64
+
+
+def open_dataset(path: str | Path, layers: Sequence[str] | None = None, decode: bool = True) -> "Dataset":
+    """Open a handdata dataset folder (see `Dataset`)."""
+    return Dataset(path, layers=layers, decode=decode)
+
+
+class Dataset:
+    """A handdata dataset folder: `len(ds)`, `ds[i]`, `select`, `filter`, `iter_batches`, `to_table`,
+    `to_pandas`, `validate`, `info`. Views made by `select` and `filter` share the folder; nothing is copied."""
+
+    def __init__(self, path: str | Path, layers: Sequence[str] | None = None, decode: bool = True,
+                 columns: Sequence[str] | None = None, rows: np.ndarray | None = None):
+        self.path = Path(path)
+        self.manifest = read_manifest(self.path)
+        _check_version(self.path, self.manifest)
+        self.layers = tuple(layers or ())
+        for layer in self.layers:
+            if layer not in self.manifest.get("layers", {}):
+                known = ", ".join(self.manifest.get("layers", {})) or "none"
+                raise HanddataError(self.path, None, f"no label layer {layer!r} (layers: {known})")
+            _check_layer_version(self.path, layer, self.manifest["layers"][layer])
+        self.decode = decode
+        self._columns = list(columns) if columns is not None else None
+        self._rows = rows
+        self._index: tuple[np.ndarray, list[tuple[int, int]]] | None = None
+        self._files: OrderedDict = OrderedDict()
+        self._groups: OrderedDict = OrderedDict()
+        self._group_bytes = 0
+        self._root = Path(self.manifest.get("source", {}).get("root", "."))
+
+    # ------------------------------------------------------------------------------------------ the shape
+
+    @property
+    def shards(self) -> list[dict]:
+        return self.manifest["shards"]
+
+    @property
+    def column_names(self) -> list[str]:
+        names = self._columns if self._columns is not None else frame_schema().names
+        return names + [c for c in self._layer_columns() if self._columns is None or c in self._columns]
+
+    def __len__(self) -> int:
+        return len(self._rows) if self._rows is not None else sum(s["rows"] for s in self.shards)
+
+    def __repr__(self) -> str:
+        layers = f", layers={list(self.layers)}" if self.layers else ""
+        return f"Dataset({str(self.path)!r}, {len(self)} rows{layers})"
+
+    def __getstate__(self) -> dict:  # picklable for DataLoader workers: handles and caches stay behind
+        state = dict(self.__dict__)
+        state["_files"], state["_groups"], state["_group_bytes"] = OrderedDict(), OrderedDict(), 0
+        return state
+
+    def __iter__(self) -> Iterator[dict]:
+        for i in range(len(self)):
+            yield self[i]
+
+    # ------------------------------------------------------------------------------------ random access
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self.get(i)
+
+    def get(self, i: int, decode: bool | None = None) -> dict[str, Any]:
+        """Row i as a dict of numpy arrays and Python values; `decode` overrides the dataset's setting."""
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"row {i} of a dataset of {n} rows")
+        row = int(self._rows[i % n]) if self._rows is not None else i % n
+        starts, groups = self._row_groups()
+        g = bisect.bisect_right(starts, row) - 1
+        group = self._group(g, groups[g])
+        return group.row(row - int(starts[g]), self.decode if decode is None else decode, self)
+
+    def _row_groups(self) -> tuple[np.ndarray, list[tuple[int, int]]]:
+        """(first row of each row group over the whole dataset, (shard, row group) of each)."""
+        if self._index is None:
+            starts, groups, offset = [], [], 0
+            for s, shard in enumerate(self.shards):
+                sizes = shard.get("row_groups")
+                if sizes is None:  # written before the manifest listed them: read the footer
+                    metadata = self._file(s).metadata
+                    sizes = [metadata.row_group(k).num_rows for k in range(metadata.num_row_groups)]
+                for k, size in enumerate(sizes):
+                    starts.append(offset)
+                    groups.append((s, k))
+                    offset += size
+            self._index = (np.array(starts, dtype=np.int64), groups)
+        return self._index
+
+    def _file(self, shard: int, layer: str | None = None) -> pq.ParquetFile:
+        return self._open(shard, layer).parquet
+
+    def _open(self, shard: int, layer: str | None = None) -> "_ShardFile":
+        key = (shard, layer)
+        if key in self._files:
+            self._files.move_to_end(key)
+            return self._files[key]
+        handle = _ShardFile(self._shard_path(shard, layer))
+        self._files[key] = handle
+        if len(self._files) > OPEN_FILES:
+            self._files.popitem(last=False)[1].close()
+        return handle
+
+    def _shard_path(self, shard: int, layer: str | None = None) -> Path:
+        rel = self.shards[shard]["path"]
+        if layer is None:
+            return self.path / rel
+        return self.path / LABELS_DIR / layer / Path(rel).name
+
+    def _group(self, g: int, where: tuple[int, int]) -> "_Group":
+        if g in self._groups:
+            self._groups.move_to_end(g)
+            return self._groups[g]
+        shard, k = where
+        wanted = self._columns if self._columns is not None else self.column_names
+        images = self._open(shard).image_offsets(k) if "image" in wanted else None
+        # with the images' places known, the row group is read without its image bytes (image.path only)
+        columns = [("image.path" if c == "image" else c) for c in wanted] if images is not None else list(wanted)
+        group = _Group(self._read_group(shard, k, columns), self._open(shard), images, list(wanted))
+        self._groups[g] = group
+        self._group_bytes += group.nbytes
+        while self._group_bytes > GROUP_CACHE_BYTES and len(self._groups) > 1:
+            self._group_bytes -= self._groups.popitem(last=False)[1].nbytes
+        return group
+
+    def _read_group(self, shard: int, k: int, columns: list[str] | None = None) -> pa.Table:
+        """One row group of the frame shard and of each layer, side by side (the layer's sample_id checked)."""
+        wanted = columns if columns is not None else self._columns
+        frame_columns = None if wanted is None else [c for c in wanted if c in frame_schema().names or c == "image.path"]
+        if wanted is not None and self.layers and "sample_id" not in frame_columns:
+            frame_columns = frame_columns + ["sample_id"]
+        table = self._file(shard).read_row_group(k, columns=frame_columns)
+        if frame_columns is not None and "image.path" in frame_columns:
+            table = table.rename_columns(["image" if c == "image.path" else c for c in table.column_names])
+        for layer in self.layers:
+            part = self._file(shard, layer).read_row_group(k)
+            if part.num_rows != table.num_rows or not part.column("sample_id").equals(table.column("sample_id")):
+                raise HanddataError(self._shard_path(shard, layer), f"row group {k}",
+                                    "label layer is out of step with its frame shard (re-run the label stage)")
+            for name in part.column_names:
+                if name != "sample_id" and (wanted is None or name in wanted):
+                    table = table.append_column(part.schema.field(name), part.column(name))
+        if wanted is not None:
+            table = table.select([("image" if c == "image.path" else c) for c in wanted
+                                  if ("image" if c == "image.path" else c) in table.column_names])
+        return table
+
+    def _layer_columns(self) -> list[str]:
+        from handdata.core.schema import load
+
+        names = []
+        for layer in self.layers:
+            kind = self.manifest["layers"][layer].get("schema", "labels")
+            names += [n for n in load(kind).names if n != "sample_id"]
+        return names
+
+    def image_bytes(self, value: dict) -> bytes:
+        """The encoded bytes of a row's `image` value: stored, or (reference mode) read from the source root the
+        manifest names, under a path that must stay inside it."""
+        if value["bytes"] is not None:
+            return value["bytes"]
+        return read_under(self._root, value["path"], self.path / "manifest.json")
+
+    def image(self, value: dict, reduce: int = 1) -> np.ndarray:
+        """Decode a row's `image` value ({"bytes", "path"}) to RGB uint8 (H, W, 3), at 1/reduce of the size
+        (JPEG DCT scaling)."""
+        pixels = decode(self.image_bytes(value), reduce=reduce)
+        if pixels is None:
+            raise HanddataError(value["path"], None, "image does not decode")
+        return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB)
+
+    # ------------------------------------------------------------------------------------------- views
+
+    def select(self, columns: Sequence[str]) -> "Dataset":
+        """A view reading only `columns` (frame and layer columns)."""
+        known = set(frame_schema().names) | set(self._layer_columns())
+        unknown = [c for c in columns if c not in known]
+        if unknown:
+            raise HanddataError(self.path, None, f"no column {', '.join(unknown)} (columns: {', '.join(sorted(known))})")
+        return Dataset(self.path, self.layers, self.decode, columns, self._rows)
+
+    def filter(self, condition: pc.Expression | np.ndarray) -> "Dataset":
+        """A view of the rows where `condition` holds: a pyarrow expression over the columns (e.g.
+        `pc.field("right_valid") & (pc.field("frame") > 100)`), or a boolean mask of len(self)."""
+        if isinstance(condition, np.ndarray):
+            if condition.dtype != bool or condition.shape != (len(self),):
+                raise ValueError(f"a mask must be bool of shape ({len(self)},), got {condition.dtype} {condition.shape}")
+            rows = (self._rows if self._rows is not None else np.arange(len(self), dtype=np.int64))[condition]
+        else:
+            columns = [c for c in self.column_names if c != "image"]
+            matches = [table.filter(condition).column("__row").to_numpy() for table in self._iter_tables(columns)]
+            rows = np.concatenate(matches) if matches else np.zeros(0, np.int64)
+        return Dataset(self.path, self.layers, self.decode, self._columns, rows)
+
+    # ----------------------------------------------------------------------------------------- scans
+
+    def iter_batches(self, columns: Sequence[str] | None = None) -> Iterator[pa.RecordBatch]:
+        """The rows in order, one row group at a time, as record batches (bounded memory)."""
+        columns = list(columns) if columns is not None else self._columns
+        for table in self._iter_tables(columns, with_row=False):
+            yield from table.to_batches()
+
+    def _iter_tables(self, columns: list[str] | None, with_row: bool = True) -> Iterator[pa.Table]:
+        """Each row group with the rows of this view (in order), with their dataset row numbers as `__row`."""
+        starts, groups = self._row_groups()
+        ends = np.append(starts[1:], sum(s["rows"] for s in self.shards))
+        for g, (shard, k) in enumerate(groups):
+            first = int(starts[g])
+            if self._rows is not None:  # views keep dataset order (filter makes them so)
+                lo, hi = np.searchsorted(self._rows, [first, ends[g]])
+                if lo == hi:
+                    continue
+            table = self._read_group(shard, k, columns)
+            rows = np.arange(first, first + table.num_rows, dtype=np.int64)
+            if self._rows is not None:
+                picked = self._rows[lo:hi] - first
+                table, rows = table.take(pa.array(picked)), rows[picked]
+            yield table.append_column("__row", pa.array(rows)) if with_row else table
+
+    def to_table(self, columns: Sequence[str] | None = None) -> pa.Table:
+        """The rows (of this view) as one Arrow table; `columns` to leave the image bytes out."""
+        tables = list(self._iter_tables(list(columns) if columns is not None else self._columns, with_row=False))
+        return pa.concat_tables(tables) if tables else frame_schema().arrow.empty_table()
+
+    def to_pandas(self, columns: Sequence[str] | None = None) -> pd.DataFrame:
+        """A DataFrame of the rows; fixed-size lists come out as numpy arrays of their shape."""
+        table = self.to_table(columns)
+        frame = {}
+        for name in table.column_names:
+            column = table.column(name)
+            if pa.types.is_fixed_size_list(column.type):
+                values = fixed_list_to_numpy(column)
+                valid = column.is_valid().to_numpy(zero_copy_only=False)
+                frame[name] = [v if ok else None for v, ok in zip(values, valid)]
+            else:
+                frame[name] = column.to_pandas()
+        return pd.DataFrame(frame)
+
+    def validate(self, workers: int | None = None):
+        from handdata.quality.validate import validate
+
+        return validate(self.path, workers=workers)
+
+    def info(self) -> dict:
+        from handdata.quality.validate import info
+
+        return info(self.path)
+
+
+class _ShardFile:
+    """An open shard: its Parquet reader, a read-only memory map, and the images' places per row group."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        try:
+            self.parquet = pq.ParquetFile(path, memory_map=True, pre_buffer=False)
+            with open(path, "rb") as f:
+                self.map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError, pa.ArrowException) as exc:
+            raise HanddataError(path, None, f"unreadable shard ({exc})") from None
+        self._column = image_column_index(self.parquet.metadata)
+        self._offsets: dict[int, np.ndarray | None] = {}
+
+    def image_offsets(self, k: int) -> np.ndarray | None:
+        if k not in self._offsets:
+            found = None
+            if self._column is not None:
+                found = image_offsets(memoryview(self.map), self.parquet.metadata.row_group(k), self._column)
+            if found is None:
+                log.debug("%s row group %d: image places unknown, reading the column", self.path, k)
+            self._offsets[k] = found
+        return self._offsets[k]
+
+    def image_bytes(self, offset: int, length: int) -> memoryview:
+        return memoryview(self.map)[offset : offset + length]
+
+    def close(self) -> None:
+        try:
+            self.map.close()
+        except BufferError:  # a row's image still points into the map: the map closes when it is collected
+            pass
+
+
+class _Group:
+    """One row group, read (without image bytes when their places are known), columns converted once."""
+
+    def __init__(self, table: pa.Table, shard: _ShardFile, images: np.ndarray | None, names: list[str]):
+        self.table, self.shard, self.images, self.names = table, shard, images, names
+        self.nbytes = table.nbytes
+        self._converted: dict[str, Any] = {}
+        self._paths: list[str] | None = None
+
+    def column(self, name: str) -> Any:
+        if name not in self._converted:
+            column = self.table.column(name).combine_chunks()
+            if pa.types.is_fixed_size_list(column.type):
+                values = fixed_list_to_numpy(column)
+                valid = column.is_valid().to_numpy(zero_copy_only=False)
+                self._converted[name] = (values, valid)
+            elif name == "image":
+                self._converted[name] = column
+            else:
+                self._converted[name] = column.to_pylist()
+        return self._converted[name]
+
+    def image(self, k: int) -> dict:
+        value = self.column("image")[k].as_py()
+        if self.images is None:
+            return value
+        offset, length = self.images[k]  # the bytes, straight from the memory-mapped file
+        return {"bytes": bytes(self.shard.image_bytes(int(offset), int(length))), "path": value["path"]}
+
+    def row(self, k: int, decode_image: bool, dataset: Dataset) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name in self.names:
+            if name == "image":
+                image = self.image(k)
+                out[name] = dataset.image(image) if decode_image else image
+                continue
+            value = self.column(name)
+            if isinstance(value, tuple):
+                values, valid = value
+                out[name] = values[k] if valid[k] else None
+            elif name == "meta":
+                out[name] = json.loads(value[k]) if value[k] is not None else None
+            elif name == "distortion":
+                out[name] = None if value[k] is None else np.asarray(value[k], dtype=np.float32)
+            else:
+                out[name] = value[k]
+        return out
+
+
+def _check_layer_version(path: Path, name: str, entry: dict) -> None:
+    from handdata.core.schema import load
+
+    schema = load(entry.get("schema", "labels"))
+    if entry.get("schema_version") != schema.version:
+        raise HanddataError(path / "manifest.json", f"layer {name}", f"written with {schema.name} schema version "
+                            f"{entry.get('schema_version')}; this handdata reads version {schema.version} (run the "
+                            "label stage again)")
+
+
+def _check_version(path: Path, manifest: dict) -> None:
+    supported = frame_schema().version
+    version = manifest.get("schema_version")
+    if version != supported:
+        raise HanddataError(path / "manifest.json", None, f"written with schema version {version}; this handdata "
+                            f"reads version {supported} (convert again, or use the handdata that wrote it)")

@@ -1,0 +1,236 @@
+"""Shard files and the manifest: the Parquet writer, atomic placement, checksums, and reading back.
+
+On disk (DESIGN.md §4): OUT/shards/<unit-id>-NNNNN.parquet, OUT/manifest.json. A shard is written under
+OUT/_work/tmp/ and renamed into OUT/shards/ once complete, so a killed run leaves no half file visible.
+Parquet settings follow Hugging Face's writer: image bytes uncompressed, plain-encoded and without statistics;
+other columns zstd; row groups sized in bytes; files capped in bytes; the schema's `huggingface` metadata kept.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Iterator
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from handdata.io.errors import HanddataError
+from handdata.core.schema import TableSchema
+
+ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
+FILE_BYTES = 1 << 30  # start a new file once a shard holds this many bytes
+MANIFEST = "manifest.json"
+SHARDS_DIR = "shards"
+LABELS_DIR = "labels"
+WORK_DIR = "_work"
+FORMAT = "handdata"
+UNIQUE_STRINGS = frozenset({"sample_id", "meta"})  # one value per row: a dictionary would only cost
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """A manifest `shards` entry; `path` is relative to the dataset folder."""
+
+    path: str
+    rows: int
+    bytes: int
+    sha256: str
+    unit: str
+    row_groups: list[int] = field(default_factory=list)  # rows of each row group, in order: the random-access index
+
+
+class _HashingFile:
+    """A write-only file object that hashes what passes through it (no second read for the checksum).
+
+    No fsync: the rename into place is what protects a killed run; damage from a power loss shows as a sha256
+    mismatch in `handdata validate`."""
+
+    def __init__(self, path: Path):
+        self._file = open(path, "wb")
+        self._sha = hashlib.sha256()
+        self.size = 0
+        self.closed = False
+
+    def write(self, data) -> int:
+        self._sha.update(data)
+        self.size += len(data)
+        return self._file.write(data)
+
+    def tell(self) -> int:
+        return self.size
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        if not self.closed:
+            self._file.close()
+            self.closed = True
+
+    @property
+    def hexdigest(self) -> str:
+        return self._sha.hexdigest()
+
+
+@cache
+def _leaf_paths(schema: pa.Schema) -> tuple[str, ...]:
+    """Parquet leaf column paths of an Arrow schema (e.g. 'image.bytes', 'right_bbox.list.element')."""
+    sink = pa.BufferOutputStream()
+    pq.ParquetWriter(sink, schema).close()
+    parquet_schema = pq.ParquetFile(pa.BufferReader(sink.getvalue())).schema
+    return tuple(parquet_schema.column(i).path for i in range(len(parquet_schema)))
+
+
+def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",)) -> dict:
+    """ParquetWriter keyword arguments: embedded media raw (no compression, statistics or dictionary), every
+    other column zstd; dictionaries only for top-level strings that repeat (dataset, sequence, camera ...),
+    statistics only for top-level scalars (the ones a reader can filter on)."""
+    leaves = _leaf_paths(schema)
+    top = {p: schema.field(p.split(".")[0]) for p in leaves}
+    is_bytes = [p.split(".")[0] in image_columns and p.endswith(".bytes") for p in leaves]
+    scalars = [p for p in leaves if "." not in p]
+    repeating = [p for p in scalars if pa.types.is_string(top[p].type) and p not in UNIQUE_STRINGS]
+    return {
+        "compression": {p: ("NONE" if b else "ZSTD") for p, b in zip(leaves, is_bytes)},
+        "use_dictionary": repeating,
+        "write_statistics": [p for p in scalars if not pa.types.is_binary(top[p].type)],
+        "column_encoding": {p: "PLAIN" for p, b in zip(leaves, is_bytes) if b},
+        "write_page_index": True,
+        "data_page_version": "1.0",  # handdata.dataset.pages reads the image places from v1 page headers
+    }
+
+
+class ShardWriter:
+    """Writes one unit's batches into files `<unit>-NNNNN.parquet`, placed in `dest` only when complete."""
+
+    def __init__(self, tmp_dir: Path, unit: str, schema: TableSchema, dest: str = SHARDS_DIR,
+                 row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES):
+        """Files are written in `tmp_dir` (a local folder); their records name them `dest/<file>`."""
+        self.unit, self.schema, self.dest = unit, schema, dest
+        self.row_group_bytes, self.file_bytes = row_group_bytes, file_bytes
+        self.tmp_dir = Path(tmp_dir)
+        self.tmp_dir.mkdir(parents=True, exist_ok=True)
+        self._options = writer_options(schema.arrow)
+        self._pending: list[pa.RecordBatch] = []
+        self._pending_bytes = 0
+        self._writer: pq.ParquetWriter | None = None
+        self._file: _HashingFile | None = None
+        self._file_rows = 0
+        self._group_rows: list[int] = []
+        self._tmp_paths: list[Path] = []
+        self.shards: list[ShardInfo] = []
+
+    def write(self, batch: pa.RecordBatch) -> None:
+        if batch.num_rows == 0:
+            return
+        self._pending.append(batch)
+        self._pending_bytes += batch.nbytes
+        if self._pending_bytes >= self.row_group_bytes:
+            self._flush_row_groups(final=False)
+
+    def _flush_row_groups(self, final: bool) -> None:
+        """Write the pending rows as row groups of about `row_group_bytes` (a large batch is sliced); keep a
+        short remainder pending unless `final`."""
+        if not self._pending:
+            return
+        table = pa.Table.from_batches(self._pending, schema=self.schema.arrow)
+        rows_per_group = max(1, table.num_rows * self.row_group_bytes // max(table.nbytes, 1))
+        start = 0
+        while table.num_rows - start >= rows_per_group or (final and start < table.num_rows):
+            chunk = table.slice(start, rows_per_group)
+            self._write_row_group(chunk)
+            start += chunk.num_rows
+        rest = table.slice(start)
+        self._pending = rest.to_batches() if rest.num_rows else []
+        self._pending_bytes = table.nbytes * rest.num_rows // max(table.num_rows, 1)
+
+    def _write_row_group(self, table: pa.Table) -> None:
+        if self._writer is None:
+            name = f"{self.unit}-{len(self.shards):05d}.parquet"
+            tmp = self.tmp_dir / name
+            self._tmp_paths.append(tmp)
+            self._file = _HashingFile(tmp)
+            self._writer = pq.ParquetWriter(self._file, self.schema.arrow, **self._options)
+        self._writer.write_table(table, row_group_size=table.num_rows)
+        self._file_rows += table.num_rows
+        self._group_rows.append(table.num_rows)
+        if self._file.size >= self.file_bytes:
+            self._finish_file()
+
+    def _finish_file(self) -> None:
+        self._writer.close()
+        self._file.close()
+        tmp = self._tmp_paths[-1]
+        rel = f"{self.dest}/{tmp.name}"
+        self.shards.append(ShardInfo(rel, self._file_rows, self._file.size, self._file.hexdigest, self.unit,
+                                     list(self._group_rows)))
+        self._writer, self._file, self._file_rows, self._group_rows = None, None, 0, []
+
+    def close(self) -> list[ShardInfo]:
+        """Flush and finish every file in tmp_dir; `place_shards` (by the process holding the lock) puts them in
+        place."""
+        self._flush_row_groups(final=True)
+        if self._writer is not None:
+            self._finish_file()
+        return self.shards
+
+    def abort(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._file.close()
+        for tmp in self._tmp_paths:
+            tmp.unlink(missing_ok=True)
+
+
+def place_shards(store, shards: list[ShardInfo]) -> None:
+    """Put a unit's finished files from the store's tmp_dir into place (handdata.dataset.store: atomic either way)."""
+    for folder in sorted({str(Path(s.path).parent) for s in shards}):
+        store.makedirs(folder)
+    for shard in shards:
+        store.put(store.tmp_dir / Path(shard.path).name, shard.path)
+
+
+# ------------------------------------------------------------------------------------------------ manifest
+
+
+def read_manifest(dataset: str | Path) -> dict:
+    """The manifest of a dataset folder; HanddataError when it is missing or not a handdata manifest."""
+    path = Path(dataset) / MANIFEST
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        hint = " (the conversion has not finished: re-run it to resume)" if (Path(dataset) / WORK_DIR).exists() else ""
+        raise HanddataError(path, None, f"no manifest: not a handdata dataset{hint}") from None
+    return parse_manifest(data, path)
+
+
+def parse_manifest(data: bytes, path: str | Path) -> dict:
+    try:
+        manifest = json.loads(data)
+    except json.JSONDecodeError as exc:
+        raise HanddataError(path, None, f"malformed JSON ({exc.msg} at line {exc.lineno})") from None
+    except UnicodeDecodeError:
+        raise HanddataError(path, None, "not UTF-8 text") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise HanddataError(path, None, f"format is {found!r}, expected {FORMAT!r}")
+    return manifest
+
+
+def shard_paths(dataset: str | Path, manifest: dict | None = None) -> list[Path]:
+    manifest = manifest or read_manifest(dataset)
+    return [Path(dataset) / s["path"] for s in manifest["shards"]]
+
+
+def iter_batches(dataset: str | Path, columns: list[str] | None = None,
+                 manifest: dict | None = None) -> Iterator[pa.RecordBatch]:
+    """Every row of the dataset in manifest order, one row group at a time (bounded memory: no pre-buffering
+    of the whole file)."""
+    for path in shard_paths(dataset, manifest):
+        parquet = pq.ParquetFile(path, pre_buffer=False)
+        for i in range(parquet.num_row_groups):
+            yield from parquet.iter_batches(row_groups=[i], columns=columns, batch_size=1 << 16)

@@ -1,0 +1,251 @@
+"""Where a run's OUT lives: a local folder, or any pyarrow.fs file system (s3://, gs://, hdfs://, mock://).
+
+A run reads and writes OUT only through a Store, by paths relative to OUT ('manifest.json', 'shards/x.parquet').
+Shard files are always written to a local folder first (`tmp_dir`) and `put` into place when finished:
+- LocalStore: OUT is a folder here (a path, or a file:// URI). `tmp_dir` is OUT/_work/tmp, on the same file
+  system, so `put` is an os.replace (atomic); the lock is flock (released by the kernel when the process dies);
+- ArrowStore: OUT is a pyarrow.fs URI. `tmp_dir` is a local temporary folder; `put` uploads to `<rel>.partial` and
+  moves it into place (object stores show an object whole or not at all); JSON files likewise. The lock is an
+  object `_work/lock` naming host and pid: a lock left by a killed run on this host is taken over, one held from
+  another host is refused with how to clear it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import shutil
+import socket
+import tempfile
+from pathlib import Path, PurePosixPath
+from typing import Iterator
+
+from handdata.io.atomic import json_bytes, write_atomic
+from handdata.io.errors import HanddataError
+
+log = logging.getLogger(__name__)
+WORK_DIR = "_work"  # the same name shards.WORK_DIR holds
+
+
+def is_uri(location: str | Path) -> bool:
+    return isinstance(location, str) and "://" in location
+
+
+def local_root(location: str | Path, what: str = "dataset root") -> Path:
+    """ROOT as a local path: a path, or a file:// URI. Converters read ROOT with numpy, zipfile and OpenCV, which
+    need files: another URI is refused with what to do instead."""
+    if not is_uri(location):
+        return Path(location)
+    filesystem, path = _from_uri(str(location))
+    if type(filesystem).__name__ == "LocalFileSystem":
+        return Path(path)
+    raise HanddataError(location, None, f"the {what} must be a folder every worker can read (a local path, NFS, or "
+                                        f"the bucket mounted, e.g. with mountpoint-s3 or gcsfuse); OUT may be a URI")
+
+
+def _from_uri(uri: str):
+    import pyarrow.fs as pafs
+
+    try:
+        return pafs.FileSystem.from_uri(uri)
+    except (ValueError, OSError) as exc:  # pyarrow.lib.ArrowInvalid is a ValueError
+        raise HanddataError(uri, None, f"not a usable file system URI ({str(exc).splitlines()[0][:160]})") from None
+
+
+def open_store(location: str | Path) -> "LocalStore | ArrowStore":
+    if not is_uri(location):
+        return LocalStore(Path(location))
+    filesystem, path = _from_uri(str(location))
+    if type(filesystem).__name__ == "LocalFileSystem":
+        return LocalStore(Path(path))
+    return ArrowStore(filesystem, path, str(location))
+
+
+class LocalStore:
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.display = self.path
+        self.tmp_dir = self.path / WORK_DIR / "tmp"
+        self.scratch_dir = self.path / WORK_DIR / "scratch"
+
+    def _p(self, rel: str) -> Path:
+        return self.path / rel if rel else self.path
+
+    def kind(self, rel: str = "") -> str:
+        """'missing', 'file' or 'dir'."""
+        p = self._p(rel)
+        return "dir" if p.is_dir() else "file" if p.exists() else "missing"
+
+    def listdir(self, rel: str = "") -> list[str]:
+        try:
+            return sorted(os.listdir(self._p(rel)))
+        except (FileNotFoundError, NotADirectoryError):
+            return []
+        except PermissionError:
+            raise HanddataError(self._p(rel), None, "cannot list the folder (permission denied)") from None
+
+    def read_bytes(self, rel: str) -> bytes | None:
+        try:
+            return self._p(rel).read_bytes()
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            return None
+
+    def size(self, rel: str) -> int | None:
+        try:
+            p = self._p(rel)
+            return p.stat().st_size if p.is_file() else None
+        except OSError:
+            return None
+
+    def makedirs(self, rel: str = "") -> None:
+        self._p(rel).mkdir(parents=True, exist_ok=True)
+
+    def write_atomic(self, rel: str, data: bytes) -> None:
+        """Written to a temporary file beside it, synced, and renamed into place (handdata.io.atomic)."""
+        write_atomic(self._p(rel), data)
+
+    def write_json(self, rel: str, value: dict) -> None:
+        self.write_atomic(rel, json_bytes(value))
+
+    def put(self, local: Path, rel: str) -> None:
+        os.replace(local, self._p(rel))
+
+    def delete(self, rel: str) -> None:
+        self._p(rel).unlink(missing_ok=True)
+
+    def remove_tree(self, rel: str) -> None:
+        shutil.rmtree(self._p(rel), ignore_errors=True)
+
+    def remove_if_empty(self, rel: str = "") -> None:
+        try:
+            self._p(rel).rmdir()
+        except OSError:  # absent, or holds what is not ours
+            pass
+
+    def lock(self):
+        from handdata.dataset.outdir import OutputLock
+
+        return OutputLock(self.path)
+
+    def close(self) -> None:
+        pass
+
+
+class ArrowStore:
+    def __init__(self, filesystem, base: str, uri: str):
+        self.fs, self.base, self.display = filesystem, base.rstrip("/"), uri.rstrip("/")
+        self._tmp: Path | None = None
+
+    @property
+    def tmp_dir(self) -> Path:
+        if self._tmp is None:
+            self._tmp = Path(tempfile.mkdtemp(prefix="handdata-out-"))
+        return self._tmp / "tmp"
+
+    @property
+    def scratch_dir(self) -> Path:
+        return self.tmp_dir.parent / "scratch"
+
+    def _p(self, rel: str) -> str:
+        return str(PurePosixPath(self.base) / rel) if rel else self.base
+
+    def _info(self, rel: str):
+        import pyarrow.fs as pafs
+
+        info = self.fs.get_file_info(self._p(rel))
+        return {pafs.FileType.NotFound: "missing", pafs.FileType.Directory: "dir"}.get(info.type, "file"), info
+
+    def kind(self, rel: str = "") -> str:
+        return self._info(rel)[0]
+
+    def listdir(self, rel: str = "") -> list[str]:
+        import pyarrow.fs as pafs
+
+        if self.kind(rel) != "dir":
+            return []
+        infos = self.fs.get_file_info(pafs.FileSelector(self._p(rel), recursive=False))
+        return sorted(PurePosixPath(i.path).name for i in infos)
+
+    def read_bytes(self, rel: str) -> bytes | None:
+        if self.kind(rel) != "file":
+            return None
+        with self.fs.open_input_stream(self._p(rel)) as f:
+            return f.read()
+
+    def size(self, rel: str) -> int | None:
+        kind, info = self._info(rel)
+        return info.size if kind == "file" else None
+
+    def makedirs(self, rel: str = "") -> None:
+        self.fs.create_dir(self._p(rel), recursive=True)
+
+    def write_atomic(self, rel: str, data: bytes) -> None:
+        partial = self._p(rel) + ".partial"
+        with self.fs.open_output_stream(partial) as f:
+            f.write(data)
+        self.fs.move(partial, self._p(rel))
+
+    def write_json(self, rel: str, value: dict) -> None:
+        self.write_atomic(rel, json_bytes(value))
+
+    def put(self, local: Path, rel: str) -> None:
+        """Upload a finished local file into place (a .partial object first, then moved), then delete it here."""
+        partial = self._p(rel) + ".partial"
+        with open(local, "rb") as src, self.fs.open_output_stream(partial) as dst:
+            shutil.copyfileobj(src, dst, 8 << 20)
+        self.fs.move(partial, self._p(rel))
+        os.unlink(local)
+
+    def delete(self, rel: str) -> None:
+        if self.kind(rel) == "file":
+            self.fs.delete_file(self._p(rel))
+
+    def remove_tree(self, rel: str) -> None:
+        if self.kind(rel) == "dir":
+            self.fs.delete_dir(self._p(rel))
+
+    def remove_if_empty(self, rel: str = "") -> None:
+        if self.kind(rel) == "dir" and not self.listdir(rel):
+            self.fs.delete_dir(self._p(rel))
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        rel = f"{WORK_DIR}/lock"
+        me = {"host": socket.gethostname(), "pid": os.getpid()}
+        held = self.read_bytes(rel)
+        if held is not None:
+            try:
+                holder = json.loads(held)
+            except ValueError:
+                holder = {}
+            stale = holder.get("host") == me["host"] and not _alive(holder.get("pid"))
+            if not stale:
+                raise HanddataError(self.display, None, f"another handdata run (host {holder.get('host')}, pid "
+                                    f"{holder.get('pid')}) holds it; if none is running, delete {self._p(rel)}")
+            log.warning("%s: taking over the lock of a run that ended without releasing it (pid %s)",
+                        self.display, holder.get("pid"))
+        self.makedirs(WORK_DIR)
+        self.write_json(rel, me)
+        try:
+            yield None
+        finally:
+            self.delete(rel)
+
+    def close(self) -> None:
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp = None
+
+
+def _alive(pid) -> bool:
+    if not isinstance(pid, int):
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

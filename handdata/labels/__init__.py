@@ -1,0 +1,1 @@
+"""Pseudo-label stages (Hands23 detections, WildHands' released labels) written as label layers."""

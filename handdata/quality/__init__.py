@@ -1,0 +1,1 @@
+"""Checks of data: a dataset against its manifest (validate), EpicHands built and audited."""

@@ -1,0 +1,307 @@
+"""`handdata epichands audit`: checks of every hand's 2D keypoints, with a reason code each, and a visual report.
+
+Per hand and joint (only joints marked valid are judged; a hand's size is its valid joints' box diagonal):
+  outside_image    a joint outside the image                                   value: px outside
+  outside_mask     a joint farther from its hand's mask than 10% of the size   value: px from the mask
+  in_other_mask    a joint inside the other hand's mask, outside its own (a side swap)   value: px from its own
+  duplicate_joint  two joints closer than 1% of the size (at least 1 px)       value: px apart
+  collapsed_hand   the valid joints span less than 8 px                        value: span px (hand level)
+  bone_length      a bone longer than 2.5x what the hand's own scale predicts from a typical hand's proportions
+                   (foreshortening only shortens bones in 2D, so only long ones are flagged)   value: the ratio
+  finger_order     a finger doubling back: two consecutive bones pointing in opposite directions (cosine below
+                   -0.8), as when two joints of a finger are swapped                 value: the cosine
+  too_few_visible  fewer valid joints than --min-visible (default 4, the build's: WildHands' loader keeps sum > 3;
+                   a set built with a lower minimum shows its extra hands here)   value: valid joints (hand level)
+Writes DIR/flags.parquet (sample_id, side, joint (-1 for a hand), code, value), DIR/summary.json and
+DIR/report.html: counts per check, a histogram of each check's measure over all hands, and a gallery of the
+flagged hands' crops with the skeleton drawn (mano21 bones, a colour per finger, flagged joints ringed in red),
+images embedded so that the page works offline.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from handdata.core import geometry
+
+from handdata.core import masks
+from handdata.io.atomic import write_atomic
+from handdata.io.errors import HanddataError
+from handdata.core.joints import FINGERS, MANO21_NAMES, SKELETON_EDGES, finger_chains, typical_bone_lengths
+from handdata.core.schema import SIDES
+
+CHECKS = {
+    "outside_image": "joint outside the image",
+    "outside_mask": "joint outside its hand's mask (dilated by 10% of the hand's size)",
+    "in_other_mask": "joint inside the other hand's mask, not its own (side swap)",
+    "duplicate_joint": "two joints at one place",
+    "collapsed_hand": "all joints within 8 px",
+    "bone_length": "a bone 2.5x longer than the hand's proportions allow",
+    "finger_order": "a finger doubles back on itself",
+    "too_few_visible": "fewer valid joints than the minimum",
+}
+MASK_TOLERANCE = 0.10  # of the hand's size
+DUPLICATE_FRACTION = 0.01
+COLLAPSED_PX = 8.0
+BONE_RATIO = 2.5
+REVERSAL_COSINE = -0.8
+FINGER_COLOURS = {"thumb": (60, 60, 230), "index": (40, 200, 240), "middle": (70, 200, 70), "ring": (230, 160, 40),
+                  "pinky": (200, 80, 200)}  # BGR
+GALLERY_LIMIT = 60
+
+
+@dataclass
+class HandAudit:
+    sample_id: str
+    side: str
+    row: int = -1  # the dataset row
+    flags: list[tuple[int, str, float]] = field(default_factory=list)  # (joint or -1, code, value)
+    measures: dict[str, float] = field(default_factory=dict)  # per check, this hand's worst value (histograms)
+
+
+@dataclass
+class AuditResult:
+    report: Path
+    hands: int
+    flagged: int
+    counts: dict[str, dict[str, int]]
+
+
+def audit_hand(joints: np.ndarray, valid: np.ndarray, size: tuple[int, int], own_mask: np.ndarray | None,
+               other_mask: np.ndarray | None, min_visible: int) -> HandAudit:
+    """Every check on one hand: joints (21, 2) px, valid (21,), size (w, h), masks (h, w) bool or None."""
+    out = HandAudit("", "")
+    visible = int(valid.sum())
+    out.measures["too_few_visible"] = visible
+    if visible < min_visible:
+        out.flags.append((-1, "too_few_visible", float(visible)))
+    if visible == 0:
+        return out
+    points = joints[valid]
+    extent = np.ptp(points, axis=0) if visible > 1 else np.zeros(2)
+    hand_size = float(np.hypot(*extent))
+    w, h = size
+    outside = np.maximum.reduce([-joints[:, 0], joints[:, 0] - (w - 1), -joints[:, 1], joints[:, 1] - (h - 1)])
+    worst_outside = 0.0
+    for j in np.flatnonzero(valid & (outside > 0)):
+        out.flags.append((int(j), "outside_image", float(outside[j])))
+        worst_outside = max(worst_outside, float(outside[j]))
+    out.measures["outside_image"] = worst_outside
+    out.measures["collapsed_hand"] = hand_size
+    if visible > 1 and hand_size < COLLAPSED_PX:
+        out.flags.append((-1, "collapsed_hand", hand_size))
+        return out  # the shape checks below mean nothing for a point
+    if own_mask is not None:
+        own = _distances(own_mask, joints)
+        tolerance = max(8.0, MASK_TOLERANCE * hand_size)
+        out.measures["outside_mask"] = float(own[valid].max())
+        for j in np.flatnonzero(valid & (own > tolerance)):
+            out.flags.append((int(j), "outside_mask", float(own[j])))
+        if other_mask is not None:
+            inside_other = _distances(other_mask, joints) <= 1.0  # on a mask pixel (joints are not on the grid)
+            swapped = valid & inside_other & (own > tolerance)
+            out.measures["in_other_mask"] = float(swapped.sum())
+            for j in np.flatnonzero(swapped):
+                out.flags.append((int(j), "in_other_mask", float(own[j])))
+    gaps = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.eye(visible) * 1e9
+    index = np.flatnonzero(valid)
+    threshold = max(1.0, DUPLICATE_FRACTION * hand_size)
+    out.measures["duplicate_joint"] = float(gaps.min()) if visible > 1 else 0.0
+    for a, b in zip(*np.nonzero(np.triu(gaps < threshold))):
+        out.flags.append((int(index[a]), "duplicate_joint", float(gaps[a, b])))
+        out.flags.append((int(index[b]), "duplicate_joint", float(gaps[a, b])))
+    lengths = np.array([np.linalg.norm(joints[c] - joints[p]) for p, c in SKELETON_EDGES])
+    bone_valid = np.array([valid[p] and valid[c] for p, c in SKELETON_EDGES])
+    typical = typical_bone_lengths()
+    if bone_valid.sum() >= 3:
+        ratios = lengths[bone_valid] / typical[bone_valid]
+        scale = float(np.median(ratios))
+        relative = lengths / (typical * max(scale, 1e-9))
+        out.measures["bone_length"] = float(relative[bone_valid].max())
+        for (parent, child), r, ok in zip(SKELETON_EDGES, relative, bone_valid):
+            if ok and r > BONE_RATIO:
+                out.flags.append((int(child), "bone_length", float(r)))
+    worst_cosine = 1.0
+    for chain in finger_chains():
+        for a, b, c in zip(chain, chain[1:], chain[2:]):
+            if not (valid[a] and valid[b] and valid[c]):
+                continue
+            u, v = joints[b] - joints[a], joints[c] - joints[b]
+            nu, nv = np.linalg.norm(u), np.linalg.norm(v)
+            if nu < threshold or nv < threshold:
+                continue
+            cosine = float(u @ v / (nu * nv))
+            worst_cosine = min(worst_cosine, cosine)
+            if cosine < REVERSAL_COSINE:
+                out.flags.append((int(b), "finger_order", cosine))
+    out.measures["finger_order"] = worst_cosine
+    return out
+
+
+def _distances(mask: np.ndarray, joints: np.ndarray) -> np.ndarray:
+    """Each joint's distance (px) to the nearest pixel of `mask` (0 inside): one distance transform over the
+    window that holds the mask and the joints (a joint outside the image adds its distance to the border)."""
+    h, w = mask.shape
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return np.full(len(joints), np.inf)
+    lo = np.floor(np.minimum([xs.min(), ys.min()], joints.min(0))).astype(int) - 16
+    hi = np.ceil(np.maximum([xs.max(), ys.max()], joints.max(0))).astype(int) + 16
+    lo, hi = np.maximum(lo, 0), np.minimum(hi, [w - 1, h - 1])
+    window = mask[lo[1] : hi[1] + 1, lo[0] : hi[0] + 1]
+    field_ = cv2.distanceTransform((~window).astype(np.uint8), cv2.DIST_L2, 5)
+    clipped = np.clip(np.round(joints), lo, hi).astype(int)
+    return field_[clipped[:, 1] - lo[1], clipped[:, 0] - lo[0]] + np.linalg.norm(joints - clipped, axis=1)
+
+
+def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int | None = None,
+                  gallery: int = GALLERY_LIMIT) -> AuditResult:
+    """Audit every valid hand of a dataset (EpicHands, or any with 2D joints) and write the report."""
+    from handdata.converters.epichands import MIN_VISIBLE
+    from handdata.dataset.open import Dataset
+
+    min_visible = MIN_VISIBLE if min_visible is None else min_visible
+    report_dir = Path(report_dir)
+    if report_dir.exists() and not report_dir.is_dir():
+        raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
+    report_dir.mkdir(parents=True, exist_ok=True)
+    ds = Dataset(dataset, decode=False).select(
+        ["sample_id", "image_width", "image_height"] + [f"{s}_{c}" for s in SIDES for c in
+                                                         ("valid", "joints_2d", "joints_valid", "mask")])
+    audits: list[HandAudit] = []
+    for index, row in enumerate(ds):
+        size = (row["image_width"], row["image_height"])
+        decoded = {s: (masks.decode(row[f"{s}_mask"]).astype(bool) if row[f"{s}_mask"] is not None else None)
+                   for s in SIDES}
+        for side in SIDES:
+            if not row[f"{side}_valid"]:
+                continue
+            other = "left" if side == "right" else "right"
+            hand = audit_hand(row[f"{side}_joints_2d"].astype(np.float64), row[f"{side}_joints_valid"], size,
+                              decoded[side], decoded[other] if row[f"{other}_valid"] else None, min_visible)
+            hand.sample_id, hand.side, hand.row = row["sample_id"], side, index
+            audits.append(hand)
+    counts = {code: {"hands": 0, "joints": 0} for code in CHECKS}
+    for hand in audits:
+        for code in {c for _, c, _ in hand.flags}:
+            counts[code]["hands"] += 1
+        for joint, code, _ in hand.flags:
+            counts[code]["joints"] += joint >= 0
+    _write_flags(report_dir / "flags.parquet", audits)
+    flagged = [h for h in audits if h.flags]
+    summary = {"dataset": str(dataset), "hands": len(audits), "hands_flagged": len(flagged), "min_visible": min_visible,
+               "checks": {code: {"meaning": CHECKS[code], **counts[code]} for code in CHECKS},
+               "thresholds": {"mask_tolerance": MASK_TOLERANCE, "duplicate_fraction": DUPLICATE_FRACTION,
+                              "collapsed_px": COLLAPSED_PX, "bone_ratio": BONE_RATIO, "reversal_cosine": REVERSAL_COSINE}}
+    _write_text(report_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
+    _write_text(report_dir / "report.html", _report_html(dataset, summary, audits, flagged[:gallery]))
+    return AuditResult(report_dir / "report.html", len(audits), len(flagged), counts)
+
+
+def _write_flags(path: Path, audits: list[HandAudit]) -> None:
+    rows = [(h.sample_id, h.side, j, code, v) for h in audits for j, code, v in h.flags]
+    table = pa.table({"sample_id": pa.array([r[0] for r in rows], pa.string()),
+                      "side": pa.array([r[1] for r in rows], pa.string()),
+                      "joint": pa.array([r[2] for r in rows], pa.int8()),
+                      "code": pa.array([r[3] for r in rows], pa.string()),
+                      "value": pa.array([r[4] for r in rows], pa.float32())})
+    write_atomic(path, lambda f: pq.write_table(table, f))
+
+
+def _write_text(path: Path, text: str) -> None:
+    write_atomic(path, text)
+
+
+# ------------------------------------------------------------------------------------------------- report
+
+
+def _histogram_svg(values: list[float], title: str, width: int = 300, height: int = 120, bins: int = 20) -> str:
+    values = [v for v in values if np.isfinite(v)]
+    if not values:
+        return f'<svg width="{width}" height="{height}"><text x="10" y="60">{html.escape(title)}: no values</text></svg>'
+    counts, edges = np.histogram(values, bins=bins)
+    top = max(int(counts.max()), 1)
+    bar = (width - 20) / bins
+    rects = "".join(f'<rect x="{10 + i * bar:.1f}" y="{height - 20 - (c / top) * (height - 40):.1f}" '
+                    f'width="{bar - 1:.1f}" height="{(c / top) * (height - 40):.1f}" fill="#4a7fb5"/>'
+                    for i, c in enumerate(counts))
+    return (f'<svg width="{width}" height="{height}" role="img"><text x="10" y="14" font-size="12">'
+            f'{html.escape(title)}</text>{rects}<text x="10" y="{height - 4}" font-size="10">{edges[0]:.3g}</text>'
+            f'<text x="{width - 60}" y="{height - 4}" font-size="10">{edges[-1]:.3g}</text></svg>')
+
+
+def _crop_jpeg(ds, hand: HandAudit) -> str:
+    """A base64 JPEG of the hand's crop with its skeleton drawn and flagged joints ringed."""
+    row, side, flags = ds[hand.row], hand.side, hand.flags
+    image = cv2.cvtColor(row["image"], cv2.COLOR_RGB2BGR)
+    joints, valid = row[f"{side}_joints_2d"].astype(np.float64), row[f"{side}_joints_valid"]
+    h, w = image.shape[:2]
+    box, has = geometry.bbox_from_points(joints[None], valid[None])
+    x0, y0, x1, y1 = geometry.crop_box(box[0], 1.6) if has[0] else (0, 0, w, h)
+    if x1 - x0 < 160:  # a collapsed hand: show its surroundings
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        x0, y0, x1, y1 = cx - 80, cy - 80, cx + 80, cy + 80
+    pad = int(max(0, -x0, -y0, x1 - w, y1 - h)) + 2
+    canvas = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=(30, 30, 30))
+    shifted = joints + pad
+    finger_of = {i: next(f for f in FINGERS if name.startswith(f)) for i, name in enumerate(MANO21_NAMES) if i}
+    thickness = max(2, int((x1 - x0) / 120))
+    for parent, child in SKELETON_EDGES:
+        if valid[parent] and valid[child]:
+            cv2.line(canvas, tuple(np.round(shifted[parent]).astype(int)), tuple(np.round(shifted[child]).astype(int)),
+                     FINGER_COLOURS[finger_of[child]], thickness, cv2.LINE_AA)
+    bad = {j for j, _, _ in flags if j >= 0}
+    for j in np.flatnonzero(valid):
+        centre = tuple(np.round(shifted[j]).astype(int))
+        cv2.circle(canvas, centre, thickness + 2, (255, 255, 255), -1, cv2.LINE_AA)
+        if j in bad:
+            cv2.circle(canvas, centre, thickness * 4, (0, 0, 255), thickness, cv2.LINE_AA)
+    crop = canvas[int(y0) + pad : int(y1) + pad, int(x0) + pad : int(x1) + pad]
+    if crop.size == 0:
+        crop = canvas
+    scale = 240 / max(crop.shape[:2])
+    crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return base64.b64encode(cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes()).decode()
+
+
+def _report_html(dataset, summary: dict, audits: list[HandAudit], gallery: list[HandAudit]) -> str:
+    from handdata.dataset.open import Dataset
+
+    ds = Dataset(dataset, decode=True)
+    measures = defaultdict(list)
+    for hand in audits:
+        for code, value in hand.measures.items():
+            measures[code].append(value)
+    rows = "".join(f"<tr><td><code>{code}</code></td><td>{html.escape(info['meaning'])}</td><td>{info['hands']}</td>"
+                   f"<td>{info['joints']}</td></tr>" for code, info in summary["checks"].items())
+    charts = "".join(f'<figure>{_histogram_svg(measures[code], code)}</figure>' for code in CHECKS)
+    tiles = []
+    for hand in gallery:
+        codes = sorted({c for _, c, _ in hand.flags})
+        caption = f"{html.escape(hand.sample_id)} {hand.side}: {', '.join(codes)}"
+        tiles.append(f'<figure class="tile"><img alt="{caption}" src="data:image/jpeg;base64,'
+                     f'{_crop_jpeg(ds, hand)}"/><figcaption>{caption}'
+                     f'</figcaption></figure>')
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>handdata keypoint audit</title>
+<style>body{{font-family:sans-serif;margin:24px;background:#fafafa;color:#222}} table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:4px 8px}} .charts{{display:flex;flex-wrap:wrap;gap:12px}}
+.gallery{{display:flex;flex-wrap:wrap;gap:10px}} .tile{{margin:0;width:250px;font-size:11px}}
+.tile img{{width:240px;height:auto;border:1px solid #999;background:#333}}</style></head>
+<body><h1>Keypoint audit of {html.escape(str(dataset))}</h1>
+<p>{summary['hands']} hands checked, {summary['hands_flagged']} flagged (minimum visible joints: {summary['min_visible']}).</p>
+<h2>Checks</h2><table><tr><th>code</th><th>meaning</th><th>hands</th><th>joints</th></tr>{rows}</table>
+<h2>Per check, over all hands</h2><div class="charts">{charts}</div>
+<h2>Flagged hands ({len(gallery)} shown)</h2><div class="gallery">{''.join(tiles)}</div>
+</body></html>
+"""

@@ -1,0 +1,305 @@
+"""`handdata validate` and `handdata info`: check a dataset folder against its manifest and the contract.
+
+validate checks the manifest's own structure (a manifest missing keys is one error line, exit 2), that shards/
+holds only the files it lists, then per shard: the file is there with the manifest's size and sha256; its Arrow
+schema is the frame schema (with the Hugging Face metadata); its rows and row groups; then per row: required
+columns hold values, every image decodes strictly (a corrupt scan that libjpeg only warns about is a problem) at
+the stored width and height, joints are finite where valid, boxes are ordered, meta is a JSON object; and over
+the dataset: no sample_id twice, and the manifest's counts equal the ones recomputed from the rows.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from handdata.io.errors import HanddataError
+from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, check
+from handdata.io.media import decode_strict
+from handdata.io.paths import inside, read_under
+from handdata.core.options import RunOptions
+from handdata.execution.convert import count_batch, empty_counts
+from handdata.execution.jobs import run_jobs
+from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema
+from handdata.dataset.shards import MANIFEST, SHARDS_DIR, read_manifest
+from handdata.io.atomic import sha256_file
+
+MAX_PROBLEMS_PER_SHARD = 20
+
+
+class _Any(Spec):
+    def __call__(self, value, path=""):
+        return value
+
+
+SIDE_COUNTS = Record(valid=Int(0), with_3d=Int(0), with_mask=Int(0))
+MANIFEST_FIELDS = Record(
+    format=Str(), schema_version=Int(), source=Record(root=Str(), dataset=Str()),
+    shards=ListOf(Record(path=Str(), rows=Int(0), bytes=Int(0), sha256=Str(r"[0-9a-f]{64}"),
+                         row_groups=Optional(ListOf(Int(0))))),
+    counts=Record(frames=Int(0), right=SIDE_COUNTS, left=SIDE_COUNTS), errors=ListOf(_Any()),
+    layers=Optional(MapOf(Str(), _Any())),
+)
+
+
+@dataclass
+class ShardCheck:
+    path: str
+    rows: int = 0
+    images: int = 0
+    problems: list[str] = field(default_factory=list)
+    sample_ids: list[str] = field(default_factory=list)
+    counts: dict = field(default_factory=empty_counts)
+
+    def problem(self, text: str) -> None:
+        if len(self.problems) < MAX_PROBLEMS_PER_SHARD:
+            self.problems.append(f"{self.path}: {text}")
+
+
+@dataclass
+class ValidationReport:
+    dataset: Path
+    shards: int
+    rows: int
+    images: int
+    problems: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+class _CheckShard:
+    """One shard's checks, as a job of the runner."""
+
+    def __call__(self, job: tuple[str, dict, str], folder) -> tuple[ShardCheck, list[str]]:
+        return check_shard(*job), []
+
+    @staticmethod
+    def failure(job: tuple[str, dict, str], message: str) -> ShardCheck:
+        result = ShardCheck(job[1]["path"])
+        result.problem(f"checking it, {message}")
+        return result
+
+
+def validate(dataset: str | Path, run: RunOptions | None = None, **run_options) -> ValidationReport:
+    """Check every shard of `dataset` (jobs of the runner: `run`, or RunOptions fields as keywords); raises
+    HanddataError only when the manifest is missing or malformed."""
+    run = RunOptions.of(run, run_options)
+    dataset = Path(dataset)
+    manifest = read_manifest(dataset)
+    check(MANIFEST_FIELDS, manifest, dataset / MANIFEST)
+    problems: list[str] = []
+    schema = frame_schema()
+    if manifest["schema_version"] != schema.version:
+        problems.append(f"{dataset / MANIFEST}: schema_version {manifest['schema_version']}, this handdata reads "
+                        f"{schema.version}")
+    listed = {Path(s["path"]).name for s in manifest["shards"]}
+    if (dataset / SHARDS_DIR).is_dir():
+        for path in sorted((dataset / SHARDS_DIR).iterdir()):
+            if path.name not in listed:
+                problems.append(f"{path}: not listed in the manifest (readers of shards/*.parquet would take it)")
+    root = manifest["source"]["root"]
+    jobs = [(str(dataset), shard, root) for shard in manifest["shards"]]
+    done = {id(job): result for job, result in run_jobs(_CheckShard(), jobs, run, name=lambda j: j[1]["path"])}
+    checks = [done[id(job)] for job in jobs]  # in the manifest's order
+    seen: set[str] = set()
+    counts = empty_counts()
+    for shard_check in checks:
+        problems.extend(shard_check.problems)
+        for sample_id in shard_check.sample_ids:
+            if sample_id in seen:
+                problems.append(f"{shard_check.path}: duplicate sample_id {sample_id}")
+            seen.add(sample_id)
+        for key, value in shard_check.counts.items():
+            counts[key] = value + counts[key] if isinstance(value, int) else {
+                k: v + counts[key][k] for k, v in value.items()}
+    recorded = {key: manifest["counts"][key] for key in counts}
+    if recorded != counts:
+        problems.append(f"{dataset / MANIFEST}: counts {_differences(recorded, counts)} (manifest, then rows)")
+    problems += check_layers(dataset, manifest)
+    rows = sum(c.rows for c in checks)
+    return ValidationReport(dataset, len(checks), rows, sum(c.images for c in checks), problems)
+
+
+def _differences(recorded: dict, counted: dict) -> str:
+    out = []
+    for key in counted:
+        if isinstance(counted[key], dict):
+            out += [f"{key}.{k} {recorded[key][k]} != {v}" for k, v in counted[key].items() if recorded[key][k] != v]
+        elif recorded[key] != counted[key]:
+            out.append(f"{key} {recorded[key]} != {counted[key]}")
+    return ", ".join(out)
+
+
+def check_shard(dataset: str, shard: dict, root: str) -> ShardCheck:
+    check_ = ShardCheck(shard["path"])
+    try:
+        path = inside(Path(dataset), shard["path"], Path(dataset) / MANIFEST)
+    except HanddataError as exc:
+        check_.problem(str(exc))
+        return check_
+    if not path.is_file():
+        check_.problem("missing shard file")
+        return check_
+    if path.stat().st_size != shard["bytes"]:
+        check_.problem(f"size {path.stat().st_size} bytes, manifest says {shard['bytes']}")
+        return check_
+    if sha256_file(path) != shard["sha256"]:
+        check_.problem("sha256 differs from the manifest (file changed or corrupt)")
+        return check_
+    schema = frame_schema()
+    try:
+        parquet = pq.ParquetFile(path, pre_buffer=False)
+    except (pa.ArrowException, OSError) as exc:
+        check_.problem(f"not a readable Parquet file ({exc})")
+        return check_
+    arrow = parquet.schema_arrow
+    if arrow.remove_metadata() != schema.arrow.remove_metadata():
+        differing = [f.name for f in schema.arrow if f.name not in arrow.names or arrow.field(f.name) != f]
+        check_.problem(f"schema differs from frame v{schema.version} in {differing or 'column order'}")
+        return check_
+    if b"huggingface" not in (arrow.metadata or {}):
+        check_.problem("no huggingface features metadata (images would not decode in datasets)")
+    if parquet.metadata.num_rows != shard["rows"]:
+        check_.problem(f"{parquet.metadata.num_rows} rows, manifest says {shard['rows']}")
+    groups = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
+    if shard.get("row_groups") is not None and shard["row_groups"] != groups:
+        check_.problem(f"row groups of {groups} rows, manifest says {shard['row_groups']}")
+    for i in range(parquet.num_row_groups):
+        table = parquet.read_row_group(i)
+        _check_rows(table, check_, Path(root), Path(dataset) / MANIFEST)
+        for batch in table.to_batches():
+            count_batch(batch, check_.counts)
+    return check_
+
+
+def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: Path) -> None:
+    schema = frame_schema()
+    for name in schema.required:
+        nulls = table.column(name).null_count
+        if nulls:
+            check_.problem(f"{nulls} null value(s) in required column {name}")
+    ids = [str(i) for i in table.column("sample_id").to_pylist()]
+    check_.sample_ids.extend(ids)
+    check_.rows += table.num_rows
+    widths = table.column("image_width").to_numpy(zero_copy_only=False)
+    heights = table.column("image_height").to_numpy(zero_copy_only=False)
+    for row, image in enumerate(table.column("image").to_pylist()):
+        where = f"row {ids[row]}"
+        if image is None:
+            continue  # reported as a null in a required column
+        data = image["bytes"]
+        if data is None:  # --images reference: the file must be there, under the source root
+            try:
+                data = read_under(root, image["path"], manifest_path, ids[row])
+            except HanddataError as exc:
+                check_.problem(str(exc))
+                continue
+        try:
+            pixels = decode_strict(data, where, reduce=8)
+        except HanddataError as exc:
+            check_.problem(str(exc))
+            continue
+        expected = (-(-int(heights[row]) // 8), -(-int(widths[row]) // 8))
+        full = (int(heights[row]), int(widths[row]))
+        if pixels.shape[:2] not in (expected, full):
+            check_.problem(f"{where}: image decodes to {pixels.shape[1]}x{pixels.shape[0]} (at 1/8 for JPEG), "
+                           f"columns say {widths[row]}x{heights[row]}")
+        else:
+            check_.images += 1
+    for side in SIDES:
+        joints_valid = fixed_list_to_numpy(table.column(f"{side}_joints_valid")).astype(bool)
+        joints_2d = fixed_list_to_numpy(table.column(f"{side}_joints_2d"))
+        bad = (joints_valid & ~np.isfinite(joints_2d).all(-1)).any(-1)
+        joints_3d_col = table.column(f"{side}_joints_3d")
+        has_3d = joints_3d_col.is_valid().to_numpy(zero_copy_only=False)
+        if has_3d.any():
+            joints_3d = fixed_list_to_numpy(joints_3d_col)
+            bad |= has_3d & (joints_valid & ~np.isfinite(joints_3d).all(-1)).any(-1)
+        for row in np.flatnonzero(bad)[:3]:
+            check_.problem(f"row {ids[row]}: {side} joints not finite where valid")
+        bbox_col = table.column(f"{side}_bbox")
+        has_box = bbox_col.is_valid().to_numpy(zero_copy_only=False)
+        if has_box.any():
+            boxes = fixed_list_to_numpy(bbox_col)
+            disordered = has_box & ~((boxes[:, 0] <= boxes[:, 2]) & (boxes[:, 1] <= boxes[:, 3]))
+            for row in np.flatnonzero(disordered)[:3]:
+                check_.problem(f"row {ids[row]}: {side}_bbox is not x0 <= x1, y0 <= y1")
+    for row, meta in enumerate(table.column("meta").to_pylist()):
+        try:
+            if not isinstance(json.loads(meta), dict):
+                raise ValueError
+        except (TypeError, ValueError):
+            check_.problem(f"row {ids[row]}: meta is not a JSON object")
+
+
+def check_layers(dataset: Path, manifest: dict) -> list[str]:
+    """Each label layer: its files as the manifest lists them (size, sha256), the labels schema, and row for row
+    and row group for row group in step with the frame shards (sample_id equal)."""
+    from handdata.core.schema import load
+
+    problems = []
+    schema = load("labels")
+    for name, layer in (manifest.get("layers") or {}).items():
+        listed = layer.get("shards") or []
+        if [Path(s["path"]).name for s in listed] != [Path(s["path"]).name for s in manifest["shards"]]:
+            problems.append(f"layer {name}: its files are not one per frame shard, in order")
+            continue
+        for frame_shard, shard in zip(manifest["shards"], listed):
+            try:
+                path = inside(dataset, shard["path"], dataset / MANIFEST)
+            except HanddataError as exc:
+                problems.append(str(exc))
+                continue
+            where = f"layer {name}: {shard['path']}"
+            if not path.is_file():
+                problems.append(f"{where}: missing")
+            elif path.stat().st_size != shard["bytes"] or sha256_file(path) != shard["sha256"]:
+                problems.append(f"{where}: size or sha256 differs from the manifest (changed since the stage wrote it)")
+            else:
+                problems += _check_layer_file(path, dataset / frame_shard["path"], schema, where)
+    return problems
+
+
+def _check_layer_file(path: Path, frame_path: Path, schema, where: str) -> list[str]:
+    try:
+        layer, frames = pq.ParquetFile(path), pq.ParquetFile(frame_path)
+    except (pa.ArrowException, OSError) as exc:
+        return [f"{where}: not readable ({exc})"]
+    if layer.schema_arrow.remove_metadata() != schema.arrow.remove_metadata():
+        return [f"{where}: schema differs from labels v{schema.version}"]
+    groups = [layer.metadata.row_group(i).num_rows for i in range(layer.num_row_groups)]
+    frame_groups = [frames.metadata.row_group(i).num_rows for i in range(frames.num_row_groups)]
+    if groups != frame_groups:
+        return [f"{where}: row groups of {groups} rows, the frame shard has {frame_groups}"]
+    for k in range(len(groups)):
+        ids = layer.read_row_group(k, columns=["sample_id"]).column("sample_id")
+        if not ids.equals(frames.read_row_group(k, columns=["sample_id"]).column("sample_id")):
+            return [f"{where}: row group {k} is out of step with its frame shard (sample_id differs)"]
+    return []
+
+
+def info(dataset: str | Path) -> dict:
+    """A summary of a dataset from its manifest: source, rows, shards, bytes, counts, layers, errors."""
+    dataset = Path(dataset)
+    manifest = read_manifest(dataset)
+    check(MANIFEST_FIELDS, manifest, dataset / MANIFEST)
+    return {
+        "dataset": str(dataset),
+        "source": manifest["source"],
+        "schema_version": manifest["schema_version"],
+        "handdata_version": manifest.get("handdata_version"),
+        "rows": sum(s["rows"] for s in manifest["shards"]),
+        "shards": len(manifest["shards"]),
+        "bytes": sum(s["bytes"] for s in manifest["shards"]),
+        "counts": manifest["counts"],
+        "layers": manifest.get("layers") or {},
+        "errors": len(manifest["errors"]),
+    }
+

@@ -1,0 +1,1 @@
+"""Tools around datasets: export-images, 3D scenes (trimesh), the demo."""

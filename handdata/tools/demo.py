@@ -1,0 +1,309 @@
+"""`handdata demo`: the whole toolkit on sample data, in one folder, with no dataset downloaded.
+
+DIR/raw/<source>/ holds sample trees in each release's layout (handdata.samples); the demo converts every source,
+adds the Hands23 layer to VISOR and Ego4D (detections generated for their images), builds EpicHands and audits it,
+scores a baseline with `handdata eval` on H2O, AssemblyHands val and EpicHands, runs batches through the torch
+loader (when the torch extra is installed), validates every dataset and draws a preview of each. The baseline is
+the mean training hand (ARCTIC and AssemblyHands train, root-relative) placed at the ground-truth wrist; in 2D
+the mean training hand in box units, placed at the wrist and scaled by the hand's box: a number anyone reproduces.
+A second run reuses the samples and finds the conversions done.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from handdata.core import masks
+from handdata.core.joints import SKELETON_EDGES
+from handdata.io.media import decode
+from handdata.core.schema import SIDES, fixed_list_to_numpy
+from handdata.dataset.shards import read_manifest, shard_paths
+
+log = logging.getLogger(__name__)
+PREVIEW_TILE = 320
+TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
+EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "epichands")
+
+
+@dataclass
+class DatasetLine:
+    """A row of the demo's table, read from the dataset's manifest."""
+
+    name: str
+    path: Path
+    frames: int
+    hands: int
+    with_3d: int
+    with_mask: int
+    with_grasp: int
+    megabytes: float
+    seconds: float
+    valid: bool
+    problems: list[str] = field(default_factory=list)
+
+
+@dataclass
+class DemoResult:
+    directory: Path
+    lines: list[DatasetLine]
+    evaluations: dict[str, dict]
+    audit_report: Path
+    loader: str  # what the torch loader step did
+    previews: dict[str, Path]
+    seconds: float
+
+    @property
+    def ok(self) -> bool:
+        return all(line.valid for line in self.lines)
+
+
+def _sources(raw: Path) -> dict:
+    """name -> (converter, ROOT, options, writes the sample tree)."""
+    from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, visor
+    from handdata.samples.arctic import write_arctic_sample
+    from handdata.samples.assemblyhands import write_assemblyhands_sample
+    from handdata.samples.ego4d import write_ego4d_sample
+    from handdata.samples.egoexo4d import write_egoexo4d_sample
+    from handdata.samples.h2o import write_h2o_sample
+    from handdata.samples.visor import write_visor_sample
+
+    arctic_root = raw / "arctic" / "arctic_data" / "data"
+    return {
+        "arctic_p2": ("arctic", arctic_root, arctic.Options(protocol="p2"),
+                      lambda: write_arctic_sample(arctic_root, num_frames=30, protocols=("p2",),
+                                                  image_sets=("cropped",))),
+        "assemblyhands": ("assemblyhands", raw / "assemblyhands", assemblyhands.Options(split="train"),
+                          lambda: write_assemblyhands_sample(raw / "assemblyhands", split="train")),
+        "assemblyhands_val": ("assemblyhands", raw / "assemblyhands", assemblyhands.Options(split="val"),
+                              lambda: write_assemblyhands_sample(raw / "assemblyhands", split="val", seed=1)),
+        "visor": ("visor", raw / "visor", visor.Options(), lambda: write_visor_sample(raw / "visor")),
+        "ego4d": ("ego4d", raw / "ego4d", ego4d.Options(scenarios=("Cooking",), every=1.0),
+                  lambda: write_ego4d_sample(raw / "ego4d")),
+        "h2o": ("h2o", raw / "h2o", h2o.Options(split="val"), lambda: write_h2o_sample(raw / "h2o")),
+        "egoexo4d": ("egoexo4d", raw / "egoexo4d", egoexo4d.Options(split="val"),
+                     lambda: write_egoexo4d_sample(raw / "egoexo4d")),
+    }
+
+
+def run_demo(directory: str | Path, workers: int | None = None, progress: bool = False) -> DemoResult:
+    from handdata.quality.audit import audit_dataset
+    from handdata.quality.epichands_testset import build
+    from handdata.labels.hands23 import label_hands23
+    from handdata.execution.convert import convert
+    from handdata.samples.epichands import write_epichands_sample
+    from handdata.samples.hands23 import write_hands23_result
+    from handdata.quality.validate import validate
+
+    started = time.perf_counter()
+    directory = Path(directory)
+    raw = directory / "raw"
+    seconds: dict[str, float] = {}
+    for name, (source, root, options, write) in _sources(raw).items():
+        t = time.perf_counter()
+        marker = raw / f".{name}.written"  # one per demo dataset: two of them share AssemblyHands' tree
+        if not marker.exists():
+            write()
+            marker.touch()
+        convert(source, root, directory / name, options, workers=workers, progress=progress)
+        seconds[name] = time.perf_counter() - t
+    for name in ("visor", "ego4d"):  # pseudo-labels: detections generated for the converted images
+        t = time.perf_counter()
+        detections = write_hands23_result(directory / name, raw / "hands23" / name)
+        label_hands23(directory / name, detections.result, workers=workers)
+        seconds[name] += time.perf_counter() - t
+    t = time.perf_counter()
+    epic = raw / "epichands"
+    if not (raw / ".epichands.written").exists():
+        write_epichands_sample(epic)
+        (raw / ".epichands.written").touch()
+    build(directory / "epichands", epic / "epic_hands" / "hands_5000.pkl", epic / "visor",
+          detections=epic / "hands23" / "result.json", workers=workers, progress=progress)
+    audit = audit_dataset(directory / "epichands", directory / "epichands_audit")
+    seconds["epichands"] = time.perf_counter() - t
+    evaluations = score_baseline(directory)
+    loader = run_loader(directory)
+    lines, previews = [], {}
+    for name in seconds:
+        report = validate(directory / name, workers=workers)
+        lines.append(_line(name, directory / name, seconds[name], report))
+        previews[name] = draw_preview(directory / name, directory / "previews" / f"{name}.jpg")
+    return DemoResult(directory, lines, evaluations, audit.report, loader, previews, time.perf_counter() - started)
+
+
+def _line(name: str, path: Path, seconds: float, report) -> DatasetLine:
+    manifest = read_manifest(path)
+    counts = manifest["counts"]
+    grasp = grasp_hands(path, manifest)
+    size = sum(s["bytes"] for s in manifest["shards"]) + sum(s["bytes"] for layer in manifest.get("layers", {}).values()
+                                                            for s in layer["shards"])
+    return DatasetLine(name, path, counts["frames"], sum(counts[s]["valid"] for s in SIDES),
+                       sum(counts[s]["with_3d"] for s in SIDES), sum(counts[s]["with_mask"] for s in SIDES),
+                       grasp, size / 1e6, seconds, report.ok, list(report.problems))
+
+
+def grasp_hands(path: Path, manifest: dict) -> int:
+    """Hands with a grasp class in some label layer (each row and side once; on Ego4D, hands no GT has)."""
+    import handdata
+
+    has: dict[str, np.ndarray] = {}
+    for layer in manifest.get("layers", {}):
+        table = handdata.open(path, layers=[layer]).to_table(columns=[f"{s}_grasp" for s in SIDES])
+        for side in SIDES:
+            found = table.column(f"{side}_grasp").is_valid().to_numpy(zero_copy_only=False)
+            has[side] = has.get(side, np.zeros(len(found), bool)) | found
+    return int(sum(v.sum() for v in has.values()))
+
+
+# ------------------------------------------------------------------------------------------------ baseline
+
+
+def mean_hands(directory: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per side, the mean root-relative 3D hand (m) and the mean 2D hand relative to the wrist in units of the hand's
+    extent (the longer side of its joints' box), over the training datasets' valid hands."""
+    import handdata
+
+    mean_3d, mean_2d = {}, {}
+    for side in SIDES:
+        rel_3d, rel_2d = [], []
+        for name in TRAIN:
+            table = handdata.open(directory / name).to_table(
+                columns=[f"{side}_valid", f"{side}_joints_3d", f"{side}_joints_2d"])
+            valid = table.column(f"{side}_valid").to_numpy(zero_copy_only=False)
+            j3 = fixed_list_to_numpy(table.column(f"{side}_joints_3d"))
+            j2 = fixed_list_to_numpy(table.column(f"{side}_joints_2d"))
+            keep = valid & np.isfinite(j2).all(-1).all(-1) & np.isfinite(j3).all(-1).all(-1)
+            j3, j2 = j3[keep], j2[keep]
+            side_px = (j2.max(1) - j2.min(1)).max(1)
+            rel_3d.append(j3 - j3[:, :1])
+            rel_2d.append((j2 - j2[:, :1]) / side_px[:, None, None])
+        mean_3d[side] = np.nanmean(np.concatenate(rel_3d), axis=0)
+        mean_2d[side] = np.nanmean(np.concatenate(rel_2d), axis=0)
+    return mean_3d, mean_2d
+
+
+def baseline_predictions(dataset: Path, mean_3d: dict, mean_2d: dict) -> pa.Table:
+    """The mean hand at each GT hand's wrist (3D where the GT has 3D, 2D scaled by the GT box)."""
+    import handdata
+
+    table = handdata.open(dataset).to_table()
+    columns: dict[str, list] = {"sample_id": table.column("sample_id").to_pylist()}
+    for side in SIDES:
+        valid = table.column(f"{side}_valid").to_numpy(zero_copy_only=False)
+        j3 = fixed_list_to_numpy(table.column(f"{side}_joints_3d"))
+        j2 = fixed_list_to_numpy(table.column(f"{side}_joints_2d"))
+        box = fixed_list_to_numpy(table.column(f"{side}_bbox"))
+        side_px = np.maximum(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1])
+        has_3d = valid & np.isfinite(j3[:, 0]).all(1)
+        has_2d = valid & np.isfinite(j2[:, 0]).all(1) & np.isfinite(side_px)
+        if has_3d.any():
+            columns[f"{side}_joints_3d"] = [(j3[i, 0] + mean_3d[side]).tolist() if has_3d[i] else None
+                                            for i in range(len(valid))]
+        columns[f"{side}_joints_2d"] = [(j2[i, 0] + mean_2d[side] * side_px[i]).tolist() if has_2d[i] else None
+                                        for i in range(len(valid))]
+    return pa.table(columns)
+
+
+def score_baseline(directory: Path) -> dict[str, dict]:
+    """Each evaluation set's baseline scored under every protocol that applies (protocol "all")."""
+    from handdata.io.atomic import write_json_atomic
+    from handdata.evaluation import evaluate
+
+    mean_3d, mean_2d = mean_hands(directory)
+    out = {}
+    (directory / "eval").mkdir(exist_ok=True)
+    for name in EVALUATED:
+        predictions = baseline_predictions(directory / name, mean_3d, mean_2d)
+        runs = {name: predictions}
+        if name == "epichands":  # the same, leaving out the hands the audit flags (they are counted as missing)
+            runs["epichands_unflagged"] = _without_flagged(predictions, directory / "epichands_audit" / "flags.parquet")
+        for label, table in runs.items():
+            path = directory / "eval" / f"{label}_mean_hand.parquet"
+            pq.write_table(table, path)
+            quiet = logging.getLogger("handdata.evaluation")
+            level = quiet.level
+            if label != name:  # the flagged hands are left out on purpose: their "missing" warning is expected
+                quiet.setLevel(logging.ERROR)
+            try:
+                report = evaluate(directory / name, path, protocol="all")
+            finally:
+                quiet.setLevel(level)
+            write_json_atomic(directory / "eval" / f"{label}_mean_hand.json", report)
+            out[label] = report
+    return out
+
+
+def _without_flagged(predictions: pa.Table, flags_path: Path) -> pa.Table:
+    flags = pq.read_table(flags_path, columns=["sample_id", "side"]).to_pylist()
+    flagged = {(f["sample_id"], f["side"]) for f in flags}
+    ids = predictions.column("sample_id").to_pylist()
+    for side in SIDES:
+        name = f"{side}_joints_2d"
+        values = [None if (sid, side) in flagged else v for sid, v in zip(ids, predictions.column(name).to_pylist())]
+        predictions = predictions.set_column(predictions.column_names.index(name), name, pa.array(values))
+    return predictions
+
+
+# ------------------------------------------------------------------------------------------------- loader
+
+
+def run_loader(directory: Path, batches: int = 3) -> str:
+    """A few batches of hand crops (ARCTIC, AssemblyHands, VISOR with its grasp layer) through the torch loader."""
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        return "skipped: torch is not installed (pip install 'handdata[torch]'; see README)"
+    from handdata.loaders.torch import FrameStream, StreamLoader
+
+    stream = FrameStream([directory / "arctic_p2", directory / "assemblyhands", directory / "visor"],
+                         layers=["hands23"], batch_size=8, seed=0)
+    shapes = []
+    for k, batch in enumerate(StreamLoader(stream, num_workers=0)):
+        shapes.append(tuple(batch["image"].shape))
+        if k + 1 == batches:
+            break
+    return f"{len(shapes)} batches of {shapes[0][0]} crops {shapes[0][1]}x{shapes[0][2]} (image, joints, kpe, mask, grasp)"
+
+
+# ------------------------------------------------------------------------------------------------ previews
+
+
+def draw_preview(dataset: Path, path: Path, count: int = 8) -> Path:
+    """A grid of the first `count` rows with the stored 2D joints and mask outlines drawn over the stored image."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table = pq.read_table(shard_paths(dataset)[0]).slice(0, count)
+    tiles = []
+    for row in range(table.num_rows):
+        image = decode(table.column("image")[row]["bytes"].as_py())
+        if image.ndim == 2:
+            image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+        scale = PREVIEW_TILE / max(image.shape[:2])
+        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        for side, color in zip(SIDES, ((0, 255, 255), (255, 0, 255))):
+            if not table.column(f"{side}_valid")[row].as_py():
+                continue
+            rle = table.column(f"{side}_mask")[row].as_py()
+            if rle is not None:  # the mask's outline
+                mask = cv2.resize(masks.decode(rle), (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
+                contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+                cv2.drawContours(image, contours, -1, color, 2)
+            uv = fixed_list_to_numpy(table.column(f"{side}_joints_2d").slice(row, 1))[0] * scale
+            for a, b in SKELETON_EDGES:
+                if not np.isfinite(uv[[a, b]]).all():  # no joints (VISOR, Ego4D) or not given for this bone
+                    continue
+                cv2.line(image, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)), color, 1)
+        tile = np.zeros((PREVIEW_TILE, PREVIEW_TILE, 3), np.uint8)
+        tile[: image.shape[0], : image.shape[1]] = image
+        tiles.append(tile)
+    while len(tiles) % 4:
+        tiles.append(np.zeros_like(tiles[0]))
+    grid = np.vstack([np.hstack(tiles[i : i + 4]) for i in range(0, len(tiles), 4)])
+    cv2.imwrite(str(path), grid)
+    return path

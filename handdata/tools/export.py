@@ -1,0 +1,85 @@
+"""`handdata export-images`: a dataset's images as files, the input a detector such as Hands23 reads.
+
+Each image is written under a file-system-safe name made from its sample_id (no dots but the extension's:
+Hands23 cuts a file name at its first dot to name its masks), with `image_list.txt` (one file name a line, for
+the detector's --image_list_txt) and `sample_ids.tsv` (file name, sample_id) to map detections back to rows.
+Names are unique: two ids that read the same once made safe (`visor/P01_01/0/140` and `visor__P01_01__0__140`)
+get the second a short hash of its id (`export_names`, which the label stage uses to join detections back).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+from handdata.io.atomic import write_atomic
+from handdata.io.errors import HanddataError
+from handdata.io.media import probe
+from handdata.io.paths import read_under
+from handdata.dataset.shards import MANIFEST, iter_batches, read_manifest
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+EXTENSIONS = {"jpeg": ".jpg", "png": ".png"}
+
+
+def safe_name(sample_id: str) -> str:
+    """'ego4d/0a1b-.../0/120' -> 'ego4d__0a1b-...__0__120': '/' becomes '__', anything else unsafe '-'."""
+    return "__".join(_UNSAFE.sub("-", part) for part in sample_id.split("/"))
+
+
+def export_names(sample_ids: Iterable[str]) -> dict[str, str]:
+    """sample_id -> file stem, unique over the dataset (in dataset order, so it is the same on every call)."""
+    names: dict[str, str] = {}
+    used: set[str] = set()
+    for sample_id in sample_ids:
+        if not sample_id:
+            raise HanddataError(None, None, "an empty sample_id cannot name a file")
+        name = safe_name(sample_id)
+        if name in used:
+            name = f"{name}-{hashlib.sha256(sample_id.encode()).hexdigest()[:10]}"
+        used.add(name)
+        names[sample_id] = name
+    return names
+
+
+@dataclass
+class ExportSummary:
+    directory: Path
+    images: int
+    bytes: int
+
+
+def export_images(dataset: str | Path, directory: str | Path) -> ExportSummary:
+    dataset, directory = Path(dataset), Path(directory)
+    manifest = read_manifest(dataset)
+    root = Path(manifest["source"].get("root", "."))
+    if directory.exists() and not directory.is_dir():
+        raise HanddataError(directory, None, "is a file, not a folder: give a folder for the images")
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HanddataError(directory, None, f"cannot create the folder ({exc.strerror})") from None
+    ids = [i for b in iter_batches(dataset, columns=["sample_id"], manifest=manifest)
+           for i in b.column("sample_id").to_pylist()]
+    names = export_names(ids)
+    listed, total = [], 0
+    pairs = []
+    try:
+        for batch in iter_batches(dataset, columns=["sample_id", "image"], manifest=manifest):
+            for sample_id, image in zip(batch.column("sample_id").to_pylist(), batch.column("image").to_pylist()):
+                data = image["bytes"]
+                if data is None:  # --images reference: from the source, a path that must stay under it
+                    data = read_under(root, image["path"], dataset / MANIFEST, sample_id)
+                name = names[sample_id] + EXTENSIONS[probe(data, sample_id).format]
+                write_atomic(directory / name, data)
+                listed.append(name)
+                total += len(data)
+                pairs.append(f"{name}\t{sample_id}\n")
+        write_atomic(directory / "sample_ids.tsv", "".join(pairs))
+        write_atomic(directory / "image_list.txt", "".join(f"{n}\n" for n in listed))
+    except OSError as exc:
+        raise HanddataError(exc.filename or directory, None, f"cannot write ({exc.strerror})") from None
+    return ExportSummary(directory, len(listed), total)
