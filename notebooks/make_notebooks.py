@@ -137,7 +137,7 @@ AUDIT = [
     new_code_cell("""\
 import pandas as pd
 from handdata.quality.epichands_testset import filter_counts
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 audit_dir = DEMO / "epichands_audit"
 summary = json.loads((audit_dir / "summary.json").read_text())

@@ -6,10 +6,12 @@ import os
 import shutil
 from pathlib import Path
 
+import pyarrow.fs as pafs
 import pytest
 from typer.testing import CliRunner
 
 from handdata.cli.app import app
+from handdata.dataset import store as store_module
 from handdata.samples.arctic import write_arctic_sample
 
 REPO = Path(__file__).resolve().parents[1]
@@ -41,14 +43,37 @@ def real_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def demo_dir(tmp_path_factory) -> Path:
-    """`handdata demo`'s folder, made once per session; read it, or copy what a test changes."""
-    from handdata.tools.demo import run_demo
+def demo_run(tmp_path_factory) -> tuple[Path, str]:
+    """`handdata demo DIR --workers 2` run once per session, as a user runs it: (DIR, what it printed). Read it,
+    or copy what a test changes."""
+    import subprocess
+    import sys
 
     directory = tmp_path_factory.mktemp("shared_demo") / "demo"
-    result = run_demo(directory, workers=2)
-    assert result.ok, [line.problems for line in result.lines]
-    return directory
+    result = subprocess.run([sys.executable, "-m", "handdata.cli", "demo", str(directory), "--workers", "2"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    return directory, result.stdout
+
+
+@pytest.fixture(scope="session")
+def demo_dir(demo_run) -> Path:
+    return demo_run[0]
+
+
+@pytest.fixture(scope="session")
+def case_output(tmp_path_factory):
+    """`case_output(name)` -> (out, root) of tests/cases.py's case, converted once per session (read only)."""
+    from cases import convert_case
+
+    done: dict[str, tuple[Path, Path]] = {}
+
+    def get(name: str) -> tuple[Path, Path]:
+        if name not in done:
+            done[name] = convert_case(name, tmp_path_factory.mktemp(f"case_{name}"))
+        return done[name]
+
+    return get
 
 
 @pytest.fixture
@@ -59,3 +84,17 @@ def cli():
         return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
 
     return invoke
+
+
+@pytest.fixture
+def object_store(monkeypatch):
+    """A `test://` scheme served by pyarrow's SubTreeFileSystem over local disk: the store path a remote OUT
+    (s3://, gs://) takes (uploads of .partial objects then moves, a lock object), with files one can look at."""
+    real = store_module._from_uri
+
+    def from_uri(uri):
+        if uri.startswith("test://"):
+            return pafs.SubTreeFileSystem("/", pafs.LocalFileSystem()), uri[len("test://"):]
+        return real(uri)
+
+    monkeypatch.setattr(store_module, "_from_uri", from_uri)

@@ -15,7 +15,7 @@ import handdata
 from handdata.converters.arctic import Options
 from handdata.execution.convert import convert
 from handdata.core.schema import fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 
 def read_table(out: Path) -> pa.Table:

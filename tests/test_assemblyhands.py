@@ -14,7 +14,7 @@ import handdata
 from handdata.execution.convert import convert
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.core.schema import fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
 # formats/joints.md: canonical[i] = source[MAP[i]], per hand (left hand: the same MAP into joints 21..41)

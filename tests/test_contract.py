@@ -19,7 +19,7 @@ from handdata.samples.egoexo4d import write_egoexo4d_sample
 from handdata.samples.epichands import write_epichands_sample
 from handdata.samples.h2o import write_h2o_sample
 from handdata.samples.visor import write_visor_sample
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
 

@@ -22,8 +22,8 @@ from test_rows_stable import read_with_pyarrow, table_digest
 
 
 @pytest.fixture(scope="module", params=sorted(CASES))
-def converted(request, tmp_path_factory):
-    out, root = convert_case(request.param, tmp_path_factory.mktemp(request.param))
+def converted(request, case_output):
+    out, root = case_output(request.param)
     return request.param, out, root
 
 
@@ -131,7 +131,7 @@ def test_image_places_never_trust_a_damaged_file(tmp_path_factory, data):
     """Mutated bytes in a shard: image_offsets answers None or places inside the file, never raises."""
     global _SHARD
     if "_SHARD" not in globals():
-        out, _ = convert_case("visor_val_zip", tmp_path_factory.mktemp("pages"))
+        out, _ = convert_case("visor_val_zip", tmp_path_factory.mktemp("pages"))  # (hypothesis: no fixture here)
         manifest = json.loads((out / "manifest.json").read_text())
         path = out / manifest["shards"][0]["path"]
         _SHARD = (path.read_bytes(), pq.ParquetFile(path).metadata)
@@ -155,8 +155,9 @@ def test_a_dataset_pickles_for_dataloader_workers(converted):
     assert clone[0]["sample_id"] == first["sample_id"] and len(clone) == len(ds)
 
 
-def test_an_other_schema_version_is_refused(tmp_path):
-    out, _ = convert_case("arctic_p2", tmp_path)
+def test_an_other_schema_version_is_refused(tmp_path, case_output):
+    out = tmp_path / "copy"
+    shutil.copytree(case_output("arctic_p2")[0], out)
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["schema_version"] = 99
     (out / "manifest.json").write_text(json.dumps(manifest))
@@ -164,9 +165,9 @@ def test_an_other_schema_version_is_refused(tmp_path):
         handdata.open(out)
 
 
-def test_load_dataset_on_the_folder(tmp_path):
+def test_load_dataset_on_the_folder(tmp_path, case_output):
     datasets = pytest.importorskip("datasets")
-    out, _ = convert_case("arctic_p2", tmp_path)
+    out, _ = case_output("arctic_p2")
     loaded = datasets.load_dataset(str(out), cache_dir=str(tmp_path / "cache"))
     assert list(loaded) == ["train"]
     table = read_with_pyarrow(out)
@@ -210,8 +211,93 @@ def test_limit_then_the_whole_run_resumes(arctic_sample, tmp_path):
     assert (whole.converted, whole.resumed) == (1, 1) and whole.counts["frames"] == 96
 
 
-def test_a_copied_dataset_opens_where_it_is(tmp_path):
-    out, _ = convert_case("visor", tmp_path)
+def test_a_copied_dataset_opens_where_it_is(tmp_path, case_output):
+    out, _ = case_output("visor")
     moved = tmp_path / "moved"
     shutil.copytree(out, moved)
     assert handdata.open(moved, decode=False)[0]["sample_id"] == handdata.open(out, decode=False)[0]["sample_id"]
+
+
+# ------------------------------------------------------------------- indexing, formats, transforms, views
+
+
+@pytest.fixture(scope="module")
+def arctic_two_shards(arctic_sample, tmp_path_factory):
+    from handdata.converters import arctic
+
+    out = tmp_path_factory.mktemp("api") / "arctic"
+    handdata.convert("arctic", arctic_sample.root, out, protocol="p1", workers=1, row_group_bytes=1)
+    assert len(handdata.open(out).shards) >= 2
+    del arctic
+    return out
+
+
+def test_slices_lists_and_columns_as_hf_datasets_index(arctic_two_shards):
+    table = read_with_pyarrow(arctic_two_shards)
+    ds = handdata.open(arctic_two_shards, decode=False)
+    ids = table.column("sample_id").to_pylist()
+    batch = ds[1:4]
+    assert batch["sample_id"] == ids[1:4] and len(batch["right_joints_2d"]) == 3
+    np.testing.assert_array_equal(batch["right_joints_2d"][2], np.array(table.column("right_joints_2d")[3].as_py(),
+                                                                         np.float32))
+    assert ds[[5, 0, 2]]["sample_id"] == [ids[5], ids[0], ids[2]]
+    assert ds[np.array([3])]["frame"] == [table.column("frame")[3].as_py()]
+    assert ds["sample_id"] == ids
+    joints = ds["right_joints_3d"]
+    expected = np.array([v if v is not None else np.full((21, 3), np.nan) for v in
+                         table.column("right_joints_3d").to_pylist()], np.float32)
+    assert joints.shape == (len(ids), 21, 3)
+    np.testing.assert_array_equal(joints, expected)
+    numpy = ds.with_format("numpy")[0:3]
+    assert numpy["right_joints_2d"].shape == (3, 21, 2) and numpy["frame"].dtype.kind == "i"
+    with pytest.raises(TypeError, match="ds.filter"):
+        ds[np.ones(len(ds), bool)]
+    with pytest.raises(HanddataError, match="no column 'nope'"):
+        ds["nope"]
+
+
+def test_the_torch_format_collates_with_default_collate(arctic_two_shards):
+    torch = pytest.importorskip("torch")
+    from torch.utils.data import DataLoader
+
+    plain = handdata.open(arctic_two_shards).select(["sample_id", "image", "right_joints_3d", "left_joints_3d",
+                                                      "right_valid", "right_joints_valid", "meta", "frame"])
+    ds = plain.with_format("torch")
+    batch = next(iter(DataLoader(ds, batch_size=4, shuffle=False)))  # torch's default_collate
+    assert batch["image"].dtype == torch.uint8 and batch["image"].shape[0] == 4 and batch["image"].shape[-1] == 3
+    assert batch["right_joints_3d"].shape == (4, 21, 3) and batch["right_joints_valid"].dtype == torch.bool
+    assert batch["sample_id"] == [plain[i]["sample_id"] for i in range(4)]
+    for i in range(4):
+        row = plain[i]
+        assert json.loads(batch["meta"][i]) == row["meta"]
+        for side in ("right", "left"):
+            got = batch[f"{side}_joints_3d"][i].numpy()
+            if row[f"{side}_joints_3d"] is None:
+                assert np.isnan(got).all()  # a missing value is NaN in this format
+            else:
+                np.testing.assert_array_equal(got, row[f"{side}_joints_3d"])
+
+
+def test_a_transform_sees_every_row_it_reads(arctic_two_shards):
+    ds = handdata.open(arctic_two_shards, decode=False).select(["sample_id", "frame"])
+    doubled = ds.with_transform(lambda row: {**row, "frame": row["frame"] * 2})
+    assert [r["frame"] for r in doubled] == [2 * f for f in ds["frame"]]
+    assert doubled[0:2]["frame"] == [2 * f for f in ds["frame"][:2]]
+    assert doubled.with_transform(None)[0]["frame"] == ds[0]["frame"]
+
+
+def test_validate_and_info_of_a_view_cover_the_view(arctic_two_shards, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(arctic_two_shards, out)
+    data = handdata.open(out, decode=False)
+    first, last = data.shards[0], data.shards[-1]
+    view = data.filter(np.arange(len(data)) < first["rows"])  # the first shard's rows only
+    with open(out / last["path"], "r+b") as f:  # the last shard damaged: outside the view
+        f.seek(100)
+        f.write(b"\0" * 8)
+    report = view.validate(workers=1)
+    assert report.ok and report.rows == first["rows"] and report.shards == 1
+    whole = data.validate(workers=1)
+    assert not whole.ok and any("sha256" in p for p in whole.problems)
+    info = view.info()
+    assert info["view"]["rows"] == first["rows"] and info["rows"] == len(data)

@@ -13,19 +13,15 @@ import cv2
 import pyarrow.parquet as pq
 import pytest
 
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
 NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "epichands"]
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("demo") / "demo"
-    result = subprocess.run([sys.executable, "-m", "handdata.cli", "demo", str(directory), "--workers", "2"],
-                            capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stdout + result.stderr
-    return directory, result.stdout
+def demo(demo_run):
+    return demo_run  # the session's one `handdata demo` run (conftest.py)
 
 
 def _table(stdout: str) -> dict[str, dict]:
@@ -81,6 +77,7 @@ def test_the_reports_it_names_exist(demo):
         assert preview is not None and preview.shape[1] == 4 * 320
 
 
+@pytest.mark.slow
 def test_a_second_run_finds_everything_done(demo):
     directory, first = demo
     before = {p: p.read_bytes() for name in NAMES for p in sorted((directory / name / "shards").glob("*.parquet"))}
@@ -91,6 +88,7 @@ def test_a_second_run_finds_everything_done(demo):
     assert _table(again.stdout) == {k: dict(v) for k, v in _table(first).items()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("notebook", ["explore_shards.ipynb", "audit_epichands.ipynb"])
 def test_the_notebooks_run_on_the_demo_output(demo, notebook, tmp_path, monkeypatch):
     import nbformat

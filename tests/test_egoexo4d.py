@@ -16,7 +16,7 @@ from handdata.io.errors import HanddataError
 from handdata.execution.convert import convert
 from handdata.samples.egoexo4d import K, write_egoexo4d_sample
 from handdata.core.schema import fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 # formats/joints.md, the OpenPose row (Ego-Exo4D): canonical[i] = source[MAP[i]]
 DOC_MAP = [0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3, 4, 8, 12, 16, 20]

@@ -126,6 +126,7 @@ def test_every_planted_error_is_found_and_no_clean_hand_is_flagged(sample, repor
     assert sorted(f["joint"] for f in joint_flags) == [5, 6]  # middle2 and middle3, planted at one place
 
 
+@pytest.mark.slow
 def test_the_report_renders_in_headless_chromium(report, tmp_path):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:

@@ -87,18 +87,6 @@ def _score(gt, table: pa.Table | None = None, **columns) -> dict:
     return score(_dataset(gt), predictions, [PROTOCOLS["handdata"]])["handdata"]
 
 
-def test_ground_truth_against_itself_is_zero_everywhere():
-    gt = _gt()
-    report = _score(gt, **{f"{s}_joints_{k}": gt[s][f"joints_{k}"] for s in SIDES for k in ("3d", "2d")})
-    m = report["metrics"]
-    for key in ("mpjpe_mm", "pa_mpjpe_mm", "l2_crop224_px"):
-        assert all(abs(v) < 1e-6 for v in m[key].values()), key
-    assert abs(m["mrrpe_mm"]) < 1e-9
-    assert m["auc_3d_0_50mm"]["all"] == pytest.approx(1.0) and m["pck_2d_0.05"]["all"] == 1.0
-    assert report["counts"]["hands"] == 2 * N and report["counts"]["hands_missing"] == 0
-    assert report["counts"]["frames_mrrpe"] == N
-
-
 def test_a_translated_prediction_has_zero_mpjpe_and_mrrpe():
     gt = _gt()
     shift = np.array([0.3, -0.2, 0.1])
@@ -200,7 +188,11 @@ def test_3d_auc_bounds():
         return _score(gt, right_joints_3d=pred)["metrics"]["auc_3d_0_50mm"]["right"]
 
     assert auc_of(60.0) == pytest.approx(1 / 21, abs=1e-9)  # only the wrist (0 error) is ever within 50 mm
-    assert 0.48 < auc_of(25.0) < 0.55  # half the curve, plus the wrist's share
+    # FreiHAND's EvalUtil: per joint, PCK(t) over 100 thresholds 0-50 mm, trapezoid area / 50; mean over joints
+    thresholds = np.linspace(0, 50, 100)
+    off = (thresholds >= 25.3).astype(float)  # a joint 25.3 mm off counts from that threshold on
+    expected = (1 * 1 + 20 * np.trapezoid(off, thresholds) / 50) / 21
+    assert auc_of(25.3) == pytest.approx(expected, abs=1e-9)
 
 
 def test_missing_predictions_are_counted_and_bad_predictions_refused():

@@ -21,6 +21,8 @@ from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, vis
 from handdata.io.errors import HanddataError
 from handdata.execution.convert import convert
 
+pytestmark = pytest.mark.slow  # CI runs it (the README's command runs every test); `-m 'not slow'` leaves it out
+
 # each under both policies: 2 x 200 x 4 = 1,600 conversions in CI; HANDDATA_FUZZ_RUNS for a longer local search
 RUNS_PER_SOURCE = int(os.environ.get("HANDDATA_FUZZ_RUNS", 200))
 
@@ -205,6 +207,14 @@ def mutate(path: Path, rng: random.Random) -> str:
     return f"{'.'.join(map(str, where)) or '<root>'} -> {shown}"
 
 
+def _names_a_source_file(named: str | None, root: Path) -> bool:
+    """An error's file is one of ROOT's (an annotation, an image, a video; not a scratch copy, not None)."""
+    if not named:
+        return False
+    path = Path(named)
+    return path.resolve().is_relative_to(root.resolve()) and "_work" not in path.parts
+
+
 @pytest.fixture(scope="module", params=sorted(TARGETS))
 def target(request, tmp_path_factory):
     root = tmp_path_factory.mktemp(f"fuzz_{request.param}") / "root"
@@ -231,6 +241,8 @@ def test_mutated_annotations_end_in_a_summary_or_one_named_error(target, tmp_pat
                     message = str(exc)
                     assert message and not any(bad in message for bad in ("\n", "\\n", "(right here)", ": )")), \
                         f"{source} run {run} ({path.name}: {what}): {message!r}"
+                    assert _names_a_source_file(exc.path, root), f"{source} run {run} ({path.name}: {what}): " \
+                        f"the error names no file of ROOT: {message!r}"
                     outcomes["refused"] += 1
                 except Exception as exc:  # noqa: BLE001 - the point of the test
                     raise AssertionError(f"{source} run {run}, --on-error {policy} ({path.name}: {what}): "
@@ -238,6 +250,8 @@ def test_mutated_annotations_end_in_a_summary_or_one_named_error(target, tmp_pat
                 else:
                     outcomes["skipped items" if summary.errors else "done"] += 1
                     assert policy == "skip" or not summary.errors
+                    for error in summary.errors:  # each recorded item names the file it came from
+                        assert _names_a_source_file(error["file"], root), (source, run, what, error)
                 shutil.rmtree(out, ignore_errors=True)
         finally:
             path.write_bytes(original)

@@ -241,3 +241,23 @@ def test_the_cli_labels_and_info_shows_the_layer(tmp_path, cli):
     info = cli("info", out)
     assert "layer h23 (hands23)" in info.stdout and "layers: h23" in info.stdout
     assert cli("label", "hands23", out, "--detections", detections.result, "--name", "Bad Name").exit_code == 2
+
+
+def test_a_layer_on_an_object_store_out_is_the_local_layer(tmp_path, object_store):
+    """OUT as a pyarrow.fs URI (the `test://` stand-in for s3:// or gs://): the layer files and the manifest's
+    record of them are the bytes a local OUT gets; no .partial object is left."""
+    from handdata.dataset.manifest import read_manifest
+
+    root = tmp_path / "visor"
+    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
+    local, remote = tmp_path / "local", tmp_path / "bucket" / "out"
+    convert("visor", root, local, workers=1)
+    convert("visor", root, f"test://{remote}", workers=1)
+    detections = write_hands23_result(local, tmp_path / "det")
+    label_hands23(local, detections.result)
+    summary = label_hands23(f"test://{remote}", detections.result)
+    assert summary.dataset == f"test://{remote}"
+    files = lambda out: {p.name: p.read_bytes() for p in (out / "labels" / "hands23").iterdir()}  # noqa: E731
+    assert files(remote) == files(local) and len(files(local)) >= 1
+    assert read_manifest(remote)["layers"] == read_manifest(local)["layers"]
+    assert not list(remote.rglob("*.partial")) and handdata.open(remote).validate().ok

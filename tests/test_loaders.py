@@ -26,12 +26,28 @@ cameras = st.tuples(st.floats(200, 3000), st.floats(200, 3000), st.floats(0, 300
 
 @settings(max_examples=200, deadline=None)
 @given(box=boxes, points=st.lists(st.tuples(st.floats(-1e3, 4e3), st.floats(-1e3, 4e3)), min_size=1, max_size=21))
-def test_the_crop_transform_and_its_inverse_compose_to_the_identity(box, points):
+def test_the_crop_transform_and_its_inverse_are_opencvs_affine_maps_of_the_corners(box, points):
+    """Against OpenCV: the affine map that takes the square's corners to the crop's (getAffineTransform), its
+    inverse (invertAffineTransform), and K carried as A @ K."""
+    import cv2
+
     square = geometry.crop_box(box, 1.5)
     forward = geometry.crop_transform(square, 224)
+    x0, y0, x1, y1 = square
+    corners = np.float32([[x0, y0], [x1, y0], [x0, y1]])
+    affine = cv2.getAffineTransform(corners, np.float32([[0, 0], [224, 0], [0, 224]])).astype(np.float64)
     uv = np.array(points)
-    np.testing.assert_allclose(geometry.invert(forward).points(forward.points(uv)), uv, rtol=1e-9, atol=1e-6)
-    np.testing.assert_allclose(forward.points(geometry.invert(forward).points(uv)), uv, rtol=1e-9, atol=1e-6)
+    expected = uv @ affine[:, :2].T + affine[:, 2]
+    scale = 224 / max(x1 - x0, 1)
+    np.testing.assert_allclose(forward.points(uv), expected, rtol=1e-4, atol=1e-4 * max(scale, 1) * 4e3)
+    back = cv2.invertAffineTransform(affine)
+    np.testing.assert_allclose(geometry.invert(forward).points(expected), expected @ back[:, :2].T + back[:, 2],
+                               rtol=1e-4, atol=1e-2)
+    k = np.array([900.0, 910.0, 640.0, 360.0])
+    K = np.array([[k[0], 0, k[2]], [0, k[1], k[3]], [0, 0, 1]])
+    carried = np.vstack([affine, [0, 0, 1]]) @ K
+    np.testing.assert_allclose(forward.intrinsics(k), carried[[0, 1, 0, 1], [0, 1, 2, 2]], rtol=1e-4,
+                               atol=1e-4 * max(scale, 1) * 4e3)
 
 
 @settings(max_examples=200, deadline=None)

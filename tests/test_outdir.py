@@ -152,6 +152,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl(PR_SET_PDEATHSIG) is Linux's")
 def test_kill_9_of_the_main_process_leaves_no_process_and_places_nothing(tmp_path):
     from handdata.samples.arctic import write_arctic_sample

@@ -10,7 +10,6 @@ import tempfile
 import textwrap
 from pathlib import Path
 
-import pyarrow.fs as pafs
 import pytest
 
 from handdata.dataset import store as store_module
@@ -18,7 +17,7 @@ from handdata.converters import arctic, assemblyhands
 from handdata.io.errors import HanddataError
 from handdata.execution.convert import convert
 from handdata.samples.assemblyhands import write_assemblyhands_sample
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 ray = pytest.importorskip("ray")  # the [ray] extra; CI installs it (the README's test command)
 
@@ -75,6 +74,7 @@ KILLED_DRIVER = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_a_killed_ray_run_resumes_to_identical_shards(cluster, arctic_sample, local_reference, tmp_path):
     out = tmp_path / "killed"
     proc = subprocess.run([sys.executable, "-c", KILLED_DRIVER, str(arctic_sample.root), str(out), cluster],
@@ -92,20 +92,6 @@ def test_out_as_a_file_uri(cluster, arctic_sample, local_reference, tmp_path):
     summary = convert("arctic", f"file://{arctic_sample.root}", f"file://{tmp_path / 'uri'}",
                       arctic.Options(protocol="p1"), executor="ray", row_group_bytes=1)
     assert summary.out == tmp_path / "uri" and shard_bytes(tmp_path / "uri") == shard_bytes(local_reference)
-
-
-@pytest.fixture
-def object_store(monkeypatch):
-    """A `test://` scheme served by pyarrow's SubTreeFileSystem over local disk: the store path a remote OUT
-    (s3://, gs://) takes (uploads of .partial objects then moves, a lock object), with files one can look at."""
-    real = store_module._from_uri
-
-    def from_uri(uri):
-        if uri.startswith("test://"):
-            return pafs.SubTreeFileSystem("/", pafs.LocalFileSystem()), uri[len("test://"):]
-        return real(uri)
-
-    monkeypatch.setattr(store_module, "_from_uri", from_uri)
 
 
 def test_out_on_another_file_system_with_a_stale_lock(cluster, object_store, arctic_sample, local_reference, tmp_path):
@@ -143,6 +129,7 @@ def test_a_root_uri_must_be_a_mounted_folder():
     assert os.fspath(store_module.local_root("/tmp/y")) == "/tmp/y"
 
 
+@pytest.mark.slow
 def test_a_killed_cli_run_leaves_no_ray_process_and_resumes(arctic_sample, tmp_path):
     """Without --ray-address the run starts its own Ray head (handdata.execution.raykeeper): a kill -9 of the run takes
     every process of that Ray with it; the rerun resumes."""
@@ -223,3 +210,37 @@ def test_label_stages_on_ray_write_the_local_layers(cluster, tmp_path, monkeypat
         assert a == b and len(a) == 2
     assert read_manifest(tmp_path / "a")["layers"] == read_manifest(tmp_path / "b")["layers"]
     assert read_manifest(tmp_path / "b")["layers"]["wildhands"]["counts"]["right_labels"] > 0
+
+
+@pytest.mark.slow
+def test_ray_address_and_the_environment_variable_run_on_that_cluster(arctic_sample, tmp_path):
+    """A real `ray start --head` on a port; `--ray-address` to it, then $RAY_ADDRESS alone: each run is one more
+    driver on that cluster (its core-driver log) and starts no Ray head of its own."""
+    from handdata.execution.cluster import _LocalHead
+
+    head = _LocalHead()  # `ray start --head --block --port=P --temp-dir=T`, kept by handdata's keeper process
+    logs = Path(head.temp)
+    try:
+        def drivers() -> int:
+            return len(list(logs.glob("session_latest/logs/python-core-driver-*")))
+
+        def own_heads() -> set[str]:
+            return {p.name for p in Path(tempfile.gettempdir()).glob("handdata-ray-*")} - {logs.name}
+
+        env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+        command = [sys.executable, "-m", "handdata.cli", "--verbose", "convert", "arctic", str(arctic_sample.root)]
+        local = subprocess.run(command + [str(tmp_path / "local"), "--workers", "1"], env=env, capture_output=True,
+                               text=True, timeout=300)
+        assert local.returncode == 0, local.stderr
+        runs = [("flag", ["--ray-address", head.address], env),
+                ("env", [], dict(env, RAY_ADDRESS=head.address))]
+        for name, flags, run_env in runs:
+            before, heads = drivers(), own_heads()
+            proc = subprocess.run(command + [str(tmp_path / name), "--executor", "ray", *flags], env=run_env,
+                                  capture_output=True, text=True, timeout=300)
+            assert proc.returncode == 0, proc.stderr
+            assert "started a local Ray head" not in proc.stderr and own_heads() == heads, name
+            assert drivers() == before + 1, name  # it ran as a driver of this cluster
+            assert shard_bytes(tmp_path / name) == shard_bytes(tmp_path / "local")
+    finally:
+        head.close()

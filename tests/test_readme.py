@@ -34,10 +34,12 @@ def test_the_first_block_is_install_and_demo_then_the_ci_line():
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
+def workdir(tmp_path_factory, demo_dir):
+    """A folder where `handdata demo` ran: a copy of the session's run (the blocks below write into it)."""
+    import shutil
+
     folder = tmp_path_factory.mktemp("readme")
-    result = subprocess.run(["handdata", "demo"], cwd=folder, env=_env(), capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stdout + result.stderr
+    shutil.copytree(demo_dir, folder / "demo", symlinks=True)
     return folder
 
 

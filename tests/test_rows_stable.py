@@ -57,9 +57,9 @@ def table_digest(table: pa.Table) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
-def test_rows_are_unchanged(name, tmp_path):
+def test_rows_are_unchanged(name, case_output):
     recorded = json.loads(DIGESTS.read_text())[name]
-    out, root = convert_case(name, tmp_path)
+    out, root = case_output(name)
     table = read_with_pyarrow(out)
     assert table.num_rows == recorded["rows"]
     digest = table_digest(table)

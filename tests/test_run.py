@@ -17,8 +17,10 @@ import pytest
 import handdata
 from handdata.converters.arctic import Options
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import OutputLock, convert
-from handdata.dataset.shards import iter_batches, read_manifest
+from handdata.dataset.outdir import OutputLock
+from handdata.execution.convert import convert
+from handdata.dataset.shards import iter_batches
+from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
 
@@ -74,6 +76,7 @@ def test_a_killed_run_resumes_to_identical_shards(arctic_sample, reference, tmp_
     assert read_manifest(out) == read_manifest(reference)
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_cli_then_rerun(arctic_sample, tmp_path):
     def command(out: Path) -> list[str]:
         return [sys.executable, "-m", "handdata.cli", "convert", "arctic", str(arctic_sample.root), str(out),

@@ -163,14 +163,11 @@ def test_assemblyhands_submission_is_the_world_coordinates_of_the_camera_predict
     assert cli("submit", "--check", tmp_path / "s.json", "assemblyhands", tmp_path / "out").exit_code == 0
 
 
-def test_arctic_submission_is_the_leaderboards_folder(tmp_path, cli):
+def test_arctic_submission_is_the_leaderboards_folder(tmp_path, cli, case_output):
     torch = pytest.importorskip("torch")
-    from handdata.converters import arctic
-    from handdata.samples.arctic import write_arctic_sample
-
-    sample = write_arctic_sample(tmp_path / "arctic")
-    convert("arctic", sample.root, tmp_path / "out", arctic.Options(), workers=1)
-    ids = handdata.open(tmp_path / "out").to_table(columns=["sample_id"]).column("sample_id").to_pylist()
+    out, _ = case_output("arctic_p2")
+    source = handdata.open(out).manifest["source"]["options"]
+    ids = handdata.open(out).to_table(columns=["sample_id"]).column("sample_id").to_pylist()
     n = len(ids)
     rng = np.random.default_rng(0)
     columns = {"sample_id": ids}
@@ -181,19 +178,20 @@ def test_arctic_submission_is_the_leaderboards_folder(tmp_path, cli):
     columns.update(object_rot=rng.normal(0, 1, (n, 3)).tolist(), object_cam_t=rng.normal(0, 1, (n, 3)).tolist(),
                    object_radian=rng.normal(0, 1, (n, 1)).tolist())
     pq.write_table(pa.table(columns), tmp_path / "pred.parquet")
-    result = cli("submit", "arctic", tmp_path / "out", tmp_path / "pred.parquet", "--out", tmp_path / "arctic.zip")
+    result = cli("submit", "arctic", out, tmp_path / "pred.parquet", "--out", tmp_path / "arctic.zip")
     assert result.exit_code == 0, result.output
     with zipfile.ZipFile(tmp_path / "arctic.zip") as archive:
         names = archive.namelist()
         folder = names[0].split("/preds/")[0].split("/meta_info/")[0]
-        assert folder.startswith("pose_p1_val/eval/") or "/eval/" in folder
+        # <task>/eval/<subject>_<sequence>_<view> (scripts_method/extract_predicts.py)
+        assert folder.startswith(f"pose_{source['protocol']}_{source['split']}/eval/s0")
         with archive.open(f"{folder}/preds/pred.mano.pose.r.pt") as f:
             pose = torch.load(f)
         with archive.open(f"{folder}/meta_info/meta_info.imgname.pt") as f:
             imgnames = torch.load(f)
     assert pose.dtype == torch.float16 and tuple(pose.shape[1:]) == (16, 3, 3)
     assert imgnames == sorted(imgnames) and len(imgnames) == pose.shape[0]
-    rows = handdata.open(tmp_path / "out").to_table(columns=["sample_id", "image"]).to_pylist()
+    rows = handdata.open(out).to_table(columns=["sample_id", "image"]).to_pylist()
     row = next(k for k, r in enumerate(rows) if imgnames[0].endswith(r["image"]["path"]))
     axis_angles = np.array(columns["right_mano_pose"][row]).reshape(16, 3)
     expected = np.stack([cv2.Rodrigues(a)[0] for a in axis_angles])  # Rodrigues, computed here by OpenCV

@@ -18,6 +18,7 @@ pytest.importorskip("torch")
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "train_minimal.py"
 
 
+@pytest.mark.slow
 def test_the_minimal_training_loop_learns(tmp_path):
     write_arctic_sample(tmp_path / "a", num_frames=30, protocols=("p2",), image_sets=("cropped",), texture=True)
     handdata.convert("arctic", tmp_path / "a", tmp_path / "arctic", workers=1)

@@ -16,7 +16,7 @@ from handdata.converters.visor import Options
 from handdata.execution.convert import convert
 from handdata.samples.visor import write_visor_sample
 from handdata.core.schema import fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
 

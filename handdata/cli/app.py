@@ -236,14 +236,17 @@ def epichands_build_command(
     min_iou: Annotated[float, typer.Option("--min-iou", help="Box IoU a detection needs with the hand.")] = 0.3,
     correct: Annotated[Optional[Path], typer.Option("--correct", help="VISOR-HOS's correct.json.")] = None,
     workers: Workers = None,
+    executor: Executor = RUN_OPTIONS["executor"][1],
+    ray_address: RayAddress = None,
     on_error: LabelOnError = OnError.fail,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace a dataset already in OUT.")] = False,
 ) -> None:
     """EpicHands from WildHands' keypoints on VISOR val frames, with the paper's filter, counted."""
     from handdata.quality.epichands_testset import build, filter_counts
 
-    summary = build(out, keypoints, visor_root, detections, min_visible, min_iou, correct, workers, on_error.value,
-                    overwrite, progress=True)
+    run = RunOptions(workers=workers, executor=executor, ray_address=ray_address, on_error=on_error,
+                     overwrite=overwrite, progress=True)
+    summary = build(out, keypoints, visor_root, detections, min_visible, min_iou, correct, run)
     _print_filter(filter_counts(summary.manifest))
     typer.echo(f"epichands: {summary.counts['frames']} frames at {out}")
     if summary.errors:
@@ -536,7 +539,7 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
 
 
 def read_manifest_for_info(dataset: Path) -> dict:
-    from handdata.dataset.shards import read_manifest
+    from handdata.dataset.manifest import read_manifest
 
     return read_manifest(dataset)
 

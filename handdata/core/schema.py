@@ -217,3 +217,16 @@ def frame_schema() -> TableSchema:
 
 
 SIDES = ("right", "left")
+
+
+def column_shape_and_kind(name: str) -> tuple[str, tuple[int, ...]] | None:
+    """(numpy dtype kind "f", "b" or "i", value shape) of a frame or labels column of numbers, None otherwise."""
+    for schema in (frame_schema(), load("labels")):
+        if name in schema.arrow.names:
+            typ = schema.arrow.field(name).type
+            shape = fixed_list_shape(typ) if pa.types.is_fixed_size_list(typ) else ()
+            leaf = _leaf_type(typ)
+            kind = ("f" if pa.types.is_floating(leaf) else "b" if pa.types.is_boolean(leaf)
+                    else "i" if pa.types.is_integer(leaf) else None)
+            return (kind, shape) if kind else None
+    return None

@@ -17,7 +17,7 @@ import logging
 import mmap
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -31,7 +31,8 @@ from handdata.io.media import decode
 from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.io.paths import read_under
 from handdata.core.schema import fixed_list_to_numpy, frame_schema
-from handdata.dataset.shards import LABELS_DIR, read_manifest
+from handdata.dataset.shards import LABELS_DIR
+from handdata.dataset.manifest import read_manifest
 
 log = logging.getLogger(__name__)
 
@@ -39,17 +40,25 @@ GROUP_CACHE_BYTES = 256 << 20  # label columns of row groups kept in memory (per
 OPEN_FILES = 64
 
 
-def open_dataset(path: str | Path, layers: Sequence[str] | None = None, decode: bool = True) -> "Dataset":
-    """Open a handdata dataset folder (see `Dataset`)."""
-    return Dataset(path, layers=layers, decode=decode)
+FORMATS = ("python", "numpy", "torch")
 
 
 class Dataset:
-    """A handdata dataset folder: `len(ds)`, `ds[i]`, `select`, `filter`, `iter_batches`, `to_table`,
-    `to_pandas`, `validate`, `info`. Views made by `select` and `filter` share the folder; nothing is copied."""
+    """A handdata dataset folder: `len(ds)`, `ds[i]` (a row), `ds[i:j]` and `ds[[i, j]]` (a batch: column ->
+    values), `ds["column"]` (its values), `select`, `filter`, `with_format`, `with_transform`, `iter_batches`,
+    `to_table`, `to_pandas`, `validate`, `info`. Views made by `select`, `filter`, `with_format` and
+    `with_transform` share the folder; nothing is copied.
+
+    Formats (`with_format`): "python" (the default: fixed-size lists as numpy arrays, nulls as None, `meta` a
+    dict), "numpy" (the same rows; batches and columns stacked into arrays), "torch" (every value a tensor, a
+    number or a string, so `torch.utils.data.default_collate` takes the rows: a missing list or number is NaN
+    for floats, False for bools, -1 for integers, "" for anything else; `meta` and masks are their JSON text;
+    with decode=False the image is its encoded bytes as a uint8 tensor; the row's `{side}_valid` and validity
+    columns say what is there)."""
 
     def __init__(self, path: str | Path, layers: Sequence[str] | None = None, decode: bool = True,
-                 columns: Sequence[str] | None = None, rows: np.ndarray | None = None):
+                 columns: Sequence[str] | None = None, rows: np.ndarray | None = None, format: str = "python",
+                 transform: Callable[[dict], dict] | None = None):
         self.path = Path(path)
         self.manifest = read_manifest(self.path)
         _check_version(self.path, self.manifest)
@@ -60,6 +69,9 @@ class Dataset:
                 raise HanddataError(self.path, None, f"no label layer {layer!r} (layers: {known})")
             _check_layer_version(self.path, layer, self.manifest["layers"][layer])
         self.decode = decode
+        if format not in FORMATS:
+            raise HanddataError(None, None, f"format {format!r}: expected one of {', '.join(FORMATS)}")
+        self.format, self.transform = format, transform
         self._columns = list(columns) if columns is not None else None
         self._rows = rows
         self._index: tuple[np.ndarray, list[tuple[int, int]]] | None = None
@@ -97,11 +109,77 @@ class Dataset:
 
     # ------------------------------------------------------------------------------------ random access
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        return self.get(i)
+    def __getitem__(self, key):
+        """`ds[i]`: row i (in this view's format, through its transform); `ds[i:j]`, `ds[[i, j]]` or an integer
+        array: those rows as a batch (column -> list; numpy/torch formats stack them); `ds["column"]`: the
+        column's values over the view."""
+        if isinstance(key, str):
+            return self.column(key)
+        if isinstance(key, slice):
+            return self._batch(range(*key.indices(len(self))))
+        if isinstance(key, (list, tuple, np.ndarray)):
+            indices = np.asarray(key)
+            if indices.dtype == bool or (indices.size and not np.issubdtype(indices.dtype, np.integer)):
+                raise TypeError("rows are chosen by integers (a boolean mask goes to ds.filter)")
+            return self._batch(indices.tolist())
+        if isinstance(key, (int, np.integer)):
+            return self._row(int(key))
+        raise TypeError(f"a dataset is indexed by an int, a slice, a list of ints or a column name, not "
+                        f"{type(key).__name__}")
+
+    def _row(self, i: int) -> dict[str, Any]:
+        row = self.get(i)
+        if self.format == "torch":
+            row = {name: _torch_value(value, name) for name, value in row.items()}
+        return self.transform(row) if self.transform is not None else row
+
+    def _batch(self, indices) -> dict[str, Any]:
+        rows = [self._row(i) for i in indices]
+        names = list(rows[0]) if rows else list(self.column_names)
+        batch = {name: [r[name] for r in rows] for name in names}
+        if self.format == "numpy":
+            return {name: _stack_numpy(values) for name, values in batch.items()}
+        if self.format == "torch":
+            return {name: _stack_torch(values) for name, values in batch.items()}
+        return batch
+
+    def column(self, name: str):
+        """The values of one column over the view: fixed-size lists as one array (n, *shape), NaN where null;
+        other columns as a list (numpy format: an array)."""
+        if name not in self.column_names:
+            raise HanddataError(self.path, None, f"no column {name!r} (columns: {', '.join(self.column_names)})")
+        if name == "image":
+            return [self._row(i)["image"] for i in range(len(self))]
+        column = self.to_table([name]).column(name)
+        if pa.types.is_fixed_size_list(column.type):
+            values = fixed_list_to_numpy(column)
+            return _torch().from_numpy(np.array(values)) if self.format == "torch" else values
+        values = column.to_pylist()
+        return np.asarray(values) if self.format in ("numpy", "torch") else values
+
+    def with_format(self, format: str) -> "Dataset":  # noqa: A002 (the name HF datasets uses)
+        """A view whose rows and batches come in `format`: "python", "numpy" or "torch" (class docstring)."""
+        return self._view(format=format)
+
+    def with_transform(self, transform: Callable[[dict], dict] | None) -> "Dataset":
+        """A view that passes every row it reads (ds[i], batches, iteration) through `transform(row) -> row`
+        (after the format's conversion); None removes it. Picklable transforms work in DataLoader workers."""
+        return self._view(transform=transform)
+
+    def _view(self, **changes) -> "Dataset":
+        values = dict(path=self.path, layers=self.layers, decode=self.decode, columns=self._columns, rows=self._rows,
+                      format=self.format, transform=self.transform)
+        values.update(changes)
+        return Dataset(**values)
+
+    def row_group_starts(self) -> np.ndarray:
+        """The first row of each row group, over the whole folder (a view's rows are rows of the folder): the
+        unit a streaming reader reads at once."""
+        return self._row_groups()[0].copy()
 
     def get(self, i: int, decode: bool | None = None) -> dict[str, Any]:
-        """Row i as a dict of numpy arrays and Python values; `decode` overrides the dataset's setting."""
+        """Row i as a dict of numpy arrays and Python values (the python format, no transform); `decode` overrides
+        the dataset's setting."""
         n = len(self)
         if not -n <= i < n:
             raise IndexError(f"row {i} of a dataset of {n} rows")
@@ -217,7 +295,7 @@ class Dataset:
         unknown = [c for c in columns if c not in known]
         if unknown:
             raise HanddataError(self.path, None, f"no column {', '.join(unknown)} (columns: {', '.join(sorted(known))})")
-        return Dataset(self.path, self.layers, self.decode, columns, self._rows)
+        return self._view(columns=list(columns))
 
     def filter(self, condition: pc.Expression | np.ndarray) -> "Dataset":
         """A view of the rows where `condition` holds: a pyarrow expression over the columns (e.g.
@@ -230,7 +308,7 @@ class Dataset:
             columns = [c for c in self.column_names if c != "image"]
             matches = [table.filter(condition).column("__row").to_numpy() for table in self._iter_tables(columns)]
             rows = np.concatenate(matches) if matches else np.zeros(0, np.int64)
-        return Dataset(self.path, self.layers, self.decode, self._columns, rows)
+        return self._view(rows=rows)
 
     # ----------------------------------------------------------------------------------------- scans
 
@@ -276,15 +354,21 @@ class Dataset:
                 frame[name] = column.to_pandas()
         return pd.DataFrame(frame)
 
-    def validate(self, workers: int | None = None):
+    def validate(self, **run_options):
+        """`handdata validate` of this view: the shard files that hold its rows (size, checksum, schema) and each of
+        its rows; a view of the whole folder checks the folder (RunOptions fields as keywords: workers, ...)."""
         from handdata.quality.validate import validate
 
-        return validate(self.path, workers=workers)
+        return validate(self.path, rows=self._rows, **run_options)
 
     def info(self) -> dict:
+        """The folder's summary (`handdata info`), and for a view its own rows and columns (`view`)."""
         from handdata.quality.validate import info
 
-        return info(self.path)
+        summary = info(self.path)
+        if self._rows is not None or self._columns is not None or self.layers:
+            summary["view"] = {"rows": len(self), "columns": self.column_names, "layers": list(self.layers)}
+        return summary
 
 
 class _ShardFile:
@@ -386,3 +470,57 @@ def _check_version(path: Path, manifest: dict) -> None:
     if version != supported:
         raise HanddataError(path / "manifest.json", None, f"written with schema version {version}; this handdata "
                             f"reads version {supported} (convert again, or use the handdata that wrote it)")
+
+
+def _torch():
+    from handdata.core.extras import require
+
+    return require("torch", "format 'torch'")
+
+
+_MISSING = {"f": float("nan"), "b": False, "i": -1, "u": 0}
+
+
+def _torch_value(value, name: str):
+    """One value of a row as default_collate takes it (Dataset's class docstring)."""
+    torch = _torch()
+    if isinstance(value, np.ndarray):  # a copy when it views Arrow's read-only memory (tensors are writable)
+        return torch.from_numpy(value if value.flags.writeable and value.flags.c_contiguous else np.array(value))
+    if isinstance(value, dict):
+        if name == "image":  # decode=False: the encoded bytes (of varying length)
+            return torch.frombuffer(bytearray(value["bytes"]), dtype=torch.uint8) if value["bytes"] else value["path"]
+        return json.dumps(value)  # meta, an RLE mask: their JSON text
+    if value is None:
+        kind = _null_kind(name)
+        return torch.full(kind[1], _MISSING[kind[0]], dtype=kind[2]) if kind else ""
+    return value
+
+
+def _null_kind(name: str):
+    """(dtype kind, shape, torch dtype) of a nullable column, from the schema."""
+    from handdata.core.schema import column_shape_and_kind
+
+    found = column_shape_and_kind(name)
+    if found is None:
+        return None
+    kind, shape = found
+    torch = _torch()
+    dtype = {"f": torch.float32, "b": torch.bool, "i": torch.int64, "u": torch.int64}[kind]
+    return kind, shape, dtype
+
+
+def _stack_numpy(values: list):
+    if values and all(isinstance(v, np.ndarray) and v.shape == values[0].shape for v in values):
+        return np.stack(values)
+    if values and all(isinstance(v, (int, float, bool, np.number, np.bool_)) for v in values):
+        return np.asarray(values)
+    return values
+
+
+def _stack_torch(values: list):
+    torch = _torch()
+    if values and all(isinstance(v, torch.Tensor) and v.shape == values[0].shape for v in values):
+        return torch.stack(values)
+    if values and all(isinstance(v, (int, float, bool)) for v in values):
+        return torch.tensor(values)
+    return values

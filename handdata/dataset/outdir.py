@@ -17,8 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from handdata.io.errors import HanddataError
-from handdata.io.paths import inside
-from handdata.dataset.shards import LABELS_DIR, MANIFEST, SHARDS_DIR, WORK_DIR, parse_manifest
+from handdata.dataset.shards import LABELS_DIR, SHARDS_DIR
+from handdata.dataset.manifest import MANIFEST, WORK_DIR, Manifest, listed_path
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "handdata-run"
@@ -45,7 +45,7 @@ def inspect_out(store) -> OutState:
     if not children:
         return OutState("new")
     if MANIFEST in children:
-        manifest = parse_manifest(store.read_bytes(MANIFEST), f"{out}/{MANIFEST}")
+        manifest = Manifest.parse(store.read_bytes(MANIFEST), f"{out}/{MANIFEST}")
         stray = _stray_shards(store, manifest)
         if stray:
             raise HanddataError(f"{out}/{SHARDS_DIR}", None, f"holds files the manifest does not list "
@@ -108,12 +108,12 @@ def clear(store, state: OutState) -> None:
     manifest_path = f"{store.display}/{MANIFEST}"
     if state.kind == "dataset":
         for shard in state.manifest.get("shards", []):
-            rel = _listed(shard.get("path"), manifest_path)
+            rel = listed_path(shard.get("path"), manifest_path)
             if PurePosixPath(rel).parent == PurePosixPath(SHARDS_DIR):
                 store.delete(rel)
         for name, layer in (state.manifest.get("layers") or {}).items():
             for shard in layer.get("shards", []):
-                rel = _listed(shard.get("path"), manifest_path)
+                rel = listed_path(shard.get("path"), manifest_path)
                 if PurePosixPath(rel).parent == PurePosixPath(LABELS_DIR) / name:
                     store.delete(rel)
             store.remove_if_empty(f"{LABELS_DIR}/{name}")
@@ -128,11 +128,6 @@ def clear(store, state: OutState) -> None:
     for name in (SHARDS_DIR, LABELS_DIR):
         store.remove_if_empty(name)
     clear_work(store)
-
-
-def _listed(rel, named_in: str) -> str:
-    """A path the manifest lists, relative to OUT and inside it (HanddataError otherwise)."""
-    return inside(Path("/"), rel, named_in).relative_to("/").as_posix()
 
 
 def clear_work(store) -> None:
@@ -168,7 +163,7 @@ def unit_records(store, state: OutState) -> dict[str, dict]:
 
 def _shards_present(store, record: dict) -> bool:
     try:
-        return all(store.size(_listed(s["path"], None)) == s["bytes"] for s in record["shards"])
+        return all(store.size(listed_path(s["path"], None)) == s["bytes"] for s in record["shards"])
     except (HanddataError, KeyError, TypeError, OSError):
         return False
 

@@ -9,7 +9,6 @@ other columns zstd; row groups sized in bytes; files capped in bytes; the schema
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -18,16 +17,13 @@ from typing import Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.io.errors import HanddataError
+from handdata.dataset.manifest import read_manifest
 from handdata.core.schema import TableSchema
 
 ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
 FILE_BYTES = 1 << 30  # start a new file once a shard holds this many bytes
-MANIFEST = "manifest.json"
 SHARDS_DIR = "shards"
 LABELS_DIR = "labels"
-WORK_DIR = "_work"
-FORMAT = "handdata"
 UNIQUE_STRINGS = frozenset({"sample_id", "meta"})  # one value per row: a dictionary would only cost
 
 
@@ -192,33 +188,6 @@ def place_shards(store, shards: list[ShardInfo]) -> None:
         store.makedirs(folder)
     for shard in shards:
         store.put(store.tmp_dir / Path(shard.path).name, shard.path)
-
-
-# ------------------------------------------------------------------------------------------------ manifest
-
-
-def read_manifest(dataset: str | Path) -> dict:
-    """The manifest of a dataset folder; HanddataError when it is missing or not a handdata manifest."""
-    path = Path(dataset) / MANIFEST
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        hint = " (the conversion has not finished: re-run it to resume)" if (Path(dataset) / WORK_DIR).exists() else ""
-        raise HanddataError(path, None, f"no manifest: not a handdata dataset{hint}") from None
-    return parse_manifest(data, path)
-
-
-def parse_manifest(data: bytes, path: str | Path) -> dict:
-    try:
-        manifest = json.loads(data)
-    except json.JSONDecodeError as exc:
-        raise HanddataError(path, None, f"malformed JSON ({exc.msg} at line {exc.lineno})") from None
-    except UnicodeDecodeError:
-        raise HanddataError(path, None, "not UTF-8 text") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
-        raise HanddataError(path, None, f"format is {found!r}, expected {FORMAT!r}")
-    return manifest
 
 
 def shard_paths(dataset: str | Path, manifest: dict | None = None) -> list[Path]:

@@ -13,11 +13,13 @@ Shard files are always written to a local folder first (`tmp_dir`) and `put` int
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import logging
 import os
 import shutil
 import socket
+import sys
 import tempfile
 from pathlib import Path, PurePosixPath
 from typing import Iterator
@@ -112,6 +114,35 @@ class LocalStore:
     def put(self, local: Path, rel: str) -> None:
         os.replace(local, self._p(rel))
 
+    def open_input(self, rel: str):
+        return open(self._p(rel), "rb")
+
+    def staging(self, rel: str) -> Path:
+        """A new, empty local folder in which to build the folder `rel` (beside it: the same file system)."""
+        folder = self._p(rel)
+        fresh = folder.with_name(f".{folder.name}.new")
+        shutil.rmtree(fresh, ignore_errors=True)
+        fresh.mkdir(parents=True)
+        return fresh
+
+    def commit_folder(self, staged: Path, rel: str) -> None:
+        """`staged` takes the place of folder `rel` in one step where the system allows (renameat2
+        RENAME_EXCHANGE on Linux), and the old folder is removed."""
+        folder = self._p(rel)
+        if not folder.exists():
+            os.rename(staged, folder)
+            return
+        if not _exchange(staged, folder):
+            old = folder.with_name(f".{folder.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            os.rename(folder, old)
+            os.rename(staged, folder)
+            os.rename(old, staged)
+        shutil.rmtree(staged, ignore_errors=True)  # the old folder, after the exchange
+
+    def discard_staging(self, staged: Path) -> None:
+        shutil.rmtree(staged, ignore_errors=True)
+
     def delete(self, rel: str) -> None:
         self._p(rel).unlink(missing_ok=True)
 
@@ -198,6 +229,29 @@ class ArrowStore:
         self.fs.move(partial, self._p(rel))
         os.unlink(local)
 
+    def open_input(self, rel: str):
+        return self.fs.open_input_file(self._p(rel))
+
+    def staging(self, rel: str) -> Path:
+        """A new, empty local folder in which to build the folder `rel` (uploaded by commit_folder)."""
+        return Path(tempfile.mkdtemp(prefix="handdata-stage-", dir=self.tmp_dir.parent))
+
+    def commit_folder(self, staged: Path, rel: str) -> None:
+        """Every file of `staged` uploaded into folder `rel` (each object whole, `put`), then the objects of `rel`
+        it does not hold deleted. Not one step, as no object store renames a folder: the manifest, written
+        after, is what names the files a reader takes."""
+        names = sorted(p.name for p in staged.iterdir())
+        self.makedirs(rel)
+        for name in names:
+            self.put(staged / name, f"{rel}/{name}")
+        for name in self.listdir(rel):
+            if name not in names:
+                self.delete(f"{rel}/{name}")
+        shutil.rmtree(staged, ignore_errors=True)
+
+    def discard_staging(self, staged: Path) -> None:
+        shutil.rmtree(staged, ignore_errors=True)
+
     def delete(self, rel: str) -> None:
         if self.kind(rel) == "file":
             self.fs.delete_file(self._p(rel))
@@ -249,3 +303,15 @@ def _alive(pid) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """renameat2(RENAME_EXCHANGE): swap two paths atomically (Linux 3.15+, glibc 2.28+); False elsewhere."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0

@@ -147,8 +147,9 @@ def _assemblyhands(data, pred, out: Path, offset: bool) -> SubmitSummary:
 
 
 def _arctic(dataset, predictions, out: Path) -> SubmitSummary:
-    import torch
+    from handdata.core.extras import require
 
+    torch = require("torch", "handdata submit arctic (the leaderboard's .pt files)")
     from handdata.dataset.open import Dataset
     from handdata.evaluation.inputs import read_predictions
 
@@ -365,8 +366,9 @@ def _check_assemblyhands(file: Path, dataset) -> CheckReport:
 def _check_arctic(file: Path, dataset) -> CheckReport:
     import io
 
-    import torch
+    from handdata.core.extras import require
 
+    torch = require("torch", "handdata submit --check of an ARCTIC zip")
     problems, facts = [], []
     shapes = {"pred.mano.pose": (16, 3, 3), "pred.mano.beta": (10,), "pred.mano.cam_t": (3,), "pred.object.rot": (3,),
               "pred.object.cam_t": (3,), "pred.object.radian": ()}

@@ -35,11 +35,9 @@ WRITE_IN_PLACE_ON_HEAD_NODE = True  # False: every task returns its files' bytes
 
 
 def require_ray():
-    try:
-        import ray
-    except ImportError:
-        raise HanddataError(None, None, "--executor ray needs Ray: pip install 'handdata[ray]'") from None
-    return ray
+    from handdata.core.extras import require
+
+    return require("ray", "--executor ray")
 
 
 def connect(address: str | None):

@@ -14,26 +14,23 @@ from __future__ import annotations
 import logging
 import shutil
 import time
-from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
-import pyarrow as pa
-import pyarrow.compute as pc
 from tqdm import tqdm
 
-from handdata import __version__
 from handdata.core.converter import Unit
 from handdata.io.errors import Context, EnvironmentFailure, HanddataError, ImageMode, OnError
 from handdata.dataset.card import write_card
 from handdata.core.frames import assemble
 from handdata.core.options import Executor, RunOptions, SourceOptions
 from handdata.execution.jobs import report_progress, run_jobs, start_workers
-from handdata.core.schema import SIDES, frame_schema
-from handdata.dataset.outdir import (OutputLock, OutState, clear, clear_work, discard_unfinished, inspect_out,  # noqa: F401
+from handdata.core.schema import frame_schema
+from handdata.dataset.outdir import (OutState, clear, clear_work, discard_unfinished, inspect_out,  # noqa: F401
                              unit_records, write_run_file)
-from handdata.dataset.shards import FILE_BYTES, FORMAT, MANIFEST, ROW_GROUP_BYTES, WORK_DIR, ShardInfo, ShardWriter, place_shards
+from handdata.dataset.shards import FILE_BYTES, ROW_GROUP_BYTES, ShardInfo, ShardWriter, place_shards
+from handdata.dataset.manifest import WORK_DIR, Manifest, count_batch, empty_counts
 from handdata.dataset.store import local_root, open_store
 
 log = logging.getLogger(__name__)
@@ -80,33 +77,6 @@ class _Job:
     images: ImageMode
     row_group_bytes: int
     file_bytes: int
-
-
-# ------------------------------------------------------------------------------------------- counting rows
-
-
-def empty_counts() -> dict:
-    return {"frames": 0, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}
-
-
-def count_batch(batch: pa.RecordBatch, counts: dict) -> None:
-    """Add a batch's frames and per-side hands (valid; valid with 3D joints; valid with a mask) to `counts`."""
-    counts["frames"] += batch.num_rows
-    for side in SIDES:
-        valid = batch.column(f"{side}_valid").fill_null(False)
-        has_3d = pc.and_(valid, pc.is_valid(batch.column(f"{side}_joints_3d")))
-        counts[side]["valid"] += pc.sum(valid).as_py() or 0
-        counts[side]["with_3d"] += pc.sum(has_3d).as_py() or 0
-        has_mask = pc.and_(valid, pc.is_valid(batch.column(f"{side}_mask")))
-        counts[side]["with_mask"] += pc.sum(has_mask).as_py() or 0
-
-
-def add_counts(total: dict, part: dict) -> None:
-    for key, value in part.items():
-        if isinstance(value, dict):
-            add_counts(total.setdefault(key, {}), value)
-        else:
-            total[key] = total.get(key, 0) + value
 
 
 # ---------------------------------------------------------------------------------------------- one unit
@@ -185,36 +155,6 @@ def _describe_difference(old: dict, new: dict) -> str:
         elif old.get(key) != new.get(key):
             parts.append(f"{key}: {old.get(key)!r} there, {new.get(key)!r} now")
     return "; ".join(parts)
-
-
-def _manifest(source: dict, records: list[dict], errors: list[dict], discovery_skipped: Counter,
-              discovery_observed: Counter) -> dict:
-    counts = empty_counts()
-    skipped: Counter = Counter(discovery_skipped)  # items left out while discovering units
-    observed: Counter = Counter(discovery_observed)  # and what discovery noticed (e.g. which route a source took)
-    shards: list[dict] = []
-    for record in records:
-        add_counts(counts, record["counts"])
-        skipped.update(record["skipped"])
-        observed.update(record.get("observed", {}))
-        shards.extend(record["shards"])
-    counts["skipped"] = dict(sorted(skipped.items()))
-    counts["observed"] = dict(sorted(observed.items()))
-    schema = frame_schema()
-    return {
-        "format": FORMAT,
-        "schema_version": schema.version,
-        "joint_convention": "mano21",
-        "handdata_version": __version__,
-        "source": source,
-        "shards": sorted(shards, key=lambda s: s["path"]),
-        "layers": {},
-        "card": "README.md",
-        "counts": counts,
-        "units": [{"id": r["id"], "shards": r["shards"], "counts": r["counts"], "skipped": r["skipped"],
-                   "observed": r.get("observed", {}), "errors": r["errors"]} for r in records],
-        "errors": errors,
-    }
 
 
 # ------------------------------------------------------------------------------------------------ convert
@@ -311,9 +251,9 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             records = [done[uid] for uid in unit_ids if uid in done]
             errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
             errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
-            manifest = _manifest(source_record, records, errors, ctx.skipped, ctx.observed)
+            manifest = Manifest.build(source_record, records, errors, ctx.skipped, ctx.observed)
             write_card(store, manifest, converter)
-            store.write_json(MANIFEST, manifest)
+            manifest.write(store)
             clear_work(store)
         except OSError as exc:  # reading errors are HanddataErrors by now: this is writing OUT
             if discard_on_failure:

@@ -24,6 +24,7 @@ import numpy as np
 
 from handdata.core import masks
 from handdata.core.options import RunOptions
+from handdata.dataset.store import is_uri
 from handdata.io.errors import Context, HanddataError
 from handdata.io.fields import AnyOf, Choice, Int, Invalid, ListOf, MapOf, Num, Optional, Record, Spec, Str, check
 from handdata.io.jsonfiles import read_json
@@ -31,7 +32,7 @@ from handdata.labels.join import RowIndex
 from handdata.labels.layer import LayerSummary, input_record, read_frame_columns, write_layer
 from handdata.io.media import probe
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 GRASPS = ("NP-Palm", "NP-Fin", "Pow-Pris", "Pre-Pris", "Pow-Circ", "Pre-Circ", "Lat", "Other")  # the model's order
 GRASP_NAMES = {name: i for i, name in enumerate(GRASPS)} | {"Later": 6, "other": 7}  # demo.py writes "Later"
@@ -167,7 +168,7 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
     """Write the `name` layer of `dataset` from a Hands23 result.json (and its masks). `assign_without_gt=False`
     labels only the sides with a ground-truth hand (EpicHands: a hand its filter removed gets no detection).
     The masks are read by the jobs (`executor` local or ray): on a cluster, at the same path on every node."""
-    dataset, detections = Path(dataset), Path(detections)
+    dataset, detections = (dataset if is_uri(dataset) else Path(dataset)), Path(detections)
     if masks_dir is None and (detections.parent / "masks").is_dir():
         masks_dir = detections.parent / "masks"
     if not 0 <= min_iou <= 1:

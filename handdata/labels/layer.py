@@ -12,12 +12,8 @@ files, its shard files' checksums, and its counts. Re-running a stage replaces i
 
 from __future__ import annotations
 
-import ctypes
 import hashlib
-import os
 import re
-import shutil
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping, Protocol
@@ -29,10 +25,11 @@ from handdata.dataset.card import write_card
 from handdata.core.options import RunOptions
 from handdata.execution.jobs import run_jobs
 from handdata.io.errors import Context, EnvironmentFailure, HanddataError, OnError
-from handdata.dataset.outdir import OutputLock
+from handdata.dataset.store import open_store
 from handdata.core.schema import load
-from handdata.dataset.shards import LABELS_DIR, MANIFEST, read_manifest, writer_options
-from handdata.io.atomic import sha256_file, write_json_atomic
+from handdata.dataset.shards import LABELS_DIR, writer_options
+from handdata.dataset.manifest import MANIFEST, Manifest, listed_path
+from handdata.io.atomic import sha256_file
 
 LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 # The frame columns a stage may read (image.path is the image's name; its bytes are never read).
@@ -68,57 +65,58 @@ def input_record(path: Path) -> dict:
     return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": digest}
 
 
-def read_frame_columns(dataset: Path, manifest: dict):
-    """Yield (shard index, row group index, table of FRAME_COLUMNS) over the whole dataset, in order."""
+def read_frame_columns(dataset, manifest: dict):
+    """Yield (shard index, row group index, table of FRAME_COLUMNS) over the whole dataset, in order; `dataset` is
+    a folder, a pyarrow.fs URI or a store."""
+    store = dataset if hasattr(dataset, "open_input") else open_store(dataset)
     for s, shard in enumerate(manifest["shards"]):
-        parquet = pq.ParquetFile(dataset / shard["path"], pre_buffer=False)
-        for k in range(parquet.num_row_groups):
-            table = parquet.read_row_group(k, columns=list(FRAME_COLUMNS))
-            i = table.column_names.index("image")
-            paths = table.column("image").combine_chunks().field("path")  # the struct's one field read
-            yield s, k, table.set_column(i, "image_path", paths)
+        with store.open_input(listed_path(shard["path"], f"{store.display}/{MANIFEST}")) as f:
+            parquet = pq.ParquetFile(f, pre_buffer=False)
+            for k in range(parquet.num_row_groups):
+                table = parquet.read_row_group(k, columns=list(FRAME_COLUMNS))
+                i = table.column_names.index("image")
+                paths = table.column("image").combine_chunks().field("path")  # the struct's one field read
+                yield s, k, table.set_column(i, "image_path", paths)
 
 
-def write_layer(dataset: str | Path, name: str, labeler: Labeler, entry: dict,
-                run: RunOptions | None = None) -> LayerSummary:
-    """Write layer `name` of `dataset` with `labeler`; `entry` is what the manifest records besides the files
-    (stage, options, inputs, counts, errors); the jobs' counts and errors are added to it. `run`: how the jobs
-    run and the error policy (RunOptions)."""
-    dataset = Path(dataset)
+def write_layer(dataset, name: str, labeler: Labeler, entry: dict, run: RunOptions | None = None) -> LayerSummary:
+    """Write layer `name` of `dataset` (a folder or a pyarrow.fs URI) with `labeler`; `entry` is what the manifest
+    records besides the files (stage, options, inputs, counts, errors); the jobs' counts and errors are added to
+    it. `run`: how the jobs run and the error policy (RunOptions)."""
     run = run if run is not None else RunOptions()
     if not LAYER_NAME.fullmatch(name):
         raise HanddataError(None, None, f"--name {name!r}: a layer name is lowercase letters, digits and _")
     schema = load("labels")
-    with OutputLock(dataset):
-        manifest = read_manifest(dataset)
-        folder = dataset / LABELS_DIR / name
-        fresh = dataset / LABELS_DIR / f".{name}.new"
-        try:
-            shutil.rmtree(fresh, ignore_errors=True)
-            fresh.mkdir(parents=True)
-            results = _run_jobs(_jobs(dataset, manifest, labeler, run.on_error), fresh, run)
-            shards = [_shard_record(fresh / r.shard, r.row_groups) for r in results]
-            _take_place(fresh, folder)
-        except OSError as exc:
-            shutil.rmtree(fresh, ignore_errors=True)
-            raise EnvironmentFailure.from_os_error(exc, dataset) from None
-        except BaseException:
-            shutil.rmtree(fresh, ignore_errors=True)
-            raise
-        shutil.rmtree(fresh, ignore_errors=True)  # the old layer, after the exchange
-        counts = dict(entry.get("counts", {}))  # the stage's own, in its order; what the jobs counted added in
-        errors = list(entry.get("errors", []))
-        for r in results:
-            for key, n in sorted(r.observed.items()):
-                counts[key] = counts.get(key, 0) + n
-            errors += r.errors
-        entry = {"schema": schema.name, "schema_version": schema.version, **entry, "counts": counts, "errors": errors,
-                 "shards": [dict(s, path=f"{LABELS_DIR}/{name}/{s['path']}") for s in shards]}
-        manifest.setdefault("layers", {})[name] = entry
-        manifest["layers"] = dict(sorted(manifest["layers"].items()))
-        write_card(dataset, manifest, _converter(manifest))
-        write_json_atomic(dataset / MANIFEST, manifest)
-    return LayerSummary(dataset, name, entry)
+    store = open_store(dataset)
+    try:
+        with store.lock():
+            manifest = Manifest.read(store)
+            rel = f"{LABELS_DIR}/{name}"
+            staged = store.staging(rel)
+            try:
+                results = _run_jobs(_jobs(store, manifest, labeler, run.on_error), staged, run)
+                shards = [_shard_record(staged / r.shard, r.row_groups) for r in results]
+                store.commit_folder(staged, rel)
+            except OSError as exc:
+                store.discard_staging(staged)
+                raise EnvironmentFailure.from_os_error(exc, store.display) from None
+            except BaseException:
+                store.discard_staging(staged)
+                raise
+            counts = dict(entry.get("counts", {}))  # the stage's own, in its order; what the jobs counted added in
+            errors = list(entry.get("errors", []))
+            for r in results:
+                for key, n in sorted(r.observed.items()):
+                    counts[key] = counts.get(key, 0) + n
+                errors += r.errors
+            entry = {"schema": schema.name, "schema_version": schema.version, **entry, "counts": counts,
+                     "errors": errors, "shards": [dict(s, path=f"{rel}/{s['path']}") for s in shards]}
+            manifest = manifest.with_layer(name, entry)
+            write_card(store, manifest, _converter(manifest))
+            manifest.write(store)
+    finally:
+        store.close()
+    return LayerSummary(store.display, name, entry)
 
 
 @dataclass
@@ -138,7 +136,7 @@ class _ShardResult:
     observed: dict
 
 
-def _jobs(dataset: Path, manifest: dict, labeler: Labeler, on_error: OnError) -> Iterator[_ShardJob]:
+def _jobs(dataset, manifest: dict, labeler: Labeler, on_error: OnError) -> Iterator[_ShardJob]:
     row0, current, tables = 0, None, []
     for s, _, table in read_frame_columns(dataset, manifest):
         if s != current and tables:
@@ -194,32 +192,6 @@ def _run_jobs(jobs: Iterator[_ShardJob], folder: Path, run: RunOptions) -> list[
 def _shard_record(path: Path, groups: list[int]) -> dict:
     return {"path": path.name, "rows": sum(groups), "bytes": path.stat().st_size, "sha256": sha256_file(path),
             "row_groups": groups}
-
-
-def _take_place(fresh: Path, folder: Path) -> None:
-    """Put `fresh` where `folder` is, in one step when the system allows (the old one ends up at `fresh`)."""
-    if not folder.exists():
-        os.rename(fresh, folder)
-        return
-    if _exchange(fresh, folder):
-        return
-    old = folder.with_name(f".{folder.name}.old")
-    shutil.rmtree(old, ignore_errors=True)
-    os.rename(folder, old)
-    os.rename(fresh, folder)
-    os.rename(old, fresh)
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """renameat2(RENAME_EXCHANGE): swap two paths atomically (Linux 3.15+, glibc 2.28+); False elsewhere."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
-    except (OSError, AttributeError):
-        return False
-    at_fdcwd, rename_exchange = -100, 2
-    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
 
 
 def _converter(manifest: dict):

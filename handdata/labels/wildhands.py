@@ -26,6 +26,7 @@ import numpy as np
 
 from handdata.core import masks
 from handdata.core.options import RunOptions
+from handdata.dataset.store import is_uri
 from handdata.io.errors import Context, HanddataError
 from handdata.io.fields import AnyOf, Array, Choice, Optional, Record, check
 from handdata.labels.hands23 import GRASP_NAMES, GRASPS, box_iou
@@ -33,7 +34,7 @@ from handdata.labels.join import RowIndex
 from handdata.labels.layer import LayerSummary, input_record, write_layer
 from handdata.io.safepickle import SafeNpz, load_path
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 MASK_VALUES = {"right": 255, "left": 127}  # epic_seg_dataset.py: channel 0
 BOX = Optional(Array(((4,),), min=-1e5, max=1e5))
@@ -46,7 +47,7 @@ ENTRY = Record(right_bbox=BOX, left_bbox=BOX, right_grasp=Optional(AnyOf((Choice
 def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Path | None = None,
                     name: str = "wildhands", modal: str | Path | None = None, run: RunOptions | None = None,
                     **run_options) -> LayerSummary:
-    dataset, grasp = Path(dataset), Path(grasp)
+    dataset, grasp = (dataset if is_uri(dataset) else Path(dataset)), Path(grasp)
     run = RunOptions.of(run, run_options)
     ctx = Context(run.on_error)
     entries = load_path(grasp)

@@ -18,8 +18,11 @@ from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
-import torch
-from torch.utils.data import DataLoader, Dataset as TorchDataset, IterableDataset, Sampler, get_worker_info
+
+from handdata.core.extras import require
+
+torch = require("torch", "handdata.loaders.torch")
+from torch.utils.data import DataLoader, Dataset as TorchDataset, IterableDataset, Sampler, get_worker_info  # noqa: E402
 
 from handdata.dataset.open import Dataset
 from handdata.loaders.crops import HandCrops
@@ -114,7 +117,7 @@ class FrameStream(IterableDataset):
         rows_of = []
         sizes = []
         for d, ds in enumerate(self.crops.datasets):
-            starts, _ = ds._row_groups()
+            starts = ds.row_group_starts()
             ends = np.append(starts[1:], len(ds))
             if self.items == "hands":
                 mine = self.crops.index[self.crops.index[:, 0] == d]

@@ -7,26 +7,30 @@ filter's numbers back from a manifest: per side, hands annotated, removed by eac
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
+from handdata.core.options import RunOptions
 from handdata.execution.convert import RunSummary, convert
 from handdata.core.schema import SIDES
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 
 def build(out: str | Path, keypoints: str | Path, visor: str | Path, detections: str | Path | None = None,
-          min_visible: int | None = None, min_iou: float = 0.3, correct: str | Path | None = None, workers: int | None = None,
-          on_error: str = "fail", overwrite: bool = False, progress: bool = False) -> RunSummary:
+          min_visible: int | None = None, min_iou: float = 0.3, correct: str | Path | None = None,
+          run: RunOptions | None = None, **run_options) -> RunSummary:
+    """EpicHands at `out` (`run`, or RunOptions fields as keywords: how the conversion and the layer run)."""
     from handdata.converters import epichands
     from handdata.labels.hands23 import label_hands23
 
     min_visible = epichands.MIN_VISIBLE if min_visible is None else min_visible
     options = epichands.Options(keypoints=keypoints, detections=detections, min_visible=min_visible, min_iou=min_iou,
                                 correct=correct)
-    summary = convert("epichands", visor, out, options, workers=workers, on_error=on_error, overwrite=overwrite,
-                      progress=progress)
+    run = RunOptions.of(run, run_options)
+    summary = convert("epichands", visor, out, options, run)
     if detections is not None:  # the detections that kept each hand, as a layer (never one for a removed hand)
-        label_hands23(out, detections, name="hands23", min_iou=min_iou, on_error=on_error, assign_without_gt=False)
+        label_hands23(out, detections, name="hands23", min_iou=min_iou, assign_without_gt=False,
+                      run=dataclasses.replace(run, overwrite=False, limit=None))
         summary.manifest = read_manifest(out)
     return summary
 

@@ -19,32 +19,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.io.errors import HanddataError
-from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, check
 from handdata.io.media import decode_strict
 from handdata.io.paths import inside, read_under
 from handdata.core.options import RunOptions
-from handdata.execution.convert import count_batch, empty_counts
+from handdata.dataset.manifest import Manifest, count_batch, empty_counts
 from handdata.execution.jobs import run_jobs
 from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema
-from handdata.dataset.shards import MANIFEST, SHARDS_DIR, read_manifest
+from handdata.dataset.shards import SHARDS_DIR
+from handdata.dataset.manifest import MANIFEST, read_manifest
 from handdata.io.atomic import sha256_file
 
 MAX_PROBLEMS_PER_SHARD = 20
-
-
-class _Any(Spec):
-    def __call__(self, value, path=""):
-        return value
-
-
-SIDE_COUNTS = Record(valid=Int(0), with_3d=Int(0), with_mask=Int(0))
-MANIFEST_FIELDS = Record(
-    format=Str(), schema_version=Int(), source=Record(root=Str(), dataset=Str()),
-    shards=ListOf(Record(path=Str(), rows=Int(0), bytes=Int(0), sha256=Str(r"[0-9a-f]{64}"),
-                         row_groups=Optional(ListOf(Int(0))))),
-    counts=Record(frames=Int(0), right=SIDE_COUNTS, left=SIDE_COUNTS), errors=ListOf(_Any()),
-    layers=Optional(MapOf(Str(), _Any())),
-)
 
 
 @dataclass
@@ -77,35 +62,39 @@ class ValidationReport:
 class _CheckShard:
     """One shard's checks, as a job of the runner."""
 
-    def __call__(self, job: tuple[str, dict, str], folder) -> tuple[ShardCheck, list[str]]:
+    def __call__(self, job: tuple, folder) -> tuple[ShardCheck, list[str]]:
         return check_shard(*job), []
 
     @staticmethod
-    def failure(job: tuple[str, dict, str], message: str) -> ShardCheck:
+    def failure(job: tuple, message: str) -> ShardCheck:
         result = ShardCheck(job[1]["path"])
         result.problem(f"checking it, {message}")
         return result
 
 
-def validate(dataset: str | Path, run: RunOptions | None = None, **run_options) -> ValidationReport:
+def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarray | None = None,
+             **run_options) -> ValidationReport:
     """Check every shard of `dataset` (jobs of the runner: `run`, or RunOptions fields as keywords); raises
-    HanddataError only when the manifest is missing or malformed."""
+    HanddataError only when the manifest is missing or malformed. `rows` (sorted dataset rows, a view's): only
+    the shards that hold them (whole files: size, checksum, schema) and those rows; the folder-wide checks
+    (files not listed, the manifest's counts, the layers) are then left out."""
     run = RunOptions.of(run, run_options)
     dataset = Path(dataset)
     manifest = read_manifest(dataset)
-    check(MANIFEST_FIELDS, manifest, dataset / MANIFEST)
+    Manifest(manifest).check(dataset / MANIFEST)
     problems: list[str] = []
     schema = frame_schema()
     if manifest["schema_version"] != schema.version:
         problems.append(f"{dataset / MANIFEST}: schema_version {manifest['schema_version']}, this handdata reads "
                         f"{schema.version}")
     listed = {Path(s["path"]).name for s in manifest["shards"]}
-    if (dataset / SHARDS_DIR).is_dir():
+    if rows is None and (dataset / SHARDS_DIR).is_dir():
         for path in sorted((dataset / SHARDS_DIR).iterdir()):
             if path.name not in listed:
                 problems.append(f"{path}: not listed in the manifest (readers of shards/*.parquet would take it)")
     root = manifest["source"]["root"]
-    jobs = [(str(dataset), shard, root) for shard in manifest["shards"]]
+    jobs = [(str(dataset), shard, root, part) for shard, part in zip(manifest["shards"], _rows_by_shard(manifest, rows))
+            if part is None or len(part)]
     done = {id(job): result for job, result in run_jobs(_CheckShard(), jobs, run, name=lambda j: j[1]["path"])}
     checks = [done[id(job)] for job in jobs]  # in the manifest's order
     seen: set[str] = set()
@@ -120,9 +109,10 @@ def validate(dataset: str | Path, run: RunOptions | None = None, **run_options) 
             counts[key] = value + counts[key] if isinstance(value, int) else {
                 k: v + counts[key][k] for k, v in value.items()}
     recorded = {key: manifest["counts"][key] for key in counts}
-    if recorded != counts:
+    if rows is None and recorded != counts:
         problems.append(f"{dataset / MANIFEST}: counts {_differences(recorded, counts)} (manifest, then rows)")
-    problems += check_layers(dataset, manifest)
+    if rows is None:
+        problems += check_layers(dataset, manifest)
     rows = sum(c.rows for c in checks)
     return ValidationReport(dataset, len(checks), rows, sum(c.images for c in checks), problems)
 
@@ -137,7 +127,18 @@ def _differences(recorded: dict, counted: dict) -> str:
     return ", ".join(out)
 
 
-def check_shard(dataset: str, shard: dict, root: str) -> ShardCheck:
+def _rows_by_shard(manifest: dict, rows: np.ndarray | None) -> list[np.ndarray | None]:
+    """Each shard's own row numbers among `rows` (dataset rows); None for every shard when rows is None."""
+    if rows is None:
+        return [None] * len(manifest["shards"])
+    ends = np.cumsum([s["rows"] for s in manifest["shards"]])
+    starts = ends - [s["rows"] for s in manifest["shards"]]
+    rows = np.asarray(rows, np.int64)
+    return [rows[(rows >= lo) & (rows < hi)] - lo for lo, hi in zip(starts, ends)]
+
+
+def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = None) -> ShardCheck:
+    """A shard file against its manifest entry and the schema, then its rows (all, or the shard rows `rows`)."""
     check_ = ShardCheck(shard["path"])
     try:
         path = inside(Path(dataset), shard["path"], Path(dataset) / MANIFEST)
@@ -171,8 +172,15 @@ def check_shard(dataset: str, shard: dict, root: str) -> ShardCheck:
     groups = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
     if shard.get("row_groups") is not None and shard["row_groups"] != groups:
         check_.problem(f"row groups of {groups} rows, manifest says {shard['row_groups']}")
+    first = 0
     for i in range(parquet.num_row_groups):
         table = parquet.read_row_group(i)
+        if rows is not None:
+            picked = rows[(rows >= first) & (rows < first + table.num_rows)] - first
+            first += table.num_rows
+            if not len(picked):
+                continue
+            table = table.take(pa.array(picked))
         _check_rows(table, check_, Path(root), Path(dataset) / MANIFEST)
         for batch in table.to_batches():
             count_batch(batch, check_.counts)
@@ -289,7 +297,7 @@ def info(dataset: str | Path) -> dict:
     """A summary of a dataset from its manifest: source, rows, shards, bytes, counts, layers, errors."""
     dataset = Path(dataset)
     manifest = read_manifest(dataset)
-    check(MANIFEST_FIELDS, manifest, dataset / MANIFEST)
+    Manifest(manifest).check(dataset / MANIFEST)
     return {
         "dataset": str(dataset),
         "source": manifest["source"],

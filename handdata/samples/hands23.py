@@ -22,7 +22,7 @@ from handdata.core import masks
 from handdata.tools.export import export_names
 from handdata.labels.layer import read_frame_columns
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest
+from handdata.dataset.manifest import read_manifest
 
 RESULT_GRASP_NAMES = ("NP-Palm", "NP-Fin", "Pow-Pris", "Pre-Pris", "Pow-Circ", "Pre-Circ", "Later", "Other")
 CONTACTS = ("no_contact", "object_contact", "self_contact", "other_person_contact")

@@ -23,7 +23,8 @@ from handdata.tools.export import export_names
 from handdata.labels.layer import read_frame_columns
 from handdata.samples.hands23 import RESULT_GRASP_NAMES
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.dataset.shards import LABELS_DIR, read_manifest
+from handdata.dataset.shards import LABELS_DIR
+from handdata.dataset.manifest import read_manifest
 
 NAMES = {"visor": ("grasp_visor_train.pkl", "visor_pred_masks_train.npz"),
          "ego4d": ("grasp_ego.pkl", "ego_blur_pred_masks.npz")}

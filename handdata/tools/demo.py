@@ -25,7 +25,8 @@ from handdata.core import masks
 from handdata.core.joints import SKELETON_EDGES
 from handdata.io.media import decode
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.dataset.shards import read_manifest, shard_paths
+from handdata.dataset.shards import shard_paths
+from handdata.dataset.manifest import read_manifest
 
 log = logging.getLogger(__name__)
 PREVIEW_TILE = 320

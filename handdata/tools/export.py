@@ -19,7 +19,8 @@ from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.media import probe
 from handdata.io.paths import read_under
-from handdata.dataset.shards import MANIFEST, iter_batches, read_manifest
+from handdata.dataset.shards import iter_batches
+from handdata.dataset.manifest import MANIFEST, read_manifest
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
 EXTENSIONS = {"jpeg": ".jpg", "png": ".png"}

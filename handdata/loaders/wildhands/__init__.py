@@ -52,7 +52,6 @@ images that have one).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Sequence
 
 import cv2

@@ -1,0 +1,158 @@
+"""manifest.json, in one place: the `Manifest` type reads, builds, checks and writes it (DESIGN.md §4).
+
+A manifest is a JSON object: `format` ("handdata"), `schema_version`, `joint_convention`, `handdata_version`,
+`source` (dataset, root, options, images, limit), `shards` (path, rows, bytes, sha256, row_groups), `layers`
+(name -> stage, options, inputs, counts, errors, shards), `card`, `counts` (frames, per side valid / with_3d /
+with_mask, skipped, observed), `units` (each unit's shards, counts and errors, for resume) and `errors`.
+`Manifest` is that dict (every reader indexes it as one), with the operations on it: `read` from a folder, a
+URI or a store; `build` from a run's unit records; `problems` of its structure; `with_layer`; `write` through a
+store (so a layer is recorded on a URI OUT as on a folder). It is written last, atomically: a folder with a
+manifest is a finished dataset.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+from typing import Iterable
+
+from handdata.io.errors import HanddataError
+from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, check
+
+MANIFEST = "manifest.json"
+FORMAT = "handdata"
+WORK_DIR = "_work"
+SIDES = ("right", "left")
+
+
+class _Any(Spec):
+    def __call__(self, value, path=""):
+        return value
+
+
+SIDE_COUNTS = Record(valid=Int(0), with_3d=Int(0), with_mask=Int(0))
+FIELDS = Record(
+    format=Str(), schema_version=Int(), source=Record(root=Str(), dataset=Str()),
+    shards=ListOf(Record(path=Str(), rows=Int(0), bytes=Int(0), sha256=Str(r"[0-9a-f]{64}"),
+                         row_groups=Optional(ListOf(Int(0))))),
+    counts=Record(frames=Int(0), right=SIDE_COUNTS, left=SIDE_COUNTS), errors=ListOf(_Any()),
+    layers=Optional(MapOf(Str(), _Any())),
+)
+
+
+def empty_counts() -> dict:
+    return {"frames": 0, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}
+
+
+def count_batch(batch, counts: dict) -> None:
+    """Add a batch's frames and per-side hands (valid; valid with 3D joints; valid with a mask) to `counts`."""
+    import pyarrow.compute as pc
+
+    counts["frames"] += batch.num_rows
+    for side in SIDES:
+        valid = batch.column(f"{side}_valid").fill_null(False)
+        has_3d = pc.and_(valid, pc.is_valid(batch.column(f"{side}_joints_3d")))
+        counts[side]["valid"] += pc.sum(valid).as_py() or 0
+        counts[side]["with_3d"] += pc.sum(has_3d).as_py() or 0
+        has_mask = pc.and_(valid, pc.is_valid(batch.column(f"{side}_mask")))
+        counts[side]["with_mask"] += pc.sum(has_mask).as_py() or 0
+
+
+def add_counts(total: dict, part: dict) -> None:
+    for key, value in part.items():
+        if isinstance(value, dict):
+            add_counts(total.setdefault(key, {}), value)
+        else:
+            total[key] = total.get(key, 0) + value
+
+
+class Manifest(dict):
+    """A dataset's manifest.json (module docstring)."""
+
+    @classmethod
+    def read(cls, location) -> "Manifest":
+        """From a dataset folder, a pyarrow.fs URI, or a store; HanddataError when it is missing or not a handdata
+        manifest."""
+        from handdata.dataset.store import open_store
+
+        store = location if hasattr(location, "read_bytes") and hasattr(location, "display") else open_store(location)
+        where = f"{store.display}/{MANIFEST}"
+        data = store.read_bytes(MANIFEST)
+        if data is None:
+            hint = " (the conversion has not finished: re-run it to resume)" if store.kind(WORK_DIR) == "dir" else ""
+            raise HanddataError(where, None, f"no manifest: not a handdata dataset{hint}")
+        return cls.parse(data, where)
+
+    @classmethod
+    def parse(cls, data: bytes, where: str | Path) -> "Manifest":
+        try:
+            value = json.loads(data)
+        except json.JSONDecodeError as exc:
+            raise HanddataError(where, None, f"malformed JSON ({exc.msg} at line {exc.lineno})") from None
+        except UnicodeDecodeError:
+            raise HanddataError(where, None, "not UTF-8 text") from None
+        if not isinstance(value, dict) or value.get("format") != FORMAT:
+            found = value.get("format") if isinstance(value, dict) else type(value).__name__
+            raise HanddataError(where, None, f"format is {found!r}, expected {FORMAT!r}")
+        return cls(value)
+
+    @classmethod
+    def build(cls, source: dict, records: Iterable[dict], errors: list[dict], skipped: Counter,
+              observed: Counter) -> "Manifest":
+        """A conversion's manifest from its units' records (in unit order), its errors, and what discovery
+        skipped and observed."""
+        from handdata import __version__
+        from handdata.core.schema import frame_schema
+
+        records = list(records)
+        counts = empty_counts()
+        skipped, observed = Counter(skipped), Counter(observed)
+        shards: list[dict] = []
+        for record in records:
+            add_counts(counts, record["counts"])
+            skipped.update(record["skipped"])
+            observed.update(record.get("observed", {}))
+            shards.extend(record["shards"])
+        counts["skipped"] = dict(sorted(skipped.items()))
+        counts["observed"] = dict(sorted(observed.items()))
+        return cls({
+            "format": FORMAT,
+            "schema_version": frame_schema().version,
+            "joint_convention": "mano21",
+            "handdata_version": __version__,
+            "source": source,
+            "shards": sorted(shards, key=lambda s: s["path"]),
+            "layers": {},
+            "card": "README.md",
+            "counts": counts,
+            "units": [{"id": r["id"], "shards": r["shards"], "counts": r["counts"], "skipped": r["skipped"],
+                       "observed": r.get("observed", {}), "errors": r["errors"]} for r in records],
+            "errors": errors,
+        })
+
+    def check(self, where: str | Path) -> None:
+        """HanddataError naming the first key that is missing or of the wrong type."""
+        check(FIELDS, dict(self), where)
+
+    def with_layer(self, name: str, entry: dict) -> "Manifest":
+        """A copy with layer `name` recorded (layers kept sorted by name)."""
+        layers = dict(self.get("layers") or {})
+        layers[name] = entry
+        return Manifest({**self, "layers": dict(sorted(layers.items()))})
+
+    def write(self, store) -> None:
+        """manifest.json through `store` (a local folder or a URI), atomically."""
+        store.write_json(MANIFEST, dict(self))
+
+
+def listed_path(rel, named_in: str | Path | None) -> str:
+    """A path a manifest lists (a shard, a layer file), relative to OUT and inside it (HanddataError otherwise)."""
+    from handdata.io.paths import inside
+
+    return inside(Path("/"), rel, named_in).relative_to("/").as_posix()
+
+
+def read_manifest(location) -> Manifest:
+    """The manifest of a dataset folder, URI or store (Manifest.read)."""
+    return Manifest.read(location)
