@@ -36,7 +36,8 @@ import numpy as np
 
 from handdata.core import geometry
 from handdata.core.converter import Unit, unit_id
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.io.fields import MAX_FRAME, Array, Int, ListOf, Optional, Record, Str, check
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.io.jsonfiles import read_json

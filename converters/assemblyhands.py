@@ -39,7 +39,8 @@ import numpy as np
 
 from handdata.core import geometry
 from handdata.core.converter import Unit, unit_id
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.io.fields import MAX_FRAME, AnyOf, Array, Choice, Int, Invalid, Optional, Record, Str, check
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21

@@ -29,7 +29,8 @@ import ijson
 import numpy as np
 
 from handdata.core.converter import Unit, unit_id
-from handdata.io.errors import Context, HanddataError, ImageMode
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError, ImageMode
 from handdata.io.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, Str, check
 from handdata.core.frames import Frames, ImageRef
 from handdata.io.jsonfiles import streaming

@@ -32,7 +32,8 @@ import numpy as np
 from handdata.core import geometry
 from handdata.core.converter import Unit, unit_id
 from handdata.converters import visor
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.io.fields import Array, Optional, Record, check
 from handdata.core.frames import Frames, Hand, ImageRef, Polygons
 from handdata.core.joints import EPICHANDS_TO_MANO21

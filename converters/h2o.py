@@ -30,7 +30,8 @@ import numpy as np
 
 from handdata.core import geometry
 from handdata.core.converter import Unit, unit_id
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.core.joints import OPENPOSE21_TO_MANO21
 from handdata.core.options import SourceOptions, option

@@ -34,7 +34,8 @@ from typing import Iterator
 import numpy as np
 
 from handdata.core.converter import Unit, unit_id
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.io.fields import AnyOf, Int, ListOf, MapOf, Optional, Record, Spec, Str, check
 from handdata.core.frames import Frames, Hand, ImageRef, Polygons
 from handdata.io.jsonfiles import read_json

@@ -107,3 +107,19 @@ def test_a_corrupted_file_is_named(tree, tmp_path):
     assert str(damaged) in str(failure.value)
     skipped = convert(source, copy, tmp_path / "b", _options(case, copy), workers=1, on_error="skip")
     assert skipped.errors and skipped.errors[0]["file"] == str(damaged)
+
+
+def test_every_registered_converter_has_the_protocols_parts():
+    """handdata.core.converter.Converter: what the runner, the CLI and the card read of a converter module."""
+    import typing
+
+    from handdata.core.converter import Converter
+    from handdata.core.options import SourceOptions
+
+    wanted = set(typing.get_type_hints(Converter)) | {"units", "convert"}
+    assert wanted == {"DATASET", "ROOT_HELP", "LICENSE", "Options", "units", "convert"}
+    for name, module in CONVERTERS.items():
+        missing = sorted(a for a in wanted if not hasattr(module, a))
+        assert not missing, (name, missing)
+        assert module.DATASET == name and issubclass(module.Options, SourceOptions)
+        assert module.ROOT_HELP and module.LICENSE and callable(module.units) and callable(module.convert)

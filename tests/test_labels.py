@@ -12,7 +12,8 @@ import pytest
 
 import handdata
 from handdata.core import masks
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.labels.hands23 import label_hands23, parse_result
 from handdata.labels.wildhands import label_wildhands
 from handdata.execution.convert import convert

@@ -28,7 +28,8 @@ import pyarrow as pa
 from handdata.core import geometry
 
 from handdata.core import masks
-from handdata.io.errors import Context, HanddataError, ImageMode
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError, ImageMode
 from handdata.core.joints import NUM_JOINTS
 from handdata.io.media import IMAGE_TYPE, ImageInfo, LoadedImages, ZipArchive, images_from_bytes, load_images
 from handdata.io.paths import inside

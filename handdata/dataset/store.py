@@ -24,11 +24,11 @@ import tempfile
 from pathlib import Path, PurePosixPath
 from typing import Iterator
 
+from handdata.dataset.manifest import WORK_DIR
 from handdata.io.atomic import json_bytes, write_atomic
 from handdata.io.errors import HanddataError
 
 log = logging.getLogger(__name__)
-WORK_DIR = "_work"  # the same name shards.WORK_DIR holds
 
 
 def is_uri(location: str | Path) -> bool:

@@ -21,7 +21,8 @@ from typing import Callable
 from tqdm import tqdm
 
 from handdata.core.converter import Unit
-from handdata.io.errors import Context, EnvironmentFailure, HanddataError, ImageMode, OnError
+from handdata.core.context import Context
+from handdata.io.errors import EnvironmentFailure, HanddataError, ImageMode, OnError
 from handdata.dataset.card import write_card
 from handdata.core.frames import assemble
 from handdata.core.options import Executor, RunOptions, SourceOptions

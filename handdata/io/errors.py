@@ -1,4 +1,5 @@
-"""Bad input and the error policy: HanddataError, and the per-run context that applies --on-error.
+"""Bad input and the error policy: HanddataError, EnvironmentFailure, OnError, ImageMode (the run context that
+applies them item by item is handdata.core.context.Context).
 
 The contract, once for every stage (as webdataset's handlers): code that meets bad input in one item (a frame,
 an image) builds a HanddataError naming the file, the item and what was expected, and hands it to
@@ -10,11 +11,8 @@ from discovery. Expected gaps that are not errors (an ARCTIC image with no GT ro
 
 from __future__ import annotations
 
-from collections import Counter
-from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Callable, Iterable
 
 
 class HanddataError(Exception):
@@ -56,41 +54,3 @@ class OnError(str, Enum):
 class ImageMode(str, Enum):
     embed = "embed"
     reference = "reference"
-
-
-@dataclass
-class Context:
-    """What a converter needs from the runner besides its options: the error policy, the image mode, a
-    scratch folder where discovery may leave per-unit extracts of monolithic source files, and `wanted`, which
-    of the discovered unit ids this run converts (a resume and --limit leave the others alone)."""
-
-    on_error: OnError = OnError.fail
-    images: ImageMode = ImageMode.embed
-    scratch: Path | None = None
-    unit: str | None = None
-    errors: list[dict] = field(default_factory=list)
-    skipped: Counter = field(default_factory=Counter)
-    observed: Counter = field(default_factory=Counter)
-    select: Callable[[list[str]], set[str]] | None = None
-
-    def wanted(self, unit_ids: Iterable[str]) -> set[str]:
-        """The ids, among all the discovered `unit_ids`, that this run will convert."""
-        ids = sorted(unit_ids)
-        return set(ids) if self.select is None else self.select(ids)
-
-    def error(self, exc: HanddataError, unit: str | None = None) -> None:
-        """Raise under `fail`; record and return under `skip` (the caller then drops the item or unit)."""
-        if self.on_error is OnError.fail:
-            raise exc
-        self.errors.append(exc.record(unit or self.unit))
-        self.skipped["error"] += 1
-
-    def observe(self, what: str, n: int = 1) -> None:
-        """Count something noticed in the source that changed no row (e.g. two validity flags that disagree)."""
-        if n:
-            self.observed[what] += n
-
-    def skip(self, reason: str, n: int = 1) -> None:
-        """Count `n` items left out for an expected reason (not an error)."""
-        if n:
-            self.skipped[reason] += n

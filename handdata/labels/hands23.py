@@ -25,7 +25,8 @@ import numpy as np
 from handdata.core import masks
 from handdata.core.options import RunOptions
 from handdata.dataset.store import is_uri
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.io.fields import AnyOf, Choice, Int, Invalid, ListOf, MapOf, Num, Optional, Record, Spec, Str, check
 from handdata.io.jsonfiles import read_json
 from handdata.labels.join import RowIndex

@@ -24,7 +24,8 @@ import pyarrow.parquet as pq
 from handdata.dataset.card import write_card
 from handdata.core.options import RunOptions
 from handdata.execution.jobs import run_jobs
-from handdata.io.errors import Context, EnvironmentFailure, HanddataError, OnError
+from handdata.core.context import Context
+from handdata.io.errors import EnvironmentFailure, HanddataError, OnError
 from handdata.dataset.store import open_store
 from handdata.core.schema import load
 from handdata.dataset.shards import LABELS_DIR, writer_options

@@ -27,7 +27,8 @@ import numpy as np
 from handdata.core import masks
 from handdata.core.options import RunOptions
 from handdata.dataset.store import is_uri
-from handdata.io.errors import Context, HanddataError
+from handdata.core.context import Context
+from handdata.io.errors import HanddataError
 from handdata.io.fields import AnyOf, Array, Choice, Optional, Record, check
 from handdata.labels.hands23 import GRASP_NAMES, GRASPS, box_iou
 from handdata.labels.join import RowIndex
