@@ -2,7 +2,10 @@
 arrays of tests/evaluation_fixture.py at scale), through the real scoring path (`align`, then `score` reading the
 GT columns batch by batch from Arrow), against a per-hand loop written the way the official scripts score
 (Ego-Exo4D's evaluate.py: one hand at a time, MPJPE and a Procrustes SVD each), run in the same process on a
-tenth of the hands and scaled. No Parquet is read: the time is the metric code's. Run on one core:
+tenth of the hands and scaled. No Parquet is read: the time is the metric code's. Then `--folder-rows N` (default
+1,000,000): a dataset folder of N rows in the shard layout (written here with pyarrow: real frame schema, tiny
+JPEGs) and predictions for every hand, scored by `handdata eval` end to end in a fresh process: its wall time and
+peak memory (ru_maxrss). Run on one core:
 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/evaluate.py
 """
 
@@ -93,9 +96,93 @@ def loop_baseline(fx: dict, hands: int) -> float:
     return time.perf_counter() - start
 
 
+def write_folder(folder: Path, rows: int, chunk: int = 1 << 16) -> tuple[Path, Path]:
+    """A dataset folder of `rows` two-hand frames and its predictions file (the fixture's arrays, tiled)."""
+    import json
+
+    import cv2
+    import pyarrow.parquet as pq
+
+    from handdata.core.schema import frame_schema
+    from handdata.dataset.manifest import Manifest
+    from handdata.dataset.shards import writer_options
+    from handdata.io.atomic import sha256_file
+
+    schema = frame_schema()
+    fx = fixture_hands(0, n=chunk, missing=False)
+    jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    (folder / "shards").mkdir(parents=True, exist_ok=True)
+    shards, pred_parts = [], []
+    for k, start in enumerate(range(0, rows, chunk)):
+        n = min(chunk, rows - start)
+        ids = [f"bench/seq{(start + i) // 1000}/cam/{start + i}" for i in range(n)]
+        columns = {"sample_id": ids, "dataset": ["h2o"] * n, "split": ["val"] * n,
+                   "sequence": [i.split("/")[1] for i in ids], "camera": ["cam"] * n,
+                   "frame": np.arange(start, start + n), "image": [{"bytes": jpeg, "path": f"{i}.jpg"} for i in ids],
+                   "image_width": fx["size"][:n, 0], "image_height": fx["size"][:n, 1],
+                   "intrinsics": fx["intrinsics"][:n].astype(np.float32), "meta": ["{}"] * n,
+                   "camera_model": ["pinhole"] * n}
+        for side in SIDES:
+            h = fx[side]
+            columns[f"{side}_valid"] = h["present"][:n]
+            columns[f"{side}_joints_2d"] = np.nan_to_num(h["joints_2d"][:n]).astype(np.float32)
+            columns[f"{side}_joints_3d"] = [j.astype(np.float32) if p else None
+                                            for j, p in zip(h["joints_3d"][:n], h["present"][:n])]
+            columns[f"{side}_joints_valid"] = h["joints_valid"][:n]
+            columns[f"{side}_bbox"] = [b.astype(np.float32) if p else None for b, p in zip(h["bbox"][:n], h["present"][:n])]
+        batch = schema.batch(columns, n)
+        path = folder / "shards" / f"bench-{k:05d}.parquet"
+        with pq.ParquetWriter(path, schema.arrow, **writer_options(schema.arrow)) as writer:
+            writer.write_batch(batch)
+        shards.append({"path": f"shards/{path.name}", "rows": n, "bytes": path.stat().st_size,
+                       "sha256": sha256_file(path), "row_groups": [n]})
+        _, predictions = tables({**fx, "size": fx["size"][:n]} if n == chunk else _head(fx, n), "h2o")
+        pred_parts.append(predictions.set_column(0, "sample_id", pa.array(ids)))
+    record = {"id": "bench", "shards": shards, "skipped": {}, "errors": [],
+              "counts": {"frames": rows, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}}
+    manifest = Manifest.build({"dataset": "h2o", "root": str(folder), "options": {}, "images": "embed", "limit": None},
+                              [record], [], {}, {})
+    (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    pq.write_table(pa.concat_tables(pred_parts), folder.parent / "predictions.parquet")
+    return folder, folder.parent / "predictions.parquet"
+
+
+def _head(fx: dict, n: int) -> dict:
+    out = {"size": fx["size"][:n], "intrinsics": fx["intrinsics"][:n]}
+    for side in SIDES:
+        out[side] = {k: v[:n] for k, v in fx[side].items()}
+    return out
+
+
+SCORE_IN_A_CHILD = """
+import resource, sys, time
+from handdata.evaluation import evaluate
+start = time.perf_counter()
+report = evaluate(sys.argv[1], sys.argv[2], protocol=sys.argv[3])
+print(time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+"""
+
+
+def folder_benchmark(rows: int) -> None:
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        made = time.perf_counter()
+        folder, predictions = write_folder(Path(tmp) / "dataset", rows)
+        size = sum(p.stat().st_size for p in folder.rglob("*.parquet")) / 1e6
+        print(f"{rows:,} rows in the shard layout ({size:.0f} MB, written in {time.perf_counter() - made:.0f} s)")
+        for protocol in ("handdata", "wildhands"):
+            proc = subprocess.run([sys.executable, "-c", SCORE_IN_A_CHILD, str(folder), str(predictions), protocol],
+                                  capture_output=True, text=True, check=True)
+            seconds, megabytes = map(float, proc.stdout.split()[-2:])
+            print(f"  handdata eval --protocol {protocol:<10} {seconds:6.2f} s, peak {megabytes:6.0f} MB")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=66_000)
+    parser.add_argument("--folder-rows", type=int, default=1_000_000, help="0: skip the dataset-folder run")
     args = parser.parse_args()
     made = time.perf_counter()
     fx = fixture_hands(0, n=args.frames, missing=False)  # egoexo4d refuses a scored hand without a prediction
@@ -116,6 +203,8 @@ def main() -> None:
             value = value[key]
         print(f"  {name:<14} on {DATASET_OF[name]:<14} {took:6.2f} s  ({hands / took:9,.0f} hands/s, "
               f"{loop / took:5.1f}x the loop)  {label} {value:.3f}")
+    if args.folder_rows:
+        folder_benchmark(args.folder_rows)
 
 
 if __name__ == "__main__":

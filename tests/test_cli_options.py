@@ -97,7 +97,7 @@ def test_convert_passes_every_source_and_run_option(source, cli, monkeypatch, tm
                  "--images", "reference", "--overwrite", "--limit", "2")
     assert result.exit_code == 0, result.output
     got_source, root, out, options, run = seen["args"]
-    assert (got_source, root, out) == (source, tmp_path / "root", tmp_path / "out")
+    assert (got_source, root, out) == (source, tmp_path / "root", str(tmp_path / "out"))  # OUT: a folder or a URI
     assert options == module.Options(**values)
     assert run == RunOptions(**RUN_VALUES, on_error=OnError.skip, images=ImageMode.reference, overwrite=True,
                              limit=2, progress=True)
@@ -112,7 +112,7 @@ def test_label_commands(cli, monkeypatch, tmp_path):
     result = cli("label", "hands23", tmp_path / "d", "--detections", tmp_path / "r.json", "--masks", tmp_path / "m",
                  "--name", "h2", "--min-iou", "0.7", "--on-error", "skip", *RUN_FLAGS)
     assert result.exit_code == 0, result.output
-    assert seen["args"] == (tmp_path / "d", tmp_path / "r.json", tmp_path / "m")
+    assert seen["args"] == (str(tmp_path / "d"), tmp_path / "r.json", tmp_path / "m")  # a folder or a URI
     assert seen["kwargs"] == {"name": "h2", "min_iou": 0.7, "run": RunOptions(**RUN_VALUES, on_error=OnError.skip)}
     CHECKED["label hands23"] = {"dataset", "detections", "masks", "name", "min_iou", "on_error", *RUN_VALUES}
 
@@ -120,7 +120,7 @@ def test_label_commands(cli, monkeypatch, tmp_path):
     result = cli("label", "wildhands", tmp_path / "d", "--grasp", tmp_path / "g.pkl", "--masks", tmp_path / "m.npz",
                  "--modal", tmp_path / "modal.pkl", "--name", "w2", "--on-error", "skip", *RUN_FLAGS)
     assert result.exit_code == 0, result.output
-    assert seen["args"] == (tmp_path / "d", tmp_path / "g.pkl", tmp_path / "m.npz")
+    assert seen["args"] == (str(tmp_path / "d"), tmp_path / "g.pkl", tmp_path / "m.npz")
     assert seen["kwargs"] == {"name": "w2", "modal": tmp_path / "modal.pkl",
                               "run": RunOptions(**RUN_VALUES, on_error=OnError.skip)}
     CHECKED["label wildhands"] = {"dataset", "grasp", "masks", "modal", "name", "on_error", *RUN_VALUES}

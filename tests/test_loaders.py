@@ -10,6 +10,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+import json
+from pathlib import Path
+
 import handdata
 from handdata.core import geometry
 from handdata.loaders.crops import HandCrops, decode_scale
@@ -216,7 +219,15 @@ def test_a_resumed_epoch_yields_exactly_the_rest(small_arctic):
         if i == 2:
             state = loader.state_dict()
             break
-    assert state == {"epoch": 2, "consumed": 9, "seed": 5, "world_size": 1, "batch_size": 3}
+    identity = state.pop("datasets")  # which data the positions index: rows and shard checksums
+    assert state == {"epoch": 2, "consumed": 9, "seed": 5, "world_size": 1, "batch_size": 3, "items": "hands"}
+    import hashlib
+
+    folder = small_arctic[0] if isinstance(small_arctic, list) else small_arctic
+    manifest = json.loads((Path(folder) / "manifest.json").read_text())
+    shards = hashlib.sha256("".join(s["sha256"] for s in manifest["shards"]).encode()).hexdigest()
+    assert identity == [{"rows": manifest["counts"]["frames"], "shards_sha256": shards, "layers": []}]
+    state["datasets"] = identity
     resumed = StreamLoader(FrameStream(small_arctic, batch_size=3, seed=5, shuffle_buffer=4), num_workers=2)
     resumed.load_state_dict(state)
     rest = [x for batch in resumed for x in zip(batch["position"].tolist(), batch["sample_id"])]

@@ -11,6 +11,7 @@ import functools
 import inspect
 import json
 import logging
+import sys
 import typing
 from pathlib import Path
 from typing import Annotated, Callable, List, Optional
@@ -21,7 +22,37 @@ import typer.core
 from handdata.io.errors import HanddataError, OnError
 from handdata.core.options import RunOptions, field_type, flag_name
 
-app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+class _OneLineErrors(typer.core.TyperGroup):
+    """Usage errors (an unknown option, a bad value) as one line on stderr, exit 2, like every other bad input."""
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        from typer._click.exceptions import ClickException, NoArgsIsHelpError
+        from typer.exceptions import Abort
+
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except NoArgsIsHelpError as exc:  # no arguments: the help, as typer shows it
+            if not standalone_mode:
+                raise
+            exc.show()
+            sys.exit(exc.exit_code)
+        except ClickException as exc:
+            if not standalone_mode:
+                raise
+            where = exc.ctx.command_path if getattr(exc, "ctx", None) is not None else "handdata"
+            typer.echo(f"error: {' '.join(exc.format_message().split())} (see {where} --help)", err=True)
+            sys.exit(exc.exit_code)
+        except Abort:
+            if not standalone_mode:
+                raise
+            typer.echo("aborted", err=True)
+            sys.exit(1)
+        if standalone_mode:
+            sys.exit(code if isinstance(code, int) else 0)
+        return code
+
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False, cls=_OneLineErrors,
                   help="Egocentric hand-pose datasets as one kind of Parquet shard.")
 
 _state = {"debug": False}
@@ -118,8 +149,9 @@ def _convert_command(name: str, module) -> Callable:
     parameters = [
         inspect.Parameter("root", inspect.Parameter.POSITIONAL_OR_KEYWORD,
                           annotation=Annotated[Path, typer.Argument(help=module.ROOT_HELP)]),
-        inspect.Parameter("out", inspect.Parameter.POSITIONAL_OR_KEYWORD,
-                          annotation=Annotated[Path, typer.Argument(help="Output dataset folder.")]),
+        inspect.Parameter("out", inspect.Parameter.POSITIONAL_OR_KEYWORD,  # a string: a URI is not a path
+                          annotation=Annotated[str, typer.Argument(help="Output dataset folder, or a pyarrow.fs "
+                                                                        "URI (s3://bucket/prefix, gs://...).")]),
         *(_option_parameter(module.Options, f) for f in fields),
         *(inspect.Parameter(key, inspect.Parameter.KEYWORD_ONLY, default=default, annotation=annotation)
           for key, (annotation, default) in RUN_OPTIONS.items()),
@@ -164,6 +196,7 @@ _register_converters()
 label_app = typer.Typer(no_args_is_help=True, help="Add a label layer (pseudo-labels) to a dataset.")
 app.add_typer(label_app, name="label")
 Dataset = Annotated[Path, typer.Argument(help="A handdata dataset folder.")]
+DatasetOrUri = Annotated[str, typer.Argument(help="A handdata dataset folder, or the pyarrow.fs URI it was written to.")]
 LabelOnError = RUN_OPTIONS["on_error"][0]
 
 
@@ -182,7 +215,7 @@ def _print_layer(summary) -> None:
 @label_app.command("hands23")
 @_handles_errors
 def label_hands23_command(
-    dataset: Dataset,
+    dataset: DatasetOrUri,
     detections: Annotated[Path, typer.Option("--detections", help="The Hands23 detector's result.json.")],
     masks: Annotated[Optional[Path], typer.Option("--masks", help="Its masks folder (default: masks/ beside result.json).")] = None,
     name: Annotated[str, typer.Option("--name", help="The layer's name.")] = "hands23",
@@ -202,7 +235,7 @@ def label_hands23_command(
 @label_app.command("wildhands")
 @_handles_errors
 def label_wildhands_command(
-    dataset: Dataset,
+    dataset: DatasetOrUri,
     grasp: Annotated[Path, typer.Option("--grasp", help="grasp_visor_train.pkl or grasp_ego.pkl (WildHands).")],
     masks: Annotated[Optional[Path], typer.Option("--masks", help="visor_pred_masks_train.npz or ego_blur_pred_masks.npz.")] = None,
     modal: Annotated[Optional[Path], typer.Option("--modal", help="modal_amodal_annot.pkl (VISOR: which hands are "

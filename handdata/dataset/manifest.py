@@ -31,12 +31,13 @@ class _Any(Spec):
         return value
 
 
-SIDE_COUNTS = Record(valid=Int(0), with_3d=Int(0), with_mask=Int(0))
+COUNT = Int(0, 1 << 48)  # rows, bytes: far beyond any dataset, within what numpy and Arrow index
+SIDE_COUNTS = Record(valid=COUNT, with_3d=COUNT, with_mask=COUNT)
 FIELDS = Record(
-    format=Str(), schema_version=Int(), source=Record(root=Str(), dataset=Str()),
-    shards=ListOf(Record(path=Str(), rows=Int(0), bytes=Int(0), sha256=Str(r"[0-9a-f]{64}"),
-                         row_groups=Optional(ListOf(Int(0))))),
-    counts=Record(frames=Int(0), right=SIDE_COUNTS, left=SIDE_COUNTS), errors=ListOf(_Any()),
+    format=Str(), schema_version=Int(0, 1 << 20), source=Record(root=Str(), dataset=Str()),
+    shards=ListOf(Record(path=Str(), rows=COUNT, bytes=COUNT, sha256=Str(r"[0-9a-f]{64}"),
+                         row_groups=Optional(ListOf(COUNT)))),
+    counts=Record(frames=COUNT, right=SIDE_COUNTS, left=SIDE_COUNTS), errors=ListOf(_Any()),
     layers=Optional(MapOf(Str(), _Any())),
 )
 
@@ -82,7 +83,9 @@ class Manifest(dict):
         if data is None:
             hint = " (the conversion has not finished: re-run it to resume)" if store.kind(WORK_DIR) == "dir" else ""
             raise HanddataError(where, None, f"no manifest: not a handdata dataset{hint}")
-        return cls.parse(data, where)
+        manifest = cls.parse(data, where)
+        manifest.check(where)  # every reader gets the keys it reads, of the types it expects
+        return manifest
 
     @classmethod
     def parse(cls, data: bytes, where: str | Path) -> "Manifest":
@@ -95,7 +98,22 @@ class Manifest(dict):
         if not isinstance(value, dict) or value.get("format") != FORMAT:
             found = value.get("format") if isinstance(value, dict) else type(value).__name__
             raise HanddataError(where, None, f"format is {found!r}, expected {FORMAT!r}")
-        return cls(value)
+        manifest = cls(value)
+        for rel in manifest.listed_files():  # every file it names stays inside the dataset folder, for every reader
+            listed_path(rel, where)
+        return manifest
+
+    def listed_files(self) -> list:
+        """The paths of every file the manifest names (shards, layer files, the card), as written in it."""
+        shards = self.get("shards") if isinstance(self.get("shards"), list) else []
+        paths = [s.get("path") for s in shards if isinstance(s, dict)]
+        layers = self.get("layers") if isinstance(self.get("layers"), dict) else {}
+        for layer in layers.values():
+            listed = layer.get("shards") if isinstance(layer, dict) else None
+            paths += [s.get("path") for s in listed if isinstance(s, dict)] if isinstance(listed, list) else []
+        if self.get("card") is not None:
+            paths.append(self["card"])
+        return paths
 
     @classmethod
     def build(cls, source: dict, records: Iterable[dict], errors: list[dict], skipped: Counter,
@@ -151,6 +169,21 @@ def listed_path(rel, named_in: str | Path | None) -> str:
     from handdata.io.paths import inside
 
     return inside(Path("/"), rel, named_in).relative_to("/").as_posix()
+
+
+def dataset_file(folder: str | Path, rel, where: str | Path | None = None) -> Path:
+    """The local file a manifest path names in dataset `folder`: inside it as written and once resolved (a
+    symbolic link out of the folder is refused), HanddataError otherwise."""
+    folder = Path(folder)
+    path = folder / listed_path(rel, where or folder / MANIFEST)
+    try:
+        real = path.resolve()
+    except OSError as exc:
+        raise HanddataError(path, None, f"cannot be resolved ({exc.strerror})") from None
+    if not real.is_relative_to(folder.resolve()):
+        raise HanddataError(path, None, f"resolves to {real}, outside the dataset folder {folder} (a symbolic "
+                                        "link?): not read")
+    return path
 
 
 def read_manifest(location) -> Manifest:

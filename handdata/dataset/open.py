@@ -32,7 +32,7 @@ from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.io.paths import read_under
 from handdata.core.schema import fixed_list_to_numpy, frame_schema
 from handdata.dataset.shards import LABELS_DIR
-from handdata.dataset.manifest import read_manifest
+from handdata.dataset.manifest import dataset_file, read_manifest
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +68,7 @@ class Dataset:
                 known = ", ".join(self.manifest.get("layers", {})) or "none"
                 raise HanddataError(self.path, None, f"no label layer {layer!r} (layers: {known})")
             _check_layer_version(self.path, layer, self.manifest["layers"][layer])
+        _check_distinct_columns(self.path, self.manifest, self.layers)
         self.decode = decode
         if format not in FORMATS:
             raise HanddataError(None, None, f"format {format!r}: expected one of {', '.join(FORMATS)}")
@@ -221,9 +222,9 @@ class Dataset:
 
     def _shard_path(self, shard: int, layer: str | None = None) -> Path:
         rel = self.shards[shard]["path"]
-        if layer is None:
-            return self.path / rel
-        return self.path / LABELS_DIR / layer / Path(rel).name
+        if layer is not None:
+            rel = f"{LABELS_DIR}/{layer}/{Path(rel).name}"
+        return dataset_file(self.path, rel)
 
     def _group(self, g: int, where: tuple[int, int]) -> "_Group":
         if g in self._groups:
@@ -234,7 +235,7 @@ class Dataset:
         images = self._open(shard).image_offsets(k) if "image" in wanted else None
         # with the images' places known, the row group is read without its image bytes (image.path only)
         columns = [("image.path" if c == "image" else c) for c in wanted] if images is not None else list(wanted)
-        group = _Group(self._read_group(shard, k, columns), self._open(shard), images, list(wanted))
+        group = _Group(self._read_group(shard, k, columns), shard, images, list(wanted))
         self._groups[g] = group
         self._group_bytes += group.nbytes
         while self._group_bytes > GROUP_CACHE_BYTES and len(self._groups) > 1:
@@ -247,11 +248,11 @@ class Dataset:
         frame_columns = None if wanted is None else [c for c in wanted if c in frame_schema().names or c == "image.path"]
         if wanted is not None and self.layers and "sample_id" not in frame_columns:
             frame_columns = frame_columns + ["sample_id"]
-        table = self._file(shard).read_row_group(k, columns=frame_columns)
+        table = self._read(shard, None, k, frame_columns)
         if frame_columns is not None and "image.path" in frame_columns:
             table = table.rename_columns(["image" if c == "image.path" else c for c in table.column_names])
         for layer in self.layers:
-            part = self._file(shard, layer).read_row_group(k)
+            part = self._read(shard, layer, k, None)
             if part.num_rows != table.num_rows or not part.column("sample_id").equals(table.column("sample_id")):
                 raise HanddataError(self._shard_path(shard, layer), f"row group {k}",
                                     "label layer is out of step with its frame shard (re-run the label stage)")
@@ -262,6 +263,13 @@ class Dataset:
             table = table.select([("image" if c == "image.path" else c) for c in wanted
                                   if ("image" if c == "image.path" else c) in table.column_names])
         return table
+
+    def _read(self, shard: int, layer: str | None, k: int, columns: list[str] | None) -> pa.Table:
+        try:
+            return self._file(shard, layer).read_row_group(k, columns=columns)
+        except (pa.ArrowException, OSError) as exc:  # a file damaged after its footer
+            raise HanddataError(self._shard_path(shard, layer), f"row group {k}",
+                                f"unreadable ({str(exc).splitlines()[0][:160]})") from None
 
     def _layer_columns(self) -> list[str]:
         from handdata.core.schema import load
@@ -403,13 +411,16 @@ class _ShardFile:
             self.map.close()
         except BufferError:  # a row's image still points into the map: the map closes when it is collected
             pass
+        close = getattr(self.parquet, "close", None)
+        if close is not None:
+            close()
 
 
 class _Group:
     """One row group, read (without image bytes when their places are known), columns converted once."""
 
-    def __init__(self, table: pa.Table, shard: _ShardFile, images: np.ndarray | None, names: list[str]):
-        self.table, self.shard, self.images, self.names = table, shard, images, names
+    def __init__(self, table: pa.Table, shard: int, images: np.ndarray | None, names: list[str]):
+        self.table, self.shard, self.images, self.names = table, shard, images, names  # shard: its index
         self.nbytes = table.nbytes
         self._converted: dict[str, Any] = {}
         self._paths: list[str] | None = None
@@ -427,18 +438,18 @@ class _Group:
                 self._converted[name] = column.to_pylist()
         return self._converted[name]
 
-    def image(self, k: int) -> dict:
+    def image(self, k: int, dataset: "Dataset") -> dict:
         value = self.column("image")[k].as_py()
         if self.images is None:
             return value
-        offset, length = self.images[k]  # the bytes, straight from the memory-mapped file
-        return {"bytes": bytes(self.shard.image_bytes(int(offset), int(length))), "path": value["path"]}
+        offset, length = self.images[k]  # the bytes, straight from the memory-mapped file (reopened if evicted)
+        return {"bytes": bytes(dataset._open(self.shard).image_bytes(int(offset), int(length))), "path": value["path"]}
 
     def row(self, k: int, decode_image: bool, dataset: Dataset) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for name in self.names:
             if name == "image":
-                image = self.image(k)
+                image = self.image(k, dataset)
                 out[name] = dataset.image(image) if decode_image else image
                 continue
             value = self.column(name)
@@ -452,6 +463,19 @@ class _Group:
             else:
                 out[name] = value[k]
         return out
+
+
+def _check_distinct_columns(path: Path, manifest: dict, layers: tuple[str, ...]) -> None:
+    """Layers read side by side must not share a column name (a row holds one value per name)."""
+    from handdata.core.schema import load
+
+    owner: dict[str, str] = {}
+    for layer in layers:
+        for name in load(manifest["layers"][layer].get("schema", "labels")).names:
+            if name != "sample_id" and name in owner:
+                raise HanddataError(path, None, f"layers {owner[name]} and {layer} both have the column {name}: "
+                                    "open them one at a time (handdata.open(p, layers=[name]))")
+            owner.setdefault(name, layer)
 
 
 def _check_layer_version(path: Path, name: str, entry: dict) -> None:

@@ -17,7 +17,8 @@ from typing import Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.dataset.manifest import read_manifest
+from handdata.dataset.manifest import dataset_file, read_manifest
+from handdata.io.errors import HanddataError
 from handdata.core.schema import TableSchema
 
 ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
@@ -192,7 +193,7 @@ def place_shards(store, shards: list[ShardInfo]) -> None:
 
 def shard_paths(dataset: str | Path, manifest: dict | None = None) -> list[Path]:
     manifest = manifest or read_manifest(dataset)
-    return [Path(dataset) / s["path"] for s in manifest["shards"]]
+    return [dataset_file(dataset, s["path"]) for s in manifest["shards"]]
 
 
 def iter_batches(dataset: str | Path, columns: list[str] | None = None,
@@ -200,6 +201,25 @@ def iter_batches(dataset: str | Path, columns: list[str] | None = None,
     """Every row of the dataset in manifest order, one row group at a time (bounded memory: no pre-buffering
     of the whole file)."""
     for path in shard_paths(dataset, manifest):
-        parquet = pq.ParquetFile(path, pre_buffer=False)
-        for i in range(parquet.num_row_groups):
-            yield from parquet.iter_batches(row_groups=[i], columns=columns, batch_size=1 << 16)
+        for _, batches in row_groups(path, columns):
+            yield from batches
+
+
+def open_shard(path: str | Path | object, where: str | Path | None = None) -> pq.ParquetFile:
+    """A shard file (a path or an open file) as Parquet; a damaged one is a HanddataError naming it."""
+    try:
+        return pq.ParquetFile(path, pre_buffer=False)
+    except (pa.ArrowException, OSError, ValueError) as exc:
+        raise HanddataError(where or path, None, f"unreadable shard ({str(exc).splitlines()[0][:160]})") from None
+
+
+def row_groups(path: str | Path, columns: list[str] | None = None, batch_size: int = 1 << 16):
+    """Yield (row group index, its record batches read now) of one shard; damage is a HanddataError naming the
+    file and the row group, never an Arrow exception."""
+    parquet = open_shard(path)
+    for i in range(parquet.num_row_groups):
+        try:
+            batches = list(parquet.iter_batches(row_groups=[i], columns=columns, batch_size=batch_size))
+        except (pa.ArrowException, OSError, ValueError) as exc:
+            raise HanddataError(path, f"row group {i}", f"unreadable ({str(exc).splitlines()[0][:160]})") from None
+        yield i, batches

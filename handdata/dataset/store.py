@@ -88,6 +88,9 @@ class LocalStore:
         except PermissionError:
             raise HanddataError(self._p(rel), None, "cannot list the folder (permission denied)") from None
 
+    def is_link(self, rel: str) -> bool:
+        return self._p(rel).is_symlink()
+
     def read_bytes(self, rel: str) -> bytes | None:
         try:
             return self._p(rel).read_bytes()
@@ -121,6 +124,8 @@ class LocalStore:
         """A new, empty local folder in which to build the folder `rel` (beside it: the same file system)."""
         folder = self._p(rel)
         fresh = folder.with_name(f".{folder.name}.new")
+        if fresh.is_symlink():  # a planted link: removed, never followed
+            fresh.unlink()
         shutil.rmtree(fresh, ignore_errors=True)
         fresh.mkdir(parents=True)
         return fresh
@@ -198,6 +203,9 @@ class ArrowStore:
             return []
         infos = self.fs.get_file_info(pafs.FileSelector(self._p(rel), recursive=False))
         return sorted(PurePosixPath(i.path).name for i in infos)
+
+    def is_link(self, rel: str) -> bool:
+        return False  # object stores have none
 
     def read_bytes(self, rel: str) -> bytes | None:
         if self.kind(rel) != "file":

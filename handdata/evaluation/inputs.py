@@ -93,7 +93,7 @@ def read_predictions(path: str | Path) -> pa.Table:
         raise HanddataError(path, None, "missing predictions (a Parquet file or folder; handdata.write_predictions "
                             "writes one)")
     try:
-        return pq.read_table(path)
+        return pq.read_table(path, memory_map=True)
     except (pa.ArrowException, OSError) as exc:
         raise HanddataError(path, None, f"not readable as Parquet ({str(exc).splitlines()[0][:160]})") from None
 
@@ -224,7 +224,10 @@ def _batch(table: pa.Table, start: int, predictions: Predictions) -> Batch:
                             eval_box=arr(f"{side}_eval_box", (4,)), annotated=annotated)
     where = predictions.where[start : start + n]
     has = where >= 0
-    taken = predictions.table.take(pa.array(np.where(has, where, 0)))
+    if has.all() and n and where[-1] - where[0] == n - 1 and (np.diff(where) == 1).all():
+        taken = predictions.table.slice(int(where[0]), n)  # predictions in the dataset's order: no copy
+    else:
+        taken = predictions.table.take(pa.array(np.where(has, where, 0)))
     ids = taken.column("sample_id")
     pred = {}
     for name, (side, kind) in PREDICTION_COLUMNS.items():

@@ -25,16 +25,21 @@ def similarity_align(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray,
     mu_p, mu_g = (w * pred0).sum(1, keepdims=True) / count, (w * gt0).sum(1, keepdims=True) / count
     p, g = (pred0 - mu_p) * w, (gt0 - mu_g) * w
     cov = np.matmul(g.transpose(0, 2, 1), p)  # sum_j g_j p_j^T
-    u, sigma, vt = np.linalg.svd(cov)
-    d = np.sign(np.linalg.det(u @ vt))
-    fix = np.ones_like(sigma)
-    fix[:, -1] = d
-    rotation = u @ (fix[:, :, None] * vt)
+    rotation = best_rotation(cov)
     var_p = (p ** 2).sum((1, 2))
-    scale = (sigma * fix).sum(1) / np.where(var_p > 0, var_p, 1)
+    scale = np.einsum("nij,nij->n", rotation, cov) / np.where(var_p > 0, var_p, 1)  # trace(R^T cov)
     aligned = scale[:, None, None] * np.matmul(pred0 - mu_p, rotation.transpose(0, 2, 1)) + mu_g
     aligned[~enough] = np.nan
     return aligned
+
+
+def best_rotation(cov: np.ndarray) -> np.ndarray:
+    """The rotation R (det +1) maximising trace(R^T cov) for each (3, 3) matrix: U diag(1, 1, det(U V^T)) V^T of
+    cov's SVD (Umeyama)."""
+    u, _, vt = np.linalg.svd(cov)
+    fix = np.ones(cov.shape[:-1])
+    fix[:, -1] = np.sign(np.linalg.det(u @ vt))
+    return u @ (fix[:, :, None] * vt)
 
 
 def freihand_align(gt: np.ndarray, pred: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -29,6 +29,8 @@ import pyarrow.parquet as pq
 
 from handdata.core.options import RunOptions
 from handdata.execution.jobs import run_jobs
+from handdata.dataset.manifest import dataset_file
+from handdata.dataset.shards import row_groups
 from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.media import decode
@@ -112,8 +114,7 @@ def fingerprint_shard(dataset: str, shard: str) -> dict:
 
     data = open_dataset(dataset, decode=False)
     ids, keys, shas, hashes, thumbs, decoded = [], [], [], [], [], []
-    parquet = pq.ParquetFile(Path(dataset) / shard)
-    for batch in parquet.iter_batches(batch_size=64, columns=COLUMNS):
+    for batch in (b for _, batches in row_groups(dataset_file(dataset, shard), COLUMNS, 64) for b in batches):
         for row in batch.to_pylist():
             image = data.image_bytes(row["image"])
             ids.append(row["sample_id"])

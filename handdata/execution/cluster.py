@@ -59,7 +59,23 @@ def connect(address: str | None):
     return ray, head
 
 
+def _reachable(address: str, seconds: float = 5.0) -> None:
+    """HanddataError unless something accepts a TCP connection at the address (host:port, or ray://host:port):
+    ray.init would otherwise retry a dead address for minutes."""
+    host, _, port = address.split("://", 1)[-1].rpartition(":")
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=seconds):
+            return
+    except ValueError:
+        raise HanddataError(None, None, f"--ray-address {address!r}: expected host:port or ray://host:port") from None
+    except OSError as exc:
+        raise HanddataError(None, None, f"--ray-address {address}: no Ray there ({exc.strerror or exc}); start it "
+                            "with `ray start --head`, or leave the address out for a Ray of this run") from None
+
+
 def _init(ray, address: str | None, wait: bool) -> None:
+    if address is not None and not wait:
+        _reachable(address)
     deadline = time.monotonic() + (60 if wait else 0)
     while True:
         try:

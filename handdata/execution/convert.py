@@ -94,10 +94,12 @@ def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_pr
     result = UnitResult(job.unit.id, counts=empty_counts())
     writer = ShardWriter(folder, job.unit.id, schema, row_group_bytes=job.row_group_bytes,
                          file_bytes=job.file_bytes)
+    seen: set[str] = set()
     try:
         for frames in converter.convert(job.unit, ctx):
             for batch in assemble(frames, ctx):
                 schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
+                _refuse_repeated_ids(batch, seen, job)
                 count_batch(batch, result.counts)
                 writer.write(batch)
                 on_rows(batch.num_rows)
@@ -120,9 +122,9 @@ def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_pr
 # ------------------------------------------------------------------------------------------ the run state
 
 
-def _prepare_out(store, source: dict, overwrite: bool) -> dict[str, dict]:
+def _prepare_out(store, source: dict, overwrite: bool) -> tuple[dict[str, dict], dict | None]:
     """Under the lock: check OUT against this run (--overwrite first clears what handdata wrote there); return
-    the unit records of earlier finished work, keyed by unit id."""
+    the unit records of earlier finished work, keyed by unit id, and the finished dataset's manifest (or None)."""
     out = store.display
     state = inspect_out(store)
     if overwrite and state.kind != "new":
@@ -137,7 +139,7 @@ def _prepare_out(store, source: dict, overwrite: bool) -> dict[str, dict]:
     store.makedirs(f"{WORK_DIR}/units")
     for folder in (store.tmp_dir, store.scratch_dir):
         folder.mkdir(parents=True, exist_ok=True)
-    return unit_records(store, state)
+    return unit_records(store, state), state.manifest
 
 
 def _comparable(source: dict | None) -> dict | None:
@@ -212,7 +214,7 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
     A failure in a folder that was new, before any unit finished, leaves nothing behind (discard_unfinished)."""
     with store.lock():
         try:
-            done = _prepare_out(store, source_record, run.overwrite)
+            done, finished = _prepare_out(store, source_record, run.overwrite)
             selection = _Selection(done, run.limit)
             ctx = Context(run.on_error, run.images, scratch=store.scratch_dir, select=selection)
             started = time.perf_counter()
@@ -220,6 +222,17 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             discovered = time.perf_counter()
             write_run_file(store, source_record)  # only after a discovery that worked (a failed one locks no options)
             units, todo = selection.apply(units)
+            if finished is not None and not todo and {u.id for u in units} <= {u["id"] for u in finished["units"]}:
+                # a finished dataset and nothing to convert (a re-run, or --limit on it): it stays as it is,
+                # manifest, label layers and card included
+                log.info("%s: %s is finished and this run has nothing to convert: unchanged", source, store.display)
+                clear_work(store)
+                seconds = {"discovery": time.perf_counter() - started, "conversion": 0.0,
+                           "total": time.perf_counter() - started}
+                return Manifest(finished), {"converted": 0, "resumed": len(finished["units"]), "seconds": seconds}
+            if finished is not None and finished.get("layers"):
+                log.warning("%s: new units change the frame shards; the label layers %s are dropped (run the label "
+                            "stages again)", store.display, ", ".join(finished["layers"]))
             log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
             jobs = [_Job(source, u, run.on_error, run.images, row_group_bytes, file_bytes) for u in todo]
             failures: list[dict] = []
@@ -289,6 +302,15 @@ class _Selection:
         if self.chosen is None:  # the converter did not ask: decide on what it found
             self(sorted(u.id for u in units))
         return [u for u in units if u.id in self.chosen], [u for u in units if u.id in self.todo]
+
+
+def _refuse_repeated_ids(batch, seen: set[str], job: _Job) -> None:
+    """A sample_id names one row: a unit that makes one twice (two source entries for one frame) is bad input."""
+    for sample_id in batch.column("sample_id").to_pylist():
+        if sample_id in seen:
+            raise HanddataError(None, job.unit.id, f"sample_id {sample_id} twice: two source entries name one frame "
+                                "(the source holds a duplicate)")
+        seen.add(sample_id)
 
 
 class _UnitTask:

@@ -91,6 +91,7 @@ class SafeNpz:
         return key in self._members
 
     def __getitem__(self, key: str):
+        import tokenize
         import zipfile
         import zlib
 
@@ -119,8 +120,9 @@ class SafeNpz:
                 return np.frombuffer(raw, dtype=dtype).reshape(shape, order="F" if fortran else "C")
         except HanddataError:
             raise
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, TypeError) as exc:
-            raise HanddataError(self.path, key, f"damaged member ({exc})") from None
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, TypeError, SyntaxError,
+                tokenize.TokenError, MemoryError, OverflowError) as exc:  # a header numpy cannot parse included
+            raise HanddataError(self.path, key, f"damaged member ({type(exc).__name__}: {str(exc)[:120]})") from None
 
     def close(self) -> None:
         self._zip.close()

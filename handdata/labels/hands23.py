@@ -42,7 +42,10 @@ MIN_IOU = 0.5
 
 
 class NumberText(Spec):
-    """A number written as a string ("512.48346"), or a number; "None" and null are None."""
+    """A number written as a string ("512.48346"), or a number, within [lo, hi]; "None" and null are None."""
+
+    def __init__(self, lo: float = -1e6, hi: float = 1e6):
+        self.lo, self.hi = lo, hi
 
     def __call__(self, value, path=""):
         if value is None or value == "None":
@@ -52,15 +55,16 @@ class NumberText(Spec):
                 value = float(value)
             except ValueError:
                 raise Invalid(path, f"expected a number (as text), got {value!r}") from None
-        return Num()(value, path)
+        return Num(self.lo, self.hi)(value, path)
 
 
-NUMBER = NumberText()
+NUMBER = NumberText()  # pixels: |x| <= 1e6
+SCORE = NumberText(0.0, 1.0)  # a probability (a "1e300" would be stored as float32 inf)
 PREDICTION = Record(
     hand_id=Int(0, 100_000), hand_side=Choice(tuple(SIDE_NAMES)),
     hand_bbox=AnyOf((ListOf(NUMBER, max_len=4),), "[x0, y0, x1, y1] as numbers"),
-    contact_state=Optional(Str()), grasp=Optional(Str()), grasp_scores=Optional(MapOf(Str(), NUMBER)),
-    hand_pred_score=Optional(NUMBER),
+    contact_state=Optional(Str()), grasp=Optional(Str()), grasp_scores=Optional(MapOf(Str(), SCORE)),
+    hand_pred_score=Optional(SCORE),
 )
 IMAGE = Record(file_name=Str(), predictions=Optional(ListOf(PREDICTION)), defaults={"predictions": []})
 

@@ -28,7 +28,7 @@ from handdata.core.context import Context
 from handdata.io.errors import EnvironmentFailure, HanddataError, OnError
 from handdata.dataset.store import open_store
 from handdata.core.schema import load
-from handdata.dataset.shards import LABELS_DIR, writer_options
+from handdata.dataset.shards import LABELS_DIR, open_shard, writer_options
 from handdata.dataset.manifest import MANIFEST, Manifest, listed_path
 from handdata.io.atomic import sha256_file
 
@@ -72,9 +72,13 @@ def read_frame_columns(dataset, manifest: dict):
     store = dataset if hasattr(dataset, "open_input") else open_store(dataset)
     for s, shard in enumerate(manifest["shards"]):
         with store.open_input(listed_path(shard["path"], f"{store.display}/{MANIFEST}")) as f:
-            parquet = pq.ParquetFile(f, pre_buffer=False)
+            parquet = open_shard(f, f"{store.display}/{shard['path']}")
             for k in range(parquet.num_row_groups):
-                table = parquet.read_row_group(k, columns=list(FRAME_COLUMNS))
+                try:
+                    table = parquet.read_row_group(k, columns=list(FRAME_COLUMNS))
+                except (pa.ArrowException, OSError, ValueError) as exc:
+                    raise HanddataError(f"{store.display}/{shard['path']}", f"row group {k}",
+                                        f"unreadable ({str(exc).splitlines()[0][:160]})") from None
                 i = table.column_names.index("image")
                 paths = table.column("image").combine_chunks().field("path")  # the struct's one field read
                 yield s, k, table.set_column(i, "image_path", paths)

@@ -65,6 +65,11 @@ def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Pa
     for key in sorted(entries):
         try:
             entry = check(ENTRY, entries[key], grasp, key)
+            for side in SIDES:
+                box = entry[f"{side}_bbox"]
+                if box is not None and not (box[0] <= box[2] and box[1] <= box[3]):
+                    raise HanddataError(grasp, f"{key} {side}_bbox", f"is not (x0, y0, x1, y1) with x0 <= x1 and "
+                                        f"y0 <= y1: {np.asarray(box).tolist()}")
             row = index.find(key, str(grasp))
         except HanddataError as exc:
             ctx.error(exc)

@@ -43,9 +43,11 @@ def decode_scale(crop_side: float, size: int = SIZE) -> int:
 
 
 def crop_image(data: bytes, box: np.ndarray, size: int = SIZE, reduced: bool = True, where: str = "image",
-               interpolation: int = cv2.INTER_LINEAR) -> tuple[np.ndarray, int]:
-    """The size x size RGB crop of `box` (x0, y0, x1, y1 original px, square) and the decode reduction used."""
+               interpolation: int = cv2.INTER_LINEAR, expected: tuple[int, int] | None = None) -> tuple[np.ndarray, int]:
+    """The size x size RGB crop of `box` (x0, y0, x1, y1 original px, square) and the decode reduction used;
+    `expected` (width, height): the row's size, which the stored image must have (its boxes are in its pixels)."""
     info = probe(data, where, check_end=False)
+    check_size(info, expected, where)
     r = decode_scale(box[2] - box[0], size) if reduced and info.format == "jpeg" else 1
     pixels = decode(data, reduce=r)
     if pixels is None:
@@ -55,6 +57,13 @@ def crop_image(data: bytes, box: np.ndarray, size: int = SIZE, reduced: bool = T
     matrix = np.array([[r * s, 0, (0.5 * r - 0.5 - box[0]) * s], [0, r * s, (0.5 * r - 0.5 - box[1]) * s]])
     crop = cv2.warpAffine(pixels, matrix, (size, size), flags=interpolation, borderMode=cv2.BORDER_CONSTANT)
     return cv2.cvtColor(crop, cv2.COLOR_BGR2RGB), r
+
+
+def check_size(info, expected: tuple[int, int] | None, where: str) -> None:
+    """HanddataError when an image's header size is not the row's image_width x image_height."""
+    if expected is not None and (info.width, info.height) != tuple(int(v) for v in expected):
+        raise HanddataError(where, None, f"the stored image is {info.width}x{info.height}, the row's image_width x "
+                            f"image_height {expected[0]}x{expected[1]}: its joints and boxes would be cut wrong")
 
 
 def crop_mask(rle: dict, box: np.ndarray, size: int = SIZE) -> np.ndarray:
@@ -132,7 +141,7 @@ class HandCrops:
         box = self.crop_box(row, side, rng)
         size = (row["image_width"], row["image_height"])
         data = (dataset or self.datasets[0]).image_bytes(row["image"])
-        image, reduce = crop_image(data, box, self.size, self.reduced, row["sample_id"])
+        image, reduce = crop_image(data, box, self.size, self.reduced, row["sample_id"], expected=size)
         to_crop = geometry.crop_transform(box, self.size)
         joints_2d = to_crop.points(row[f"{side}_joints_2d"].astype(np.float64))
         valid = row[f"{side}_joints_valid"].astype(bool)

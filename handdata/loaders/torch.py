@@ -147,9 +147,25 @@ class FrameStream(IterableDataset):
     def state_dict(self, consumed: int) -> dict:
         """The state after this rank consumed `consumed` samples of the epoch (a StreamLoader counts them)."""
         return {"epoch": self.epoch, "consumed": int(consumed), "seed": self.seed, "world_size": self.world_size,
-                "batch_size": self.batch_size}
+                "batch_size": self.batch_size, "items": self.items, "datasets": self._identity()}
+
+    def _identity(self) -> list[dict]:
+        """What the state's positions index into: each dataset's rows and its shards' checksums (a folder may move;
+        its content may not change)."""
+        import hashlib
+
+        out = []
+        for ds in self.crops.datasets:
+            digest = hashlib.sha256("".join(s["sha256"] for s in ds.shards).encode()).hexdigest()
+            out.append({"rows": len(ds), "shards_sha256": digest, "layers": list(ds.layers)})
+        return out
 
     def load_state_dict(self, state: dict) -> None:
+        from handdata.io.errors import HanddataError
+
+        if state.get("datasets") != self._identity() or state.get("items", self.items) != self.items:
+            raise HanddataError(None, None, "the loader state was saved from another dataset (or another mixture, "
+                                "item kind or layers): its positions would index other samples; start the epoch over")
         for key in ("seed", "world_size", "batch_size"):
             if state[key] != getattr(self, key):
                 raise ValueError(f"the state was saved with {key} {state[key]}, this stream has {getattr(self, key)}")

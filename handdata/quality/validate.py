@@ -20,9 +20,9 @@ import pyarrow.parquet as pq
 
 from handdata.io.errors import HanddataError
 from handdata.io.media import decode_strict
-from handdata.io.paths import inside, read_under
+from handdata.io.paths import read_under
 from handdata.core.options import RunOptions
-from handdata.dataset.manifest import Manifest, count_batch, empty_counts
+from handdata.dataset.manifest import Manifest, count_batch, dataset_file, empty_counts
 from handdata.execution.jobs import run_jobs
 from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema
 from handdata.dataset.shards import SHARDS_DIR
@@ -141,7 +141,7 @@ def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = 
     """A shard file against its manifest entry and the schema, then its rows (all, or the shard rows `rows`)."""
     check_ = ShardCheck(shard["path"])
     try:
-        path = inside(Path(dataset), shard["path"], Path(dataset) / MANIFEST)
+        path = dataset_file(dataset, shard["path"])
     except HanddataError as exc:
         check_.problem(str(exc))
         return check_
@@ -261,7 +261,7 @@ def check_layers(dataset: Path, manifest: dict) -> list[str]:
             continue
         for frame_shard, shard in zip(manifest["shards"], listed):
             try:
-                path = inside(dataset, shard["path"], dataset / MANIFEST)
+                path = dataset_file(dataset, shard["path"])
             except HanddataError as exc:
                 problems.append(str(exc))
                 continue

@@ -60,7 +60,7 @@ import numpy as np
 from handdata.core import geometry
 from handdata.dataset.open import Dataset
 from handdata.io.errors import HanddataError
-from handdata.loaders.crops import decode_scale
+from handdata.loaders.crops import check_size, decode_scale
 from handdata.loaders.wildhands import official
 from handdata.loaders.wildhands.classes import (MEAN_BETA, NO_GRASP, SWITCHES, OfficialClass, hand_source,
                                                 official_class)
@@ -229,6 +229,7 @@ def wildhands_sample(row: dict, dataset: Dataset, spec: OfficialClass, options: 
         targets.update(_hand_targets(spec, hand, s, valid[s], j2d_norm, aug, options, size, centre))
         inputs[f"{s}_bbox_og"] = bbox_og
     data = dataset.image_bytes(row["image"])
+    check_size(probe(data, row["sample_id"], check_end=False), size, row["sample_id"])
     if sharp:  # one decode, at the detail the finest of the letterbox and the two crops needs
         native = _Native(data, row["sample_id"])
         native.need([max(size)] + [spec.crop_scale * max(b[2], b[3]) * max(size) / official.RES  # image px across

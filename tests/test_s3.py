@@ -1,0 +1,143 @@
+"""OUT on a real S3 endpoint: moto's server on loopback (`moto_server`, started and stopped here), which pyarrow's
+S3FileSystem talks to over HTTP (`endpoint_override`, credentials from the environment). A conversion, one killed
+midway and resumed, a label layer, all read back through pyarrow's S3 client: the bytes a local run writes.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+import handdata
+from handdata.converters import arctic
+from handdata.execution.convert import convert
+
+pytest.importorskip("moto")
+pafs = pytest.importorskip("pyarrow.fs")
+pytestmark = pytest.mark.slow
+BUCKET = "handdata-test"
+
+
+@pytest.fixture(scope="module")
+def s3(tmp_path_factory):
+    """(the URI query that reaches the endpoint, an S3FileSystem on it) with the bucket made."""
+    server = shutil.which("moto_server") or str(Path(sys.executable).parent / "moto_server")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log = open(tmp_path_factory.mktemp("moto") / "moto.log", "wb")
+    proc = subprocess.Popen([server, "-H", "127.0.0.1", "-p", str(port)], stdout=log, stderr=subprocess.STDOUT)
+    env = {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1",
+           "AWS_EC2_METADATA_DISABLED": "true"}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError("moto_server did not start")
+                time.sleep(0.2)
+        fs = pafs.S3FileSystem(endpoint_override=f"127.0.0.1:{port}", scheme="http", region="us-east-1",
+                               allow_bucket_creation=True)
+        fs.create_dir(BUCKET)
+        yield f"endpoint_override=127.0.0.1:{port}&scheme=http&region=us-east-1", fs, env
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        log.close()
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _objects(fs, prefix: str) -> dict[str, bytes]:
+    infos = fs.get_file_info(pafs.FileSelector(prefix, recursive=True))
+    out = {}
+    for info in infos:
+        if info.type == pafs.FileType.File:
+            with fs.open_input_stream(info.path) as f:
+                out[info.path[len(prefix) + 1:]] = f.read()
+    return out
+
+
+def _local(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+KILLER = textwrap.dedent("""
+    import os, sys
+    from handdata.converters import arctic
+    from handdata.execution import convert as run
+    real_assemble = run.assemble
+
+    def dying(frames, ctx):  # dies abruptly inside the second unit
+        for batch in real_assemble(frames, ctx):
+            for i in range(batch.num_rows):
+                yield batch.slice(i, 1)
+                if frames.sequence == "s01/laptop_use_02" and i == 2:
+                    os._exit(137)
+
+    run.assemble = dying
+    run.convert("arctic", sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
+""")
+
+
+def test_convert_kill_resume_and_label_on_s3_are_the_local_bytes(s3, arctic_sample, tmp_path):
+    query, fs, env = s3
+    local = tmp_path / "local"
+    convert("arctic", arctic_sample.root, local, arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
+    uri = f"s3://{BUCKET}/arctic?{query}"
+    proc = subprocess.run([sys.executable, "-c", KILLER, str(arctic_sample.root), uri], capture_output=True,
+                          env={**os.environ, **env}, timeout=120)
+    assert proc.returncode == 137, proc.stderr.decode()
+    after_kill = _objects(fs, f"{BUCKET}/arctic")
+    assert "manifest.json" not in after_kill and not any(k.endswith(".partial") for k in after_kill)
+    summary = convert("arctic", arctic_sample.root, uri, arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
+    assert (summary.converted, summary.resumed) == (1, 1)
+    remote = _objects(fs, f"{BUCKET}/arctic")
+    assert remote == _local(local)  # shards, manifest and card: the same bytes; no lock, no _work left
+    table = handdata.open(local).to_table()
+    import pyarrow.parquet as pq
+
+    read_back = pq.read_table(f"{BUCKET}/arctic/shards", filesystem=fs)  # any pyarrow reader takes it as it is
+    assert read_back.column("sample_id").to_pylist() == table.column("sample_id").to_pylist()
+    again = convert("arctic", arctic_sample.root, uri, arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
+    assert again.converted == 0 and _objects(fs, f"{BUCKET}/arctic") == remote  # nothing to do: nothing changed
+
+
+def test_a_label_layer_on_s3_and_validate_of_its_download(s3, tmp_path):
+    from handdata.labels.hands23 import label_hands23
+    from handdata.samples.hands23 import write_hands23_result
+    from handdata.samples.visor import write_visor_sample
+
+    query, fs, _ = s3
+    root = tmp_path / "visor"
+    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
+    local = tmp_path / "local"
+    convert("visor", root, local, workers=1)
+    uri = f"s3://{BUCKET}/visor?{query}"
+    convert("visor", root, uri, workers=1)
+    detections = write_hands23_result(local, tmp_path / "det")
+    label_hands23(local, detections.result)
+    label_hands23(uri, detections.result)
+    assert _objects(fs, f"{BUCKET}/visor") == _local(local)
+    download = tmp_path / "download"
+    pafs.copy_files(f"{BUCKET}/visor", str(download), source_filesystem=fs,
+                    destination_filesystem=pafs.LocalFileSystem())
+    report = handdata.open(download, layers=["hands23"]).validate(workers=1)
+    assert report.ok, report.problems
