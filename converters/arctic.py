@@ -46,6 +46,7 @@ from handdata.core.options import SourceOptions, option
 
 DATASET = "arctic"
 ROOT_HELP = "ARCTIC's arctic_data/data folder (meta/, splits/, cropped_images/ or images/)."
+ROOT_MARKER = "meta/misc.json"  # what ROOT holds (a wrong folder level is located from it)
 LICENSE = "ARCTIC is distributed under its own licence for non-commercial scientific research (https://arctic.is.tue.mpg.de/license.html), MANO under the MANO licence; both bind these shards."
 EGO_VIEW = 0
 EGO_IMAGE_SCALE = 0.3  # scripts_data/crop_images.py EGO_IMAGE_SCALE

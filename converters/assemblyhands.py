@@ -50,6 +50,7 @@ from handdata.core.schema import SIDES
 
 DATASET = "assemblyhands"
 ROOT_HELP = "The folder holding annotations/ and images/."
+ROOT_MARKER = "annotations"  # what ROOT holds (a wrong folder level is located from it)
 LICENSE = "AssemblyHands (Assembly101) is distributed for non-commercial research under CC BY-NC 4.0 (https://assemblyhands.github.io); it binds these shards."
 ANNOTATION_VERSION = "v1-1"
 CALIB_SUFFIX = "_mono10bit"

@@ -33,7 +33,7 @@ from handdata.core.context import Context
 from handdata.io.errors import HanddataError, ImageMode
 from handdata.io.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, Str, check
 from handdata.core.frames import Frames, ImageRef
-from handdata.io.jsonfiles import streaming
+from handdata.io.jsonfiles import read_json, streaming
 from handdata.io.media import encode_jpeg
 from handdata.core.options import SourceOptions, option
 
@@ -105,6 +105,24 @@ def video_path(root: Path, uid: str) -> Path | None:
 
 
 # ---------------------------------------------------------------------------------------------- discovery
+
+
+def explain_empty(root: Path, options: Options) -> str | None:
+    """For --scenarios: the scenario names ego4d.json holds closest to the ones asked for."""
+    import difflib
+
+    if not options.scenarios:
+        return None
+    try:
+        names = sorted({s for v in read_json(metadata_path(root), "file").get("videos", []) if isinstance(v, dict)
+                        for s in (v.get("scenarios") or []) if isinstance(s, str)})
+    except (HanddataError, AttributeError):
+        return None
+    lower = {n.lower(): n for n in names}
+    close = {s: difflib.get_close_matches(s.lower(), list(lower), n=1, cutoff=0.5) for s in options.scenarios}
+    shown = [f"{s!r} (did you mean {lower[c[0]]!r}?)" for s, c in close.items() if c]
+    return (f"scenario names are exact: {', '.join(shown)}" if shown else
+            f"the scenarios here: {', '.join(names[:12])}{' ...' if len(names) > 12 else ''}")
 
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:

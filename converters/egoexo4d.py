@@ -57,6 +57,7 @@ from handdata.core.schema import SIDES
 
 DATASET = "egoexo4d"
 ROOT_HELP = "The Ego-Exo4D download (takes.json, annotations/ego_pose/...)."
+ROOT_MARKER = "takes.json"  # what ROOT holds (a wrong folder level is located from it)
 LICENSE = ("Ego-Exo4D is distributed under the Ego-Exo4D license agreement (https://ego-exo4d-data.org); "
            "it binds these shards.")
 IMAGE_SIZE = (512, 512)  # the undistorted Aria frame (W, H), f = 150
@@ -140,6 +141,14 @@ def camera_pose_path(root: Path, split: str, uid: str) -> Path:
 
 
 # ---------------------------------------------------------------------------------------------- discovery
+
+
+def explain_empty(root: Path, options: Options) -> str | None:
+    """The splits that have hand annotations here (processed GT files or raw annotation folders)."""
+    processed = options.processed or root
+    found = {p.name.split("_")[-2] for p in (processed / "annotation").glob("*/ego_pose_gt_anno_*_public.json")}
+    found |= {p.name for p in (root / "annotations" / "ego_pose").glob("*") if (p / "hand").is_dir()}
+    return f"the splits with hand annotations here: {', '.join(sorted(found))} (--split)" if found else None
 
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:

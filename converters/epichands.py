@@ -48,6 +48,7 @@ from handdata.core.schema import SIDES
 MIN_VISIBLE = 4  # WildHands keeps joints_valid.sum() > 3 (epic_dataset.py:499-500), the build and audit default
 DATASET = "epichands"
 ROOT_HELP = "VISOR's root (the folder holding GroundTruth-SparseAnnotations/), val split."
+ROOT_MARKER = "GroundTruth-SparseAnnotations"  # what ROOT holds (a wrong level is located from it)
 LICENSE = visor.LICENSE + " The EpicHands keypoints are WildHands' (github.com/ap229997/hands)."
 SPLIT = "val"
 KEYPOINT_SIZE = (1920, 1080)  # epic_dataset.py: joints in the original VISOR frame

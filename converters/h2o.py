@@ -38,6 +38,7 @@ from handdata.core.options import SourceOptions, option
 
 DATASET = "h2o"
 ROOT_HELP = "The folder holding label_split/ and subjectN/ (or subjectN_ego/)."
+ROOT_MARKER = "label_split"  # what ROOT holds (a wrong folder level is located from it)
 LICENSE = ("H2O is distributed for non-commercial research under its own terms (https://taeinkwon.com/projects/h2o); "
            "they bind these shards.")
 CAMERA = "cam4"  # the head-mounted egocentric camera
@@ -64,6 +65,13 @@ class H2OUnit:
     folder: Path  # where cam4/ is (subjectN/... or subjectN_ego/...)
     frames: tuple[int, ...]
     listing: Path
+
+
+def explain_empty(root: Path, options: Options) -> str | None:
+    """Which splits ROOT lists (label_split/pose_<split>.txt with lines in them)."""
+    present = sorted(p.stem[len("pose_"):] for p in (root / "label_split").glob("pose_*.txt") if p.stat().st_size)
+    return (f"the splits with frames here: {', '.join(present)} (--split)" if present else
+            f"{root / 'label_split'} lists no frames")
 
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:

@@ -45,6 +45,7 @@ from handdata.core.schema import SIDES
 
 DATASET = "visor"
 ROOT_HELP = "The folder holding GroundTruth-SparseAnnotations/."
+ROOT_MARKER = "GroundTruth-SparseAnnotations"  # what ROOT holds (a wrong level is located from it)
 LICENSE = "EPIC-KITCHENS VISOR is distributed under CC BY-NC 4.0 (https://epic-kitchens.github.io/VISOR); it binds these shards."
 SPARSE = "GroundTruth-SparseAnnotations"
 SPARSE_SIZE = (1920, 1080)  # (w, h) of the sparse polygons' pixel space

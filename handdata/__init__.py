@@ -40,8 +40,10 @@ def convert(source: str, root: str | Path, out: str | Path, *, row_group_bytes: 
                        file_bytes=file_bytes or FILE_BYTES)
 
 
-def open(dataset: str | Path, layers: Sequence[str] | None = None, decode: bool = True):  # noqa: A001
-    """A handdata dataset folder as a map-style dataset (`handdata.dataset.open.Dataset`)."""
+def open(dataset: str | Path, layers: Sequence[str] | None = None, decode: bool = True,  # noqa: A001
+         root: str | Path | None = None):
+    """A handdata dataset folder as a map-style dataset (`handdata.dataset.open.Dataset`); `root`: where the
+    source tree of an `--images reference` dataset is now, when it has moved since the conversion."""
     from handdata.dataset.open import Dataset
 
-    return Dataset(dataset, layers=layers, decode=decode)
+    return Dataset(dataset, layers=layers, decode=decode, root=root)

@@ -89,14 +89,17 @@ def test_links_planted_at_every_name_a_command_writes_are_never_followed(demo, t
     images = tmp_path / "images"
     for name in ("image_list.txt", "sample_ids.tsv"):
         plant(images / name)
-    _one_line_exit_2(cli("export-images", demo / "h2o", images), "symbolic link")
+    _one_line_exit_2(cli("export-images", demo / "h2o", images), "not empty")  # links are not an export
     ids = handdata.open(demo / "h2o").to_table(columns=["sample_id"]).column("sample_id").to_pylist()
     from handdata.tools.export import export_names
 
     shutil.rmtree(images)
     for extension in (".jpg", ".png"):
         plant(images / (export_names(ids)[ids[0]] + extension))
-    _one_line_exit_2(cli("export-images", demo / "h2o", images), "symbolic link")
+    (images / "sample_ids.tsv").write_text("".join(f"{export_names(ids)[ids[0]]}{e}\t{ids[0]}\n" for e in (".jpg", ".png")))
+    result = cli("export-images", demo / "h2o", images)  # an earlier export holding links: they are removed, not followed
+    assert result.exit_code == 0 and not any(p.is_symlink() for p in images.iterdir())
+    assert victim.read_text() == "precious"
     plant(tmp_path / "report.json")
     _one_line_exit_2(cli("eval", demo / "h2o", demo / "eval" / "h2o_mean_hand.parquet", "--json",
                          tmp_path / "report.json"), "symbolic link")

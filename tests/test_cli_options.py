@@ -113,7 +113,8 @@ def test_label_commands(cli, monkeypatch, tmp_path):
                  "--name", "h2", "--min-iou", "0.7", "--on-error", "skip", *RUN_FLAGS)
     assert result.exit_code == 0, result.output
     assert seen["args"] == (str(tmp_path / "d"), tmp_path / "r.json", tmp_path / "m")  # a folder or a URI
-    assert seen["kwargs"] == {"name": "h2", "min_iou": 0.7, "run": RunOptions(**RUN_VALUES, on_error=OnError.skip)}
+    assert seen["kwargs"] == {"name": "h2", "min_iou": 0.7,
+                              "run": RunOptions(**RUN_VALUES, on_error=OnError.skip, progress=True)}
     CHECKED["label hands23"] = {"dataset", "detections", "masks", "name", "min_iou", "on_error", *RUN_VALUES}
 
     seen = _record(monkeypatch, wildhands, "label_wildhands")
@@ -122,7 +123,7 @@ def test_label_commands(cli, monkeypatch, tmp_path):
     assert result.exit_code == 0, result.output
     assert seen["args"] == (str(tmp_path / "d"), tmp_path / "g.pkl", tmp_path / "m.npz")
     assert seen["kwargs"] == {"name": "w2", "modal": tmp_path / "modal.pkl",
-                              "run": RunOptions(**RUN_VALUES, on_error=OnError.skip)}
+                              "run": RunOptions(**RUN_VALUES, on_error=OnError.skip, progress=True)}
     CHECKED["label wildhands"] = {"dataset", "grasp", "masks", "modal", "name", "on_error", *RUN_VALUES}
 
 
@@ -178,7 +179,8 @@ def test_evaluation_commands(cli, monkeypatch, tmp_path):
                  "--max-hamming", "2", *RUN_FLAGS)
     assert result.exit_code == 0, result.output
     assert seen["args"] == ([str(tmp_path / "a"), str(tmp_path / "b")], [str(tmp_path / "c")])
-    assert seen["kwargs"] == {"out": tmp_path / "o.parquet", "max_hamming": 2, "run": RunOptions(**RUN_VALUES)}
+    assert seen["kwargs"] == {"out": tmp_path / "o.parquet", "max_hamming": 2,
+                              "run": RunOptions(**RUN_VALUES, progress=True)}
     CHECKED["overlap"] = {"items", "out", "max_hamming", *RUN_VALUES}
 
 
@@ -188,9 +190,10 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     import handdata.tools.export as export
 
     seen = _record(monkeypatch, validate, "validate")
-    assert cli("validate", tmp_path / "d", *RUN_FLAGS).exit_code == 0
-    assert seen["args"] == (tmp_path / "d", RunOptions(**RUN_VALUES))
-    CHECKED["validate"] = {"dataset", *RUN_VALUES}
+    assert cli("validate", tmp_path / "d", *RUN_FLAGS, "--root", tmp_path / "moved").exit_code == 0
+    assert seen["args"] == (tmp_path / "d", RunOptions(**RUN_VALUES, progress=True))
+    assert seen["kwargs"] == {"root": tmp_path / "moved"}
+    CHECKED["validate"] = {"dataset", "root", *RUN_VALUES}
     seen = _record(monkeypatch, validate, "info")
     assert cli("info", tmp_path / "d", "--json").exit_code == 0 and seen["args"] == (tmp_path / "d",)
     CHECKED["info"] = {"dataset", "as_json"}

@@ -58,9 +58,19 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, pretty_exceptions_
 _state = {"debug": False}
 
 
+def _version(value: bool) -> None:
+    if value:
+        from handdata import __version__
+
+        typer.echo(f"handdata {__version__}")
+        raise typer.Exit(0)
+
+
 @app.callback()
 def _main(debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks.")] = False,
-          verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False) -> None:
+          verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log progress details.")] = False,
+          version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                help="Print the version and exit.")] = False) -> None:
     _state["debug"] = debug
     logging.basicConfig(level=logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
@@ -228,7 +238,7 @@ def label_hands23_command(
     """Hands23 detections (grasp, hand box and mask, contact) as a label layer, matched to each row's hands."""
     from handdata.labels.hands23 import label_hands23
 
-    run = RunOptions(on_error=on_error, workers=workers, executor=executor, ray_address=ray_address)
+    run = RunOptions(on_error=on_error, workers=workers, executor=executor, ray_address=ray_address, progress=True)
     _print_layer(label_hands23(dataset, detections, masks, name=name, min_iou=min_iou, run=run))
 
 
@@ -249,7 +259,7 @@ def label_wildhands_command(
     """WildHands' released grasp labels, hand boxes and masks as a label layer."""
     from handdata.labels.wildhands import label_wildhands
 
-    run = RunOptions(on_error=on_error, workers=workers, executor=executor, ray_address=ray_address)
+    run = RunOptions(on_error=on_error, workers=workers, executor=executor, ray_address=ray_address, progress=True)
     _print_layer(label_wildhands(dataset, grasp, masks, name=name, modal=modal, run=run))
 
 
@@ -436,7 +446,7 @@ def submit_command(
 def overlap_command(
     items: Annotated[List[str], typer.Argument(help="TRAIN... --against EVAL...: handdata dataset folders.",
                                                metavar="DATASET... --against DATASET...")],
-    out: Annotated[Path, typer.Option("--out", help="Parquet file of the shared sample ids.")] = Path("overlap.parquet"),
+    out: Annotated[Optional[Path], typer.Option("--out", help="Write the shared sample ids to this Parquet file.")] = None,
     max_hamming: Annotated[int, typer.Option("--max-hamming", min=0, max=4, help="Perceptual-hash distance (bits) "
                                              "of a re-encoded copy.")] = 4,
     workers: Workers = None,
@@ -453,7 +463,7 @@ def overlap_command(
     unknown = [x for x in items if x.startswith("--") and x != "--against"]
     if unknown:
         raise HanddataError(None, None, f"unknown option {unknown[0]}")
-    run = RunOptions(workers=workers, executor=executor, ray_address=ray_address)
+    run = RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True)
     report = overlap(train, evaluation, out=out, max_hamming=max_hamming, run=run)
     typer.echo(f"  {'train':<28} {'eval':<28} {'rows':>13} {'same frame':>10} {'bytes':>6} {'picture':>7} "
                f"{'eval shared':>11}")
@@ -462,7 +472,10 @@ def overlap_command(
         share = f"{pair.eval_rows_shared} ({100 * pair.eval_rows_shared / max(pair.eval_rows, 1):.1f}%)"
         typer.echo(f"  {_short(pair.train):<28} {_short(pair.eval):<28} {rows:>13} {pair.counts['identity']:>10} "
                    f"{pair.counts['bytes']:>6} {pair.counts['perceptual']:>7} {share:>11}")
-    typer.echo(f"shared ids: {report.out}" if report.overlaps else "no shared frames")
+    typer.echo("  (rows: shared rows / rows of the evaluation set; same frame: frames both name; bytes: identical "
+               "images; picture: image pairs that are the same picture re-encoded)")
+    typer.echo(("shared ids: " + str(report.out)) if report.overlaps and report.out else
+               "frames are shared (--out FILE writes their ids)" if report.overlaps else "no shared frames")
     if report.overlaps:
         raise typer.Exit(1)
 
@@ -523,11 +536,14 @@ def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata datase
 @_handles_errors
 def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
                      workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
-                     ray_address: RayAddress = None) -> None:
+                     ray_address: RayAddress = None,
+                     root: Annotated[Optional[Path], typer.Option("--root", help="--images reference datasets: where "
+                                     "the source tree is now, if it moved since the conversion.")] = None) -> None:
     """Check shards against the manifest and the schema; decode every image."""
     from handdata.quality.validate import validate
 
-    report = validate(dataset, RunOptions(workers=workers, executor=executor, ray_address=ray_address))
+    report = validate(dataset, RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True),
+                      root=root)
     for problem in report.problems:
         typer.echo(problem, err=True)
     status = "ok" if report.ok else f"{len(report.problems)} problem(s)"

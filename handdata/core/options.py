@@ -90,9 +90,12 @@ class RunOptions(TypedOptions):
     ray_address: str | None = option(None, "The Ray cluster to run on (head:6379, or ray://head:10001), with "
                                            "--executor ray; default $RAY_ADDRESS, else a Ray head started for the run.")
     on_error: OnError = option(OnError.fail, "fail at the first bad item, or skip and record it.")
-    images: ImageMode = option(ImageMode.embed, "embed the source bytes, or reference ROOT paths (convert).")
+    images: ImageMode = option(ImageMode.embed, "embed the source bytes, or reference ROOT paths (convert; a "
+                                                "reference dataset breaks if ROOT moves: open(..., root=NEW_ROOT)).")
     overwrite: bool = option(False, "Replace a dataset already in OUT (convert).")
-    limit: int | None = option(None, "Convert only the first N units, a quick look (convert).", min=1)
+    limit: int | None = option(None, "Convert only the first N units (a unit: the source's piece of work, e.g. an "
+                                     "ARCTIC sequence and view, a VISOR video, an Ego-Exo4D take), a quick look "
+                                     "(convert).", min=1)
     progress: bool = option(False, "Show a progress bar.", cli=False)
 
     def __post_init__(self) -> None:

@@ -58,7 +58,7 @@ class Dataset:
 
     def __init__(self, path: str | Path, layers: Sequence[str] | None = None, decode: bool = True,
                  columns: Sequence[str] | None = None, rows: np.ndarray | None = None, format: str = "python",
-                 transform: Callable[[dict], dict] | None = None):
+                 transform: Callable[[dict], dict] | None = None, root: str | Path | None = None):
         self.path = Path(path)
         self.manifest = read_manifest(self.path)
         _check_version(self.path, self.manifest)
@@ -79,7 +79,9 @@ class Dataset:
         self._files: OrderedDict = OrderedDict()
         self._groups: OrderedDict = OrderedDict()
         self._group_bytes = 0
-        self._root = Path(self.manifest.get("source", {}).get("root", "."))
+        # --images reference: the source tree the rows' image paths are under; `root` when it has moved
+        self._root = Path(root) if root is not None else Path(self.manifest["source"]["root"])
+        self._root_given = root
 
     # ------------------------------------------------------------------------------------------ the shape
 
@@ -169,7 +171,7 @@ class Dataset:
 
     def _view(self, **changes) -> "Dataset":
         values = dict(path=self.path, layers=self.layers, decode=self.decode, columns=self._columns, rows=self._rows,
-                      format=self.format, transform=self.transform)
+                      format=self.format, transform=self.transform, root=self._root_given)
         values.update(changes)
         return Dataset(**values)
 
@@ -285,6 +287,9 @@ class Dataset:
         manifest names, under a path that must stay inside it."""
         if value["bytes"] is not None:
             return value["bytes"]
+        if not self._root.is_dir():
+            raise HanddataError(self._root, None, "is not there: this --images reference dataset reads its images "
+                                "from it (moved? handdata.open(path, root=NEW_ROOT))")
         return read_under(self._root, value["path"], self.path / "manifest.json")
 
     def image(self, value: dict, reduce: int = 1) -> np.ndarray:
@@ -367,7 +372,7 @@ class Dataset:
         its rows; a view of the whole folder checks the folder (RunOptions fields as keywords: workers, ...)."""
         from handdata.quality.validate import validate
 
-        return validate(self.path, rows=self._rows, **run_options)
+        return validate(self.path, rows=self._rows, root=self._root_given, **run_options)
 
     def info(self) -> dict:
         """The folder's summary (`handdata info`), and for a view its own rows and columns (`view`)."""

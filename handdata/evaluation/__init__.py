@@ -80,27 +80,28 @@ def _warn_missing(result: dict) -> None:
 
 
 def check_units(data, pred: Predictions) -> None:
-    """Predictions in another unit than the GT's (mm for m; normalised coordinates for pixels) are refused: the
-    median ratio of predicted to GT hand size (the joints' extent) over the first predicted hands."""
-    ratios: dict[str, list[float]] = {"3d": [], "2d": []}
+    """Predictions in another unit than the GT's (mm for m; normalised coordinates for pixels) are refused, column
+    by column: the median ratio of predicted to GT hand size (the joints' extent) over the first predicted hands."""
+    ratios: dict[tuple[str, str], list[float]] = {}
     for batch in batches(data, pred, batch_rows=4096):
         for (side, kind), values in batch.pred.items():
             gt = batch.hands[side].joints_3d if kind == "3d" else batch.hands[side].joints_2d
             valid = batch.hands[side].joints_valid
             given = np.isfinite(values).all((1, 2)) & (valid.sum(1) >= 2)
+            found = ratios.setdefault((side, kind), [])
             for i in np.flatnonzero(given)[:200]:
                 g, p = gt[i][valid[i]], values[i][valid[i]]
                 if np.isfinite(g).all() and np.ptp(g, 0).max() > 0:
-                    ratios[kind].append(float(np.ptp(p, 0).max() / np.ptp(g, 0).max()))
-        if min(len(r) for k, r in ratios.items() if k in pred.kinds) >= 50:
+                    found.append(float(np.ptp(p, 0).max() / np.ptp(g, 0).max()))
+        if all(len(r) >= 50 for r in ratios.values() if r) and any(ratios.values()):
             break
-    for kind, values in ratios.items():
+    for (side, kind), values in ratios.items():
         if len(values) >= 3:
             factor = float(np.median(values))
             if factor > UNITS_FACTOR or factor < 1 / UNITS_FACTOR:
                 unit = "metres in the camera frame" if kind == "3d" else "pixels of the stored image"
-                raise HanddataError(pred.source, None, f"the {kind.upper()} predictions' hands are {factor:.3g}x the "
-                                    f"size of the ground truth's: a units error? ({kind.upper()} joints are {unit})")
+                raise HanddataError(pred.source, f"{side}_joints_{kind}", f"its hands are {factor:.3g}x the size of "
+                                    f"the ground truth's: a units error? ({kind.upper()} joints are {unit})")
 
 
 def write_predictions(path: str | Path, sample_ids: Sequence[str], right_joints_3d=None, left_joints_3d=None,

@@ -146,7 +146,8 @@ def fingerprints(dataset: str | Path, run: RunOptions | None = None) -> Fingerpr
 
     data = open_dataset(dataset, decode=False)
     jobs = [(str(dataset), s["path"]) for s in data.shards]
-    done = {id(job): part for job, part in run_jobs(_Fingerprint(), jobs, run or RunOptions(), name=lambda j: j[1])}
+    done = {id(job): part for job, part in run_jobs(_Fingerprint(), jobs, run or RunOptions(), name=lambda j: j[1],
+                                                    bar=f"fingerprints {Path(dataset).name}", total=len(jobs))}
     parts = [done[id(job)] for job in jobs]
     join = lambda key: [x for p in parts for x in p[key]]  # noqa: E731
     thumbs = [p["thumbs"] for p in parts if len(p["thumbs"])]

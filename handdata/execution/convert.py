@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -186,6 +187,7 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     root, store = local_root(root), open_store(out)
     if not root.is_dir():
         raise HanddataError(root, None, "dataset root is not a folder")
+    _check_root_level(converter, root)
     source_record = {"dataset": converter.DATASET, "root": str(root.resolve()),
                      "options": options.record(), "images": run.images.value, "limit": run.limit}
     was_new = inspect_out(store).kind == "new"  # a folder that is not ours is refused before anything changes
@@ -222,6 +224,8 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             discovered = time.perf_counter()
             write_run_file(store, source_record)  # only after a discovery that worked (a failed one locks no options)
             units, todo = selection.apply(units)
+            if not units and not ctx.errors:
+                raise _nothing_found(converter, root, options, "no unit of work (sequence, video, take) found")
             if finished is not None and not todo and {u.id for u in units} <= {u["id"] for u in finished["units"]}:
                 # a finished dataset and nothing to convert (a re-run, or --limit on it): it stays as it is,
                 # manifest, label layers and card included
@@ -263,6 +267,12 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
                      run.worker_count())
             unit_ids = [u.id for u in units]
             records = [done[uid] for uid in unit_ids if uid in done]
+            if not sum(r["counts"]["frames"] for r in records) and not failures and not ctx.errors:
+                skipped = Counter(ctx.skipped)
+                for r in records:
+                    skipped.update(r["skipped"])
+                why = ", ".join(f"{k} {v}" for k, v in sorted(skipped.items())) or "every unit was empty"
+                raise _nothing_found(converter, root, options, f"{len(units)} units, 0 frames ({why})")
             errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
             errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
             manifest = Manifest.build(source_record, records, errors, ctx.skipped, ctx.observed)
@@ -281,6 +291,29 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
     seconds = {"discovery": discovered - started, "conversion": converted - discovered,
                "total": time.perf_counter() - started}
     return manifest, {"converted": len(jobs), "resumed": len(units) - len(jobs), "seconds": seconds}
+
+
+def _check_root_level(converter, root: Path) -> None:
+    """ROOT one or more folder levels off (its parent, or a folder inside it): say where the source really is."""
+    from handdata.io.paths import locate
+
+    marker = getattr(converter, "ROOT_MARKER", None)
+    if marker is None or (root / marker).exists():
+        return
+    found = locate(root, marker)
+    if found is not None:
+        raise HanddataError(root, None, f"holds no {marker}: this is not {converter.DATASET}'s ROOT "
+                            f"({converter.ROOT_HELP.rstrip('.')}); {found} holds it: give that as ROOT")
+
+
+def _nothing_found(converter, root: Path, options: SourceOptions, what: str) -> HanddataError:
+    """An empty result is an error the user can fix: what was looked for, what is there (the converter's
+    `explain_empty`, when it has one), and that nothing was written."""
+    explain = getattr(converter, "explain_empty", None)
+    hint = explain(root, options) if explain is not None else None
+    shown = ", ".join(f"{k}={v}" for k, v in options.record().items() if v not in (None, (), [], False))
+    return HanddataError(root, None, f"nothing to convert with {shown or 'the default options'}: {what}"
+                         + (f"; {hint}" if hint else "") + " (nothing was written)")
 
 
 class _Selection:

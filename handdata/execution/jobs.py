@@ -62,9 +62,20 @@ def start_workers() -> None:
 def run_jobs(task: Any, jobs: Iterable, options: RunOptions, *, name: Callable[[Any], str] = str,
              folder: Path | None = None, scratch: Path | None = None,
              on_progress: Callable[[int], None] | None = None,
-             on_done: Callable[[Any], None] | None = None) -> Iterator[tuple[Any, Any]]:
+             on_done: Callable[[Any], None] | None = None, bar: str | None = None,
+             total: int | None = None) -> Iterator[tuple[Any, Any]]:
     """Yield (job, result) for every job as it finishes (module docstring). `scratch`: the folder whose files a
-    job names and a Ray task must receive as bytes; `on_done(result)` after each job (a Ray task's progress)."""
+    job names and a Ray task must receive as bytes; `on_done(result)` after each job (a Ray task's progress);
+    `bar`: with RunOptions.progress, a progress bar of the jobs (`total` of them) under that name."""
+    if bar is not None and options.progress:
+        from tqdm import tqdm
+
+        with tqdm(total=total, desc=bar, unit="job", dynamic_ncols=True, disable=None) as shown:  # a terminal only
+            for pair in run_jobs(task, jobs, options, name=name, folder=folder, scratch=scratch,
+                                 on_progress=on_progress, on_done=on_done):
+                shown.update(1)
+                yield pair
+        return
     if options.executor is Executor.ray:
         from handdata.execution.cluster import run_tasks
 

@@ -31,3 +31,30 @@ def read_under(root: Path, rel: str, named_in: str | Path | None, item: object =
         return real.read_bytes()
     except OSError as exc:
         raise HanddataError(path, item, f"referenced file is not readable ({exc.strerror or exc})") from None
+
+
+def locate(root: Path, marker: str, down: int = 3, up: int = 2, budget: int = 5000) -> Path | None:
+    """A folder near `root` that holds `marker` (a relative path): root's parents up to `up` levels, then its
+    subfolders breadth first up to `down` levels (at most `budget` folders looked at); None when there is none.
+    For the error that says where ROOT should have pointed."""
+    root = Path(root)
+    for parent in list(root.parents)[:up]:
+        if (parent / marker).exists():
+            return parent
+    frontier, seen = [root], 0
+    for _ in range(down):
+        nxt = []
+        for folder in frontier:
+            try:
+                children = sorted(p for p in folder.iterdir() if p.is_dir() and not p.is_symlink())
+            except OSError:
+                continue
+            for child in children:
+                seen += 1
+                if (child / marker).exists():
+                    return child
+                if seen >= budget:
+                    return None
+                nxt.append(child)
+        frontier = nxt
+    return None

@@ -197,6 +197,8 @@ def label_hands23(dataset: str | Path, detections: str | Path, masks_dir: str | 
             raise HanddataError(detections, image.file_name, f"a second entry for row {ids[row]}")
         else:
             by_row[row] = image
+    if images and not by_row:
+        raise index.nothing_matched(detections, [i.file_name for i in images], "image")
     counts["images_matched"] = len(by_row)
     counts["images_not_in_dataset"] = len(unmatched_images)
     counts["rows_without_detections"] = len(ids) - len(by_row)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import re
 from collections import defaultdict
-from pathlib import PurePosixPath
+from pathlib import Path, PurePosixPath
 
 from handdata.io.errors import HanddataError
 from handdata.tools.export import export_names
@@ -37,6 +37,7 @@ class RowIndex:
                 self.by_base[PurePosixPath(path).name].append(row)
         self.by_export = {name: row for row, name in enumerate(export_names(sample_ids).values())}
         self.sample_ids = sample_ids
+        self.paths = [p for p in paths if p]
 
     @classmethod
     def of_dataset(cls, dataset, manifest: dict) -> "RowIndex":
@@ -48,6 +49,13 @@ class RowIndex:
             ids += table.column("sample_id").to_pylist()
             paths += table.column("image_path").to_pylist()
         return cls(ids, paths)
+
+    def nothing_matched(self, source: str | Path, names: list[str], what: str) -> HanddataError:
+        """The error for a label file none of whose `names` is a row here: examples of both kinds of name."""
+        theirs = ", ".join(repr(n) for n in sorted(names)[:2]) or "none"
+        ours = ", ".join(repr(p) for p in self.paths[:2]) or "none"
+        return HanddataError(source, None, f"no {what} names a row of this dataset ({len(names)} {what}s, e.g. "
+                             f"{theirs}; its images are {ours}): the file of another dataset? (nothing was written)")
 
     def find(self, name: str, where: str) -> int | None:
         """The row `name` refers to, or None; HanddataError naming `where` when it fits several rows."""

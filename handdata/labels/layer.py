@@ -190,7 +190,8 @@ def _run_jobs(jobs: Iterator[_ShardJob], folder: Path, run: RunOptions) -> list[
     """Every job's layer file in `folder`; the results in the frame shards' order, whatever order they finished in."""
     order: list[str] = []
     listed = (order.append(job.shard) or job for job in jobs)
-    done = {r.shard: r for _, r in run_jobs(_LabelTask(), listed, run, name=lambda j: j.shard, folder=folder)}
+    done = {r.shard: r for _, r in run_jobs(_LabelTask(), listed, run, name=lambda j: j.shard, folder=folder,
+                                            bar="label shards")}
     return [done[shard] for shard in order]
 
 

@@ -80,6 +80,8 @@ def label_wildhands(dataset: str | Path, grasp: str | Path, masks_file: str | Pa
             ctx.error(HanddataError(grasp, key, f"a second entry for row {ids[row]} (also {rows[row][0]})"))
         else:
             rows[row] = (key, {**entry, "modal": modal_labels.get(key)})
+    if entries and not rows and not ctx.errors:
+        raise index.nothing_matched(grasp, list(entries), "entry")
     counts: Counter = Counter({"right_labels": 0, "left_labels": 0})
     counts.update(entries=len(entries), entries_matched=len(rows), entries_not_in_dataset=len(unmatched))
     if modal is not None:

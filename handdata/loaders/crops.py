@@ -89,6 +89,11 @@ class HandCrops:
             raise ValueError(f"kpe_fallback must be normalized or weak_perspective, got {kpe_fallback!r}")
         sources = datasets if isinstance(datasets, (list, tuple)) else [datasets]
         self.datasets = [self._open(d, layers) for d in sources]
+        known = {name for ds in self.datasets for name in ds.manifest.get("layers", {})}
+        unknown = [layer for layer in layers if layer not in known]
+        if unknown:  # read where present, but a name no dataset has is a typo, not an absent layer
+            raise HanddataError(None, None, f"no dataset of these has a label layer {unknown[0]!r} (layers: "
+                                f"{', '.join(sorted(known)) or 'none'})")
         self.size, self.scale, self.reduced, self.jitter = size, scale, reduced_decode, jitter
         self.kpe_fallback, self.seed, self.epoch = kpe_fallback, seed, 0
         self.index = self._index()

@@ -73,7 +73,7 @@ class _CheckShard:
 
 
 def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarray | None = None,
-             **run_options) -> ValidationReport:
+             root: str | Path | None = None, **run_options) -> ValidationReport:
     """Check every shard of `dataset` (jobs of the runner: `run`, or RunOptions fields as keywords); raises
     HanddataError only when the manifest is missing or malformed. `rows` (sorted dataset rows, a view's): only
     the shards that hold them (whole files: size, checksum, schema) and those rows; the folder-wide checks
@@ -92,10 +92,11 @@ def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarra
         for path in sorted((dataset / SHARDS_DIR).iterdir()):
             if path.name not in listed:
                 problems.append(f"{path}: not listed in the manifest (readers of shards/*.parquet would take it)")
-    root = manifest["source"]["root"]
+    root = str(root) if root is not None else manifest["source"]["root"]  # reference mode: where ROOT is now
     jobs = [(str(dataset), shard, root, part) for shard, part in zip(manifest["shards"], _rows_by_shard(manifest, rows))
             if part is None or len(part)]
-    done = {id(job): result for job, result in run_jobs(_CheckShard(), jobs, run, name=lambda j: j[1]["path"])}
+    done = {id(job): result for job, result in run_jobs(_CheckShard(), jobs, run, name=lambda j: j[1]["path"],
+                                                        bar="validate shards", total=len(jobs))}
     checks = [done[id(job)] for job in jobs]  # in the manifest's order
     seen: set[str] = set()
     counts = empty_counts()
@@ -203,6 +204,10 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
         if image is None:
             continue  # reported as a null in a required column
         data = image["bytes"]
+        if data is None and not root.is_dir():
+            check_.problem(f"the source root {root} the rows' images are under is not there (moved? validate "
+                           "--root NEW_ROOT)")
+            break
         if data is None:  # --images reference: the file must be there, under the source root
             try:
                 data = read_under(root, image["path"], manifest_path, ids[row])

@@ -46,6 +46,27 @@ def export_names(sample_ids: Iterable[str]) -> dict[str, str]:
     return names
 
 
+def _clear_previous_export(directory: Path) -> None:
+    """The output-folder rule of convert: a folder is new (empty), or an earlier export (which is replaced:
+    its listed files removed), or refused; old and new images are never mixed."""
+    present = {p.name for p in directory.iterdir()}
+    if not present:
+        return
+    listing = directory / "sample_ids.tsv"
+    if listing.is_file() and not listing.is_symlink():
+        written = {line.split("\t", 1)[0] for line in listing.read_text().splitlines() if line}
+        ours = written | {"sample_ids.tsv", "image_list.txt"}
+        if present <= ours:
+            for name in sorted(present):
+                path = directory / name
+                if path.is_file() or path.is_symlink():
+                    path.unlink()
+            return
+    shown = ", ".join(sorted(present)[:3]) + (" ..." if len(present) > 3 else "")
+    raise HanddataError(directory, None, f"is not empty and not an earlier export (holds {shown}); give an empty or "
+                        "new folder (nothing here was changed)")
+
+
 @dataclass
 class ExportSummary:
     directory: Path
@@ -63,6 +84,7 @@ def export_images(dataset: str | Path, directory: str | Path) -> ExportSummary:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise HanddataError(directory, None, f"cannot create the folder ({exc.strerror})") from None
+    _clear_previous_export(directory)
     ids = [i for b in iter_batches(dataset, columns=["sample_id"], manifest=manifest)
            for i in b.column("sample_id").to_pylist()]
     names = export_names(ids)
