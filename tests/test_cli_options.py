@@ -205,6 +205,14 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     assert cli("demo", tmp_path / "demo", "--workers", "3").exit_code == 0
     assert seen["args"] == (tmp_path / "demo",) and seen["kwargs"] == {"workers": 3, "progress": False}
     CHECKED["demo"] = {"directory", "workers"}
+    import handdata.tools.preview as preview
+
+    seen = _record(monkeypatch, preview, "preview")
+    assert cli("preview", tmp_path / "d", "--out", tmp_path / "p.png", "--n", "5", "--layers", "hands23",
+               "--layers", "wildhands").exit_code == 0
+    assert seen["args"] == (tmp_path / "d", tmp_path / "p.png")
+    assert seen["kwargs"] == {"n": 5, "layers": ["hands23", "wildhands"]}
+    CHECKED["preview"] = {"dataset", "out", "n", "layers"}
 
 
 def test_every_option_is_checked():

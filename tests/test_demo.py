@@ -73,8 +73,9 @@ def test_the_reports_it_names_exist(demo):
         assert pix > 0 and f"wildhands pix_err {pix:.2f}" in stdout
     assert "torch loader: 3 batches of 8 crops 224x224" in stdout  # the test extras include torch
     for name in NAMES:
-        preview = cv2.imread(str(directory / "previews" / f"{name}.jpg"))
-        assert preview is not None and preview.shape[1] == 4 * 320
+        preview = cv2.imread(str(directory / "previews" / f"{name}.jpg"))  # made by handdata preview
+        tiles = json.loads((directory / "previews" / f"{name}.json").read_text())["tiles"]
+        assert preview is not None and preview.shape[1] == 1600 and len(tiles) == min(8, read_manifest(directory / name)["counts"]["frames"])
 
 
 @pytest.mark.slow

@@ -177,9 +177,10 @@ def test_automatic_annotations_skip_the_view_count(tmp_path):
             for point in entries[0]["annotation3D"].values():
                 point["num_views_for_3d"] = 1
         path.write_text(json.dumps(data))
-    summary = convert("egoexo4d", sample.root, tmp_path / "manual", workers=1)
-    counts = summary.manifest["counts"]  # every manual joint now has 1 view: no hand survives, and that is counted
-    assert counts["frames"] == 0 and counts["skipped"] == {"frame_no_3d": 1, "frame_no_valid_hand": 6}
+    with pytest.raises(HanddataError) as caught:  # every manual joint now has 1 view: no hand survives
+        convert("egoexo4d", sample.root, tmp_path / "manual", workers=1)
+    assert "2 units, 0 frames (frame_no_3d 1, frame_no_valid_hand 6)" in str(caught.value)  # counted, not silent
+    assert not (tmp_path / "manual" / "manifest.json").exists()
 
 
 def test_portrait_view_output_is_refused(tmp_path):

@@ -143,6 +143,17 @@ def test_the_report_renders_in_headless_chromium(report, tmp_path):
     assert image.std() > 20 and len(np.unique(image.reshape(-1, 3), axis=0)) > 500  # text, charts, photos: not blank
     blue = (np.abs(image.astype(int) - [181, 127, 74]).sum(-1) < 30).mean()  # the histogram bars (#4a7fb5, BGR)
     assert blue > 0.001
+    red = (np.abs(image.astype(int) - [40, 39, 214]).sum(-1) < 40).sum()  # the thresholds' lines (#d62728)
+    assert red > 50
+    for words in ("Bones by finger", "red rings: flagged joints", "(px)", "hands</text>", "threshold "):
+        assert words in page, words
+    import pyarrow.parquet as pq
+
+    flags = pq.read_table(report / "flags.parquet").to_pylist()
+    assert flags and all(f["unit"] in ("px", "ratio", "cosine", "joints") for f in flags)
+    from handdata.core.joints import MANO21_NAMES
+
+    assert all(f["joint_name"] == (MANO21_NAMES[f["joint"]] if f["joint"] >= 0 else "hand") for f in flags)
 
 
 def test_the_cli_builds_audits_and_info_prints_the_filter(sample, tmp_path, cli):

@@ -123,3 +123,24 @@ def test_the_small_things(demo, tmp_path, cli, monkeypatch):
     assert not (demo / "visor" / "_work").exists()  # no lock left behind
     help_text = " ".join(cli("convert", "arctic", "--help").output.replace("│", " ").split())
     assert "a unit: the source's piece of work" in help_text
+
+
+def test_an_audit_of_a_dataset_without_keypoints_says_so(demo, tmp_path, cli):
+    _exit_2(cli("epichands", "audit", demo / "visor", "--report", tmp_path / "r"), "has no 2D keypoints to audit")
+    from handdata.converters.epichands import MIN_VISIBLE
+
+    help_text = " ".join(cli("epichands", "audit", "--help").output.replace("│", " ").split())
+    assert MIN_VISIBLE == 4 and "default 4" in help_text  # the build's and the audit's minimum: WildHands' > 3
+
+
+def test_no_hand_is_arrays_and_switches_in_the_numpy_and_torch_forms(demo):
+    """Every source's absent hand: `{side}_valid` false, no joint valid; the numpy form has arrays, never None."""
+    for name in ("arctic_p2", "assemblyhands", "h2o", "egoexo4d", "visor", "epichands"):
+        data = handdata.open(demo / name, decode=False).with_format("numpy")
+        for i in range(min(len(data), 12)):
+            row = data[i]
+            for side in ("right", "left"):
+                assert isinstance(row[f"{side}_joints_3d"], np.ndarray) and row[f"{side}_joints_3d"].shape == (21, 3)
+                assert isinstance(row[f"{side}_joints_2d"], np.ndarray)
+                if not row[f"{side}_valid"] and name != "epichands":  # (README: EpicHands' filtered hands)
+                    assert not row[f"{side}_joints_valid"].any(), (name, i, side)

@@ -484,6 +484,21 @@ def _short(path: str, width: int = 28) -> str:
     return path if len(path) <= width else "..." + path[-(width - 3):]
 
 
+@app.command("preview")
+@_handles_errors
+def preview_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+                    out: Annotated[Path, typer.Option("--out", help="The sheet to write (.png or .jpg); a .json "
+                                                      "beside it lists the tiles.")],
+                    n: Annotated[int, typer.Option("--n", min=1, help="Rows to show, taken evenly.")] = 16,
+                    layers: Annotated[Optional[List[str]], typer.Option("--layers", help="Label layers to draw "
+                                                                        "(repeatable).")] = None) -> None:
+    """A contact sheet: rows with their joints, boxes, masks and label layers drawn, a legend, sample ids."""
+    from handdata.tools.preview import preview
+
+    summary = preview(dataset, out, n=n, layers=layers or ())
+    typer.echo(f"{len(summary.tiles)} rows: {summary.path}")
+
+
 @app.command("export-images")
 @_handles_errors
 def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],

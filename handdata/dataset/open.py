@@ -50,7 +50,8 @@ class Dataset:
     `with_transform` share the folder; nothing is copied.
 
     Formats (`with_format`): "python" (the default: fixed-size lists as numpy arrays, nulls as None, `meta` a
-    dict), "numpy" (the same rows; batches and columns stacked into arrays), "torch" (every value a tensor, a
+    dict), "numpy" (arrays, never None: a missing list or number is NaN / False / -1 of its shape; batches and
+    columns stacked into arrays), "torch" (every value a tensor, a
     number or a string, so `torch.utils.data.default_collate` takes the rows: a missing list or number is NaN
     for floats, False for bools, -1 for integers, "" for anything else; `meta` and masks are their JSON text;
     with decode=False the image is its encoded bytes as a uint8 tensor; the row's `{side}_valid` and validity
@@ -134,6 +135,8 @@ class Dataset:
         row = self.get(i)
         if self.format == "torch":
             row = {name: _torch_value(value, name) for name, value in row.items()}
+        elif self.format == "numpy":
+            row = {name: _numpy_value(value, name) for name, value in row.items()}
         return self.transform(row) if self.transform is not None else row
 
     def _batch(self, indices) -> dict[str, Any]:
@@ -536,6 +539,19 @@ def _null_kind(name: str):
     torch = _torch()
     dtype = {"f": torch.float32, "b": torch.bool, "i": torch.int64, "u": torch.int64}[kind]
     return kind, shape, dtype
+
+
+def _numpy_value(value, name: str):
+    """A missing list or number as an array of its shape: NaN floats, False bools, -1 integers (one "no value")."""
+    if value is not None:
+        return value
+    from handdata.core.schema import column_shape_and_kind
+
+    found = column_shape_and_kind(name)
+    if found is None:
+        return value
+    kind, shape = found
+    return np.full(shape, _MISSING[kind], dtype={"f": np.float32, "b": bool, "i": np.int64, "u": np.int64}[kind])
 
 
 def _stack_numpy(values: list):

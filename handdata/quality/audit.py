@@ -58,6 +58,17 @@ REVERSAL_COSINE = -0.8
 FINGER_COLOURS = {"thumb": (60, 60, 230), "index": (40, 200, 240), "middle": (70, 200, 70), "ring": (230, 160, 40),
                   "pinky": (200, 80, 200)}  # BGR
 GALLERY_LIMIT = 60
+# per check: what the per-hand measure (histograms) and the flag's `value` (flags.parquet) are, in which unit
+MEASURES = {
+    "outside_image": ("the farthest joint's distance outside the image", "px"),
+    "outside_mask": ("the farthest joint's distance from its own mask", "px"),
+    "in_other_mask": ("joints inside the other hand's mask and outside its own", "joints"),
+    "duplicate_joint": ("the closest two joints' distance", "px"),
+    "collapsed_hand": ("the valid joints' box diagonal (the hand's size)", "px"),
+    "bone_length": ("the longest bone over its typical length at the hand's scale", "ratio"),
+    "finger_order": ("the sharpest turn along a finger: cosine of consecutive bones", "cosine"),
+    "too_few_visible": ("valid joints", "joints"),
+}
 
 
 @dataclass
@@ -191,6 +202,9 @@ def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int 
                               decoded[side], decoded[other] if row[f"{other}_valid"] else None, min_visible)
             hand.sample_id, hand.side, hand.row = row["sample_id"], side, index
             audits.append(hand)
+    if audits and not any(h.measures.get("too_few_visible", 0) for h in audits):
+        raise HanddataError(dataset, None, f"has no 2D keypoints to audit (none of its {len(audits)} hands has a valid "
+                            "joint): the audit checks keypoints, as EpicHands or H2O have them")
     counts = {code: {"hands": 0, "joints": 0} for code in CHECKS}
     for hand in audits:
         for code in {c for _, c, _ in hand.flags}:
@@ -212,10 +226,17 @@ def _write_flags(path: Path, audits: list[HandAudit]) -> None:
     rows = [(h.sample_id, h.side, j, code, v) for h in audits for j, code, v in h.flags]
     table = pa.table({"sample_id": pa.array([r[0] for r in rows], pa.string()),
                       "side": pa.array([r[1] for r in rows], pa.string()),
-                      "joint": pa.array([r[2] for r in rows], pa.int8()),
+                      "joint": pa.array([r[2] for r in rows], pa.int8()),  # mano21 index; -1: the whole hand
+                      "joint_name": pa.array([MANO21_NAMES[r[2]] if r[2] >= 0 else "hand" for r in rows], pa.string()),
                       "code": pa.array([r[3] for r in rows], pa.string()),
-                      "value": pa.array([r[4] for r in rows], pa.float32())})
+                      "value": pa.array([r[4] for r in rows], pa.float32()),
+                      "unit": pa.array([_flag_unit(r[3]) for r in rows], pa.string())})
     write_atomic(path, lambda f: pq.write_table(table, f))
+
+
+def _flag_unit(code: str) -> str:
+    """The unit of a flag's `value`: the joint's own measure (px, ratio, cosine), or the hand's count."""
+    return {"in_other_mask": "px", "too_few_visible": "joints"}.get(code, MEASURES[code][1])
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -225,19 +246,37 @@ def _write_text(path: Path, text: str) -> None:
 # ------------------------------------------------------------------------------------------------- report
 
 
-def _histogram_svg(values: list[float], title: str, width: int = 300, height: int = 120, bins: int = 20) -> str:
+def _histogram_svg(values: list[float], title: str, axis: str, threshold: float | None, width: int = 320,
+                   height: int = 170, bins: int = 20) -> str:
+    """A histogram with its title, x axis (measure and unit), y axis (hands) and the check's threshold (red)."""
     values = [v for v in values if np.isfinite(v)]
     if not values:
         return f'<svg width="{width}" height="{height}"><text x="10" y="60">{html.escape(title)}: no values</text></svg>'
-    counts, edges = np.histogram(values, bins=bins)
+    low, high = min(values), max(values)
+    if threshold is not None:
+        low, high = min(low, threshold), max(high, threshold)
+    counts, edges = np.histogram(values, bins=bins, range=(low, high if high > low else low + 1))
     top = max(int(counts.max()), 1)
-    bar = (width - 20) / bins
-    rects = "".join(f'<rect x="{10 + i * bar:.1f}" y="{height - 20 - (c / top) * (height - 40):.1f}" '
-                    f'width="{bar - 1:.1f}" height="{(c / top) * (height - 40):.1f}" fill="#4a7fb5"/>'
+    left, right, plot_top, plot_bottom = 40, 10, 22, height - 42
+    bar = (width - left - right) / bins
+    rects = "".join(f'<rect x="{left + i * bar:.1f}" y="{plot_bottom - (c / top) * (plot_bottom - plot_top):.1f}" '
+                    f'width="{bar - 1:.1f}" height="{(c / top) * (plot_bottom - plot_top):.1f}" fill="#4a7fb5"/>'
                     for i, c in enumerate(counts))
-    return (f'<svg width="{width}" height="{height}" role="img"><text x="10" y="14" font-size="12">'
-            f'{html.escape(title)}</text>{rects}<text x="10" y="{height - 4}" font-size="10">{edges[0]:.3g}</text>'
-            f'<text x="{width - 60}" y="{height - 4}" font-size="10">{edges[-1]:.3g}</text></svg>')
+    line = ""
+    if threshold is not None:
+        x = left + (threshold - edges[0]) / (edges[-1] - edges[0]) * (width - left - right)
+        line = (f'<line x1="{x:.1f}" y1="{plot_top}" x2="{x:.1f}" y2="{plot_bottom}" stroke="#d62728" '
+                f'stroke-width="2"/><text x="{x + 3:.1f}" y="{plot_top + 10}" font-size="9" fill="#d62728">'
+                f'threshold {threshold:.3g}</text>')
+    return (f'<svg width="{width}" height="{height}" role="img"><text x="{left}" y="14" font-size="12">'
+            f'{html.escape(title)}</text>{rects}{line}'
+            f'<line x1="{left}" y1="{plot_bottom}" x2="{width - right}" y2="{plot_bottom}" stroke="#555"/>'
+            f'<text x="{left}" y="{plot_bottom + 12}" font-size="10">{edges[0]:.3g}</text>'
+            f'<text x="{width - right - 40}" y="{plot_bottom + 12}" font-size="10">{edges[-1]:.3g}</text>'
+            f'<text x="{left}" y="{height - 6}" font-size="10">{html.escape(axis)}</text>'
+            f'<text x="4" y="{plot_top + 8}" font-size="10">{top}</text>'
+            f'<text x="2" y="{(plot_top + plot_bottom) / 2:.0f}" font-size="10" transform="rotate(-90 10 '
+            f'{(plot_top + plot_bottom) / 2:.0f})">hands</text></svg>')
 
 
 def _crop_jpeg(ds, hand: HandAudit) -> str:
@@ -253,6 +292,12 @@ def _crop_jpeg(ds, hand: HandAudit) -> str:
         x0, y0, x1, y1 = cx - 80, cy - 80, cx + 80, cy + 80
     pad = int(max(0, -x0, -y0, x1 - w, y1 - h)) + 2
     canvas = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=(30, 30, 30))
+    for name, colour in ((f"{side}_mask", (80, 220, 80)), (f"{'left' if side == 'right' else 'right'}_mask",
+                                                          (220, 80, 220))):
+        if row.get(name) is not None:  # the masks two checks are about
+            mask = cv2.copyMakeBorder(masks.decode(row[name]), pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(canvas, contours, -1, colour, 2)
     shifted = joints + pad
     finger_of = {i: next(f for f in FINGERS if name.startswith(f)) for i, name in enumerate(MANO21_NAMES) if i}
     thickness = max(2, int((x1 - x0) / 120))
@@ -284,7 +329,14 @@ def _report_html(dataset, summary: dict, audits: list[HandAudit], gallery: list[
             measures[code].append(value)
     rows = "".join(f"<tr><td><code>{code}</code></td><td>{html.escape(info['meaning'])}</td><td>{info['hands']}</td>"
                    f"<td>{info['joints']}</td></tr>" for code, info in summary["checks"].items())
-    charts = "".join(f'<figure>{_histogram_svg(measures[code], code)}</figure>' for code in CHECKS)
+    thresholds = {"outside_image": 0.0, "collapsed_hand": COLLAPSED_PX, "bone_length": BONE_RATIO,
+                  "finger_order": REVERSAL_COSINE, "too_few_visible": summary["min_visible"]}
+    charts = "".join(f'<figure>{_histogram_svg(measures[code], code, f"{MEASURES[code][0]} ({MEASURES[code][1]})", thresholds.get(code))}'
+                     f'</figure>' for code in CHECKS)
+    swatch = "".join(f'<span class="sw" style="background:rgb({c[2]},{c[1]},{c[0]})"></span>{f} '
+                     for f, c in FINGER_COLOURS.items())
+    legend = (f'<p class="legend">Bones by finger: {swatch}; white dots: valid joints; red rings: flagged joints; '
+              'green outline: the hand\'s mask; magenta: the other hand\'s mask.</p>')
     tiles = []
     for hand in gallery:
         codes = sorted({c for _, c, _ in hand.flags})
@@ -302,6 +354,6 @@ td,th{{border:1px solid #ccc;padding:4px 8px}} .charts{{display:flex;flex-wrap:w
 <p>{summary['hands']} hands checked, {summary['hands_flagged']} flagged (minimum visible joints: {summary['min_visible']}).</p>
 <h2>Checks</h2><table><tr><th>code</th><th>meaning</th><th>hands</th><th>joints</th></tr>{rows}</table>
 <h2>Per check, over all hands</h2><div class="charts">{charts}</div>
-<h2>Flagged hands ({len(gallery)} shown)</h2><div class="gallery">{''.join(tiles)}</div>
+<h2>Flagged hands ({len(gallery)} shown)</h2>{legend}<div class="gallery">{''.join(tiles)}</div>
 </body></html>
 """

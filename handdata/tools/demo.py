@@ -16,20 +16,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.core import masks
-from handdata.core.joints import SKELETON_EDGES
-from handdata.io.media import decode
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.dataset.shards import shard_paths
 from handdata.dataset.manifest import read_manifest
+from handdata.tools.preview import preview
 
 log = logging.getLogger(__name__)
-PREVIEW_TILE = 320
 TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
 EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "epichands")
 
@@ -135,7 +130,8 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     for name in seconds:
         report = validate(directory / name, workers=workers)
         lines.append(_line(name, directory / name, seconds[name], report))
-        previews[name] = draw_preview(directory / name, directory / "previews" / f"{name}.jpg")
+        layers = list(read_manifest(directory / name).get("layers") or {})
+        previews[name] = preview(directory / name, directory / "previews" / f"{name}.jpg", n=8, layers=layers).path
     return DemoResult(directory, lines, evaluations, audit.report, loader, previews, time.perf_counter() - started)
 
 
@@ -274,37 +270,3 @@ def run_loader(directory: Path, batches: int = 3) -> str:
 
 
 # ------------------------------------------------------------------------------------------------ previews
-
-
-def draw_preview(dataset: Path, path: Path, count: int = 8) -> Path:
-    """A grid of the first `count` rows with the stored 2D joints and mask outlines drawn over the stored image."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    table = pq.read_table(shard_paths(dataset)[0]).slice(0, count)
-    tiles = []
-    for row in range(table.num_rows):
-        image = decode(table.column("image")[row]["bytes"].as_py())
-        if image.ndim == 2:
-            image = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
-        scale = PREVIEW_TILE / max(image.shape[:2])
-        image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        for side, color in zip(SIDES, ((0, 255, 255), (255, 0, 255))):
-            if not table.column(f"{side}_valid")[row].as_py():
-                continue
-            rle = table.column(f"{side}_mask")[row].as_py()
-            if rle is not None:  # the mask's outline
-                mask = cv2.resize(masks.decode(rle), (image.shape[1], image.shape[0]), interpolation=cv2.INTER_NEAREST)
-                contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-                cv2.drawContours(image, contours, -1, color, 2)
-            uv = fixed_list_to_numpy(table.column(f"{side}_joints_2d").slice(row, 1))[0] * scale
-            for a, b in SKELETON_EDGES:
-                if not np.isfinite(uv[[a, b]]).all():  # no joints (VISOR, Ego4D) or not given for this bone
-                    continue
-                cv2.line(image, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)), color, 1)
-        tile = np.zeros((PREVIEW_TILE, PREVIEW_TILE, 3), np.uint8)
-        tile[: image.shape[0], : image.shape[1]] = image
-        tiles.append(tile)
-    while len(tiles) % 4:
-        tiles.append(np.zeros_like(tiles[0]))
-    grid = np.vstack([np.hstack(tiles[i : i + 4]) for i in range(0, len(tiles), 4)])
-    cv2.imwrite(str(path), grid)
-    return path
