@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, visor
+from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, visor
 from handdata.io.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
@@ -15,6 +15,7 @@ CONVERTERS: dict[str, ModuleType] = {
     epichands.DATASET: epichands,
     h2o.DATASET: h2o,
     egoexo4d.DATASET: egoexo4d,
+    hint.DATASET: hint,
 }
 
 

@@ -79,6 +79,16 @@ def _egoexo4d_raw(root):
     return sample
 
 
+def _hint(root):
+    from handdata.samples.ego4d import write_ego4d_sample
+    from handdata.samples.hint import write_hint_sample
+    from handdata.samples.visor import write_visor_sample
+
+    visor = write_visor_sample(root / "visor", zipped=False)
+    ego4d = write_ego4d_sample(root / "ego4d")
+    return write_hint_sample(root, visor=visor.root, ego4d=ego4d.root)
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -95,6 +105,7 @@ CASES = {
     "h2o_val": Case("h2o", _h2o, {"split": "val"}),
     "egoexo4d_processed": Case("egoexo4d", _egoexo4d, {}),
     "egoexo4d_raw": Case("egoexo4d", _egoexo4d_raw, {}),
+    "hint_test": Case("hint", _hint, {"folders": "all", "ego4d_metadata": "{root}/ego4d/ego4d.json"}),
 }
 
 

@@ -335,7 +335,7 @@ def eval_command(
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
                                           "assemblyhands, freihand, hamer, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
-    by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera or dataset.")] = None,
+    by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
 ) -> None:
     """Score predictions under a benchmark's own protocol (the report names its source and choices)."""
     from handdata.io.atomic import write_json_atomic
@@ -589,10 +589,18 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
                  if key in metrics and metrics[key]["all"] is not None]
         if wildhands is not None and wildhands["metrics"].get("pix_err/h") is not None:
             shown.append(f"wildhands pix_err {wildhands['metrics']['pix_err/h']:.2f}")
+        hamer = report["protocols"].get("hamer")
+        if hamer is not None and name == "hint":
+            shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")
         counts = own["counts"]
         scored = counts["hands_predicted"] if name.endswith("unflagged") else counts["hands"]
         typer.echo(f"  {name:<20} {', '.join(shown)} ({scored} hands) -> "
                    f"{directory / 'eval' / (name + '_mean_hand.json')}")
+    typer.echo("training frames in HInt (handdata overlap):")
+    for pair in result.overlap:
+        found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
+        typer.echo(f"  {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} of {pair.eval_rows} "
+                   f"frames are training frames ({found})")
     typer.echo(f"torch loader: {result.loader}")
     typer.echo(f"EpicHands audit report: {result.audit_report}")
     typer.echo(f"previews: {directory / 'previews'}; raw sample trees: {directory / 'raw'}; "

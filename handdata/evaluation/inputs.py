@@ -33,7 +33,9 @@ PER_SIDE = ("valid", "joints_2d", "joints_3d", "joints_valid", "bbox", "eval_box
 GT_COLUMNS = ["sample_id", "dataset", "sequence", "camera", "frame", "image_width", "image_height", "intrinsics",
               "meta"] + [f"{side}_{name}" for side in SIDES for name in PER_SIDE]
 PREDICTION_COLUMNS = {f"{side}_joints_{kind}": (side, kind) for side in SIDES for kind in ("3d", "2d")}
-GROUPS = ("sequence", "camera", "dataset")
+GROUPS = ("sequence", "camera", "dataset", "source")
+"""--by: an identity column, or `source`: where the frame comes from (HInt: ego4d, epick, newdays, from its camera
+`<source>-...`; other datasets: the dataset)."""
 MAX_COORDINATE = 1e6  # no hand is a million metres or pixels away: such values are garbage (and overflow errors)
 
 
@@ -240,7 +242,14 @@ def _batch(table: pa.Table, start: int, predictions: Predictions) -> Batch:
         pred[(side, kind)] = out
     return Batch(start=start, sample_id=np.array(table.column("sample_id").to_pylist(), dtype=object),
                  dataset=np.array(table.column("dataset").to_pylist(), dtype=object),
-                 groups={g: np.array(table.column(g).to_pylist(), dtype=object) for g in GROUPS},
+                 groups=_groups(table),
                  frame=table.column("frame").to_numpy(),
                  size=np.stack([table.column("image_width").to_numpy(), table.column("image_height").to_numpy()], 1),
                  intrinsics=arr("intrinsics", (4,)), meta=table.column("meta").combine_chunks(), hands=hands, pred=pred)
+
+
+def _groups(table) -> dict[str, np.ndarray]:
+    out = {g: np.array(table.column(g).to_pylist(), dtype=object) for g in GROUPS if g != "source"}
+    out["source"] = np.array([c.split("-", 1)[0].replace("ego4d_clip", "ego4d") if d == "hint" else d
+                              for d, c in zip(out["dataset"], out["camera"])], dtype=object)
+    return out

@@ -2,8 +2,9 @@
 good as this check.
 
 Three kinds of sharing, each counted per (training, evaluation) pair:
-- identity: the same source frame under each source's naming. EPIC-KITCHENS frames are named alike by VISOR and
-  EpicHands (built on VISOR val): `epic-kitchens/<video>/<frame>`; every other source names a frame
+- identity: the same source frame under each source's naming. EPIC-KITCHENS frames are named alike by VISOR,
+  EpicHands (built on VISOR val) and HInt's EPIC images: `epic-kitchens/<video>/<frame>`; HInt's Ego4D images are
+  the Ego4D video frame `ego4d/<video_uid>/0/<frame>` (where ego4d.json mapped their clip); every other source names a frame
   `<dataset>/<sequence>/<camera>/<frame>` (its sample_id);
 - bytes: identical encoded images (SHA-256);
 - perceptual: the same picture re-encoded (another JPEG quality, another format): a 64-bit DCT hash of a small
@@ -91,6 +92,13 @@ class OverlapReport:
 def identity_key(dataset: str, sequence: str, camera: str, frame: int) -> str:
     if dataset in EPIC_KITCHENS:
         return f"epic-kitchens/{sequence}/{frame}"
+    if dataset == "hint":  # HInt's rows carry their source frame: camera `<source>-...` (converters/hint.py)
+        source = camera.split("-", 1)[0]
+        if source == "epick":
+            return f"epic-kitchens/{sequence}/{frame}"
+        if source == "ego4d":  # the canonical video's frame, as the Ego4D converter names it (camera "0")
+            return f"ego4d/{sequence}/0/{frame}"
+        return f"hint-{source}/{sequence}/{frame}"  # New Days, and Ego4D clips not mapped to their video
     return f"{dataset}/{sequence}/{camera}/{frame}"
 
 

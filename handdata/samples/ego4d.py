@@ -2,7 +2,9 @@
 
 Layout (formats/visor_hands23_ego4d.md §3.1-3.2): ego4d.json {date, version, videos[] {video_uid, scenarios,
 video_metadata {fps, num_frames, display_resolution_width/height, ...}, redacted_intervals, ...}} and
-full_scale/<video_uid>.mp4 (+ full_scale/manifest.csv). Videos are written with cv2.VideoWriter (mp4v); every
+full_scale/<video_uid>.mp4 (+ full_scale/manifest.csv); clips[] {clip_uid, video_uid, video_start_frame,
+video_end_frame, ...}, one clip per video (what HInt's Ego4D names refer to). Videos are written with
+cv2.VideoWriter (mp4v); every
 frame shows its own index, so a frame decoded from the wrong position is told apart. The set covers several
 scenarios (one with the curly apostrophe of "BBQ’ing/picnics"), resolutions, a redacted interval, a video
 shorter than its metadata, and metadata whose resolution disagrees with the video.
@@ -20,6 +22,7 @@ import cv2
 import numpy as np
 
 FPS = 30.0
+CLIP_START = 15  # each video's clip starts at this canonical frame (clip frame c is video frame CLIP_START + c)
 VIDEOS = [  # (scenarios, (w, h) written, frames written, frames in the metadata, metadata (w, h), redacted (sec))
     (["Cooking", "Cleaning / laundry"], (320, 240), 120, 120, (320, 240), [(1.0, 1.5)]),
     (["BBQ’ing/picnics", "Eating"], (256, 144), 90, 90, (256, 144), []),
@@ -33,6 +36,7 @@ class Ego4DSample:
     root: Path
     videos: list[dict] = field(default_factory=list)  # the ego4d.json video entries
     frames: dict[str, int] = field(default_factory=dict)  # video_uid -> frames actually written
+    clips: list[dict] = field(default_factory=list)  # the ego4d.json clip entries (one per video, from CLIP_START)
 
 
 BARCODE_BITS = 12  # frames up to 4095 carry their index as a row of black/white bars (survives VP9 at CRF 30)
@@ -121,11 +125,15 @@ def write_ego4d_sample(root: str | Path, seed: int = 0, codec: str = "mp4v", vid
             "redacted_intervals": [{"start_sec": a, "end_sec": b, "start_frame": int(a * FPS), "end_frame": int(b * FPS)}
                                    for a, b in redacted],
         })
+        clip_uid = str(uuid.UUID(int=(seed << 64) + (1 << 32) + i + 1, version=4))
+        sample.clips.append({"clip_uid": clip_uid, "video_uid": uid, "video_start_sec": CLIP_START / FPS,
+                             "video_end_sec": written / FPS, "video_start_frame": CLIP_START,
+                             "video_end_frame": written, "clip_metadata": {"fps": FPS, "num_frames": written - CLIP_START}})
         manifest.append({"video_uid": uid, "path": f"full_scale/{uid}.mp4", "duration_sec": duration,
                          "scenarios": str(scenarios), "canonical_fps": FPS, "canonical_num_frames": listed,
                          "canonical_display_width": meta_size[0], "canonical_display_height": meta_size[1]})
     (root / "ego4d.json").write_text(json.dumps({"date": "2026-01-01", "version": "v2", "description": "handdata sample",
-                                                 "videos": sample.videos, "clips": [], "concurrent_video_sets": [],
+                                                 "videos": sample.videos, "clips": sample.clips, "concurrent_video_sets": [],
                                                  "physical_settings": []}, ensure_ascii=False))
     with open(root / "full_scale" / "manifest.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(manifest[0]))

@@ -2,7 +2,8 @@
 
 DIR/raw/<source>/ holds sample trees in each release's layout (handdata.samples); the demo converts every source,
 adds the Hands23 layer to VISOR and Ego4D (detections generated for their images), builds EpicHands and audits it,
-scores a baseline with `handdata eval` on H2O, AssemblyHands val and EpicHands, runs batches through the torch
+scores a baseline with `handdata eval` on H2O, AssemblyHands val, Ego-Exo4D, EpicHands and HInt, counts the HInt
+frames VISOR and Ego4D train on (`handdata overlap`), runs batches through the torch
 loader (when the torch extra is installed), validates every dataset and draws a preview of each. The baseline is
 the mean training hand (ARCTIC and AssemblyHands train, root-relative) placed at the ground-truth wrist; in 2D
 the mean training hand in box units, placed at the wrist and scaled by the hand's box: a number anyone reproduces.
@@ -26,7 +27,8 @@ from handdata.tools.preview import preview
 
 log = logging.getLogger(__name__)
 TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
-EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "epichands")
+EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "epichands", "hint")
+OVERLAP = (("visor", "ego4d"), ("hint",))  # training sets, and the evaluation set they share frames with
 
 
 @dataclass
@@ -52,6 +54,7 @@ class DemoResult:
     lines: list[DatasetLine]
     evaluations: dict[str, dict]
     audit_report: Path
+    overlap: list  # handdata overlap of the training sets against HInt: PairResult per pair
     loader: str  # what the torch loader step did
     previews: dict[str, Path]
     seconds: float
@@ -63,12 +66,13 @@ class DemoResult:
 
 def _sources(raw: Path) -> dict:
     """name -> (converter, ROOT, options, writes the sample tree)."""
-    from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, visor
+    from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, hint, visor
     from handdata.samples.arctic import write_arctic_sample
     from handdata.samples.assemblyhands import write_assemblyhands_sample
     from handdata.samples.ego4d import write_ego4d_sample
     from handdata.samples.egoexo4d import write_egoexo4d_sample
     from handdata.samples.h2o import write_h2o_sample
+    from handdata.samples.hint import write_hint_sample
     from handdata.samples.visor import write_visor_sample
 
     arctic_root = raw / "arctic" / "arctic_data" / "data"
@@ -86,6 +90,9 @@ def _sources(raw: Path) -> dict:
         "h2o": ("h2o", raw / "h2o", h2o.Options(split="val"), lambda: write_h2o_sample(raw / "h2o")),
         "egoexo4d": ("egoexo4d", raw / "egoexo4d", egoexo4d.Options(split="val"),
                      lambda: write_egoexo4d_sample(raw / "egoexo4d")),
+        # after VISOR and Ego4D: HInt's sample holds frames of both (the overlap step finds them)
+        "hint": ("hint", raw / "hint", hint.Options(ego4d_metadata=raw / "ego4d" / "ego4d.json"),
+                 lambda: write_hint_sample(raw / "hint", visor=raw / "visor", ego4d=raw / "ego4d")),
     }
 
 
@@ -97,6 +104,7 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     from handdata.samples.epichands import write_epichands_sample
     from handdata.samples.hands23 import write_hands23_result
     from handdata.quality.validate import validate
+    from handdata.evaluation.overlap import overlap
 
     started = time.perf_counter()
     directory = Path(directory)
@@ -125,6 +133,8 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     audit = audit_dataset(directory / "epichands", directory / "epichands_audit")
     seconds["epichands"] = time.perf_counter() - t
     evaluations = score_baseline(directory)
+    shared = overlap([directory / n for n in OVERLAP[0]], [directory / n for n in OVERLAP[1]],
+                     out=directory / "overlap" / "hint.parquet", workers=workers)
     loader = run_loader(directory)
     lines, previews = [], {}
     for name in seconds:
@@ -132,7 +142,8 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
         lines.append(_line(name, directory / name, seconds[name], report))
         layers = list(read_manifest(directory / name).get("layers") or {})
         previews[name] = preview(directory / name, directory / "previews" / f"{name}.jpg", n=8, layers=layers).path
-    return DemoResult(directory, lines, evaluations, audit.report, loader, previews, time.perf_counter() - started)
+    return DemoResult(directory, lines, evaluations, audit.report, shared.pairs, loader, previews,
+                      time.perf_counter() - started)
 
 
 def _line(name: str, path: Path, seconds: float, report) -> DatasetLine:
