@@ -29,7 +29,7 @@ def test_the_first_block_is_install_and_demo_then_the_ci_line():
     assert kind == "bash" and lines[0] == "pip install -e . && handdata demo"
     ci = (REPO / ".ci" / "run").read_text()
     assert "grep -m1 -E '^pip install .*python -m pytest' README.md" in ci
-    assert re.match(r"^pip install torch==2\.13\.0 && pip install -e \"\.\[dev,hf,torch,ray\]\" && python -m pytest -q$",
+    assert re.match(r"^pip install torch==2\.13\.0 && pip install -e \"\.\[dev,hf,torch,ray,aria\]\" && python -m pytest -q$",
                     lines[1])
 
 
