@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, visor
+from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, hot3d, visor
 from handdata.io.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
@@ -16,6 +16,7 @@ CONVERTERS: dict[str, ModuleType] = {
     h2o.DATASET: h2o,
     egoexo4d.DATASET: egoexo4d,
     hint.DATASET: hint,
+    hot3d.DATASET: hot3d,
 }
 
 

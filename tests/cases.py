@@ -89,6 +89,12 @@ def _hint(root):
     return write_hint_sample(root, visor=visor.root, ego4d=ego4d.root)
 
 
+def _hot3d(root):
+    from handdata.samples.hot3d import write_hot3d_sample
+
+    return write_hot3d_sample(root, frames=6)
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -105,6 +111,7 @@ CASES = {
     "h2o_val": Case("h2o", _h2o, {"split": "val"}),
     "egoexo4d_processed": Case("egoexo4d", _egoexo4d, {}),
     "egoexo4d_raw": Case("egoexo4d", _egoexo4d_raw, {}),
+    "hot3d_train": Case("hot3d", _hot3d, {}),
     "hint_test": Case("hint", _hint, {"folders": "all", "ego4d_metadata": "{root}/ego4d/ego4d.json"}),
 }
 

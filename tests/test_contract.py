@@ -9,7 +9,7 @@ from typing import Any, Callable
 
 import pytest
 
-from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, visor
+from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, hot3d, visor
 from handdata.io.errors import HanddataError
 from handdata.execution.convert import convert
 from handdata.samples.arctic import write_arctic_sample
@@ -19,6 +19,7 @@ from handdata.samples.egoexo4d import write_egoexo4d_sample
 from handdata.samples.epichands import write_epichands_sample
 from handdata.samples.h2o import write_h2o_sample
 from handdata.samples.hint import write_hint_sample
+from handdata.samples.hot3d import write_hot3d_sample
 from handdata.samples.visor import write_visor_sample
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
@@ -62,6 +63,8 @@ CASES = {
     "egoexo4d": Case(write_egoexo4d_sample, egoexo4d.Options(),
                      lambda r: _truncate(next((r / "image" / "undistorted").rglob("*.jpg")))),
     "hint": Case(write_hint_sample, hint.Options(), lambda r: _truncate(next((r / "TEST_epick_img").glob("*.jpg")))),
+    "hot3d": Case(lambda r: write_hot3d_sample(r, frames=4), hot3d.Options(),
+                  lambda r: _truncate(r / "train_quest3" / "clip-000002.tar")),
 }
 
 

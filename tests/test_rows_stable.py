@@ -77,6 +77,12 @@ def _source_bytes(root: Path, rel: str) -> bytes:
     path = root / rel
     if path.is_file():
         return path.read_bytes()
+    if ".tar#" in rel:  # HOT3D: a member of the clip's tar
+        import tarfile
+
+        tar, member = rel.split("#", 1)
+        with tarfile.open(root / tar) as archive:
+            return archive.extractfile(member).read()
     with zipfile.ZipFile(path.parent.with_suffix(".zip")) as archive:
         return archive.read(path.name)
 
