@@ -333,7 +333,7 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
 ) -> None:
@@ -406,7 +406,7 @@ def _print_protocols(report: dict) -> None:
 @app.command("submit")
 @_handles_errors
 def submit_command(
-    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands or arctic.")] = None,
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic or hot3d.")] = None,
     dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
     predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
@@ -419,7 +419,7 @@ def submit_command(
     from handdata.evaluation.submit import check, submit
 
     if check_file is not None:
-        known = {"egoexo4d", "assemblyhands", "arctic"}
+        known = {"egoexo4d", "assemblyhands", "arctic", "hot3d"}
         if benchmark is not None and benchmark not in known and dataset is None:
             benchmark, dataset = None, Path(benchmark)  # handdata submit --check FILE DATASET
         result = check(check_file, benchmark, dataset, offset if offset else None)

@@ -1,7 +1,7 @@
 """`handdata eval`: predictions scored against a converted dataset, under one of the benchmarks' own protocols.
 
 Protocols (`PROTOCOLS`, one module each): `handdata` (the default: one definition per metric for every dataset),
-`wildhands`, `arctic`, `egoexo4d`, `assemblyhands`, `freihand`, `hamer`; each reproduces its official code (its
+`wildhands`, `arctic`, `egoexo4d`, `assemblyhands`, `freihand`, `hamer`, `hot3d`; each reproduces its official code (its
 record names the repository, commit, file and lines, every choice that changes the number, and the official bugs
 it reproduces). `evaluate(dataset, predictions, protocol="all")` scores every protocol that applies, in one pass.
 Predictions are written with `write_predictions` (the Parquet schema is described there).
@@ -18,14 +18,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.io.errors import HanddataError
-from handdata.evaluation import arctic, assemblyhands, egoexo4d, freihand, hamer, handdata_protocol, wildhands
+from handdata.evaluation import (arctic, assemblyhands, egoexo4d, freihand, hamer, handdata_protocol, hot3d,
+                                 wildhands)
 from handdata.evaluation.inputs import PREDICTION_COLUMNS, Predictions, align, batches, read_predictions
 from handdata.evaluation.protocol import Protocol, score
 from handdata.core.joints import NUM_JOINTS
 
 log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
-    handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer)}
+    handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer, hot3d)}
 UNITS_FACTOR = 10.0  # a prediction's hands this many times larger or smaller than the GT's: the wrong unit
 
 

@@ -14,6 +14,8 @@
   `pred.object.{rot,cam_t,radian}.pt`, `meta_info/meta_info.imgname.pt`, float tensors in float16, frames sorted by
   image name; from predictions with the columns `{side}_mano_pose` (48, axis-angle, camera frame, flat_hand_mean
   False), `{side}_mano_shape` (10), `{side}_cam_t` (3), `object_rot` (3), `object_cam_t` (3), `object_radian`.
+- hot3d: the hand tracking challenge's pose track (`submit_hot3d`): MANO thetas and wrists of every ground-truth
+  hand, in the scorer's order.
 `check(file)` reads a file back and says what the scorer would refuse or misread: structure, shapes, finite
 numbers, units (hand sizes), joint order (bone lengths), and, given the dataset, every hand the scorer needs.
 """
@@ -35,7 +37,7 @@ from handdata.evaluation.inputs import batches
 from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21, MANO21_PARENTS, OPENPOSE21_ORDER, OPENPOSE21_TO_MANO21
 from handdata.core.schema import SIDES
 
-BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic")
+BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d")
 TO_OPENPOSE = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[TO_OPENPOSE[k]]
 TO_ASSEMBLY = np.argsort(ASSEMBLYHANDS_TO_MANO21)
 HAND_SIZE_M = (0.04, 0.4)  # the extent of a human hand's joints, metres: outside it, another unit
@@ -72,6 +74,12 @@ def submit(benchmark: str, dataset, predictions, out: str | Path, offset: bool =
     out = Path(out)
     if benchmark == "arctic":
         return _arctic(dataset, predictions, out)
+    if benchmark == "hot3d":
+        from handdata.evaluation import submit_hot3d
+
+        path, count, clips = submit_hot3d.write(dataset, predictions, out)
+        return SubmitSummary("hot3d", path, count, clips, ["the pose track's result_pose_hot3d.json: MANO "
+                                                           "thetas and wrists of every ground-truth hand, in order"])
     data, pred = open_inputs(dataset, predictions)
     if "3d" not in pred.kinds:
         raise HanddataError(pred.source, None, f"{benchmark} scores 3D joints: the predictions have no "
@@ -220,13 +228,19 @@ def check(file: str | Path, benchmark: str | None = None, dataset=None, offset: 
     file = Path(file)
     if not file.is_file():
         raise HanddataError(file, None, "no such file")
-    benchmark = benchmark or ("arctic" if file.suffix == ".zip" else _guess(file))
+    benchmark = benchmark or ("arctic" if file.suffix == ".zip" else "hot3d" if file.name.endswith(".tar.gz")
+                              else _guess(file))
     if benchmark == "egoexo4d":
         return _check_egoexo4d(file, dataset, offset)
     if benchmark == "assemblyhands":
         return _check_assemblyhands(file, dataset)
     if benchmark == "arctic":
         return _check_arctic(file, dataset)
+    if benchmark == "hot3d":
+        from handdata.evaluation import submit_hot3d
+
+        problems, facts = submit_hot3d.check(file, dataset)
+        return CheckReport("hot3d", file, problems, facts)
     raise HanddataError(file, None, f"unknown benchmark {benchmark!r}; expected one of {', '.join(BENCHMARKS)}")
 
 
@@ -240,6 +254,8 @@ def _guess(file: Path) -> str:
     value = _load_json(file)
     if isinstance(value, dict) and set(value) == {"annotations"}:
         return "assemblyhands"
+    if isinstance(value, list):
+        return "hot3d"
     return "egoexo4d"
 
 

@@ -47,7 +47,8 @@ class Hot3DSample:
 
 
 def synthetic_hand_model() -> dict:
-    """An UmeTrack-format left hand (mm, the toolkit's keys): fingers along +x, spread along z, palm normal +y."""
+    """An UmeTrack-format left hand (mm, the keys hand_tracking_toolkit's UmeTrackHandModelData requires, mesh
+    left out): fingers along +x, spread along z, palm normal +y."""
     bases = {"index": (96, -5, 24), "middle": (96, -3, 2), "ring": (89, -7, -17), "pinky": (78, -14, -35)}
     lengths = {"index": (38, 24, 22), "middle": (42, 27, 23), "ring": (37, 26, 23), "pinky": (29, 19, 20)}
     thumb = np.array([(20, -12, 10), (36, -19, 28), (59, -34, 45), (83, -44, 67), (97, -51, 86)], float)
@@ -75,9 +76,19 @@ def synthetic_hand_model() -> dict:
     landmarks.append(np.array([82.0, -21, 4]))
     bones.append([1, 8, 5])
     weights = [[1.0, 0, 0]] * 20 + [[0.9, 0.06, 0.04]]
+    none = 255.0  # the toolkit's "no joint" in the topology arrays
+    topology = {"joint_frame_index": [], "joint_parent": [], "joint_first_child": [], "joint_next_sibling": []}
+    for f in range(5):  # each digit a chain of 4 joints; joints 20 and 21 belong to the wrist
+        topology["joint_frame_index"] += [none, 2.0 + 3 * f, 3.0 + 3 * f, 4.0 + 3 * f]
+        topology["joint_parent"] += [none, 4.0 * f, 4.0 * f + 1, 4.0 * f + 2]
+        topology["joint_first_child"] += [4.0 * f + 1, 4.0 * f + 2, 4.0 * f + 3, none]
+        topology["joint_next_sibling"] += [4.0 * f + 4, none, none, none]
+    for key, (a, b) in {"joint_frame_index": (none, 0.0), "joint_parent": (none, 20.0),
+                        "joint_first_child": (21.0, none), "joint_next_sibling": (none, none)}.items():
+        topology[key] += [a, b]
     return {"joint_rotation_axes": np.array(axes).tolist(), "joint_rest_positions": np.array(rest).tolist(),
-            "landmark_rest_positions": np.array(landmarks).tolist(), "landmark_rest_bone_indices": bones,
-            "landmark_rest_bone_weights": weights, "hand_scale": 1.0}
+            **topology, "landmark_rest_positions": np.array(landmarks).tolist(), "landmark_rest_bone_indices": bones,
+            "landmark_rest_bone_weights": weights, "hand_scale": 1.0, "joint_limits": [[-0.6, 1.6]] * 22}
 
 
 def _rotation(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
