@@ -4,7 +4,9 @@ Writes an ARCTIC p2 tree of full-resolution ego frames (2800x2000 textured JPEGs
 lets the decoder work at 1/2), converts it, and times, for the same hands and the same crop boxes:
 - baseline: cv2.imread of the loose JPEG (a full decode) + the same affine crop to 224 + BGR->RGB, as a torch
   Dataset in a DataLoader (what WildHands' dataset classes do);
-- map-style: HandCropDataset in random order (a DataLoader with shuffle), reduced decode on and off;
+- map-style: HandCropDataset in random order (a DataLoader with shuffle), reduced decode on and off, with the
+  axis-aligned box crops and with perspective crops (crop="perspective": a virtual camera turned to the hand, one
+  cv2.remap through the source camera);
 - streaming: FrameStream (row groups in a seeded order), reduced decode on and off;
 each with 1 and 2 workers, and the floor: decoding the same JPEG bytes at the scale the loader uses, nothing
 else. It prints samples/s, the ratios, and the peak RSS of the main process and the workers.
@@ -114,6 +116,8 @@ def crop_rates(out: Path, args) -> None:
             for reduced in (True, False):
                 tag = "reduced" if reduced else "full decode"
                 figures[f"map {tag}"] = rate(DataLoader(HandCropDataset(out, reduced_decode=reduced), shuffle=True, **kw))
+                figures[f"map perspective {tag}"] = rate(DataLoader(HandCropDataset(
+                    out, reduced_decode=reduced, crop="perspective"), shuffle=True, **kw))
                 figures[f"stream {tag}"] = rate(StreamLoader(FrameStream(out, batch_size=args.batch_size,
                                                                          reduced_decode=reduced), num_workers=workers))
             rows.append((workers, figures))

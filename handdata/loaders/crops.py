@@ -8,6 +8,11 @@ here with the original detail). Coordinates use pixel centres on integers throug
 decoded at 1/r covers original pixels j*r .. j*r + r - 1, its centre at (j + 0.5) r - 0.5.
 Every array of a sample has one shape whatever the hand has (absent values are zeros with a `has_*` flag), so
 that batches collate without special cases.
+
+`crop="perspective"` cuts every crop with a virtual pinhole camera turned to the hand instead
+(handdata.loaders.perspective: exact intrinsics and KPE for any camera model); rows whose camera is not a pinhole
+(HOT3D's fisheye624) are always cut so, since no axis-aligned crop of a fisheye image has pinhole intrinsics.
+`crop_rotation` is the crop camera's rotation in the source camera frame (the identity for box crops).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from handdata.core import geometry
 
 from handdata.core import masks
 from handdata.dataset.open import Dataset
+from handdata.loaders import perspective
 from handdata.io.errors import HanddataError
 from handdata.io.media import decode, probe
 from handdata.core.schema import SIDES
@@ -74,6 +80,12 @@ def crop_mask(rle: dict, box: np.ndarray, size: int = SIZE) -> np.ndarray:
                           borderMode=cv2.BORDER_CONSTANT)
 
 
+def _mask(row: dict, side: str) -> dict | None:
+    """The hand's ground-truth mask, else a detected one (a label layer's), else None."""
+    mask = row.get(f"{side}_mask")
+    return mask if mask is not None else row.get(f"{side}_det_mask")
+
+
 class HandCrops:
     """One sample per valid hand (with a box) of one or more datasets, in dataset then row order.
 
@@ -84,9 +96,12 @@ class HandCrops:
 
     def __init__(self, datasets: Dataset | str | Path | Sequence, layers: Sequence[str] = (), size: int = SIZE,
                  scale: float | None = None, reduced_decode: bool = True, jitter: float = 0.0,
-                 kpe_fallback: str = "normalized", seed: int = 0):
+                 kpe_fallback: str = "normalized", seed: int = 0, crop: str = "box"):
         if kpe_fallback not in ("normalized", "weak_perspective"):
             raise ValueError(f"kpe_fallback must be normalized or weak_perspective, got {kpe_fallback!r}")
+        if crop not in ("box", "perspective"):
+            raise ValueError(f"crop must be box or perspective, got {crop!r}")
+        self.crop = crop
         sources = datasets if isinstance(datasets, (list, tuple)) else [datasets]
         self.datasets = [self._open(d, layers) for d in sources]
         known = {name for ds in self.datasets for name in ds.manifest.get("layers", {})}
@@ -103,6 +118,7 @@ class HandCrops:
         base = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
         have = [layer for layer in layers if layer in base.manifest.get("layers", {})]
         columns = ["sample_id", "dataset", "image", "image_width", "image_height", "intrinsics"] + [
+            c for c in ("camera_model", "camera_params") if c in base.column_names] + [
             f"{s}_{c}" for s in SIDES for c in HAND_COLUMNS]
         opened = Dataset(base.path, layers=have, decode=False)
         layer_columns = [f"{s}_{c}" for s in SIDES for c in LAYER_COLUMNS] if have else []
@@ -143,6 +159,8 @@ class HandCrops:
     def sample(self, row: dict, side: str, rng: np.random.Generator | None = None, dataset: Dataset | None = None
                ) -> dict:
         """The sample of one hand of a row (a dict as a Dataset gives it, images not decoded)."""
+        if self.crop == "perspective" or (row.get("camera_model") or "pinhole") != "pinhole":
+            return self.perspective_sample(row, side, rng, dataset)
         box = self.crop_box(row, side, rng)
         size = (row["image_width"], row["image_height"])
         data = (dataset or self.datasets[0]).image_bytes(row["image"])
@@ -156,16 +174,61 @@ class HandCrops:
             angles = geometry.kpe_angles(box, k)
         else:
             angles = geometry.kpe_normalized(box, size)
-        mask, has_mask = row.get(f"{side}_mask"), True
-        if mask is None:
-            mask = row.get(f"{side}_det_mask")
-        if mask is None:
-            has_mask = False
+        mask = _mask(row, side)
+        has_mask = mask is not None
+        crop = crop_mask(mask, box, self.size) if has_mask else np.zeros((self.size, self.size), np.uint8)
+        return self._assemble(row, side, image, reduce, box, joints_2d, valid, to_crop.intrinsics(k), has_k, angles,
+                              crop, has_mask, np.eye(3))
+
+    def perspective_sample(self, row: dict, side: str, rng: np.random.Generator | None = None,
+                           dataset: Dataset | None = None) -> dict:
+        """The sample of one hand cut by a virtual pinhole camera turned to it (handdata.loaders.perspective)."""
+        source = perspective.source_camera(row, row["sample_id"])
+        joints_2d = np.asarray(row[f"{side}_joints_2d"], np.float64)
+        valid = row[f"{side}_joints_valid"].astype(bool)
+        box = np.asarray(row[f"{side}_bbox"], np.float64)
+        points = joints_2d[valid] if valid.sum() >= 2 else box[[0, 1, 0, 3, 2, 1, 2, 3]].reshape(4, 2)
+        if rng is not None:
+            points = points + rng.uniform(-self.jitter, self.jitter, 2) * (box[2:] - box[:2])
+        camera = perspective.look_at(source.unproject(points), self.size,
+                                     self.scale or CROP_SCALE.get(row["dataset"], DEFAULT_CROP_SCALE))
+        size = (row["image_width"], row["image_height"])
+        data = (dataset or self.datasets[0]).image_bytes(row["image"])
+        info = probe(data, row["sample_id"], check_end=False)
+        check_size(info, size, row["sample_id"])
+        map_x, map_y = perspective.remap_maps(camera, source)  # source pixels of the crop's pixels
+        reached = (map_x >= 0) & (map_y >= 0)
+        footprint = np.array([map_x[reached].min(), map_y[reached].min(), map_x[reached].max(), map_y[reached].max()]) \
+            if reached.any() else np.full(4, np.nan)
+        side_px = np.nanmax(footprint[2:] - footprint[:2]) if reached.any() else 0.0
+        reduce = decode_scale(side_px, self.size) if self.reduced and info.format == "jpeg" else 1
+        pixels = decode(data, reduce=reduce)
+        if pixels is None:
+            raise HanddataError(row["sample_id"], None, "image does not decode")
+        if pixels.ndim == 2:
+            pixels = cv2.cvtColor(pixels, cv2.COLOR_GRAY2BGR)
+        scaled = [np.where(reached, (m + 0.5) / reduce - 0.5, -1).astype(np.float32) for m in (map_x, map_y)]
+        image = cv2.cvtColor(cv2.remap(pixels, *scaled, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                             cv2.COLOR_BGR2RGB)
+        joints_3d = row[f"{side}_joints_3d"]
+        rays = np.asarray(joints_3d, np.float64) if joints_3d is not None else source.unproject(joints_2d)
+        crop_2d = camera.project(rays)
+        valid = valid & np.isfinite(crop_2d).all(1)
+        mask = _mask(row, side)
+        has_mask = mask is not None
+        crop_mask_pixels = cv2.remap(masks.decode(mask), map_x, map_y, cv2.INTER_NEAREST,
+                                     borderMode=cv2.BORDER_CONSTANT) if has_mask else np.zeros((self.size, self.size), np.uint8)
+        return self._assemble(row, side, image, reduce, footprint, crop_2d, valid, camera.intrinsics(), True,
+                              camera.kpe_angles(), crop_mask_pixels, has_mask, camera.rotation)
+
+    def _assemble(self, row: dict, side: str, image, reduce: int, box, joints_2d, valid, intrinsics, has_k: bool,
+                  angles, mask, has_mask: bool, rotation) -> dict:
         grasp = row.get(f"{side}_grasp")
         joints_3d, mano_pose, mano_shape = row[f"{side}_joints_3d"], row[f"{side}_mano_pose"], row[f"{side}_mano_shape"]
+        joints_2d = np.nan_to_num(joints_2d)
         return {
             "sample_id": row["sample_id"], "dataset": row["dataset"], "side": side, "is_right": side == "right",
-            "image": image, "decode_reduce": reduce, "box": box.astype(np.float32),
+            "image": image, "decode_reduce": reduce, "box": np.asarray(box, np.float32),
             "joints_2d": np.where(valid[:, None], joints_2d, 0).astype(np.float32),
             "joints_2d_norm": np.where(valid[:, None], 2 * joints_2d / self.size - 1, 0).astype(np.float32),
             "joints_valid": valid,
@@ -174,9 +237,9 @@ class HandCrops:
             "mano_pose": np.zeros(48, np.float32) if mano_pose is None else np.array(mano_pose, np.float32),
             "mano_shape": np.zeros(10, np.float32) if mano_shape is None else np.array(mano_shape, np.float32),
             "has_mano": mano_pose is not None,
-            "intrinsics": to_crop.intrinsics(k).astype(np.float32), "has_intrinsics": has_k,
-            "kpe_angles": angles.astype(np.float32), "kpe": geometry.kpe_encoding(angles).astype(np.float32),
-            "mask": crop_mask(mask, box, self.size) if has_mask else np.zeros((self.size, self.size), np.uint8),
-            "has_mask": has_mask,
+            "intrinsics": np.asarray(intrinsics, np.float32), "has_intrinsics": has_k,
+            "kpe_angles": np.asarray(angles, np.float32), "kpe": geometry.kpe_encoding(angles).astype(np.float32),
+            "crop_rotation": np.asarray(rotation, np.float32),
+            "mask": mask, "has_mask": has_mask,
             "grasp": np.int64(NO_GRASP if grasp is None else grasp), "has_grasp": grasp is not None,
         }
