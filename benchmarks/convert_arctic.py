@@ -4,7 +4,8 @@ For each size it writes an ARCTIC tree (p2 split file, 840x600 textured JPEGs at
 which ARCTIC's crop_images.py saves with),
 then, with the page cache warm for both, times `cp -r cropped_images` (the baseline) and a conversion with
 --images embed, each in its own process: with the local process pool, and with --executor ray (a local Ray head on
-the same CPUs, started by the run: its start-up is in the total, not in the conversion phase). It prints frames/s,
+the same CPUs, started by the run: its start-up is in the total, not in the conversion phase), and from the same
+images packed as the release ships them (cropped_images_zips/, read without extracting). It prints frames/s,
 MB/s of JPEG bytes, the ratio to cp, Ray's time over the local pool's, and the peak RSS of the main process and of
 the largest worker. Run: python benchmarks/convert_arctic.py [--sizes ...] [--no-ray]
 """
@@ -102,16 +103,24 @@ def main() -> None:
             t = time.perf_counter()
             jpeg_bytes = write_tree(root, size)
             print(f"[{size}] wrote the tree in {time.perf_counter() - t:.1f} s: {jpeg_bytes / 1e6:.0f} MB of JPEG")
+            from handdata.samples.arctic import zip_images
+
+            zipped = Path(tmp) / f"arctic_{size}_zips" / "arctic_data" / "data"  # the release's zips, not extracted
+            shutil.copytree(root, zipped)
+            zip_images(zipped)
             read_all(root / "cropped_images")
+            read_all(zipped / "cropped_images_zips")
             best_cp, bests = float("inf"), {e: None for e in executors}
+            bests["zips"] = None
             for i in range(args.repeat):
                 best_cp = min(best_cp, time_cp(root / "cropped_images", Path(tmp) / f"cp_{size}_{i}"))
                 shutil.rmtree(Path(tmp) / f"cp_{size}_{i}")
-                for executor in executors:
+                for executor in executors + ["zips"]:
                     out = Path(tmp) / f"out_{size}_{i}_{executor}"
                     os.sync()
-                    proc = subprocess.run([sys.executable, "-c", MEASURE, str(root), str(out), str(args.workers),
-                                           executor], check=True, capture_output=True, text=True)
+                    proc = subprocess.run([sys.executable, "-c", MEASURE, str(zipped if executor == "zips" else root),
+                                           str(out), str(args.workers), "local" if executor == "zips" else executor],
+                                          check=True, capture_output=True, text=True)
                     run = json.loads(proc.stdout.strip().splitlines()[-1])
                     shutil.rmtree(out)
                     if bests[executor] is None or run["seconds"] < bests[executor]["seconds"]:
@@ -133,6 +142,10 @@ def main() -> None:
                   f"{row['pool_s']:.2f} s, {row['pool_MB_per_s']:.0f} MB/s) | cp -r {best_cp:.2f} s "
                   f"({row['cp_MB_per_s']:.0f} MB/s) | ratio {row['ratio']:.2f} of cp ({row['pool_ratio']:.2f} for the "
                   f"conversion phase) | peak RSS main {row['main_rss_mb']:.0f} MB, worker {row['worker_rss_mb']:.0f} MB")
+            zips = bests["zips"]
+            print(f"[{size}] from the release zips (cropped_images_zips/<sid>/<seq>.zip, not extracted): "
+                  f"{zips['seconds']:.2f} s ({best['frames'] / zips['seconds']:.0f} frames/s) | zips / extracted "
+                  f"{best['seconds'] / zips['seconds']:.2f} in frames/s")
             if ray_run is not None:
                 print(f"[{size}] --executor ray: {row['ray_s']:.2f} s ({row['frames'] / row['ray_s']:.0f} frames/s; "
                       f"conversion phase {row['ray_pool_s']:.2f} s) | ray / local {row['ray_overhead']:.2f} "

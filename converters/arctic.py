@@ -8,6 +8,9 @@ Reads, under ROOT = ARCTIC's `arctic_data/data` (formats/arctic_and_wildhands.md
   PROCESSED/<sid>/<seq>.npy                     one processed sequence (scripts_data/process_seqs.py), --processed
   cropped_images/<sid>/<seq>/<view>/NNNNN.jpg   view 0: full frame x0.3 (840x600); views 1-8: 1000x1000 crops
   images/<sid>/<seq>/<view>/NNNNN.jpg           full resolution (view 0: 2800x2000, lens-distorted pixels)
+  {cropped_images,images}_zips/<sid>/<seq>.zip  the release's zips of those folders (members <view>/NNNNN.jpg,
+                                                scripts_data/unzip_download.py:60-82), read as they are where a
+                                                sequence is not extracted (under --image-zips, default ROOT)
 
 Follows ARCTIC's own loader (src/datasets/arctic_dataset.py) and WildHands' (hands_light_dataset.py):
 - GT row `vidx = image number - misc[sid].ioi_offset`; an image whose row is outside [0, T) is counted as
@@ -42,6 +45,7 @@ from handdata.io.fields import MAX_FRAME, Array, Int, ListOf, Optional, Record, 
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.io.jsonfiles import read_json
 from handdata.io.lazynpy import LazyNpy
+from handdata.io.media import ZipArchive
 from handdata.core.options import SourceOptions, option
 
 DATASET = "arctic"
@@ -125,6 +129,9 @@ class Options(SourceOptions):
     image_set: ImageSet = option(ImageSet.cropped, "cropped (what WildHands trains on) or full resolution.")
     processed: Path | None = option(None, "Folder of processed sequences <sid>/<seq>.npy, read when there is no "
                                           "split file.")
+    image_zips: Path | None = option(None, "ARCTIC's downloads/data folder: a sequence whose images ROOT does not "
+                                     "hold extracted is read from its release zip there, "
+                                     "{cropped_images,images}_zips/<sid>/<seq>.zip (default: ROOT).")
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -157,6 +164,7 @@ class ArcticUnit:
     gt: Path | None = None  # extract written at discovery from the split file
     processed: Path | None = None  # a processed sequence, read by the worker
     images: tuple[tuple[int, int], ...] | None = None  # (view, image number); None: ARCTIC's split rule
+    zip_path: Path | None = None  # the release zip of the sequence's images, when they are not extracted
 
 
 # ---------------------------------------------------------------------------------------------- discovery
@@ -171,11 +179,25 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     split_path = root / "splits" / f"{options.protocol.value}_{options.split.value}.npy"
     if split_path.is_file():
         with _open_split(split_path) as lazy:
-            return _units_from_split(root, split_path, lazy, misc, misc_path, views, options, ctx)
-    if options.processed is not None:
-        return _units_from_processed(root, misc, misc_path, views, options, ctx)
-    raise HanddataError(split_path, None, "no split file (download ARCTIC's splits.zip), and no --processed "
-                        "folder of processed sequences given")
+            found = _units_from_split(root, split_path, lazy, misc, misc_path, views, options, ctx)
+    elif options.processed is not None:
+        found = _units_from_processed(root, misc, misc_path, views, options, ctx)
+    else:
+        raise HanddataError(split_path, None, "no split file (download ARCTIC's splits.zip), and no --processed "
+                            "folder of processed sequences given")
+    return [_with_zip(u, options) for u in found]
+
+
+def _with_zip(unit: Unit, options: Options) -> Unit:
+    """A sequence whose image folder is not extracted reads its release zip, when there is one."""
+    from dataclasses import replace
+
+    job: ArcticUnit = unit.payload
+    folder = IMAGE_DIRS[job.image_set]
+    if (job.root / folder / job.seq).is_dir():
+        return unit
+    archive = (options.image_zips or job.root) / f"{folder}_zips" / f"{job.seq}.zip"
+    return replace(unit, payload=replace(job, zip_path=archive)) if archive.is_file() else unit
 
 
 def _open_split(path: Path) -> LazyNpy:
@@ -385,8 +407,14 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
                                     f"bbox (cx, cy, scale) {box.tolist()} cannot place the crop"))
             continue
         rows.append((view, vidx, number))
-    if rows:
-        yield _frames(np.array(rows, dtype=np.int64), gt, job)
+    if not rows:
+        return
+    archive = ZipArchive(job.zip_path, by_path=True) if job.zip_path is not None else None
+    try:
+        yield _frames(np.array(rows, dtype=np.int64), gt, job, archive)
+    finally:
+        if archive is not None:
+            archive.close()
 
 
 def _stored_size(view: int, job: ArcticUnit) -> tuple[int, int]:
@@ -442,7 +470,7 @@ def _object_poses(gt: dict, views: np.ndarray, vidx: np.ndarray, slots: np.ndarr
     return out
 
 
-def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Frames:
+def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit, archive: ZipArchive | None = None) -> Frames:
     """rows: (N, 3) view, GT row, image number."""
     views, vidx, numbers = rows.T
     slots = np.array([job.views.index(v) for v in views])
@@ -476,9 +504,11 @@ def _frames(rows: np.ndarray, gt: dict[str, np.ndarray], job: ArcticUnit) -> Fra
     ego = views == EGO_VIEW
     image_dir = IMAGE_DIRS[job.image_set]
     rels = [f"{image_dir}/{job.seq}/{v}/{k:05d}.jpg" for v, k in zip(views, numbers)]
+    images = [ImageRef.under(job.root, rel, job.source_file) for rel in rels] if archive is None else [
+        ImageRef(rel, archive=archive, member=f"{v}/{k:05d}.jpg") for rel, v, k in zip(rels, views, numbers)]
     return Frames(
         dataset=DATASET, split=job.split, sequence=job.seq, camera=[str(v) for v in views], frame=numbers,
-        images=[ImageRef.under(job.root, rel, job.source_file) for rel in rels], hands=hands,
+        images=images, hands=hands,
         intrinsics=intrinsics,
         distortion=[gt["dist"][v] if e else None for v, e in zip(vidx, ego)],
         distortion_model=["opencv" if e else None for e in ego],

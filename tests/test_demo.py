@@ -16,7 +16,7 @@ import pytest
 from handdata.dataset.manifest import read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
-NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "hint", "epichands"]
+NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "hot3d", "hint", "epichands"]
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +72,9 @@ def test_the_reports_it_names_exist(demo):
         pix = result["protocols"]["wildhands"]["metrics"]["pix_err/h"]  # WildHands' own 2D measure, beside it
         assert pix > 0 and f"wildhands pix_err {pix:.2f}" in stdout
     assert "torch loader: 3 batches of 8 crops 224x224" in stdout  # the test extras include torch
+    challenge = json.loads((directory / "eval" / "hot3d_mean_hand.json").read_text())["protocols"]["hot3d"]
+    assert challenge["counts"]["scored"] == challenge["counts"]["entries"] > 0  # every entry has its baseline hand
+    assert f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}" in stdout
     hint = json.loads((directory / "eval" / "hint_mean_hand.json").read_text())["protocols"]["hamer"]["metrics"]
     assert f"hamer PCK@0.1 {hint['ALL']['kpAvg_pck_0.1']:.3f}" in stdout
     shared = pq.read_table(directory / "overlap" / "hint.parquet").to_pylist()  # the planted frames, by identity

@@ -589,6 +589,9 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
                  if key in metrics and metrics[key]["all"] is not None]
         if wildhands is not None and wildhands["metrics"].get("pix_err/h") is not None:
             shown.append(f"wildhands pix_err {wildhands['metrics']['pix_err/h']:.2f}")
+        challenge = report["protocols"].get("hot3d")
+        if challenge is not None and challenge["metrics"]["MPJPE"] is not None:
+            shown.append(f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}")
         hamer = report["protocols"].get("hamer")
         if hamer is not None and name == "hint":
             shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")

@@ -48,6 +48,11 @@ class ImageRef:
     archive: ZipArchive | None = None
     data: bytes | None = None
     problem: HanddataError | None = None  # the reference itself is bad (a path leaving ROOT): an error for the row
+    member: str | None = None  # the archive member's key (default: the base name of `rel`)
+
+    @property
+    def member_key(self) -> str:
+        return self.member or Path(self.rel).name
 
     @classmethod
     def under(cls, root: Path, rel: str, named_in: str | Path, item: object = None) -> "ImageRef":
@@ -63,7 +68,7 @@ class ImageRef:
         if self.data is not None:
             return len(self.data)
         if self.archive is not None:
-            return self.archive.size(Path(self.rel).name)
+            return self.archive.size(self.member_key)
         try:
             return os.stat(self.file).st_size
         except (OSError, TypeError):
@@ -175,7 +180,7 @@ def _load(frames: Frames, rows: np.ndarray, ctx: Context) -> LoadedImages:
     items = []
     for ref in refs:
         if ref.archive is not None:
-            name = Path(ref.rel).name
+            name = ref.member_key
             try:
                 items.append((ref.archive.read(name), ref.rel, f"{ref.archive.path}: {name}"))
             except HanddataError as exc:

@@ -250,17 +250,26 @@ def _has_end_marker(fmt: str, tail: bytes) -> bool:
 
 
 class ZipArchive:
-    """The members of one zip by base name (VISOR ships a video's frames flat in PXX_YY.zip), read without
-    unpacking. A member is read only after its declared size is checked, and any damage (a truncated archive, a
-    bad CRC, a bad deflate stream) is a HanddataError naming the zip and the member."""
+    """The members of one zip by base name (VISOR ships a video's frames flat in PXX_YY.zip), or with
+    `by_path` by their path inside the zip (ARCTIC's <seq>.zip holds <view>/<n>.jpg; a single top folder that
+    every member shares is left out of the key), read without unpacking. A member is read only after its declared
+    size is checked, and any damage (a truncated archive, a bad CRC, a bad deflate stream) is a HanddataError
+    naming the zip and the member."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, by_path: bool = False):
         self.path = Path(path)
         try:
             self._zip = zipfile.ZipFile(self.path)
         except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
             raise HanddataError(self.path, None, f"unreadable zip ({exc})") from None
-        self._members = {Path(info.filename).name: info for info in self._zip.infolist() if not info.is_dir()}
+        files = [info for info in self._zip.infolist() if not info.is_dir()]
+        if not by_path:
+            self._members = {Path(info.filename).name: info for info in files}
+            return
+        parts = [Path(info.filename).parts for info in files]
+        tops = {p[0] for p in parts if len(p) > 1}
+        strip = 1 if len(tops) == 1 and all(len(p) > 2 for p in parts) else 0
+        self._members = {"/".join(p[strip:]): info for p, info in zip(parts, files)}
 
     def names(self) -> set[str]:
         return set(self._members)

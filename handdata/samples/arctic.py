@@ -350,3 +350,25 @@ def write_arctic_sample(root: str | Path, *, num_frames: int = 36, splits: dict[
             (root / "splits").mkdir(exist_ok=True)
             np.save(root / "splits" / f"{protocol}_{split}.npy", {"data_dict": data_dict, "imgnames": imgnames})
     return sample
+
+
+def zip_images(root: str | Path, image_set: str = "cropped", keep: bool = False) -> list[Path]:
+    """Pack the written images as the release ships them: `<set>_zips/<sid>/<seq>.zip` holding `<view>/<n>.jpg`
+    (arctic@49f3eb4 scripts_data/unzip_download.py:60-82 extracts each into `<set>/<sid>/<seq>/`), stored
+    uncompressed (JPEGs); the extracted folders are removed unless `keep`."""
+    import shutil
+    import zipfile
+
+    root = Path(root)
+    folder = "cropped_images" if image_set == "cropped" else "images"
+    written = []
+    for seq_dir in sorted(p for p in (root / folder).glob("*/*") if p.is_dir()):
+        target = root / f"{folder}_zips" / seq_dir.parent.name / f"{seq_dir.name}.zip"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(target, "w", zipfile.ZIP_STORED) as archive:
+            for image in sorted(seq_dir.rglob("*.jpg")):
+                archive.write(image, image.relative_to(seq_dir).as_posix())
+        written.append(target)
+        if not keep:
+            shutil.rmtree(seq_dir)
+    return written

@@ -2,7 +2,7 @@
 
 DIR/raw/<source>/ holds sample trees in each release's layout (handdata.samples); the demo converts every source,
 adds the Hands23 layer to VISOR and Ego4D (detections generated for their images), builds EpicHands and audits it,
-scores a baseline with `handdata eval` on H2O, AssemblyHands val, Ego-Exo4D, EpicHands and HInt, counts the HInt
+scores a baseline with `handdata eval` on H2O, AssemblyHands val, Ego-Exo4D, HOT3D, EpicHands and HInt, counts the HInt
 frames VISOR and Ego4D train on (`handdata overlap`), runs batches through the torch
 loader (when the torch extra is installed), validates every dataset and draws a preview of each. The baseline is
 the mean training hand (ARCTIC and AssemblyHands train, root-relative) placed at the ground-truth wrist; in 2D
@@ -27,7 +27,7 @@ from handdata.tools.preview import preview
 
 log = logging.getLogger(__name__)
 TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
-EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "epichands", "hint")
+EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "hot3d", "epichands", "hint")
 OVERLAP = (("visor", "ego4d"), ("hint",))  # training sets, and the evaluation set they share frames with
 
 
@@ -66,13 +66,14 @@ class DemoResult:
 
 def _sources(raw: Path) -> dict:
     """name -> (converter, ROOT, options, writes the sample tree)."""
-    from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, hint, visor
+    from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, hint, hot3d, visor
     from handdata.samples.arctic import write_arctic_sample
     from handdata.samples.assemblyhands import write_assemblyhands_sample
     from handdata.samples.ego4d import write_ego4d_sample
     from handdata.samples.egoexo4d import write_egoexo4d_sample
     from handdata.samples.h2o import write_h2o_sample
     from handdata.samples.hint import write_hint_sample
+    from handdata.samples.hot3d import write_hot3d_sample
     from handdata.samples.visor import write_visor_sample
 
     arctic_root = raw / "arctic" / "arctic_data" / "data"
@@ -90,6 +91,7 @@ def _sources(raw: Path) -> dict:
         "h2o": ("h2o", raw / "h2o", h2o.Options(split="val"), lambda: write_h2o_sample(raw / "h2o")),
         "egoexo4d": ("egoexo4d", raw / "egoexo4d", egoexo4d.Options(split="val"),
                      lambda: write_egoexo4d_sample(raw / "egoexo4d")),
+        "hot3d": ("hot3d", raw / "hot3d", hot3d.Options(), lambda: write_hot3d_sample(raw / "hot3d", frames=21)),
         # after VISOR and Ego4D: HInt's sample holds frames of both (the overlap step finds them)
         "hint": ("hint", raw / "hint", hint.Options(ego4d_metadata=raw / "ego4d" / "ego4d.json"),
                  lambda: write_hint_sample(raw / "hint", visor=raw / "visor", ego4d=raw / "ego4d")),
