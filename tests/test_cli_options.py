@@ -213,6 +213,13 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     assert seen["args"] == (tmp_path / "d", tmp_path / "p.png")
     assert seen["kwargs"] == {"n": 5, "layers": ["hands23", "wildhands"]}
     CHECKED["preview"] = {"dataset", "out", "n", "layers"}
+    import handdata.quality.verify as verify
+
+    seen = _record(monkeypatch, verify, "verify")
+    assert cli("verify", "arctic", tmp_path / "dl", "--checksums", tmp_path / "c.json", "--workers", "3").exit_code == 0
+    assert seen["args"] == ("arctic", tmp_path / "dl", tmp_path / "c.json")
+    assert seen["kwargs"] == {"workers": 3, "progress": True}
+    CHECKED["verify"] = {"source", "downloads", "checksums", "workers"}
 
 
 def test_every_option_is_checked():

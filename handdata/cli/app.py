@@ -567,6 +567,36 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
         raise typer.Exit(2)
 
 
+@app.command("verify")
+@_handles_errors
+def verify_command(source: Annotated[str, typer.Argument(help="The source (arctic, hot3d, egoexo4d, ...).")],
+                   downloads: Annotated[Path, typer.Argument(help="The download folder the list's paths are under.")],
+                   checksums: Annotated[Optional[Path], typer.Option("--checksums", help="The release's integrity "
+                                        "list: ARCTIC's bash/assets/checksum.json, OakInk's docs/checksum.json, "
+                                        "HOT3D's download-URL JSON, Ego-Exo4D's manifest.json. Without it: the "
+                                        "converter's discovery, per split.")] = None,
+                   workers: Workers = None) -> None:
+    """Check a download against the release's checksums (or its expected files): exit 1 when any file is missing,
+    truncated, different or extra."""
+    from handdata.quality.verify import verify
+
+    report = verify(source, downloads, checksums, workers=workers, progress=True)
+    for purpose, count in sorted(report.purposes.items()):
+        typer.echo(f"  {count:>6}  {purpose}")
+    by_status: dict[str, int] = {}
+    for problem in report.problems:
+        by_status[problem["status"]] = by_status.get(problem["status"], 0) + 1
+    for problem in report.problems[:50]:
+        typer.echo(f"{problem['status']}: {problem['path']} ({problem['detail']})", err=True)
+    if len(report.problems) > 50:
+        typer.echo(f"... and {len(report.problems) - 50} more", err=True)
+    summary = ", ".join(f"{n} {status}" for status, n in sorted(by_status.items())) or "all hold"
+    typer.echo(f"{downloads}: {report.listed} listed ({report.kind}), {report.cached} from the cache, "
+               f"{report.hashed_bytes / 1e6:.0f} MB hashed: {summary}")
+    if not report.ok:
+        raise typer.Exit(1)
+
+
 @app.command("demo")
 @_handles_errors
 def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write the demo.")] = Path("demo"),
