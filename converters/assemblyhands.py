@@ -102,6 +102,10 @@ def annotation_path(root: Path, split: str, kind: str) -> Path:
 # ---------------------------------------------------------------------------------------------- discovery
 
 
+def source_version(root: Path, options) -> str | None:
+    """The annotation version the file names state (`..._v1-1.json`), recorded in the manifest's provenance."""
+    return ANNOTATION_VERSION
+
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     """One unit per (sequence, camera). Each annotation file is streamed once (ijson: one sequence in memory at a
     time, never the whole file as Python objects) and its part of every unit this run converts is written to

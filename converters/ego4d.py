@@ -30,6 +30,7 @@ import numpy as np
 
 from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
+from handdata.io import provenance
 from handdata.io.errors import HanddataError, ImageMode
 from handdata.io.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, Str, check
 from handdata.core.frames import Frames, ImageRef
@@ -124,6 +125,20 @@ def explain_empty(root: Path, options: Options) -> str | None:
     return (f"scenario names are exact: {', '.join(shown)}" if shown else
             f"the scenarios here: {', '.join(names[:12])}{' ...' if len(names) > 12 else ''}")
 
+
+def source_version(root: Path, options) -> str | None:
+    """ego4d.json's own "version" (e.g. "v2"), recorded in the manifest's provenance (the file is streamed: the
+    key comes first in the release)."""
+    try:
+        with open(metadata_path(root), "rb") as f:
+            for key, event, value in ijson.parse(f):
+                if key == "version" and event in ("string", "number"):
+                    return str(value)
+                if key == "videos":
+                    return None
+    except (OSError, ijson.JSONError, HanddataError):
+        return None
+    return None
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     if ctx.images is ImageMode.reference:
@@ -238,6 +253,7 @@ class FrameReader:
         self.capture = cv2.VideoCapture(self.path)
         if not self.capture.isOpened():
             raise HanddataError(path, None, "unreadable video (OpenCV cannot open it)")
+        provenance.note(path)  # decoded frame by frame, in part: size and mtime
         self.position = 0  # the index of the frame the next read() returns
 
     def read(self, frame: int) -> np.ndarray | None:

@@ -31,6 +31,7 @@ import numpy as np
 from handdata.core import geometry
 from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
+from handdata.io import provenance
 from handdata.io.errors import HanddataError
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.core.joints import OPENPOSE21_TO_MANO21
@@ -77,7 +78,9 @@ def explain_empty(root: Path, options: Options) -> str | None:
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     listing = root / "label_split" / f"pose_{options.split.value}.txt"
     try:
-        lines = listing.read_text(encoding="utf-8").splitlines()
+        data = listing.read_bytes()
+        provenance.note(listing, data)
+        lines = data.decode("utf-8").splitlines()
     except FileNotFoundError:
         raise HanddataError(listing, None, "missing (H2O's label_split.zip)") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -109,11 +112,13 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 def _numbers(path: Path, count: int) -> np.ndarray:
     """A text file of `count` whitespace-separated numbers."""
     try:
-        text = path.read_text(encoding="utf-8")
+        data = path.read_bytes()
+        text = data.decode("utf-8")
     except FileNotFoundError:
         raise HanddataError(path, None, "missing") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise HanddataError(path, None, f"unreadable ({exc})") from None
+    provenance.note(path, data)
     try:
         values = np.array(text.split(), dtype=np.float64)
     except ValueError:

@@ -52,6 +52,7 @@ from handdata.core.converter import Unit, unit_id
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.core.options import SourceOptions, option
 from handdata.core.schema import SIDES
+from handdata.io import provenance
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Array, MapOf, Num, Optional, Record, Str, check
 
@@ -141,6 +142,7 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
     job: ClipUnit = unit.payload
     try:
         archive = tarfile.open(job.tar, "r:")  # random access: the headers are read, the data only when asked
+        provenance.note(job.tar)  # its members are read: size and mtime
     except (tarfile.TarError, OSError) as exc:
         raise HanddataError(job.tar, None, f"not a readable tar ({exc})") from None
     with archive:

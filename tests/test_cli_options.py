@@ -190,10 +190,11 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     import handdata.tools.export as export
 
     seen = _record(monkeypatch, validate, "validate")
-    assert cli("validate", tmp_path / "d", *RUN_FLAGS, "--root", tmp_path / "moved").exit_code == 0
+    assert cli("validate", tmp_path / "d", *RUN_FLAGS, "--root", tmp_path / "moved", "--source",
+               tmp_path / "src").exit_code == 0
     assert seen["args"] == (tmp_path / "d", RunOptions(**RUN_VALUES, progress=True))
-    assert seen["kwargs"] == {"root": tmp_path / "moved"}
-    CHECKED["validate"] = {"dataset", "root", *RUN_VALUES}
+    assert seen["kwargs"] == {"root": tmp_path / "moved", "source": tmp_path / "src"}
+    CHECKED["validate"] = {"dataset", "root", "source", *RUN_VALUES}
     seen = _record(monkeypatch, validate, "info")
     assert cli("info", tmp_path / "d", "--json").exit_code == 0 and seen["args"] == (tmp_path / "d",)
     CHECKED["info"] = {"dataset", "as_json"}

@@ -553,12 +553,14 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
                      workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
                      ray_address: RayAddress = None,
                      root: Annotated[Optional[Path], typer.Option("--root", help="--images reference datasets: where "
-                                     "the source tree is now, if it moved since the conversion.")] = None) -> None:
-    """Check shards against the manifest and the schema; decode every image."""
+                                     "the source tree is now, if it moved since the conversion.")] = None,
+                     source: Annotated[Optional[Path], typer.Option("--source", help="The source ROOT: say which "
+                                       "units' input files changed since the conversion.")] = None) -> None:
+    """Check shards against the manifest and the schema; decode every image; with --source, the source files."""
     from handdata.quality.validate import validate
 
     report = validate(dataset, RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True),
-                      root=root)
+                      root=root, source=source)
     for problem in report.problems:
         typer.echo(problem, err=True)
     status = "ok" if report.ok else f"{len(report.problems)} problem(s)"

@@ -117,9 +117,10 @@ class Manifest(dict):
 
     @classmethod
     def build(cls, source: dict, records: Iterable[dict], errors: list[dict], skipped: Counter,
-              observed: Counter) -> "Manifest":
-        """A conversion's manifest from its units' records (in unit order), its errors, and what discovery
-        skipped and observed."""
+              observed: Counter, provenance: dict | None = None) -> "Manifest":
+        """A conversion's manifest from its units' records (in unit order), its errors, what discovery skipped
+        and observed, and the provenance of discovery's own reads (the source files every unit depends on) and
+        the source's version where it states one."""
         from handdata import __version__
         from handdata.core.schema import frame_schema
 
@@ -145,8 +146,10 @@ class Manifest(dict):
             "card": "README.md",
             "counts": counts,
             "units": [{"id": r["id"], "shards": r["shards"], "counts": r["counts"], "skipped": r["skipped"],
-                       "observed": r.get("observed", {}), "errors": r["errors"]} for r in records],
+                       "observed": r.get("observed", {}), "errors": r["errors"], "inputs": r.get("inputs", {})}
+                      for r in records],
             "errors": errors,
+            "provenance": provenance or {},
         })
 
     def check(self, where: str | Path) -> None:

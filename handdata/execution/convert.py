@@ -23,6 +23,7 @@ from tqdm import tqdm
 
 from handdata.core.converter import Unit
 from handdata.core.context import Context
+from handdata.io import provenance
 from handdata.io.errors import EnvironmentFailure, HanddataError, ImageMode, OnError
 from handdata.dataset.card import write_card
 from handdata.core.frames import assemble
@@ -65,10 +66,14 @@ class UnitResult:
     observed: dict = field(default_factory=dict)
     errors: list[dict] = field(default_factory=list)
     failure: HanddataError | None = None
+    inputs: dict = field(default_factory=dict)  # the source files read (handdata.io.provenance), absolute paths
 
-    def record(self) -> dict:
-        return {"id": self.unit, "shards": [asdict(s) for s in self.shards], "counts": self.counts,
-                "skipped": self.skipped, "observed": self.observed, "errors": self.errors}
+    def record(self, root: Path | None = None) -> dict:
+        out = {"id": self.unit, "shards": [asdict(s) for s in self.shards], "counts": self.counts,
+               "skipped": self.skipped, "observed": self.observed, "errors": self.errors}
+        if root is not None:
+            out["inputs"] = provenance.summarise(self.inputs, root)
+        return out
 
 
 @dataclass(frozen=True)
@@ -86,7 +91,7 @@ class _Job:
 
 def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_progress) -> UnitResult:
     """Convert one unit into its shard files in `folder`. Bad input comes back as `failure`, never half-written
-    output."""
+    output. What the converter reads is recorded (`inputs`, handdata.io.provenance)."""
     from handdata.converters import get
 
     converter = get(job.converter)
@@ -97,13 +102,15 @@ def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_pr
                          file_bytes=job.file_bytes)
     seen: set[str] = set()
     try:
-        for frames in converter.convert(job.unit, ctx):
-            for batch in assemble(frames, ctx):
-                schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
-                _refuse_repeated_ids(batch, seen, job)
-                count_batch(batch, result.counts)
-                writer.write(batch)
-                on_rows(batch.num_rows)
+        with provenance.recording() as inputs:
+            for frames in converter.convert(job.unit, ctx):
+                for batch in assemble(frames, ctx):
+                    schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
+                    _refuse_repeated_ids(batch, seen, job)
+                    count_batch(batch, result.counts)
+                    writer.write(batch)
+                    on_rows(batch.num_rows)
+        result.inputs = inputs
         result.shards = writer.close()
     except HanddataError as exc:
         writer.abort()
@@ -220,7 +227,8 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             selection = _Selection(done, run.limit)
             ctx = Context(run.on_error, run.images, scratch=store.scratch_dir, select=selection)
             started = time.perf_counter()
-            units = converter.units(root, options, ctx)
+            with provenance.recording() as discovery_inputs:
+                units = converter.units(root, options, ctx)
             discovered = time.perf_counter()
             write_run_file(store, source_record)  # only after a discovery that worked (a failed one locks no options)
             units, todo = selection.apply(units)
@@ -255,7 +263,7 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
                         failures.append(result.failure.record(result.unit))
                         continue
                     place_shards(store, result.shards)  # here, under the lock: a worker never places a file
-                    record = result.record()
+                    record = result.record(root)
                     store.write_json(f"{WORK_DIR}/units/{result.unit}.json", record)
                     done[result.unit] = record
             finally:
@@ -275,7 +283,10 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
                 raise _nothing_found(converter, root, options, f"{len(units)} units, 0 frames ({why})")
             errors = ctx.errors + failures + [e for r in records for e in r["errors"]]
             errors.sort(key=lambda e: (e.get("unit") or "", e.get("file") or "", e.get("item") or ""))
-            manifest = Manifest.build(source_record, records, errors, ctx.skipped, ctx.observed)
+            version = getattr(converter, "source_version", None)
+            manifest = Manifest.build(source_record, records, errors, ctx.skipped, ctx.observed,
+                                      provenance={"discovery": provenance.summarise(discovery_inputs, root),
+                                                  "version": version(root, options) if version else None})
             write_card(store, manifest, converter)
             manifest.write(store)
             clear_work(store)

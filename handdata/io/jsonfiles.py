@@ -11,6 +11,7 @@ from typing import Any, BinaryIO, Iterator
 
 import ijson
 
+from handdata.io import provenance
 from handdata.io.errors import HanddataError
 
 
@@ -28,7 +29,9 @@ def _yajl_reason(exc: Exception) -> str:
 def read_json(path: str | Path, what: str = "file") -> Any:
     """The parsed file; HanddataError('missing <what>' / 'malformed JSON (...)' / 'not UTF-8') naming it."""
     try:
-        text = Path(path).read_bytes().decode("utf-8")
+        data = Path(path).read_bytes()
+        provenance.note(path, data)
+        text = data.decode("utf-8")
         return json.loads(text)
     except FileNotFoundError:
         raise HanddataError(path, None, f"missing {what}") from None
@@ -133,7 +136,9 @@ def streaming(path: str | Path, what: str = "file") -> Iterator[BinaryIO]:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
     try:
         with f:
-            yield io.BufferedReader(NonFiniteAsNull(f))
+            hashing = provenance.HashingReader(f, path)  # hashed as it streams (noted whole if read to its end)
+            yield io.BufferedReader(NonFiniteAsNull(hashing))
+            hashing.done()
     except ijson.JSONError as exc:
         raise HanddataError(path, None, _yajl_reason(exc)) from None
     except UnicodeDecodeError as exc:

@@ -19,6 +19,7 @@ from struct import unpack
 
 import numpy as np
 
+from handdata.io import provenance
 from handdata.io.errors import HanddataError
 from handdata.io.safepickle import RefusedGlobal, check_global
 
@@ -89,6 +90,7 @@ class LazyNpy:
             self._file = open(self.path, "rb")
         except OSError as exc:
             raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
+        provenance.note(self.path)  # read in part (the arrays a unit needs): size and mtime
         try:
             self.value = self._load()
         except RefusedGlobal as exc:

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pyarrow as pa
 
+from handdata.io import provenance
 from handdata.io.errors import HanddataError, ImageMode
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -168,6 +169,7 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
             except HanddataError as exc:
                 errors.append(exc)
                 continue
+            provenance.note(path, kind="image")  # headers read: size and mtime
             ok[i] = True
             rels.append(rel)
         data = pa.nulls(len(rels), pa.binary())
@@ -189,6 +191,7 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
                 with open(path, "rb") as f:
                     if f.readinto(view) != size:
                         raise HanddataError(path, None, "file changed size while being read")
+                provenance.note(path, view, kind="image")
                 info = _probe_buffer(view, path)
             except HanddataError as exc:
                 errors.append(exc)
@@ -262,6 +265,7 @@ class ZipArchive:
             self._zip = zipfile.ZipFile(self.path)
         except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
             raise HanddataError(self.path, None, f"unreadable zip ({exc})") from None
+        provenance.note(self.path)  # members are read, not the whole file: size and mtime
         files = [info for info in self._zip.infolist() if not info.is_dir()]
         if not by_path:
             self._members = {Path(info.filename).name: info for info in files}

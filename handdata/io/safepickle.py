@@ -12,6 +12,7 @@ import pickle
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from handdata.io import provenance
 from handdata.io.errors import HanddataError
 
 _NUMPY_MODULES = ("numpy.core.multiarray", "numpy._core.multiarray", "numpy.core.numeric", "numpy._core.numeric",
@@ -63,6 +64,7 @@ def load_path(path: str | Path) -> Any:
         raise HanddataError(path, None, "missing file") from None
     except OSError as exc:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
+    provenance.note(path, data)
     return load(io.BytesIO(data), path)
 
 

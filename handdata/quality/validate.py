@@ -73,11 +73,12 @@ class _CheckShard:
 
 
 def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarray | None = None,
-             root: str | Path | None = None, **run_options) -> ValidationReport:
+             root: str | Path | None = None, source: str | Path | None = None, **run_options) -> ValidationReport:
     """Check every shard of `dataset` (jobs of the runner: `run`, or RunOptions fields as keywords); raises
     HanddataError only when the manifest is missing or malformed. `rows` (sorted dataset rows, a view's): only
     the shards that hold them (whole files: size, checksum, schema) and those rows; the folder-wide checks
-    (files not listed, the manifest's counts, the layers) are then left out."""
+    (files not listed, the manifest's counts, the layers) are then left out. `source`: the source ROOT to compare
+    with what the conversion read (source_changes)."""
     run = RunOptions.of(run, run_options)
     dataset = Path(dataset)
     manifest = read_manifest(dataset)
@@ -114,8 +115,34 @@ def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarra
         problems.append(f"{dataset / MANIFEST}: counts {_differences(recorded, counts)} (manifest, then rows)")
     if rows is None:
         problems += check_layers(dataset, manifest)
+    if source is not None:
+        problems += source_changes(dataset, manifest, Path(source))
     rows = sum(c.rows for c in checks)
     return ValidationReport(dataset, len(checks), rows, sum(c.images for c in checks), problems)
+
+
+def source_changes(dataset: Path, manifest: dict, root: Path) -> list[str]:
+    """The source files that are not as the conversion read them (handdata.io.provenance), named with the units
+    that read them: a file discovery read concerns every unit."""
+    from handdata.io import provenance
+
+    if not root.is_dir():
+        return [f"{root}: the source ROOT is not a folder"]
+    if "provenance" not in manifest:
+        return [f"{dataset / MANIFEST}: no provenance (converted before handdata recorded it): convert again to record it"]
+    problems = [f"{root / rel}: {what} since the conversion (read at discovery: every unit depends on it)"
+                for rel, what in provenance.changes(manifest["provenance"].get("discovery", {}).get("files", {}), root)]
+    for unit in manifest["units"]:
+        inputs = unit.get("inputs") or {}
+        problems += [f"unit {unit['id']}: {root / rel}: {what} since the conversion"
+                     for rel, what in provenance.changes(inputs.get("files", {}), root)]
+        if "images" in inputs:
+            paths = [p for s in unit["shards"] for p in pq.read_table(dataset_file(dataset, s["path"]),
+                                                                       columns=["image.path"]).column(0).to_pylist()]
+            what = provenance.image_changes(inputs["images"], paths, root)
+            if what:
+                problems.append(f"unit {unit['id']}: {what} since the conversion")
+    return problems
 
 
 def _differences(recorded: dict, counted: dict) -> str:

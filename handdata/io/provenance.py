@@ -1,0 +1,158 @@
+"""Provenance: every source file a conversion reads, with its size, mtime and a content hash computed while it is
+read (not in a second pass), recorded per unit in the manifest; `changes` says which units' inputs changed since.
+
+The readers of handdata.io note what they read while a `recording()` is open (one per unit in a worker, one for
+discovery): whole-file reads (JSON, pickles, text, images) hash the bytes they hold; streamed JSON hashes as it
+streams; files read in part (memory-mapped arrays, zip and tar archives whose members are read, videos) record size
+and mtime only (`sha256` null), so a change there is judged by those two. Paths are recorded as the readers saw
+them (absolute); the runner stores them relative to ROOT where they are under it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import BinaryIO, Iterator
+
+_current: dict[str, dict] | None = None  # the open recording of this process (units run one at a time per process)
+
+
+@contextmanager
+def recording() -> Iterator[dict[str, dict]]:
+    """Collect what is read inside the block: {path: {"size", "mtime_ns", "sha256" (or None)}}."""
+    global _current
+    previous, _current = _current, {}
+    try:
+        yield _current
+    finally:
+        _current = previous
+
+
+def _stat(path: Path) -> dict | None:
+    try:
+        stat = os.stat(path)
+    except OSError:
+        return None
+    return {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+
+
+def note(path: str | Path, data: bytes | memoryview | None = None, sha256: str | None = None,
+         kind: str = "file") -> None:
+    """`path` was read: whole (`data`, hashed here; or its `sha256`), or in part (neither); `kind` "image" for the
+    image files rows store or reference (summarised per unit, they are many)."""
+    if _current is None:
+        return
+    entry = _stat(Path(path))
+    if entry is None:
+        return
+    digest = sha256 if sha256 is not None else (hashlib.sha256(data).hexdigest() if data is not None else None)
+    previous = _current.get(str(path))
+    if previous is not None and previous.get("sha256") and digest is None:
+        return  # read whole before: keep the hash
+    _current[str(path)] = {**entry, "sha256": digest, "kind": kind}
+
+
+class HashingReader:
+    """A binary file wrapper that hashes what passes through; `done()` notes the file (whole: it was read to its
+    end; otherwise in part)."""
+
+    def __init__(self, f: BinaryIO, path: str | Path):
+        self._f, self._path, self._hash, self._read = f, path, hashlib.sha256(), 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self._f.read(n)
+        self._hash.update(data)
+        self._read += len(data)
+        return data
+
+    def readinto(self, buffer) -> int:
+        n = self._f.readinto(buffer)
+        self._hash.update(memoryview(buffer)[:n])
+        self._read += n
+        return n
+
+    def readable(self) -> bool:
+        return True
+
+    def done(self) -> None:
+        whole = self._f.read(1) == b""
+        note(self._path, sha256=self._hash.hexdigest() if whole else None)
+
+
+def summarise(inputs: dict[str, dict], root: Path) -> dict:
+    """What a unit's manifest entry keeps: {"files": {path: {size, mtime_ns, sha256}}, "images": {count, bytes,
+    stat_digest, content_digest}}, paths relative to ROOT where they are under it. Images are summarised (a unit
+    has thousands): `stat_digest` over their (path, size, mtime), `content_digest` over (path, size, sha256)."""
+    root = Path(root).resolve()
+    files, images = {}, []
+    for path, entry in inputs.items():
+        resolved = Path(path).resolve()
+        key = resolved.relative_to(root).as_posix() if resolved.is_relative_to(root) else str(resolved)
+        record = {k: entry[k] for k in ("size", "mtime_ns", "sha256")}
+        if entry.get("kind") == "image":
+            images.append((key, record))
+        else:
+            files[key] = record
+    images.sort()
+    out: dict = {"files": dict(sorted(files.items()))}
+    if images:
+        out["images"] = {"count": len(images), "bytes": sum(r["size"] for _, r in images),
+                         "stat_digest": _digest(f"{k}:{r['size']}:{r['mtime_ns']}" for k, r in images),
+                         "content_digest": _digest(f"{k}:{r['size']}:{r['sha256']}" for k, r in images)}
+    return out
+
+
+def _digest(lines) -> str:
+    h = hashlib.sha256()
+    for line in lines:
+        h.update(line.encode() + b"\n")
+    return h.hexdigest()
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 20):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
+    """What changed in a unit's images (their paths under ROOT, from its rows), or None."""
+    stats = []
+    for rel in sorted(images):
+        now = _stat(Path(root) / rel)
+        if now is None:
+            return f"image {rel} is missing"
+        stats.append((rel, now))
+    if len(stats) != summary["count"]:
+        return f"{len(stats)} images where {summary['count']} were read"
+    if _digest(f"{k}:{s['size']}:{s['mtime_ns']}" for k, s in stats) == summary["stat_digest"]:
+        return None
+    content = _digest(f"{k}:{s['size']}:{_file_sha256(Path(root) / k)}" for k, s in stats)
+    return None if content == summary["content_digest"] else "image content changed (sha256)"
+
+
+def changes(inputs: dict[str, dict], root: Path) -> list[tuple[str, str]]:
+    """(path, what changed) for each recorded input that is not as it was: missing, another size, or another
+    content (hashed again only where size or mtime moved; a file read in part is judged by size and mtime)."""
+    out = []
+    for rel, entry in inputs.items():
+        path = Path(rel) if Path(rel).is_absolute() else Path(root) / rel
+        now = _stat(path)
+        if now is None:
+            out.append((rel, "missing"))
+            continue
+        if now["size"] != entry.get("size"):
+            out.append((rel, f"size {entry.get('size')} -> {now['size']} bytes"))
+            continue
+        if now["mtime_ns"] == entry.get("mtime_ns"):
+            continue
+        if entry.get("sha256"):
+            if _file_sha256(path) != entry["sha256"]:
+                out.append((rel, "content changed (sha256)"))
+        else:
+            out.append((rel, "modified (read in part: judged by its mtime)"))
+    return out
