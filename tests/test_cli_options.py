@@ -156,11 +156,11 @@ def test_evaluation_commands(cli, monkeypatch, tmp_path):
 
     seen = _record(monkeypatch, evaluation, "evaluate")
     result = cli("eval", tmp_path / "d", tmp_path / "p.parquet", "--protocol", "wildhands", "--by", "camera",
-                 "--json", tmp_path / "r.json")
+                 "--json", tmp_path / "r.json", "--exclude-flags", "side_swap", "--exclude-flags", "frame_offset")
     assert result.exit_code == 0, result.output
     assert seen["args"] == (tmp_path / "d", tmp_path / "p.parquet")
-    assert seen["kwargs"] == {"protocol": "wildhands", "by": "camera"}
-    CHECKED["eval"] = {"dataset", "predictions", "protocol", "by", "json_path"}  # --json: the CLI writes the report
+    assert seen["kwargs"] == {"protocol": "wildhands", "by": "camera", "exclude_flags": ["side_swap", "frame_offset"]}
+    CHECKED["eval"] = {"dataset", "predictions", "protocol", "by", "json_path", "exclude_flags"}  # --json: the CLI writes the report
 
     seen = _record(monkeypatch, submit, "submit")
     result = cli("submit", "egoexo4d", tmp_path / "d", tmp_path / "p.parquet", "--out", tmp_path / "s.json",
@@ -221,6 +221,12 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     assert seen["args"] == ("arctic", tmp_path / "dl", tmp_path / "c.json")
     assert seen["kwargs"] == {"workers": 3, "progress": True}
     CHECKED["verify"] = {"source", "downloads", "checksums", "workers"}
+    import handdata.quality.labels_audit as labels_audit
+
+    seen = _record(monkeypatch, labels_audit, "audit")
+    assert cli("audit", tmp_path / "d", "--report", tmp_path / "r", "--no-layer").exit_code == 0
+    assert seen["args"] == (tmp_path / "d", tmp_path / "r") and seen["kwargs"] == {"layer": False}
+    CHECKED["audit"] = {"dataset", "report", "layer"}
 
 
 def test_every_option_is_checked():

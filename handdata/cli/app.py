@@ -336,12 +336,14 @@ def eval_command(
                                           "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
+    exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
+                             "handdata audit flagged for this reason (repeatable; needs the audit layer).")] = None,
 ) -> None:
     """Score predictions under a benchmark's own protocol (the report names its source and choices)."""
     from handdata.io.atomic import write_json_atomic
     from handdata.evaluation import evaluate
 
-    report = evaluate(dataset, predictions, protocol=protocol, by=by)
+    report = evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or ())
     if protocol == "all":
         _print_protocols(report)
     else:
@@ -567,6 +569,25 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
     typer.echo(f"{dataset}: {report.rows} rows, {report.images} images decoded, {report.shards} shards: {status}")
     if not report.ok:
         raise typer.Exit(2)
+
+
+@app.command("audit")
+@_handles_errors
+def audit_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+                  report: Annotated[Path, typer.Option("--report", help="The folder for flags.parquet, summary.json "
+                                                       "and report.html.")],
+                  layer: Annotated[bool, typer.Option("--layer/--no-layer", help="Write the audit label layer "
+                                                      "(loaders and eval can then leave flagged hands out).")] = True
+                  ) -> None:
+    """Check every hand's labels (3D bones, 2D against 3D, time, sides, 2D shape): a reason per flagged hand."""
+    from handdata.quality.labels_audit import audit
+
+    result = audit(dataset, report, layer=layer)
+    for reason, count in result.counts.items():
+        if count:
+            typer.echo(f"  {reason:<16} {count} hands")
+    typer.echo(f"{dataset}: {result.hands} hands, {result.flagged} flagged; report: {result.report}"
+               + ("; layer: audit" if layer else ""))
 
 
 @app.command("verify")

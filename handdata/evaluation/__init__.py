@@ -30,25 +30,33 @@ PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
 UNITS_FACTOR = 10.0  # a prediction's hands this many times larger or smaller than the GT's: the wrong unit
 
 
-def open_inputs(dataset, predictions) -> tuple[Any, Predictions]:
-    """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table."""
+def open_inputs(dataset, predictions, audit: bool = False) -> tuple[Any, Predictions]:
+    """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table.
+    `audit`: with the audit label layer (its flags)."""
     from handdata.dataset.open import Dataset
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
+    if audit and "audit" not in data.manifest.get("layers", {}):
+        raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
+    if audit:
+        data = Dataset(data.path, layers=["audit"], decode=False)
     source = "<table>" if isinstance(predictions, pa.Table) else str(predictions)
     table = predictions if isinstance(predictions, pa.Table) else read_predictions(predictions)
     ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
     return data, align(table, ids, source)
 
 
-def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None) -> dict[str, Any]:
+def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None,
+             exclude_flags: Sequence[str] = ()) -> dict[str, Any]:
     """The report: {"dataset", "predictions", "protocol", "metrics", "counts"[, "by"]}, or with protocol="all"
-    {"dataset", "predictions", "protocols": {name: {...}}, "not_applicable": {name: why}}."""
-    data, pred = open_inputs(dataset, predictions)
-    return report(data, pred, protocol, by)
+    {"dataset", "predictions", "protocols": {name: {...}}, "not_applicable": {name: why}}. `exclude_flags`: hands
+    the audit layer (handdata audit) flagged for one of these reasons are left out, as if the dataset had none."""
+    data, pred = open_inputs(dataset, predictions, audit=bool(exclude_flags))
+    return report(data, pred, protocol, by, exclude_flags)
 
 
-def report(data, pred: Predictions, protocol: str = "handdata", by: str | None = None) -> dict[str, Any]:
+def report(data, pred: Predictions, protocol: str = "handdata", by: str | None = None,
+           exclude_flags: Sequence[str] = ()) -> dict[str, Any]:
     names = list(PROTOCOLS) if protocol == "all" else [protocol]
     unknown = [n for n in names if n not in PROTOCOLS]
     if unknown:
@@ -64,8 +72,9 @@ def report(data, pred: Predictions, protocol: str = "handdata", by: str | None =
     if not chosen:
         raise HanddataError(pred.source, None, f"--protocol {protocol}: {skipped[names[0]]}")
     check_units(data, pred)
-    scores = score(data, pred, chosen, by)
-    head = {"dataset": str(data.path), "predictions": pred.source}
+    scores = score(data, pred, chosen, by, exclude_flags)
+    head = {"dataset": str(data.path), "predictions": pred.source,
+            **({"exclude_flags": sorted(exclude_flags)} if exclude_flags else {})}
     if protocol != "all":
         result = {**head, "protocol": chosen[0].record(), **scores[chosen[0].name]}
         _warn_missing(result)

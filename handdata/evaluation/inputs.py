@@ -31,7 +31,7 @@ BATCH_ROWS = 1 << 16
 PER_SIDE = ("valid", "joints_2d", "joints_3d", "joints_valid", "bbox", "eval_box", "joints_2d_valid",
             "joints_occluded")
 GT_COLUMNS = ["sample_id", "dataset", "sequence", "camera", "frame", "image_width", "image_height", "intrinsics",
-              "meta"] + [f"{side}_{name}" for side in SIDES for name in PER_SIDE]
+              "meta"] + [f"{side}_{name}" for side in SIDES for name in PER_SIDE] + [f"{s}_audit_flags" for s in SIDES]
 PREDICTION_COLUMNS = {f"{side}_joints_{kind}": (side, kind) for side in SIDES for kind in ("3d", "2d")}
 GROUPS = ("sequence", "camera", "dataset", "source")
 """--by: an identity column, or `source`: where the frame comes from (HInt: ego4d, epick, newdays, from its camera
@@ -182,19 +182,20 @@ def _joints(column: pa.ChunkedArray | pa.Array, kind: str, source: str, name: st
     return fixed_list_to_numpy(fixed)
 
 
-def batches(dataset, predictions: Predictions, batch_rows: int = BATCH_ROWS) -> Iterator[Batch]:
-    """The dataset's rows in order, `batch_rows` at a time, with their predictions (NaN where none)."""
+def batches(dataset, predictions: Predictions, batch_rows: int = BATCH_ROWS, exclude_flags=()) -> Iterator[Batch]:
+    """The dataset's rows in order, `batch_rows` at a time, with their predictions (NaN where none); hands the
+    audit flagged for a reason in `exclude_flags` are absent."""
     columns = [c for c in GT_COLUMNS if c in dataset.column_names]
     start = 0
     for record in dataset.iter_batches(columns):
         table = pa.Table.from_batches([record])
         for lo in range(0, table.num_rows, batch_rows):
             part = table.slice(lo, batch_rows)
-            yield _batch(part, start, predictions)
+            yield _batch(part, start, predictions, set(exclude_flags))
             start += part.num_rows
 
 
-def _batch(table: pa.Table, start: int, predictions: Predictions) -> Batch:
+def _batch(table: pa.Table, start: int, predictions: Predictions, exclude: set[str] = frozenset()) -> Batch:
     n = table.num_rows
 
     def arr(name, shape):
@@ -213,6 +214,9 @@ def _batch(table: pa.Table, start: int, predictions: Predictions) -> Batch:
     hands = {}
     for side in SIDES:
         present = table.column(f"{side}_valid").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+        if exclude and f"{side}_audit_flags" in table.column_names:  # flagged by the audit: left out
+            present &= ~np.array([bool(set(f or ()) & exclude) for f in table.column(f"{side}_audit_flags").to_pylist()],
+                                 dtype=bool)
         annotated = np.nan_to_num(arr(f"{side}_joints_valid", (NUM_JOINTS,))).astype(bool)
         valid = annotated & present[:, None]
         occluded_column = f"{side}_joints_occluded"

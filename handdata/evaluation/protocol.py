@@ -51,13 +51,14 @@ class Protocol:
         return None
 
 
-def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str | None = None) -> dict[str, dict]:
+def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str | None = None,
+          exclude_flags=()) -> dict[str, dict]:
     """{protocol name: {"metrics", "counts"[, "by"]}} over the whole dataset, in one pass over its rows."""
     if by is not None and by not in GROUPS:
         raise HanddataError(None, None, f"--by {by!r}: expected one of {', '.join(GROUPS)}")
     parts: dict[str, list[dict]] = {p.name: [] for p in protocols}
     keys: list[np.ndarray] = []
-    for batch in batches(dataset, predictions):
+    for batch in batches(dataset, predictions, exclude_flags=exclude_flags):
         for protocol in protocols:
             parts[protocol.name].append(protocol.rows(batch))
         if by is not None:

@@ -96,12 +96,24 @@ class HandCrops:
 
     def __init__(self, datasets: Dataset | str | Path | Sequence, layers: Sequence[str] = (), size: int = SIZE,
                  scale: float | None = None, reduced_decode: bool = True, jitter: float = 0.0,
-                 kpe_fallback: str = "normalized", seed: int = 0, crop: str = "box"):
+                 kpe_fallback: str = "normalized", seed: int = 0, crop: str = "box",
+                 exclude_flags: Sequence[str] = ()):
         if kpe_fallback not in ("normalized", "weak_perspective"):
             raise ValueError(f"kpe_fallback must be normalized or weak_perspective, got {kpe_fallback!r}")
         if crop not in ("box", "perspective"):
             raise ValueError(f"crop must be box or perspective, got {crop!r}")
         self.crop = crop
+        self.exclude_flags = set(exclude_flags)
+        if self.exclude_flags:
+            from handdata.quality.labels_audit import THRESHOLDS
+
+            unknown = sorted(self.exclude_flags - set(THRESHOLDS))
+            if unknown:
+                raise HanddataError(None, None, f"exclude_flags: unknown reason {unknown[0]!r} (the audit's: "
+                                    f"{', '.join(THRESHOLDS)})")
+            if "audit" not in layers:
+                raise HanddataError(None, None, "exclude_flags reads the audit layer: give layers=[..., 'audit'] "
+                                    "(handdata audit DATASET writes it)")
         sources = datasets if isinstance(datasets, (list, tuple)) else [datasets]
         self.datasets = [self._open(d, layers) for d in sources]
         known = {name for ds in self.datasets for name in ds.manifest.get("layers", {})}
@@ -122,17 +134,25 @@ class HandCrops:
             f"{s}_{c}" for s in SIDES for c in HAND_COLUMNS]
         opened = Dataset(base.path, layers=have, decode=False)
         layer_columns = [f"{s}_{c}" for s in SIDES for c in LAYER_COLUMNS] if have else []
+        if "audit" in have:
+            layer_columns += [f"{s}_audit_flags" for s in SIDES]
         return opened.select(columns + layer_columns)
 
     def _index(self) -> np.ndarray:
         """(n, 3) int64: dataset, row, side (0 right, 1 left) of every valid hand with a box."""
         parts = []
         for d, ds in enumerate(self.datasets):
-            table = ds.to_table(columns=[f"{s}_{c}" for s in SIDES for c in ("valid", "bbox")])
+            audited = self.exclude_flags and f"{SIDES[0]}_audit_flags" in ds.column_names
+            table = ds.to_table(columns=[f"{s}_{c}" for s in SIDES for c in ("valid", "bbox")] + (
+                [f"{s}_audit_flags" for s in SIDES] if audited else []))
             for side_index, side in enumerate(SIDES):
                 valid = table.column(f"{side}_valid").to_numpy(zero_copy_only=False)
                 has_box = table.column(f"{side}_bbox").is_valid().to_numpy(zero_copy_only=False)
-                rows = np.flatnonzero(valid & has_box)
+                keep = valid & has_box
+                if audited:  # hands the audit flagged for one of exclude_flags are left out
+                    keep &= np.array([not (set(f or ()) & self.exclude_flags)
+                                      for f in table.column(f"{side}_audit_flags").to_pylist()])
+                rows = np.flatnonzero(keep)
                 parts.append(np.stack([np.full(len(rows), d), rows, np.full(len(rows), side_index)], 1))
         index = np.concatenate(parts) if parts else np.zeros((0, 3), np.int64)
         return index[np.lexsort((index[:, 2], index[:, 1], index[:, 0]))].astype(np.int64)
