@@ -119,3 +119,41 @@ def test_a_list_of_another_shape_is_refused(tmp_path):
     with pytest.raises(HanddataError) as caught:
         read_checksums(tmp_path / "list.json")
     assert "not a checksum list" in str(caught.value)
+
+
+def test_oakink_and_hot3d_lists(tmp_path, monkeypatch):
+    """OakInk's docs/checksum.json ({relpath: sha256}, no leading /) and HOT3D's download-URL JSON (SHA-1 of the
+    archives as downloaded, <sequence>/<filename>)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    dl = tmp_path / "dl"
+    (dl / "image" / "stream_zipped").mkdir(parents=True)
+    part = dl / "image" / "stream_zipped" / "oakink_image_v2.z01"
+    part.write_bytes(b"part one")
+    (tmp_path / "oakink.json").write_text(json.dumps({"image/stream_zipped/oakink_image_v2.z01":
+                                                      hashlib.sha256(b"part one").hexdigest()}))
+    report = verify("oakink", dl, tmp_path / "oakink.json")
+    assert report.kind == "oakink" and report.ok
+    hot3d = tmp_path / "hot3d_dl"
+    (hot3d / "P0003_c701bd11").mkdir(parents=True)
+    (hot3d / "P0003_c701bd11" / "hand_pose.zip").write_bytes(b"hands")
+    cdn = {"sequences": {"P0003_c701bd11": {"mano_hand_pose_trajectory": {
+        "download_url": "https://example.invalid/x", "filename": "hand_pose.zip",
+        "sha1sum": hashlib.sha1(b"hands").hexdigest()}, "umetrack_hand_pose_trajectory": {
+        "download_url": "https://example.invalid/y", "filename": "umetrack.zip", "sha1sum": "0" * 40}}},
+        "sequence_config": {}}
+    (tmp_path / "cdn.json").write_text(json.dumps(cdn))
+    report = verify("hot3d", hot3d, tmp_path / "cdn.json")
+    assert report.kind == "hot3d" and report.listed == 2
+    assert [(p["path"], p["status"]) for p in report.problems] == [("P0003_c701bd11/umetrack.zip", "missing")]
+
+
+def test_a_list_cannot_make_verify_read_outside_the_download(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    (tmp_path / "secret.txt").write_text("not yours")
+    (tmp_path / "dl").mkdir()
+    (tmp_path / "dl" / "link.zip").symlink_to(tmp_path / "secret.txt")
+    listed = {"/../secret.txt": "0" * 64, "/link.zip": "0" * 64}
+    (tmp_path / "list.json").write_text(json.dumps(listed))
+    report = verify("arctic", tmp_path / "dl", tmp_path / "list.json")
+    assert {(p["path"], p["status"]) for p in report.problems} == {("../secret.txt", "refused"), ("link.zip", "refused")}
+    assert report.hashed_bytes == 0

@@ -121,8 +121,15 @@ def _file_sha256(path: Path) -> str:
 
 def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
     """What changed in a unit's images (their paths under ROOT, from its rows), or None."""
+    from handdata.io.errors import HanddataError
+    from handdata.io.paths import inside
+
     stats = []
     for rel in sorted(images):
+        try:
+            inside(Path(root), rel, "a shard's image.path")
+        except HanddataError:
+            return f"image path {rel!r} leaves ROOT: not checked"
         now = _stat(Path(root) / rel)
         if now is None:
             return f"image {rel} is missing"
@@ -138,9 +145,18 @@ def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
 def changes(inputs: dict[str, dict], root: Path) -> list[tuple[str, str]]:
     """(path, what changed) for each recorded input that is not as it was: missing, another size, or another
     content (hashed again only where size or mtime moved; a file read in part is judged by size and mtime)."""
+    from handdata.io.errors import HanddataError
+    from handdata.io.paths import inside
+
     out = []
     for rel, entry in inputs.items():
-        path = Path(rel) if Path(rel).is_absolute() else Path(root) / rel
+        try:  # only what lies under ROOT is looked at: a manifest may not name files elsewhere to be read
+            path = inside(Path(root), rel, "manifest.json", "provenance")
+        except HanddataError:
+            continue  # an input outside ROOT (e.g. --keypoints elsewhere): recorded, not checked here
+        if path.is_symlink():
+            out.append((rel, "now a symbolic link: not read"))
+            continue
         now = _stat(path)
         if now is None:
             out.append((rel, "missing"))

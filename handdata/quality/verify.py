@@ -30,6 +30,7 @@ from tqdm import tqdm
 from handdata.io.atomic import write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.jsonfiles import read_json
+from handdata.io.paths import inside
 
 log = logging.getLogger(__name__)
 CHUNK = 1 << 20
@@ -163,7 +164,13 @@ def verify(source: str, downloads: str | Path, checksums: str | Path | None = No
     cache = HashCache(root)
     to_hash = []
     for e in expected:
-        path = root / e.rel
+        try:  # a listed path stays inside DOWNLOADS, as written and once resolved (a link out is not followed)
+            path = inside(root, e.rel, checksums, e.rel)
+            if path.is_symlink() or (path.exists() and not path.resolve().is_relative_to(root.resolve())):
+                raise HanddataError(path, None, "a symbolic link: not read")
+        except HanddataError as exc:
+            report.problems.append({"path": e.rel, "status": "refused", "detail": exc.reason})
+            continue
         try:
             stat = path.stat()
         except FileNotFoundError:
