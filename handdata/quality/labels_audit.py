@@ -14,7 +14,8 @@ Each check has a reason code, a per-hand measure and a threshold (all in THRESHO
   side_swap        a hand closer (mean joint distance, 3D, else 2D) to the other side's hand in the previous and
                    next frames than to its own, by a factor 2: left and right exchanged in that frame. value: ratio
   outside_image, duplicate_joint, collapsed_hand, finger_order: the 2D checks of the EpicHands audit
-                   (handdata.quality.audit), vectorised.
+                   (handdata.quality.audit), vectorised, on hands whose 2D is annotated alone (no 3D); a hand
+                   with 3D is checked for duplicate joints in 3D (within 1% of its 3D size).
 Outputs in DIR: flags.parquet (sample_id, side, joint, reason, value, threshold, unit), summary.json, report.html
 (histograms of each measure with its threshold, and a gallery of flagged hands), and a label layer `audit` with
 `{side}_audit_flags` (the reasons per hand), which `HandCrops(exclude_flags=...)` and `handdata eval
@@ -110,9 +111,12 @@ def _project(rows: dict, points: np.ndarray) -> np.ndarray:
         out[pinhole] = np.stack([k[:, None, 0] * p[..., 0] / p[..., 2] + k[:, None, 2],
                                  k[:, None, 1] * p[..., 1] / p[..., 2] + k[:, None, 3]], -1)
         out[pinhole] = np.where((p[..., 2] > 0)[..., None], out[pinhole], np.nan)
+    groups: dict[tuple, list[int]] = {}  # rows of one calibration are projected together
     for i in np.flatnonzero(rows["model"] == "fisheye624"):
         if rows["params"][i] is not None:
-            out[i] = fisheye.project(points[i], rows["params"][i])
+            groups.setdefault(tuple(rows["params"][i]), []).append(i)
+    for params, members in groups.items():
+        out[members] = fisheye.project(points[members], np.array(params))
     return out
 
 
@@ -229,9 +233,14 @@ def _side_flags(rows: dict, hands: dict, side: str, prev: np.ndarray, nxt: np.nd
 
 
 def _two_d_flags(h: dict, size: np.ndarray, side: str, measures: dict) -> list[tuple]:
-    """outside_image, duplicate_joint, collapsed_hand, finger_order (the EpicHands audit's rules), vectorised."""
+    """outside_image, duplicate_joint, collapsed_hand, finger_order (the EpicHands audit's rules), vectorised, on the
+    hands whose 2D is annotated alone; a hand with 3D has its 2D checked against it (reprojection_2d), and its
+    joints for duplicates in 3D (two joints within 1% of the hand's 3D size): projected 2D joints may lie outside
+    the image (amodal) or over each other (one finger behind another) without anything being wrong."""
     out = []
-    j2, valid, present = h["j2"], h["valid"], h["present"]
+    has_3d = np.isfinite(h["j3"]).all(-1).any(-1)
+    j2, valid, present = h["j2"], h["valid"] & ~has_3d[:, None], h["present"] & ~has_3d
+    out += _three_d_duplicates(h, side, h["present"] & has_3d)
     w, hgt = size[:, 0:1].astype(float), size[:, 1:2].astype(float)
     with np.errstate(invalid="ignore"):
         outside = np.fmax.reduce([-j2[..., 0], j2[..., 0] - (w - 1), -j2[..., 1], j2[..., 1] - (hgt - 1)])
@@ -268,6 +277,22 @@ def _two_d_flags(h: dict, size: np.ndarray, side: str, measures: dict) -> list[t
             for i in np.flatnonzero(ok & (cosine < THRESHOLDS["finger_order"][0])):
                 out.append((int(i), side, int(b), "finger_order", float(cosine[i]), THRESHOLDS["finger_order"][0]))
     measures["finger_order"] += list(worst[shape])
+    return out
+
+
+def _three_d_duplicates(h: dict, side: str, hands: np.ndarray) -> list[tuple]:
+    out = []
+    rows = np.flatnonzero(hands)
+    a, b = np.triu_indices(21, 1)
+    for start in range(0, len(rows), 100_000):
+        sel = rows[start : start + 100_000]
+        j3 = h["j3"][sel].astype(np.float32)
+        extent = np.nanmax(j3, axis=1) - np.nanmin(j3, axis=1)
+        limit = THRESHOLDS["duplicate_joint"][0] * np.sqrt((extent ** 2).sum(-1))
+        gaps = np.sqrt(((j3[:, a] - j3[:, b]) ** 2).sum(-1))
+        for i, pair in zip(*np.nonzero(gaps < limit[:, None])):
+            for joint in (a[pair], b[pair]):
+                out.append((int(sel[i]), side, int(joint), "duplicate_joint", float(gaps[i, pair]), float(limit[i])))
     return out
 
 
