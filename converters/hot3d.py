@@ -239,6 +239,9 @@ def _frame_rows(archive, key: str, parts: dict, job: ClipUnit, model, betas, ctx
     for name, value in (("hands.json", hands_json), ("hand_crops.json", crops_json), ("info.json", info)):
         if not isinstance(value, dict):
             raise HanddataError(job.tar, f"{key}.{name}", "expected a JSON object")
+    stamps = info.get("image_timestamps_ns") or {}
+    if not isinstance(stamps, dict):
+        raise HanddataError(job.tar, f"{key}.info.json", "image_timestamps_ns: expected {stream: nanoseconds}")
     where = f"{key}.hands.json"
     hands = {}
     for side in SIDES:
@@ -275,7 +278,7 @@ def _frame_rows(archive, key: str, parts: dict, job: ClipUnit, model, betas, ctx
         row = {"frame": int(key), "stream": stream, "image": _read(archive, image, job.tar),
                "size": (int(calibration["image_width"]), int(calibration["image_height"])), "params": params,
                "hands": {}, "meta": {"device": job.device, "T_world_from_camera": world_from_camera.tolist(),
-                                     "timestamp_ns": (info.get("image_timestamps_ns") or {}).get(stream),
+                                     "timestamp_ns": stamps.get(stream) if isinstance(stamps.get(stream), int) else None,
                                      "mano_betas": betas}}
         if stream == streams[0]:
             row["meta"]["hot3d_entry"] = entry

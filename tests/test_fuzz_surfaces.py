@@ -133,3 +133,58 @@ def test_mutated_manifests_open_or_are_refused(demo_dir, tmp_path):
     (folder / "manifest.json").write_bytes(original)
     assert outcomes["read"] and outcomes["refused"], outcomes
     assert json.loads(original)  # the copy is restored
+
+
+def test_mutated_hot3d_clip_members_convert_or_are_refused(tmp_path):
+    """The JSON members of a HOT3D clip (cameras, hands, hand crops, info, hand shapes), mutated inside the tar."""
+    import io
+    import tarfile
+
+    from handdata.execution.convert import convert
+    from handdata.samples.hot3d import write_hot3d_sample
+
+    write_hot3d_sample(tmp_path / "clips", frames=2, clips=(("train", "aria", 1),))
+    tar = tmp_path / "clips" / "train_aria" / "clip-000001.tar"
+    with tarfile.open(tar) as archive:
+        original = {m.name: archive.extractfile(m).read() for m in archive.getmembers()}
+    names = [n for n in original if n.endswith(".json") or n.endswith("__")]
+    rng = random.Random("handdata-fuzz-hot3d")
+    outcomes = {"converted": 0, "refused": 0}
+    for run in range(RUNS // 2):
+        name = names[run % len(names)]
+        member = tmp_path / "member.json"
+        member.write_bytes(original[name])
+        what = mutate(member, rng)
+        with tarfile.open(tar, "w") as archive:
+            for n, data in original.items():
+                data = member.read_bytes() if n == name else data
+                info = tarfile.TarInfo(n)
+                info.size = len(data)
+                archive.addfile(info, io.BytesIO(data))
+        got = _ends_well(lambda: convert("hot3d", tmp_path / "clips", tmp_path / f"out{run}", workers=1),
+                         f"run {run} {name}: {what}")
+        outcomes["refused" if isinstance(got, HanddataError) else "converted"] += 1
+        shutil.rmtree(tmp_path / f"out{run}", ignore_errors=True)
+    assert outcomes["converted"] and outcomes["refused"], outcomes
+
+
+def test_mutated_hint_annotations_convert_or_are_refused(tmp_path):
+    from handdata.converters import hint
+    from handdata.execution.convert import convert
+    from handdata.samples.hint import write_hint_sample
+
+    sample = write_hint_sample(tmp_path / "hint", per_folder=2)
+    files = sorted(sample.root.glob("TEST_*/*.json"))
+    rng = random.Random("handdata-fuzz-hint")
+    outcomes = {"converted": 0, "refused": 0}
+    for run in range(RUNS // 2):
+        path = files[run % len(files)]
+        original = path.read_bytes()
+        what = mutate(path, rng)
+        for policy in ("fail", "skip"):
+            got = _ends_well(lambda: convert("hint", sample.root, tmp_path / f"out{run}{policy}", hint.Options(),
+                                             workers=1, on_error=policy), f"run {run} {policy}: {what}")
+            outcomes["refused" if isinstance(got, HanddataError) else "converted"] += 1
+            shutil.rmtree(tmp_path / f"out{run}{policy}", ignore_errors=True)
+        path.write_bytes(original)
+    assert outcomes["converted"] and outcomes["refused"], outcomes
