@@ -1,4 +1,6 @@
 """`handdata epichands audit`: checks of every hand's 2D keypoints, with a reason code each, and a visual report.
+The shape rules (outside_image, duplicate_joint, collapsed_hand, finger_order) are those of the audit of every
+dataset (handdata.quality.labels_audit.shape_checks); the mask, proportion and visibility rules are EpicHands' own.
 
 Per hand and joint (only joints marked valid are judged; a hand's size is its valid joints' box diagonal):
   outside_image    a joint outside the image                                   value: px outside
@@ -37,8 +39,9 @@ from handdata.core import geometry
 from handdata.core import masks
 from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
-from handdata.core.joints import FINGERS, MANO21_NAMES, SKELETON_EDGES, finger_chains, typical_bone_lengths
+from handdata.core.joints import FINGERS, MANO21_NAMES, SKELETON_EDGES, typical_bone_lengths
 from handdata.core.schema import SIDES
+from handdata.quality.labels_audit import THRESHOLDS as SHAPE_THRESHOLDS
 
 CHECKS = {
     "outside_image": "joint outside the image",
@@ -51,10 +54,10 @@ CHECKS = {
     "too_few_visible": "fewer valid joints than the minimum",
 }
 MASK_TOLERANCE = 0.10  # of the hand's size
-DUPLICATE_FRACTION = 0.01
-COLLAPSED_PX = 8.0
+DUPLICATE_FRACTION = SHAPE_THRESHOLDS["duplicate_joint"][0]  # the shape rules' thresholds are the audit's (one place)
+COLLAPSED_PX = SHAPE_THRESHOLDS["collapsed_hand"][0]
 BONE_RATIO = 2.5
-REVERSAL_COSINE = -0.8
+REVERSAL_COSINE = SHAPE_THRESHOLDS["finger_order"][0]
 FINGER_COLOURS = {"thumb": (60, 60, 230), "index": (40, 200, 240), "middle": (70, 200, 70), "ring": (230, 160, 40),
                   "pinky": (200, 80, 200)}  # BGR
 GALLERY_LIMIT = 60
@@ -90,28 +93,24 @@ class AuditResult:
 
 def audit_hand(joints: np.ndarray, valid: np.ndarray, size: tuple[int, int], own_mask: np.ndarray | None,
                other_mask: np.ndarray | None, min_visible: int) -> HandAudit:
-    """Every check on one hand: joints (21, 2) px, valid (21,), size (w, h), masks (h, w) bool or None."""
+    """Every check on one hand: joints (21, 2) px, valid (21,), size (w, h), masks (h, w) bool or None. The shape
+    rules (outside_image, collapsed_hand, duplicate_joint, finger_order) are handdata.quality.labels_audit's
+    `shape_checks`, the audit of every dataset; the mask, proportion and visibility rules are EpicHands' own."""
+    from handdata.quality.labels_audit import shape_checks
+
     out = HandAudit("", "")
+    flags, per_hand = shape_checks(joints[None], valid[None], np.array([True]), np.array([size]))
+    out.flags += [(j, code, value) for _, j, code, value, _ in flags]
+    out.measures.update({code: float(v[0]) for code, v in per_hand.items() if np.isfinite(v[0])})
     visible = int(valid.sum())
     out.measures["too_few_visible"] = visible
     if visible < min_visible:
         out.flags.append((-1, "too_few_visible", float(visible)))
-    if visible == 0:
-        return out
+    if visible == 0 or any(code == "collapsed_hand" for _, code, _ in out.flags):
+        return out  # the shape checks below mean nothing for a point
     points = joints[valid]
     extent = np.ptp(points, axis=0) if visible > 1 else np.zeros(2)
     hand_size = float(np.hypot(*extent))
-    w, h = size
-    outside = np.maximum.reduce([-joints[:, 0], joints[:, 0] - (w - 1), -joints[:, 1], joints[:, 1] - (h - 1)])
-    worst_outside = 0.0
-    for j in np.flatnonzero(valid & (outside > 0)):
-        out.flags.append((int(j), "outside_image", float(outside[j])))
-        worst_outside = max(worst_outside, float(outside[j]))
-    out.measures["outside_image"] = worst_outside
-    out.measures["collapsed_hand"] = hand_size
-    if visible > 1 and hand_size < COLLAPSED_PX:
-        out.flags.append((-1, "collapsed_hand", hand_size))
-        return out  # the shape checks below mean nothing for a point
     if own_mask is not None:
         own = _distances(own_mask, joints)
         tolerance = max(8.0, MASK_TOLERANCE * hand_size)
@@ -124,13 +123,6 @@ def audit_hand(joints: np.ndarray, valid: np.ndarray, size: tuple[int, int], own
             out.measures["in_other_mask"] = float(swapped.sum())
             for j in np.flatnonzero(swapped):
                 out.flags.append((int(j), "in_other_mask", float(own[j])))
-    gaps = np.linalg.norm(points[:, None] - points[None], axis=-1) + np.eye(visible) * 1e9
-    index = np.flatnonzero(valid)
-    threshold = max(1.0, DUPLICATE_FRACTION * hand_size)
-    out.measures["duplicate_joint"] = float(gaps.min()) if visible > 1 else 0.0
-    for a, b in zip(*np.nonzero(np.triu(gaps < threshold))):
-        out.flags.append((int(index[a]), "duplicate_joint", float(gaps[a, b])))
-        out.flags.append((int(index[b]), "duplicate_joint", float(gaps[a, b])))
     lengths = np.array([np.linalg.norm(joints[c] - joints[p]) for p, c in SKELETON_EDGES])
     bone_valid = np.array([valid[p] and valid[c] for p, c in SKELETON_EDGES])
     typical = typical_bone_lengths()
@@ -142,20 +134,6 @@ def audit_hand(joints: np.ndarray, valid: np.ndarray, size: tuple[int, int], own
         for (parent, child), r, ok in zip(SKELETON_EDGES, relative, bone_valid):
             if ok and r > BONE_RATIO:
                 out.flags.append((int(child), "bone_length", float(r)))
-    worst_cosine = 1.0
-    for chain in finger_chains():
-        for a, b, c in zip(chain, chain[1:], chain[2:]):
-            if not (valid[a] and valid[b] and valid[c]):
-                continue
-            u, v = joints[b] - joints[a], joints[c] - joints[b]
-            nu, nv = np.linalg.norm(u), np.linalg.norm(v)
-            if nu < threshold or nv < threshold:
-                continue
-            cosine = float(u @ v / (nu * nv))
-            worst_cosine = min(worst_cosine, cosine)
-            if cosine < REVERSAL_COSINE:
-                out.flags.append((int(b), "finger_order", cosine))
-    out.measures["finger_order"] = worst_cosine
     return out
 
 
