@@ -260,7 +260,10 @@ def _by_discovery(source: str, root: Path) -> VerifyReport:
             try:
                 units = converter.units(root, options, ctx)
             except HanddataError as exc:
-                report.problems.append({"path": exc.path or str(root), "status": "missing",
+                if exc.path is None:  # an option the source needs (EpicHands' --keypoints): not the download's fault
+                    raise HanddataError(None, None, f"verify {source} without --checksums runs its discovery, which "
+                                        f"needs options: {exc.reason}") from None
+                report.problems.append({"path": exc.path, "status": "missing",
                                         "detail": f"split {split}: {exc.reason}"})
                 continue
         report.purposes[f"split {split}: units found"] = len(units)
