@@ -44,8 +44,11 @@ def test_the_crop_transform_and_its_inverse_are_opencvs_affine_maps_of_the_corne
     scale = 224 / max(x1 - x0, 1)
     np.testing.assert_allclose(forward.points(uv), expected, rtol=1e-4, atol=1e-4 * max(scale, 1) * 4e3)
     back = cv2.invertAffineTransform(affine)
+    # OpenCV takes the corners as float32 (7 digits): at image coordinates in the thousands its inverse is off
+    # by ~1e-5 of them, which sets the tolerance (hypothesis found 0.0102 px at x ~ 2000)
+    tolerance = 1e-2 * max(1.0, float(np.abs(square).max()) / 500)
     np.testing.assert_allclose(geometry.invert(forward).points(expected), expected @ back[:, :2].T + back[:, 2],
-                               rtol=1e-4, atol=1e-2)
+                               rtol=1e-4, atol=tolerance)
     k = np.array([900.0, 910.0, 640.0, 360.0])
     K = np.array([[k[0], 0, k[2]], [0, k[1], k[3]], [0, 0, 1]])
     carried = np.vstack([affine, [0, 0, 1]]) @ K
