@@ -19,6 +19,8 @@ extracted (members grouped by frame key, `__hand_shapes.json__` read apart, as t
   <frame>.info.json            image_timestamps_ns per stream
   __hand_shapes.json__         {"mano": 10 betas, "umetrack": the clip's UmeTrack hand model (mm)}; absent in
                                test_ht_shape clips
+  clip_splits.json             {split: {"Aria"|"Quest3": [clip ids]}} (train, test_ht_pose, test_ht_shape, test_bop):
+                               the splits of each clip, kept in meta `clip_splits` (which test track a clip is for)
 Joints: the 21 UmeTrack landmarks by forward kinematics (handdata.core.umetrack, equal to the toolkit's) of the
 hand's joint angles and wrist transform with the clip's hand model (a left hand; right hands mirror it), world
 metres, moved to each stream's camera frame with inv(T_world_from_camera), remapped to mano21 by name. HOT3D has
@@ -54,6 +56,7 @@ from handdata.core.options import SourceOptions, option
 from handdata.core.schema import SIDES
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import read_json
 from handdata.io.fields import Array, MapOf, Num, Optional, Record, Str, check
 
 DATASET = "hot3d"
@@ -114,6 +117,28 @@ class ClipUnit:
     device: str
     tar: Path
     streams: tuple[str, ...]
+    tracks: tuple[str, ...] = ()  # the clip_splits.json splits that list the clip (train, test_ht_pose, ...)
+
+
+def clip_tracks(root: Path) -> dict[tuple[str, int], tuple[str, ...]]:
+    """(device, clip id) -> the splits of clip_splits.json that list it ({split: {"Aria"|"Quest3": [ids]}},
+    scripts/write_annotations_files.py:55-65); {} when ROOT has no clip_splits.json."""
+    path = root / "clip_splits.json"
+    if not path.is_file():
+        return {}
+    value = read_json(path, "clip splits")
+    if not isinstance(value, dict):
+        raise HanddataError(path, None, "expected {split: {\"Aria\": [clip ids], \"Quest3\": [...]}}")
+    out: dict[tuple[str, int], list[str]] = {}
+    for split, devices in value.items():
+        if not isinstance(devices, dict):
+            raise HanddataError(path, split, "expected {\"Aria\": [clip ids], \"Quest3\": [...]}")
+        for device, ids in devices.items():
+            if not isinstance(ids, list) or not all(isinstance(i, int) for i in ids):
+                raise HanddataError(path, f"{split}.{device}", "expected a list of integer clip ids")
+            for i in ids:
+                out.setdefault((str(device).lower(), i), []).append(str(split))
+    return {k: tuple(sorted(v)) for k, v in out.items()}
 
 
 def explain_empty(root: Path, options: Options) -> str | None:
@@ -124,6 +149,7 @@ def explain_empty(root: Path, options: Options) -> str | None:
 
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     streams = {"rgb": RGB, "slam": MONO, "all": RGB + MONO}[options.streams.value]
+    tracks = clip_tracks(root)
     out = []
     for device in ("aria", "quest3") if options.device is Device.all else (options.device.value,):
         folder = root / f"{options.split.value}_{device}"
@@ -134,7 +160,9 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
             if tar.is_symlink() or not tar.is_file():
                 ctx.error(HanddataError(tar, None, "not a regular file (a link or a folder): refused"))
                 continue
-            out.append(Unit(unit_id(device, tar.stem), ClipUnit(root, options.split.value, device, tar, wanted)))
+            number = int(tar.stem.split("-")[-1]) if tar.stem.split("-")[-1].isdigit() else -1
+            out.append(Unit(unit_id(device, tar.stem), ClipUnit(root, options.split.value, device, tar, wanted,
+                                                                tracks.get((device, number), ()))))
     return out
 
 
@@ -277,7 +305,8 @@ def _frame_rows(archive, key: str, parts: dict, job: ClipUnit, model, betas, ctx
         params = calibration["projection_params"]
         row = {"frame": int(key), "stream": stream, "image": _read(archive, image, job.tar),
                "size": (int(calibration["image_width"]), int(calibration["image_height"])), "params": params,
-               "hands": {}, "meta": {"device": job.device, "T_world_from_camera": world_from_camera.tolist(),
+               "hands": {}, "meta": {"device": job.device, "clip_splits": list(job.tracks),
+                                     "T_world_from_camera": world_from_camera.tolist(),
                                      "timestamp_ns": stamps.get(stream) if isinstance(stamps.get(stream), int) else None,
                                      "mano_betas": betas}}
         if stream == streams[0]:

@@ -247,3 +247,20 @@ def test_links_and_foreign_members_are_never_read(synthetic, tmp_path):
     summary = convert("hot3d", root, tmp_path / "out", workers=1)
     assert summary.manifest["counts"]["observed"]["tar_members_ignored"] == 2
     assert not (tmp_path / "outside.json").exists() and not (root.parent / "outside.json").exists()
+
+
+def test_each_row_names_the_clip_splits_that_list_its_clip(synthetic, tmp_path):
+    splits = json.loads((synthetic.root / "clip_splits.json").read_text())
+    for split in ("train", "test"):
+        convert("hot3d", synthetic.root, tmp_path / split, hot3d.Options(split=split), workers=1)
+        for row in handdata.open(tmp_path / split).to_table(columns=["sequence", "meta"]).to_pylist():
+            meta = json.loads(row["meta"])
+            clip = int(row["sequence"].split("-")[1])
+            device = {"aria": "Aria", "quest3": "Quest3"}[meta["device"]]
+            assert meta["clip_splits"] == sorted(s for s, d in splits.items() if clip in d.get(device, []))
+            assert meta["clip_splits"]  # every sample clip is listed
+    root = _copy(synthetic, tmp_path)
+    (root / "clip_splits.json").write_text(json.dumps({"train": {"Aria": ["one"]}}))
+    with pytest.raises(HanddataError) as caught:
+        convert("hot3d", root, tmp_path / "bad", workers=1)
+    assert "clip_splits.json" in str(caught.value) and "integer clip ids" in str(caught.value)
