@@ -1,5 +1,6 @@
-"""HInt (Hand Interactions in the wild; Pavlakos et al., CVPR 2024, with HaMeR): 21 2D keypoints with occlusion
-labels on frames of Ego4D, EPIC-KITCHENS VISOR and Hands23's New Days; one hand per image.
+"""HInt (HaMeR's in-the-wild 2D benchmark): one row per image, 21 2D keypoints with occlusion labels.
+
+Pavlakos et al., CVPR 2024: frames of Ego4D, EPIC-KITCHENS VISOR and Hands23's New Days; one hand per image.
 
 Reads, under ROOT = the folder holding `{TRAIN,VAL,TEST}_{ego4d,epick,newdays}_img/` and `{VAL,TEST}_ego4d_seq/`
 (HInt_annotation, or HInt_annotation_partial without the Ego4D frames) (formats/hot3d_hint.md §2; ddshan/hint

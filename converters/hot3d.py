@@ -1,5 +1,6 @@
-"""HOT3D-Clips (Banerjee et al., 2024; BOP and the Multiview Egocentric Hand Tracking Challenge): Aria and Quest 3
-clips of hands and objects, fisheye cameras, one row per (clip, stream, frame).
+"""HOT3D-Clips (Aria and Quest 3, fisheye cameras): one row per (clip, stream, frame), UmeTrack joints.
+
+Banerjee et al., 2024; the clips of BOP and of the Multiview Egocentric Hand Tracking Challenge.
 
 Reads, under ROOT = the HOT3D-Clips download (`train_aria/`, `train_quest3/`, `test_aria/`, `test_quest3/`,
 `clip_splits.json`) (formats/hot3d_hint.md §1.3; facebookresearch/hot3d hot3d/clips/README.md:46-120;
