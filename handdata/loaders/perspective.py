@@ -20,7 +20,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from handdata.core import fisheye
+from handdata.core import fisheye, geometry
 from handdata.io.errors import HanddataError
 
 
@@ -48,13 +48,11 @@ def source_camera(row: dict, where: str = "row") -> SourceCamera:
     k = row.get("intrinsics")
     if k is None:
         raise HanddataError(where, None, "a perspective crop needs the camera: this row has no intrinsics")
-    fx, fy, cx, cy = (float(v) for v in k)
+    intrinsics = np.asarray(k, np.float64)
+    fx, fy, cx, cy = intrinsics
 
     def project(points: np.ndarray) -> np.ndarray:
-        points = np.asarray(points, np.float64)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            uv = np.stack([fx * points[..., 0] / points[..., 2] + cx, fy * points[..., 1] / points[..., 2] + cy], -1)
-        return np.where((points[..., 2] > 0)[..., None], uv, np.nan)
+        return geometry.project_in_front(points, intrinsics)[0]
 
     def unproject(uv: np.ndarray) -> np.ndarray:
         uv = np.asarray(uv, np.float64)

@@ -35,7 +35,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.core import fisheye
+from handdata.core import fisheye, geometry
 from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES, finger_chains
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.io.atomic import write_atomic
@@ -105,12 +105,7 @@ def _project(rows: dict, points: np.ndarray) -> np.ndarray:
     """(n, 21, 3) camera-frame points -> (n, 21, 2) px through each row's camera; NaN where it has none."""
     out = np.full(points.shape[:-1] + (2,), np.nan)
     pinhole = (rows["model"] == "pinhole") & np.isfinite(rows["intrinsics"]).all(1)
-    k = rows["intrinsics"][pinhole]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        p = points[pinhole]
-        out[pinhole] = np.stack([k[:, None, 0] * p[..., 0] / p[..., 2] + k[:, None, 2],
-                                 k[:, None, 1] * p[..., 1] / p[..., 2] + k[:, None, 3]], -1)
-        out[pinhole] = np.where((p[..., 2] > 0)[..., None], out[pinhole], np.nan)
+    out[pinhole] = geometry.project_in_front(points[pinhole], rows["intrinsics"][pinhole])[0]
     groups: dict[tuple, list[int]] = {}  # rows of one calibration are projected together
     for i in np.flatnonzero(rows["model"] == "fisheye624"):
         if rows["params"][i] is not None:
