@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from handdata.converters.hot3d import STREAM_ORDER
+from handdata.core import umetrack
 from handdata.core.joints import MANO21_NAMES
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import Batch
@@ -27,9 +29,9 @@ from handdata.evaluation.protocol import Protocol
 MM = 1000.0
 EVERY_N_FRAMES = 10
 THRESHOLDS_MM = np.linspace(0, 50, 101)  # metrics.py:32-33 (torch.linspace(0, 50, 101))
-STREAM_RANK = {"214-1": 0, "1201-1": 1, "1201-2": 2}
-EVAL_NAMES = ("thumb4", "index4", "middle4", "ring4", "pinky4", "thumb2", "thumb3", "index1", "index2", "index3",
-              "middle1", "middle2", "middle3", "ring1", "ring2", "ring3", "pinky1", "pinky2", "pinky3")
+STREAM_RANK = {stream: rank for rank, stream in enumerate(STREAM_ORDER)}  # the converter's order of entry rows
+# LANDMARKS_TO_EVAL (metrics.py:37-58): the 20 canonical UmeTrack landmarks (HOT3D's order) without the wrist
+EVAL_NAMES = tuple(n for n in umetrack.LANDMARK_NAMES[:20] if n != "wrist")
 EVAL_JOINTS = np.array([MANO21_NAMES.index(n) for n in EVAL_NAMES])  # LANDMARKS_TO_EVAL, metrics.py:37-58
 FINGERTIPS = slice(0, 5)  # FINGERTIP_IDX = range(5), of the 19
 

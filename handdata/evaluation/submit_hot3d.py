@@ -23,12 +23,11 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from handdata.evaluation.hot3d import EVERY_N_FRAMES, STREAM_RANK
 from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
 
-EVERY_N_FRAMES = 10
 SIDE_ORDER = ("left", "right")  # decode_hand_crop_params' order (dataset.py:92-93): the GT's order in a frame
-STREAM_RANK = {"214-1": 0, "1201-1": 1, "1201-2": 2}
 MEMBER = "result_pose_hot3d.json"
 MAX_TRANSLATION_M = 20.0  # a wrist farther from the world origin than this is in another unit
 
