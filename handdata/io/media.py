@@ -174,11 +174,13 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
             rels.append(rel)
         data = pa.nulls(len(rels), pa.binary())
     else:
-        sizes = []
+        sizes, stats = [], []
         for path, _ in files:
             try:
-                sizes.append(os.stat(path).st_size)
+                stats.append(os.stat(path))
+                sizes.append(stats[-1].st_size)
             except OSError:
+                stats.append(None)
                 sizes.append(-1)
         buffer = np.empty(max(sum(s for s in sizes if s > 0), 1), dtype=np.uint8)
         offsets = [0]
@@ -191,7 +193,7 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
                 with open(path, "rb") as f:
                     if f.readinto(view) != size:
                         raise HanddataError(path, None, "file changed size while being read")
-                provenance.note(path, view, kind="image")
+                provenance.note(path, view, kind="image", stat=stats[i])
                 info = _probe_buffer(view, path)
             except HanddataError as exc:
                 errors.append(exc)

@@ -16,6 +16,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
+from handdata.io.atomic import sha256_file
+
 _current: dict[str, dict] | None = None  # the open recording of this process (units run one at a time per process)
 
 
@@ -39,12 +41,13 @@ def _stat(path: Path) -> dict | None:
 
 
 def note(path: str | Path, data: bytes | memoryview | None = None, sha256: str | None = None,
-         kind: str = "file") -> None:
+         kind: str = "file", stat: os.stat_result | None = None) -> None:
     """`path` was read: whole (`data`, hashed here; or its `sha256`), or in part (neither); `kind` "image" for the
-    image files rows store or reference (summarised per unit, they are many)."""
+    image files rows store or reference (summarised per unit, they are many); `stat`: the reader's own stat of
+    it, when it made one (no second stat)."""
     if _current is None:
         return
-    entry = _stat(Path(path))
+    entry = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns} if stat is not None else _stat(Path(path))
     if entry is None:
         return
     digest = sha256 if sha256 is not None else (hashlib.sha256(data).hexdigest() if data is not None else None)
@@ -111,14 +114,6 @@ def _digest(lines) -> str:
     return h.hexdigest()
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(1 << 20):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
     """What changed in a unit's images (their paths under ROOT, from its rows), or None."""
     from handdata.io.errors import HanddataError
@@ -138,7 +133,7 @@ def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
         return f"{len(stats)} images where {summary['count']} were read"
     if _digest(f"{k}:{s['size']}:{s['mtime_ns']}" for k, s in stats) == summary["stat_digest"]:
         return None
-    content = _digest(f"{k}:{s['size']}:{_file_sha256(Path(root) / k)}" for k, s in stats)
+    content = _digest(f"{k}:{s['size']}:{sha256_file(Path(root) / k)}" for k, s in stats)
     return None if content == summary["content_digest"] else "image content changed (sha256)"
 
 
@@ -167,7 +162,7 @@ def changes(inputs: dict[str, dict], root: Path) -> list[tuple[str, str]]:
         if now["mtime_ns"] == entry.get("mtime_ns"):
             continue
         if entry.get("sha256"):
-            if _file_sha256(path) != entry["sha256"]:
+            if sha256_file(path) != entry["sha256"]:
                 out.append((rel, "content changed (sha256)"))
         else:
             out.append((rel, "modified (read in part: judged by its mtime)"))

@@ -33,7 +33,6 @@ from handdata.io.jsonfiles import read_json
 from handdata.io.paths import inside
 
 log = logging.getLogger(__name__)
-CHUNK = 1 << 20
 HEX = {"sha256": 64, "sha1": 40}
 
 
@@ -141,11 +140,8 @@ class HashCache:
 
 
 def _digest(path: Path, algorithm: str) -> str:
-    h = hashlib.new(algorithm)
     with open(path, "rb") as f:
-        while chunk := f.read(CHUNK):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, algorithm).hexdigest()
 
 
 def verify(source: str, downloads: str | Path, checksums: str | Path | None = None, workers: int | None = None,
