@@ -165,16 +165,18 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     present = [f for f in wanted if (root / f).is_dir()]
     if not present:
         return []
+    stems = {folder: _pairs(root / folder, ctx) for folder in present}  # each folder listed once
     clips = None
     if any("_ego4d_" in f for f in present):
         metadata = options.ego4d_metadata or (root / "ego4d.json" if (root / "ego4d.json").is_file() else None)
-        clips = _clip_starts(Path(metadata), _clip_uids(root, present)) if metadata else {}
+        wanted_clips = {s.split("_", 1)[0] for f in present if "_ego4d_" in f for s in stems[f]}
+        clips = _clip_starts(Path(metadata), wanted_clips) if metadata else {}
     out = []
     for folder in present:
         source = folder.split("_")[1]
         kind = folder.rsplit("_", 1)[1]
         groups: dict[str, list[Image]] = defaultdict(list)
-        for stem in _pairs(root / folder, ctx):
+        for stem in stems[folder]:
             try:
                 image = _image(stem, source, kind, root / folder, clips)
             except HanddataError as exc:
@@ -232,15 +234,6 @@ def _image(stem: str, source: str, kind: str, folder: Path, clips: dict | None) 
                             f"ego4d.json (video frames {first} to {end})")
     return Image(stem, "ego4d", video_uid, first + clip_frame, f"ego4d-{kind}-{instance}", side,
                  meta + (("video_uid", video_uid),))
-
-
-def _clip_uids(root: Path, folders: list[str]) -> set[str]:
-    uids = set()
-    for folder in folders:
-        if "_ego4d_" in folder:
-            with os.scandir(root / folder) as entries:
-                uids.update(e.name.split("_", 1)[0] for e in entries if e.name.endswith(".json"))
-    return uids
 
 
 def _clip_starts(path: Path, wanted: set[str]) -> dict[str, tuple[str, int, int | None]]:
