@@ -131,6 +131,18 @@ class HIntUnit:
     images: tuple[Image, ...]
 
 
+def frame_source(camera: str) -> str:
+    """Where a HInt row's frame comes from, from its `camera` (`<source>-...`): ego4d, ego4d_clip (an Ego4D clip not
+    mapped to its video), epick or newdays."""
+    return camera.split("-", 1)[0]
+
+
+def subset(camera: str) -> str:
+    """The HInt subset a row belongs to (ego4d, epick, newdays), as HaMeR reports them."""
+    source = frame_source(camera)
+    return "ego4d" if source == "ego4d_clip" else source
+
+
 def folder_names(split: str, source: str, folders: str) -> list[str]:
     """The folders a run reads: `{SPLIT}_{source}_{img|seq}` (only Ego4D has _seq folders, in VAL and TEST)."""
     out = []

@@ -253,7 +253,9 @@ def _batch(table: pa.Table, start: int, predictions: Predictions, exclude: set[s
 
 
 def _groups(table) -> dict[str, np.ndarray]:
+    from handdata.converters.hint import subset
+
     out = {g: np.array(table.column(g).to_pylist(), dtype=object) for g in GROUPS if g != "source"}
-    out["source"] = np.array([c.split("-", 1)[0].replace("ego4d_clip", "ego4d") if d == "hint" else d
-                              for d, c in zip(out["dataset"], out["camera"])], dtype=object)
+    out["source"] = np.array([subset(c) if d == "hint" else d for d, c in zip(out["dataset"], out["camera"])],
+                             dtype=object)
     return out

@@ -93,7 +93,9 @@ def identity_key(dataset: str, sequence: str, camera: str, frame: int) -> str:
     if dataset in EPIC_KITCHENS:
         return f"epic-kitchens/{sequence}/{frame}"
     if dataset == "hint":  # HInt's rows carry their source frame: camera `<source>-...` (converters/hint.py)
-        source = camera.split("-", 1)[0]
+        from handdata.converters.hint import frame_source
+
+        source = frame_source(camera)
         if source == "epick":
             return f"epic-kitchens/{sequence}/{frame}"
         if source == "ego4d":  # the canonical video's frame, as the Ego4D converter names it (camera "0")
