@@ -187,14 +187,17 @@ def test_a_hand_out_of_a_streams_view_has_no_crop_camera(synthetic, tmp_path):
     assert observed.get("214-1_hands_without_crop_camera", 0) <= 1
 
 
-def _rewrite(tar: Path, change) -> None:
-    members = _tar(tar)
-    members = change(members)
+def _rewrite(tar: Path, change, extra: tuple = ()) -> None:
+    """The tar with its regular members changed by `change` ({name: bytes} -> {name: bytes}), then `extra`
+    (TarInfo, bytes or None) members appended."""
+    members = change(_tar(tar))
     with tarfile.open(tar, "w") as out:
         for name, data in members.items():
             info = tarfile.TarInfo(name)
             info.size = len(data)
             out.addfile(info, io.BytesIO(data))
+        for info, data in extra:
+            out.addfile(info, None if data is None else io.BytesIO(data))
 
 
 def _copy(synthetic, tmp_path) -> Path:
@@ -232,18 +235,11 @@ def test_a_truncated_tar_is_named(synthetic, tmp_path):
 def test_links_and_foreign_members_are_never_read(synthetic, tmp_path):
     root = _copy(synthetic, tmp_path)
     tar = root / "train_aria" / "clip-000001.tar"
-    members = _tar(tar)
-    with tarfile.open(tar, "w") as out:
-        for name, data in members.items():
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            out.addfile(info, io.BytesIO(data))
-        link = tarfile.TarInfo("000000.image_9999-1.jpg")
-        link.type, link.linkname = tarfile.SYMTYPE, "/etc/passwd"
-        out.addfile(link)
-        evil = tarfile.TarInfo("../../outside.json")
-        evil.size = 2
-        out.addfile(evil, io.BytesIO(b"{}"))
+    link = tarfile.TarInfo("000000.image_9999-1.jpg")
+    link.type, link.linkname = tarfile.SYMTYPE, "/etc/passwd"
+    evil = tarfile.TarInfo("../../outside.json")
+    evil.size = 2
+    _rewrite(tar, lambda members: members, extra=((link, None), (evil, b"{}")))
     summary = convert("hot3d", root, tmp_path / "out", workers=1)
     assert summary.manifest["counts"]["observed"]["tar_members_ignored"] == 2
     assert not (tmp_path / "outside.json").exists() and not (root.parent / "outside.json").exists()
