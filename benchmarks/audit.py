@@ -16,7 +16,6 @@ from handdata.quality.labels_audit import audit_flags
 
 
 def synthetic(rows: int, per_sequence: int = 500) -> tuple[dict, dict]:
-    rng = np.random.default_rng(0)
     t = np.arange(rows) % per_sequence
     from handdata.samples.arctic import canonical_hand
 

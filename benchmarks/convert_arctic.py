@@ -23,45 +23,24 @@ import time
 from pathlib import Path
 
 MEASURE = r"""
-import json, os, sys, threading, time
+import json, sys, time
 from pathlib import Path
+sys.path.insert(0, sys.argv[5])  # benchmarks/: the worker-memory poller
+from workers import WorkerPeak
 from handdata.converters.arctic import Options
 from handdata.execution.convert import convert
 
-def descendants(pid):
-    kids = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            kids += [int(k) for k in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return kids + [d for k in kids for d in descendants(k)]
-
-def poll_worker_peak(peak, stop):  # pool workers are children of the fork server: read their VmHWM
-    while not stop.is_set():
-        for pid in descendants(os.getpid()):
-            try:
-                status = Path(f"/proc/{pid}/status").read_text()
-            except OSError:
-                continue
-            hwm = [line for line in status.splitlines() if line.startswith("VmHWM")]
-            if hwm:
-                peak[0] = max(peak[0], int(hwm[0].split()[1]) / 1024)
-        time.sleep(0.02)
-
 if __name__ == "__main__":
     root, out, workers, executor = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
-    peak, stop = [0.0], threading.Event()
-    threading.Thread(target=poll_worker_peak, args=(peak, stop), daemon=True).start()
-    start = time.perf_counter()
-    summary = convert("arctic", root, out, Options(), workers=workers, executor=executor)
-    seconds = time.perf_counter() - start
-    stop.set()
+    with WorkerPeak(interval=0.02) as peak:
+        start = time.perf_counter()
+        summary = convert("arctic", root, out, Options(), workers=workers, executor=executor)
+        seconds = time.perf_counter() - start
     # VmHWM, not ru_maxrss: Linux keeps ru_maxrss across execve, so a child would report its parent's peak.
     hwm = [l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM")][0]
     print(json.dumps({"seconds": seconds, "conversion_s": summary.seconds["conversion"],
                       "frames": summary.manifest["counts"]["frames"], "main_rss_mb": int(hwm.split()[1]) / 1024,
-                      "worker_rss_mb": peak[0]}))
+                      "worker_rss_mb": peak.mb}))
 """
 
 
@@ -119,7 +98,8 @@ def main() -> None:
                     out = Path(tmp) / f"out_{size}_{i}_{executor}"
                     os.sync()
                     proc = subprocess.run([sys.executable, "-c", MEASURE, str(zipped if executor == "zips" else root),
-                                           str(out), str(args.workers), "local" if executor == "zips" else executor],
+                                           str(out), str(args.workers), "local" if executor == "zips" else executor,
+                                           str(Path(__file__).resolve().parent)],
                                           check=True, capture_output=True, text=True)
                     run = json.loads(proc.stdout.strip().splitlines()[-1])
                     shutil.rmtree(out)

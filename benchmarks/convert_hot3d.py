@@ -11,40 +11,16 @@ Run: python benchmarks/convert_hot3d.py [--clips 6]
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import tarfile
 import tempfile
-import threading
 import time
 from pathlib import Path
 
+from workers import WorkerPeak
+
 from handdata.execution.convert import convert
 from handdata.samples.hot3d import write_hot3d_sample
-
-
-def descendants(pid: int) -> list[int]:
-    kids = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            kids += [int(k) for k in (task / "children").read_text().split()]
-        except OSError:
-            pass
-    return kids + [d for k in kids for d in descendants(k)]
-
-
-def worker_peak(peak: list, stop: threading.Event) -> None:
-    """The largest VmHWM of this process's descendants (pool workers are the fork server's children)."""
-    while not stop.is_set():
-        for pid in descendants(os.getpid()):
-            try:
-                status = Path(f"/proc/{pid}/status").read_text()
-            except OSError:
-                continue
-            hwm = [line for line in status.splitlines() if line.startswith("VmHWM")]
-            if hwm:
-                peak[0] = max(peak[0], int(hwm[0].split()[1]) / 1024)
-        time.sleep(0.01)
 
 
 def read_floor(root: Path) -> tuple[int, float]:
@@ -77,15 +53,11 @@ def main() -> None:
         members, floor_s = read_floor(tmp / "all")
         results = {}
         for name in ("half", "all"):
-            peak, stop = [0.0], threading.Event()
-            poller = threading.Thread(target=worker_peak, args=(peak, stop), daemon=True)
-            poller.start()
-            start = time.perf_counter()
-            summary = convert("hot3d", tmp / name, tmp / f"out_{name}", workers=2)
-            seconds = time.perf_counter() - start
-            stop.set()
-            poller.join()
-            results[name] = (summary.manifest["counts"]["frames"], seconds, peak[0])
+            with WorkerPeak() as peak:
+                start = time.perf_counter()
+                summary = convert("hot3d", tmp / name, tmp / f"out_{name}", workers=2)
+                seconds = time.perf_counter() - start
+            results[name] = (summary.manifest["counts"]["frames"], seconds, peak.mb)
         print(f"floor: reading every member of the same tars, one process: {members / floor_s:.0f} members/s "
               f"({floor_s:.2f} s)")
         for name, (rows, seconds, peak) in results.items():
