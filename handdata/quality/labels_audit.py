@@ -151,16 +151,18 @@ def _audit_flags(rows: dict, hands: dict) -> tuple[list[tuple], dict[str, np.nda
     prev, nxt = _neighbours(rows, order)
     with ThreadPoolExecutor(max_workers=2) as pool:  # the sides in parallel: numpy releases the GIL
         done = list(pool.map(lambda side: _side_flags(rows, hands, side, prev, nxt), SIDES))
-    for side_flags, side_measures in done:
+    for side_flags, side_measures, _ in done:
         flags += side_flags
         for reason, values in side_measures.items():
             measures[reason] += values
-    flags += _offset_flags(rows, hands, order, measures)
+    aligned = {side: error for side, (_, _, error) in zip(SIDES, done)}  # the offset-0 errors, computed once
+    flags += _offset_flags(rows, hands, order, measures, aligned)
     return flags, {k: np.asarray(v, np.float64) for k, v in measures.items()}
 
 
-def _side_flags(rows: dict, hands: dict, side: str, prev: np.ndarray, nxt: np.ndarray) -> tuple[list, dict]:
-    """The per-hand checks of one side: (flags, {reason: measures})."""
+def _side_flags(rows: dict, hands: dict, side: str, prev: np.ndarray, nxt: np.ndarray
+                ) -> tuple[list, dict, np.ndarray]:
+    """The per-hand checks of one side: (flags, {reason: measures}, (n, 21) reprojection errors in px)."""
     flags: list[tuple] = []
     measures: dict[str, list] = {r: [] for r in THRESHOLDS}
     n = len(rows["frame"])
@@ -224,7 +226,7 @@ def _side_flags(rows: dict, hands: dict, side: str, prev: np.ndarray, nxt: np.nd
     for i in np.flatnonzero(both & (swap_ratio > factor)):
         flags.append((int(i), side, -1, "side_swap", float(swap_ratio[i]), factor))
     flags += _two_d_flags(h, rows["size"], side, measures)
-    return flags, measures
+    return flags, measures, error
 
 
 def _two_d_flags(h: dict, size: np.ndarray, side: str, measures: dict) -> list[tuple]:
@@ -321,9 +323,10 @@ def _three_d_duplicates(h: dict, side: str, hands: np.ndarray) -> list[tuple]:
     return out
 
 
-def _offset_flags(rows: dict, hands: dict, order: np.ndarray, measures: dict) -> list[tuple]:
+def _offset_flags(rows: dict, hands: dict, order: np.ndarray, measures: dict, aligned: dict) -> list[tuple]:
     """Per (sequence, camera) at equal frame steps: the offset k in -3..3 whose 3D(t + k) best matches 2D(t), from
-    the median over the sequence's hands of the mean reprojection error (one vectorised pass per offset)."""
+    the median over the sequence's hands of the mean reprojection error (one vectorised pass per offset; offset 0
+    is `aligned`, each side's (n, 21) reprojection errors, already computed by the reprojection check)."""
     n = len(order)
     if n < MIN_ROWS_FOR_SEQUENCE:
         return []
@@ -344,7 +347,8 @@ def _offset_flags(rows: dict, hands: dict, order: np.ndarray, measures: dict) ->
         parts = []
         for side in SIDES:
             h = hands[side]
-            e = np.sqrt(((_project_rows(rows, rows_2d, h["j3"][rows_3d]) - h["j2"][rows_2d]) ** 2).sum(-1))
+            e = aligned[side][rows_2d] if k == 0 else \
+                np.sqrt(((_project_rows(rows, rows_2d, h["j3"][rows_3d]) - h["j2"][rows_2d]) ** 2).sum(-1))
             parts.append(np.where(ok[:, None], e, np.nan))
         per_row = np.nanmean(np.concatenate(parts, axis=1), axis=1)
         errors[k] = pd.Series(per_row).groupby(group).median().to_numpy()
