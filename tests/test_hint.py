@@ -15,7 +15,7 @@ import pytest
 import handdata
 from handdata.converters import hint
 from handdata.core.context import Context
-from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER
+from handdata.core.joints import MANO21_NAMES
 from handdata.evaluation import evaluate
 from handdata.evaluation.overlap import overlap
 from handdata.execution.convert import convert
@@ -24,7 +24,11 @@ from handdata.samples.ego4d import CLIP_START, write_ego4d_sample
 from handdata.samples.hint import write_hint_sample
 from handdata.samples.visor import write_visor_sample
 
-BY_NAME = [OPENPOSE21_ORDER.index(name) for name in MANO21_NAMES]  # mano21 joint j is OpenPose joint BY_NAME[j]
+# HInt's keypoint order, as its visualiser names it (ddshan/hint visualize_HInt/coco_wholebody_hand.py:24-95): wrist,
+# then thumb, forefinger, middle, ring, pinky, each from its base to its tip
+HINT_ORDER = ("wrist",) + tuple(f"{finger}{k}" for finger in ("thumb", "index", "middle", "ring", "pinky")
+                                for k in (1, 2, 3, 4))
+BY_NAME = [HINT_ORDER.index(name) for name in MANO21_NAMES]  # mano21 joint j is HInt keypoint BY_NAME[j]
 
 
 @pytest.fixture(scope="module")
