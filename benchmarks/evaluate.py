@@ -26,8 +26,8 @@ import pyarrow as pa  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from evaluation_fixture import hands as fixture_hands  # noqa: E402
 
-from handdata.evaluation import PROTOCOLS  # noqa: E402
-from handdata.evaluation.inputs import align  # noqa: E402
+from handdata.evaluation import PROTOCOLS, write_predictions  # noqa: E402
+from handdata.evaluation.predictions import align  # noqa: E402
 from handdata.evaluation.protocol import score  # noqa: E402
 
 SIDES = ("right", "left")
@@ -110,9 +110,11 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16) -> tuple[Path, P
 
     schema = frame_schema()
     fx = fixture_hands(0, n=chunk, missing=False)
+    parts = folder.parent / "predictions"  # a folder of Parquet files, one per shard
+    parts.mkdir(parents=True, exist_ok=True)
     jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
     (folder / "shards").mkdir(parents=True, exist_ok=True)
-    shards, pred_parts = [], []
+    shards = []
     for k, start in enumerate(range(0, rows, chunk)):
         n = min(chunk, rows - start)
         ids = [f"bench/seq{(start + i) // 1000}/cam/{start + i}" for i in range(n)]
@@ -122,36 +124,27 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16) -> tuple[Path, P
                    "image_width": fx["size"][:n, 0], "image_height": fx["size"][:n, 1],
                    "intrinsics": fx["intrinsics"][:n].astype(np.float32), "meta": ["{}"] * n,
                    "camera_model": ["pinhole"] * n}
-        for side in SIDES:
+        for side in SIDES:  # an absent hand's values are NaN, as the H2O and Ego-Exo4D converters write them
             h = fx[side]
             columns[f"{side}_valid"] = h["present"][:n]
-            columns[f"{side}_joints_2d"] = np.nan_to_num(h["joints_2d"][:n]).astype(np.float32)
-            columns[f"{side}_joints_3d"] = [j.astype(np.float32) if p else None
-                                            for j, p in zip(h["joints_3d"][:n], h["present"][:n])]
+            columns[f"{side}_joints_2d"] = h["joints_2d"][:n].astype(np.float32)
+            columns[f"{side}_joints_3d"] = h["joints_3d"][:n].astype(np.float32)
             columns[f"{side}_joints_valid"] = h["joints_valid"][:n]
-            columns[f"{side}_bbox"] = [b.astype(np.float32) if p else None for b, p in zip(h["bbox"][:n], h["present"][:n])]
+            columns[f"{side}_bbox"] = h["bbox"][:n].astype(np.float32)
         batch = schema.batch(columns, n)
         path = folder / "shards" / f"bench-{k:05d}.parquet"
         with pq.ParquetWriter(path, schema.arrow, **writer_options(schema.arrow)) as writer:
             writer.write_batch(batch)
         shards.append({"path": f"shards/{path.name}", "rows": n, "bytes": path.stat().st_size,
                        "sha256": sha256_file(path), "row_groups": [n]})
-        _, predictions = tables({**fx, "size": fx["size"][:n]} if n == chunk else _head(fx, n), "h2o")
-        pred_parts.append(predictions.set_column(0, "sample_id", pa.array(ids)))
+        predicted = {f"{side}_joints_{kind}": fx[side][f"pred_{kind}"][:n] for side in SIDES for kind in ("3d", "2d")}
+        write_predictions(parts / f"{k:05d}.parquet", ids, **predicted)  # float32, as a user's file is
     record = {"id": "bench", "shards": shards, "skipped": {}, "errors": [],
               "counts": {"frames": rows, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}}
     manifest = Manifest.build({"dataset": "h2o", "root": str(folder), "options": {}, "images": "embed", "limit": None},
                               [record], [], {}, {})
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
-    pq.write_table(pa.concat_tables(pred_parts), folder.parent / "predictions.parquet")
-    return folder, folder.parent / "predictions.parquet"
-
-
-def _head(fx: dict, n: int) -> dict:
-    out = {"size": fx["size"][:n], "intrinsics": fx["intrinsics"][:n]}
-    for side in SIDES:
-        out[side] = {k: v[:n] for k, v in fx[side].items()}
-    return out
+    return folder, parts
 
 
 SCORE_IN_A_CHILD = """

@@ -14,7 +14,7 @@ import pytest
 import handdata
 from handdata.io.errors import HanddataError
 from handdata.evaluation import PROTOCOLS, evaluate
-from handdata.evaluation.inputs import align
+from handdata.evaluation.predictions import align
 from handdata.evaluation.protocol import score
 from handdata.execution.convert import convert
 from handdata.core.schema import fixed_list_to_numpy
@@ -103,8 +103,9 @@ def test_a_rotated_scaled_copy_has_zero_pa_mpjpe_but_not_mpjpe():
     m = _score(gt, right_joints_3d=pred["right"], left_joints_3d=pred["left"])["metrics"]
     assert m["pa_mpjpe_mm"]["all"] == pytest.approx(0, abs=1e-6)
     assert m["mpjpe_mm"]["all"] > 10
-    # every aligned error is ~1e-13 mm: above the 0 mm threshold only (1 of 100), as FreiHAND's EvalUtil counts it
-    assert m["auc_pa_3d_0_50mm"]["all"] == pytest.approx(1 - 0.5 / 99) and m["auc_3d_0_50mm"]["all"] < 0.9
+    # every aligned error is 0 or ~1e-13 mm: under every threshold but perhaps 0 mm (1 of 100), so the area is
+    # 1 - (1 - z) 0.5 / 99 for the share z of errors that come out exactly 0 (FreiHAND's EvalUtil counts e <= t)
+    assert 1 - 0.5 / 99 - 1e-12 <= m["auc_pa_3d_0_50mm"]["all"] <= 1 and m["auc_3d_0_50mm"]["all"] < 0.9
 
 
 def test_a_mirrored_prediction_is_not_aligned_away():

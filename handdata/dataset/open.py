@@ -178,6 +178,11 @@ class Dataset:
         values.update(changes)
         return Dataset(**values)
 
+    def slice(self, start: int, stop: int) -> "Dataset":
+        """A view of rows start..stop of this view (read a row group at a time, like the whole)."""
+        base = self._rows if self._rows is not None else np.arange(len(self), dtype=np.int64)
+        return self._view(rows=base[start:stop])
+
     def row_group_starts(self) -> np.ndarray:
         """The first row of each row group, over the whole folder (a view's rows are rows of the folder): the
         unit a streaming reader reads at once."""
@@ -348,7 +353,9 @@ class Dataset:
             rows = np.arange(first, first + table.num_rows, dtype=np.int64)
             if self._rows is not None:
                 picked = self._rows[lo:hi] - first
-                table, rows = table.take(pa.array(picked)), rows[picked]
+                contiguous = picked[-1] - picked[0] == len(picked) - 1  # (views keep dataset order)
+                table = table.slice(int(picked[0]), len(picked)) if contiguous else table.take(pa.array(picked))
+                rows = rows[picked]
             yield table.append_column("__row", pa.array(rows)) if with_row else table
 
     def to_table(self, columns: Sequence[str] | None = None) -> pa.Table:

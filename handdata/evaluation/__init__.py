@@ -20,7 +20,9 @@ import pyarrow.parquet as pq
 from handdata.io.errors import HanddataError
 from handdata.evaluation import (arctic, assemblyhands, egoexo4d, freihand, hamer, handdata_protocol, hot3d,
                                  wildhands)
-from handdata.evaluation.inputs import PREDICTION_COLUMNS, Predictions, align, batches, read_predictions
+from handdata.core.options import RunOptions
+from handdata.evaluation.inputs import batches
+from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionSource, Predictions, align, read_predictions
 from handdata.evaluation.protocol import Protocol, score
 from handdata.core.joints import NUM_JOINTS
 
@@ -28,6 +30,7 @@ log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
     handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer, hot3d)}
 UNITS_FACTOR = 10.0  # a prediction's hands this many times larger or smaller than the GT's: the wrong unit
+ROW_GROUP_ROWS = 1 << 16  # a predictions file's row groups: what a worker scoring a range of rows reads around it
 
 
 def open_inputs(dataset, predictions, audit: bool = False) -> tuple[Any, Predictions]:
@@ -40,23 +43,25 @@ def open_inputs(dataset, predictions, audit: bool = False) -> tuple[Any, Predict
         raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
     if audit:
         data = Dataset(data.path, layers=["audit"], decode=False)
-    source = "<table>" if isinstance(predictions, pa.Table) else str(predictions)
-    table = predictions if isinstance(predictions, pa.Table) else read_predictions(predictions)
     ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
-    return data, align(table, ids, source)
+    return data, align(PredictionSource.of(predictions), ids)
 
 
 def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None,
-             exclude_flags: Sequence[str] = ()) -> dict[str, Any]:
+             exclude_flags: Sequence[str] = (), run: RunOptions | None = None) -> dict[str, Any]:
     """The report: {"dataset", "predictions", "protocol", "metrics", "counts"[, "by"]}, or with protocol="all"
     {"dataset", "predictions", "protocols": {name: {...}}, "not_applicable": {name: why}}. `exclude_flags`: hands
-    the audit layer (handdata audit) flagged for one of these reasons are left out, as if the dataset had none."""
+    the audit layer (handdata audit) flagged for one of these reasons are left out, as if the dataset had none.
+    `run`: the workers that score a large dataset folder (RunOptions; default all cores)."""
     data, pred = open_inputs(dataset, predictions, audit=bool(exclude_flags))
-    return report(data, pred, protocol, by, exclude_flags)
+    try:
+        return report(data, pred, protocol, by, exclude_flags, run)
+    finally:
+        pred.close()
 
 
 def report(data, pred: Predictions, protocol: str = "handdata", by: str | None = None,
-           exclude_flags: Sequence[str] = ()) -> dict[str, Any]:
+           exclude_flags: Sequence[str] = (), run: RunOptions | None = None) -> dict[str, Any]:
     names = list(PROTOCOLS) if protocol == "all" else [protocol]
     unknown = [n for n in names if n not in PROTOCOLS]
     if unknown:
@@ -72,7 +77,7 @@ def report(data, pred: Predictions, protocol: str = "handdata", by: str | None =
     if not chosen:
         raise HanddataError(pred.source, None, f"--protocol {protocol}: {skipped[names[0]]}")
     check_units(data, pred)
-    scores = score(data, pred, chosen, by, exclude_flags)
+    scores = score(data, pred, chosen, by, exclude_flags, run)
     head = {"dataset": str(data.path), "predictions": pred.source,
             **({"exclude_flags": sorted(exclude_flags)} if exclude_flags else {})}
     if protocol != "all":
@@ -147,7 +152,9 @@ def write_predictions(path: str | Path, sample_ids: Sequence[str], right_joints_
     if len(columns) == 1:
         raise HanddataError(path, None, f"no predictions given (any of {', '.join(PREDICTION_COLUMNS)})")
     table = pa.table(columns)
-    return write_atomic(Path(path), lambda f: pq.write_table(table, f))
+    floats = [f"{name}.list.element.list.element" for name in columns if name != "sample_id"]
+    return write_atomic(Path(path), lambda f: pq.write_table(  # coordinates never repeat: no dictionary
+        table, f, use_dictionary=["sample_id"], row_group_size=ROW_GROUP_ROWS, column_encoding={c: "PLAIN" for c in floats}))
 
 
 __all__ = ["PROTOCOLS", "Protocol", "evaluate", "report", "open_inputs", "write_predictions", "read_predictions"]

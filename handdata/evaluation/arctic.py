@@ -61,7 +61,9 @@ PROTOCOL = Protocol(
              "2d_normaliser": "-", "quantisation": "none", "missing_hands": "left out and counted",
              "units": "mm"},
     headline=(("MPJPE-RA mm", ("mpjpe/ra/h",)), ("MRRPE mm", ("mrrpe/r/l",))),
-    kinds=frozenset({"3d"}), rows=rows, reduce=reduce,
+    kinds=frozenset({"3d"}),
+    reads=frozenset({"joints_3d"}),
+    rows=rows, reduce=reduce,
     departs=("only the hand metrics: the object metrics need the object's predicted pose and mesh",),
     quoted_by="the ARCTIC leaderboard's MR tasks and the papers reporting ARCTIC hand MPJPE",
 )

@@ -63,7 +63,9 @@ PROTOCOL = Protocol(
              "2d_normaliser": "-", "quantisation": "none", "missing_hands": "left out and counted",
              "units": "mm (the toolkit works in the annotation's mm)"},
     headline=(("MPJPE single hand mm", ("mpjpe_single_hand_mm",)),),
-    kinds=frozenset({"3d"}), rows=rows, reduce=reduce,
+    kinds=frozenset({"3d"}),
+    reads=frozenset({"joints_3d", "annotated"}),
+    rows=rows, reduce=reduce,
     departs=("the predictions are 3D already: the toolkit's own lifting (heatmap xy and relative depth put at the "
              "GT root depth) is the model's business; per joint it compares the same root-relative positions",
              "mrrpe_mm is null: the toolkit makes no interacting-hand sample"),

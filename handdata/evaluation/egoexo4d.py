@@ -68,6 +68,8 @@ PROTOCOL = Protocol(
              "missing_hands": "an error (the official script raises)", "units": "mm"},
     headline=(("MPJPE mm", ("mpjpe_mm",)), ("MPJPE --offset mm", ("mpjpe_offset_mm",)),
               ("P-MPJPE mm", ("pa_mpjpe_mm",))),
-    kinds=frozenset({"3d"}), rows=rows, reduce=reduce,
+    kinds=frozenset({"3d"}),
+    reads=frozenset({"joints_3d", "joints_valid"}),
+    rows=rows, reduce=reduce,
     quoted_by="the Ego-Exo4D hand pose challenge (EvalAI) and its baselines",
 )

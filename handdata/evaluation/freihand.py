@@ -64,6 +64,8 @@ PROTOCOL = Protocol(
              "units": "cm (errors), AUC over 0-50 mm in 100 steps"},
     headline=(("KP err cm", ("xyz_mean3d_cm",)), ("AUC", ("xyz_auc3d",)),
               ("KP err aligned cm", ("xyz_al_mean3d_cm",)), ("AUC aligned", ("xyz_al_auc3d",))),
-    kinds=frozenset({"3d"}), rows=rows, reduce=reduce,
+    kinds=frozenset({"3d"}),
+    reads=frozenset({"joints_3d", "joints_valid"}),
+    rows=rows, reduce=reduce,
     quoted_by="FreiHAND (ICCV 2019) and every paper on its Codalab leaderboard (aligned numbers)",
 )

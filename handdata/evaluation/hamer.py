@@ -79,7 +79,9 @@ PROTOCOL = Protocol(
              "missing_hands": "left out and counted", "units": "share of keypoints"},
     headline=(("PCK@0.05", ("ALL", "kpAvg_pck_0.05")), ("PCK@0.1", ("ALL", "kpAvg_pck_0.1")),
               ("PCK@0.15", ("ALL", "kpAvg_pck_0.15"))),
-    kinds=frozenset({"2d"}), rows=rows, reduce=reduce,
+    kinds=frozenset({"2d"}),
+    reads=frozenset({"joints_2d", "joints_2d_valid", "bbox", "occluded", "has_occlusion"}),
+    rows=rows, reduce=reduce,
     departs=("a keypoint with no valid instance is reported in keypoints_missing and left out of kpAvg; the "
              "official mean over keypoints is NaN then",),
     quoted_by="HaMeR (CVPR 2024), WiLoR, Hamba and the models after them on HInt",

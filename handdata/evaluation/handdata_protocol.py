@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from handdata.core import geometry
+from handdata.core.joints import NUM_JOINTS
 from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
@@ -36,35 +37,58 @@ PCK_2D_FRACTIONS = (0.05, 0.1, 0.15)
 CROP_SIZE = 224
 
 
+NOT_SCORED = 255  # a joint's bin or level when it is not scored
+
+
 def rows(batch: Batch) -> dict[str, np.ndarray]:
+    """Per row and side, what the reduction needs and no more (a few bytes per joint, so that a million rows fit):
+    the hand means (NaN: not scored), the valid joint counts, whether the hand is predicted, and per joint the bin
+    of its error among THRESHOLDS_MM (the index of the first threshold >= the error) and the number of
+    PCK_2D_FRACTIONS it misses (NOT_SCORED where the joint does not count). Hands without a prediction or a valid
+    joint are not computed at all."""
     out: dict[str, np.ndarray] = {}
+    n = len(batch)
     for side in SIDES:
         hand = batch.hands[side]
         g3, g2 = hand.joints_3d, hand.joints_2d
         p3, p2 = batch.pred[(side, "3d")], batch.pred[(side, "2d")]
-        root_known = np.isfinite(g3[:, 0]).all(-1)
-        valid_3d = hand.joints_valid & np.isfinite(g3).all(-1) & root_known[:, None]
-        pred_3d = np.isfinite(p3).all((1, 2))
-        relative = metrics.joint_errors(p3 - p3[:, :1], g3 - g3[:, :1]) * MM
-        aligned = metrics.similarity_align(p3, g3, valid_3d & pred_3d[:, None])
-        pa = metrics.joint_errors(aligned, g3) * MM
-        valid_2d = hand.joints_2d_valid & np.isfinite(g2).all(-1)
-        pred_2d = np.isfinite(p2).all((1, 2))
-        crop = np.where(np.isfinite(hand.eval_box).all(1, keepdims=True), hand.eval_box,
-                        geometry.crop_box(hand.bbox, 1.5))
+        pred_3d, pred_2d = ~np.isnan(p3[:, 0, 0]), ~np.isnan(p2[:, 0, 0])  # a given hand is finite throughout
+        finite_3d = metrics.finite(g3)
+        valid_3d = hand.joints_valid & finite_3d & finite_3d[:, :1]  # the root known
+        crop = np.where(metrics.finite(hand.eval_box)[:, None], hand.eval_box, geometry.crop_box(hand.bbox, 1.5))
         crop_side = crop[:, 2] - crop[:, 0]
         box_side = np.maximum(hand.bbox[:, 2] - hand.bbox[:, 0], hand.bbox[:, 3] - hand.bbox[:, 1])
-        px = metrics.joint_errors(p2, g2)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            px_crop = px * CROP_SIZE / crop_side[:, None]
-        valid_2d &= (np.isfinite(crop_side) & (crop_side > 0))[:, None]
-        out.update({f"{side}_mpjpe": relative, f"{side}_pa": pa, f"{side}_px": px, f"{side}_px_crop": px_crop,
-                    f"{side}_box_side": box_side, f"{side}_valid_3d": valid_3d, f"{side}_valid_2d": valid_2d,
+        valid_2d = hand.joints_2d_valid & metrics.finite(g2) & (np.isfinite(crop_side) & (crop_side > 0))[:, None]
+        out.update({f"{side}_n3d": valid_3d.sum(1).astype(np.uint8), f"{side}_n2d": valid_2d.sum(1).astype(np.uint8),
                     f"{side}_pred_3d": pred_3d, f"{side}_pred_2d": pred_2d})
+        for key in ("mpjpe", "pa", "px_crop"):
+            out[f"{side}_{key}"] = np.full(n, np.nan)
+        for key in ("mpjpe_bin", "pa_bin", "pck_missed"):
+            out[f"{side}_{key}"] = np.full((n, NUM_JOINTS), NOT_SCORED, np.uint8)
+
+        k = np.flatnonzero(pred_3d & valid_3d.any(1))  # the hands 3D scores
+        if len(k):
+            g, p, valid = g3[k], p3[k], valid_3d[k]
+            relative = metrics.joint_errors(p - p[:, :1], g - g[:, :1]) * MM
+            pa = metrics.joint_errors(metrics.similarity_align(p, g, valid), g) * MM
+            for key, errors in (("mpjpe", relative), ("pa", pa)):
+                out[f"{side}_{key}"][k] = metrics.hand_means(errors, valid)
+                counted = valid & np.isfinite(errors)
+                bins = metrics.threshold_bins(np.where(counted, errors, 0.0), THRESHOLDS_MM)
+                out[f"{side}_{key}_bin"][k] = np.where(counted, bins, NOT_SCORED)
+        k = np.flatnonzero(pred_2d & valid_2d.any(1))  # the hands 2D scores
+        if len(k):
+            px = metrics.joint_errors(p2[k], g2[k])
+            valid = valid_2d[k]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out[f"{side}_px_crop"][k] = metrics.hand_means(px * CROP_SIZE / crop_side[k, None], valid)
+                boxed = valid & np.isfinite(box_side[k])[:, None]
+                missed = sum((~(px <= fraction * box_side[k, None])).astype(np.uint8) for fraction in PCK_2D_FRACTIONS)
+            out[f"{side}_pck_missed"][k] = np.where(boxed, missed, NOT_SCORED)
     gt_r, gt_l = batch.hands["right"].joints_3d[:, 0], batch.hands["left"].joints_3d[:, 0]
     p_r, p_l = batch.pred[("right", "3d")][:, 0], batch.pred[("left", "3d")][:, 0]
     both = batch.hands["right"].joints_valid[:, 0] & batch.hands["left"].joints_valid[:, 0]
-    both &= np.isfinite(gt_r).all(1) & np.isfinite(gt_l).all(1) & np.isfinite(p_r).all(1) & np.isfinite(p_l).all(1)
+    both &= metrics.finite(gt_r) & metrics.finite(gt_l) & metrics.finite(p_r) & metrics.finite(p_l)
     with np.errstate(invalid="ignore"):
         out["mrrpe"] = np.where(both, np.linalg.norm((p_l - p_r) - (gt_l - gt_r), axis=1) * MM, np.nan)
     return out
@@ -78,7 +102,7 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
     has_3d = bool(np.any([v[f"{s}_pred_3d"].any() for s in SIDES]))
     has_2d = bool(np.any([v[f"{s}_pred_2d"].any() for s in SIDES]))
     for s in SIDES:
-        gt3, gt2 = v[f"{s}_valid_3d"].any(1) & rows, v[f"{s}_valid_2d"].any(1) & rows
+        gt3, gt2 = (v[f"{s}_n3d"] > 0) & rows, (v[f"{s}_n2d"] > 0) & rows
         hand = (gt3 & has_3d) | (gt2 & has_2d)
         predicted = hand & ((~(gt3 & has_3d) | v[f"{s}_pred_3d"]) & (~(gt2 & has_2d) | v[f"{s}_pred_2d"]))
         counts["hands"] += int(hand.sum())
@@ -88,43 +112,54 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
             counts["hands_3d"] += int(gt3.sum())
             counts["hands_3d_predicted"] += int((gt3 & v[f"{s}_pred_3d"]).sum())
             counts["hands_too_few_joints_for_procrustes"] += int(
-                ((v[f"{s}_valid_3d"].sum(1) < metrics.MIN_JOINTS_PROCRUSTES) & gt3 & v[f"{s}_pred_3d"]).sum())
+                ((v[f"{s}_n3d"] < metrics.MIN_JOINTS_PROCRUSTES) & gt3 & v[f"{s}_pred_3d"]).sum())
         if has_2d:
             counts["hands_2d"] += int(gt2.sum())
             counts["hands_2d_predicted"] += int((gt2 & v[f"{s}_pred_2d"]).sum())
     out: dict[str, Any] = {}
 
     def per_hand(key: str, kind: str, sides: list[str]) -> float | None:
-        means = [metrics.hand_means(v[f"{s}_{key}"], v[f"{s}_valid_{kind}"])[rows & v[f"{s}_pred_{kind}"]]
-                 for s in sides]
-        return metrics.nanmean(np.concatenate(means))
+        return metrics.nanmean(np.concatenate([v[f"{s}_{key}"][rows & v[f"{s}_pred_{kind}"]] for s in sides]))
+
+    every = bool(rows.all())
+
+    def histogram(key: str, side: str) -> np.ndarray:
+        """(21, 256) per joint index, how many of the counted rows' joints hold each value of v[key]."""
+        values = v[f"{side}_{key}"] if every else v[f"{side}_{key}"][rows]
+        return np.stack([np.bincount(values[:, j], minlength=NOT_SCORED + 1) for j in range(values.shape[1])])
 
     if has_3d:
         out["mpjpe_mm"] = {g: per_hand("mpjpe", "3d", sides) for g, sides in groups.items()}
         out["pa_mpjpe_mm"] = {g: per_hand("pa", "3d", sides) for g, sides in groups.items()}
         for key, name in (("auc_3d_0_50mm", "mpjpe"), ("auc_pa_3d_0_50mm", "pa")):
+            counts_of = {s: histogram(f"{name}_bin", s) for s in SIDES}
             out[key] = {}
             for g, sides in groups.items():
-                errors = np.concatenate([v[f"{s}_{name}"][rows] for s in sides])
-                valid = np.concatenate([(v[f"{s}_valid_3d"] & v[f"{s}_pred_3d"][:, None])[rows] for s in sides])
-                valid &= np.isfinite(errors)
-                out[key][g] = metrics.auc(metrics.pck_curve(errors, valid, THRESHOLDS_MM), THRESHOLDS_MM) \
-                    if valid.any() else None
+                curve = binned_pck_curve(sum(counts_of[s] for s in sides), len(THRESHOLDS_MM))
+                out[key][g] = metrics.auc(curve, THRESHOLDS_MM) if np.isfinite(curve).all() else None
         out["mrrpe_mm"] = metrics.nanmean(v["mrrpe"][rows])
     if has_2d:
         out["l2_crop224_px"] = {g: per_hand("px_crop", "2d", sides) for g, sides in groups.items()}
-        for fraction in PCK_2D_FRACTIONS:
+        missed_of = {s: histogram("pck_missed", s).sum(0) for s in SIDES}  # how many joints miss 0, 1, ... fractions
+        for q, fraction in enumerate(PCK_2D_FRACTIONS):
             out[f"pck_2d_{fraction:g}"] = {}
             for g, sides in groups.items():
-                hits = total = 0
-                for s in sides:
-                    scored = (v[f"{s}_valid_2d"] & v[f"{s}_pred_2d"][:, None])[rows] & \
-                        np.isfinite(v[f"{s}_box_side"][rows])[:, None]
-                    with np.errstate(invalid="ignore"):
-                        hits += int((v[f"{s}_px"][rows] <= fraction * v[f"{s}_box_side"][rows][:, None])[scored].sum())
-                    total += int(scored.sum())
-                out[f"pck_2d_{fraction:g}"][g] = hits / total if total else None
+                missed = sum(missed_of[s] for s in sides)
+                total = int(missed[: len(PCK_2D_FRACTIONS) + 1].sum())
+                out[f"pck_2d_{fraction:g}"][g] = int(missed[: q + 1].sum()) / total if total else None
     return {"metrics": out, "counts": counts}
+
+
+def binned_pck_curve(counts: np.ndarray, thresholds: int) -> np.ndarray:
+    """metrics.pck_curve from each joint index's histogram of error bins (J, >= thresholds + 1; bin i: the errors
+    whose first threshold >= them is i, bin `thresholds`: beyond the last): per joint index the share of its errors
+    <= each threshold (those of bin <= i), then the mean over the joint indices that have any."""
+    counted = counts[:, : thresholds + 1]
+    totals = counted.sum(1)
+    have = totals > 0
+    if not have.any():
+        return np.full(thresholds, np.nan)
+    return (np.cumsum(counted[have, :thresholds], 1) / totals[have, None]).mean(0)
 
 
 PROTOCOL = Protocol(
@@ -141,6 +176,8 @@ PROTOCOL = Protocol(
              "units": "mm, px"},
     headline=(("MPJPE mm", ("mpjpe_mm", "all")), ("PA-MPJPE mm", ("pa_mpjpe_mm", "all")), ("MRRPE mm", ("mrrpe_mm",)),
               ("L2 crop224 px", ("l2_crop224_px", "all")), ("PCK@0.1", ("pck_2d_0.1", "all"))),
-    kinds=frozenset({"3d", "2d"}), rows=rows, reduce=reduce,
+    kinds=frozenset({"3d", "2d"}),
+    reads=frozenset({"joints_3d", "joints_2d", "joints_valid", "joints_2d_valid", "bbox", "eval_box"}),
+    rows=rows, reduce=reduce,
     quoted_by="handdata's reports; the definitions DexYCB, FreiHAND and HOT3D use for AUC",
 )

@@ -110,7 +110,9 @@ PROTOCOL = Protocol(
              "2d_normaliser": "-", "quantisation": "none", "missing_hands": "left out and counted",
              "units": "mm; PCK-AUC in percent over 0..50 mm (101 thresholds)"},
     headline=(("MPJPE mm", ("MPJPE",)), ("PCK-AUC %", ("PCK_AUC",)), ("fingertip PCK-AUC %", ("FINGERTIP_PCK_AUC",))),
-    kinds=frozenset({"3d"}), rows=rows, reduce=reduce, datasets=("hot3d",),
+    kinds=frozenset({"3d"}),
+    reads=frozenset({"joints_3d", "frame", "groups", "meta"}),
+    rows=rows, reduce=reduce, datasets=("hot3d",),
     departs=("predictions are joints, compared as they are: the challenge computes them by MANO forward kinematics "
              "of the submitted pose with the GT shape (which needs MANO's licensed files); `handdata submit hot3d` "
              "writes that submission",

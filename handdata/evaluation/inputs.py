@@ -1,42 +1,51 @@
 """What every protocol scores: the dataset's ground truth and the predictions, aligned row for row, in batches.
 
-Predictions: a Parquet file or folder with `sample_id` and, per side, any of `{side}_joints_3d` (21 x 3, metres,
-the dataset's camera frame, mano21 order) and `{side}_joints_2d` (21 x 2, pixels of the stored image); a null or
-NaN value is "no prediction for that hand" (`handdata.write_predictions` writes the file). The ground truth is
-read from the dataset's columns in batches of `BATCH_ROWS` rows, only the columns scoring needs; the predictions
-table is read once and each batch takes its rows from it, so memory stays bounded by one batch plus the
-predictions. Every value is checked where it is read: unknown or repeated sample ids, columns of another shape,
-unknown columns, infinite values are errors naming the file and the first offending row.
+The ground truth is read from the dataset's columns in batches of `BATCH_ROWS` rows, only the columns scoring
+needs; the predictions (handdata.evaluation.predictions) are read alongside, in the dataset's order, so memory stays
+bounded by a batch of each.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
-from handdata.io.errors import HanddataError
 from handdata.core.joints import NUM_JOINTS
 from handdata.core.schema import SIDES, fixed_list_to_numpy
+from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionPart, Predictions, joints
 
 log = logging.getLogger(__name__)
-BATCH_ROWS = 1 << 16
-PER_SIDE = ("valid", "joints_2d", "joints_3d", "joints_valid", "bbox", "eval_box", "joints_2d_valid",
-            "joints_occluded")
-GT_COLUMNS = ["sample_id", "dataset", "sequence", "camera", "frame", "image_width", "image_height", "intrinsics",
-              "meta"] + [f"{side}_{name}" for side in SIDES for name in PER_SIDE] + [f"{s}_audit_flags" for s in SIDES]
-PREDICTION_COLUMNS = {f"{side}_joints_{kind}": (side, kind) for side in SIDES for kind in ("3d", "2d")}
+BATCH_ROWS = 1 << 14  # rows scored at a time: small enough for the arrays to stay in the cache
+FIELD_COLUMNS = {  # what a protocol reads of a batch (Protocol.reads) -> the columns that field is made of
+    "joints_3d": ("{side}_joints_3d",), "joints_2d": ("{side}_joints_2d",),
+    "joints_valid": ("{side}_joints_valid",), "annotated": ("{side}_joints_valid",),
+    "joints_2d_valid": ("{side}_joints_2d_valid", "{side}_joints_valid"),
+    "occluded": ("{side}_joints_occluded",), "has_occlusion": ("{side}_joints_occluded",),
+    "bbox": ("{side}_bbox",), "eval_box": ("{side}_eval_box",),
+    "size": ("image_width", "image_height"), "frame": ("frame",), "intrinsics": ("intrinsics",), "meta": ("meta",),
+    "groups": ("sequence", "camera"),
+}
+ALWAYS = ("sample_id", "dataset", "{side}_valid", "{side}_audit_flags")  # ids, and which hands there are
 GROUPS = ("sequence", "camera", "dataset", "source")
 """--by: an identity column, or `source`: where the frame comes from (HInt: ego4d, epick, newdays, from its camera
 `<source>-...`; other datasets: the dataset)."""
-MAX_COORDINATE = 1e6  # no hand is a million metres or pixels away: such values are garbage (and overflow errors)
+
+
+def columns_for(fields) -> list[str]:
+    """The dataset columns the batch fields `fields` are made of (all of them for None)."""
+    names = [c for f in (FIELD_COLUMNS if fields is None else fields) for c in FIELD_COLUMNS[f]]
+    out = []
+    for name in list(ALWAYS) + names:
+        for column in ([name.format(side=side) for side in SIDES] if "{side}" in name else [name]):
+            if column not in out:
+                out.append(column)
+    return out
 
 
 @dataclass
@@ -78,138 +87,84 @@ class Batch:
         return json.loads(value) if value else {}
 
 
-@dataclass
-class Predictions:
-    """The predictions table and, for each of its rows, the dataset row it predicts."""
-
-    table: pa.Table
-    rows: np.ndarray  # (m,) dataset row of each prediction row
-    kinds: set[str]
-    source: str
-    where: np.ndarray = field(default=None)  # (n dataset rows,) prediction row of each dataset row, or -1
-
-
-def read_predictions(path: str | Path) -> pa.Table:
-    path = Path(path)
-    if not path.exists():
-        raise HanddataError(path, None, "missing predictions (a Parquet file or folder; handdata.write_predictions "
-                            "writes one)")
-    try:
-        return pq.read_table(path, memory_map=True)
-    except (pa.ArrowException, OSError) as exc:
-        raise HanddataError(path, None, f"not readable as Parquet ({str(exc).splitlines()[0][:160]})") from None
-
-
-def align(table: pa.Table, sample_ids: pa.Array, source: str) -> Predictions:
-    """The predictions checked and placed: every sample_id known and given once, only known columns."""
-    if "sample_id" not in table.column_names:
-        raise HanddataError(source, None, f"no sample_id column (has: {', '.join(table.column_names)})")
-    unknown_columns = [c for c in table.column_names if c != "sample_id" and c not in PREDICTION_COLUMNS]
-    if unknown_columns:
-        close = {c: _closest(c, list(PREDICTION_COLUMNS)) for c in unknown_columns}
-        hint = "; ".join(f"{c} (did you mean {m}?)" if m else c for c, m in close.items())
-        raise HanddataError(source, None, f"unknown prediction column{'s' * (len(close) > 1)} {hint}; the columns are "
-                            f"sample_id and {', '.join(PREDICTION_COLUMNS)}")
-    kinds = {PREDICTION_COLUMNS[c][1] for c in table.column_names if c in PREDICTION_COLUMNS}
-    if not kinds:
-        raise HanddataError(source, None, "no prediction columns ({right,left}_joints_3d, {right,left}_joints_2d)")
-    ids = table.column("sample_id").combine_chunks()
-    if not pa.types.is_string(ids.type) and not pa.types.is_large_string(ids.type):
-        raise HanddataError(source, None, f"sample_id is {ids.type}, expected strings")
-    if ids.null_count:
-        raise HanddataError(source, None, "sample_id has nulls")
-    index = pc.index_in(ids, value_set=sample_ids).to_numpy(zero_copy_only=False)
-    unknown = np.isnan(index) if index.dtype.kind == "f" else np.zeros(len(index), bool)
-    if unknown.any():
-        first = ids[int(np.argmax(unknown))].as_py()
-        raise HanddataError(source, f"sample_id {first}", f"not in the dataset ({int(unknown.sum())} unknown ids; "
-                            "predictions for another dataset?)")
-    rows = index.astype(np.int64)
-    order = np.argsort(rows, kind="stable")
-    repeated = np.flatnonzero(np.diff(rows[order]) == 0)
-    if len(repeated):
-        raise HanddataError(source, f"sample_id {ids[int(order[repeated[0]])].as_py()}", "predicted more than once")
-    where = np.full(len(sample_ids), -1, np.int64)
-    where[rows] = np.arange(len(rows))
-    for name in PREDICTION_COLUMNS:  # shapes here (cheap); values batch by batch, as they are scored
-        if name in table.column_names:
-            _joints(table.column(name).slice(0, 1), PREDICTION_COLUMNS[name][1], source, name, ids)
-    return Predictions(table, rows, kinds, source, where)
-
-
-def _closest(name: str, known: list[str]) -> str | None:
-    import difflib
-
-    found = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
-    return found[0] if found else None
-
-
-def _check_values(values: np.ndarray, source: str, name: str, ids: pa.Array) -> None:
-    """Every joint of a given hand is finite: NaN for all 21 is "no prediction", anything else an error."""
-    given = ~np.isnan(values).all((1, 2))
-    with np.errstate(invalid="ignore"):
-        huge = (np.abs(values) > MAX_COORDINATE).any((1, 2))
-    bad = given & (~np.isfinite(values).all((1, 2)) | huge)
-    if bad.any():
-        first = int(np.argmax(bad))
-        what = ("infinite values" if np.isinf(values[first]).any() else
-                f"values beyond {MAX_COORDINATE:g} (metres or pixels)" if huge[first] else
-                "NaN for some joints (NaN for all 21 means no prediction)")
-        raise HanddataError(source, f"sample_id {ids[first].as_py()}", f"{name}: {what}")
-
-
-def _joints(column: pa.ChunkedArray | pa.Array, kind: str, source: str, name: str, ids: pa.Array) -> np.ndarray:
-    """A (nested) list column -> (n, 21, dims) float64; null rows and NaN rows are NaN (no prediction)."""
-    dims = 3 if kind == "3d" else 2
-    column = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    target = pa.list_(pa.list_(pa.float64(), dims), NUM_JOINTS)
-    try:
-        fixed = column.cast(target)
-    except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError):
-        fixed = None
-    if fixed is None:
-        values = column.to_pylist()
-        bad = next((i for i, v in enumerate(values) if v is not None and np.shape(v) != (NUM_JOINTS, dims)), None)
-        raise HanddataError(source, f"sample_id {ids[bad or 0].as_py()}",
-                            f"{name}: expected {NUM_JOINTS} x {dims} numbers per row" +
-                            (f", got shape {np.shape(values[bad])}" if bad is not None else f" (type {column.type})"))
-    if fixed.values.null_count or fixed.values.values.null_count:  # a null joint inside a given row
-        inner = fixed.values.values.is_null().to_numpy(zero_copy_only=False).reshape(len(fixed), -1).any(1)
-        inner &= fixed.is_valid().to_numpy(zero_copy_only=False)
-        if inner.any():
-            raise HanddataError(source, f"sample_id {ids[int(np.argmax(inner))].as_py()}",
-                                f"{name}: null values inside a row (write NaN for the whole hand: no prediction)")
-    return fixed_list_to_numpy(fixed)
-
-
-def batches(dataset, predictions: Predictions, batch_rows: int = BATCH_ROWS, exclude_flags=()) -> Iterator[Batch]:
+def batches(dataset, predictions: Predictions | PredictionPart, batch_rows: int = BATCH_ROWS,
+            exclude_flags=(), fields=None) -> Iterator[Batch]:
     """The dataset's rows in order, `batch_rows` at a time, with their predictions (NaN where none); hands the
-    audit flagged for a reason in `exclude_flags` are absent."""
-    columns = [c for c in GT_COLUMNS if c in dataset.column_names]
-    start = 0
+    audit flagged for a reason in `exclude_flags` are absent. `fields`: the batch fields to fill (FIELD_COLUMNS;
+    None for all): only their columns are read, the others are left as a dataset without them would give them.
+    With a PredictionPart (rows a..b), `dataset` holds exactly those rows."""
+    part = predictions if isinstance(predictions, PredictionPart) else predictions.part(0, len(predictions.where))
+    columns = [c for c in columns_for(fields) if c in dataset.column_names]
+    cursor = _Cursor(part)
+    start = part.a
     for record in dataset.iter_batches(columns):
         table = pa.Table.from_batches([record])
         for lo in range(0, table.num_rows, batch_rows):
-            part = table.slice(lo, batch_rows)
-            yield _batch(part, start, predictions, set(exclude_flags))
-            start += part.num_rows
+            rows = table.slice(lo, batch_rows)
+            yield _batch(rows, start, cursor.take(start, rows.num_rows), set(exclude_flags))
+            start += rows.num_rows
 
 
-def _batch(table: pa.Table, start: int, predictions: Predictions, exclude: set[str] = frozenset()) -> Batch:
+class _Cursor:
+    """The prediction values of consecutive ranges of dataset rows, from a part's pieces (each read once)."""
+
+    def __init__(self, part: PredictionPart):
+        self.part, self.pieces, self.buffer = part, part.pieces(), []
+
+    def _next(self) -> bool:
+        for rows, id_of, table in self.pieces:
+            if len(rows):
+                values = {name: joints(table.column(name), PREDICTION_COLUMNS[name][1], self.part.source, name, id_of)
+                          for name in self.part.columns}
+                self.buffer.append((rows, values))
+                return True
+        return False
+
+    def take(self, start: int, n: int) -> dict[tuple[str, str], np.ndarray]:
+        """{(side, kind): (n, 21, dims)} for dataset rows start..start + n, NaN where there is no prediction."""
+        end = start + n
+        while (not self.buffer or self.buffer[-1][0][-1] < end) and self._next():
+            pass
+        rows, values = self.buffer[0] if self.buffer else (np.zeros(0, np.int64), {})
+        if len(rows) >= n and rows[0] == start and rows[n - 1] == end - 1:  # a prediction for every row, in order
+            self.buffer[0] = (rows[n:], {name: v[n:] for name, v in values.items()})
+            out = {PREDICTION_COLUMNS[name]: values[name][:n] for name in self.part.columns}
+            return {**_no_predictions(n, [k for k in PREDICTION_COLUMNS.values() if k not in out]), **out}
+        out = _no_predictions(n, PREDICTION_COLUMNS.values())
+        kept = []
+        for rows, values in self.buffer:
+            k = int(np.searchsorted(rows, end))
+            if k:
+                for name in self.part.columns:
+                    out[PREDICTION_COLUMNS[name]][rows[:k] - start] = values[name][:k]
+            if k < len(rows):
+                kept.append((rows[k:], {name: v[k:] for name, v in values.items()}))
+        self.buffer = kept
+        return out
+
+
+def _no_predictions(n: int, keys) -> dict[tuple[str, str], np.ndarray]:
+    return {(side, kind): np.full((n, NUM_JOINTS, 3 if kind == "3d" else 2), np.nan) for side, kind in keys}
+
+
+def _batch(table: pa.Table, start: int, pred: dict, exclude: set[str] = frozenset()) -> Batch:
     n = table.num_rows
 
     def arr(name, shape):
         if name not in table.column_names:
             return np.full((n, *shape), np.nan)
-        return fixed_list_to_numpy(table.column(name)).astype(np.float64).reshape(n, *shape)
+        return fixed_list_to_numpy(table.column(name)).astype(np.float64, copy=False).reshape(n, *shape)
 
     def bools(name, fallback):
         if name not in table.column_names:
             return fallback
         column = table.column(name)
-        values = np.nan_to_num(arr(name, (NUM_JOINTS,))).astype(bool)
+        values = bool_lists(column).reshape(n, NUM_JOINTS)
         given = column.is_valid().to_numpy(zero_copy_only=False)
-        return np.where(given[:, None], values, fallback)
+        return np.where(given[:, None], values, fallback) if not given.all() else values
+
+    def numbers(name):
+        return table.column(name).to_numpy() if name in table.column_names else np.full(n, -1)
 
     hands = {}
     for side in SIDES:
@@ -217,7 +172,7 @@ def _batch(table: pa.Table, start: int, predictions: Predictions, exclude: set[s
         if exclude and f"{side}_audit_flags" in table.column_names:  # flagged by the audit: left out
             present &= ~np.array([bool(set(f or ()) & exclude) for f in table.column(f"{side}_audit_flags").to_pylist()],
                                  dtype=bool)
-        annotated = np.nan_to_num(arr(f"{side}_joints_valid", (NUM_JOINTS,))).astype(bool)
+        annotated = bools(f"{side}_joints_valid", np.zeros((n, NUM_JOINTS), bool))
         valid = annotated & present[:, None]
         occluded_column = f"{side}_joints_occluded"
         has_occlusion = (table.column(occluded_column).is_valid().to_numpy(zero_copy_only=False)
@@ -228,34 +183,49 @@ def _batch(table: pa.Table, start: int, predictions: Predictions, exclude: set[s
                             occluded=bools(occluded_column, np.zeros((n, NUM_JOINTS), bool)),
                             has_occlusion=has_occlusion, bbox=arr(f"{side}_bbox", (4,)),
                             eval_box=arr(f"{side}_eval_box", (4,)), annotated=annotated)
-    where = predictions.where[start : start + n]
-    has = where >= 0
-    if has.all() and n and where[-1] - where[0] == n - 1 and (np.diff(where) == 1).all():
-        taken = predictions.table.slice(int(where[0]), n)  # predictions in the dataset's order: no copy
-    else:
-        taken = predictions.table.take(pa.array(np.where(has, where, 0)))
-    ids = taken.column("sample_id")
-    pred = {}
-    for name, (side, kind) in PREDICTION_COLUMNS.items():
-        dims = 3 if kind == "3d" else 2
-        out = np.full((n, NUM_JOINTS, dims), np.nan)
-        if name in taken.column_names:
-            values = _joints(taken.column(name), kind, predictions.source, name, ids)
-            _check_values(values[has], predictions.source, name, ids.filter(pa.array(has)))
-            out[has] = values[has]
-        pred[(side, kind)] = out
-    return Batch(start=start, sample_id=np.array(table.column("sample_id").to_pylist(), dtype=object),
-                 dataset=np.array(table.column("dataset").to_pylist(), dtype=object),
-                 groups=_groups(table),
-                 frame=table.column("frame").to_numpy(),
-                 size=np.stack([table.column("image_width").to_numpy(), table.column("image_height").to_numpy()], 1),
-                 intrinsics=arr("intrinsics", (4,)), meta=table.column("meta").combine_chunks(), hands=hands, pred=pred)
+    meta = table.column("meta").combine_chunks() if "meta" in table.column_names else pa.nulls(n, pa.string())
+    return Batch(start=start, sample_id=table.column("sample_id").to_numpy(zero_copy_only=False),
+                 dataset=table.column("dataset").to_numpy(zero_copy_only=False),
+                 groups=_Groups(table), frame=numbers("frame"),
+                 size=np.stack([numbers("image_width"), numbers("image_height")], 1),
+                 intrinsics=arr("intrinsics", (4,)), meta=meta, hands=hands, pred=pred)
 
 
-def _groups(table) -> dict[str, np.ndarray]:
-    from handdata.converters.hint import subset
+def bool_lists(column: pa.ChunkedArray) -> np.ndarray:
+    """The flat values of a (fixed-size) list<bool> column as a numpy bool array, from its bitmap (Arrow's own
+    conversion goes value by value, ~20x slower); null rows' slots are whatever they hold."""
+    column = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    flat = column.values.slice(column.offset * column.type.list_size, len(column) * column.type.list_size) \
+        if pa.types.is_fixed_size_list(column.type) else column.flatten()
+    if not pa.types.is_boolean(flat.type):
+        return flat.to_numpy(zero_copy_only=False).astype(bool)
+    bits = np.frombuffer(flat.buffers()[1], np.uint8)
+    return np.unpackbits(bits, bitorder="little", count=flat.offset + len(flat))[flat.offset:].astype(bool)
 
-    out = {g: np.array(table.column(g).to_pylist(), dtype=object) for g in GROUPS if g != "source"}
-    out["source"] = np.array([subset(c) if d == "hint" else d for d, c in zip(out["dataset"], out["camera"])],
-                             dtype=object)
-    return out
+
+class _Groups(Mapping):
+    """A batch's identity columns as object arrays, each made when first asked for; `source` (GROUPS)."""
+
+    def __init__(self, table: pa.Table):
+        self.table, self.made = table, {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        if name not in self.made:
+            if name == "source":
+                from handdata.converters.hint import subset
+
+                self.made[name] = np.array([subset(c) if d == "hint" else d for d, c in
+                                            zip(self["dataset"], self["camera"])], dtype=object)
+            elif name in GROUPS:
+                if name not in self.table.column_names:
+                    raise KeyError(f"{name} was not read: the protocol's `reads` must name groups")
+                self.made[name] = self.table.column(name).to_numpy(zero_copy_only=False)
+            else:
+                raise KeyError(name)
+        return self.made[name]
+
+    def __iter__(self):
+        return iter(GROUPS)
+
+    def __len__(self) -> int:
+        return len(GROUPS)

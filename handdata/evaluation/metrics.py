@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 MIN_JOINTS_PROCRUSTES = 3
+BLOCK_ROWS = 4096  # hands per block of the vectorized arithmetic: its arrays stay in the cache
 
 
 def similarity_align(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray,
@@ -16,30 +17,135 @@ def similarity_align(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray,
     """The similarity transform (s, R, t) minimising sum_j w_j || s R pred_j + t - gt_j ||^2, reflections removed
     (det R = +1), applied to pred: Umeyama's solution, the one the 3DPW code (WildHands' compute_similarity_transform)
     and Ego-Exo4D's p_mpjpe compute. Rows with fewer than `min_joints` weighted joints come back NaN (3 by default;
-    the official scorers that align 2 joints, which a similarity maps exactly, pass 2)."""
-    w = weights.astype(np.float64)[..., None]
-    count = w.sum(1, keepdims=True)
-    enough = count[:, 0, 0] >= max(min_joints, 2)
-    count = np.maximum(count, 1)
-    pred0, gt0 = np.nan_to_num(pred), np.nan_to_num(gt)
-    mu_p, mu_g = (w * pred0).sum(1, keepdims=True) / count, (w * gt0).sum(1, keepdims=True) / count
-    p, g = (pred0 - mu_p) * w, (gt0 - mu_g) * w
-    cov = np.matmul(g.transpose(0, 2, 1), p)  # sum_j g_j p_j^T
+    the official scorers that align 2 joints, which a similarity maps exactly, pass 2). NaN joints count as 0 (give
+    them no weight).
+
+    Computed on the coordinates as separate (N, J) arrays: numpy's batched operations on (N, J, 3) with a
+    broadcast or a small matrix product are an order of magnitude slower than the same arithmetic on planes, and
+    blocks of `BLOCK_ROWS` hands keep the planes in the cache."""
+    if len(pred) > BLOCK_ROWS:
+        return np.concatenate([similarity_align(pred[i : i + BLOCK_ROWS], gt[i : i + BLOCK_ROWS],
+                                                weights[i : i + BLOCK_ROWS], min_joints)
+                               for i in range(0, len(pred), BLOCK_ROWS)])
+    w = weights.astype(np.float64)
+    count = w.sum(1)
+    enough = count >= max(min_joints, 2)
+    share = 1.0 / np.maximum(count, 1)
+    P = [np.where(v == v, v, 0.0) for v in np.moveaxis(pred, -1, 0)]  # x, y, z planes, NaN -> 0
+    G = [np.where(v == v, v, 0.0) for v in np.moveaxis(gt, -1, 0)]
+    mu_p = [np.einsum("nj,nj->n", v, w) * share for v in P]
+    mu_g = [np.einsum("nj,nj->n", v, w) * share for v in G]
+    centred = [v - m[:, None] for v, m in zip(P, mu_p)]
+    weighted = [v * w for v in centred]
+    cov = np.stack([np.einsum("nj,nj->n", gk - mk[:, None], pl) for gk, mk in zip(G, mu_g) for pl in weighted],
+                   1).reshape(-1, len(P), len(P))  # sum_j w_j (g_j - mu_g)(p_j - mu_p)^T
     rotation = best_rotation(cov)
-    var_p = (p ** 2).sum((1, 2))
+    var_p = sum(np.einsum("nj,nj->n", v, c) for v, c in zip(weighted, centred))
     scale = np.einsum("nij,nij->n", rotation, cov) / np.where(var_p > 0, var_p, 1)  # trace(R^T cov)
-    aligned = scale[:, None, None] * np.matmul(pred0 - mu_p, rotation.transpose(0, 2, 1)) + mu_g
+    sr = rotation * scale[:, None, None]
+    aligned = np.empty(pred.shape)
+    for k in range(len(P)):
+        aligned[..., k] = sum(sr[:, k, l, None] * centred[l] for l in range(len(P))) + mu_g[k][:, None]
     aligned[~enough] = np.nan
     return aligned
 
 
 def best_rotation(cov: np.ndarray) -> np.ndarray:
     """The rotation R (det +1) maximising trace(R^T cov) for each (3, 3) matrix: U diag(1, 1, det(U V^T)) V^T of
-    cov's SVD (Umeyama)."""
-    u, _, vt = np.linalg.svd(cov)
-    fix = np.ones(cov.shape[:-1])
-    fix[:, -1] = np.sign(np.linalg.det(u @ vt))
-    return u @ (fix[:, :, None] * vt)
+    cov's SVD (Umeyama). Found for all matrices at once as Horn's unit quaternion (`quaternion_rotation`, several
+    times faster than a LAPACK SVD per matrix); where that optimum is not unique or not well separated (a zero or
+    rank-1 cov) and for matrices of another size than 3 x 3, through the SVD."""
+    if cov.shape[1:] == (3, 3):
+        rotation, done = quaternion_rotation(cov)
+    else:
+        rotation, done = np.full(cov.shape, np.nan), np.zeros(len(cov), bool)
+    rest = ~done
+    if rest.any():
+        u, _, vt = np.linalg.svd(cov[rest])
+        fix = np.ones((int(rest.sum()), cov.shape[-1]))
+        fix[:, -1] = np.sign(np.linalg.det(u @ vt))
+        rotation[rest] = u @ (fix[:, :, None] * vt)
+    return rotation
+
+
+NEWTON_STEPS = 60
+NEWTON_TOLERANCE = 1e-15  # relative size of the last Newton step on the largest eigenvalue
+MIN_SEPARATION = 1e-2  # the adjugate column's length |P'(x)| >= (this x the scale)^3: a separated optimum
+
+
+def quaternion_rotation(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, done) for each (3, 3) cov = sum_j g_j p_j^T: the rotation taking p towards g that maximises
+    trace(R^T cov), from the unit quaternion that is the eigenvector of the largest eigenvalue of Horn's symmetric
+    4 x 4 matrix N of S = cov^T (Horn, JOSA A 4(4), 1987, sec. 4). Its largest eigenvalue is found as Theobald's
+    QCP does (Acta Cryst. A61, 2005): Newton's method on N's characteristic polynomial
+    x^4 + c2 x^2 + c1 x + c0 (c2 = -2 ||S||_F^2, c1 = -8 det S, c0 = det N), from sqrt(3) ||S||_F, which bounds
+    it from above; the eigenvector is the largest column of the adjugate of N - x I. Written on the entries as
+    separate arrays. done is False where the largest eigenvalue is not well separated (the optimum is not unique:
+    a zero or rank-1 cov) or Newton has not settled."""
+    n = len(cov)
+    sxx, syx, szx, sxy, syy, szy, sxz, syz, szz = np.ascontiguousarray(cov.reshape(n, 9).T)  # S_ab = sum p_a g_b
+    trace = sxx + syy + szz
+    m = [[trace, syz - szy, szx - sxz, sxy - syx],
+         [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+         [szx - sxz, sxy + syx, syy - sxx - szz, syz + szy],
+         [sxy - syx, szx + sxz, syz + szy, szz - sxx - syy]]
+    squares = sum(v * v for v in (sxx, syx, szx, sxy, syy, szy, sxz, syz, szz))
+    c2, c0 = -2.0 * squares, _det4(m)
+    c1 = -8.0 * (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx) + sxz * (syx * szy - syy * szx))
+    x = np.sqrt(3.0 * squares)
+    settled = np.zeros(n, bool)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for _ in range(NEWTON_STEPS):
+            x2 = x * x
+            step = ((x2 + c2) * x2 + c1 * x + c0) / ((4.0 * x2 + 2.0 * c2) * x + c1)
+            x = np.where(np.isfinite(step), x - step, x)
+            settled = np.abs(step) <= NEWTON_TOLERANCE * np.abs(x)
+            if settled.all():
+                break
+        for i in range(4):
+            m[i][i] = m[i][i] - x
+        adjugate = _adjugate4(m)  # symmetric: its columns are its rows
+        lengths = np.stack([sum(v * v for v in row) for row in adjugate])
+        best = np.argmax(lengths, 0)
+        q = [np.choose(best, [adjugate[i][j] for i in range(4)]) for j in range(4)]
+        length = np.sqrt(lengths.max(0))
+        scale = np.maximum(np.abs(x), np.sqrt(squares))
+        done = settled & (length > (MIN_SEPARATION * scale) ** 3) & (length > 0)
+        w, a, b, c = (v / length for v in q)
+    rotation = np.stack([w * w + a * a - b * b - c * c, 2 * (a * b - w * c), 2 * (a * c + w * b),
+                         2 * (a * b + w * c), w * w - a * a + b * b - c * c, 2 * (b * c - w * a),
+                         2 * (a * c - w * b), 2 * (b * c + w * a), w * w - a * a - b * b + c * c], 1).reshape(n, 3, 3)
+    rotation[~done] = np.nan
+    return rotation, done
+
+
+def _minors(m):
+    """The 2 x 2 minors of a 4 x 4 matrix's top rows (s) and bottom rows (c), the pieces of its determinant and
+    adjugate (Laplace expansion along the row pairs)."""
+    s = [m[0][0] * m[1][1] - m[1][0] * m[0][1], m[0][0] * m[1][2] - m[1][0] * m[0][2],
+         m[0][0] * m[1][3] - m[1][0] * m[0][3], m[0][1] * m[1][2] - m[1][1] * m[0][2],
+         m[0][1] * m[1][3] - m[1][1] * m[0][3], m[0][2] * m[1][3] - m[1][2] * m[0][3]]
+    c = [m[2][0] * m[3][1] - m[3][0] * m[2][1], m[2][0] * m[3][2] - m[3][0] * m[2][2],
+         m[2][0] * m[3][3] - m[3][0] * m[2][3], m[2][1] * m[3][2] - m[3][1] * m[2][2],
+         m[2][1] * m[3][3] - m[3][1] * m[2][3], m[2][2] * m[3][3] - m[3][2] * m[2][3]]
+    return s, c
+
+
+def _det4(m):
+    s, c = _minors(m)
+    return s[0] * c[5] - s[1] * c[4] + s[2] * c[3] + s[3] * c[2] - s[4] * c[1] + s[5] * c[0]
+
+
+def _adjugate4(m):
+    s, c = _minors(m)
+    return [[m[1][1] * c[5] - m[1][2] * c[4] + m[1][3] * c[3], -m[0][1] * c[5] + m[0][2] * c[4] - m[0][3] * c[3],
+             m[3][1] * s[5] - m[3][2] * s[4] + m[3][3] * s[3], -m[2][1] * s[5] + m[2][2] * s[4] - m[2][3] * s[3]],
+            [-m[1][0] * c[5] + m[1][2] * c[2] - m[1][3] * c[1], m[0][0] * c[5] - m[0][2] * c[2] + m[0][3] * c[1],
+             -m[3][0] * s[5] + m[3][2] * s[2] - m[3][3] * s[1], m[2][0] * s[5] - m[2][2] * s[2] + m[2][3] * s[1]],
+            [m[1][0] * c[4] - m[1][1] * c[2] + m[1][3] * c[0], -m[0][0] * c[4] + m[0][1] * c[2] - m[0][3] * c[0],
+             m[3][0] * s[4] - m[3][1] * s[2] + m[3][3] * s[0], -m[2][0] * s[4] + m[2][1] * s[2] - m[2][3] * s[0]],
+            [-m[1][0] * c[3] + m[1][1] * c[1] - m[1][2] * c[0], m[0][0] * c[3] - m[0][1] * c[1] + m[0][2] * c[0],
+             -m[3][0] * s[3] + m[3][1] * s[1] - m[3][2] * s[0], m[2][0] * s[3] - m[2][1] * s[1] + m[2][2] * s[0]]]
 
 
 def freihand_align(gt: np.ndarray, pred: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -60,10 +166,18 @@ def freihand_align(gt: np.ndarray, pred: np.ndarray, weights: np.ndarray) -> np.
     return np.matmul((pred0 - t2) / s2, rotation.transpose(0, 2, 1)) * scale * s1 + t1
 
 
+def finite(points: np.ndarray, axes: int = 1) -> np.ndarray:
+    """np.isfinite(points).all() over the last `axes` axes, from one sum (a NaN or an infinity makes the sum not
+    finite; numpy's all() over a small last axis is slow)."""
+    letters = "abcdefgh"[: points.ndim]
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.isfinite(np.einsum(f"{letters}->{letters[: points.ndim - axes]}", points))
+
+
 def joint_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """|| pred - gt || per joint, (N, J)."""
-    with np.errstate(invalid="ignore"):
-        return np.linalg.norm(pred - gt, axis=-1)
+    difference = pred - gt
+    return np.sqrt(np.einsum("...k,...k->...", difference, difference))
 
 
 def hand_means(errors: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -98,6 +212,22 @@ def per_keypoint(errors: np.ndarray, valid: np.ndarray, thresholds: np.ndarray) 
     if not means:
         return {"mean": None, "median": None, "auc": None}
     return {"mean": float(np.mean(means)), "median": float(np.mean(medians)), "auc": float(np.mean(aucs))}
+
+
+def threshold_bins(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """np.searchsorted(thresholds, errors): for each (finite) error the index of the first threshold >= it, or
+    len(thresholds) past the last. For evenly spaced thresholds (t_k = t_0 + k step exactly, as np.linspace makes
+    them) by arithmetic, one step back or forward where the division rounded across a threshold: a binary search
+    per error costs several times more. Returns float64 (small integers)."""
+    n, t0 = len(thresholds), thresholds[0]
+    step = (thresholds[-1] - t0) / (n - 1)
+    if n < 2 or not np.array_equal(t0 + np.arange(n) * step, thresholds):
+        return np.searchsorted(thresholds, errors).astype(np.float64)
+    bins = np.ceil((errors - t0) / step)
+    np.clip(bins, 0, n, out=bins)
+    bins -= (bins > 0) & (t0 + (bins - 1) * step >= errors)
+    bins += (bins < n) & (t0 + bins * step < errors)
+    return bins
 
 
 def pck_curve(errors: np.ndarray, valid: np.ndarray, thresholds: np.ndarray) -> np.ndarray:

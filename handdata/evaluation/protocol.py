@@ -15,8 +15,10 @@ from typing import Any, Callable
 
 import numpy as np
 
+from handdata.core.options import RunOptions
+from handdata.evaluation.inputs import GROUPS, Batch, batches
+from handdata.evaluation.predictions import Predictions
 from handdata.io.errors import HanddataError
-from handdata.evaluation.inputs import GROUPS, Batch, Predictions, batches
 
 log = logging.getLogger(__name__)
 
@@ -29,6 +31,7 @@ class Protocol:
     choices: dict[str, str]  # every choice that changes the number: root, alignment, joints, averaging, ...
     headline: tuple[tuple[str, tuple[str, ...]], ...]  # (label, path into the metrics) shown in one-line tables
     kinds: frozenset[str]  # the prediction kinds it needs: any of "3d", "2d"
+    reads: frozenset[str]  # the batch fields its rows() reads (inputs.FIELD_COLUMNS): only their columns are read
     rows: Callable[[Batch], dict[str, np.ndarray]]
     reduce: Callable[[dict[str, np.ndarray], np.ndarray], dict[str, Any]]
     reproduces: tuple[str, ...] = ()  # known bugs of the official code, reproduced on purpose
@@ -51,26 +54,90 @@ class Protocol:
         return None
 
 
+JOB_ROWS = 1 << 17  # dataset rows per scoring job (whole row groups where the dataset is a folder)
+PARALLEL_MIN_ROWS = 1 << 18  # smaller datasets are scored in this process (a pool costs more than it saves)
+
+
 def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str | None = None,
-          exclude_flags=()) -> dict[str, dict]:
-    """{protocol name: {"metrics", "counts"[, "by"]}} over the whole dataset, in one pass over its rows."""
+          exclude_flags=(), run: RunOptions | None = None) -> dict[str, dict]:
+    """{protocol name: {"metrics", "counts"[, "by"]}} over the whole dataset, in one pass over its rows: in
+    worker processes (`run`, default all cores), a range of rows each, for a dataset folder of over
+    PARALLEL_MIN_ROWS rows; else in this process. The numbers do not depend on how the rows were split."""
     if by is not None and by not in GROUPS:
         raise HanddataError(None, None, f"--by {by!r}: expected one of {', '.join(GROUPS)}")
-    parts: dict[str, list[dict]] = {p.name: [] for p in protocols}
-    keys: list[np.ndarray] = []
-    for batch in batches(dataset, predictions, exclude_flags=exclude_flags):
-        for protocol in protocols:
-            parts[protocol.name].append(protocol.rows(batch))
-        if by is not None:
-            keys.append(batch.groups[by])
+    names = [p.name for p in protocols]
+    values = _RowValues(names, by, tuple(exclude_flags))
+    parts = _in_workers(dataset, predictions, values, run) if _parallel(dataset, run) else \
+        [values.of(dataset, predictions)]
     out = {}
     for protocol in protocols:
-        values = {k: np.concatenate([p[k] for p in parts[protocol.name]]) for k in parts[protocol.name][0]} \
-            if parts[protocol.name] else {}
+        found = [p[protocol.name] for p in parts if p[protocol.name]]
+        values = {k: np.concatenate([f[k] for f in found]) for k in found[0]} if found else {}
         n = len(next(iter(values.values()))) if values else 0
         result = protocol.reduce(values, np.ones(n, bool))
         if by is not None:
+            keys = [p["__by"] for p in parts if len(p["__by"])]
             group = np.concatenate(keys) if keys else np.zeros(0, object)
             result["by"] = {str(k): protocol.reduce(values, group == k) for k in sorted(set(group.tolist()))}
         out[protocol.name] = result
     return out
+
+
+class _RowValues:
+    """Every protocol's per-row values over a dataset (or a range of its rows) and its predictions; as a task of
+    the job runner, a job is (dataset folder, its layers, rows a..b, the predictions' part for them)."""
+
+    def __init__(self, names: list[str], by: str | None, exclude_flags: tuple[str, ...]):
+        self.names, self.by, self.exclude_flags = names, by, exclude_flags
+
+    def of(self, dataset, predictions) -> dict[str, Any]:
+        from handdata.evaluation import PROTOCOLS
+
+        parts: dict[str, list[dict]] = {name: [] for name in self.names}
+        keys: list[np.ndarray] = []
+        fields = set().union(*(PROTOCOLS[name].reads for name in self.names))
+        if self.by not in (None, "dataset"):
+            fields.add("groups")
+        for batch in batches(dataset, predictions, exclude_flags=self.exclude_flags, fields=fields):
+            for name in self.names:
+                parts[name].append(PROTOCOLS[name].rows(batch))
+            if self.by is not None:
+                keys.append(batch.groups[self.by])
+        out: dict[str, Any] = {name: {k: np.concatenate([p[k] for p in found]) for k in found[0]} if found else {}
+                               for name, found in parts.items()}
+        out["__by"] = np.concatenate(keys) if keys else np.zeros(0, object)
+        return out
+
+    def __call__(self, job, folder) -> tuple[dict, list]:
+        from handdata.dataset.open import Dataset
+
+        path, layers, a, b, part = job
+        return self.of(Dataset(path, layers=layers, decode=False).slice(a, b), part), []
+
+    @staticmethod
+    def failure(job, message: str):
+        raise HanddataError(job[0], f"rows {job[2]}..{job[3]}", f"scoring them, {message}")
+
+
+def _parallel(dataset, run: RunOptions | None) -> bool:
+    """A whole dataset folder (not a view) of PARALLEL_MIN_ROWS rows or more, and more than one worker."""
+    from handdata.dataset.open import Dataset
+
+    return (isinstance(dataset, Dataset) and len(dataset) >= PARALLEL_MIN_ROWS and
+            len(dataset) == sum(s["rows"] for s in dataset.shards) and (run or RunOptions()).worker_count() > 1)
+
+
+def _in_workers(dataset, predictions: Predictions, values: _RowValues, run: RunOptions | None) -> list[dict]:
+    """The rows in ranges of at least JOB_ROWS, cut where row groups start, each scored by a worker that reads
+    its rows of the dataset and of the predictions; the parts in the dataset's order."""
+    from handdata.execution.jobs import run_jobs
+
+    cuts = [0]
+    for start in dataset.row_group_starts().tolist():
+        if start - cuts[-1] >= JOB_ROWS:
+            cuts.append(start)
+    cuts.append(len(dataset))
+    jobs = [(str(dataset.path), tuple(dataset.layers), a, b, predictions.part(a, b))
+            for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+    done = {id(job): part for job, part in run_jobs(values, jobs, run or RunOptions(), name=lambda j: f"rows {j[2]}..{j[3]}")}
+    return [done[id(job)] for job in jobs]

@@ -84,7 +84,10 @@ def submit(benchmark: str, dataset, predictions, out: str | Path, offset: bool =
     if "3d" not in pred.kinds:
         raise HanddataError(pred.source, None, f"{benchmark} scores 3D joints: the predictions have no "
                             "{right,left}_joints_3d")
-    return (_egoexo4d if benchmark == "egoexo4d" else _assemblyhands)(data, pred, out, offset)
+    try:
+        return (_egoexo4d if benchmark == "egoexo4d" else _assemblyhands)(data, pred, out, offset)
+    finally:
+        pred.close()
 
 
 def _egoexo4d(data, pred, out: Path, offset: bool) -> SubmitSummary:
@@ -159,7 +162,7 @@ def _arctic(dataset, predictions, out: Path) -> SubmitSummary:
 
     torch = require("torch", "handdata submit arctic (the leaderboard's .pt files)")
     from handdata.dataset.open import Dataset
-    from handdata.evaluation.inputs import read_predictions
+    from handdata.evaluation.predictions import read_predictions
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
     table = predictions if isinstance(predictions, pa.Table) else read_predictions(predictions)

@@ -159,7 +159,9 @@ PROTOCOL = Protocol(
              "missing_hands": "left out and counted (hands_missing_*)", "units": "mm, letterbox px"},
     headline=(("MPJPE mm", ("mpjpe/ra/h",)), ("PA-MPJPE mm", ("mpjpe/pa/ra/h",)), ("MRRPE mm", ("mrrpe/r/l",)),
               ("pix_err 224 px", ("pix_err/h",))),
-    kinds=frozenset({"3d", "2d"}), rows=rows, reduce=reduce, datasets=tuple(CLASS),
+    kinds=frozenset({"3d", "2d"}),
+    reads=frozenset({"joints_3d", "joints_2d", "joints_valid", "joints_2d_valid", "annotated", "size"}),
+    rows=rows, reduce=reduce, datasets=tuple(CLASS),
     reproduces=("PA-MPJPE counts an invalid hand as 0 mm outside Ego-Exo4D (eval_modules.py:217), lowering "
                 "mpjpe/pa/ra/* wherever a frame has one hand",
                 "Ego-Exo4D's mpjpe/ra/h and mrrpe include its zero-filled unannotated joints (ego_exo_dataset.py:81-84)",
