@@ -21,7 +21,6 @@ from handdata.io.errors import HanddataError
 from handdata.evaluation import (arctic, assemblyhands, egoexo4d, freihand, hamer, handdata_protocol, hot3d,
                                  wildhands)
 from handdata.core.options import RunOptions
-from handdata.evaluation.inputs import batches
 from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionSource, Predictions, align, read_predictions
 from handdata.evaluation.protocol import Protocol, score
 from handdata.core.joints import NUM_JOINTS
@@ -29,7 +28,6 @@ from handdata.core.joints import NUM_JOINTS
 log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
     handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer, hot3d)}
-UNITS_FACTOR = 10.0  # a prediction's hands this many times larger or smaller than the GT's: the wrong unit
 ROW_GROUP_ROWS = 1 << 16  # a predictions file's row groups: what a worker scoring a range of rows reads around it
 
 
@@ -76,7 +74,6 @@ def report(data, pred: Predictions, protocol: str = "handdata", by: str | None =
             skipped[name] = why
     if not chosen:
         raise HanddataError(pred.source, None, f"--protocol {protocol}: {skipped[names[0]]}")
-    check_units(data, pred)
     scores = score(data, pred, chosen, by, exclude_flags, run)
     head = {"dataset": str(data.path), "predictions": pred.source,
             **({"exclude_flags": sorted(exclude_flags)} if exclude_flags else {})}
@@ -92,31 +89,6 @@ def _warn_missing(result: dict) -> None:
     missing = sum(v for k, v in result["counts"].items() if k.startswith("hands_missing"))
     if missing:
         log.warning("%d GT hands have no prediction; they are left out of the means (counts: hands_missing)", missing)
-
-
-def check_units(data, pred: Predictions) -> None:
-    """Predictions in another unit than the GT's (mm for m; normalised coordinates for pixels) are refused, column
-    by column: the median ratio of predicted to GT hand size (the joints' extent) over the first predicted hands."""
-    ratios: dict[tuple[str, str], list[float]] = {}
-    for batch in batches(data, pred, batch_rows=4096):
-        for (side, kind), values in batch.pred.items():
-            gt = batch.hands[side].joints_3d if kind == "3d" else batch.hands[side].joints_2d
-            valid = batch.hands[side].joints_valid
-            given = np.isfinite(values).all((1, 2)) & (valid.sum(1) >= 2)
-            found = ratios.setdefault((side, kind), [])
-            for i in np.flatnonzero(given)[:200]:
-                g, p = gt[i][valid[i]], values[i][valid[i]]
-                if np.isfinite(g).all() and np.ptp(g, 0).max() > 0:
-                    found.append(float(np.ptp(p, 0).max() / np.ptp(g, 0).max()))
-        if all(len(r) >= 50 for r in ratios.values() if r) and any(ratios.values()):
-            break
-    for (side, kind), values in ratios.items():
-        if len(values) >= 3:
-            factor = float(np.median(values))
-            if factor > UNITS_FACTOR or factor < 1 / UNITS_FACTOR:
-                unit = "metres in the camera frame" if kind == "3d" else "pixels of the stored image"
-                raise HanddataError(pred.source, f"{side}_joints_{kind}", f"its hands are {factor:.3g}x the size of "
-                                    f"the ground truth's: a units error? ({kind.upper()} joints are {unit})")
 
 
 def write_predictions(path: str | Path, sample_ids: Sequence[str], right_joints_3d=None, left_joints_3d=None,

@@ -69,8 +69,9 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         k = np.flatnonzero(pred_3d & valid_3d.any(1))  # the hands 3D scores
         if len(k):
             g, p, valid = g3[k], p3[k], valid_3d[k]
-            relative = metrics.joint_errors(p - p[:, :1], g - g[:, :1]) * MM
-            pa = metrics.joint_errors(metrics.similarity_align(p, g, valid), g) * MM
+            difference = p - g
+            relative = metrics.joint_errors(difference - difference[:, :1], 0.0) * MM  # (p - p_0) - (g - g_0)
+            pa = metrics.similarity_errors(p, g, valid) * MM
             for key, errors in (("mpjpe", relative), ("pa", pa)):
                 out[f"{side}_{key}"][k] = metrics.hand_means(errors, valid)
                 counted = valid & np.isfinite(errors)

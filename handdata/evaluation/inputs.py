@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from handdata.core.joints import NUM_JOINTS
+from handdata.io.errors import HanddataError
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionPart, Predictions, joints
 
@@ -229,3 +230,42 @@ class _Groups(Mapping):
 
     def __len__(self) -> int:
         return len(GROUPS)
+
+
+UNITS_FACTOR = 10.0  # a prediction's hands this many times larger or smaller than the GT's: the wrong unit
+UNITS_HANDS = 50  # hands per prediction column the check wants before it decides
+
+
+class UnitsCheck:
+    """Predictions in another unit than the GT's (mm for m; normalised coordinates for pixels) are refused, column
+    by column: the median ratio of predicted to GT hand size (the joints' extent) over the first predicted hands.
+    Fed batch by batch (`add`) where scoring reads them, so a units error comes after the first batch, not after
+    the whole dataset; `check()` decides on what it has when the rows run out first."""
+
+    def __init__(self, source: str):
+        self.source, self.ratios, self.decided = source, {}, False
+
+    def add(self, batch: Batch) -> None:
+        if self.decided:
+            return
+        for (side, kind), values in batch.pred.items():
+            gt = batch.hands[side].joints_3d if kind == "3d" else batch.hands[side].joints_2d
+            valid = batch.hands[side].joints_valid
+            given = ~np.isnan(values[:, 0, 0]) & (valid.sum(1) >= 2)
+            found = self.ratios.setdefault((side, kind), [])
+            for i in np.flatnonzero(given)[: 4 * UNITS_HANDS]:
+                g, p = gt[i][valid[i]], values[i][valid[i]]
+                if np.isfinite(g).all() and np.ptp(g, 0).max() > 0:
+                    found.append(float(np.ptp(p, 0).max() / np.ptp(g, 0).max()))
+        if any(self.ratios.values()) and all(len(r) >= UNITS_HANDS for r in self.ratios.values() if r):
+            self.check()
+
+    def check(self) -> None:
+        self.decided = True
+        for (side, kind), values in self.ratios.items():
+            if len(values) >= 3:
+                factor = float(np.median(values))
+                if factor > UNITS_FACTOR or factor < 1 / UNITS_FACTOR:
+                    unit = "metres in the camera frame" if kind == "3d" else "pixels of the stored image"
+                    raise HanddataError(self.source, f"{side}_joints_{kind}", f"its hands are {factor:.3g}x the size "
+                                        f"of the ground truth's: a units error? ({kind.upper()} joints are {unit})")

@@ -14,52 +14,69 @@ BLOCK_ROWS = 4096  # hands per block of the vectorized arithmetic: its arrays st
 
 def similarity_align(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray,
                      min_joints: int = MIN_JOINTS_PROCRUSTES) -> np.ndarray:
-    """The similarity transform (s, R, t) minimising sum_j w_j || s R pred_j + t - gt_j ||^2, reflections removed
-    (det R = +1), applied to pred: Umeyama's solution, the one the 3DPW code (WildHands' compute_similarity_transform)
-    and Ego-Exo4D's p_mpjpe compute. Rows with fewer than `min_joints` weighted joints come back NaN (3 by default;
-    the official scorers that align 2 joints, which a similarity maps exactly, pass 2). NaN joints count as 0 (give
-    them no weight).
+    """The similarity transform (s, R, t) minimising sum_j w_j || s R pred_j + t - gt_j ||^2 over the joints with
+    w_j true (`weights`: a validity mask), reflections removed (det R = +1), applied to pred: Umeyama's solution,
+    the one the 3DPW code (WildHands' compute_similarity_transform) and Ego-Exo4D's p_mpjpe compute. Rows with
+    fewer than `min_joints` valid joints come back NaN (3 by default; the official scorers that align 2 joints,
+    which a similarity maps exactly, pass 2), and so do rows with a NaN at a valid joint."""
+    out = np.full(pred.shape, np.nan)
+    for rows, planes in _similarity(pred, gt, weights, min_joints):
+        out[rows] = np.stack(planes, -1)
+    return out
 
-    Computed on the coordinates as separate (N, J) arrays: numpy's batched operations on (N, J, 3) with a
+
+def similarity_errors(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray,
+                      min_joints: int = MIN_JOINTS_PROCRUSTES) -> np.ndarray:
+    """|| similarity_align(pred, gt, weights) - gt || per joint, (N, J), without making the aligned points."""
+    out = np.full(pred.shape[:2], np.nan)
+    for rows, planes in _similarity(pred, gt, weights, min_joints):
+        g = np.moveaxis(gt[rows], -1, 0)
+        out[rows] = np.sqrt(sum((a - b) ** 2 for a, b in zip(planes, g)))
+    return out
+
+
+def _similarity(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, min_joints: int):
+    """(rows, [aligned coordinate planes (n, J)]) for blocks of at most BLOCK_ROWS rows that have min_joints.
+
+    Computed on the coordinates as separate (n, J) arrays: numpy's batched operations on (N, J, 3) with a
     broadcast or a small matrix product are an order of magnitude slower than the same arithmetic on planes, and
-    blocks of `BLOCK_ROWS` hands keep the planes in the cache."""
-    if len(pred) > BLOCK_ROWS:
-        return np.concatenate([similarity_align(pred[i : i + BLOCK_ROWS], gt[i : i + BLOCK_ROWS],
-                                                weights[i : i + BLOCK_ROWS], min_joints)
-                               for i in range(0, len(pred), BLOCK_ROWS)])
-    w = weights.astype(np.float64)
-    count = w.sum(1)
-    enough = count >= max(min_joints, 2)
-    share = 1.0 / np.maximum(count, 1)
-    P = [np.where(v == v, v, 0.0) for v in np.moveaxis(pred, -1, 0)]  # x, y, z planes, NaN -> 0
-    G = [np.where(v == v, v, 0.0) for v in np.moveaxis(gt, -1, 0)]
-    mu_p = [np.einsum("nj,nj->n", v, w) * share for v in P]
-    mu_g = [np.einsum("nj,nj->n", v, w) * share for v in G]
-    centred = [v - m[:, None] for v, m in zip(P, mu_p)]
-    weighted = [v * w for v in centred]
-    cov = np.stack([np.einsum("nj,nj->n", gk - mk[:, None], pl) for gk, mk in zip(G, mu_g) for pl in weighted],
-                   1).reshape(-1, len(P), len(P))  # sum_j w_j (g_j - mu_g)(p_j - mu_p)^T
-    rotation = best_rotation(cov)
-    var_p = sum(np.einsum("nj,nj->n", v, c) for v, c in zip(weighted, centred))
-    scale = np.einsum("nij,nij->n", rotation, cov) / np.where(var_p > 0, var_p, 1)  # trace(R^T cov)
-    sr = rotation * scale[:, None, None]
-    aligned = np.empty(pred.shape)
-    for k in range(len(P)):
-        aligned[..., k] = sum(sr[:, k, l, None] * centred[l] for l in range(len(P))) + mu_g[k][:, None]
-    aligned[~enough] = np.nan
-    return aligned
+    blocks of BLOCK_ROWS hands keep the planes in the cache."""
+    valid = valid.astype(bool)
+    count = valid.sum(1)
+    enough = np.flatnonzero(count >= max(min_joints, 2))
+    for start in range(0, len(enough), BLOCK_ROWS):
+        rows = enough[start : start + BLOCK_ROWS]
+        if rows[-1] - rows[0] == len(rows) - 1:  # a run of rows: a view, not a copy
+            rows = slice(int(rows[0]), int(rows[-1]) + 1)
+        w, share = valid[rows], 1.0 / count[rows]
+        P, G = np.moveaxis(pred[rows], -1, 0), np.moveaxis(gt[rows], -1, 0)  # x, y, z planes
+        mu_p = [np.einsum("nj->n", np.where(w, v, 0.0)) * share for v in P]
+        mu_g = [np.einsum("nj->n", np.where(w, v, 0.0)) * share for v in G]
+        centred = [v - m[:, None] for v, m in zip(P, mu_p)]
+        weighted = [np.where(w, v, 0.0) for v in centred]
+        target = [np.where(w, v - m[:, None], 0.0) for v, m in zip(G, mu_g)]
+        cov = np.stack([np.einsum("nj,nj->n", gk, pl) for gk in target for pl in weighted],
+                       1).reshape(-1, len(P), len(P))  # sum_j w_j (g_j - mu_g)(p_j - mu_p)^T
+        var_p = sum(np.einsum("nj,nj->n", v, v) for v in weighted)
+        var_g = sum(np.einsum("nj,nj->n", v, v) for v in target)
+        rotation = best_rotation(cov, np.sqrt(var_p * var_g))  # >= sum_j g_j . R p_j (Cauchy-Schwarz)
+        scale = np.einsum("nij,nij->n", rotation, cov) / np.where(var_p > 0, var_p, 1)  # trace(R^T cov)
+        sr = rotation * scale[:, None, None]
+        yield rows, [sum(sr[:, k, l, None] * centred[l] for l in range(len(P))) + mu_g[k][:, None]
+                     for k in range(len(P))]
 
 
-def best_rotation(cov: np.ndarray) -> np.ndarray:
+def best_rotation(cov: np.ndarray, bound: np.ndarray | None = None) -> np.ndarray:
     """The rotation R (det +1) maximising trace(R^T cov) for each (3, 3) matrix: U diag(1, 1, det(U V^T)) V^T of
     cov's SVD (Umeyama). Found for all matrices at once as Horn's unit quaternion (`quaternion_rotation`, several
     times faster than a LAPACK SVD per matrix); where that optimum is not unique or not well separated (a zero or
-    rank-1 cov) and for matrices of another size than 3 x 3, through the SVD."""
+    rank-1 cov) and for matrices of another size than 3 x 3, through the SVD. `bound`: an upper bound of the
+    largest trace(R^T cov), where the caller knows one (a closer start for quaternion_rotation)."""
     if cov.shape[1:] == (3, 3):
-        rotation, done = quaternion_rotation(cov)
+        rotation, done = quaternion_rotation(cov, bound)
     else:
         rotation, done = np.full(cov.shape, np.nan), np.zeros(len(cov), bool)
-    rest = ~done
+    rest = ~done & np.isfinite(cov).all((1, 2))  # a NaN at a valid joint: no rotation (NaN)
     if rest.any():
         u, _, vt = np.linalg.svd(cov[rest])
         fix = np.ones((int(rest.sum()), cov.shape[-1]))
@@ -73,13 +90,14 @@ NEWTON_TOLERANCE = 1e-15  # relative size of the last Newton step on the largest
 MIN_SEPARATION = 1e-2  # the adjugate column's length |P'(x)| >= (this x the scale)^3: a separated optimum
 
 
-def quaternion_rotation(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def quaternion_rotation(cov: np.ndarray, bound: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(R, done) for each (3, 3) cov = sum_j g_j p_j^T: the rotation taking p towards g that maximises
     trace(R^T cov), from the unit quaternion that is the eigenvector of the largest eigenvalue of Horn's symmetric
     4 x 4 matrix N of S = cov^T (Horn, JOSA A 4(4), 1987, sec. 4). Its largest eigenvalue is found as Theobald's
     QCP does (Acta Cryst. A61, 2005): Newton's method on N's characteristic polynomial
-    x^4 + c2 x^2 + c1 x + c0 (c2 = -2 ||S||_F^2, c1 = -8 det S, c0 = det N), from sqrt(3) ||S||_F, which bounds
-    it from above; the eigenvector is the largest column of the adjugate of N - x I. Written on the entries as
+    x^4 + c2 x^2 + c1 x + c0 (c2 = -2 ||S||_F^2, c1 = -8 det S, c0 = det N), from sqrt(3) ||S||_F or `bound` if
+    smaller, which bound it from above (Newton from above the largest root of a polynomial with real roots
+    descends to it); the eigenvector is the largest column of the adjugate of N - x I. Written on the entries as
     separate arrays. done is False where the largest eigenvalue is not well separated (the optimum is not unique:
     a zero or rank-1 cov) or Newton has not settled."""
     n = len(cov)
@@ -92,7 +110,7 @@ def quaternion_rotation(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     squares = sum(v * v for v in (sxx, syx, szx, sxy, syy, szy, sxz, syz, szz))
     c2, c0 = -2.0 * squares, _det4(m)
     c1 = -8.0 * (sxx * (syy * szz - syz * szy) - sxy * (syx * szz - syz * szx) + sxz * (syx * szy - syy * szx))
-    x = np.sqrt(3.0 * squares)
+    x = np.sqrt(3.0 * squares) if bound is None else np.minimum(np.sqrt(3.0 * squares), bound)
     settled = np.zeros(n, bool)
     with np.errstate(invalid="ignore", divide="ignore"):
         for _ in range(NEWTON_STEPS):

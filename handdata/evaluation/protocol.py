@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from handdata.core.options import RunOptions
-from handdata.evaluation.inputs import GROUPS, Batch, batches
+from handdata.evaluation.inputs import GROUPS, Batch, UnitsCheck, batches
 from handdata.evaluation.predictions import Predictions
 from handdata.io.errors import HanddataError
 
@@ -98,11 +98,14 @@ class _RowValues:
         fields = set().union(*(PROTOCOLS[name].reads for name in self.names))
         if self.by not in (None, "dataset"):
             fields.add("groups")
-        for batch in batches(dataset, predictions, exclude_flags=self.exclude_flags, fields=fields):
+        units = UnitsCheck(predictions.source)
+        for batch in batches(dataset, predictions, exclude_flags=self.exclude_flags, fields=fields | {"joints_valid"}):
+            units.add(batch)
             for name in self.names:
                 parts[name].append(PROTOCOLS[name].rows(batch))
             if self.by is not None:
                 keys.append(batch.groups[self.by])
+        units.check()
         out: dict[str, Any] = {name: {k: np.concatenate([p[k] for p in found]) for k in found[0]} if found else {}
                                for name, found in parts.items()}
         out["__by"] = np.concatenate(keys) if keys else np.zeros(0, object)
