@@ -3,9 +3,10 @@ arrays of tests/evaluation_fixture.py at scale), through the real scoring path (
 GT columns batch by batch from Arrow), against a per-hand loop written the way the official scripts score
 (Ego-Exo4D's evaluate.py: one hand at a time, MPJPE and a Procrustes SVD each), run in the same process on a
 tenth of the hands and scaled. No Parquet is read: the time is the metric code's. Then `--folder-rows N` (default
-1,000,000): a dataset folder of N rows in the shard layout (written here with pyarrow: real frame schema, tiny
-JPEGs) and predictions for every hand, scored by `handdata eval` end to end in a fresh process: its wall time and
-peak memory (ru_maxrss). Run on one core:
+1,000,000): a dataset folder of N rows in the shard layout (tests/evaluation_fixture.write_folder: the frame
+schema, tiny JPEGs, 65,536-row shards) and predictions for every hand (handdata.write_predictions), scored by
+`handdata eval` end to end in a fresh process, with the workers it starts: wall time, the main process's peak
+memory (ru_maxrss) and the largest worker's (VmHWM). The first part on one core:
 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/evaluate.py
 """
 
@@ -24,9 +25,9 @@ import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from evaluation_fixture import hands as fixture_hands  # noqa: E402
+from evaluation_fixture import hands as fixture_hands, write_folder  # noqa: E402
 
-from handdata.evaluation import PROTOCOLS, write_predictions  # noqa: E402
+from handdata.evaluation import PROTOCOLS  # noqa: E402
 from handdata.evaluation.predictions import align  # noqa: E402
 from handdata.evaluation.protocol import score  # noqa: E402
 
@@ -96,63 +97,18 @@ def loop_baseline(fx: dict, hands: int) -> float:
     return time.perf_counter() - start
 
 
-def write_folder(folder: Path, rows: int, chunk: int = 1 << 16) -> tuple[Path, Path]:
-    """A dataset folder of `rows` two-hand frames and its predictions file (the fixture's arrays, tiled)."""
-    import json
-
-    import cv2
-    import pyarrow.parquet as pq
-
-    from handdata.core.schema import frame_schema
-    from handdata.dataset.manifest import Manifest
-    from handdata.dataset.shards import writer_options
-    from handdata.io.atomic import sha256_file
-
-    schema = frame_schema()
-    fx = fixture_hands(0, n=chunk, missing=False)
-    parts = folder.parent / "predictions"  # a folder of Parquet files, one per shard
-    parts.mkdir(parents=True, exist_ok=True)
-    jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
-    (folder / "shards").mkdir(parents=True, exist_ok=True)
-    shards = []
-    for k, start in enumerate(range(0, rows, chunk)):
-        n = min(chunk, rows - start)
-        ids = [f"bench/seq{(start + i) // 1000}/cam/{start + i}" for i in range(n)]
-        columns = {"sample_id": ids, "dataset": ["h2o"] * n, "split": ["val"] * n,
-                   "sequence": [i.split("/")[1] for i in ids], "camera": ["cam"] * n,
-                   "frame": np.arange(start, start + n), "image": [{"bytes": jpeg, "path": f"{i}.jpg"} for i in ids],
-                   "image_width": fx["size"][:n, 0], "image_height": fx["size"][:n, 1],
-                   "intrinsics": fx["intrinsics"][:n].astype(np.float32), "meta": ["{}"] * n,
-                   "camera_model": ["pinhole"] * n}
-        for side in SIDES:  # an absent hand's values are NaN, as the H2O and Ego-Exo4D converters write them
-            h = fx[side]
-            columns[f"{side}_valid"] = h["present"][:n]
-            columns[f"{side}_joints_2d"] = h["joints_2d"][:n].astype(np.float32)
-            columns[f"{side}_joints_3d"] = h["joints_3d"][:n].astype(np.float32)
-            columns[f"{side}_joints_valid"] = h["joints_valid"][:n]
-            columns[f"{side}_bbox"] = h["bbox"][:n].astype(np.float32)
-        batch = schema.batch(columns, n)
-        path = folder / "shards" / f"bench-{k:05d}.parquet"
-        with pq.ParquetWriter(path, schema.arrow, **writer_options(schema.arrow)) as writer:
-            writer.write_batch(batch)
-        shards.append({"path": f"shards/{path.name}", "rows": n, "bytes": path.stat().st_size,
-                       "sha256": sha256_file(path), "row_groups": [n]})
-        predicted = {f"{side}_joints_{kind}": fx[side][f"pred_{kind}"][:n] for side in SIDES for kind in ("3d", "2d")}
-        write_predictions(parts / f"{k:05d}.parquet", ids, **predicted)  # float32, as a user's file is
-    record = {"id": "bench", "shards": shards, "skipped": {}, "errors": [],
-              "counts": {"frames": rows, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}}
-    manifest = Manifest.build({"dataset": "h2o", "root": str(folder), "options": {}, "images": "embed", "limit": None},
-                              [record], [], {}, {})
-    (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
-    return folder, parts
-
-
 SCORE_IN_A_CHILD = """
 import resource, sys, time
+sys.path.insert(0, sys.argv[4])
+from workers import WorkerPeak
+from handdata.core.options import RunOptions
 from handdata.evaluation import evaluate
-start = time.perf_counter()
-report = evaluate(sys.argv[1], sys.argv[2], protocol=sys.argv[3])
-print(time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+if __name__ == "__main__":
+    with WorkerPeak() as peak:
+        start = time.perf_counter()
+        evaluate(sys.argv[1], sys.argv[2], protocol=sys.argv[3], run=RunOptions(workers=int(sys.argv[5])))
+        took = time.perf_counter() - start
+    print(took, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, peak.mb)
 """
 
 
@@ -162,14 +118,19 @@ def folder_benchmark(rows: int) -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         made = time.perf_counter()
-        folder, predictions = write_folder(Path(tmp) / "dataset", rows)
+        folder, predictions, _ = write_folder(Path(tmp) / "dataset", rows)
         size = sum(p.stat().st_size for p in folder.rglob("*.parquet")) / 1e6
-        print(f"{rows:,} rows in the shard layout ({size:.0f} MB, written in {time.perf_counter() - made:.0f} s)")
-        for protocol in ("handdata", "wildhands"):
-            proc = subprocess.run([sys.executable, "-c", SCORE_IN_A_CHILD, str(folder), str(predictions), protocol],
-                                  capture_output=True, text=True, check=True)
-            seconds, megabytes = map(float, proc.stdout.split()[-2:])
-            print(f"  handdata eval --protocol {protocol:<10} {seconds:6.2f} s, peak {megabytes:6.0f} MB")
+        print(f"{rows:,} rows in the shard layout ({size:.0f} MB, predictions "
+              f"{sum(p.stat().st_size for p in predictions.iterdir()) / 1e6:.0f} MB; written in "
+              f"{time.perf_counter() - made:.0f} s), all cores (2 workers here) unless said")
+        script = Path(tmp) / "score.py"  # a file, not -c: the fork server re-imports the main module
+        script.write_text(SCORE_IN_A_CHILD)
+        for protocol, workers in (("handdata", 2), ("handdata", 1), ("wildhands", 2)):
+            proc = subprocess.run([sys.executable, str(script), str(folder), str(predictions), protocol,
+                                   str(Path(__file__).parent), str(workers)], capture_output=True, text=True, check=True)
+            seconds, main_mb, worker_mb = map(float, proc.stdout.split()[-3:])
+            print(f"  handdata eval --protocol {protocol:<10} --workers {workers}: {seconds:6.2f} s, peak "
+                  f"{main_mb:5.0f} MB (main process), {worker_mb:5.0f} MB (largest worker)")
 
 
 def main() -> None:
@@ -185,6 +146,9 @@ def main() -> None:
     loop = loop_baseline(fx, hands // 10) * 10
     print(f"  per-hand loop (MPJPE + PA only, timed on a tenth, scaled): {loop:6.2f} s")
     for name, protocol in PROTOCOLS.items():
+        if name not in DATASET_OF:  # hot3d scores the frames its meta names (HOT3D's own rows)
+            print(f"  {name:<14} not here: it scores the frames a HOT3D conversion's meta names")
+            continue
         dataset, predictions = tables(fx, DATASET_OF[name])
         start = time.perf_counter()
         aligned = align(predictions, dataset.table.column("sample_id").combine_chunks(), "<bench>")

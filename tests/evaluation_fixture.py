@@ -9,6 +9,8 @@ Everything is drawn from numpy's seeded generator: anyone gets the same arrays.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 SIDES = ("right", "left")
@@ -94,3 +96,59 @@ def batch(fixture: dict, dataset: str, with_occlusion: bool = False):
                          "dataset": np.array([dataset] * n, dtype=object)},
                  frame=np.arange(n), size=fixture["size"], intrinsics=fixture["intrinsics"],
                  meta=pa.array(["{}"] * n), hands=hand, pred=pred)
+
+
+def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = False) -> tuple[Path, Path, list]:
+    """(dataset folder, predictions folder, the arrays of each shard): a converted H2O-like dataset of `rows`
+    two-hand frames in the shard layout (the frame schema, tiny JPEGs, `chunk` rows per shard, the arrays of
+    `hands(seed=shard index)`) and its predictions (handdata.write_predictions, one file per shard). An absent
+    hand's values are NaN, as the H2O and Ego-Exo4D converters write them."""
+    import json
+
+    import cv2
+    import pyarrow.parquet as pq
+
+    from handdata.core.schema import frame_schema
+    from handdata.dataset.manifest import Manifest
+    from handdata.dataset.shards import writer_options
+    from handdata.evaluation import write_predictions
+    from handdata.io.atomic import sha256_file
+
+    schema = frame_schema()
+    parts = folder.parent / "predictions"  # a folder of Parquet files, one per shard
+    parts.mkdir(parents=True, exist_ok=True)
+    jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    (folder / "shards").mkdir(parents=True, exist_ok=True)
+    shards, arrays = [], []
+    for k, start in enumerate(range(0, rows, chunk)):
+        n = min(chunk, rows - start)
+        fx = hands(k, n=n, missing=missing)
+        arrays.append(fx)
+        ids = [f"bench/seq{(start + i) // 1000}/cam/{start + i}" for i in range(n)]
+        columns = {"sample_id": ids, "dataset": ["h2o"] * n, "split": ["val"] * n,
+                   "sequence": [i.split("/")[1] for i in ids], "camera": ["cam"] * n,
+                   "frame": np.arange(start, start + n), "image": [{"bytes": jpeg, "path": f"{i}.jpg"} for i in ids],
+                   "image_width": fx["size"][:n, 0], "image_height": fx["size"][:n, 1],
+                   "intrinsics": fx["intrinsics"][:n].astype(np.float32), "meta": ["{}"] * n,
+                   "camera_model": ["pinhole"] * n}
+        for side in SIDES:
+            h = fx[side]
+            columns[f"{side}_valid"] = h["present"][:n]
+            columns[f"{side}_joints_2d"] = h["joints_2d"][:n].astype(np.float32)
+            columns[f"{side}_joints_3d"] = h["joints_3d"][:n].astype(np.float32)
+            columns[f"{side}_joints_valid"] = h["joints_valid"][:n]
+            columns[f"{side}_bbox"] = h["bbox"][:n].astype(np.float32)
+        batch = schema.batch(columns, n)
+        path = folder / "shards" / f"bench-{k:05d}.parquet"
+        with pq.ParquetWriter(path, schema.arrow, **writer_options(schema.arrow)) as writer:
+            writer.write_batch(batch)
+        shards.append({"path": f"shards/{path.name}", "rows": n, "bytes": path.stat().st_size,
+                       "sha256": sha256_file(path), "row_groups": [n]})
+        predicted = {f"{side}_joints_{kind}": fx[side][f"pred_{kind}"][:n] for side in SIDES for kind in ("3d", "2d")}
+        write_predictions(parts / f"{k:05d}.parquet", ids, **predicted)  # float32, as a user's file is
+    record = {"id": "bench", "shards": shards, "skipped": {}, "errors": [],
+              "counts": {"frames": rows, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}}
+    manifest = Manifest.build({"dataset": "h2o", "root": str(folder), "options": {}, "images": "embed", "limit": None},
+                              [record], [], {}, {})
+    (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    return folder, parts, arrays

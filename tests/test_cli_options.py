@@ -156,11 +156,14 @@ def test_evaluation_commands(cli, monkeypatch, tmp_path):
 
     seen = _record(monkeypatch, evaluation, "evaluate")
     result = cli("eval", tmp_path / "d", tmp_path / "p.parquet", "--protocol", "wildhands", "--by", "camera",
-                 "--json", tmp_path / "r.json", "--exclude-flags", "side_swap", "--exclude-flags", "frame_offset")
+                 "--json", tmp_path / "r.json", "--exclude-flags", "side_swap", "--exclude-flags", "frame_offset",
+                 "--workers", "3")
     assert result.exit_code == 0, result.output
     assert seen["args"] == (tmp_path / "d", tmp_path / "p.parquet")
-    assert seen["kwargs"] == {"protocol": "wildhands", "by": "camera", "exclude_flags": ["side_swap", "frame_offset"]}
-    CHECKED["eval"] = {"dataset", "predictions", "protocol", "by", "json_path", "exclude_flags"}  # --json: the CLI writes the report
+    assert seen["kwargs"] == {"protocol": "wildhands", "by": "camera", "exclude_flags": ["side_swap", "frame_offset"],
+                              "run": RunOptions(workers=3)}
+    CHECKED["eval"] = {"dataset", "predictions", "protocol", "by", "json_path", "exclude_flags",
+                       "workers"}  # --json: the CLI writes the report
 
     seen = _record(monkeypatch, submit, "submit")
     result = cli("submit", "egoexo4d", tmp_path / "d", tmp_path / "p.parquet", "--out", tmp_path / "s.json",

@@ -338,12 +338,14 @@ def eval_command(
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
                              "handdata audit flagged for this reason (repeatable; needs the audit layer).")] = None,
+    workers: Workers = None,
 ) -> None:
     """Score predictions under a benchmark's own protocol (the report names its source and choices)."""
     from handdata.io.atomic import write_json_atomic
     from handdata.evaluation import evaluate
 
-    report = evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or ())
+    report = evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
+                      run=RunOptions(workers=workers))
     if protocol == "all":
         _print_protocols(report)
     else:

@@ -252,17 +252,19 @@ class Dataset:
             self._group_bytes -= self._groups.popitem(last=False)[1].nbytes
         return group
 
-    def _read_group(self, shard: int, k: int, columns: list[str] | None = None) -> pa.Table:
-        """One row group of the frame shard and of each layer, side by side (the layer's sample_id checked)."""
+    def _read_group(self, shard: int, k: int, columns: list[str] | None = None, scan: bool = False) -> pa.Table:
+        """One row group of the frame shard and of each layer, side by side (the layer's sample_id checked).
+        `scan`: read by a scan, through a reader of its own rather than the shard's memory map (a scan's pages
+        would stay mapped, and counted in the process's memory, until the map is closed)."""
         wanted = columns if columns is not None else self._columns
         frame_columns = None if wanted is None else [c for c in wanted if c in frame_schema().names or c == "image.path"]
         if wanted is not None and self.layers and "sample_id" not in frame_columns:
             frame_columns = frame_columns + ["sample_id"]
-        table = self._read(shard, None, k, frame_columns)
+        table = self._read(shard, None, k, frame_columns, scan)
         if frame_columns is not None and "image.path" in frame_columns:
             table = table.rename_columns(["image" if c == "image.path" else c for c in table.column_names])
         for layer in self.layers:
-            part = self._read(shard, layer, k, None)
+            part = self._read(shard, layer, k, None, scan)
             if part.num_rows != table.num_rows or not part.column("sample_id").equals(table.column("sample_id")):
                 raise HanddataError(self._shard_path(shard, layer), f"row group {k}",
                                     "label layer is out of step with its frame shard (re-run the label stage)")
@@ -274,9 +276,10 @@ class Dataset:
                                   if ("image" if c == "image.path" else c) in table.column_names])
         return table
 
-    def _read(self, shard: int, layer: str | None, k: int, columns: list[str] | None) -> pa.Table:
+    def _read(self, shard: int, layer: str | None, k: int, columns: list[str] | None, scan: bool = False) -> pa.Table:
         try:
-            return self._file(shard, layer).read_row_group(k, columns=columns)
+            reader = pq.ParquetFile(self._shard_path(shard, layer)) if scan else self._file(shard, layer)
+            return reader.read_row_group(k, columns=columns)
         except (pa.ArrowException, OSError) as exc:  # a file damaged after its footer
             raise HanddataError(self._shard_path(shard, layer), f"row group {k}",
                                 f"unreadable ({str(exc).splitlines()[0][:160]})") from None
@@ -349,7 +352,7 @@ class Dataset:
                 lo, hi = np.searchsorted(self._rows, [first, ends[g]])
                 if lo == hi:
                     continue
-            table = self._read_group(shard, k, columns)
+            table = self._read_group(shard, k, columns, scan=True)
             rows = np.arange(first, first + table.num_rows, dtype=np.int64)
             if self._rows is not None:
                 picked = self._rows[lo:hi] - first

@@ -17,7 +17,7 @@ import numpy as np
 
 from handdata.core.options import RunOptions
 from handdata.evaluation.inputs import GROUPS, Batch, UnitsCheck, batches
-from handdata.evaluation.predictions import Predictions
+from handdata.evaluation.predictions import PredictionPart, Predictions
 from handdata.io.errors import HanddataError
 
 log = logging.getLogger(__name__)
@@ -66,21 +66,33 @@ def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str 
     if by is not None and by not in GROUPS:
         raise HanddataError(None, None, f"--by {by!r}: expected one of {', '.join(GROUPS)}")
     names = [p.name for p in protocols]
-    values = _RowValues(names, by, tuple(exclude_flags))
-    parts = _in_workers(dataset, predictions, values, run) if _parallel(dataset, run) else \
-        [values.of(dataset, predictions)]
+    task = _RowValues(names, by, tuple(exclude_flags))
+    found = _in_workers(dataset, predictions, task, run) if _parallel(dataset, run) else \
+        task.of(dataset, predictions)
     out = {}
     for protocol in protocols:
-        found = [p[protocol.name] for p in parts if p[protocol.name]]
-        values = {k: np.concatenate([f[k] for f in found]) for k in found[0]} if found else {}
+        values = {k.split(":", 1)[1]: v for k, v in found.items() if k.startswith(f"{protocol.name}:")}
         n = len(next(iter(values.values()))) if values else 0
         result = protocol.reduce(values, np.ones(n, bool))
         if by is not None:
-            keys = [p["__by"] for p in parts if len(p["__by"])]
-            group = np.concatenate(keys) if keys else np.zeros(0, object)
+            group = found.get("__by", np.zeros(0, object))
             result["by"] = {str(k): protocol.reduce(values, group == k) for k in sorted(set(group.tolist()))}
         out[protocol.name] = result
     return out
+
+
+class _Store:
+    """The per-row values of `n` rows, filled a range at a time: each array made at the first range given (its
+    dtype and trailing shape from it), so that no list of parts is concatenated (memory: the values once)."""
+
+    def __init__(self, n: int):
+        self.n, self.arrays = n, {}
+
+    def put(self, start: int, values: dict[str, np.ndarray]) -> None:
+        for key, value in values.items():
+            if key not in self.arrays:
+                self.arrays[key] = np.empty((self.n, *value.shape[1:]), value.dtype)
+            self.arrays[key][start : start + len(value)] = value
 
 
 class _RowValues:
@@ -90,26 +102,24 @@ class _RowValues:
     def __init__(self, names: list[str], by: str | None, exclude_flags: tuple[str, ...]):
         self.names, self.by, self.exclude_flags = names, by, exclude_flags
 
-    def of(self, dataset, predictions) -> dict[str, Any]:
+    def of(self, dataset, predictions) -> dict[str, np.ndarray]:
+        """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row} over the rows."""
         from handdata.evaluation import PROTOCOLS
 
-        parts: dict[str, list[dict]] = {name: [] for name in self.names}
-        keys: list[np.ndarray] = []
+        part = predictions if isinstance(predictions, PredictionPart) else predictions.part(0, len(predictions.where))
+        store = _Store(part.b - part.a)
         fields = set().union(*(PROTOCOLS[name].reads for name in self.names))
         if self.by not in (None, "dataset"):
             fields.add("groups")
-        units = UnitsCheck(predictions.source)
-        for batch in batches(dataset, predictions, exclude_flags=self.exclude_flags, fields=fields | {"joints_valid"}):
+        units = UnitsCheck(part.source)
+        for batch in batches(dataset, part, exclude_flags=self.exclude_flags, fields=fields | {"joints_valid"}):
             units.add(batch)
             for name in self.names:
-                parts[name].append(PROTOCOLS[name].rows(batch))
+                store.put(batch.start - part.a, {f"{name}:{k}": v for k, v in PROTOCOLS[name].rows(batch).items()})
             if self.by is not None:
-                keys.append(batch.groups[self.by])
+                store.put(batch.start - part.a, {"__by": batch.groups[self.by]})
         units.check()
-        out: dict[str, Any] = {name: {k: np.concatenate([p[k] for p in found]) for k in found[0]} if found else {}
-                               for name, found in parts.items()}
-        out["__by"] = np.concatenate(keys) if keys else np.zeros(0, object)
-        return out
+        return store.arrays
 
     def __call__(self, job, folder) -> tuple[dict, list]:
         from handdata.dataset.open import Dataset
@@ -130,9 +140,9 @@ def _parallel(dataset, run: RunOptions | None) -> bool:
             len(dataset) == sum(s["rows"] for s in dataset.shards) and (run or RunOptions()).worker_count() > 1)
 
 
-def _in_workers(dataset, predictions: Predictions, values: _RowValues, run: RunOptions | None) -> list[dict]:
+def _in_workers(dataset, predictions: Predictions, task: _RowValues, run: RunOptions | None) -> dict[str, np.ndarray]:
     """The rows in ranges of at least JOB_ROWS, cut where row groups start, each scored by a worker that reads
-    its rows of the dataset and of the predictions; the parts in the dataset's order."""
+    its rows of the dataset and of the predictions; their values put in place as the jobs finish."""
     from handdata.execution.jobs import run_jobs
 
     cuts = [0]
@@ -142,5 +152,7 @@ def _in_workers(dataset, predictions: Predictions, values: _RowValues, run: RunO
     cuts.append(len(dataset))
     jobs = [(str(dataset.path), tuple(dataset.layers), a, b, predictions.part(a, b))
             for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
-    done = {id(job): part for job, part in run_jobs(values, jobs, run or RunOptions(), name=lambda j: f"rows {j[2]}..{j[3]}")}
-    return [done[id(job)] for job in jobs]
+    store = _Store(len(dataset))
+    for job, values in run_jobs(task, jobs, run or RunOptions(), name=lambda j: f"rows {j[2]}..{j[3]}"):
+        store.put(job[2], values)
+    return store.arrays
