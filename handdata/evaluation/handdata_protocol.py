@@ -70,7 +70,7 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         if len(k):
             g, p, valid = g3[k], p3[k], valid_3d[k]
             difference = p - g
-            relative = metrics.joint_errors(difference - difference[:, :1], 0.0) * MM  # (p - p_0) - (g - g_0)
+            relative = metrics.lengths(difference - difference[:, :1]) * MM  # (p - p_0) - (g - g_0)
             pa = metrics.similarity_errors(p, g, valid) * MM
             for key, errors in (("mpjpe", relative), ("pa", pa)):
                 out[f"{side}_{key}"][k] = metrics.hand_means(errors, valid)

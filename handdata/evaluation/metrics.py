@@ -36,19 +36,19 @@ def similarity_errors(pred: np.ndarray, gt: np.ndarray, weights: np.ndarray,
 
 
 def _similarity(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, min_joints: int):
-    """(rows, [aligned coordinate planes (n, J)]) for blocks of at most BLOCK_ROWS rows that have min_joints.
+    """(rows, [aligned coordinate planes (n, J)]) for blocks of BLOCK_ROWS rows (NaN: fewer than min_joints).
 
     Computed on the coordinates as separate (n, J) arrays: numpy's batched operations on (N, J, 3) with a
     broadcast or a small matrix product are an order of magnitude slower than the same arithmetic on planes, and
     blocks of BLOCK_ROWS hands keep the planes in the cache."""
     valid = valid.astype(bool)
     count = valid.sum(1)
-    enough = np.flatnonzero(count >= max(min_joints, 2))
-    for start in range(0, len(enough), BLOCK_ROWS):
-        rows = enough[start : start + BLOCK_ROWS]
-        if rows[-1] - rows[0] == len(rows) - 1:  # a run of rows: a view, not a copy
-            rows = slice(int(rows[0]), int(rows[-1]) + 1)
-        w, share = valid[rows], 1.0 / count[rows]
+    for start in range(0, len(pred), BLOCK_ROWS):
+        rows = slice(start, start + BLOCK_ROWS)  # a view: rows without enough joints are computed, then dropped
+        enough = count[rows] >= max(min_joints, 2)
+        if not enough.any():
+            continue
+        w, share = valid[rows], 1.0 / np.maximum(count[rows], 1)
         P, G = np.moveaxis(pred[rows], -1, 0), np.moveaxis(gt[rows], -1, 0)  # x, y, z planes
         mu_p = [np.einsum("nj->n", np.where(w, v, 0.0)) * share for v in P]
         mu_g = [np.einsum("nj->n", np.where(w, v, 0.0)) * share for v in G]
@@ -59,7 +59,8 @@ def _similarity(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray, min_joints:
                        1).reshape(-1, len(P), len(P))  # sum_j w_j (g_j - mu_g)(p_j - mu_p)^T
         var_p = sum(np.einsum("nj,nj->n", v, v) for v in weighted)
         var_g = sum(np.einsum("nj,nj->n", v, v) for v in target)
-        rotation = best_rotation(cov, np.sqrt(var_p * var_g))  # >= sum_j g_j . R p_j (Cauchy-Schwarz)
+        rotation = np.full(cov.shape, np.nan)  # NaN for the rows without enough joints: their points come out NaN
+        rotation[enough] = best_rotation(cov[enough], np.sqrt(var_p * var_g)[enough])  # bound: Cauchy-Schwarz
         scale = np.einsum("nij,nij->n", rotation, cov) / np.where(var_p > 0, var_p, 1)  # trace(R^T cov)
         sr = rotation * scale[:, None, None]
         yield rows, [sum(sr[:, k, l, None] * centred[l] for l in range(len(P))) + mu_g[k][:, None]
@@ -194,8 +195,12 @@ def finite(points: np.ndarray, axes: int = 1) -> np.ndarray:
 
 def joint_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """|| pred - gt || per joint, (N, J)."""
-    difference = pred - gt
-    return np.sqrt(np.einsum("...k,...k->...", difference, difference))
+    return lengths(pred - gt)
+
+
+def lengths(vectors: np.ndarray) -> np.ndarray:
+    """|| v || over the last axis."""
+    return np.sqrt(np.einsum("...k,...k->...", vectors, vectors))
 
 
 def hand_means(errors: np.ndarray, valid: np.ndarray) -> np.ndarray:
