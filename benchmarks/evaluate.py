@@ -6,7 +6,7 @@ tenth of the hands and scaled. No Parquet is read: the time is the metric code's
 1,000,000): a dataset folder of N rows in the shard layout (tests/evaluation_fixture.write_folder: the frame
 schema, tiny JPEGs, 65,536-row shards) and predictions for every hand (handdata.write_predictions), scored by
 `handdata eval` end to end in a fresh process, with the workers it starts: wall time, the main process's peak
-memory (ru_maxrss) and the largest worker's (VmHWM). The first part on one core:
+memory and the largest worker's (VmHWM). The first part on one core:
 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/evaluate.py
 """
 
@@ -98,7 +98,7 @@ def loop_baseline(fx: dict, hands: int) -> float:
 
 
 SCORE_IN_A_CHILD = """
-import resource, sys, time
+import sys, time
 sys.path.insert(0, sys.argv[4])
 from workers import WorkerPeak
 from handdata.core.options import RunOptions
@@ -108,7 +108,9 @@ if __name__ == "__main__":
         start = time.perf_counter()
         evaluate(sys.argv[1], sys.argv[2], protocol=sys.argv[3], run=RunOptions(workers=int(sys.argv[5])))
         took = time.perf_counter() - start
-    print(took, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, peak.mb)
+    # VmHWM, not ru_maxrss: Linux carries ru_maxrss across exec, so it would be the benchmark's own peak
+    hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM")][0].split()[1]
+    print(took, int(hwm) / 1024, peak.mb)
 """
 
 
