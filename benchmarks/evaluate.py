@@ -129,7 +129,8 @@ def folder_benchmark(rows: int) -> None:
         script.write_text(SCORE_IN_A_CHILD)
         for protocol, workers in (("handdata", 2), ("handdata", 1), ("wildhands", 2)):
             proc = subprocess.run([sys.executable, str(script), str(folder), str(predictions), protocol,
-                                   str(Path(__file__).parent), str(workers)], capture_output=True, text=True, check=True)
+                                   str(Path(__file__).parent), str(workers)],
+                                  capture_output=True, text=True, check=True)
             seconds, main_mb, worker_mb = map(float, proc.stdout.split()[-3:])
             print(f"  handdata eval --protocol {protocol:<10} --workers {workers}: {seconds:6.2f} s, peak "
                   f"{main_mb:5.0f} MB (main process), {worker_mb:5.0f} MB (largest worker)")

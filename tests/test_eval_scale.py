@@ -65,7 +65,8 @@ def test_streamed_folder_scores_as_a_per_hand_loop(folder):
     dataset, predictions, arrays = folder
     report = evaluate(dataset, predictions, run=RunOptions(workers=1))
     assert report["metrics"]["pa_mpjpe_mm"]["all"] == pytest.approx(_independent_pa_mpjpe(arrays), rel=1e-9)
-    predicted = sum(int((fx[s]["present"] & np.isfinite(fx[s]["pred_3d"][:, 0, 0])).sum()) for fx in arrays for s in SIDES)
+    predicted = sum(int((fx[s]["present"] & np.isfinite(fx[s]["pred_3d"][:, 0, 0])).sum())
+                    for fx in arrays for s in SIDES)
     assert report["counts"]["hands_3d_predicted"] == predicted
 
 

@@ -1,10 +1,12 @@
-"""What a protocol is, and the loop that scores one: per-row values batch by batch, then the protocol's reduction.
+"""What a protocol is, and the scorer that runs them: per-row values batch by batch, then each protocol's reduction.
 
 A protocol is a declarative `Protocol` record (what it computes, every choice that changes the number, the
-official source, the official bugs it reproduces and where it departs from the official code) plus two
-functions: `rows(batch) -> {name: (n, ...) array}` (per-row values, computed one batch of the dataset at a time)
-and `reduce(values, mask) -> {"metrics", "counts"}` (the protocol's own averaging over the rows in `mask`).
-`score` runs any number of protocols in one pass over the dataset.
+official source, the official bugs it reproduces and where it departs from the official code, the batch fields it
+reads) plus two functions: `rows(batch) -> {name: (n, ...) array}` (per-row values, computed one batch of the
+dataset at a time) and `reduce(values, mask) -> {"metrics", "counts"}` (the protocol's own averaging over the rows
+in `mask`). `score` runs any number of protocols in one pass over the dataset: in this process, or for a large
+dataset folder in worker processes of the job runner, one range of row groups each, whose per-row values are put
+in place as they come back (the reduction sees the same arrays either way).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from handdata.core.options import RunOptions
+from handdata.core.options import Executor, RunOptions
 from handdata.evaluation.inputs import GROUPS, Batch, UnitsCheck, batches
 from handdata.evaluation.predictions import PredictionPart, Predictions
 from handdata.io.errors import HanddataError
@@ -133,14 +135,16 @@ class _RowValues:
 
 
 def _parallel(dataset, run: RunOptions | None) -> bool:
-    """A whole dataset folder (not a view) of PARALLEL_MIN_ROWS rows or more, and more than one worker."""
+    """A whole dataset folder (not a view) of PARALLEL_MIN_ROWS rows or more, and more than one local worker (the
+    workers read the predictions' files, and their spilled buckets, from this machine's disk)."""
     from handdata.dataset.open import Dataset
 
-    return (isinstance(dataset, Dataset) and len(dataset) >= PARALLEL_MIN_ROWS and
-            len(dataset) == sum(s["rows"] for s in dataset.shards) and (run or RunOptions()).worker_count() > 1)
+    run = run or RunOptions()
+    return (isinstance(dataset, Dataset) and len(dataset) >= PARALLEL_MIN_ROWS and run.executor is Executor.local
+            and len(dataset) == sum(s["rows"] for s in dataset.shards) and run.worker_count() > 1)
 
 
-def _in_workers(dataset, predictions: Predictions, task: _RowValues, run: RunOptions | None) -> dict[str, np.ndarray]:
+def _in_workers(dataset, predictions: Predictions, task: _RowValues, run: RunOptions) -> dict[str, np.ndarray]:
     """The rows in ranges of at least JOB_ROWS, cut where row groups start, each scored by a worker that reads
     its rows of the dataset and of the predictions; their values put in place as the jobs finish."""
     from handdata.execution.jobs import run_jobs
