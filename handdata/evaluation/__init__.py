@@ -31,16 +31,20 @@ PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
 ROW_GROUP_ROWS = 1 << 16  # a predictions file's row groups: what a worker scoring a range of rows reads around it
 
 
-def open_inputs(dataset, predictions, audit: bool = False) -> tuple[Any, Predictions]:
+def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | None = None) -> tuple[Any, Predictions]:
     """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table.
-    `audit`: with the audit label layer (its flags)."""
+    `audit`: with the audit label layer (its flags). `run`: how scoring will run (its workers start now)."""
     from handdata.dataset.open import Dataset
+    from handdata.evaluation.protocol import uses_workers
+    from handdata.execution.jobs import start_workers
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
     if audit and "audit" not in data.manifest.get("layers", {}):
         raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
     if audit:
         data = Dataset(data.path, layers=["audit"], decode=False)
+    if run is not None and uses_workers(data, run):
+        start_workers()  # the fork server imports handdata while the ids are read
     ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
     return data, align(PredictionSource.of(predictions), ids)
 
@@ -51,7 +55,8 @@ def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = 
     {"dataset", "predictions", "protocols": {name: {...}}, "not_applicable": {name: why}}. `exclude_flags`: hands
     the audit layer (handdata audit) flagged for one of these reasons are left out, as if the dataset had none.
     `run`: the workers that score a large dataset folder (RunOptions; default all cores)."""
-    data, pred = open_inputs(dataset, predictions, audit=bool(exclude_flags))
+    run = run or RunOptions()
+    data, pred = open_inputs(dataset, predictions, audit=bool(exclude_flags), run=run)
     try:
         return report(data, pred, protocol, by, exclude_flags, run)
     finally:

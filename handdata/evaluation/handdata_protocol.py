@@ -38,6 +38,7 @@ CROP_SIZE = 224
 
 
 NOT_SCORED = 255  # a joint's bin or level when it is not scored
+HISTOGRAM_ROWS = 1 << 15  # rows per bincount in the reduction (its int64 copy stays small)
 
 
 def rows(batch: Batch) -> dict[str, np.ndarray]:
@@ -125,9 +126,16 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
     every = bool(rows.all())
 
     def histogram(key: str, side: str) -> np.ndarray:
-        """(21, 256) per joint index, how many of the counted rows' joints hold each value of v[key]."""
+        """(21, 256) per joint index, how many of the counted rows' joints hold each value of v[key]: one
+        bincount of (joint index, value) codes per block of rows."""
         values = v[f"{side}_{key}"] if every else v[f"{side}_{key}"][rows]
-        return np.stack([np.bincount(values[:, j], minlength=NOT_SCORED + 1) for j in range(values.shape[1])])
+        offsets = (np.arange(values.shape[1], dtype=np.uint16) << 8)[None, :]
+        size = values.shape[1] << 8
+        counts = np.zeros(size, np.int64)
+        for start in range(0, len(values), HISTOGRAM_ROWS):
+            codes = values[start : start + HISTOGRAM_ROWS].astype(np.uint16) + offsets
+            counts += np.bincount(codes.reshape(-1), minlength=size)
+        return counts.reshape(values.shape[1], NOT_SCORED + 1)
 
     if has_3d:
         out["mpjpe_mm"] = {g: per_hand("mpjpe", "3d", sides) for g, sides in groups.items()}

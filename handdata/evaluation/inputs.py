@@ -201,7 +201,7 @@ def bool_lists(column: pa.ChunkedArray) -> np.ndarray:
     if not pa.types.is_boolean(flat.type):
         return flat.to_numpy(zero_copy_only=False).astype(bool)
     bits = np.frombuffer(flat.buffers()[1], np.uint8)
-    return np.unpackbits(bits, bitorder="little", count=flat.offset + len(flat))[flat.offset:].astype(bool)
+    return np.unpackbits(bits, bitorder="little", count=flat.offset + len(flat))[flat.offset:].view(bool)  # 0/1
 
 
 class _Groups(Mapping):

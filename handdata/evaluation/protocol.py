@@ -56,7 +56,7 @@ class Protocol:
         return None
 
 
-JOB_ROWS = 1 << 17  # dataset rows per scoring job (whole row groups where the dataset is a folder)
+JOB_ROWS = 1 << 16  # dataset rows per scoring job, at least (whole row groups): small jobs end the run evenly
 PARALLEL_MIN_ROWS = 1 << 18  # smaller datasets are scored in this process (a pool costs more than it saves)
 
 
@@ -69,7 +69,7 @@ def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str 
         raise HanddataError(None, None, f"--by {by!r}: expected one of {', '.join(GROUPS)}")
     names = [p.name for p in protocols]
     task = _RowValues(names, by, tuple(exclude_flags))
-    found = _in_workers(dataset, predictions, task, run) if _parallel(dataset, run) else \
+    found = _in_workers(dataset, predictions, task, run) if uses_workers(dataset, run) else \
         task.of(dataset, predictions)
     out = {}
     for protocol in protocols:
@@ -134,7 +134,7 @@ class _RowValues:
         raise HanddataError(job[0], f"rows {job[2]}..{job[3]}", f"scoring them, {message}")
 
 
-def _parallel(dataset, run: RunOptions | None) -> bool:
+def uses_workers(dataset, run: RunOptions | None) -> bool:
     """A whole dataset folder (not a view) of PARALLEL_MIN_ROWS rows or more, and more than one local worker (the
     workers read the predictions' files, and their spilled buckets, from this machine's disk)."""
     from handdata.dataset.open import Dataset
