@@ -126,9 +126,13 @@ class PredictionSource:
         return next(self.read(["sample_id"], row, row + 1))[1].column(0)[0].as_py()
 
     def column(self, name: str) -> pa.Array:
-        parts = [t.column(name) for _, t in self.read([name])]
-        return pa.chunked_array([c for p in parts for c in p.chunks], self.schema.field(name).type).combine_chunks() \
-            if parts else pa.array([], self.schema.field(name).type)
+        """One column over every file, in the first file's type (a file that stores it otherwise is cast to it)."""
+        typ = self.schema.field(name).type
+        try:
+            chunks = [c.cast(typ) for _, t in self.read([name]) for c in t.column(name).chunks]
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
+            raise HanddataError(self.name, name, f"its type differs between the files ({str(exc)[:120]})") from None
+        return pa.chunked_array(chunks, typ).combine_chunks() if chunks else pa.array([], typ)
 
 
 @dataclass

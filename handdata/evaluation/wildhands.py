@@ -73,7 +73,9 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         gt_2d = np.trunc(scale[:, None, None] * (hand.joints_2d - centre[:, None]) + RES / 2) + 1
         pred_2d = scale[:, None, None] * (batch.pred[(side, "2d")] - centre[:, None]) + RES / 2
         px = metrics.joint_errors(pred_2d, gt_2d)
-        out[f"pix_{s}"] = np.where(joints_valid & np.isfinite(px), px, np.nan)
+        counted = joints_valid & np.isfinite(px)  # pooled over joints: per row the sum and the count suffice
+        out[f"pix_sum_{s}"] = np.where(counted, px, 0.0).sum(1)
+        out[f"pix_n_{s}"] = counted.sum(1).astype(np.uint8)
         out[f"valid_{s}"] = valid
         out[f"missing_2d_{s}"] = joints_valid.any(1) & ~np.isfinite(pred_2d).all((1, 2))
         # ego_exo_dataset.py:81-84: a joint without 3D is (0, 0, 0)
@@ -129,12 +131,12 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
             out[f"mpjpe/pa/{name}/l"] = metrics.nanmean(v[f"{key}_l"][three_d])
             out[f"mpjpe/pa/{name}/h"] = metrics.nanmean(_nanmean_pair(v[f"{key}_r"], v[f"{key}_l"])[three_d])
         out["mrrpe/r/l"] = metrics.nanmean(v["mrrpe"][three_d])
-    pix_r, pix_l = v["pix_r"][scored], v["pix_l"][scored]
-    out["pix_err/r"] = metrics.nanmean(pix_r)
-    out["pix_err/l"] = metrics.nanmean(pix_l)
-    out["pix_err/h"] = metrics.nanmean(np.concatenate([pix_r.ravel(), pix_l.ravel()]))
+    pix = {s: (float(v[f"pix_sum_{s}"][scored].sum()), int(v[f"pix_n_{s}"][scored].sum())) for s in ("r", "l")}
+    for name, sides in (("r", "r"), ("l", "l"), ("h", "rl")):
+        total, n = sum(pix[s][0] for s in sides), sum(pix[s][1] for s in sides)
+        out[f"pix_err/{name}"] = total / n if n else None  # the mean over every valid joint pooled
     counts = {"images": int(scored.sum()), "hands_valid": int((v["valid_r"] & scored).sum() + (v["valid_l"] & scored).sum()),
-              "joints_2d": int(np.isfinite(pix_r).sum() + np.isfinite(pix_l).sum()),
+              "joints_2d": pix["r"][1] + pix["l"][1],
               "hands_missing_3d": int((v["missing_3d_r"] & three_d).sum() + (v["missing_3d_l"] & three_d).sum()),
               "hands_missing_2d": int((v["missing_2d_r"] & scored).sum() + (v["missing_2d_l"] & scored).sum()),
               "images_not_a_wildhands_set": int((rows & ~v["scored"]).sum())}
