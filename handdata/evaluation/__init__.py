@@ -10,6 +10,7 @@ Predictions are written with `write_predictions` (the Parquet schema is describe
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -45,8 +46,11 @@ def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | Non
         data = Dataset(data.path, layers=["audit"], decode=False)
     if run is not None and uses_workers(data, run):
         start_workers()  # the fork server imports handdata while the ids are read
-    ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
-    return data, align(PredictionSource.of(predictions), ids)
+    source = PredictionSource.of(predictions)
+    with ThreadPoolExecutor(1) as pool:  # the predictions' ids are read while the dataset's are (pyarrow frees the GIL)
+        theirs = pool.submit(source.column, "sample_id") if "sample_id" in source.column_names else None
+        ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
+        return data, align(source, ids, ids_read=theirs.result() if theirs is not None else None)
 
 
 def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None,

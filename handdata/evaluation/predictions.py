@@ -250,9 +250,10 @@ class Spill:
         self._remove()
 
 
-def align(predictions, sample_ids: pa.Array, source: str | None = None) -> Predictions:
+def align(predictions, sample_ids: pa.Array, source: str | None = None, ids_read: pa.Array | None = None) -> Predictions:
     """The predictions (a Parquet path, an Arrow table or a PredictionSource) checked and placed: every sample_id
-    known and given once, only known columns, each of the shape it must have."""
+    known and given once, only known columns, each of the shape it must have. `ids_read`: their sample_id column,
+    if the caller has read it already."""
     data = predictions if isinstance(predictions, PredictionSource) else PredictionSource.of(predictions)
     source = source or data.name
     names = data.column_names
@@ -268,7 +269,7 @@ def align(predictions, sample_ids: pa.Array, source: str | None = None) -> Predi
     if not columns:
         raise HanddataError(source, None, "no prediction columns ({right,left}_joints_3d, {right,left}_joints_2d)")
     kinds = {PREDICTION_COLUMNS[c][1] for c in columns}
-    ids = data.column("sample_id")
+    ids = ids_read if ids_read is not None else data.column("sample_id")
     if not pa.types.is_string(ids.type) and not pa.types.is_large_string(ids.type):
         raise HanddataError(source, None, f"sample_id is {ids.type}, expected strings")
     if ids.null_count:
