@@ -124,11 +124,13 @@ class _Cursor:
     def take(self, start: int, n: int) -> dict[tuple[str, str], np.ndarray]:
         """{(side, kind): (n, 21, dims)} for dataset rows start..start + n, NaN where there is no prediction."""
         end = start + n
-        while (not self.buffer or self.buffer[-1][0][-1] < end) and self._next():
+        while (not self.buffer or self.buffer[-1][0][-1] < end - 1) and self._next():  # every row < end read
             pass
         rows, values = self.buffer[0] if self.buffer else (np.zeros(0, np.int64), {})
         if len(rows) >= n and rows[0] == start and rows[n - 1] == end - 1:  # a prediction for every row, in order
             self.buffer[0] = (rows[n:], {name: v[n:] for name, v in values.items()})
+            if not len(self.buffer[0][0]):
+                self.buffer.pop(0)
             out = {PREDICTION_COLUMNS[name]: values[name][:n] for name in self.part.columns}
             return {**_no_predictions(n, [k for k in PREDICTION_COLUMNS.values() if k not in out]), **out}
         out = _no_predictions(n, PREDICTION_COLUMNS.values())
