@@ -22,6 +22,7 @@ from handdata.core.joints import OPENPOSE21_TO_MANO21
 from handdata.core.schema import SIDES
 
 THRESHOLDS = (0.05, 0.1, 0.15)
+NOT_SCORED = 255  # a keypoint's per-row value where it is not valid or not predicted
 
 
 def rows(batch: Batch) -> dict[str, np.ndarray]:
@@ -35,20 +36,23 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         valid = (hand.joints_2d_valid & np.isfinite(hand.joints_2d).all(-1))[:, OPENPOSE21_TO_MANO21.argsort()]
         valid &= np.isfinite(scale)[:, None]
         predicted = np.isfinite(pred).all((1, 2))
-        out[f"{side}_valid"] = valid & predicted[:, None]
+        scored = valid & predicted[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio = np.where(scored, dist / np.where(scale > 0, scale, np.nan)[:, None], np.inf)
+        # per keypoint the number of THRESHOLDS it misses (correct at thr_q: missed <= q), NOT_SCORED if not valid
+        missed = sum((~(ratio <= thr)).astype(np.uint8) for thr in THRESHOLDS)
+        out[f"{side}_missed"] = np.where(scored, missed, NOT_SCORED).astype(np.uint8)
         out[f"{side}_occluded"] = hand.occluded[:, OPENPOSE21_TO_MANO21.argsort()]
         out[f"{side}_labelled"] = hand.has_occlusion
-        out[f"{side}_ratio"] = np.where(out[f"{side}_valid"], dist / np.where(scale > 0, scale, np.nan)[:, None], np.inf)
         out[f"{side}_missing"] = valid.any(1) & ~predicted
     return out
 
 
-def _pck(ratio: np.ndarray, valid: np.ndarray) -> dict[str, Any]:
+def _pck(missed: np.ndarray, valid: np.ndarray) -> dict[str, Any]:
     out: dict[str, Any] = {}
     counts = valid.sum(0)
-    for thr in THRESHOLDS:
-        with np.errstate(invalid="ignore"):
-            correct = ((ratio <= thr) & valid).sum(0)
+    for q, thr in enumerate(THRESHOLDS):
+        correct = ((missed <= q) & valid).sum(0)
         per_kp = np.where(counts > 0, correct / np.maximum(counts, 1), np.nan)
         out.update({f"kp{i}_pck_{thr}": float(p) for i, p in enumerate(per_kp) if counts[i] > 0})
         out[f"kpAvg_pck_{thr}"] = float(np.nanmean(per_kp)) if (counts > 0).any() else None
@@ -57,14 +61,14 @@ def _pck(ratio: np.ndarray, valid: np.ndarray) -> dict[str, Any]:
 
 
 def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
-    ratio = np.concatenate([v[f"{s}_ratio"][rows] for s in SIDES])
-    valid = np.concatenate([v[f"{s}_valid"][rows] for s in SIDES])
+    missed = np.concatenate([v[f"{s}_missed"][rows] for s in SIDES])
+    valid = missed != NOT_SCORED
     occluded = np.concatenate([v[f"{s}_occluded"][rows] for s in SIDES])
     labelled = np.concatenate([v[f"{s}_labelled"][rows] for s in SIDES])
-    out = {"ALL": _pck(ratio, valid)}
+    out = {"ALL": _pck(missed, valid)}
     if labelled.any():
-        out["VIS"] = _pck(ratio, valid & labelled[:, None] & ~occluded)
-        out["OCC"] = _pck(ratio, valid & labelled[:, None] & occluded)
+        out["VIS"] = _pck(missed, valid & labelled[:, None] & ~occluded)
+        out["OCC"] = _pck(missed, valid & labelled[:, None] & occluded)
     return {"metrics": out, "counts": {"hands": int(valid.any(1).sum()), "keypoints": int(valid.sum()),
                                        "hands_missing": int(sum((v[f"{s}_missing"] & rows).sum() for s in SIDES))}}
 
