@@ -271,3 +271,16 @@ def test_finite_and_bool_lists_match_numpy_and_arrow():
         expected = np.array(part.to_pylist(), bool).reshape(-1)  # Arrow's own conversion, value by value
         assert np.array_equal(bool_lists(part), expected)
         assert np.array_equal(expected, flags[start : start + length].reshape(-1))
+
+
+def test_orthogonal_factor_is_u_vt_reflections_included():
+    """FreiHAND's orthogonal_procrustes: U V^T of the SVD, no det constraint (a reflection where det < 0)."""
+    rng = np.random.default_rng(4)
+    m = rng.normal(size=(5000, 3, 3)) * rng.lognormal(0, 2, (5000, 1, 1))
+    m[:5] = 0.0
+    m[5:10] = np.outer([1.0, 2, 3], [1.0, 0, 0])
+    m[10:15] = np.diag([1.0, 1, -1])
+    u, _, vt = np.linalg.svd(m)
+    got = metrics.orthogonal_factor(m)
+    assert np.abs(got - u @ vt).max() < 1e-12
+    assert (np.linalg.det(got[15:]) < 0).sum() == (np.linalg.det(m[15:]) < 0).sum() > 1000  # reflections kept

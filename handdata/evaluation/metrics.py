@@ -179,10 +179,52 @@ def freihand_align(gt: np.ndarray, pred: np.ndarray, weights: np.ndarray) -> np.
     s1 = np.sqrt((a ** 2).sum((1, 2)))[:, None, None] + 1e-8
     s2 = np.sqrt((b ** 2).sum((1, 2)))[:, None, None] + 1e-8
     a, b = a / s1, b / s2
-    u, sigma, vt = np.linalg.svd(np.matmul(a.transpose(0, 2, 1), b))  # orthogonal_procrustes(a, b): R = U V^T
-    rotation = u @ vt
-    scale = sigma.sum(1)[:, None, None]
+    m = np.matmul(a.transpose(0, 2, 1), b)  # orthogonal_procrustes(a, b): R = U V^T of m's SVD
+    rotation = orthogonal_factor(m)
+    scale = np.einsum("nij,nij->n", rotation, m)[:, None, None]  # trace(R^T m): the singular values' sum
     return np.matmul((pred0 - t2) / s2, rotation.transpose(0, 2, 1)) * scale * s1 + t1
+
+
+POLAR_STEPS = 30
+POLAR_TOLERANCE = 1e-14  # the largest change of an entry of R (entries are at most 1) in the last step
+POLAR_MIN_DET = 1e-9  # |det m| / ||m||_F^3 below this: near singular, left to the SVD
+
+
+def orthogonal_factor(m: np.ndarray) -> np.ndarray:
+    """U V^T of each (3, 3) matrix's SVD (its orthogonal polar factor; a reflection where det m < 0), by Newton's
+    iteration X <- (g X + X^-T / g) / 2 with Higham's Frobenius-norm scaling g (Higham, Functions of Matrices, 2008,
+    sec. 8.6), written on the nine entries as arrays (X^-T is the cofactor matrix over the determinant); near
+    singular matrices, and any the iteration has not settled, through the SVD."""
+    n = len(m)
+    x = list(np.ascontiguousarray(m.reshape(n, 9).T))
+    a, b, c, d, e, f, g, h, i = x
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    with np.errstate(invalid="ignore"):
+        usable = np.abs(det) > POLAR_MIN_DET * np.sqrt(sum(v * v for v in x)) ** 3
+    x = [v[usable] for v in x]
+    change = np.zeros(len(x[0]))
+    for _ in range(POLAR_STEPS if len(x[0]) else 0):
+        a, b, c, d, e, f, g, h, i = x
+        cof = [e * i - f * h, f * g - d * i, d * h - e * g, c * h - b * i, a * i - c * g, b * g - a * h,
+               b * f - c * e, c * d - a * f, a * e - b * d]
+        inverse_det = 1.0 / (a * cof[0] + b * cof[1] + c * cof[2])
+        gamma = np.sqrt(np.sqrt(sum(v * v for v in cof) / sum(v * v for v in x)) * np.abs(inverse_det))
+        keep, add = 0.5 * gamma, 0.5 * inverse_det / gamma
+        new = [keep * xv + add * cv for xv, cv in zip(x, cof)]
+        change = np.max([np.abs(nv - xv) for nv, xv in zip(new, x)], axis=0)
+        x = new
+        if change.max() < POLAR_TOLERANCE:
+            break
+    out = np.empty((n, 9))
+    if len(change):
+        out[usable] = np.stack(x, 1)
+    done = np.zeros(n, bool)
+    done[np.flatnonzero(usable)[change < 100 * POLAR_TOLERANCE]] = True
+    out = out.reshape(n, 3, 3)
+    if (~done).any():
+        u, _, vt = np.linalg.svd(m[~done])
+        out[~done] = u @ vt
+    return out
 
 
 def finite(points: np.ndarray, axes: int = 1) -> np.ndarray:
