@@ -94,7 +94,7 @@ def batches(dataset, predictions: Predictions | PredictionPart, batch_rows: int 
     audit flagged for a reason in `exclude_flags` are absent. `fields`: the batch fields to fill (FIELD_COLUMNS;
     None for all): only their columns are read, the others are left as a dataset without them would give them.
     With a PredictionPart (rows a..b), `dataset` holds exactly those rows."""
-    part = predictions if isinstance(predictions, PredictionPart) else predictions.part(0, len(predictions.where))
+    part = predictions if isinstance(predictions, PredictionPart) else predictions.part()
     columns = [c for c in columns_for(fields) if c in dataset.column_names]
     cursor = _Cursor(part)
     start = part.a

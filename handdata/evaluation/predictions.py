@@ -143,13 +143,14 @@ class Predictions:
     rows: np.ndarray  # (m,) dataset row of each prediction row, in the file's order
     kinds: set[str]
     source: str
-    where: np.ndarray  # (n dataset rows,) prediction row of each dataset row, or -1
+    dataset_rows: int  # how many rows the dataset has
     columns: list[str] = field(default_factory=list)  # the prediction columns it has
     ordered: bool = True  # rows increase: the file lists them in the dataset's order
     spilled: "Spill | None" = None
 
-    def part(self, a: int, b: int) -> "PredictionPart":
-        """What dataset rows a..b need of the predictions (picklable: a worker reads it)."""
+    def part(self, a: int = 0, b: int | None = None) -> "PredictionPart":
+        """What dataset rows a..b (default: all of them) need of the predictions (picklable: a worker reads it)."""
+        b = self.dataset_rows if b is None else b
         if self.ordered:
             lo, hi = (int(x) for x in np.searchsorted(self.rows, [a, b]))
             return PredictionPart(self.source, self.columns, self.rows[lo:hi], a, b, data=self.data, span=(lo, hi))
@@ -212,8 +213,7 @@ class Spill:
     buckets."""
 
     def __init__(self, pred: Predictions):
-        n = len(pred.where)
-        self.bucket_rows = max(BUCKET_ROWS, -(-n // MAX_BUCKETS))
+        self.bucket_rows = max(BUCKET_ROWS, -(-pred.dataset_rows // MAX_BUCKETS))
         self.folder = tempfile.mkdtemp(prefix="handdata-eval-")
         self._remove = weakref.finalize(self, shutil.rmtree, self.folder, True)  # also if the caller forgets close()
         log.info("%s: predictions not in the dataset's order; sorting them into %s", pred.source, self.folder)
@@ -288,13 +288,11 @@ def align(predictions, sample_ids: pa.Array, source: str | None = None, ids_read
     repeated = np.flatnonzero(np.diff(rows[order]) == 0)
     if len(repeated):
         raise HanddataError(source, f"sample_id {ids[int(order[repeated[0]])].as_py()}", "predicted more than once")
-    where = np.full(len(sample_ids), -1, np.int64)
-    where[rows] = np.arange(len(rows))
     if len(rows):  # the columns' shapes here, on the first row (cheap); the values batch by batch, as they are scored
         head = next(data.read(columns, 0, 1))[1]
         for name in columns:
             joints(head.column(name), PREDICTION_COLUMNS[name][1], source, name, lambda k: ids[k].as_py())
-    return Predictions(data, rows, kinds, source, where, columns, bool((np.diff(rows) > 0).all()))
+    return Predictions(data, rows, kinds, source, len(sample_ids), columns, bool((np.diff(rows) > 0).all()))
 
 
 def _closest(name: str, known: list[str]) -> str | None:

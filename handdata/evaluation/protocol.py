@@ -108,7 +108,7 @@ class _RowValues:
         """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row} over the rows."""
         from handdata.evaluation import PROTOCOLS
 
-        part = predictions if isinstance(predictions, PredictionPart) else predictions.part(0, len(predictions.where))
+        part = predictions if isinstance(predictions, PredictionPart) else predictions.part()
         store = _Store(part.b - part.a)
         fields = set().union(*(PROTOCOLS[name].reads for name in self.names))
         if self.by not in (None, "dataset"):
