@@ -26,7 +26,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from handdata.io.errors import HanddataError
+from handdata.io.errors import HanddataError, first_line
 from handdata.io.media import decode
 from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.io.paths import read_under
@@ -282,7 +282,7 @@ class Dataset:
             return reader.read_row_group(k, columns=columns)
         except (pa.ArrowException, OSError) as exc:  # a file damaged after its footer
             raise HanddataError(self._shard_path(shard, layer), f"row group {k}",
-                                f"unreadable ({str(exc).splitlines()[0][:160]})") from None
+                                f"unreadable ({first_line(exc)})") from None
 
     def _layer_columns(self) -> list[str]:
         from handdata.core.schema import load

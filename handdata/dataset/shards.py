@@ -18,7 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.dataset.manifest import dataset_file, read_manifest
-from handdata.io.errors import HanddataError
+from handdata.io.errors import HanddataError, first_line
 from handdata.core.schema import TableSchema
 
 ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
@@ -210,7 +210,7 @@ def open_shard(path: str | Path | object, where: str | Path | None = None) -> pq
     try:
         return pq.ParquetFile(path, pre_buffer=False)
     except (pa.ArrowException, OSError, ValueError) as exc:
-        raise HanddataError(where or path, None, f"unreadable shard ({str(exc).splitlines()[0][:160]})") from None
+        raise HanddataError(where or path, None, f"unreadable shard ({first_line(exc)})") from None
 
 
 def row_groups(path: str | Path, columns: list[str] | None = None, batch_size: int = 1 << 16):
@@ -221,5 +221,5 @@ def row_groups(path: str | Path, columns: list[str] | None = None, batch_size: i
         try:
             batches = list(parquet.iter_batches(row_groups=[i], columns=columns, batch_size=batch_size))
         except (pa.ArrowException, OSError, ValueError) as exc:
-            raise HanddataError(path, f"row group {i}", f"unreadable ({str(exc).splitlines()[0][:160]})") from None
+            raise HanddataError(path, f"row group {i}", f"unreadable ({first_line(exc)})") from None
         yield i, batches

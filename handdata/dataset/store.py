@@ -26,7 +26,7 @@ from typing import Iterator
 
 from handdata.dataset.manifest import WORK_DIR
 from handdata.io.atomic import json_bytes, write_atomic
-from handdata.io.errors import HanddataError
+from handdata.io.errors import HanddataError, first_line
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ def _from_uri(uri: str):
     try:
         return pafs.FileSystem.from_uri(uri)
     except (ValueError, OSError) as exc:  # pyarrow.lib.ArrowInvalid is a ValueError
-        raise HanddataError(uri, None, f"not a usable file system URI ({str(exc).splitlines()[0][:160]})") from None
+        raise HanddataError(uri, None, f"not a usable file system URI ({first_line(exc)})") from None
 
 
 def open_store(location: str | Path) -> "LocalStore | ArrowStore":

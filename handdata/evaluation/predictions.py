@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from handdata.core.joints import NUM_JOINTS
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.io.errors import HanddataError
+from handdata.io.errors import HanddataError, first_line
 
 log = logging.getLogger(__name__)
 PREDICTION_COLUMNS = {f"{side}_joints_{kind}": (side, kind) for side in SIDES for kind in ("3d", "2d")}
@@ -65,10 +65,7 @@ class PredictionSource:
         """A Parquet file or folder (its files as pyarrow's dataset discovery lists them, in path order), or a table."""
         if isinstance(predictions, pa.Table):
             return cls("<table>", table=predictions)
-        path = Path(predictions)
-        if not path.exists():
-            raise HanddataError(path, None, "missing predictions (a Parquet file or folder; handdata.write_predictions "
-                                "writes one)")
+        path = _existing(predictions)
         if path.is_file():
             return cls(str(path), files=(path,))
         import pyarrow.dataset as pads
@@ -76,7 +73,7 @@ class PredictionSource:
         try:
             files = sorted(Path(f) for f in pads.dataset(path, format="parquet").files)
         except (pa.ArrowException, OSError) as exc:
-            raise HanddataError(path, None, f"not readable as Parquet ({str(exc).splitlines()[0][:160]})") from None
+            raise HanddataError(path, None, f"not readable as Parquet ({first_line(exc)})") from None
         if not files:
             raise HanddataError(path, None, "holds no Parquet file")
         return cls(str(path), files=tuple(files))
@@ -93,7 +90,7 @@ class PredictionSource:
         try:
             return pq.ParquetFile(path, pre_buffer=False, buffer_size=READ_BUFFER)
         except (pa.ArrowException, OSError) as exc:
-            raise HanddataError(path, None, f"not readable as Parquet ({str(exc).splitlines()[0][:160]})") from None
+            raise HanddataError(path, None, f"not readable as Parquet ({first_line(exc)})") from None
 
     def read(self, columns: list[str], lo: int = 0, hi: int | None = None) -> Iterator[tuple[int, pa.Table]]:
         """(first row, table) pieces of rows lo..hi of `columns`, in the file's order, READ_ROWS at a time."""
@@ -119,7 +116,7 @@ class PredictionSource:
                 if first >= hi:
                     return
         except (pa.ArrowException, OSError) as exc:  # damaged after its footer
-            raise HanddataError(path, f"row group {k}", f"unreadable ({str(exc).splitlines()[0][:160]})") from None
+            raise HanddataError(path, f"row group {k}", f"unreadable ({first_line(exc)})") from None
 
     def sample_id(self, row: int) -> str:
         """The sample id of one row (read again for a message: the ids are not kept with the values)."""
@@ -358,11 +355,16 @@ def check_values(values: np.ndarray, source: str, name: str, id_of: Callable[[in
 
 def read_predictions(path: str | Path) -> pa.Table:
     """A predictions file or folder, whole (for submissions that need every column at once)."""
+    path = _existing(path)
+    try:
+        return pq.read_table(path, memory_map=True)
+    except (pa.ArrowException, OSError) as exc:
+        raise HanddataError(path, None, f"not readable as Parquet ({first_line(exc)})") from None
+
+
+def _existing(path: str | Path) -> Path:
     path = Path(path)
     if not path.exists():
         raise HanddataError(path, None, "missing predictions (a Parquet file or folder; handdata.write_predictions "
                             "writes one)")
-    try:
-        return pq.read_table(path, memory_map=True)
-    except (pa.ArrowException, OSError) as exc:
-        raise HanddataError(path, None, f"not readable as Parquet ({str(exc).splitlines()[0][:160]})") from None
+    return path

@@ -36,6 +36,11 @@ class HanddataError(Exception):
         return {"unit": unit, "file": self.path, "item": self.item, "reason": self.reason}
 
 
+def first_line(exc: BaseException, limit: int = 160) -> str:
+    """What a library's exception says, for a one-line error: its first line, at most `limit` characters."""
+    return str(exc).splitlines()[0][:limit] if str(exc) else type(exc).__name__
+
+
 class EnvironmentFailure(HanddataError):
     """The machine, not the input: OUT cannot be written (disk full, read-only, permission). It stops a run under
     any --on-error (every later unit would fail the same way); a rerun after fixing it resumes."""

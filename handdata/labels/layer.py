@@ -25,7 +25,7 @@ from handdata.dataset.card import write_card
 from handdata.core.options import RunOptions
 from handdata.execution.jobs import run_jobs
 from handdata.core.context import Context
-from handdata.io.errors import EnvironmentFailure, HanddataError, OnError
+from handdata.io.errors import EnvironmentFailure, HanddataError, OnError, first_line
 from handdata.dataset.store import open_store
 from handdata.core.schema import load
 from handdata.dataset.shards import LABELS_DIR, open_shard, writer_options
@@ -78,7 +78,7 @@ def read_frame_columns(dataset, manifest: dict):
                     table = parquet.read_row_group(k, columns=list(FRAME_COLUMNS))
                 except (pa.ArrowException, OSError, ValueError) as exc:
                     raise HanddataError(f"{store.display}/{shard['path']}", f"row group {k}",
-                                        f"unreadable ({str(exc).splitlines()[0][:160]})") from None
+                                        f"unreadable ({first_line(exc)})") from None
                 i = table.column_names.index("image")
                 paths = table.column("image").combine_chunks().field("path")  # the struct's one field read
                 yield s, k, table.set_column(i, "image_path", paths)
