@@ -255,7 +255,7 @@ def test_threshold_bins_are_searchsorted():
 
 
 def test_finite_and_bool_lists_match_numpy_and_arrow():
-    from handdata.evaluation.inputs import bool_lists
+    from handdata.core.schema import fixed_list_to_numpy
 
     rng = np.random.default_rng(3)
     points = rng.normal(size=(500, 21, 3))
@@ -269,7 +269,7 @@ def test_finite_and_bool_lists_match_numpy_and_arrow():
     for start, length in ((0, 300), (7, 200), (123, 1)):
         part = column.slice(start, length)
         expected = np.array(part.to_pylist(), bool).reshape(-1)  # Arrow's own conversion, value by value
-        assert np.array_equal(bool_lists(part), expected)
+        assert np.array_equal(fixed_list_to_numpy(part).reshape(-1), expected)  # from the bitmap
         assert np.array_equal(expected, flags[start : start + length].reshape(-1))
 
 

@@ -153,11 +153,19 @@ def fixed_list_to_numpy(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
     flat: pa.Array = column
     for size in shape:  # .values keeps the slots of null rows (flatten() would drop them)
         flat = flat.values.slice(flat.offset * size, len(flat) * size)
-    values = flat.to_numpy(zero_copy_only=False).reshape((len(column), *shape))
+    values = (_bools(flat) if pa.types.is_boolean(flat.type) and not flat.null_count else
+              flat.to_numpy(zero_copy_only=False)).reshape((len(column), *shape))
     if column.null_count and np.issubdtype(values.dtype, np.floating):
         values = values.copy()
         values[~column.is_valid().to_numpy(zero_copy_only=False)] = np.nan
     return values
+
+
+def _bools(flat: pa.BooleanArray) -> np.ndarray:
+    """A boolean array without nulls as numpy bools, unpacked from its bitmap (Arrow's own conversion goes value
+    by value, ~20x slower)."""
+    bits = np.frombuffer(flat.buffers()[1], np.uint8)
+    return np.unpackbits(bits, bitorder="little", count=flat.offset + len(flat))[flat.offset:].view(bool)  # 0/1
 
 
 # ---------------------------------------------------------------------------------------------- JSON -> Arrow

@@ -162,7 +162,7 @@ def _batch(table: pa.Table, start: int, pred: dict, exclude: set[str] = frozense
         if name not in table.column_names:
             return fallback
         column = table.column(name)
-        values = bool_lists(column).reshape(n, NUM_JOINTS)
+        values = fixed_list_to_numpy(column).astype(bool, copy=False).reshape(n, NUM_JOINTS)
         given = column.is_valid().to_numpy(zero_copy_only=False)
         return np.where(given[:, None], values, fallback) if not given.all() else values
 
@@ -192,18 +192,6 @@ def _batch(table: pa.Table, start: int, pred: dict, exclude: set[str] = frozense
                  groups=_Groups(table), frame=numbers("frame"),
                  size=np.stack([numbers("image_width"), numbers("image_height")], 1),
                  intrinsics=arr("intrinsics", (4,)), meta=meta, hands=hands, pred=pred)
-
-
-def bool_lists(column: pa.ChunkedArray) -> np.ndarray:
-    """The flat values of a (fixed-size) list<bool> column as a numpy bool array, from its bitmap (Arrow's own
-    conversion goes value by value, ~20x slower); null rows' slots are whatever they hold."""
-    column = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
-    flat = column.values.slice(column.offset * column.type.list_size, len(column) * column.type.list_size) \
-        if pa.types.is_fixed_size_list(column.type) else column.flatten()
-    if not pa.types.is_boolean(flat.type):
-        return flat.to_numpy(zero_copy_only=False).astype(bool)
-    bits = np.frombuffer(flat.buffers()[1], np.uint8)
-    return np.unpackbits(bits, bitorder="little", count=flat.offset + len(flat))[flat.offset:].view(bool)  # 0/1
 
 
 class _Groups(Mapping):
