@@ -16,13 +16,14 @@ from typing import Any
 
 import numpy as np
 
+from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
 from handdata.core.joints import OPENPOSE21_TO_MANO21
 from handdata.core.schema import SIDES
 
 THRESHOLDS = (0.05, 0.1, 0.15)
-NOT_SCORED = 255  # a keypoint's per-row value where it is not valid or not predicted
+NOT_SCORED = metrics.NOT_SCORED
 
 
 def rows(batch: Batch) -> dict[str, np.ndarray]:

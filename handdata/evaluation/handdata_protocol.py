@@ -37,7 +37,7 @@ PCK_2D_FRACTIONS = (0.05, 0.1, 0.15)
 CROP_SIZE = 224
 
 
-NOT_SCORED = 255  # a joint's bin or level when it is not scored
+NOT_SCORED = metrics.NOT_SCORED
 HISTOGRAM_ROWS = 1 << 15  # rows per bincount in the reduction (its int64 copy stays small)
 
 
@@ -160,9 +160,9 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
 
 
 def binned_pck_curve(counts: np.ndarray, thresholds: int) -> np.ndarray:
-    """metrics.pck_curve from each joint index's histogram of error bins (J, >= thresholds + 1; bin i: the errors
-    whose first threshold >= them is i, bin `thresholds`: beyond the last): per joint index the share of its errors
-    <= each threshold (those of bin <= i), then the mean over the joint indices that have any."""
+    """FreiHAND's EvalUtil curve from each joint index's histogram of error bins (J, >= thresholds + 1; bin i: the
+    errors whose first threshold >= them is i, bin `thresholds`: beyond the last): per joint index the share of its
+    errors <= each threshold (those of bin <= i), then the mean over the joint indices that have any."""
     counted = counts[:, : thresholds + 1]
     totals = counted.sum(1)
     have = totals > 0

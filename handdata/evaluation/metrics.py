@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 MIN_JOINTS_PROCRUSTES = 3
+NOT_SCORED = 255  # a joint's uint8 per-row value (an error's bin, the thresholds it misses) where it does not count
 BLOCK_ROWS = 4096  # hands per block of the vectorized arithmetic: its arrays stay in the cache
 
 
@@ -293,17 +294,6 @@ def threshold_bins(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     bins -= (bins > 0) & (t0 + (bins - 1) * step >= errors)
     bins += (bins < n) & (t0 + bins * step < errors)
     return bins
-
-
-def pck_curve(errors: np.ndarray, valid: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
-    """Per joint index the share of its valid errors <= each threshold, then the mean over joint indices that have
-    any (FreiHAND's EvalUtil curve). errors, valid (N, J) -> (T,)."""
-    per_joint = []
-    for j in range(errors.shape[1]):
-        e = np.sort(errors[valid[:, j], j])
-        if len(e):
-            per_joint.append(np.searchsorted(e, thresholds, side="right") / len(e))
-    return np.mean(per_joint, 0) if per_joint else np.full(len(thresholds), np.nan)
 
 
 def auc(curve: np.ndarray, thresholds: np.ndarray) -> float:
