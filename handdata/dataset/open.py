@@ -252,10 +252,12 @@ class Dataset:
             self._group_bytes -= self._groups.popitem(last=False)[1].nbytes
         return group
 
-    def _read_group(self, shard: int, k: int, columns: list[str] | None = None, scan: bool = False) -> pa.Table:
+    def _read_group(self, shard: int, k: int, columns: list[str] | None = None,
+                    scan: dict | None = None) -> pa.Table:
         """One row group of the frame shard and of each layer, side by side (the layer's sample_id checked).
-        `scan`: read by a scan, through a reader of its own rather than the shard's memory map (a scan's pages
-        would stay mapped, and counted in the process's memory, until the map is closed)."""
+        `scan`: read by a scan, through readers of its own (kept in this dict while the scan is in the shard) rather
+        than the shard's memory map (a scan's pages would stay mapped, and counted in the process's memory, until
+        the map is closed)."""
         wanted = columns if columns is not None else self._columns
         frame_columns = None if wanted is None else [c for c in wanted if c in frame_schema().names or c == "image.path"]
         if wanted is not None and self.layers and "sample_id" not in frame_columns:
@@ -276,9 +278,15 @@ class Dataset:
                                   if ("image" if c == "image.path" else c) in table.column_names])
         return table
 
-    def _read(self, shard: int, layer: str | None, k: int, columns: list[str] | None, scan: bool = False) -> pa.Table:
+    def _read(self, shard: int, layer: str | None, k: int, columns: list[str] | None,
+              scan: dict | None = None) -> pa.Table:
         try:
-            reader = pq.ParquetFile(self._shard_path(shard, layer)) if scan else self._file(shard, layer)
+            if scan is None:
+                reader = self._file(shard, layer)
+            elif (shard, layer) in scan:
+                reader = scan[(shard, layer)]
+            else:
+                reader = scan[(shard, layer)] = pq.ParquetFile(self._shard_path(shard, layer))
             return reader.read_row_group(k, columns=columns)
         except (pa.ArrowException, OSError) as exc:  # a file damaged after its footer
             raise HanddataError(self._shard_path(shard, layer), f"row group {k}",
@@ -346,13 +354,16 @@ class Dataset:
         """Each row group with the rows of this view (in order), with their dataset row numbers as `__row`."""
         starts, groups = self._row_groups()
         ends = np.append(starts[1:], sum(s["rows"] for s in self.shards))
+        readers: dict = {}  # the current shard's (and its layers') readers, opened once for its row groups
         for g, (shard, k) in enumerate(groups):
             first = int(starts[g])
             if self._rows is not None:  # views keep dataset order (filter makes them so)
                 lo, hi = np.searchsorted(self._rows, [first, ends[g]])
                 if lo == hi:
                     continue
-            table = self._read_group(shard, k, columns, scan=True)
+            if readers and next(iter(readers))[0] != shard:
+                readers.clear()
+            table = self._read_group(shard, k, columns, scan=readers)
             rows = np.arange(first, first + table.num_rows, dtype=np.int64)
             if self._rows is not None:
                 picked = self._rows[lo:hi] - first

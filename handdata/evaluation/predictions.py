@@ -101,14 +101,17 @@ class PredictionSource:
             return
         first = 0
         for path, groups in zip(self.files, self.group_rows):
+            parquet = None  # opened once for the file's row groups this read needs
             for k, rows in enumerate(groups):
                 if first + rows > lo and first < hi:
-                    yield from self._read_group(path, k, columns, first, lo, hi)
+                    parquet = parquet or self._open(path)
+                    yield from self._read_group(parquet, path, k, columns, first, lo, hi)
                 first += rows
 
-    def _read_group(self, path: Path, k: int, columns: list[str], first: int, lo: int, hi: int):
+    def _read_group(self, parquet: pq.ParquetFile, path: Path, k: int, columns: list[str], first: int, lo: int,
+                    hi: int):
         try:
-            for batch in self._open(path).iter_batches(batch_size=READ_ROWS, row_groups=[k], columns=columns):
+            for batch in parquet.iter_batches(batch_size=READ_ROWS, row_groups=[k], columns=columns):
                 start, first = first, first + batch.num_rows
                 if first > lo and start < hi:  # the rows of this batch inside lo..hi
                     cut = max(lo - start, 0)
