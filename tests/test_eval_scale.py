@@ -73,7 +73,7 @@ def test_streamed_folder_scores_as_a_per_hand_loop(folder):
 def test_workers_give_the_numbers_of_one_process(folder, monkeypatch):
     import handdata.evaluation.protocol as protocol
 
-    dataset, predictions, _ = folder
+    dataset, predictions, arrays = folder
     names = ("handdata", "wildhands", "freihand", "hamer")  # (egoexo4d refuses a GT hand without a prediction)
     alone = [evaluate(dataset, predictions, protocol=name, by="sequence", run=RunOptions(workers=1)) for name in names]
     monkeypatch.setattr(protocol, "PARALLEL_MIN_ROWS", 1)
@@ -85,6 +85,8 @@ def test_workers_give_the_numbers_of_one_process(folder, monkeypatch):
                 for name in names]
     assert len(jobs) == len(names), "the workers' path did not run"
     assert json.dumps(together, sort_keys=True) == json.dumps(alone, sort_keys=True)
+    pa_mpjpe = together[0]["metrics"]["pa_mpjpe_mm"]["all"]  # and both are the per-hand loop's number
+    assert pa_mpjpe == pytest.approx(_independent_pa_mpjpe(arrays), rel=1e-9)
 
 
 def _shuffled(predictions: Path, out: Path, files: int, seed: int = 3) -> Path:
@@ -101,8 +103,9 @@ def test_predictions_in_any_order_score_the_same_and_leave_no_scratch(folder, tm
 
     import handdata.evaluation.predictions as predictions_module
 
-    dataset, predictions, _ = folder
+    dataset, predictions, arrays = folder
     in_order = evaluate(dataset, predictions, by="sequence")
+    assert in_order["metrics"]["pa_mpjpe_mm"]["all"] == pytest.approx(_independent_pa_mpjpe(arrays), rel=1e-9)
     scratch = tmp_path / "scratch"
     scratch.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(scratch))
