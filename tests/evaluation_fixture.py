@@ -152,3 +152,15 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = 
                               [record], [], {}, {})
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     return folder, parts, arrays
+
+
+def interhand(seed: int = 0) -> tuple[dict, np.ndarray]:
+    """`hands(seed, missing=False)` with InterHand2.6M's extras: hand_type_valid (false where i % 9 == 4), and on
+    one-hand rows where i % 7 == 3 a prediction for the absent hand too (the other's, mirrored in x): a handedness
+    error no joint error sees. Returns (fixture, hand_type_valid)."""
+    fx = hands(seed, missing=False)
+    n = len(fx["size"])
+    for side, other in (("right", "left"), ("left", "right")):
+        extra = ~fx[side]["present"] & fx[other]["present"] & (np.arange(n) % 7 == 3)
+        fx[side]["pred_3d"][extra] = fx[other]["pred_3d"][extra] * np.array([-1.0, 1.0, 1.0])
+    return fx, np.arange(n) % 9 != 4

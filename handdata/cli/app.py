@@ -333,7 +333,7 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, interhand, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "

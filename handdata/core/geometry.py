@@ -172,3 +172,61 @@ def weak_perspective_intrinsics(image_size: tuple[int, int], focal: float = 1000
     the principal point at the centre): (fx, fy, cx, cy)."""
     w, h = image_size
     return np.array([focal, focal, w / 2, h / 2])
+
+
+# Rotations, written out element by element: no BLAS product decides a last bit of a stored value.
+
+
+def rotate(R: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """R (..., 3, 3) applied to points (..., N, 3): (R X) for each point, as (..., N, 3)."""
+    R = np.asarray(R, dtype=np.float64)[..., None, :, :]
+    p = np.asarray(points, dtype=np.float64)
+    return np.stack([R[..., i, 0] * p[..., 0] + R[..., i, 1] * p[..., 1] + R[..., i, 2] * p[..., 2]
+                     for i in range(3)], -1)
+
+
+def compose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The product A B of (..., 3, 3) matrices."""
+    A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
+    return np.stack([np.stack([A[..., i, 0] * B[..., 0, j] + A[..., i, 1] * B[..., 1, j] + A[..., i, 2] * B[..., 2, j]
+                               for j in range(3)], -1) for i in range(3)], -2)
+
+
+def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
+    """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3) rotation matrices (the identity for a zero vector)."""
+    aa = np.asarray(aa, dtype=np.float64)
+    theta = np.sqrt(aa[..., 0] * aa[..., 0] + aa[..., 1] * aa[..., 1] + aa[..., 2] * aa[..., 2])
+    k = aa / np.where(theta > 0, theta, 1.0)[..., None]
+    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
+    c, s = np.cos(theta), np.sin(theta)
+    v = 1 - c
+    return np.stack([c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s,
+                     kx * ky * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s,
+                     kx * kz * v - ky * s, ky * kz * v + kx * s, c + kz * kz * v], -1).reshape(*aa.shape[:-1], 3, 3)
+
+
+def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 3) axis x angle, angle in [0, pi] (through the unit quaternion,
+    taken from the largest of its four components: stable near 0 and near pi)."""
+    R = np.asarray(R, dtype=np.float64)
+    m = {(i, j): R[..., i, j] for i in range(3) for j in range(3)}
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    candidates = np.stack([  # 4 |q_c|^2 - 1 for c = w, x, y, z
+        trace, 2 * m[0, 0] - trace, 2 * m[1, 1] - trace, 2 * m[2, 2] - trace], -1)
+    pick = np.argmax(candidates, axis=-1)
+    half = np.sqrt(np.maximum(np.take_along_axis(candidates, pick[..., None], -1)[..., 0] + 1, 1e-300)) / 2  # |q_c|
+    d = 4 * half
+    w = np.select([pick == 0, pick == 1, pick == 2], [half, (m[2, 1] - m[1, 2]) / d, (m[0, 2] - m[2, 0]) / d],
+                  (m[1, 0] - m[0, 1]) / d)
+    x = np.select([pick == 0, pick == 1, pick == 2], [(m[2, 1] - m[1, 2]) / d, half, (m[0, 1] + m[1, 0]) / d],
+                  (m[0, 2] + m[2, 0]) / d)
+    y = np.select([pick == 0, pick == 1, pick == 2], [(m[0, 2] - m[2, 0]) / d, (m[0, 1] + m[1, 0]) / d, half],
+                  (m[1, 2] + m[2, 1]) / d)
+    z = np.select([pick == 0, pick == 1, pick == 2], [(m[1, 0] - m[0, 1]) / d, (m[0, 2] + m[2, 0]) / d,
+                                                      (m[1, 2] + m[2, 1]) / d], half)
+    sign = np.where(w < 0, -1.0, 1.0)  # the quaternion with w >= 0: angle in [0, pi]
+    w, x, y, z = w * sign, x * sign, y * sign, z * sign
+    norm = np.sqrt(x * x + y * y + z * z)
+    angle = 2 * np.arctan2(norm, w)
+    scale = np.where(norm > 0, angle / np.where(norm > 0, norm, 1.0), 2.0)  # small angles: 2 sin(a/2) ~ a
+    return np.stack([x * scale, y * scale, z * scale], -1)
