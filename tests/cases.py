@@ -95,6 +95,18 @@ def _hot3d(root):
     return write_hot3d_sample(root, frames=6)
 
 
+def _interhand(root):
+    from handdata.samples.interhand import write_interhand_sample
+
+    return write_interhand_sample(root)
+
+
+def _freihand(root):
+    from handdata.samples.freihand import write_freihand_sample
+
+    return write_freihand_sample(root)
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -113,6 +125,8 @@ CASES = {
     "egoexo4d_raw": Case("egoexo4d", _egoexo4d_raw, {}),
     "hot3d_train": Case("hot3d", _hot3d, {}),
     "hint_test": Case("hint", _hint, {"folders": "all", "ego4d_metadata": "{root}/ego4d/ego4d.json"}),
+    "interhand": Case("interhand", _interhand, {}),
+    "freihand": Case("freihand", _freihand, {}),
 }
 
 

@@ -21,6 +21,9 @@ from handdata.samples.h2o import write_h2o_sample
 from handdata.samples.hint import write_hint_sample
 from handdata.samples.hot3d import write_hot3d_sample
 from handdata.samples.visor import write_visor_sample
+from handdata.converters import freihand, interhand
+from handdata.samples.freihand import write_freihand_sample
+from handdata.samples.interhand import write_interhand_sample
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
@@ -65,6 +68,10 @@ CASES = {
     "hint": Case(write_hint_sample, hint.Options(), lambda r: _truncate(next((r / "TEST_epick_img").glob("*.jpg")))),
     "hot3d": Case(lambda r: write_hot3d_sample(r, frames=4), hot3d.Options(),
                   lambda r: _truncate(r / "train_quest3" / "clip-000002.tar")),
+    "interhand": Case(lambda r: write_interhand_sample(r, frames_per_sequence=2), interhand.Options(),
+                      lambda r: _truncate(r / "images/train/Capture7/0115_rocker_backside/cam400012/image29590.jpg")),
+    "freihand": Case(lambda r: write_freihand_sample(r, training=3), freihand.Options(),
+                     lambda r: _truncate(r / "training" / "rgb" / "00032561.jpg")),
 }
 
 

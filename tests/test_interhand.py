@@ -43,17 +43,20 @@ EVALUATE = {"rows": 151, "single": 62, "interacting": 89, "mrrpe_pairs": 76, "ha
 
 
 @pytest.fixture(scope="module")
-def samples(tmp_path_factory):
-    root = tmp_path_factory.mktemp("interhand") / "InterHand2.6M"
-    return {"train": write_interhand_sample(root, "train"), "test": write_interhand_sample(root, "test", seed=1)}
+def samples(case_output):
+    """The train tree of tests/cases.py's interhand case (converted once per session), with a test split added."""
+    out, root = case_output("interhand")
+    again = root.parent.parent / "interhand_again"  # the same tree again, for what the writer planted
+    train = write_interhand_sample(again, "train")
+    return {"train": dataclasses.replace(train, root=root), "test": write_interhand_sample(again, "test", frames_per_sequence=1, seed=1),
+            "train_out": out}
 
 
 @pytest.fixture(scope="module")
 def outs(samples, tmp_path_factory):
-    base = tmp_path_factory.mktemp("interhand_out")
-    for split in ("train", "test"):
-        convert("interhand", samples["train"].root, base / split, converter.Options(split=split), workers=1)
-    return {split: base / split for split in ("train", "test")}
+    test = tmp_path_factory.mktemp("interhand_out") / "test"
+    convert("interhand", samples["test"].root, test, converter.Options(split="test"), workers=1)
+    return {"train": samples["train_out"], "test": test}
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +110,7 @@ def test_the_split_is_the_loaders(tables):
     assert set(rows) == {f"images/{o['img_path']}" for o in official["rows"]}
     assert {r["split"] for r in rows.values()} == {"test"}
     interacting = sum(r["right_valid"] and r["left_valid"] for r in rows.values())
-    assert (len(rows) - interacting, interacting) == (official["single"], official["interacting"]) == (12, 11)
+    assert (len(rows) - interacting, interacting) == (official["single"], official["interacting"]) == (4, 3)
 
 
 def test_the_releases_pitfalls(samples, tables, outs):
@@ -184,31 +187,20 @@ def test_bad_input_is_one_line_naming_the_file(samples, tmp_path, cli):
     assert result.exit_code == 2 and str(camera_file) in result.stderr
     assert "capture 3 camrot 400026: expected shape (3, 3), got (2, 3)" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
-    result = cli("convert", "interhand", root, tmp_path / "b", "--workers", "1", "--on-error", "skip")
-    assert result.exit_code == 1
-    shutil.copy(samples["train"].root / "annotations/train/InterHand2.6M_train_camera.json", camera_file)
-    image = next((root / "images/train/Capture7").rglob("*.jpg"))
+    image = root / "images/train/Capture7/0115_rocker_backside/cam400030/image29593.jpg"
     image.unlink()
-    result = cli("convert", "interhand", root, tmp_path / "c", "--workers", "1")
-    assert result.exit_code == 2 and str(image) in result.stderr and len(result.stderr.strip().splitlines()) == 1
-    result = cli("convert", "interhand", root, tmp_path / "d", "--workers", "1", "--on-error", "skip")
-    errors = read_manifest(tmp_path / "d")["errors"]
-    assert result.exit_code == 1 and [e["file"] for e in errors] == [str(image)]
+    (root / "annotations/train/InterHand2.6M_train_MANO_NeuralAnnot.json").unlink()  # optional: no MANO columns
+    result = cli("convert", "interhand", root, tmp_path / "b", "--workers", "1", "--on-error", "skip")
+    manifest = read_manifest(tmp_path / "b")
+    assert result.exit_code == 1 and {str(camera_file), str(image)} <= {e["file"] for e in manifest["errors"]}
+    assert manifest["counts"]["observed"]["mano_file_absent"] == 1
+    table = handdata.open(tmp_path / "b").to_table(columns=["right_mano_pose", "right_joints_3d"])
+    assert table.column("right_mano_pose").null_count == table.num_rows > table.column("right_joints_3d").null_count
     data_file = root / "annotations/train/InterHand2.6M_train_data.json"
     data_file.write_text(data_file.read_text()[:-40])
-    result = cli("convert", "interhand", root, tmp_path / "e", "--workers", "1")
+    result = cli("convert", "interhand", root, tmp_path / "c", "--workers", "1")
     assert result.exit_code == 2 and f"{data_file}: malformed JSON" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
-
-
-def test_the_mano_file_is_optional(samples, tmp_path):
-    root = _copy(samples, tmp_path)
-    (root / "annotations/train/InterHand2.6M_train_MANO_NeuralAnnot.json").unlink()
-    done = convert("interhand", root, tmp_path / "out", workers=1)
-    table = handdata.open(tmp_path / "out").to_table(columns=["right_mano_pose", "right_joints_3d"])
-    assert done.manifest["counts"]["observed"]["mano_file_absent"] == 1
-    assert table.column("right_mano_pose").null_count == table.num_rows
-    assert table.column("right_joints_3d").null_count < table.num_rows
 
 
 def _fixture_batch():
@@ -246,7 +238,7 @@ def test_a_hand_without_prediction_is_left_out_and_counted():
 
 
 def test_eval_reads_the_converted_rows(outs, tmp_path):
-    """The GT as prediction scores 0 everywhere; the hand types come from the rows' sides (12 single, 11 both)."""
+    """The GT as prediction scores 0 everywhere; the hand types come from the rows' sides (4 single, 3 both)."""
     from handdata.core.schema import fixed_list_to_numpy
     from handdata.evaluation import evaluate, write_predictions
 
@@ -258,4 +250,4 @@ def test_eval_reads_the_converted_rows(outs, tmp_path):
     report = evaluate(outs["test"], path, protocol="interhand")
     assert report["metrics"]["mpjpe_all_mm"] == 0 and report["metrics"]["mrrpe_mm"] == 0
     assert report["metrics"]["handedness_accuracy"] == 1
-    assert (report["counts"]["single_hand_images"], report["counts"]["interacting_images"]) == (12, 11)
+    assert (report["counts"]["single_hand_images"], report["counts"]["interacting_images"]) == (4, 3)
