@@ -15,8 +15,9 @@ facebookresearch/InterHand2.6M@5d0e456 data/InterHand2.6M/dataset.py:38-108, who
   images/{split}/<file_name>                               Capture<c>/<seq_name>/cam<camera>/image<frame>.jpg
 
 - Rows are the loader's datalist: one per annotation (dataset.py:63); an image without one is skipped, counted.
-  A unit is one (capture, sequence), every camera of it: `sequence` is `Capture<c>/<seq_name>` (sequence names
-  repeat across captures), `camera` the data file's camera id, `frame` its frame_idx.
+  A unit is one (capture, sequence), every camera of it: `sequence` is `<split>/Capture<c>/<seq_name>`, the
+  image folder (captures are numbered per split, images/test/Capture0 is not images/train/Capture0, and sequence
+  names repeat across captures), `camera` the data file's camera id, `frame` its frame_idx.
 - 42 joints: right 0-20, left 21-41, each hand in the InterHand layout (skeleton.txt), remapped to mano21.
 - Validity is the data file's joint_valid with the loader's rule: a hand whose root (wrist, joints 20 and 41) is
   not valid has no valid joint (dataset.py:80-83). Both raw flag sets (data's, and joint_3d's own, which only
@@ -423,7 +424,7 @@ def _frames(job: InterHandUnit, data: dict, cam: dict, joints: dict, mano: dict 
     images = [ImageRef.under(job.root / "images" / job.split, name, annotation_path(job.root, job.split, "data"),
                              f"image {image_id}") for name, image_id in zip(data["file_name"], data["image_id"])]
     images = [ImageRef(f"images/{job.split}/{ref.rel}", file=ref.file, problem=ref.problem) for ref in images]
-    return Frames(dataset=DATASET, split=job.split, sequence=f"Capture{job.capture}/{job.seq}",
+    return Frames(dataset=DATASET, split=job.split, sequence=f"{job.split}/Capture{job.capture}/{job.seq}",
                   camera=[str(c) for c in data["camera"]], frame=data["frame_idx"], images=images, hands=hands,
                   intrinsics=intrinsics, meta=_meta(data, valid_3d, hand_type, mano_trans, job.capture),
                   meta_channels=True, label_file=annotation_path(job.root, job.split, "data"))

@@ -17,6 +17,7 @@ from handdata.dataset.manifest import read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
 NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "hot3d", "hint", "epichands"]
+NAMES += ["interhand", "freihand"]
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +58,16 @@ def test_the_table_counts_are_the_manifests(demo):
         assert abs(row["MB"] - size / 1e6) < 0.051
     assert table["visor"]["with_grasp"] > 0 and table["ego4d"]["with_grasp"] > 0  # the Hands23 stage ran on both
     assert table["arctic_p2"]["with_3d"] > 0 and table["visor"]["with_mask"] > 0
+
+
+def test_the_benchmarks_own_numbers_are_the_reports(demo):
+    """InterHand2.6M test and FreiHAND evaluation: the line shows their own protocol's headline, as its JSON has it."""
+    directory, stdout = demo
+    for name, keys in (("interhand", ("mpjpe_all_mm", "mpjpe_single_mm")), ("freihand", ("xyz_mean3d_cm", "xyz_auc3d"))):
+        metrics = json.loads((directory / "eval" / f"{name}_mean_hand.json").read_text())["protocols"][name]["metrics"]
+        line = next(line for line in stdout.splitlines() if line.strip().startswith(f"{name} ") and "->" in line)
+        for key in keys:
+            assert f"{metrics[key]:.2f}" in line, (name, key, line)
 
 
 def test_the_reports_it_names_exist(demo):

@@ -77,7 +77,7 @@ def test_rows_are_the_official_loaders_reading(samples, tables, outs):
         row = rows[f"images/{o['img_path']}"]
         assert row["image"]["bytes"] == (samples["train"].root / "images" / o["img_path"]).read_bytes()
         assert (row["split"], row["sequence"], row["camera"], row["frame"]) == (
-            "train", f"Capture{o['capture']}/{o['seq_name']}", o["cam"], o["frame"])
+            "train", f"train/Capture{o['capture']}/{o['seq_name']}", o["cam"], o["frame"])
         np.testing.assert_allclose(row["intrinsics"], o["focal"] + o["princpt"], rtol=1e-7)
         assert json.loads(row["meta"])["hand_type_valid"] == o["hand_type_valid"]
         cam_m, uv, valid = np.array(o["cam_coord_mm"]) / 1000, np.array(o["img_coord_px"]), np.array(o["joint_valid"])
@@ -115,7 +115,7 @@ def test_the_split_is_the_loaders(tables):
 
 def test_the_releases_pitfalls(samples, tables, outs):
     sample, rows = samples["train"], tables["train"].to_pylist()
-    frame = lambda capture, idx: [r for r in rows if r["sequence"].startswith(f"Capture{capture}/") and r["frame"] == idx]
+    frame = lambda capture, idx: [r for r in rows if r["sequence"].startswith(f"train/Capture{capture}/") and r["frame"] == idx]
     for row in frame(*sample.left_root_invalid):  # interacting, left wrist not valid: no left joint counts
         meta = json.loads(row["meta"])
         assert row["left_valid"] and not any(row["left_joints_valid"]) and all(row["right_joints_valid"])
@@ -154,7 +154,7 @@ def test_mano_columns_are_the_official_camera_frame_conversion(samples, tables):
     sample = samples["train"]
     checked = 0
     for row in tables["train"].to_pylist():
-        capture, seq = row["sequence"][len("Capture"):].split("/")
+        capture, seq = row["sequence"][len("train/Capture"):].split("/")
         params = sample.mano[capture].get(str(row["frame"]))
         camrot = np.array(sample.camera[capture]["camrot"][row["camera"]], np.float64)
         for side in ("right", "left"):
@@ -251,3 +251,17 @@ def test_eval_reads_the_converted_rows(outs, tmp_path):
     assert report["metrics"]["mpjpe_all_mm"] == 0 and report["metrics"]["mrrpe_mm"] == 0
     assert report["metrics"]["handedness_accuracy"] == 1
     assert (report["counts"]["single_hand_images"], report["counts"]["interacting_images"]) == (4, 3)
+
+
+def test_overlap_tells_the_splits_captures_apart(outs, tmp_path):
+    """Captures are numbered per split (images/test/Capture3 is not images/train/Capture3): the test sample reuses
+    the train sample's capture numbers, sequence names, cameras and frame numbers, and shares no frame with it."""
+    from handdata.evaluation.overlap import overlap
+
+    train = handdata.open(outs["train"]).to_table(columns=["sequence", "camera", "frame"]).to_pylist()
+    test = handdata.open(outs["test"]).to_table(columns=["sequence", "camera", "frame"]).to_pylist()
+    strip = lambda r: (r["sequence"].split("/", 1)[1], r["camera"], r["frame"])
+    assert {strip(r) for r in test} <= {strip(r) for r in train}  # the same names but for the split
+    report = overlap([outs["train"]], [outs["test"]], out=tmp_path / "shared.parquet", workers=1)
+    assert [(p.eval_rows, p.eval_rows_shared, p.counts) for p in report.pairs] == [
+        (7, 0, {"identity": 0, "bytes": 0, "perceptual": 0})]

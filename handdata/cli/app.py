@@ -650,6 +650,12 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         hamer = report["protocols"].get("hamer")
         if hamer is not None and name == "hint":
             shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")
+        benchmark = report["protocols"].get(name) if name in ("interhand", "freihand") else None
+        if benchmark is not None:  # the benchmark's own headline numbers
+            from handdata.evaluation import PROTOCOLS
+
+            shown += [f"{name} {label} {_value(benchmark['metrics'], path):.2f}" for label, path in
+                      PROTOCOLS[name].headline[:2] if _value(benchmark["metrics"], path) is not None]
         counts = own["counts"]
         scored = counts["hands_predicted"] if name.endswith("unflagged") else counts["hands"]
         typer.echo(f"  {name:<20} {', '.join(shown)} ({scored} hands) -> "

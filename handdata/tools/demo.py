@@ -28,6 +28,7 @@ from handdata.tools.preview import preview
 log = logging.getLogger(__name__)
 TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
 EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "hot3d", "epichands", "hint")
+EVALUATED += ("interhand", "freihand")  # InterHand2.6M test, FreiHAND evaluation
 OVERLAP = (("visor", "ego4d"), ("hint",))  # training sets, and the evaluation set they share frames with
 
 
@@ -75,6 +76,9 @@ def _sources(raw: Path) -> dict:
     from handdata.samples.hint import write_hint_sample
     from handdata.samples.hot3d import write_hot3d_sample
     from handdata.samples.visor import write_visor_sample
+    from handdata.converters import freihand, interhand
+    from handdata.samples.freihand import write_freihand_sample
+    from handdata.samples.interhand import write_interhand_sample
 
     arctic_root = raw / "arctic" / "arctic_data" / "data"
     return {
@@ -95,6 +99,10 @@ def _sources(raw: Path) -> dict:
         # after VISOR and Ego4D: HInt's sample holds frames of both (the overlap step finds them)
         "hint": ("hint", raw / "hint", hint.Options(ego4d_metadata=raw / "ego4d" / "ego4d.json"),
                  lambda: write_hint_sample(raw / "hint", visor=raw / "visor", ego4d=raw / "ego4d")),
+        "interhand": ("interhand", raw / "interhand", interhand.Options(split="test"),
+                      lambda: write_interhand_sample(raw / "interhand", "test", frames_per_sequence=2)),
+        "freihand": ("freihand", raw / "freihand", freihand.Options(split="evaluation"),
+                     lambda: write_freihand_sample(raw / "freihand", training=1)),
     }
 
 
