@@ -64,22 +64,31 @@ class Split(str, Enum):
     evaluation = "evaluation"
 
 
+class Versions(str, Enum):
+    all = "all"  # gs, hom, sample, auto: the 130,240 images HaMeR's FreiHAND tars hold
+    gs = "gs"  # green screen, the recorded images
+    hom = "hom"  # homogenized
+    sample = "sample"  # auto-coloured with sample points
+    auto = "auto"  # auto-coloured
+
+
 @dataclass(frozen=True)
 class Options(SourceOptions):
     split: Split = option(Split.training, "training (130,240 images: 32,560 samples x 4 versions) or evaluation "
                                           "(3,960, gs only).")
-    versions: tuple[str, ...] = option((), "A training version to convert (repeatable: gs, hom, sample, auto; "
-                                           "default all four; the evaluation set has gs only).")
+    versions: Versions = option(Versions.all, "The training images' versions: all four (default), or one of gs, "
+                                              "hom, sample, auto (the evaluation set has gs only).")
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        unknown = [v for v in self.versions if v not in VERSIONS]
-        if unknown:
-            raise HanddataError(None, None, f"--versions: {', '.join(unknown)}: expected some of {', '.join(VERSIONS)}")
-        if self.split is Split.evaluation and set(self.versions) - {"gs"}:
+        if self.split is Split.evaluation and self.versions not in (Versions.all, Versions.gs):
             raise HanddataError(None, None, "--versions: the evaluation set has gs images only")
-        chosen = VERSIONS if not self.versions else tuple(v for v in VERSIONS if v in self.versions)
-        object.__setattr__(self, "versions", ("gs",) if self.split is Split.evaluation else chosen)
+
+    def chosen(self) -> tuple[str, ...]:
+        """The versions to convert, in file-number order."""
+        if self.split is Split.evaluation:
+            return ("gs",)
+        return VERSIONS if self.versions is Versions.all else (self.versions.value,)
 
 
 @dataclass(frozen=True)
@@ -98,7 +107,7 @@ def annotation_path(root: Path, split: str, kind: str) -> Path:
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     """Each annotation file streamed once (ijson, one entry at a time); each block's part written to ctx.scratch."""
     split = options.split.value
-    versions = options.versions
+    versions = options.chosen()
     arrays = {kind: _read_list(annotation_path(root, split, kind), kind, kind in REQUIRED[split])
               for kind in FIELDS}
     lengths = {kind: len(a) for kind, a in arrays.items() if a is not None}

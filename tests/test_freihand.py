@@ -93,15 +93,15 @@ def test_the_version_offset_is_the_releases_not_the_number_of_samples(outs):
 
 
 def test_versions_option(sample, tmp_path, cli):
-    convert("freihand", sample[0].root, tmp_path / "a", converter.Options(versions=("auto",)), workers=1)
+    convert("freihand", sample[0].root, tmp_path / "a", converter.Options(versions="auto"), workers=1)
     table = handdata.open(tmp_path / "a").to_table(columns=["sequence", "frame"])
     assert set(table.column("sequence").to_pylist()) == {"training/auto"}
     assert table.column("frame").to_pylist() == [3 * 32560 + i for i in range(5)]
-    assert converter.Options(versions=("auto", "gs")).versions == ("gs", "auto")  # the release's order
+    assert converter.Options().chosen() == ("gs", "hom", "sample", "auto")  # the release's order
     result = cli("convert", "freihand", sample[0].root, tmp_path / "b", "--versions", "grey", "--workers", "1")
-    assert result.exit_code == 2 and "--versions: grey: expected some of gs, hom, sample, auto" in result.stderr
+    assert result.exit_code == 2 and "'grey' is not one of" in result.output
     with pytest.raises(HanddataError, match="the evaluation set has gs images only"):
-        converter.Options(split="evaluation", versions=("hom",))
+        converter.Options(split="evaluation", versions="hom")
 
 
 def test_bad_input_is_one_line_naming_the_file(sample, tmp_path, cli):
