@@ -192,17 +192,20 @@ def compose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
                                for j in range(3)], -1) for i in range(3)], -2)
 
 
-def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
-    """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3) rotation matrices (the identity for a zero vector)."""
+def axis_angle_to_matrix(aa: np.ndarray, identity_below: float = 0.0) -> np.ndarray:
+    """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3) rotation matrices; the identity for angles of
+    `identity_below` (and for a zero vector; UmeTrack's toolkit: below 1e-6)."""
     aa = np.asarray(aa, dtype=np.float64)
     theta = np.sqrt(aa[..., 0] * aa[..., 0] + aa[..., 1] * aa[..., 1] + aa[..., 2] * aa[..., 2])
-    k = aa / np.where(theta > 0, theta, 1.0)[..., None]
+    small = (theta < identity_below) | (theta == 0)
+    k = aa / np.where(small, 1.0, theta)[..., None]
     kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
     c, s = np.cos(theta), np.sin(theta)
     v = 1 - c
-    return np.stack([c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s,
-                     kx * ky * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s,
-                     kx * kz * v - ky * s, ky * kz * v + kx * s, c + kz * kz * v], -1).reshape(*aa.shape[:-1], 3, 3)
+    out = np.stack([c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s,
+                    kx * ky * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s,
+                    kx * kz * v - ky * s, ky * kz * v + kx * s, c + kz * kz * v], -1).reshape(*aa.shape[:-1], 3, 3)
+    return np.where(small[..., None, None], np.eye(3), out)
 
 
 def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:

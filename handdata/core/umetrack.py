@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handdata.core import geometry
 from handdata.core.joints import MANO21_NAMES
 from handdata.io.fields import Array, Num, Optional, Record, check
 
@@ -59,26 +60,12 @@ class HandModel:
                    model["landmark_rest_positions"] * MM_TO_M, skinning)
 
 
-def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
-    """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3); the identity below 1e-6 rad, as the toolkit."""
-    aa = np.asarray(aa, dtype=np.float64)
-    theta = np.linalg.norm(aa, axis=-1)
-    small = theta < 1e-6
-    k = aa / np.where(small, 1.0, theta)[..., None]
-    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
-    c, s = np.cos(theta), np.sin(theta)
-    v = 1 - c
-    out = np.stack([c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s,
-                    kx * ky * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s,
-                    kx * kz * v - ky * s, ky * kz * v + kx * s, c + kz * kz * v], -1).reshape(*aa.shape[:-1], 3, 3)
-    return np.where(small[..., None, None], np.eye(3), out)
-
-
 def bone_frames(model: HandModel, joint_angles: np.ndarray, wrist: np.ndarray) -> np.ndarray:
     """(N, 17, 4, 4) bone frames for (N, >= 20) joint angles and (N, 4, 4) wrist transforms (sides applied)."""
     angles = np.asarray(joint_angles, dtype=np.float64)[:, :NUM_ANGLES]
     n = len(angles)
-    rotation = axis_angle_to_matrix(model.rotation_axes[None] * angles[..., None])  # (N, 20, 3, 3)
+    # Rodrigues, the identity below 1e-6 rad, as the toolkit
+    rotation = geometry.axis_angle_to_matrix(model.rotation_axes[None] * angles[..., None], identity_below=1e-6)
     local = np.tile(np.eye(4), (n, NUM_ANGLES, 1, 1))
     local[..., :3, :3] = rotation
     local[..., :3, 3] = model.rest_positions[None] - (rotation @ model.rest_positions[None, :, :, None])[..., 0]
