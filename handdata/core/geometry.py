@@ -193,7 +193,7 @@ def compose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 
 
 def axis_angle_to_matrix(aa: np.ndarray, identity_below: float = 0.0) -> np.ndarray:
-    """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3) rotation matrices; the identity for angles of
+    """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3) rotation matrices; the identity for angles below
     `identity_below` (and for a zero vector; UmeTrack's toolkit: below 1e-6)."""
     aa = np.asarray(aa, dtype=np.float64)
     theta = np.sqrt(aa[..., 0] * aa[..., 0] + aa[..., 1] * aa[..., 1] + aa[..., 2] * aa[..., 2])
