@@ -373,7 +373,8 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
         table = _load(mano_path)
         mano = _per_row(table, table["frame_idx"], data["frame_idx"], "frame_idx")
     camera_file = annotation_path(job.root, job.split, "camera")
-    missing = ~np.isfinite(np.concatenate([cam[k].reshape(len(data["camera"]), -1) for k in CAMERA_FIELDS], 1)).all(1)
+    given = np.concatenate([cam[k].reshape(len(data["camera"]), -1) for k in CAMERA_FIELDS], 1)
+    missing = ~np.isfinite(given).all(1)
     if missing.any():
         raise HanddataError(camera_file, f"capture {job.capture} camera {data['camera'][missing][0]}",
                             "no campos, camrot, focal and princpt for this camera")
@@ -393,7 +394,8 @@ def _frames(job: InterHandUnit, data: dict, cam: dict, joints: dict, mano: dict 
     ctx.skip("joints_no_joint_3d", int((~has_3d).sum()))  # rows kept, without joints
     cam_m = world_to_camera_m(np.nan_to_num(joints["world"]), cam["camrot"], cam["campos"])
     cam_m[~has_3d] = np.nan
-    cam_m[(joints["world"] == PLACEHOLDER_MM).all(-1)] = np.nan  # no value: the release's filler
+    filler = (joints["world"] == PLACEHOLDER_MM).all(-1) & ~data["joint_valid"].astype(bool)
+    cam_m[filler] = np.nan  # no value: the release's filler of a joint it does not annotate
     intrinsics = np.concatenate([cam["focal"], cam["princpt"]], 1)  # fx, fy, cx, cy (dataset.py:75)
     hand_type = np.array(HAND_TYPES)[data["hand_type"]]
     raw_valid = data["joint_valid"].astype(bool) & has_3d[:, None]
@@ -414,6 +416,7 @@ def _frames(job: InterHandUnit, data: dict, cam: dict, joints: dict, mano: dict 
         kept = named | valid.any(1)  # the other side's world_coord holds the release's placeholders
         j3 = np.where(kept[:, None, None], cam_m[:, part][:, INTERHAND21_TO_MANO21], np.nan)
         j2, in_front = geometry.project_in_front(j3, intrinsics)  # cam2pixel, transforms.py:11-16
+        ctx.observe("joints_behind_camera", int((valid & ~in_front).sum()))  # no image position: not valid
         box = data["box_xywh"].copy()
         box[:, 2:] += box[:, :2]  # x, y, w, h -> x0, y0, x1, y1
         box[hand_type != side] = np.nan  # an interacting image's box covers both hands: meta only

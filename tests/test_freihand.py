@@ -53,7 +53,8 @@ def outs(sample, tmp_path_factory):
 
 def test_rows_are_the_official_loaders_reading(sample, outs):
     sample = sample[0]
-    assert OFFICIAL["db_size"]["training"] == converter.TRAINING_SIZE and OFFICIAL["versions"] == list(converter.VERSIONS)
+    assert OFFICIAL["db_size"]["training"] == converter.TRAINING_SIZE == 32560
+    assert OFFICIAL["versions"] == list(converter.VERSIONS)
     for split in ("training", "evaluation"):
         official = OFFICIAL[split]
         rows = {r["image"]["path"]: r for r in handdata.open(outs[split]).to_table().to_pylist()}

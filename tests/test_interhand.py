@@ -43,13 +43,14 @@ EVALUATE = {"rows": 151, "single": 62, "interacting": 89, "mrrpe_pairs": 76, "ha
 
 
 @pytest.fixture(scope="module")
-def samples(case_output):
-    """The train tree of tests/cases.py's interhand case (converted once per session), with a test split added."""
+def samples(case_output, tmp_path_factory):
+    """The train tree of tests/cases.py's interhand case (converted once per session; written again here for what
+    the writer planted), and a test split."""
     out, root = case_output("interhand")
-    again = root.parent.parent / "interhand_again"  # the same tree again, for what the writer planted
+    again = tmp_path_factory.mktemp("interhand_again")
     train = write_interhand_sample(again, "train")
-    return {"train": dataclasses.replace(train, root=root), "test": write_interhand_sample(again, "test", frames_per_sequence=1, seed=1),
-            "train_out": out}
+    test = write_interhand_sample(again, "test", frames_per_sequence=1, seed=1)
+    return {"train": dataclasses.replace(train, root=root), "test": test, "train_out": out}
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +116,9 @@ def test_the_split_is_the_loaders(tables):
 
 def test_the_releases_pitfalls(samples, tables, outs):
     sample, rows = samples["train"], tables["train"].to_pylist()
-    frame = lambda capture, idx: [r for r in rows if r["sequence"].startswith(f"train/Capture{capture}/") and r["frame"] == idx]
+    def frame(capture, idx):
+        return [r for r in rows if r["sequence"].startswith(f"train/Capture{capture}/") and r["frame"] == idx]
+
     for row in frame(*sample.left_root_invalid):  # interacting, left wrist not valid: no left joint counts
         meta = json.loads(row["meta"])
         assert row["left_valid"] and not any(row["left_joints_valid"]) and all(row["right_joints_valid"])
@@ -220,7 +223,7 @@ def test_the_protocol_equals_the_official_evaluate():
     assert got["mpjpe_per_joint_mm"]["single"]["l_pinky1"] == pytest.approx(EVALUATE["single_l_pinky1_mm"], rel=1e-6)
     counts = result["counts"]
     assert (counts["single_hand_images"], counts["interacting_images"]) == (EVALUATE["single"], EVALUATE["interacting"])
-    assert (counts["mrrpe_pairs"], counts["handedness_images"]) == (EVALUATE["mrrpe_pairs"], EVALUATE["handedness_images"])
+    assert counts["mrrpe_pairs"] == EVALUATE["mrrpe_pairs"] and counts["handedness_images"] == EVALUATE["handedness_images"]
 
 
 def test_a_hand_without_prediction_is_left_out_and_counted():
