@@ -141,3 +141,15 @@ def test_a_label_layer_on_s3_and_validate_of_its_download(s3, tmp_path):
                     destination_filesystem=pafs.LocalFileSystem())
     report = handdata.open(download, layers=["hands23"]).validate(workers=1)
     assert report.ok, report.problems
+
+
+@pytest.mark.parametrize("prefix", ["safe/../victim", "safe/./victim", "safe//victim", "safe/%2E%2E/victim"])
+def test_an_out_uri_with_dot_dot_or_empty_segments_writes_nothing(s3, arctic_sample, cli, prefix):
+    """Issue 30 item 3: `s3://bkt/safe/../victim` wrote under the foreign prefix `victim/` (exit 3). Every URI
+    whose path has a `..`, `.` or empty segment is refused before anything is written, exit 2 naming it."""
+    query, fs, _ = s3
+    before = _objects(fs, BUCKET)
+    result = cli("convert", "arctic", arctic_sample.root, f"s3://{BUCKET}/{prefix}?{query}", "--workers", "1")
+    assert result.exit_code == 2, result.output
+    assert "segment" in result.output and prefix.split("/")[0] in result.output
+    assert _objects(fs, BUCKET) == before  # neither victim/ nor safe/ got an object

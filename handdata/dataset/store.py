@@ -35,16 +35,35 @@ def is_uri(location: str | Path) -> bool:
     return isinstance(location, str) and "://" in location
 
 
+def location(value: str | Path) -> str | Path:
+    """A dataset argument as given: a URI stays a string (a Path would fold its `//`), anything else is a Path."""
+    return value if is_uri(value) else Path(value)
+
+
 def local_root(location: str | Path, what: str = "dataset root") -> Path:
     """ROOT as a local path: a path, or a file:// URI. Converters read ROOT with numpy, zipfile and OpenCV, which
     need files: another URI is refused with what to do instead."""
     if not is_uri(location):
         return Path(location)
-    filesystem, path = _from_uri(str(location))
+    filesystem, path = _resolve(str(location))
     if type(filesystem).__name__ == "LocalFileSystem":
         return Path(path)
     raise HanddataError(location, None, f"the {what} must be a folder every worker can read (a local path, NFS, or "
                                         f"the bucket mounted, e.g. with mountpoint-s3 or gcsfuse); OUT may be a URI")
+
+
+def _resolve(uri: str):
+    """(file system, path) of a URI whose path names one place: a `..`, `.` or empty segment is refused, so that
+    `s3://bkt/safe/../victim` never reaches `victim/` (an object store takes the segments literally, or folds them
+    where the URI's reader did not look). One trailing `/` is dropped."""
+    filesystem, path = _from_uri(uri)
+    segments = path.rstrip("/").split("/")
+    if path.startswith("/"):
+        segments = segments[1:]  # a local absolute path
+    if not path.strip("/") or any(s in ("", ".", "..") for s in segments):
+        raise HanddataError(uri, None, f"the URI's path {path!r} has an empty, '.' or '..' segment: give the "
+                                       "prefix itself (s3://bucket/prefix)")
+    return filesystem, path.rstrip("/") if path != "/" else path
 
 
 def _from_uri(uri: str):
@@ -59,7 +78,7 @@ def _from_uri(uri: str):
 def open_store(location: str | Path) -> "LocalStore | ArrowStore":
     if not is_uri(location):
         return LocalStore(Path(location))
-    filesystem, path = _from_uri(str(location))
+    filesystem, path = _resolve(str(location))
     if type(filesystem).__name__ == "LocalFileSystem":
         return LocalStore(Path(path))
     return ArrowStore(filesystem, path, str(location))
@@ -185,7 +204,11 @@ class ArrowStore:
         return self.tmp_dir.parent / "scratch"
 
     def _p(self, rel: str) -> str:
-        return str(PurePosixPath(self.base) / rel) if rel else self.base
+        if not rel:
+            return self.base
+        if any(s in ("", ".", "..") for s in rel.split("/")):  # names the code makes, or a manifest's, checked too
+            raise HanddataError(f"{self.display}/{rel}", None, "a path with an empty, '.' or '..' segment: not used")
+        return f"{self.base}/{rel}"
 
     def _info(self, rel: str):
         import pyarrow.fs as pafs
