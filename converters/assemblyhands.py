@@ -43,7 +43,7 @@ from handdata.core.context import Context
 from handdata.io.errors import HanddataError
 from handdata.io.fields import MAX_FRAME, AnyOf, Array, Choice, Int, Invalid, Optional, Record, Str, check
 from handdata.core.frames import Frames, Hand, ImageRef
-from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21
+from handdata.core.joints import ASSEMBLYHANDS21_TO_MANO21, ASSEMBLYHANDS42_SIDES
 from handdata.io.jsonfiles import streaming
 from handdata.core.options import SourceOptions, option
 from handdata.core.schema import SIDES
@@ -55,7 +55,6 @@ LICENSE = "AssemblyHands (Assembly101) is distributed for non-commercial researc
 ANNOTATION_VERSION = "v1-1"
 CALIB_SUFFIX = "_mono10bit"
 NUM_JOINTS = 42
-SIDE_JOINTS = {"right": slice(0, 21), "left": slice(21, 42)}
 MM_PER_M = 1000.0
 NAME = r"[A-Za-z0-9][A-Za-z0-9_.-]*"  # a sequence or camera name: one plain path component
 # What the three annotation files hold (the fields read; others are ignored). formats/assemblyhands_egoexo4d_h2o.md §1
@@ -365,16 +364,16 @@ def _frames(data: dict[str, np.ndarray], K: np.ndarray, job: AssemblyHandsUnit, 
     joints_cam[~(has_pose & has_3d)] = np.nan
     hands = {}
     for side in SIDES:
-        part = SIDE_JOINTS[side]
-        j3 = joints_cam[:, part][:, ASSEMBLYHANDS_TO_MANO21]  # 42 -> this side's 21 -> mano21
+        part = ASSEMBLYHANDS42_SIDES[side]
+        j3 = joints_cam[:, part][:, ASSEMBLYHANDS21_TO_MANO21]  # 42 -> this side's 21 -> mano21
         j2, in_front = geometry.project_in_front(j3, k4)
         box = data["box"][:, SIDES.index(side)]
         present = np.isfinite(box).all(1)  # a null box: this side is not annotated
-        annotated = data["joint_valid"][:, part][:, ASSEMBLYHANDS_TO_MANO21] & present[:, None]
+        annotated = data["joint_valid"][:, part][:, ASSEMBLYHANDS21_TO_MANO21] & present[:, None]
         # The toolkit (dataset.py) and WildHands (assembly_dataset.py) take validity from ego_data alone; the 3D
         # file's joint_valid is kept in meta, and where the two disagree it is counted.
         with_3d = annotated & (has_pose & has_3d)[:, None]
-        ctx.observe("joint_valid_3d_disagrees", int((with_3d != (data["valid_3d"][:, part][:, ASSEMBLYHANDS_TO_MANO21]
+        ctx.observe("joint_valid_3d_disagrees", int((with_3d != (data["valid_3d"][:, part][:, ASSEMBLYHANDS21_TO_MANO21]
                                                                & with_3d)).sum()))
         ctx.observe("joints_behind_camera", int((with_3d & ~in_front).sum()))  # not projectable: invalid
         hands[side] = Hand(valid=present, joints_2d=j2, joints_valid=annotated & in_front, joints_3d=j3, bbox=box)

@@ -36,7 +36,7 @@ from handdata.core.context import Context
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Array, Optional, Record, check
 from handdata.core.frames import Frames, Hand, ImageRef, Polygons
-from handdata.core.joints import EPICHANDS_TO_MANO21
+from handdata.core.joints import ASSEMBLYHANDS21_TO_MANO21
 from handdata.io.jsonfiles import read_json
 from handdata.labels.hands23 import Detection, assign, parse_result
 from handdata.labels.join import base_names
@@ -186,8 +186,8 @@ def _row(name: str, key: str, entry: dict, frame: dict, job: EpicHandsUnit, ctx:
             ctx.observe(f"{side}_no_annotation")
             continue
         ctx.observe(f"{side}_annotated")
-        joints = keypoints["joints"][EPICHANDS_TO_MANO21]  # AssemblyHands order -> mano21, 1920x1080 px
-        valid = keypoints["joints_valid"].reshape(-1)[EPICHANDS_TO_MANO21] > 0
+        joints = keypoints["joints"][ASSEMBLYHANDS21_TO_MANO21]  # AssemblyHands order -> mano21, 1920x1080 px
+        valid = keypoints["joints_valid"].reshape(-1)[ASSEMBLYHANDS21_TO_MANO21] > 0
         hand = visor_hands.get(side)
         outline = _outline_box(hand.polygons) if hand else None
         box = outline if outline is not None else _joints_box(joints, valid)

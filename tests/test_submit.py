@@ -22,7 +22,7 @@ import pytest
 import handdata
 from handdata.evaluation import evaluate
 from handdata.evaluation.submit import check
-from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21, OPENPOSE21_TO_MANO21
+from handdata.core.joints import ASSEMBLYHANDS21_TO_MANO21, OPENPOSE21_TO_MANO21
 from handdata.execution.convert import convert
 from handdata.core.schema import fixed_list_to_numpy
 
@@ -159,7 +159,7 @@ def test_assemblyhands_submission_is_the_world_coordinates_of_the_camera_predict
             np.testing.assert_allclose(got[valid], want[valid], atol=0.05)  # mm: the 3D file rounds to 1 µm
             compared += 1
     assert compared >= 4
-    assert np.all(np.array(ASSEMBLYHANDS_TO_MANO21) >= 0)
+    assert np.all(np.array(ASSEMBLYHANDS21_TO_MANO21) >= 0)
     assert cli("submit", "--check", tmp_path / "s.json", "assemblyhands", tmp_path / "out").exit_code == 0
 
 

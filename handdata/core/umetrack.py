@@ -19,17 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handdata.core.joints import MANO21_NAMES
+from handdata.core.joints import UMETRACK21_TO_MANO21
 from handdata.io.fields import Array, Num, Optional, Record, check
 
 MM_TO_M = 1e-3
 NUM_FRAMES = 17  # root + wrist + 3 per finger
 NUM_ANGLES = 20  # 5 digits x 4 degrees of freedom (files hold 22; the last two are unused)
-LANDMARK_NAMES = ("thumb4", "index4", "middle4", "ring4", "pinky4", "wrist", "thumb2", "thumb3",
-                  "index1", "index2", "index3", "middle1", "middle2", "middle3", "ring1", "ring2", "ring3",
-                  "pinky1", "pinky2", "pinky3", "palm")  # HOT3D's landmarks under mano21's joint names
-# HOT3D has no thumb CMC (its thumb starts at the MCP, "thumb intermediate"): mano21's thumb1 has no landmark
-UMETRACK_TO_MANO21 = np.array([LANDMARK_NAMES.index(n) if n in LANDMARK_NAMES else -1 for n in MANO21_NAMES])
 MODEL = Record(
     joint_rotation_axes=Array(((22, 3), (20, 3))), joint_rest_positions=Array(((22, 3), (20, 3)), min=-1e4, max=1e4),
     landmark_rest_positions=Array(((21, 3),), min=-1e4, max=1e4),
@@ -104,7 +99,7 @@ def landmarks(model: HandModel, joint_angles: np.ndarray, wrist: np.ndarray, rig
 
 def to_mano21(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(..., 21, 3) HOT3D landmarks -> (..., 21, 3) mano21 joints and (21,) validity (thumb1: none, NaN)."""
-    valid = UMETRACK_TO_MANO21 >= 0
-    out = points[..., np.where(valid, UMETRACK_TO_MANO21, 0), :].copy()
+    valid = UMETRACK21_TO_MANO21 >= 0
+    out = points[..., np.where(valid, UMETRACK21_TO_MANO21, 0), :].copy()
     out[..., ~valid, :] = np.nan
     return out, valid

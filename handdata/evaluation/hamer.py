@@ -19,7 +19,7 @@ import numpy as np
 from handdata.evaluation import metrics
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
-from handdata.core.joints import OPENPOSE21_TO_MANO21
+from handdata.core.joints import MANO21_TO_OPENPOSE21
 from handdata.core.schema import SIDES
 
 THRESHOLDS = (0.05, 0.1, 0.15)
@@ -32,9 +32,9 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         hand = batch.hands[side]
         pred = batch.pred[(side, "2d")]
         with np.errstate(invalid="ignore"):
-            dist = np.linalg.norm(pred - hand.joints_2d, axis=-1)[:, OPENPOSE21_TO_MANO21.argsort()]  # HaMeR's order
+            dist = np.linalg.norm(pred - hand.joints_2d, axis=-1)[:, MANO21_TO_OPENPOSE21]  # HaMeR's order
         scale = np.maximum(hand.bbox[:, 2] - hand.bbox[:, 0], hand.bbox[:, 3] - hand.bbox[:, 1])
-        valid = (hand.joints_2d_valid & np.isfinite(hand.joints_2d).all(-1))[:, OPENPOSE21_TO_MANO21.argsort()]
+        valid = (hand.joints_2d_valid & np.isfinite(hand.joints_2d).all(-1))[:, MANO21_TO_OPENPOSE21]
         valid &= np.isfinite(scale)[:, None]
         predicted = np.isfinite(pred).all((1, 2))
         scored = valid & predicted[:, None]
@@ -43,7 +43,7 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         # per keypoint the number of THRESHOLDS it misses (correct at thr_q: missed <= q), NOT_SCORED if not valid
         missed = sum((~(ratio <= thr)).astype(np.uint8) for thr in THRESHOLDS)
         out[f"{side}_missed"] = np.where(scored, missed, NOT_SCORED).astype(np.uint8)
-        out[f"{side}_occluded"] = hand.occluded[:, OPENPOSE21_TO_MANO21.argsort()]
+        out[f"{side}_occluded"] = hand.occluded[:, MANO21_TO_OPENPOSE21]
         out[f"{side}_labelled"] = hand.has_occlusion
         out[f"{side}_missing"] = valid.any(1) & ~predicted
     return out

@@ -21,7 +21,7 @@ import numpy as np
 
 from handdata.converters.hot3d import STREAM_ORDER
 from handdata.core import umetrack
-from handdata.core.joints import MANO21_NAMES
+from handdata.core.joints import MANO21_NAMES, UMETRACK21_NAMES
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import Batch
 from handdata.evaluation.protocol import Protocol
@@ -31,7 +31,7 @@ EVERY_N_FRAMES = 10
 THRESHOLDS_MM = np.linspace(0, 50, 101)  # metrics.py:32-33 (torch.linspace(0, 50, 101))
 STREAM_RANK = {stream: rank for rank, stream in enumerate(STREAM_ORDER)}  # the converter's order of entry rows
 # LANDMARKS_TO_EVAL (metrics.py:37-58): the 20 canonical UmeTrack landmarks (HOT3D's order) without the wrist
-EVAL_NAMES = tuple(n for n in umetrack.LANDMARK_NAMES[:20] if n != "wrist")
+EVAL_NAMES = tuple(n for n in UMETRACK21_NAMES[:20] if n != "wrist")
 EVAL_JOINTS = np.array([MANO21_NAMES.index(n) for n in EVAL_NAMES])  # LANDMARKS_TO_EVAL, metrics.py:37-58
 FINGERTIPS = slice(0, 5)  # FINGERTIP_IDX = range(5), of the 19
 

@@ -34,12 +34,11 @@ import pyarrow as pa
 from handdata.io.atomic import write_atomic, write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.evaluation.inputs import batches
-from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21, MANO21_PARENTS, OPENPOSE21_ORDER, OPENPOSE21_TO_MANO21
+from handdata.core.joints import (ASSEMBLYHANDS42_SIDES, MANO21_TO_ASSEMBLYHANDS21, MANO21_TO_OPENPOSE21, OPENPOSE21_NAMES,
+                                   parents)
 from handdata.core.schema import SIDES
 
 BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d")
-TO_OPENPOSE = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[TO_OPENPOSE[k]]
-TO_ASSEMBLY = np.argsort(ASSEMBLYHANDS_TO_MANO21)
 HAND_SIZE_M = (0.04, 0.4)  # the extent of a human hand's joints, metres: outside it, another unit
 ARCTIC_COLUMNS = {f"{s}_{c}": d for s in SIDES for c, d in (("mano_pose", 48), ("mano_shape", 10), ("cam_t", 3))}
 ARCTIC_COLUMNS.update({"object_rot": 3, "object_cam_t": 3, "object_radian": 1})
@@ -113,7 +112,7 @@ def _egoexo4d(data, pred, out: Path, offset: bool) -> SubmitSummary:
                     raise HanddataError(data.path, batch.sample_id[i], "no take_uid in meta: not an Ego-Exo4D dataset")
                 value = joints[i] - joints[i, 0] if offset else joints[i]
                 result.setdefault(take, {}).setdefault(str(int(batch.frame[i])), {})[f"{side}_hand_3d"] = \
-                    value[TO_OPENPOSE].round(7).tolist()  # 0.1 µm
+                    value[MANO21_TO_OPENPOSE21].round(7).tolist()  # 0.1 µm
                 hands += 1
     write_json_atomic(out, result, indent=None)
     frames = sum(len(f) for f in result.values())
@@ -142,7 +141,7 @@ def _assemblyhands(data, pred, out: Path, offset: bool) -> SubmitSummary:
                                             "AssemblyHands dataset converted by handdata")
                 rotation, translation = extrinsics[:, :3], extrinsics[:, 3]
                 world = (joints * 1000.0 - translation) @ rotation  # camera (m) -> world (mm): R^T (x - t)
-                sums[key][k * 21 : (k + 1) * 21] += world[TO_ASSEMBLY]
+                sums[key][ASSEMBLYHANDS42_SIDES[side]] += world[MANO21_TO_ASSEMBLYHANDS21]
                 counts[key][k] += 1
     annotations: dict[str, dict[str, dict]] = {}
     hands = 0
@@ -282,7 +281,7 @@ def _order_score(hands: list[np.ndarray], parents_a: np.ndarray, parents_b: np.n
     return total(parents_a), total(parents_b)
 
 
-OPENPOSE_PARENTS = np.array([-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19])
+OPENPOSE_PARENTS = parents("openpose21")
 
 
 def _check_egoexo4d(file: Path, dataset, offset: bool | None) -> CheckReport:
@@ -299,7 +298,7 @@ def _check_egoexo4d(file: Path, dataset, offset: bool | None) -> CheckReport:
                 problems.append(f"take {take} frame {frame}: expected right_hand_3d and/or left_hand_3d")
                 continue
             for key, joints in entry.items():
-                found = _hand_problems(f"take {take} frame {frame} {key}", joints, OPENPOSE21_ORDER, HAND_SIZE_M)
+                found = _hand_problems(f"take {take} frame {frame} {key}", joints, OPENPOSE21_NAMES, HAND_SIZE_M)
                 problems += found
                 if not found:
                     hands.append(np.asarray(joints, np.float64))
@@ -311,7 +310,7 @@ def _check_egoexo4d(file: Path, dataset, offset: bool | None) -> CheckReport:
             problems.append("the joints are " + ("wrist-relative" if relative else "absolute") + " but the check was "
                             "asked for " + ("--offset" if offset else "absolute joints"))
         # read with the right skeleton, a hand's bones are shortest: OpenPose's, or mano21's (written unreordered)
-        openpose_sum, mano_sum = _order_score(hands[:200], OPENPOSE_PARENTS, np.array(MANO21_PARENTS))
+        openpose_sum, mano_sum = _order_score(hands[:200], OPENPOSE_PARENTS, parents("mano21"))
         if openpose_sum > mano_sum:
             problems.append("the joints look like mano21 order, not OpenPose (wrist, thumb 1-4, index 1-4, ...): "
                             "their bones are shorter read that way")
@@ -360,8 +359,8 @@ def _check_assemblyhands(file: Path, dataset) -> CheckReport:
                 problems.append(f"{seq} {frame}: world_coord must be 42 x 3 finite numbers (mm)")
                 continue
             n += 1
-            for k, side in enumerate(SIDES):
-                hand = array[k * 21 : (k + 1) * 21]
+            for side in SIDES:
+                hand = array[ASSEMBLYHANDS42_SIDES[side]]
                 if hand.any():
                     extent = np.ptp(hand, 0).max() / 1000.0
                     if not HAND_SIZE_M[0] <= extent <= HAND_SIZE_M[1]:

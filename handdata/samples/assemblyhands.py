@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.core.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
+from handdata.core.joints import ASSEMBLYHANDS21_NAMES, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
 HEADSETS = {
@@ -56,7 +56,7 @@ def _world_hands(t: float) -> np.ndarray:
     out = np.zeros((42, 3))
     for offset, side, base in ((0, "right", (60.0, 20.0, 0.0)), (21, "left", (-70.0, 30.0, 20.0))):
         hand = canonical_hand(side) * 1000 + np.array(base) + 15 * np.sin(t + np.arange(3))
-        for i, name in enumerate(INTERHAND21_ORDER):
+        for i, name in enumerate(ASSEMBLYHANDS21_NAMES):
             out[offset + i] = hand[MANO21_NAMES.index(name)]
     return out
 
@@ -147,9 +147,9 @@ def skeleton_text() -> str:
     """annotations/skeleton.txt: the 42 joints (right 0-20, left 21-41) in InterHand2.6M's naming (`r_thumb4` ...
     `r_wrist`), each with its parent's id (a finger's joint -> the next one towards the wrist; the wrist -1)."""
     lines = ["# joint_name joint_id parent_joint_id"]
-    wrist = INTERHAND21_ORDER.index("wrist")
+    wrist = ASSEMBLYHANDS21_NAMES.index("wrist")
     for offset, prefix in ((0, "r"), (21, "l")):
-        for i, name in enumerate(INTERHAND21_ORDER):
+        for i, name in enumerate(ASSEMBLYHANDS21_NAMES):
             parent = -1 if name == "wrist" else offset + (wrist if name.endswith("1") else i + 1)
             lines.append(f"{prefix}_{name} {offset + i} {parent}")
     return "\n".join(lines) + "\n"
@@ -159,7 +159,7 @@ def _write_image(path: Path, uv_assembly: np.ndarray, grey: bool) -> None:
     w, h = IMAGE_SIZE
     image = np.broadcast_to(np.linspace(40, 160, w, dtype=np.uint8)[None, :], (h, w)).copy()
     for offset in (0, 21):
-        mano = [uv_assembly[offset + INTERHAND21_ORDER.index(name)] for name in MANO21_NAMES]
+        mano = [uv_assembly[offset + ASSEMBLYHANDS21_NAMES.index(name)] for name in MANO21_NAMES]
         for a, b in SKELETON_EDGES:
             cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), 255, 1)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
+from handdata.core.joints import MANO21_NAMES, OPENPOSE21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
 K = np.array([[150.0, 0.0, 255.5], [0.0, 150.0, 255.5], [0.0, 0.0, 1.0]])  # the undistorted 512x512 Aria camera
@@ -54,7 +54,7 @@ class EgoExoSample:
 def _hand(side: str, rng: np.random.Generator) -> np.ndarray:
     """An OpenPose-order hand in the Aria camera frame (m), tilted to face the camera."""
     mano = canonical_hand(side)
-    openpose = np.stack([mano[MANO21_NAMES.index(name)] for name in OPENPOSE21_ORDER])
+    openpose = np.stack([mano[MANO21_NAMES.index(name)] for name in OPENPOSE21_NAMES])
     angle = rng.normal(0, 0.2)
     c, s = np.cos(angle), np.sin(angle)
     rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
@@ -198,7 +198,7 @@ def _write_image(path: Path, hands: list) -> None:
     image = np.full((SIZE, SIZE, 3), 60, np.uint8)
     for joints in hands:
         uv = (joints @ K.T)[:, :2] / joints[:, 2:]
-        mano = np.stack([uv[OPENPOSE21_ORDER.index(name)] for name in MANO21_NAMES])
+        mano = np.stack([uv[OPENPOSE21_NAMES.index(name)] for name in MANO21_NAMES])
         for a, b in SKELETON_EDGES:
             cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), (220, 200, 180), 2)
     cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, 90])

@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from handdata.converters.epichands import MIN_VISIBLE
-from handdata.core.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
+from handdata.core.joints import ASSEMBLYHANDS21_NAMES, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 from handdata.samples.visor import SIZE, SPARSE, _entity
 
@@ -85,7 +85,7 @@ def _plant(code: str, joints: np.ndarray, valid: np.ndarray, other: np.ndarray) 
 
 def _to_source_order(joints: np.ndarray, valid: np.ndarray) -> tuple[list, list]:
     """mano21 -> AssemblyHands' per-hand order, by joint name (as the pickle stores it)."""
-    return ([joints[MANO[n]].tolist() for n in INTERHAND21_ORDER], [int(valid[MANO[n]]) for n in INTERHAND21_ORDER])
+    return ([joints[MANO[n]].tolist() for n in ASSEMBLYHANDS21_NAMES], [int(valid[MANO[n]]) for n in ASSEMBLYHANDS21_NAMES])
 
 
 def write_epichands_sample(root: str | Path, frames_per_video: int = 7, seed: int = 0) -> EpicHandsSample:

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
+from handdata.core.joints import MANO21_NAMES, OPENPOSE21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
 SIZE = (1280, 720)
@@ -48,7 +48,7 @@ def write_h2o_sample(root: str | Path, frames_per_take: int = 4, seed: int = 0) 
                 hands = {}
                 for side, base in (("left", (-0.1, 0.05, 0.5)), ("right", (0.09, 0.06, 0.45))):
                     mano21 = canonical_hand(side) + np.array(base) + rng.normal(0, 0.01, 3)
-                    hands[side] = np.stack([mano21[MANO21_NAMES.index(name)] for name in OPENPOSE21_ORDER])
+                    hands[side] = np.stack([mano21[MANO21_NAMES.index(name)] for name in OPENPOSE21_NAMES])
                 flags = {"left": 1, "right": 0 if (split == "val" and t == 0 and f == 1) else 1}
                 values = []
                 for side in ("left", "right"):  # the file's order: left first
@@ -73,7 +73,7 @@ def _write_image(path: Path, hands: dict) -> None:
     fx, fy, cx, cy = K
     for openpose in hands.values():
         uv = np.stack([fx * openpose[:, 0] / openpose[:, 2] + cx, fy * openpose[:, 1] / openpose[:, 2] + cy], -1)
-        mano = np.stack([uv[OPENPOSE21_ORDER.index(name)] for name in MANO21_NAMES])
+        mano = np.stack([uv[OPENPOSE21_NAMES.index(name)] for name in MANO21_NAMES])
         for a, b in SKELETON_EDGES:
             cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), (200, 220, 240), 3)
     cv2.imwrite(str(path), image)

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21
+from handdata.core.joints import ASSEMBLYHANDS21_TO_MANO21, ASSEMBLYHANDS42_SIDES
 
 TASKS = ("pose", "grasp", "mask")
 NO_GRASP = 8  # "no grasp": the classifier's ninth class (epic_grasp_dataset.py:430-436)
@@ -155,8 +155,8 @@ def hand_source(spec: OfficialClass, row: dict, side: str, box_layer_columns: di
         raw = meta.get("joint_valid")
         if raw is not None:
             raw = np.asarray(raw, bool)
-            part = raw[:21] if side == "right" else raw[21:]
-            hand.joints_valid = part[ASSEMBLYHANDS_TO_MANO21].astype(np.float64)
+            part = raw[ASSEMBLYHANDS42_SIDES[side]]
+            hand.joints_valid = part[ASSEMBLYHANDS21_TO_MANO21].astype(np.float64)
         box = row.get(f"{side}_bbox")
         hand.box = np.asarray(box, np.float64) if present and box is not None else None
     if spec.validity == "visible":
