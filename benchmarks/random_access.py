@@ -59,7 +59,7 @@ def main() -> None:
         print(f"{len(ds)} rows of {size_kb:.0f} KB JPEGs in {len(ds.manifest['shards'])} files, {groups} row groups "
               f"(target {layout >> 20} MB, {len(ds) / groups:.0f} rows each)")
         by_path = {str(f.relative_to(root)): f for f in files}
-        paths = ds.select(["image"]).to_table(columns=["image"]).column("image").combine_chunks().field("path").to_pylist()
+        paths = ds.select_columns(["image"]).to_table(columns=["image"]).column("image").combine_chunks().field("path").to_pylist()
         order = np.random.default_rng(0).permutation(len(ds))[: args.rows].tolist()
         loose = [by_path[paths[i]] for i in order]
         for f in files:  # warm the page cache for both
@@ -85,7 +85,7 @@ def main() -> None:
         fresh = handdata.open(out)
         rows_bytes = rate(len(order), read_rows(fresh, False))
         rows_decoded = rate(len(order), read_rows(handdata.open(out), True))
-        images_only = rate(len(order), read_rows(handdata.open(out).select(["image"]), False))
+        images_only = rate(len(order), read_rows(handdata.open(out).select_columns(["image"]), False))
         real_offsets = dataset_module.image_offsets
         dataset_module.image_offsets = lambda *a: None  # a reader that does not know where the images are
         column_read = rate(len(order), read_rows(handdata.open(out), False))

@@ -52,15 +52,13 @@ def test_rows_equal_pyarrow(converted):
         assert list(got) == table.column_names
         for column in table.column_names:
             expected = _expected(row[column], table.schema.field(column).type)
-            if column == "meta":
-                assert got[column] == json.loads(row[column])
-            elif isinstance(expected, np.ndarray):
+            if isinstance(expected, np.ndarray):
                 assert got[column].shape == expected.shape, column
                 np.testing.assert_array_equal(got[column], expected, err_msg=f"{name} row {i} {column}")
-            elif column == "distortion" and expected is not None:
+            elif column in ("distortion", "camera_params") and expected is not None:
                 np.testing.assert_array_equal(got[column], np.array(expected, np.float32))
             else:
-                assert got[column] == expected, (name, i, column)
+                assert got[column] == expected, (name, i, column)  # meta too: its JSON text, as stored
 
 
 def test_decoded_images_equal_opencv(converted):
@@ -91,7 +89,7 @@ def test_views_and_scans(converted):
     assert narrowed.to_table(columns=["sample_id"]).column("sample_id").to_pylist() == expected
     mask = np.arange(len(ds)) % 2 == 0
     assert ds.filter(mask).to_table().column("sample_id").to_pylist() == table.column("sample_id").to_pylist()[::2]
-    picked = ds.select(["sample_id", "right_joints_2d"])
+    picked = ds.select_columns(["sample_id", "right_joints_2d"])
     assert list(picked[0]) == ["sample_id", "right_joints_2d"]
     assert sum(b.num_rows for b in ds.iter_batches()) == table.num_rows
     whole = ds.to_table()
@@ -260,16 +258,16 @@ def test_the_torch_format_collates_with_default_collate(arctic_two_shards):
     torch = pytest.importorskip("torch")
     from torch.utils.data import DataLoader
 
-    plain = handdata.open(arctic_two_shards).select(["sample_id", "image", "right_joints_3d", "left_joints_3d",
+    plain = handdata.open(arctic_two_shards).select_columns(["sample_id", "image", "right_joints_3d", "left_joints_3d",
                                                       "right_valid", "right_joints_valid", "meta", "frame"])
     ds = plain.with_format("torch")
     batch = next(iter(DataLoader(ds, batch_size=4, shuffle=False)))  # torch's default_collate
-    assert batch["image"].dtype == torch.uint8 and batch["image"].shape[0] == 4 and batch["image"].shape[-1] == 3
+    assert batch["image"].dtype == torch.uint8 and batch["image"].shape[:2] == (4, 3)  # CHW, as HF's torch formatter
     assert batch["right_joints_3d"].shape == (4, 21, 3) and batch["right_joints_valid"].dtype == torch.bool
     assert batch["sample_id"] == [plain[i]["sample_id"] for i in range(4)]
     for i in range(4):
         row = plain[i]
-        assert json.loads(batch["meta"][i]) == row["meta"]
+        assert batch["meta"][i] == row["meta"] and isinstance(json.loads(row["meta"]), dict)  # JSON text everywhere
         for side in ("right", "left"):
             got = batch[f"{side}_joints_3d"][i].numpy()
             if row[f"{side}_joints_3d"] is None:
@@ -279,7 +277,7 @@ def test_the_torch_format_collates_with_default_collate(arctic_two_shards):
 
 
 def test_a_transform_sees_every_row_it_reads(arctic_two_shards):
-    ds = handdata.open(arctic_two_shards, decode=False).select(["sample_id", "frame"])
+    ds = handdata.open(arctic_two_shards, decode=False).select_columns(["sample_id", "frame"])
     doubled = ds.with_transform(lambda row: {**row, "frame": row["frame"] * 2})
     assert [r["frame"] for r in doubled] == [2 * f for f in ds["frame"]]
     assert doubled[0:2]["frame"] == [2 * f for f in ds["frame"][:2]]

@@ -56,7 +56,7 @@ def test_rows_hold_the_pickles_joints_in_mano21_and_the_eval_crop(sample, built)
     checked = 0
     for row in ds:
         name = row["image"]["path"].rsplit("/", 1)[-1]
-        meta = row["meta"]
+        meta = json.loads(row["meta"])
         for side in ("right", "left"):
             entry = by_name[name].get(side)
             if entry is None:

@@ -152,7 +152,7 @@ def test_numbers_are_the_official_classes(compared):
 def test_render_valid_is_each_sides_own_unoccluded_box(demo):
     """The fix of epic_seg_dataset.py:500-501 (render_valid_r from left_valid): each side's own box and label."""
     frames = _frames(demo, "visor/mask")
-    layer = frames.datasets[0].select([f"{s}_{c}" for s in ("right", "left") for c in ("det_bbox", "unoccluded",
+    layer = frames.datasets[0].select_columns([f"{s}_{c}" for s in ("right", "left") for c in ("det_bbox", "unoccluded",
                                                                                            "det_mask")])
     swapped = 0
     for i, (_, row) in enumerate(frames.index):

@@ -43,6 +43,7 @@ class TableSchema:
     arrow: pa.Schema
     required: frozenset[str]
     docs: Mapping[str, str]
+    columns: Mapping[str, Mapping[str, Any]] = ()  # each column's declaration as written (type, unit, frame, ...)
 
     @property
     def names(self) -> list[str]:
@@ -217,7 +218,8 @@ def load(name: str) -> TableSchema:
         b"handdata": json.dumps({"table": spec["name"], "schema_version": spec["version"]}).encode(),
     }
     required = frozenset(c["name"] for c in spec["columns"] if c.get("required"))
-    return TableSchema(spec["name"], spec["version"], pa.schema(fields, metadata=metadata), required, docs)
+    return TableSchema(spec["name"], spec["version"], pa.schema(fields, metadata=metadata), required, docs,
+                       {c["name"]: c for c in spec["columns"]})
 
 
 def frame_schema() -> TableSchema:
@@ -238,3 +240,59 @@ def column_shape_and_kind(name: str) -> tuple[str, tuple[int, ...]] | None:
                     else "i" if pa.types.is_integer(leaf) else None)
             return (kind, shape) if kind else None
     return None
+
+
+ROW_FORM_SIZES = {"distortion": 14, "camera_params": 16}
+"""The length of a variable list in the numpy and torch row forms (frame.json "missing"): OpenCV's full
+distortion vector, and the 16-value fisheye624 form."""
+JOINT_AXIS_COLUMNS = frozenset(f"{s}_{c}" for s in SIDES for c in ("joints_2d", "joints_3d", "joints_valid",
+                                                                   "joints_2d_valid", "joints_occluded"))
+"""The columns whose first axis is the hand's 21 joints (in mano21 order on disk; `joint_order=` reorders them)."""
+
+
+@dataclass(frozen=True)
+class Feature:
+    """A column as the numpy row form gives it, in the manner of LeRobot's `features` (dtype, shape, names) with
+    the unit and frame its schema declares. `dtype`: the values' numpy dtype ("float32", "bool", "int64", ...),
+    or "string", "image" (RGB uint8, shape (None, None, 3): each image's own size), "rle" (a COCO RLE dict).
+    `shape`: one value's (() for a scalar). `names`: the joint names along the first axis of joint columns."""
+
+    dtype: str
+    shape: tuple
+    unit: str | None
+    frame: str | None
+    names: tuple[str, ...] | None
+    nullable: bool
+    doc: str
+
+
+def feature(name: str, joint_names: tuple[str, ...] | None = None) -> Feature:
+    """The Feature of a frame or labels column; `joint_names`: the order its joint axis is given in (default
+    mano21's)."""
+    for schema in (frame_schema(), load("labels")):
+        if name not in schema.names:
+            continue
+        declared = schema.columns[name]
+        typ = schema.arrow.field(name).type
+        shape: tuple = fixed_list_shape(typ) if pa.types.is_fixed_size_list(typ) else ()
+        if name in ROW_FORM_SIZES:
+            shape = (ROW_FORM_SIZES[name],)
+        leaf = _leaf_type(typ)
+        spec = declared["type"]
+        if spec == "image":
+            dtype, shape = "image", (None, None, 3)
+        elif spec == "rle":
+            dtype = "rle"
+        elif pa.types.is_string(leaf):
+            dtype = "string"  # a string, or a list of strings given as its JSON text
+        else:
+            dtype = np.dtype(_NUMPY_DTYPES[leaf]).name
+        names = None
+        if name in JOINT_AXIS_COLUMNS:
+            from handdata.core.joints import MANO21_NAMES
+
+            names = tuple(joint_names or MANO21_NAMES)
+            shape = (len(names),) + shape[1:]
+        return Feature(dtype, shape, declared.get("unit"), declared.get("frame"), names,
+                       name not in schema.required, declared.get("doc", ""))
+    raise KeyError(name)

@@ -8,14 +8,19 @@ with_mask, skipped, observed), `units` (each unit's shards, counts and errors, f
 URI or a store; `build` from a run's unit records; `problems` of its structure; `with_layer`; `write` through a
 store (so a layer is recorded on a URI OUT as on a folder). It is written last, atomically: a folder with a
 manifest is a finished dataset.
+
+It is also the typed metadata a Dataset gives (`ds.metadata`, as LeRobot's `LeRobotDatasetMetadata`): named
+properties (`source`, `counts`, `total_frames`, `splits`, `layers`, `provenance`, `shards`, ...) returning frozen
+records, read from the same JSON (nothing on disk changes), so that code stops reading it by key.
 """
 
 from __future__ import annotations
 
 import json
 from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, check
@@ -68,8 +73,167 @@ def add_counts(total: dict, part: dict) -> None:
             total[key] = total.get(key, 0) + value
 
 
+@dataclass(frozen=True)
+class SourceInfo:
+    """What a dataset was converted from: the source dataset's name, ROOT, its converter options (split,
+    protocol, ...), the image mode (embed | reference) and the --limit."""
+
+    dataset: str
+    root: str
+    options: dict = field(default_factory=dict)
+    images: str = "embed"
+    limit: int | None = None
+
+    @property
+    def split(self) -> str | None:
+        return self.options.get("split")
+
+    @property
+    def protocol(self) -> str | None:
+        return self.options.get("protocol")
+
+
+@dataclass(frozen=True)
+class SideCounts:
+    valid: int
+    with_3d: int
+    with_mask: int
+
+
+@dataclass(frozen=True)
+class Counts:
+    """The conversion's counts: frames, per side the valid hands (with 3D, with a mask), what was skipped by
+    reason and what was observed."""
+
+    frames: int
+    right: SideCounts
+    left: SideCounts
+    skipped: dict = field(default_factory=dict)
+    observed: dict = field(default_factory=dict)
+
+    def side(self, side: str) -> SideCounts:
+        return {"right": self.right, "left": self.left}[side]
+
+
+@dataclass(frozen=True)
+class LayerInfo:
+    """A label layer: its stage, schema and version, the options and input files (with checksums) it was made
+    from, its counts and the items it skipped."""
+
+    name: str
+    stage: str | None
+    schema: str
+    schema_version: int | None
+    options: dict
+    inputs: list
+    counts: dict
+    errors: list
+
+
+@dataclass(frozen=True)
+class Provenance:
+    """The source files discovery read (path under ROOT -> size, mtime, sha256) and the source's version where it
+    states one; each unit's own inputs are in `Manifest.units`."""
+
+    files: dict
+    version: Any = None
+
+
+def _mapping(value) -> dict:
+    return dict(value) if isinstance(value, dict) else {}
+
+
 class Manifest(dict):
-    """A dataset's manifest.json (module docstring)."""
+    """A dataset's manifest.json (module docstring): the dict as written, and its typed properties."""
+
+    # ------------------------------------------------------------------------------ typed properties
+    @property
+    def source(self) -> SourceInfo:
+        source = _mapping(self.get("source"))
+        return SourceInfo(source.get("dataset", ""), source.get("root", ""), _mapping(source.get("options")),
+                          source.get("images", "embed"), source.get("limit"))
+
+    @property
+    def counts(self) -> Counts:
+        counts = _mapping(self.get("counts"))
+
+        def side(name: str) -> SideCounts:
+            found = _mapping(counts.get(name))
+            return SideCounts(found.get("valid", 0), found.get("with_3d", 0), found.get("with_mask", 0))
+
+        return Counts(counts.get("frames", 0), side("right"), side("left"), _mapping(counts.get("skipped")),
+                      _mapping(counts.get("observed")))
+
+    @property
+    def total_frames(self) -> int:
+        """Rows over the shards (LeRobot's name)."""
+        return sum(s["rows"] for s in self.get("shards") or [])
+
+    @property
+    def total_units(self) -> int:
+        """The conversion's units (sequences and cameras, videos: each source's unit of work)."""
+        return len(self.get("units") or [])
+
+    @property
+    def splits(self) -> dict[str, int]:
+        """Frames per split: the source's split (its converter's `split` option) and all the rows."""
+        split = self.source.split
+        return {split: self.total_frames} if split else {}
+
+    @property
+    def layer_names(self) -> list[str]:
+        return list(_mapping(self.get("layers")))
+
+    @property
+    def layers(self) -> dict[str, LayerInfo]:
+        out = {}
+        for name, entry in _mapping(self.get("layers")).items():
+            entry = _mapping(entry)
+            out[name] = LayerInfo(name, entry.get("stage"), entry.get("schema", "labels"),
+                                  entry.get("schema_version"), _mapping(entry.get("options")),
+                                  list(entry.get("inputs") or []), _mapping(entry.get("counts")),
+                                  list(entry.get("errors") or []))
+        return out
+
+    @property
+    def provenance(self) -> Provenance:
+        found = _mapping(self.get("provenance"))
+        return Provenance(_mapping(_mapping(found.get("discovery")).get("files")), found.get("version"))
+
+    @property
+    def shards(self) -> list:
+        """The shard files (handdata.dataset.shards.ShardInfo: path, rows, bytes, sha256, unit, row_groups)."""
+        from handdata.dataset.shards import ShardInfo
+
+        return [ShardInfo(s["path"], s["rows"], s["bytes"], s["sha256"], s.get("unit", ""),
+                          list(s.get("row_groups") or [])) for s in self.get("shards") or []]
+
+    @property
+    def schema_version(self) -> int | None:
+        return self.get("schema_version")
+
+    @property
+    def handdata_version(self) -> str | None:
+        return self.get("handdata_version")
+
+    @property
+    def joint_convention(self) -> str:
+        return self.get("joint_convention", "mano21")
+
+    @property
+    def errors(self) -> list:
+        return list(self.get("errors") or [])
+
+    @property
+    def units(self) -> list:
+        return list(self.get("units") or [])
+
+    def __repr__(self) -> str:
+        source = self.source
+        return (f"Manifest(dataset={source.dataset!r}, split={source.split!r}, total_frames={self.total_frames}, "
+                f"shards={len(self.get('shards') or [])}, layers={self.layer_names})")
+
+    # ------------------------------------------------------------------------------------ operations
 
     @classmethod
     def read(cls, location) -> "Manifest":

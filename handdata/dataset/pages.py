@@ -113,26 +113,88 @@ def image_offsets(buf: memoryview, row_group: pq.RowGroupMetaData, column: int) 
         return None
     out = np.empty((row_group.num_rows, 2), dtype=np.int64)
     row, pos = 0, start
+    while pos < end and row < row_group.num_rows:
+        page = page_values(buf, pos, end, row_group.num_rows - row)
+        if page is None:
+            return None
+        values, pos = page
+        out[row : row + len(values)] = values
+        row += len(values)
+    return out if row == row_group.num_rows else None
+
+
+def page_values(buf, pos: int, end: int, most: int) -> tuple[np.ndarray, int] | None:
+    """The values of the data page whose header starts at `pos` (the page inside buf[pos:end]): ((k, 2) offset in
+    buf and length of each, the position after the page), or None when the page is not a v1 page of at most
+    `most` PLAIN values without nulls."""
     try:
-        while pos < end and row < row_group.num_rows:
-            reader = _Thrift(buf, pos, end)
-            header = reader.struct()
-            body, size = reader.pos, header.get(3)
-            if header.get(1) != _DATA_PAGE or not isinstance(size, int) or body + size > end:
+        reader = _Thrift(buf, pos, end)
+        header = reader.struct()
+        body, size = reader.pos, header.get(3)
+        if header.get(1) != _DATA_PAGE or not isinstance(size, int) or body + size > end:
+            return None
+        num_values = header[5][1]
+        if not isinstance(num_values, int) or not 0 <= num_values <= most:
+            return None
+        # a v1 data page: [definition levels: 4-byte length + RLE] then PLAIN values (4-byte length + bytes)
+        (levels,) = struct.unpack_from("<I", buf, body)
+        value, page_end = body + 4 + levels, body + size
+        out = np.empty((num_values, 2), dtype=np.int64)
+        found = 0
+        while value < page_end:
+            (length,) = struct.unpack_from("<I", buf, value)
+            if value + 4 + length > page_end or found >= num_values:
                 return None
-            num_values = header[5][1]
-            # a v1 data page: [definition levels: 4-byte length + RLE] then PLAIN values (4-byte length + bytes)
-            (levels,) = struct.unpack_from("<I", buf, body)
-            value, page_end, found = body + 4 + levels, body + size, 0
-            while value < page_end:
-                (length,) = struct.unpack_from("<I", buf, value)
-                if value + 4 + length > page_end or row >= row_group.num_rows:
-                    return None
-                out[row] = (value + 4, length)
-                row, found, value = row + 1, found + 1, value + 4 + length
-            if found != num_values:  # nulls (no value for some rows): not this module's case
-                return None
-            pos = page_end
+            out[found] = (value + 4, length)
+            found, value = found + 1, value + 4 + length
+        if found != num_values:  # nulls (no value for some rows): not this module's case
+            return None
+        return out, page_end
     except (ValueError, KeyError, TypeError, IndexError, struct.error):
         return None
-    return out if row == row_group.num_rows else None
+
+
+def footer_struct(metadata: pq.FileMetaData) -> dict | None:
+    """The file's FileMetaData as Thrift fields (parquet.thrift numbering), from pyarrow's own serialisation of
+    the footer it read: no read of the file. None when it does not parse."""
+    import pyarrow as pa
+
+    sink = pa.BufferOutputStream()
+    metadata.write_metadata_file(sink)
+    data = memoryview(sink.getvalue())
+    try:
+        (length,) = struct.unpack_from("<I", data, len(data) - 8)
+        if length > len(data) - 8:
+            return None
+        return _Thrift(data, len(data) - 8 - length, len(data) - 8).struct()
+    except (ValueError, KeyError, TypeError, IndexError, struct.error):
+        return None
+
+
+def offset_index_place(footer: dict, row_group: int, column: int) -> tuple[int, int] | None:
+    """(offset, length) in the file of the offset index of one column chunk (ColumnChunk fields 4, 5), or None."""
+    try:
+        chunk = footer[4][row_group][1][column]
+        offset, length = chunk.get(4), chunk.get(5)
+    except (KeyError, IndexError, TypeError):
+        return None
+    if not isinstance(offset, int) or not isinstance(length, int) or offset < 0 or not 0 < length <= 1 << 24:
+        return None
+    return offset, length
+
+
+def page_locations(data: bytes, num_rows: int, chunk_start: int, chunk_end: int) -> np.ndarray | None:
+    """(pages, 3) int64 offset, size (header included) and first row of each data page, from an OffsetIndex
+    (parquet.thrift: page_locations = [PageLocation(offset, compressed_page_size, first_row_index)]); None unless
+    the pages lie in order inside the column chunk and their first rows rise from 0 below num_rows."""
+    try:
+        index = _Thrift(memoryview(data), 0, len(data)).struct()
+        pages = np.array([(p[1], p[2], p[3]) for p in index[1]], dtype=np.int64)
+    except (ValueError, KeyError, TypeError, IndexError, struct.error, OverflowError):
+        return None
+    if not len(pages) or pages[0, 2] != 0 or (np.diff(pages[:, 2]) <= 0).any() or pages[-1, 2] >= num_rows:
+        return None
+    if (pages[:, 1] <= 0).any() or pages[0, 0] < chunk_start or (pages[:, 0] + pages[:, 1] > chunk_end).any() \
+            or (pages[1:, 0] < pages[:-1, 0] + pages[:-1, 1]).any():
+        return None
+    return pages

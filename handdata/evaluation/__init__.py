@@ -43,7 +43,7 @@ def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | Non
     if audit and "audit" not in data.manifest.get("layers", {}):
         raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
     if audit:
-        data = Dataset(data.path, layers=["audit"], decode=False)
+        data = data.with_layers(["audit"])
     if run is not None and uses_workers(data, run):
         start_workers()  # the fork server imports handdata while the ids are read
     source = PredictionSource.of(predictions)

@@ -59,3 +59,10 @@ class OnError(str, Enum):
 class ImageMode(str, Enum):
     embed = "embed"
     reference = "reference"
+
+
+class ColumnNotFound(HanddataError, KeyError):
+    """A column a dataset does not have: a HanddataError (one line naming the dataset) that `except KeyError`
+    also catches, as a missing key of a `datasets.Dataset` or a dict is."""
+
+    __str__ = HanddataError.__str__

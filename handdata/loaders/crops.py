@@ -132,11 +132,11 @@ class HandCrops:
         columns = ["sample_id", "dataset", "image", "image_width", "image_height", "intrinsics"] + [
             c for c in ("camera_model", "camera_params") if c in base.column_names] + [
             f"{s}_{c}" for s in SIDES for c in HAND_COLUMNS]
-        opened = Dataset(base.path, layers=have, decode=False)
+        opened = base.raw(have)  # a view's rows kept
         layer_columns = [f"{s}_{c}" for s in SIDES for c in LAYER_COLUMNS] if have else []
         if "audit" in have:
             layer_columns += [f"{s}_audit_flags" for s in SIDES]
-        return opened.select(columns + layer_columns)
+        return opened.select_columns(columns + layer_columns)
 
     def _index(self) -> np.ndarray:
         """(n, 3) int64: dataset, row, side (0 right, 1 left) of every valid hand with a box."""

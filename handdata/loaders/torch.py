@@ -117,19 +117,17 @@ class FrameStream(IterableDataset):
         rows_of = []
         sizes = []
         for d, ds in enumerate(self.crops.datasets):
-            starts = ds.row_group_starts()
-            ends = np.append(starts[1:], len(ds))
+            group_of = ds.view_row_groups()  # a view's rows (in its order) by the folder row group holding them
             if self.items == "hands":
-                mine = self.crops.index[self.crops.index[:, 0] == d]
-                for lo, hi in zip(starts, ends):
-                    part = mine[(mine[:, 1] >= lo) & (mine[:, 1] < hi)]
-                    sizes.append(len(part))
-                    rows_of.append(part)
+                items = self.crops.index[self.crops.index[:, 0] == d]
             else:
-                for lo, hi in zip(starts, ends):
-                    rows = np.arange(lo, hi)
-                    sizes.append(len(rows))
-                    rows_of.append(np.stack([np.full(len(rows), d), rows, np.full(len(rows), -1)], 1))
+                rows = np.arange(len(ds))
+                items = np.stack([np.full(len(rows), d), rows, np.full(len(rows), -1)], 1)
+            groups = group_of[items[:, 1]]
+            for g in np.unique(groups):  # folder order of the row groups; items in view order within each
+                part = items[groups == g]
+                sizes.append(len(part))
+                rows_of.append(part)
         return sizes, np.concatenate(rows_of) if rows_of else np.zeros((0, 3), np.int64)
 
     def set_epoch(self, epoch: int) -> None:

@@ -164,7 +164,7 @@ def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int 
     if report_dir.exists() and not report_dir.is_dir():
         raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
     report_dir.mkdir(parents=True, exist_ok=True)
-    ds = Dataset(dataset, decode=False).select(
+    ds = Dataset(dataset, decode=False).select_columns(
         ["sample_id", "image_width", "image_height"] + [f"{s}_{c}" for s in SIDES for c in
                                                          ("valid", "joints_2d", "joints_valid", "mask")])
     audits: list[HandAudit] = []

@@ -19,6 +19,7 @@ import trimesh
 from handdata.io.errors import HanddataError
 from handdata.core.joints import SKELETON_EDGES
 from handdata.io.paths import inside
+from handdata.dataset.rows import meta as row_meta
 
 SIDE_COLORS = {"right": (220, 60, 60, 255), "left": (60, 110, 220, 255)}
 OBJECT_COLOR = (200, 200, 200, 255)
@@ -48,8 +49,7 @@ def row_scene(row: dict, arctic_root: str | Path | None = None) -> trimesh.Scene
         if row.get(f"{side}_valid") and joints is not None:
             for k, mesh in enumerate(hand_meshes(np.asarray(joints, dtype=np.float64), color)):
                 scene.add_geometry(mesh, geom_name=f"{side}_{k}")
-    meta = row.get("meta")
-    meta = json.loads(meta) if isinstance(meta, str) else (meta or {})
+    meta = row_meta(row)
     if arctic_root is not None and meta.get("object"):
         scene.add_geometry(arctic_object(arctic_root, meta["object"]), geom_name="object")
     return scene

@@ -66,6 +66,7 @@ from handdata.loaders.wildhands.classes import (MEAN_BETA, NO_GRASP, SWITCHES, O
                                                 official_class)
 from handdata.io.media import decode, probe
 from handdata.core.schema import SIDES
+from handdata.dataset.rows import meta as row_meta
 
 SHORT = {"right": "r", "left": "l"}
 FIDELITIES = ("official", "sharp")
@@ -140,7 +141,7 @@ class WildHandsFrames:
         for base in opened:
             have = [name for name in layers if name in base.manifest.get("layers", {})] if task != "pose" else []
             official_class(base.manifest["source"]["dataset"], task)  # refused here when no class reads it
-            self.datasets.append(Dataset(base.path, layers=have[:1], decode=False))
+            self.datasets.append(base.raw(have[:1]))
         if mask_source is None:
             mask_source = "predicted" if any(_layer_has(ds, "det_mask") for ds in self.datasets) else "gt"
         self.transform = WildHandsTransform(task, fidelity, augment, seed, mask_source, unoccluded_filter, pos_enc,
@@ -210,7 +211,7 @@ def wildhands_sample(row: dict, dataset: Dataset, spec: OfficialClass, options: 
     targets: dict = {}
     meta: dict = {"imgname": row["sample_id"], "intrinsics": k224}
     boxes, valid = {}, {}
-    is_valid = float((row.get("meta") or {}).get("is_valid", 1)) if spec.name == "hands" else 1.0  # ARCTIC's flag
+    is_valid = float(row_meta(row).get("is_valid", 1)) if spec.name == "hands" else 1.0  # ARCTIC's flag
     for side, s in SHORT.items():
         layer = {f: row.get(f"{side}_{f}") for f in LAYER_FIELDS} if from_layer else {}
         hand = hand_source(spec, row, side, layer, options.mask_source)
@@ -265,7 +266,7 @@ def wildhands_sample(row: dict, dataset: Dataset, spec: OfficialClass, options: 
         meta["dist"] = (np.asarray(dist, np.float32) if dist is not None and len(dist) == 8
                         else np.zeros(8, np.float32))
     if "center" in spec.meta_keys:
-        box = (row.get("meta") or {}).get("bbox") if spec.name == "hands" else None  # ARCTIC's own box centre
+        box = row_meta(row).get("bbox") if spec.name == "hands" else None  # ARCTIC's own box centre
         meta["center"] = np.array(box[:2] if box else centre, np.float32)
     if "rot_angle" in spec.meta_keys:
         meta["rot_angle"] = np.float32(aug.rot)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from handdata.core.joints import ASSEMBLYHANDS21_TO_MANO21, ASSEMBLYHANDS42_SIDES
+from handdata.dataset.rows import meta as row_meta
 
 TASKS = ("pose", "grasp", "mask")
 NO_GRASP = 8  # "no grasp": the classifier's ninth class (epic_grasp_dataset.py:430-436)
@@ -147,7 +148,7 @@ def hand_source(spec: OfficialClass, row: dict, side: str, box_layer_columns: di
     if row.get(f"{side}_joints_2d_valid") is not None:  # Ego-Exo4D: 2D validity of its own
         annotated = np.asarray(row[f"{side}_joints_2d_valid"], bool)
     present = bool(row[f"{side}_valid"])
-    meta = row.get("meta") or {}
+    meta = row_meta(row)
     if spec.name == "egoexo":  # a joint without a 2D annotation is (0, 0) (ego_exo_dataset.py:107-109)
         joints_2d = np.where(annotated[:, None], joints_2d, 0.0)
     hand = HandSource(joints_2d=joints_2d, joints_valid=annotated.astype(np.float64), valid=float(present))
