@@ -154,6 +154,8 @@ def stack(values: list, form: str):
         return np.stack(values)
     if all(isinstance(v, (bool, int, float, np.number, np.bool_)) for v in values):
         return np.asarray(values)
+    if form == "numpy" and all(isinstance(v, str) for v in values):
+        return np.asarray(values)  # as datasets' numpy formatter gives a string column
     if all(isinstance(v, dict) and set(v) == {"size", "counts"} for v in values):
         return {"size": stack([v["size"] for v in values], form), "counts": [v["counts"] for v in values]}
     return values
