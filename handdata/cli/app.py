@@ -328,7 +328,7 @@ def epichands_audit_command(
 @app.command("eval")
 @_handles_errors
 def eval_command(
-    dataset: Annotated[Path, typer.Argument(help="The converted evaluation dataset.")],
+    dataset: Annotated[str, typer.Argument(help="The converted evaluation dataset (a folder or its pyarrow.fs URI).")],
     predictions: Annotated[Path, typer.Argument(help="Parquet file or folder (handdata.write_predictions): sample_id, "
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
@@ -490,7 +490,7 @@ def _short(path: str, width: int = 28) -> str:
 
 @app.command("preview")
 @_handles_errors
-def preview_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def preview_command(dataset: DatasetOrUri,
                     out: Annotated[Path, typer.Option("--out", help="The sheet to write (.png or .jpg); a .json "
                                                       "beside it lists the tiles.")],
                     n: Annotated[int, typer.Option("--n", min=1, help="Rows to show, taken evenly.")] = 16,
@@ -505,7 +505,7 @@ def preview_command(dataset: Annotated[Path, typer.Argument(help="A handdata dat
 
 @app.command("export-images")
 @_handles_errors
-def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def export_images_command(dataset: DatasetOrUri,
                           directory: Annotated[Path, typer.Argument(help="Where to write the images.")]) -> None:
     """Write the images as files named by sample_id, with image_list.txt (a detector's input)."""
     from handdata.tools.export import export_images
@@ -520,7 +520,7 @@ def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handda
 
 @app.command("info")
 @_handles_errors
-def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def info_command(dataset: DatasetOrUri,
                  as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False) -> None:
     """Summarize a dataset: source, rows, shards, counts, layers, errors."""
     from handdata.quality.validate import info
@@ -553,7 +553,7 @@ def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata datase
 
 @app.command("validate")
 @_handles_errors
-def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def validate_command(dataset: DatasetOrUri,
                      workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
                      ray_address: RayAddress = None,
                      root: Annotated[Optional[Path], typer.Option("--root", help="--images reference datasets: where "
@@ -668,7 +668,7 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         raise typer.Exit(2)
 
 
-def read_manifest_for_info(dataset: Path) -> dict:
+def read_manifest_for_info(dataset: str) -> dict:
     from handdata.dataset.manifest import read_manifest
 
     return read_manifest(dataset)

@@ -137,6 +137,11 @@ class Dataset:
         return frame_schema().names + self._layer_columns()
 
     @property
+    def whole(self) -> bool:
+        """Every row of the folder, in its order (not a view of some rows, or of them in another order)."""
+        return self._rows is None
+
+    @property
     def num_rows(self) -> int:
         return len(self)
 

@@ -161,7 +161,7 @@ def footer_struct(metadata: pq.FileMetaData) -> dict | None:
 
     sink = pa.BufferOutputStream()
     metadata.write_metadata_file(sink)
-    data = memoryview(sink.getvalue())
+    data = memoryview(sink.getvalue().to_pybytes())  # bytes: a Buffer's view may be of signed chars
     try:
         (length,) = struct.unpack_from("<I", data, len(data) - 8)
         if length > len(data) - 8:

@@ -17,7 +17,7 @@ from typing import Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.dataset.manifest import dataset_file, read_manifest
+from handdata.dataset.manifest import dataset_file, listed_path, read_manifest
 from handdata.io.errors import HanddataError, first_line
 from handdata.core.schema import TableSchema
 
@@ -196,12 +196,17 @@ def shard_paths(dataset: str | Path, manifest: dict | None = None) -> list[Path]
     return [dataset_file(dataset, s["path"]) for s in manifest["shards"]]
 
 
-def iter_batches(dataset: str | Path, columns: list[str] | None = None,
+def iter_batches(dataset, columns: list[str] | None = None,
                  manifest: dict | None = None) -> Iterator[pa.RecordBatch]:
-    """Every row of the dataset in manifest order, one row group at a time (bounded memory: no pre-buffering
-    of the whole file)."""
-    for path in shard_paths(dataset, manifest):
-        for _, batches in row_groups(path, columns):
+    """Every row of the dataset (a folder, a pyarrow.fs URI or a store) in manifest order, one row group at a time
+    (bounded memory: no pre-buffering of the whole file)."""
+    from handdata.dataset.store import location, open_store
+
+    store = dataset if hasattr(dataset, "source") else open_store(location(dataset))
+    manifest = manifest or read_manifest(store)
+    for shard in manifest["shards"]:
+        rel = listed_path(shard["path"], f"{store.display}/manifest.json")
+        for _, batches in row_groups(store.source(rel), columns, where=f"{store.display}/{rel}"):
             yield from batches
 
 
@@ -213,13 +218,14 @@ def open_shard(path: str | Path | object, where: str | Path | None = None) -> pq
         raise HanddataError(where or path, None, f"unreadable shard ({first_line(exc)})") from None
 
 
-def row_groups(path: str | Path, columns: list[str] | None = None, batch_size: int = 1 << 16):
-    """Yield (row group index, its record batches read now) of one shard; damage is a HanddataError naming the
-    file and the row group, never an Arrow exception."""
-    parquet = open_shard(path)
+def row_groups(path, columns: list[str] | None = None, batch_size: int = 1 << 16, where: str | None = None):
+    """Yield (row group index, its record batches read now) of one shard (a path or an open file); damage is a
+    HanddataError naming the file (`where`) and the row group, never an Arrow exception."""
+    where = where or path
+    parquet = open_shard(path, where)
     for i in range(parquet.num_row_groups):
         try:
             batches = list(parquet.iter_batches(row_groups=[i], columns=columns, batch_size=batch_size))
         except (pa.ArrowException, OSError, ValueError) as exc:
-            raise HanddataError(path, f"row group {i}", f"unreadable ({first_line(exc)})") from None
+            raise HanddataError(where, f"row group {i}", f"unreadable ({first_line(exc)})") from None
         yield i, batches

@@ -19,13 +19,14 @@ import logging
 import os
 import shutil
 import socket
+import stat
 import sys
 import tempfile
 from pathlib import Path, PurePosixPath
 from typing import Iterator
 
 from handdata.dataset.manifest import WORK_DIR
-from handdata.io.atomic import json_bytes, write_atomic
+from handdata.io.atomic import json_bytes, stream_digest, write_atomic
 from handdata.io.errors import HanddataError, first_line
 
 log = logging.getLogger(__name__)
@@ -137,7 +138,32 @@ class LocalStore:
         os.replace(local, self._p(rel))
 
     def open_input(self, rel: str):
-        return open(self._p(rel), "rb")
+        """A file of the dataset, for reading: inside OUT as named and once resolved (no link out), and a regular
+        file (HanddataError otherwise)."""
+        from handdata.dataset.manifest import dataset_file
+
+        path = dataset_file(self.path, rel)
+        try:
+            f = open(path, "rb")
+        except OSError as exc:
+            raise HanddataError(path, None, f"cannot be read ({exc.strerror or exc})") from None
+        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+            f.close()
+            raise HanddataError(path, None, "is not a regular file: not read")
+        return f
+
+    def source(self, rel: str):
+        """What pyarrow reads a dataset file from: its local path (memory-mappable), checked as open_input."""
+        from handdata.dataset.manifest import dataset_file
+
+        path = dataset_file(self.path, rel)
+        if self.kind(rel) == "file" and not path.is_file():
+            raise HanddataError(path, None, "is not a regular file: not read")
+        return path
+
+    def sha256(self, rel: str) -> str:
+        with self.open_input(rel) as f:
+            return stream_digest(f)
 
     def staging(self, rel: str) -> Path:
         """A new, empty local folder in which to build the folder `rel` (beside it: the same file system)."""
@@ -261,7 +287,15 @@ class ArrowStore:
         os.unlink(local)
 
     def open_input(self, rel: str):
+        """A random-access file (ranged reads) of the object `rel`."""
         return self.fs.open_input_file(self._p(rel))
+
+    def source(self, rel: str):
+        return self.open_input(rel)
+
+    def sha256(self, rel: str) -> str:
+        with self.fs.open_input_stream(self._p(rel)) as f:
+            return stream_digest(f)
 
     def staging(self, rel: str) -> Path:
         """A new, empty local folder in which to build the folder `rel` (uploaded by commit_folder)."""

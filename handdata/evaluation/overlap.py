@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 
 from handdata.core.options import RunOptions
 from handdata.execution.jobs import run_jobs
-from handdata.dataset.manifest import dataset_file
+from handdata.dataset.manifest import listed_path
 from handdata.dataset.shards import row_groups
 from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
@@ -124,7 +124,9 @@ def fingerprint_shard(dataset: str, shard: str) -> dict:
 
     data = open_dataset(dataset, decode=False)
     ids, keys, shas, hashes, thumbs, decoded = [], [], [], [], [], []
-    for batch in (b for _, batches in row_groups(dataset_file(dataset, shard), COLUMNS, 64) for b in batches):
+    rel = listed_path(shard, None)
+    for batch in (b for _, batches in row_groups(data.store.source(rel), COLUMNS, 64, f"{data.store.display}/{rel}")
+                  for b in batches):
         for row in batch.to_pylist():
             image = data.image_bytes(row["image"])
             ids.append(row["sample_id"])
@@ -157,7 +159,7 @@ def fingerprints(dataset: str | Path, run: RunOptions | None = None) -> Fingerpr
     data = open_dataset(dataset, decode=False)
     jobs = [(str(dataset), s["path"]) for s in data.shards]
     done = {id(job): part for job, part in run_jobs(_Fingerprint(), jobs, run or RunOptions(), name=lambda j: j[1],
-                                                    bar=f"fingerprints {Path(dataset).name}", total=len(jobs))}
+                                                    bar=f"fingerprints {str(dataset).rstrip('/').rsplit('/', 1)[-1].split('?')[0]}", total=len(jobs))}
     parts = [done[id(job)] for job in jobs]
     join = lambda key: [x for p in parts for x in p[key]]  # noqa: E731
     thumbs = [p["thumbs"] for p in parts if len(p["thumbs"])]

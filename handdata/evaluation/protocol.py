@@ -141,7 +141,7 @@ def uses_workers(dataset, run: RunOptions | None) -> bool:
 
     run = run or RunOptions()
     return (isinstance(dataset, Dataset) and len(dataset) >= PARALLEL_MIN_ROWS and run.executor is Executor.local
-            and len(dataset) == sum(s["rows"] for s in dataset.shards) and run.worker_count() > 1)
+            and dataset.whole and run.worker_count() > 1)
 
 
 def _in_workers(dataset, predictions: Predictions, task: _RowValues, run: RunOptions) -> dict[str, np.ndarray]:

@@ -76,7 +76,18 @@ def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
 def sha256_file(path: str | Path) -> str:
     """The hex SHA-256 of a file's bytes (the checksum every manifest records)."""
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+        return stream_digest(f)
+
+
+def stream_digest(f, algorithm: str = "sha256", chunk: int = 8 << 20) -> str:
+    """The hex digest of what a binary file object (a local file, a pyarrow.fs stream) reads to its end, in chunks
+    (hashlib.file_digest is Python 3.11+)."""
+    digest = hashlib.new(algorithm)
+    while True:
+        data = f.read(chunk)
+        if not data:
+            return digest.hexdigest()
+        digest.update(data)
 
 
 def _plain(value):

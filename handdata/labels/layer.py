@@ -12,7 +12,6 @@ files, its shard files' checksums, and its counts. Re-running a stage replaces i
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,9 +60,7 @@ class LayerSummary:
 def input_record(path: Path) -> dict:
     """How the manifest remembers an input file: path, size and sha256."""
     path = Path(path)
-    with open(path, "rb") as f:
-        digest = hashlib.file_digest(f, "sha256").hexdigest()
-    return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": digest}
+    return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": sha256_file(path)}
 
 
 def read_frame_columns(dataset, manifest: dict):

@@ -18,16 +18,16 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.io.errors import HanddataError
+from handdata.io.errors import HanddataError, first_line
 from handdata.io.media import decode_strict
 from handdata.io.paths import read_under
 from handdata.core.options import RunOptions
-from handdata.dataset.manifest import Manifest, count_batch, dataset_file, empty_counts
+from handdata.dataset.manifest import Manifest, count_batch, empty_counts, listed_path
 from handdata.execution.jobs import run_jobs
 from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema
 from handdata.dataset.shards import SHARDS_DIR
 from handdata.dataset.manifest import MANIFEST, read_manifest
-from handdata.io.atomic import sha256_file
+from handdata.dataset.store import location, open_store
 
 MAX_PROBLEMS_PER_SHARD = 20
 
@@ -48,7 +48,7 @@ class ShardCheck:
 
 @dataclass
 class ValidationReport:
-    dataset: Path
+    dataset: str | Path
     shards: int
     rows: int
     images: int
@@ -80,19 +80,22 @@ def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarra
     (files not listed, the manifest's counts, the layers) are then left out. `source`: the source ROOT to compare
     with what the conversion read (source_changes)."""
     run = RunOptions.of(run, run_options)
-    dataset = Path(dataset)
-    manifest = read_manifest(dataset)
-    Manifest(manifest).check(dataset / MANIFEST)
+    dataset = location(dataset)
+    store = open_store(dataset)
+    manifest = read_manifest(store)
+    where = f"{store.display}/{MANIFEST}"
+    Manifest(manifest).check(where)
     problems: list[str] = []
     schema = frame_schema()
     if manifest["schema_version"] != schema.version:
-        problems.append(f"{dataset / MANIFEST}: schema_version {manifest['schema_version']}, this handdata reads "
+        problems.append(f"{where}: schema_version {manifest['schema_version']}, this handdata reads "
                         f"{schema.version}")
     listed = {Path(s["path"]).name for s in manifest["shards"]}
-    if rows is None and (dataset / SHARDS_DIR).is_dir():
-        for path in sorted((dataset / SHARDS_DIR).iterdir()):
-            if path.name not in listed:
-                problems.append(f"{path}: not listed in the manifest (readers of shards/*.parquet would take it)")
+    if rows is None and store.kind(SHARDS_DIR) == "dir":
+        for name in store.listdir(SHARDS_DIR):
+            if name not in listed:
+                problems.append(f"{store.display}/{SHARDS_DIR}/{name}: not listed in the manifest (readers of "
+                                "shards/*.parquet would take it)")
     root = str(root) if root is not None else manifest["source"]["root"]  # reference mode: where ROOT is now
     jobs = [(str(dataset), shard, root, part) for shard, part in zip(manifest["shards"], _rows_by_shard(manifest, rows))
             if part is None or len(part)]
@@ -112,16 +115,16 @@ def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarra
                 k: v + counts[key][k] for k, v in value.items()}
     recorded = {key: manifest["counts"][key] for key in counts}
     if rows is None and recorded != counts:
-        problems.append(f"{dataset / MANIFEST}: counts {_differences(recorded, counts)} (manifest, then rows)")
+        problems.append(f"{where}: counts {_differences(recorded, counts)} (manifest, then rows)")
     if rows is None:
-        problems += check_layers(dataset, manifest)
+        problems += check_layers(store, manifest)
     if source is not None:
-        problems += source_changes(dataset, manifest, Path(source))
+        problems += source_changes(store, manifest, Path(source))
     rows = sum(c.rows for c in checks)
     return ValidationReport(dataset, len(checks), rows, sum(c.images for c in checks), problems)
 
 
-def source_changes(dataset: Path, manifest: dict, root: Path) -> list[str]:
+def source_changes(store, manifest: dict, root: Path) -> list[str]:
     """The source files that are not as the conversion read them (handdata.io.provenance), named with the units
     that read them: a file discovery read concerns every unit."""
     from handdata.io import provenance
@@ -129,7 +132,8 @@ def source_changes(dataset: Path, manifest: dict, root: Path) -> list[str]:
     if not root.is_dir():
         return [f"{root}: the source ROOT is not a folder"]
     if "provenance" not in manifest:
-        return [f"{dataset / MANIFEST}: no provenance (converted before handdata recorded it): convert again to record it"]
+        return [f"{store.display}/{MANIFEST}: no provenance (converted before handdata recorded it): convert again to "
+                "record it"]
     problems = [f"{root / rel}: {what} since the conversion (read at discovery: every unit depends on it)"
                 for rel, what in provenance.changes(manifest["provenance"].get("discovery", {}).get("files", {}), root)]
     for unit in manifest["units"]:
@@ -137,7 +141,7 @@ def source_changes(dataset: Path, manifest: dict, root: Path) -> list[str]:
         problems += [f"unit {unit['id']}: {root / rel}: {what} since the conversion"
                      for rel, what in provenance.changes(inputs.get("files", {}), root)]
         if "images" in inputs:
-            paths = [p for s in unit["shards"] for p in pq.read_table(dataset_file(dataset, s["path"]),
+            paths = [p for s in unit["shards"] for p in pq.read_table(store.source(listed_path(s["path"], None)),
                                                                        columns=["image.path"]).column(0).to_pylist()]
             what = provenance.image_changes(inputs["images"], paths, root)
             if what:
@@ -168,23 +172,28 @@ def _rows_by_shard(manifest: dict, rows: np.ndarray | None) -> list[np.ndarray |
 def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = None) -> ShardCheck:
     """A shard file against its manifest entry and the schema, then its rows (all, or the shard rows `rows`)."""
     check_ = ShardCheck(shard["path"])
+    store = open_store(location(dataset))
     try:
-        path = dataset_file(dataset, shard["path"])
+        rel = listed_path(shard["path"], f"{store.display}/{MANIFEST}")
+        source = store.source(rel)
+        if store.kind(rel) != "file":
+            check_.problem("missing shard file")
+            return check_
+        if store.size(rel) != shard["bytes"]:
+            check_.problem(f"size {store.size(rel)} bytes, manifest says {shard['bytes']}")
+            return check_
+        if store.sha256(rel) != shard["sha256"]:
+            check_.problem("sha256 differs from the manifest (file changed or corrupt)")
+            return check_
     except HanddataError as exc:
         check_.problem(str(exc))
         return check_
-    if not path.is_file():
-        check_.problem("missing shard file")
-        return check_
-    if path.stat().st_size != shard["bytes"]:
-        check_.problem(f"size {path.stat().st_size} bytes, manifest says {shard['bytes']}")
-        return check_
-    if sha256_file(path) != shard["sha256"]:
-        check_.problem("sha256 differs from the manifest (file changed or corrupt)")
+    except OSError as exc:  # an object store that fails the read
+        check_.problem(f"cannot be read ({first_line(exc)})")
         return check_
     schema = frame_schema()
     try:
-        parquet = pq.ParquetFile(path, pre_buffer=False)
+        parquet = pq.ParquetFile(source, pre_buffer=False)
     except (pa.ArrowException, OSError) as exc:
         check_.problem(f"not a readable Parquet file ({exc})")
         return check_
@@ -209,13 +218,13 @@ def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = 
             if not len(picked):
                 continue
             table = table.take(pa.array(picked))
-        _check_rows(table, check_, Path(root), Path(dataset) / MANIFEST)
+        _check_rows(table, check_, Path(root), f"{store.display}/{MANIFEST}")
         for batch in table.to_batches():
             count_batch(batch, check_.counts)
     return check_
 
 
-def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: Path) -> None:
+def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: str) -> None:
     schema = frame_schema()
     for name in schema.required:
         nulls = table.column(name).null_count
@@ -279,7 +288,7 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
             check_.problem(f"row {ids[row]}: meta is not a JSON object")
 
 
-def check_layers(dataset: Path, manifest: dict) -> list[str]:
+def check_layers(store, manifest: dict) -> list[str]:
     """Each label layer: its files as the manifest lists them (size, sha256), the labels schema, and row for row
     and row group for row group in step with the frame shards (sample_id equal)."""
     from handdata.core.schema import load
@@ -292,26 +301,27 @@ def check_layers(dataset: Path, manifest: dict) -> list[str]:
             problems.append(f"layer {name}: its files are not one per frame shard, in order")
             continue
         for frame_shard, shard in zip(manifest["shards"], listed):
+            where = f"layer {name}: {shard['path']}"
             try:
-                path = dataset_file(dataset, shard["path"])
+                rel = listed_path(shard["path"], f"{store.display}/{MANIFEST}")
+                store.source(rel)
+                if store.kind(rel) != "file":
+                    problems.append(f"{where}: missing")
+                elif store.size(rel) != shard["bytes"] or store.sha256(rel) != shard["sha256"]:
+                    problems.append(f"{where}: size or sha256 differs from the manifest (changed since the stage "
+                                    "wrote it)")
+                else:
+                    problems += _check_layer_file(store, rel, listed_path(frame_shard["path"], None), schema, where)
             except HanddataError as exc:
                 problems.append(str(exc))
-                continue
-            where = f"layer {name}: {shard['path']}"
-            if not path.is_file():
-                problems.append(f"{where}: missing")
-            elif path.stat().st_size != shard["bytes"] or sha256_file(path) != shard["sha256"]:
-                problems.append(f"{where}: size or sha256 differs from the manifest (changed since the stage wrote it)")
-            else:
-                problems += _check_layer_file(path, dataset / frame_shard["path"], schema, where)
     return problems
 
 
-def _check_layer_file(path: Path, frame_path: Path, schema, where: str) -> list[str]:
+def _check_layer_file(store, rel: str, frame_rel: str, schema, where: str) -> list[str]:
     try:
-        layer, frames = pq.ParquetFile(path), pq.ParquetFile(frame_path)
+        layer, frames = pq.ParquetFile(store.source(rel)), pq.ParquetFile(store.source(frame_rel))
     except (pa.ArrowException, OSError) as exc:
-        return [f"{where}: not readable ({exc})"]
+        return [f"{where}: not readable ({first_line(exc)})"]
     if layer.schema_arrow.remove_metadata() != schema.arrow.remove_metadata():
         return [f"{where}: schema differs from labels v{schema.version}"]
     groups = [layer.metadata.row_group(i).num_rows for i in range(layer.num_row_groups)]
@@ -327,9 +337,10 @@ def _check_layer_file(path: Path, frame_path: Path, schema, where: str) -> list[
 
 def info(dataset: str | Path) -> dict:
     """A summary of a dataset from its manifest: source, rows, shards, bytes, counts, layers, errors."""
-    dataset = Path(dataset)
-    manifest = read_manifest(dataset)
-    Manifest(manifest).check(dataset / MANIFEST)
+    dataset = location(dataset)
+    store = open_store(dataset)
+    manifest = read_manifest(store)
+    Manifest(manifest).check(f"{store.display}/{MANIFEST}")
     return {
         "dataset": str(dataset),
         "source": manifest["source"],

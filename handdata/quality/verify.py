@@ -27,7 +27,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handdata.io.atomic import write_json_atomic
+from handdata.io.atomic import stream_digest, write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.jsonfiles import read_json
 from handdata.io.paths import inside
@@ -141,7 +141,7 @@ class HashCache:
 
 def _digest(path: Path, algorithm: str) -> str:
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, algorithm).hexdigest()
+        return stream_digest(f, algorithm)
 
 
 def verify(source: str, downloads: str | Path, checksums: str | Path | None = None, workers: int | None = None,

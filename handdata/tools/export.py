@@ -21,6 +21,7 @@ from handdata.io.media import probe
 from handdata.io.paths import read_under
 from handdata.dataset.shards import iter_batches
 from handdata.dataset.manifest import MANIFEST, read_manifest
+from handdata.dataset.store import location, open_store
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
 EXTENSIONS = {"jpeg": ".jpg", "png": ".png"}
@@ -75,8 +76,9 @@ class ExportSummary:
 
 
 def export_images(dataset: str | Path, directory: str | Path) -> ExportSummary:
-    dataset, directory = Path(dataset), Path(directory)
-    manifest = read_manifest(dataset)
+    dataset, directory = location(dataset), Path(directory)
+    store = open_store(dataset)
+    manifest = read_manifest(store)
     root = Path(manifest["source"].get("root", "."))
     if directory.exists() and not directory.is_dir():
         raise HanddataError(directory, None, "is a file, not a folder: give a folder for the images")
@@ -85,17 +87,17 @@ def export_images(dataset: str | Path, directory: str | Path) -> ExportSummary:
     except OSError as exc:
         raise HanddataError(directory, None, f"cannot create the folder ({exc.strerror})") from None
     _clear_previous_export(directory)
-    ids = [i for b in iter_batches(dataset, columns=["sample_id"], manifest=manifest)
+    ids = [i for b in iter_batches(store, columns=["sample_id"], manifest=manifest)
            for i in b.column("sample_id").to_pylist()]
     names = export_names(ids)
     listed, total = [], 0
     pairs = []
     try:
-        for batch in iter_batches(dataset, columns=["sample_id", "image"], manifest=manifest):
+        for batch in iter_batches(store, columns=["sample_id", "image"], manifest=manifest):
             for sample_id, image in zip(batch.column("sample_id").to_pylist(), batch.column("image").to_pylist()):
                 data = image["bytes"]
                 if data is None:  # --images reference: from the source, a path that must stay under it
-                    data = read_under(root, image["path"], dataset / MANIFEST, sample_id)
+                    data = read_under(root, image["path"], f"{store.display}/{MANIFEST}", sample_id)
                 name = names[sample_id] + EXTENSIONS[probe(data, sample_id).format]
                 write_atomic(directory / name, data)
                 listed.append(name)
