@@ -245,6 +245,10 @@ class Dataset:
         row = int(self._rows[i % n]) if self._rows is not None else i % n
         return self._folder_row(row, self.decode if decode is None else decode)
 
+    def folder_row(self, row: int, decode: bool | None = None) -> dict[str, Any]:
+        """Row `row` of the folder (not of this view: a window's neighbours are folder rows), in the python form."""
+        return self._folder_row(int(row), self.decode if decode is None else decode)
+
     def _folder_row(self, row: int, decode_image: bool) -> dict[str, Any]:
         starts, groups = self._row_groups()
         g = bisect.bisect_right(starts, row) - 1

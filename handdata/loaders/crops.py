@@ -13,20 +13,32 @@ that batches collate without special cases.
 (handdata.loaders.perspective: exact intrinsics and KPE for any camera model); rows whose camera is not a pinhole
 (HOT3D's fisheye624) are always cut so, since no axis-aligned crop of a fisheye image has pinhole intrinsics.
 `crop_rotation` is the crop camera's rotation in the source camera frame (the identity for box crops).
+
+Options on every sample: `flip="left_to_right"` mirrors each left hand into a right one (as HaMeR trains): the
+crop's pixels (j -> size - 1 - j), its 2D joints the same way, the 3D joints and the crop camera's frame by
+x -> -x, the intrinsics' cx -> size - 1 - cx (so the flipped joints still project through the flipped K), the KPE
+angles (horizontal ones negated, left and right corners swapped: the mirrored crop box's), MANO's axis-angles
+(x, -y, -z per joint, HaMeR's fliplr_params), the mask, and the side; `flip_sample` is that mirror, its own
+inverse. `joint_order=` gives the joints in another order (handdata.core.joints). `transform=` is called on the
+finished sample (torchvision v2 style: the whole sample in, a sample out). `offsets=(-2, -1, 0)` gives temporal
+windows: the same hand in the rows at those offsets of its sequence and camera, each value stacked along a first
+axis, with `is_pad` where a neighbour is missing (past the sequence, or the hand absent there) and the nearest
+frame of the window that has the hand stands in (LeRobot's padding).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
 
-from handdata.core import geometry
+from handdata.core import geometry, joints
 
 from handdata.core import masks
 from handdata.dataset.open import Dataset
+from handdata.dataset.rows import check_joint_order
 from handdata.loaders import perspective
 from handdata.io.errors import HanddataError
 from handdata.io.media import decode, probe
@@ -97,7 +109,15 @@ class HandCrops:
     def __init__(self, datasets: Dataset | str | Path | Sequence, layers: Sequence[str] = (), size: int = SIZE,
                  scale: float | None = None, reduced_decode: bool = True, jitter: float = 0.0,
                  kpe_fallback: str = "normalized", seed: int = 0, crop: str = "box",
-                 exclude_flags: Sequence[str] = ()):
+                 exclude_flags: Sequence[str] = (), flip: str | None = None, joint_order: str | None = None,
+                 transform: Callable[[dict], dict] | None = None, offsets: Sequence[int] | None = None):
+        if flip not in (None, "left_to_right"):
+            raise ValueError(f"flip must be None or left_to_right, got {flip!r}")
+        self.flip, self.transform = flip, transform
+        self.joint_order = check_joint_order(joint_order)
+        self.offsets = tuple(int(o) for o in offsets) if offsets is not None else None
+        if self.offsets is not None and 0 not in self.offsets:
+            raise ValueError("offsets must hold 0 (the hand's own row)")
         if kpe_fallback not in ("normalized", "weak_perspective"):
             raise ValueError(f"kpe_fallback must be normalized or weak_perspective, got {kpe_fallback!r}")
         if crop not in ("box", "perspective"):
@@ -167,7 +187,34 @@ class HandCrops:
     def __getitem__(self, i: int) -> dict:
         d, row, side = (int(v) for v in self.index[i])
         rng = np.random.default_rng([self.seed, self.epoch, i]) if self.jitter else None
+        if self.offsets is not None:
+            return self.window(self.datasets[d], row, SIDES[side], rng)
         return self.sample(self.datasets[d][row], SIDES[side], rng, self.datasets[d])
+
+    def window(self, dataset: Dataset, row: int, side: str, rng: np.random.Generator | None = None) -> dict:
+        """The samples of one hand at `offsets` in its sequence and camera (view row `row` of `dataset`), stacked
+        along a first axis, with `is_pad` (module docstring); one rng draw serves the whole window."""
+        rows, pad = dataset.window_rows(row, self.offsets)
+        raw = [dataset.folder_row(int(r)) for r in rows]
+        has = np.array([bool(r[f"{side}_valid"]) and r[f"{side}_bbox"] is not None for r in raw])
+        centre = self.offsets.index(0)
+        pad = pad | ~has
+        for t in range(len(rows)):  # a missing frame: the nearest frame toward the centre that has the hand
+            if not has[t]:
+                step = 1 if t < centre else -1
+                k = t
+                while not has[k]:
+                    k += step
+                raw[t] = raw[k]
+        state = rng.bit_generator.state if rng is not None else None
+        samples = []
+        for r in raw:
+            if rng is not None:
+                rng.bit_generator.state = state  # the same jitter in every frame: one box motion per window
+            samples.append(self.sample(r, side, rng, dataset))
+        out = stack_samples(samples)
+        out["is_pad"] = pad
+        return out
 
     def crop_box(self, row: dict, side: str, rng: np.random.Generator | None = None) -> np.ndarray:
         box = np.asarray(row[f"{side}_bbox"], dtype=np.float64)
@@ -243,6 +290,18 @@ class HandCrops:
 
     def _assemble(self, row: dict, side: str, image, reduce: int, box, joints_2d, valid, intrinsics, has_k: bool,
                   angles, mask, has_mask: bool, rotation) -> dict:
+        sample = self._fields(row, side, image, reduce, box, joints_2d, valid, intrinsics, has_k, angles, mask,
+                              has_mask, rotation)
+        if self.flip == "left_to_right" and side == "left":
+            sample = flip_sample(sample, self.size)
+        if self.joint_order is not None:
+            for key, axis in (("joints_2d", -2), ("joints_2d_norm", -2), ("joints_3d", -2), ("joints_valid", -1)):
+                sample[key] = joints.reorder(sample[key], "mano21", self.joint_order, axis=axis)
+            sample["joints_valid"] = sample["joints_valid"].astype(bool)
+        return self.transform(sample) if self.transform is not None else sample
+
+    def _fields(self, row: dict, side: str, image, reduce: int, box, joints_2d, valid, intrinsics, has_k: bool,
+                angles, mask, has_mask: bool, rotation) -> dict:
         grasp = row.get(f"{side}_grasp")
         joints_3d, mano_pose, mano_shape = row[f"{side}_joints_3d"], row[f"{side}_mano_pose"], row[f"{side}_mano_shape"]
         joints_2d = np.nan_to_num(joints_2d)
@@ -262,4 +321,47 @@ class HandCrops:
             "crop_rotation": np.asarray(rotation, np.float32),
             "mask": mask, "has_mask": has_mask,
             "grasp": np.int64(NO_GRASP if grasp is None else grasp), "has_grasp": grasp is not None,
+            "flipped": False,
         }
+
+
+MIRROR_SIGNS = np.outer([-1, 1, 1], [-1, 1, 1]).astype(np.float32)  # M R M element by element, M: x -> -x
+KPE_MIRRORED_POINTS = [0, 3, 4, 1, 2]  # centre, (x0, y0), (x0, y1), (x1, y0), (x1, y1) with x0 and x1 exchanged
+
+
+def flip_sample(sample: dict, size: int = SIZE) -> dict:
+    """The sample mirrored left to right (module docstring): a left hand's crop as a right hand's, and back."""
+    out = dict(sample)
+    valid = np.asarray(sample["joints_valid"], bool)
+    j2d = np.array(sample["joints_2d"], np.float32)
+    j2d[:, 0] = np.where(valid, (size - 1) - j2d[:, 0], j2d[:, 0])  # pixel centres on integers: j -> size-1-j
+    out["joints_2d"] = j2d
+    out["joints_2d_norm"] = np.where(valid[:, None], 2 * j2d / size - 1, 0).astype(np.float32)
+    out["joints_3d"] = (np.asarray(sample["joints_3d"], np.float32) * np.array([-1, 1, 1], np.float32)) + 0.0
+    k = np.array(sample["intrinsics"], np.float32)
+    k[2] = (size - 1) - k[2]  # u' = fx (-X) / Z + (size - 1 - cx) = size - 1 - u
+    out["intrinsics"] = k
+    angles = np.asarray(sample["kpe_angles"], np.float64).reshape(5, 2)[KPE_MIRRORED_POINTS] * [-1, 1]
+    out["kpe_angles"] = angles.reshape(10).astype(np.float32)
+    out["kpe"] = geometry.kpe_encoding(angles.reshape(10)).astype(np.float32)
+    out["crop_rotation"] = np.asarray(sample["crop_rotation"], np.float32) * MIRROR_SIGNS  # M R M, M = diag(-1, 1, 1)
+    pose = np.array(sample["mano_pose"], np.float32).reshape(16, 3) * np.array([1, -1, -1], np.float32)
+    out["mano_pose"] = pose.reshape(48) + 0.0  # HaMeR's fliplr_params: y and z of every axis-angle negated
+    out["image"] = np.ascontiguousarray(np.asarray(sample["image"])[:, ::-1])
+    out["mask"] = np.ascontiguousarray(np.asarray(sample["mask"])[:, ::-1])
+    out["side"] = "right" if sample["side"] == "left" else "left"
+    out["is_right"] = out["side"] == "right"
+    out["flipped"] = not sample.get("flipped", False)
+    return out
+
+
+def stack_samples(samples: list[dict]) -> dict:
+    """Samples of one window as one: arrays and numbers stacked along a first axis, strings as lists."""
+    out = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        if all(isinstance(v, (np.ndarray, np.generic, bool, int, float)) for v in values):
+            out[key] = np.stack([np.asarray(v) for v in values])
+        else:
+            out[key] = values
+    return out

@@ -9,6 +9,11 @@
   resumes on exactly the samples that were left. Items are hands (a crop sample each) or frames (WildHands'
   (inputs, targets, meta_info) by default).
 - `StreamLoader`: a DataLoader that counts what it yielded, for `state_dict()` / `load_state_dict()`.
+
+`offsets=(-2, -1, 0)` makes every item a temporal window (loaders.crops for hands; for frames each row's
+neighbours in its sequence and camera through the transform, collated along a first axis, with `is_pad`).
+`prefetch` items are read ahead in threads (pyarrow, libjpeg and OpenCV release the GIL): a dataset on an object
+store streams while the model trains; the items come out in the plan's order whatever the threads do.
 """
 
 from __future__ import annotations
@@ -100,9 +105,11 @@ class FrameStream(IterableDataset):
     def __init__(self, datasets: Dataset | str | Path | Sequence, items: str = "hands", layers: Sequence[str] = (),
                  batch_size: int = 32, seed: int = 0, shuffle: bool = True, shuffle_buffer: int = 1024,
                  rank: int | None = None, world_size: int | None = None, transform: Callable | None = None,
-                 **crop_options):
+                 offsets: Sequence[int] | None = None, prefetch: int = 16, **crop_options):
         if items not in ("hands", "frames"):
             raise ValueError(f"items must be hands or frames, got {items!r}")
+        self.prefetch = max(0, int(prefetch))
+        crop_options["offsets"] = offsets
         self.items, self.batch_size, self.seed, self.shuffle, self.window = items, batch_size, seed, shuffle, shuffle_buffer
         default_rank, default_size = distributed_rank_and_size()
         self.rank = default_rank if rank is None else rank
@@ -177,23 +184,53 @@ class FrameStream(IterableDataset):
         worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
         plan = self.plan()
         positions = worker_positions(len(plan), self.batch_size, worker, workers, self.start_batch)
-        for position in positions:
-            item = int(plan.items[position])
-            d, row, side = (int(v) for v in self._item_rows[item])
-            dataset = self.crops.datasets[d]
-            if self.items == "hands":
-                rng = np.random.default_rng([self.seed, self.epoch, item]) if self.crops.jitter else None
-                sample = self.crops.sample(dataset[row], SIDES[side], rng, dataset)
+        if not self.prefetch:
+            yield from (self._item(plan, int(p)) for p in positions)
+            return
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=min(4, self.prefetch)) as pool:
+            ahead: deque = deque()
+            for position in positions:
+                ahead.append(pool.submit(self._item, plan, int(position)))
+                if len(ahead) > self.prefetch:
+                    yield ahead.popleft().result()
+            while ahead:
+                yield ahead.popleft().result()
+
+    def _item(self, plan, position: int):
+        """The sample at `position` of the rank's plan (its randomness from (seed, epoch, item) alone)."""
+        item = int(plan.items[position])
+        d, row, side = (int(v) for v in self._item_rows[item])
+        dataset = self.crops.datasets[d]
+        if self.items == "hands":
+            rng = np.random.default_rng([self.seed, self.epoch, item]) if self.crops.jitter else None
+            if self.crops.offsets is not None:
+                sample = self.crops.window(dataset, row, SIDES[side], rng)
             else:
-                transform = self.transform or _default_frames_transform()
-                rng = np.random.default_rng([self.seed, self.epoch, item]) if getattr(transform, "wants_rng", False) \
-                    else None
-                sample = transform(dataset[row], dataset, rng) if rng is not None else transform(dataset[row], dataset)
-            if isinstance(sample, dict):
-                sample["padding"], sample["position"] = bool(plan.padding[position]), int(position)
-            else:  # (inputs, targets, meta_info): the markers go with meta_info
-                sample[-1]["padding"], sample[-1]["position"] = bool(plan.padding[position]), int(position)
-            yield sample
+                sample = self.crops.sample(dataset[row], SIDES[side], rng, dataset)
+        else:
+            transform = self.transform or _default_frames_transform()
+            wants = getattr(transform, "wants_rng", False)
+
+            def one(frame_row: dict):
+                rng = np.random.default_rng([self.seed, self.epoch, item]) if wants else None
+                return transform(frame_row, dataset, rng) if rng is not None else transform(frame_row, dataset)
+
+            if self.crops.offsets is not None:
+                from torch.utils.data import default_collate
+
+                rows, pad = dataset.window_rows(row, self.crops.offsets)
+                sample = default_collate([one(dataset.folder_row(int(r))) for r in rows])
+                (sample if isinstance(sample, dict) else sample[-1])["is_pad"] = torch.from_numpy(pad.copy())
+            else:
+                sample = one(dataset[row])
+        if isinstance(sample, dict):
+            sample["padding"], sample["position"] = bool(plan.padding[position]), int(position)
+        else:  # (inputs, targets, meta_info): the markers go with meta_info
+            sample[-1]["padding"], sample[-1]["position"] = bool(plan.padding[position]), int(position)
+        return sample
 
 
 def _default_frames_transform():
