@@ -153,3 +153,79 @@ def test_an_out_uri_with_dot_dot_or_empty_segments_writes_nothing(s3, arctic_sam
     assert result.exit_code == 2, result.output
     assert "segment" in result.output and prefix.split("/")[0] in result.output
     assert _objects(fs, BUCKET) == before  # neither victim/ nor safe/ got an object
+
+
+# ------------------------------------------------------------------------- datasets read where they are (S3)
+
+@pytest.fixture(scope="module")
+def on_s3(s3, demo_dir):
+    """(query, fs, {name: uri}) with the demo's visor (a label layer) and h2o uploaded as they are."""
+    query, fs, _ = s3
+    uris = {}
+    for name in ("visor", "h2o"):
+        pafs.copy_files(str(demo_dir / name), f"{BUCKET}/demo/{name}", source_filesystem=pafs.LocalFileSystem(),
+                        destination_filesystem=fs)
+        uris[name] = f"s3://{BUCKET}/demo/{name}?{query}"
+    return query, fs, uris
+
+
+def test_a_dataset_on_s3_opens_with_the_folders_rows_and_image_bytes(on_s3, demo_dir):
+    import numpy as np
+
+    _, _, uris = on_s3
+    local = handdata.open(demo_dir / "visor", layers=["hands23"], decode=False)
+    remote = handdata.open(uris["visor"], layers=["hands23"], decode=False)
+    assert remote._shard_file(0).image_places(0)  # each image by a ranged read of its page
+    for i in np.random.default_rng(0).permutation(len(local)):
+        a, b = local[int(i)], remote[int(i)]
+        for key in a:
+            if isinstance(a[key], np.ndarray):
+                np.testing.assert_array_equal(a[key], b[key])
+            else:
+                assert a[key] == b[key], key
+    decoded = handdata.open(uris["visor"]).with_format("numpy")[2]["image"]
+    np.testing.assert_array_equal(decoded, handdata.open(demo_dir / "visor").with_format("numpy")[2]["image"])
+
+
+def test_the_streaming_loader_streams_from_s3_as_from_the_folder(on_s3, demo_dir):
+    pytest.importorskip("torch")
+    import numpy as np
+
+    from handdata.loaders.torch import FrameStream
+
+    _, _, uris = on_s3
+    local = list(FrameStream(demo_dir / "h2o", batch_size=4, seed=1, prefetch=4))
+    remote = list(FrameStream(uris["h2o"], batch_size=4, seed=1, prefetch=4))
+    assert [s["sample_id"] for s in remote] == [s["sample_id"] for s in local]
+    for a, b in zip(local, remote):
+        np.testing.assert_array_equal(a["image"], b["image"])
+        np.testing.assert_array_equal(a["joints_2d"], b["joints_2d"])
+
+
+def test_info_validate_eval_preview_export_and_overlap_take_an_s3_uri(on_s3, demo_dir, cli, tmp_path):
+    import json
+
+    _, _, uris = on_s3
+    for name in ("visor", "h2o"):
+        local, remote = (json.loads(cli("info", d, "--json").output) for d in (demo_dir / name, uris[name]))
+        local.pop("dataset"), remote.pop("dataset")
+        assert remote == local
+        there, here = cli("validate", uris[name], "--workers", "1"), cli("validate", demo_dir / name, "--workers", "1")
+        assert there.exit_code == here.exit_code == 0, there.output
+        assert there.output.replace(uris[name], "D") == here.output.replace(str(demo_dir / name), "D")
+    predictions = demo_dir / "eval" / "h2o_mean_hand.parquet"
+    for where, out in ((uris["h2o"], tmp_path / "remote.json"), (demo_dir / "h2o", tmp_path / "local.json")):
+        result = cli("eval", where, predictions, "--protocol", "all", "--json", out)
+        assert result.exit_code == 0, result.output
+    remote, local = (json.loads(p.read_text()) for p in (tmp_path / "remote.json", tmp_path / "local.json"))
+    assert remote["protocols"] == local["protocols"] and remote["dataset"].startswith("s3://")
+    for where, out in ((uris["visor"], tmp_path / "r.png"), (demo_dir / "visor", tmp_path / "l.png")):
+        assert cli("preview", where, "--out", out, "--n", "4", "--layers", "hands23").exit_code == 0
+    assert (tmp_path / "r.png").read_bytes() == (tmp_path / "l.png").read_bytes()
+    for where, out in ((uris["visor"], tmp_path / "re"), (demo_dir / "visor", tmp_path / "le")):
+        assert cli("export-images", where, out).exit_code == 0
+    assert {p.name: p.read_bytes() for p in (tmp_path / "re").iterdir()} == \
+        {p.name: p.read_bytes() for p in (tmp_path / "le").iterdir()}
+    remote = cli("overlap", uris["visor"], "--against", uris["h2o"], "--workers", "1")
+    local = cli("overlap", demo_dir / "visor", "--against", demo_dir / "h2o", "--workers", "1")
+    assert remote.exit_code == local.exit_code and remote.output.splitlines()[-1] == local.output.splitlines()[-1]
