@@ -101,7 +101,7 @@ from handdata.tools.scene import row_scene
 
 arctic_root = DEMO / "raw" / "arctic" / "arctic_data" / "data"
 row = next(r for r in handdata.open(DEMO / "arctic_p2", decode=False) if r["right_valid"] and r["left_valid"])
-print(row["sample_id"], row["meta"]["object"])
+print(row["sample_id"], json.loads(row["meta"])["object"])  # meta is its JSON text
 scene = row_scene(row, arctic_root)
 scene.export("arctic_row.glb")
 assert Path("arctic_row.glb").stat().st_size > 0

@@ -21,6 +21,7 @@ import typer.core
 
 from handdata.io.errors import HanddataError, OnError
 from handdata.core.options import RunOptions, field_type, flag_name
+from handdata.dataset.store import location
 
 class _OneLineErrors(typer.core.TyperGroup):
     """Usage errors (an unknown option, a bad value) as one line on stderr, exit 2, like every other bad input."""
@@ -344,7 +345,7 @@ def eval_command(
     from handdata.io.atomic import write_json_atomic
     from handdata.evaluation import evaluate
 
-    report = evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
+    report = evaluate(location(dataset), predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
                       run=RunOptions(workers=workers))
     if protocol == "all":
         _print_protocols(report)
@@ -499,7 +500,7 @@ def preview_command(dataset: DatasetOrUri,
     """A contact sheet: rows with their joints, boxes, masks and label layers drawn, a legend, sample ids."""
     from handdata.tools.preview import preview
 
-    summary = preview(dataset, out, n=n, layers=layers or ())
+    summary = preview(location(dataset), out, n=n, layers=layers or ())
     typer.echo(f"{len(summary.tiles)} rows: {summary.path}")
 
 
@@ -510,7 +511,7 @@ def export_images_command(dataset: DatasetOrUri,
     """Write the images as files named by sample_id, with image_list.txt (a detector's input)."""
     from handdata.tools.export import export_images
 
-    summary = export_images(dataset, directory)
+    summary = export_images(location(dataset), directory)
     typer.echo(f"{summary.images} images ({summary.bytes / 1e6:.1f} MB) in {directory}; list: "
                f"{directory / 'image_list.txt'}, ids: {directory / 'sample_ids.tsv'}")
 
@@ -525,7 +526,7 @@ def info_command(dataset: DatasetOrUri,
     """Summarize a dataset: source, rows, shards, counts, layers, errors."""
     from handdata.quality.validate import info
 
-    summary = info(dataset)
+    summary = info(location(dataset))
     if as_json:
         typer.echo(json.dumps(summary, indent=1))
         return
@@ -563,7 +564,8 @@ def validate_command(dataset: DatasetOrUri,
     """Check shards against the manifest and the schema; decode every image; with --source, the source files."""
     from handdata.quality.validate import validate
 
-    report = validate(dataset, RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True),
+    report = validate(location(dataset), RunOptions(workers=workers, executor=executor, ray_address=ray_address,
+                                                    progress=True),
                       root=root, source=source)
     for problem in report.problems:
         typer.echo(problem, err=True)
