@@ -21,6 +21,7 @@ import typer.core
 
 from handdata.io.errors import HanddataError, OnError
 from handdata.core.options import RunOptions, field_type, flag_name
+from handdata.dataset.store import location
 
 class _OneLineErrors(typer.core.TyperGroup):
     """Usage errors (an unknown option, a bad value) as one line on stderr, exit 2, like every other bad input."""
@@ -328,7 +329,7 @@ def epichands_audit_command(
 @app.command("eval")
 @_handles_errors
 def eval_command(
-    dataset: Annotated[Path, typer.Argument(help="The converted evaluation dataset.")],
+    dataset: Annotated[str, typer.Argument(help="The converted evaluation dataset (a folder or its pyarrow.fs URI).")],
     predictions: Annotated[Path, typer.Argument(help="Parquet file or folder (handdata.write_predictions): sample_id, "
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
@@ -344,7 +345,7 @@ def eval_command(
     from handdata.io.atomic import write_json_atomic
     from handdata.evaluation import evaluate
 
-    report = evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
+    report = evaluate(location(dataset), predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
                       run=RunOptions(workers=workers))
     if protocol == "all":
         _print_protocols(report)
@@ -490,7 +491,7 @@ def _short(path: str, width: int = 28) -> str:
 
 @app.command("preview")
 @_handles_errors
-def preview_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def preview_command(dataset: DatasetOrUri,
                     out: Annotated[Path, typer.Option("--out", help="The sheet to write (.png or .jpg); a .json "
                                                       "beside it lists the tiles.")],
                     n: Annotated[int, typer.Option("--n", min=1, help="Rows to show, taken evenly.")] = 16,
@@ -499,18 +500,18 @@ def preview_command(dataset: Annotated[Path, typer.Argument(help="A handdata dat
     """A contact sheet: rows with their joints, boxes, masks and label layers drawn, a legend, sample ids."""
     from handdata.tools.preview import preview
 
-    summary = preview(dataset, out, n=n, layers=layers or ())
+    summary = preview(location(dataset), out, n=n, layers=layers or ())
     typer.echo(f"{len(summary.tiles)} rows: {summary.path}")
 
 
 @app.command("export-images")
 @_handles_errors
-def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def export_images_command(dataset: DatasetOrUri,
                           directory: Annotated[Path, typer.Argument(help="Where to write the images.")]) -> None:
     """Write the images as files named by sample_id, with image_list.txt (a detector's input)."""
     from handdata.tools.export import export_images
 
-    summary = export_images(dataset, directory)
+    summary = export_images(location(dataset), directory)
     typer.echo(f"{summary.images} images ({summary.bytes / 1e6:.1f} MB) in {directory}; list: "
                f"{directory / 'image_list.txt'}, ids: {directory / 'sample_ids.tsv'}")
 
@@ -520,12 +521,12 @@ def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handda
 
 @app.command("info")
 @_handles_errors
-def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def info_command(dataset: DatasetOrUri,
                  as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False) -> None:
     """Summarize a dataset: source, rows, shards, counts, layers, errors."""
     from handdata.quality.validate import info
 
-    summary = info(dataset)
+    summary = info(location(dataset))
     if as_json:
         typer.echo(json.dumps(summary, indent=1))
         return
@@ -553,7 +554,7 @@ def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata datase
 
 @app.command("validate")
 @_handles_errors
-def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def validate_command(dataset: DatasetOrUri,
                      workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
                      ray_address: RayAddress = None,
                      root: Annotated[Optional[Path], typer.Option("--root", help="--images reference datasets: where "
@@ -563,7 +564,8 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
     """Check shards against the manifest and the schema; decode every image; with --source, the source files."""
     from handdata.quality.validate import validate
 
-    report = validate(dataset, RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True),
+    report = validate(location(dataset), RunOptions(workers=workers, executor=executor, ray_address=ray_address,
+                                                    progress=True),
                       root=root, source=source)
     for problem in report.problems:
         typer.echo(problem, err=True)
@@ -668,7 +670,7 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         raise typer.Exit(2)
 
 
-def read_manifest_for_info(dataset: Path) -> dict:
+def read_manifest_for_info(dataset: str) -> dict:
     from handdata.dataset.manifest import read_manifest
 
     return read_manifest(dataset)
