@@ -125,6 +125,8 @@ class Options(SourceOptions):
     setup: Setup = option(Setup.s0, "The toolkit's setup: s0 (seen), s1 (unseen subjects), s2 (unseen cameras), s3 "
                                     "(unseen objects).")
     split: Split = option(Split.train, "Split of the setup to convert.")
+    cameras: tuple[str, ...] = option((), "Convert only these camera serials of the split (default: all of its "
+                                          "cameras); rows keep the toolkit's sample index.")
 
 
 @dataclass(frozen=True)
@@ -145,6 +147,7 @@ class DexYCBUnit:
     ycb_ids: tuple[int, ...]
     ycb_grasp_ind: int
     meta_file: Path
+    cameras: tuple[str, ...] = ()  # --cameras: the serials converted (empty: all)
 
 
 def explain_empty(root: Path, options: Options) -> str | None:
@@ -157,8 +160,12 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     setup, split = options.setup.value, options.split.value
     subject_ind, camera_ind, positions = selection(setup, split)
     serials = [SERIALS[i] for i in camera_ind]
+    unknown = [c for c in options.cameras if c not in serials]
+    if unknown:
+        raise HanddataError(None, None, f"--cameras: {unknown[0]} is not a camera of setup {setup} {split} "
+                            f"({', '.join(serials)})")
     intrinsics = {s: _intrinsics(root / "calibration" / "intrinsics" / f"{s}_{SIZE[0]}x{SIZE[1]}.yml") for s in serials}
-    out, index = [], 0
+    out, index, shapes = [], 0, {}
     for subject in (SUBJECTS[i] for i in subject_ind):
         listing = _sequences(root / subject)
         for sequence in (listing[i] for i in positions):
@@ -169,12 +176,15 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
             if meta["ycb_grasp_ind"] >= len(meta["ycb_ids"]):
                 raise HanddataError(meta_file, None, f"ycb_grasp_ind {meta['ycb_grasp_ind']} is past ycb_ids")
             mano_file = root / "calibration" / f"mano_{meta['mano_calib'][0]}" / "mano.yml"
-            betas = check(MANO_CALIB, read_yaml(mano_file, "MANO calibration"), mano_file)["betas"]
+            if mano_file not in shapes:  # one per subject, shared by its sequences
+                shapes[mano_file] = check(MANO_CALIB, read_yaml(mano_file, "MANO calibration"), mano_file)["betas"]
+            betas = shapes[mano_file]
             frames = meta["num_frames"]
             payload = DexYCBUnit(root, setup, split, subject, sequence, tuple(serials), frames, index,
                                  tuple(intrinsics[s] for s in serials), meta["mano_sides"][0], tuple(betas.tolist()),
-                                 tuple(meta["ycb_ids"]), meta["ycb_grasp_ind"], meta_file)
-            out.append(Unit(unit_id(subject, sequence), payload, frames=frames * len(serials)))
+                                 tuple(meta["ycb_ids"]), meta["ycb_grasp_ind"], meta_file, tuple(options.cameras))
+            out.append(Unit(unit_id(subject, sequence), payload,
+                            frames=frames * len(options.cameras or serials)))
             index += frames * len(serials)  # the toolkit's order: sequence, camera, frame (dex_ycb.py:217-224)
     return out
 
@@ -206,6 +216,8 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
     job: DexYCBUnit = unit.payload
     rows = []  # (camera index, frame, labels)
     for c, serial in enumerate(job.serials):
+        if job.cameras and serial not in job.cameras:
+            continue
         folder = job.root / job.subject / job.sequence / serial
         for f in range(job.num_frames):
             try:

@@ -2,7 +2,7 @@
 
 Subjects hold 100 sequence folders `YYYYMMDD_HHMMSS` each with its meta.yml (the toolkit's split needs all 100);
 the sequences of the splits in `populate` (by default s0 val: positions i % 5 == 4 of subjects 01 and 02) get
-the 8 camera folders with `color_%06d.jpg` (640x480) and `labels_%06d.npz` {seg, pose_y, pose_m, joint_3d,
+the camera folders (`cameras`, default all 8) with `color_%06d.jpg` (640x480) and `labels_%06d.npz` {seg, pose_y, pose_m, joint_3d,
 joint_2d}; calibration/ holds intrinsics/<serial>_640x480.yml for the 8 cameras, extrinsics_<date>/extrinsics.yml
 and mano_<subject calib>/mano.yml. Planted: a left-hand sequence, a frame with no hand label (joint_3d and
 joint_2d all -1, pose_m all 0), a sequence of 2 frames. Depth images are not written (nothing here reads them).
@@ -49,7 +49,8 @@ def _yaml_numbers(values) -> str:
 
 
 def write_dexycb_sample(root: str | Path, subjects: tuple[str, ...] = SUBJECTS[:2],
-                        populate: tuple[tuple[str, str], ...] = (("s0", "val"),), seed: int = 0) -> DexYCBSample:
+                        populate: tuple[tuple[str, str], ...] = (("s0", "val"),), cameras: tuple[str, ...] = SERIALS,
+                        seed: int = 0) -> DexYCBSample:
     root = Path(root)
     rng = np.random.default_rng(seed)
     sample = DexYCBSample(root)
@@ -92,7 +93,7 @@ def write_dexycb_sample(root: str | Path, subjects: tuple[str, ...] = SUBJECTS[:
                 f"num_frames: {frames}\npcd_ids: null\nserials:\n" + "".join(f"- '{s}'\n" for s in SERIALS)
                 + f"ycb_grasp_ind: {position % 4}\nycb_ids:\n" + "".join(f"- {v}\n" for v in objects))
             if filled:
-                for k, serial in enumerate(SERIALS):
+                for serial in cameras:
                     for f in range(frames):
                         _write_frame(sample, folder / serial, f, side, len(objects),
                                      (subject, position, serial, f) == NO_HAND, rng)
