@@ -5,7 +5,7 @@ from __future__ import annotations
 from types import ModuleType
 
 from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, hot3d, visor
-from handdata.converters import dexycb
+from handdata.converters import dexycb, ho3d
 from handdata.io.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
@@ -19,6 +19,7 @@ CONVERTERS: dict[str, ModuleType] = {
     hint.DATASET: hint,
     hot3d.DATASET: hot3d,
     dexycb.DATASET: dexycb,
+    ho3d.DATASET: ho3d,
 }
 
 

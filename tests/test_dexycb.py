@@ -206,7 +206,7 @@ def test_the_cli_exits_2_with_one_line_naming_the_file(sample, tmp_path, cli):
     for subject in ("20200709-subject-01", "20200813-subject-02"):
         (root / subject).mkdir()
     (root / "calibration" / "intrinsics" / f"{dexycb.SERIALS[0]}_640x480.yml").write_text("color: [1, 2, 3]\n")
-    result = cli("convert", "dexycb", root, tmp_path / "out", "--setup", "s0", "--split", "val")
+    result = cli("convert", "dexycb", root, tmp_path / "out", "--setup", "s0", "--split", "val", "--workers", "1")
     assert result.exit_code == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and f"{dexycb.SERIALS[0]}_640x480.yml" in lines[0]

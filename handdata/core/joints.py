@@ -69,6 +69,12 @@ ASSEMBLYHANDS_TO_MANO21 = INTERHAND21_TO_MANO21
 EPICHANDS_TO_MANO21 = INTERHAND21_TO_MANO21
 """EpicHands (`hands_5000.pkl`) stores each side in the AssemblyHands per-hand order."""
 OPENPOSE21_TO_MANO21 = remap_from(OPENPOSE21_ORDER)
+HO3D_MANO_TO_SIMPLE = (0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20)
+"""HO-3D's `jointsMapManoToSimple` (shreyashampali/ho3d@2fd6ee1 vis_HO3D.py:44-49): simple[k] = ho3d[MAP[k]], the
+simple order being thumb to pinky, wrist first (OPENPOSE21_ORDER)."""
+HO3D21_ORDER: tuple[str, ...] = tuple(OPENPOSE21_ORDER[HO3D_MANO_TO_SIMPLE.index(i)] for i in range(NUM_JOINTS))
+"""HO-3D's and H2O-3D's joint order by name, derived from that map: MANO's 16 joints then the 5 tips."""
+HO3D_TO_MANO21 = remap_from(HO3D21_ORDER)
 ARCTIC_TO_MANO21 = np.arange(NUM_JOINTS)
 """ARCTIC's processed sequences and split files are already mano21."""
 
