@@ -71,6 +71,9 @@ class Split(str, Enum):
 @dataclass(frozen=True)
 class Options(SourceOptions):
     split: Split = option(Split.train, "Split to convert (<split>.txt, <split>/).")
+    evaluation_xyz: Path | None = option(None, "With --split evaluation: HO-3D's released evaluation ground truth "
+                                               "(evaluation_xyz.json, 21 joints a frame in evaluation.txt's order, "
+                                               "OpenGL m): every row gets its 21 joints instead of the root alone.")
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,8 @@ class HO3DUnit:
     sequence: str
     frames: tuple[tuple[int, str, int], ...]  # (frame number, the ID as listed, line index in <split>.txt)
     listing: Path
+    ground_truth: np.ndarray | None = None  # (frames, 21, 3) OpenGL m from --evaluation-xyz, in `frames` order
+    ground_truth_file: Path | None = None
 
 
 def explain_empty(root: Path, options: Options) -> str | None:
@@ -111,8 +116,31 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
         if frame in sequences[match["seq"]]:
             raise HanddataError(listing, f"line {number + 1}", f"{line} is listed twice")
         sequences[match["seq"]][frame] = (frame, match["id"], number)
-    return [Unit(unit_id(split, seq), HO3DUnit(root, split, seq, tuple(v for _, v in sorted(frames.items())), listing),
-                 frames=len(frames)) for seq, frames in sorted(sequences.items())]
+    truth = _ground_truth(options, sum(len(f) for f in sequences.values()))
+    out = []
+    for seq, frames in sorted(sequences.items()):
+        listed = tuple(v for _, v in sorted(frames.items()))
+        joints = None if truth is None else truth[[line for _, _, line in listed]]
+        out.append(Unit(unit_id(split, seq), HO3DUnit(root, split, seq, listed, listing, joints, options.evaluation_xyz),
+                        frames=len(frames)))
+    return out
+
+
+def _ground_truth(options: Options, lines: int) -> np.ndarray | None:
+    """evaluation_xyz.json as (lines, 21, 3) OpenGL m, checked against evaluation.txt's length."""
+    if options.evaluation_xyz is None:
+        return None
+    if options.split is not Split.evaluation:
+        raise HanddataError(options.evaluation_xyz, None, "--evaluation-xyz is the evaluation split's ground truth: "
+                            "use it with --split evaluation")
+    from handdata.io.fields import check
+    from handdata.io.jsonfiles import read_json
+
+    value = read_json(options.evaluation_xyz, "ground-truth file")
+    joints = check(Array(((None, NUM_JOINTS, 3),), min=-1e3, max=1e3), value, options.evaluation_xyz)
+    if len(joints) != lines:
+        raise HanddataError(options.evaluation_xyz, None, f"{len(joints)} frames, evaluation.txt lists {lines}")
+    return joints
 
 
 @dataclass
@@ -134,11 +162,18 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
     job: HO3DUnit = unit.payload
     folder = job.root / job.split / job.sequence
     rows = []
-    for number, listed, line in job.frames:
+    for k, (number, listed, line) in enumerate(job.frames):
         try:
-            rows.append(_read(folder, number, listed, line))
+            row = _read(folder, number, listed, line)
         except HanddataError as exc:
             ctx.error(exc)
+            continue
+        if job.ground_truth is not None and row.joints.get("right") is not None:
+            released = job.ground_truth[k]  # the released 21 joints; the pickle holds their root
+            ctx.observe("ground_truth_root_differs_1mm", int(np.abs(released[0] - row.joints["right"][0]).max() > 1e-3))
+            row.joints["right"] = released
+            row.meta["ground_truth"] = "evaluation_xyz.json"
+        rows.append(row)
     if not rows:
         return
     n = len(rows)

@@ -9,6 +9,7 @@ model) was replaced by the pickle's own {,right,left}HandJoints3D, the joints ev
 
 from __future__ import annotations
 
+import json
 import pickle
 import shutil
 
@@ -33,18 +34,34 @@ OFFICIAL = {  # (release, split, line): (image the reader picks, annotated, camM
         {'right': ([0.06, 0.0146691, -0.55282], [[386.0787, 223.1473], [391.6468, 123.0079], [319.3452, 79.3274]], None)}),
     ('ho3d', 'train', 'MC1/0006'): ('train/MC1/rgb/0006.png', True, [616.627, 616.101, 318.262, 240.469],
         {'right': ([0.06, 0.006898, -0.5107582], [[390.6987, 232.1483], [396.735, 123.586], [318.3516, 76.529]], None)}),
-    ('ho3d', 'evaluation', 'SM1/0002'): ('evaluation/SM1/rgb/0002.jpg', True, [614.627, 614.101, 320.262, 238.469],
+    ('ho3d', 'evaluation', 'MPM10/0002'): ('evaluation/MPM10/rgb/0002.jpg', True, [614.627, 614.101, 320.262, 238.469],
         {'right': ([0.06, 0.0089757, -0.5632486], [[385.7351, 228.6829]], [308.3436, 54.2393, 465.1177, 240.6829])}),
-    ('ho3d', 'evaluation', 'SM1/0006'): ('evaluation/SM1/rgb/0006.jpg', True, [615.627, 615.101, 319.262, 239.469],
-        {'right': ([0.06, 0.0314727, -0.5343988], [[388.382, 203.2434]], [307.3478, 22.3699, 470.6341, 215.2434])}),
+    ('ho3d', 'evaluation', 'MPM10/0006'): ('evaluation/MPM10/rgb/0006.jpg', True, [615.627, 615.101, 319.262, 239.469],
+        {'right': ([0.06, -0.0082133, -0.509019], [[391.8283, 249.394]], [307.3517, 57.1653, 476.6913, 261.394])}),
+    ('ho3d', 'evaluation', 'MPM10/0010'): ('evaluation/MPM10/rgb/0010.jpg', True, [616.627, 616.101, 318.262, 240.469],
+        {'right': ([0.06, -0.0421047, -0.4340862], [[403.493, 300.2285]], [306.366, 74.8655, 497.3698, 312.2285])}),
+    ('ho3d', 'evaluation', 'MPM10/0014'): ('evaluation/MPM10/rgb/0014.jpg', True, [617.627, 617.101, 317.262, 241.469],
+        {'right': ([0.06, -0.0538602, -0.5439668], [[385.3868, 302.5704]], [305.3467, 116.7809, 466.9254, 314.5705])}),
+    ('ho3d', 'evaluation', 'SM1/0002'): ('evaluation/SM1/rgb/0002.jpg', True, [615.627, 615.101, 319.262, 239.469],
+        {'right': ([0.06, 0.0240287, -0.5282518], [[389.1863, 211.4898]], [307.3487, 28.179, 472.0544, 223.4898])}),
+    ('ho3d', 'evaluation', 'SM1/0006'): ('evaluation/SM1/rgb/0006.jpg', True, [616.627, 616.101, 318.262, 240.469],
+        {'right': ([0.06, -0.0352209, -0.4527774], [[399.9746, 288.3946]], [306.3621, 72.1016, 491.4513, 300.3946])}),
+    ('ho3d', 'evaluation', 'SM1/0010'): ('evaluation/SM1/rgb/0010.jpg', True, [617.627, 617.101, 317.262, 241.469],
+        {'right': ([0.06, 0.0502536, -0.45578], [[398.5679, 173.4284]], [305.3617, -31.9733, 489.7993, 185.4284])}),
+    ('ho3d', 'evaluation', 'SM1/0014'): ('evaluation/SM1/rgb/0014.jpg', True, [618.627, 618.101, 316.262, 242.469],
+        {'right': ([0.06, -0.0337569, -0.429618], [[402.6588, 291.0359]], [304.3673, 63.9908, 497.3964, 303.0359])}),
+    ('ho3d', 'evaluation', 'SM1/0018'): ('evaluation/SM1/rgb/0018.jpg', True, [619.627, 619.101, 315.262, 243.469],
+        {'right': ([0.06, 0.0145951, -0.5220196], [[386.4808, 226.1596]], [303.3503, 39.0079, 470.4486, 238.1596])}),
+    ('ho3d', 'evaluation', 'SM1/0022'): ('evaluation/SM1/rgb/0022.jpg', True, [620.627, 620.101, 314.262, 244.469],
+        {'right': ([0.06, 0.023457, -0.4830987], [[391.3428, 214.3598]], [302.3569, 14.9875, 479.6821, 226.3598])}),
     ('h2o3d', 'train', 'ABBF1/0002'): ('train/ABBF1/rgb/0002.jpg', True, [614.627, 614.101, 320.262, 238.469],
         {'right': ([0.06, 0.0038884, -0.5235193], [[390.7038, 233.9078], [396.5739, 128.3356], [320.3493, 82.0051]], None), 'left': ([-0.08, 0.0086216, -0.5472323], [[230.4095, 228.7939], [224.7938, 127.7963], [299.3494, 83.3667]], None)}),
     ('h2o3d', 'train', 'ABBF1/0006'): ('train/ABBF1/rgb/0006.jpg', True, [615.627, 615.101, 319.262, 239.469],
         {'right': ([0.06, 0.0061357, -0.4687142], [[398.0683, 231.4171], [404.6355, 113.3086], [319.3588, 63.2619]], None), 'left': ([-0.08, -0.047721, -0.4623159], [[212.7328, 302.9608], [206.0747, 183.2178], [294.7949, 126.5963]], None)}),
     ('h2o3d', 'evaluation', 'ABBF2/0002'): ('evaluation/ABBF2/rgb/0002.jpg', True, [614.627, 614.101, 320.262, 238.469],
-        {'right': ([0.06, -0.0090515, -0.5287216], [[390.0107, 248.9821]], [308.3485, 63.2026, 472.7163, 260.9821]), 'left': ([-0.08, 0.0034151, -0.5125506], [[224.3297, 234.3773]], [143.0186, 44.6677, 310.0437, 246.3773])}),
+        {'right': ([0.06, -0.0090515, -0.5287216], [[390.0107, 248.9821]], [308.3485, 63.2026, 472.7163, 260.9821]), 'left': ([-0.08, -0.0582359, -0.4954406], [[221.0167, 310.6527]], [138.0619, 109.2122, 309.3376, 322.6527])}),
 }
-OFFICIAL_COUNTS = {("ho3d", "train"): 5, ("ho3d", "evaluation"): 2, ("h2o3d", "train"): 2, ("h2o3d", "evaluation"): 1}
+OFFICIAL_COUNTS = {("ho3d", "train"): 5, ("ho3d", "evaluation"): 10, ("h2o3d", "train"): 2, ("h2o3d", "evaluation"): 1}
 KEYS = {"ho3d": {"right": "hand"}, "h2o3d": {"right": "rightHand", "left": "leftHand"}}
 
 
@@ -161,3 +178,20 @@ def test_a_missing_image_and_a_bad_cammat_are_named(trees, tmp_path):
     with pytest.raises(HanddataError, match="camMat") as failure:
         convert("ho3d", root, tmp_path / "b", ho3d.Options(split="evaluation"), workers=1)
     assert failure.value.path == str(path)
+
+
+def test_the_released_evaluation_ground_truth_gives_every_joint(trees, tmp_path):
+    root = trees["ho3d"].root
+    convert("ho3d", root, tmp_path / "gt", ho3d.Options(split="evaluation", evaluation_xyz=root / "evaluation_xyz.json"),
+            workers=1)
+    rows = handdata.open(tmp_path / "gt").to_table().to_pylist()
+    truth = json.loads((root / "evaluation_xyz.json").read_text())  # evaluation.txt's order, OpenGL m
+    lines = (root / "evaluation.txt").read_text().split()
+    assert len(rows) == len(truth) == len(lines) == 10
+    for row in rows:
+        k = lines.index(f"{row['sequence']}/{row['frame']:04d}")
+        assert json.loads(row["meta"])["list_index"] == k
+        np.testing.assert_allclose(np.array(row["right_joints_3d"], float), np.array(truth[k]) * [1, -1, -1], atol=1e-6)
+        assert all(row["right_joints_valid"]) and row["right_bbox"] is not None
+    with pytest.raises(HanddataError, match="--split evaluation"):
+        convert("ho3d", root, tmp_path / "x", ho3d.Options(evaluation_xyz=root / "evaluation_xyz.json"), workers=1)

@@ -333,7 +333,7 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
@@ -410,7 +410,8 @@ def _print_protocols(report: dict) -> None:
 @app.command("submit")
 @_handles_errors
 def submit_command(
-    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic or hot3d.")] = None,
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb or "
+                                                            "ho3d.")] = None,
     dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
     predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
@@ -420,10 +421,10 @@ def submit_command(
                                                        "(with DATASET: that it covers every scored hand).")] = None,
 ) -> None:
     """Write a benchmark's submission file, or check one before upload."""
-    from handdata.evaluation.submit import check, submit
+    from handdata.evaluation.submit import BENCHMARKS, check, submit
 
     if check_file is not None:
-        known = {"egoexo4d", "assemblyhands", "arctic", "hot3d"}
+        known = set(BENCHMARKS)
         if benchmark is not None and benchmark not in known and dataset is None:
             benchmark, dataset = None, Path(benchmark)  # handdata submit --check FILE DATASET
         result = check(check_file, benchmark, dataset, offset if offset else None)

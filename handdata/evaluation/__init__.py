@@ -1,7 +1,7 @@
 """`handdata eval`: predictions scored against a converted dataset, under one of the benchmarks' own protocols.
 
 Protocols (`PROTOCOLS`, one module each): `handdata` (the default: one definition per metric for every dataset),
-`wildhands`, `arctic`, `egoexo4d`, `assemblyhands`, `freihand`, `hamer`, `hot3d`; each reproduces its official code (its
+`wildhands`, `arctic`, `egoexo4d`, `assemblyhands`, `freihand`, `hamer`, `hot3d`, `dexycb`, `ho3d`; each reproduces its official code (its
 record names the repository, commit, file and lines, every choice that changes the number, and the official bugs
 it reproduces). `evaluate(dataset, predictions, protocol="all")` scores every protocol that applies, in one pass.
 Predictions are written with `write_predictions` (the Parquet schema is described there).
@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 from handdata.io.errors import HanddataError
 from handdata.evaluation import (arctic, assemblyhands, egoexo4d, freihand, hamer, handdata_protocol, hot3d,
                                  wildhands)
+from handdata.evaluation import dexycb, ho3d
 from handdata.core.options import RunOptions
 from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionSource, Predictions, align, read_predictions
 from handdata.evaluation.protocol import Protocol, score
@@ -28,7 +29,7 @@ from handdata.core.joints import NUM_JOINTS
 
 log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
-    handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer, hot3d)}
+    handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer, hot3d, dexycb, ho3d)}
 ROW_GROUP_ROWS = 1 << 16  # a predictions file's row groups: what a worker scoring a range of rows reads around it
 
 

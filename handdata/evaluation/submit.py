@@ -16,6 +16,7 @@
   False), `{side}_mano_shape` (10), `{side}_cam_t` (3), `object_rot` (3), `object_cam_t` (3), `object_radian`.
 - hot3d: the hand tracking challenge's pose track (`submit_hot3d`): MANO thetas and wrists of every ground-truth
   hand, in the scorer's order.
+- dexycb, ho3d: DexYCB's HPE result .txt and HO-3D's pred.json (`submit_joints`).
 `check(file)` reads a file back and says what the scorer would refuse or misread: structure, shapes, finite
 numbers, units (hand sizes), joint order (bone lengths), and, given the dataset, every hand the scorer needs.
 """
@@ -37,7 +38,7 @@ from handdata.evaluation.inputs import batches
 from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21, MANO21_PARENTS, OPENPOSE21_ORDER, OPENPOSE21_TO_MANO21
 from handdata.core.schema import SIDES
 
-BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d")
+BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d", "dexycb", "ho3d")
 TO_OPENPOSE = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[TO_OPENPOSE[k]]
 TO_ASSEMBLY = np.argsort(ASSEMBLYHANDS_TO_MANO21)
 HAND_SIZE_M = (0.04, 0.4)  # the extent of a human hand's joints, metres: outside it, another unit
@@ -81,6 +82,11 @@ def submit(benchmark: str, dataset, predictions, out: str | Path, offset: bool =
         return SubmitSummary("hot3d", path, count, clips, ["the pose track's result_pose_hot3d.json: MANO "
                                                            "thetas and wrists of every ground-truth hand, in order"])
     data, pred = open_inputs(dataset, predictions)
+    if benchmark in ("dexycb", "ho3d"):
+        try:
+            return _joints_file(benchmark, data, pred, out)
+        finally:
+            pred.close()
     if "3d" not in pred.kinds:
         raise HanddataError(pred.source, None, f"{benchmark} scores 3D joints: the predictions have no "
                             "{right,left}_joints_3d")
@@ -88,6 +94,23 @@ def submit(benchmark: str, dataset, predictions, out: str | Path, offset: bool =
         return (_egoexo4d if benchmark == "egoexo4d" else _assemblyhands)(data, pred, out, offset)
     finally:
         pred.close()
+
+
+def _joints_file(benchmark: str, data, pred, out: Path) -> SubmitSummary:
+    from handdata.evaluation import submit_joints
+
+    if "3d" not in pred.kinds:
+        raise HanddataError(pred.source, None, f"{benchmark} scores 3D joints: the predictions have no "
+                            "{right,left}_joints_3d")
+    if data.manifest["source"]["dataset"] != benchmark:
+        raise HanddataError(data.path, None, f"is a {data.manifest['source']['dataset']} dataset, not {benchmark}")
+    if benchmark == "dexycb":
+        lines, labelled = submit_joints.write_dexycb(data, pred, out)
+        return SubmitSummary("dexycb", out, lines, lines, [f"{labelled} labelled samples; score with the toolkit's "
+                                                           "examples/evaluate_hpe.py --res_file"])
+    entries, _ = submit_joints.write_ho3d(data, pred, out)
+    return SubmitSummary("ho3d", out, entries, entries, ["OpenGL metres in evaluation.txt's order; zip -j pred.zip "
+                                                         "pred.json for Codalab, or eval.py with the released GT"])
 
 
 def _egoexo4d(data, pred, out: Path, offset: bool) -> SubmitSummary:
@@ -232,7 +255,13 @@ def check(file: str | Path, benchmark: str | None = None, dataset=None, offset: 
     if not file.is_file():
         raise HanddataError(file, None, "no such file")
     benchmark = benchmark or ("arctic" if file.suffix == ".zip" else "hot3d" if file.name.endswith(".tar.gz")
-                              else _guess(file))
+                              else "dexycb" if file.suffix == ".txt" else _guess(file))
+    if benchmark in ("dexycb", "ho3d"):
+        from handdata.evaluation import submit_joints
+
+        problems, facts = (submit_joints.check_dexycb if benchmark == "dexycb" else submit_joints.check_ho3d)(
+            file, dataset)
+        return CheckReport(benchmark, file, problems, facts)
     if benchmark == "egoexo4d":
         return _check_egoexo4d(file, dataset, offset)
     if benchmark == "assemblyhands":
@@ -258,7 +287,7 @@ def _guess(file: Path) -> str:
     if isinstance(value, dict) and set(value) == {"annotations"}:
         return "assemblyhands"
     if isinstance(value, list):
-        return "hot3d"
+        return "ho3d" if len(value) == 2 and all(isinstance(v, list) for v in value) else "hot3d"
     return "egoexo4d"
 
 

@@ -6,11 +6,14 @@ train.txt and evaluation.txt list `<SEQ>/<ID>` lines; `<split>/<SEQ>/rgb/<ID>.jp
 annotations in HO-3D's OpenGL camera frame (the hand on -z) and MANO's joint order. Train frames have the 21
 joints, camMat, MANO parameters and the object's pose; one train frame is unannotated (its hand and object fields
 None); evaluation frames have only the root joint (3,) and the hand's box. H2O-3D (`release="h2o3d"`) has both
-hands under rightHand*/leftHand* keys. Depth, seg and calibration/ are not written (nothing here reads them).
+hands under rightHand*/leftHand* keys. HO-3D's ground-truth release of the evaluation split (2024) is written
+beside: evaluation_xyz.json (21 joints a frame, OpenGL m) and evaluation_verts.json (778 points a frame near the
+joints: not a MANO mesh). Depth, seg and calibration/ are not written (nothing here reads them).
 """
 
 from __future__ import annotations
 
+import json
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +26,8 @@ from handdata.samples.arctic import canonical_hand
 
 SIZE = (640, 480)
 TO_HO3D = np.array([MANO21_NAMES.index(name) for name in HO3D21_ORDER])  # ho3d[k] = mano21[TO_HO3D[k]]
-SEQUENCES = {"ho3d": {"train": (("ABF10", 3, ".jpg"), ("MC1", 2, ".png")), "evaluation": (("SM1", 2, ".jpg"),)},
+SEQUENCES = {"ho3d": {"train": (("ABF10", 3, ".jpg"), ("MC1", 2, ".png")),
+                      "evaluation": (("MPM10", 4, ".jpg"), ("SM1", 6, ".jpg"))},
              "h2o3d": {"train": (("ABBF1", 2, ".jpg"),), "evaluation": (("ABBF2", 1, ".jpg"),)}}
 UNANNOTATED = ("train", "ABF10", 1)  # (split, sequence, frame position): objRot None, no hand
 OBJECTS = ("003_cracker_box", "021_bleach_cleanser", "006_mustard_bottle")  # YCB names, as objName holds them
@@ -45,6 +49,7 @@ def write_ho3d_sample(root: str | Path, release: str = "ho3d", seed: int = 0) ->
     rng = np.random.default_rng(seed)
     sample = HO3DSample(root, release)
     sides = {"ho3d": {"right": "hand"}, "h2o3d": {"right": "rightHand", "left": "leftHand"}}[release]
+    truth_xyz, truth_verts = [], []  # the ground-truth release of the evaluation split (2024): HO-3D only
     for split, sequences in SEQUENCES[release].items():
         lines = []
         for s, (seq, count, ext) in enumerate(sequences):
@@ -71,6 +76,8 @@ def write_ho3d_sample(root: str | Path, release: str = "ho3d", seed: int = 0) ->
                     uv = _project(cam, gl)
                     drawn.append(uv)
                     if split == "evaluation":  # the root joint only, and the hand's box
+                        truth_xyz.append(gl.astype(np.float64).tolist())
+                        truth_verts.append((gl[np.arange(778) % 21] + rng.normal(0, 0.004, (778, 3))).round(6).tolist())
                         meta[f"{prefix}Joints3D"] = gl[0].copy()
                         meta[f"{prefix}BoundingBox"] = np.array([*(uv.min(0) - 12), *(uv.max(0) + 12)], np.float32)
                     else:
@@ -82,6 +89,9 @@ def write_ho3d_sample(root: str | Path, release: str = "ho3d", seed: int = 0) ->
                 _write_image(root / split / seq / "rgb" / f"{frame_id}{ext}", drawn)
                 sample.frames[f"{split}/{seq}/{frame_id}"] = meta
         (root / f"{split}.txt").write_text("".join(f"{line}\n" for line in lines))
+    if release == "ho3d":  # the GT release's files, beside the tree (eval.py reads them from its input folder)
+        (root / "evaluation_xyz.json").write_text(json.dumps(truth_xyz))
+        (root / "evaluation_verts.json").write_text(json.dumps(truth_verts))
     return sample
 
 
