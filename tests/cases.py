@@ -95,6 +95,18 @@ def _hot3d(root):
     return write_hot3d_sample(root, frames=6)
 
 
+def _dexycb(root):
+    from handdata.samples.dexycb import write_dexycb_sample
+
+    return write_dexycb_sample(root)
+
+
+def _ho3d(release):
+    from handdata.samples.ho3d import write_ho3d_sample
+
+    return lambda root: write_ho3d_sample(root, release=release)
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -113,6 +125,9 @@ CASES = {
     "egoexo4d_raw": Case("egoexo4d", _egoexo4d_raw, {}),
     "hot3d_train": Case("hot3d", _hot3d, {}),
     "hint_test": Case("hint", _hint, {"folders": "all", "ego4d_metadata": "{root}/ego4d/ego4d.json"}),
+    "dexycb_s0_val": Case("dexycb", _dexycb, {"setup": "s0", "split": "val"}),
+    "ho3d_evaluation_gt": Case("ho3d", _ho3d("ho3d"), {"split": "evaluation",
+                                                       "evaluation_xyz": "{root}/evaluation_xyz.json"}),
 }
 
 

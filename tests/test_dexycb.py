@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -60,15 +61,18 @@ TOOLKIT_SAMPLE_9 = {"color": "20200709-subject-01/20200709_140713/932122060857/c
 
 
 @pytest.fixture(scope="module")
-def sample(tmp_path_factory):
-    return write_dexycb_sample(tmp_path_factory.mktemp("dexycb") / "root")
+def converted(case_output):
+    return case_output("dexycb_s0_val")  # tests/cases.py: the default sample (seed 0), setup s0, split val
 
 
 @pytest.fixture(scope="module")
-def rows(sample, tmp_path_factory):
-    out = tmp_path_factory.mktemp("dexycb_out") / "val"
-    convert("dexycb", sample.root, out, dexycb.Options(setup="s0", split="val"), workers=2)
-    table = handdata.open(out).to_table()
+def sample(converted):
+    return SimpleNamespace(root=converted[1])
+
+
+@pytest.fixture(scope="module")
+def rows(converted):
+    table = handdata.open(converted[0]).to_table()
     index = np.array([json.loads(m)["dexycb_index"] for m in table.column("meta").to_pylist()])
     return table.take(np.argsort(index)), np.sort(index)
 
