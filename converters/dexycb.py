@@ -60,6 +60,12 @@ SUBJECTS = ("20200709-subject-01", "20200813-subject-02", "20200820-subject-03",
             "20201015-subject-09", "20201022-subject-10")  # dex_ycb.py:11-22
 SERIALS = ("836212060125", "839512060362", "840412060917", "841412060263", "932122060857", "932122060861",
            "932122061900", "932122062010")  # dex_ycb.py:24-33
+YCB_CLASSES = {1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box", 4: "005_tomato_soup_can",
+               5: "006_mustard_bottle", 6: "007_tuna_fish_can", 7: "008_pudding_box", 8: "009_gelatin_box",
+               9: "010_potted_meat_can", 10: "011_banana", 11: "019_pitcher_base", 12: "021_bleach_cleanser",
+               13: "024_bowl", 14: "025_mug", 15: "035_power_drill", 16: "036_wood_block", 17: "037_scissors",
+               18: "040_large_marker", 19: "051_large_clamp", 20: "052_extra_large_clamp",
+               21: "061_foam_brick"}  # dex_ycb.py:35-57: the YCB models' names (HO-3D's objName spells them alike)
 SEQUENCES_PER_SUBJECT = 100  # dex_ycb.py:210 asserts it
 SIZE = (640, 480)  # dex_ycb.py:118-119
 # dex_ycb.py:59-81 (_MANO_JOINTS), each named by its mano21 name: mcp/pip/dip/tip = 1/2/3/4 (thumb: CMC = 1)
@@ -241,7 +247,7 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
                 mano_shape=np.where(labelled[:, None], np.array(job.betas)[None], np.nan))
     grasped = job.ycb_ids[job.ycb_grasp_ind]
     meta = [{"dexycb_index": job.first_index + c * job.num_frames + f, "setup": job.setup,
-             "ycb_ids": list(job.ycb_ids), "ycb_grasp_id": grasped, "tips": "manopth (inferred, dex-ycb-toolkit#45)",
+             "ycb_ids": list(job.ycb_ids), "ycb_grasp_id": grasped, "object": YCB_CLASSES[grasped], "tips": "manopth (inferred, dex-ycb-toolkit#45)",
              **({"mano_pca_pose": labels[2].tolist()} if labels[2] is not None else {})}
             for c, f, labels in rows]
     cameras = [job.serials[c] for c, _, _ in rows]

@@ -10,6 +10,7 @@ from typing import Any, Callable
 import pytest
 
 from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, hot3d, visor
+from handdata.converters import dexycb, ho3d
 from handdata.io.errors import HanddataError
 from handdata.execution.convert import convert
 from handdata.samples.arctic import write_arctic_sample
@@ -21,6 +22,8 @@ from handdata.samples.h2o import write_h2o_sample
 from handdata.samples.hint import write_hint_sample
 from handdata.samples.hot3d import write_hot3d_sample
 from handdata.samples.visor import write_visor_sample
+from handdata.samples.dexycb import write_dexycb_sample
+from handdata.samples.ho3d import write_ho3d_sample
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
@@ -65,6 +68,10 @@ CASES = {
     "hint": Case(write_hint_sample, hint.Options(), lambda r: _truncate(next((r / "TEST_epick_img").glob("*.jpg")))),
     "hot3d": Case(lambda r: write_hot3d_sample(r, frames=4), hot3d.Options(),
                   lambda r: _truncate(r / "train_quest3" / "clip-000002.tar")),
+    "dexycb": Case(lambda r: write_dexycb_sample(r, cameras=dexycb.SERIALS[:1]),  # one camera: 41 rows
+                   dexycb.Options(split="val", cameras=dexycb.SERIALS[:1]),
+                   lambda r: _truncate(next((r / "20200709-subject-01").rglob("color_000000.jpg")))),
+    "ho3d": Case(write_ho3d_sample, ho3d.Options(), lambda r: _truncate(r / "train" / "ABF10" / "rgb" / "0002.jpg")),
 }
 
 

@@ -16,7 +16,8 @@ import pytest
 from handdata.dataset.manifest import read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
-NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "hot3d", "hint", "epichands"]
+NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "hot3d", "hint", "epichands",
+         "dexycb", "ho3d"]
 
 
 @pytest.fixture(scope="module")
@@ -120,3 +121,23 @@ def test_the_notebooks_run_on_the_demo_output(demo, notebook, tmp_path, monkeypa
         assert "object" in glb.geometry and len(glb.geometry) == 1 + 2 * 41
     else:
         assert figures == ["audit_checks.png", "audit_flagged.png", "audit_values.png"]
+
+
+def test_dexycb_and_ho3d_share_ycb_objects_not_frames(demo):
+    directory, stdout = demo
+    objects = []
+    for name in ("dexycb", "ho3d"):  # the objects named in each dataset's rows, read with pyarrow alone
+        manifest = read_manifest(directory / name)
+        metas = [m for s in manifest["shards"] for m in pq.read_table(directory / name / s["path"]).column("meta").to_pylist()]
+        objects.append({json.loads(m)["object"] for m in metas if "object" in json.loads(m)})
+    shared = sorted(objects[0] & objects[1])
+    assert shared  # the sample trees plant common YCB objects
+    rows = pq.read_table(directory / "overlap" / "ho3d.parquet").num_rows
+    assert rows == 0 and (f"YCB objects, not frames: ho3d <- dexycb: 0 of 10 frames shared (none); objects in both: "
+                          f"{', '.join(shared)}") in stdout
+    for name, protocol, key in (("dexycb", "dexycb", ("procrustes", "mpjpe_mm")),
+                                ("ho3d", "ho3d", ("xyz_procrustes_al_mean3d",))):
+        value = json.loads((directory / "eval" / f"{name}_mean_hand.json").read_text())["protocols"][protocol]["metrics"]
+        for k in key:
+            value = value[k]
+        assert value > 0 and f"{protocol} {'PA-MPJPE mm' if protocol == 'dexycb' else 'PA err cm'} {value:.2f}" in stdout

@@ -214,3 +214,21 @@ def test_the_cli_exits_2_with_one_line_naming_the_file(sample, tmp_path, cli):
     assert result.exit_code == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and f"{dexycb.SERIALS[0]}_640x480.yml" in lines[0]
+
+
+def test_the_audit_flags_a_2d_label_that_leaves_its_3d(sample, tmp_path):
+    """DexYCB ships joint_2d beside joint_3d (whether one is K X of the other is not documented: formats §13): the
+    audit's reprojection check is the one that catches a disagreement. The sample's 2D is the projection; one frame's
+    is moved 25 px."""
+    from handdata.quality.labels_audit import audit
+
+    root = tmp_path / "root"
+    shutil.copytree(sample.root, root)
+    label = root / TOOLKIT_SAMPLE_0["color"].replace("color_", "labels_").replace(".jpg", ".npz")
+    data = dict(np.load(label))
+    np.savez(label, **{**data, "joint_2d": data["joint_2d"] + np.float32(25.0)})
+    convert("dexycb", root, tmp_path / "out", dexycb.Options(setup="s0", split="val"), workers=1, limit=1)
+    summary = audit(tmp_path / "out", tmp_path / "report", layer=False)
+    flagged = {(r["sample_id"], r["reason"]) for r in summary.flags.to_pylist()}
+    assert flagged == {("dexycb/20200709-subject-01/20200709_140713/836212060125/0", "reprojection_2d")}
+    assert summary.hands == 16

@@ -648,6 +648,13 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         challenge = report["protocols"].get("hot3d")
         if challenge is not None and challenge["metrics"]["MPJPE"] is not None:
             shown.append(f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}")
+        for benchmark, metric, label in (("dexycb", ("procrustes", "mpjpe_mm"), "PA-MPJPE mm"),
+                                         ("ho3d", ("xyz_procrustes_al_mean3d",), "PA err cm")):
+            value = report["protocols"].get(benchmark, {}).get("metrics", {})
+            for key in metric:
+                value = value.get(key) if isinstance(value, dict) else None
+            if value is not None:
+                shown.append(f"{benchmark} {label} {value:.2f}")
         hamer = report["protocols"].get("hamer")
         if hamer is not None and name == "hint":
             shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")
@@ -660,6 +667,11 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
         typer.echo(f"  {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} of {pair.eval_rows} "
                    f"frames are training frames ({found})")
+    pairs, objects = result.object_overlap
+    for pair in pairs:
+        found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
+        typer.echo(f"YCB objects, not frames: {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} "
+                   f"of {pair.eval_rows} frames shared ({found}); objects in both: {', '.join(objects) or 'none'}")
     typer.echo(f"torch loader: {result.loader}")
     typer.echo(f"EpicHands audit report: {result.audit_report}")
     typer.echo(f"previews: {directory / 'previews'}; raw sample trees: {directory / 'raw'}; "

@@ -2,8 +2,8 @@
 
 DIR/raw/<source>/ holds sample trees in each release's layout (handdata.samples); the demo converts every source,
 adds the Hands23 layer to VISOR and Ego4D (detections generated for their images), builds EpicHands and audits it,
-scores a baseline with `handdata eval` on H2O, AssemblyHands val, Ego-Exo4D, HOT3D, EpicHands and HInt, counts the HInt
-frames VISOR and Ego4D train on (`handdata overlap`), runs batches through the torch
+scores a baseline with `handdata eval` on H2O, AssemblyHands val, Ego-Exo4D, HOT3D, EpicHands, HInt, DexYCB and HO-3D,
+counts the HInt frames VISOR and Ego4D train on and the HO-3D frames DexYCB holds (`handdata overlap`), runs batches through the torch
 loader (when the torch extra is installed), validates every dataset and draws a preview of each. The baseline is
 the mean training hand (ARCTIC and AssemblyHands train, root-relative) placed at the ground-truth wrist; in 2D
 the mean training hand in box units, placed at the wrist and scaled by the hand's box: a number anyone reproduces.
@@ -27,8 +27,9 @@ from handdata.tools.preview import preview
 
 log = logging.getLogger(__name__)
 TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
-EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "hot3d", "epichands", "hint")
+EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "hot3d", "epichands", "hint", "dexycb", "ho3d")
 OVERLAP = (("visor", "ego4d"), ("hint",))  # training sets, and the evaluation set they share frames with
+OBJECT_OVERLAP = ("dexycb", "ho3d")  # two YCB-object datasets: they share objects, not frames
 
 
 @dataclass
@@ -55,6 +56,7 @@ class DemoResult:
     evaluations: dict[str, dict]
     audit_report: Path
     overlap: list  # handdata overlap of the training sets against HInt: PairResult per pair
+    object_overlap: list  # handdata overlap of DexYCB against HO-3D (PairResult), and the YCB objects both hold
     loader: str  # what the torch loader step did
     previews: dict[str, Path]
     seconds: float
@@ -66,7 +68,9 @@ class DemoResult:
 
 def _sources(raw: Path) -> dict:
     """name -> (converter, ROOT, options, writes the sample tree)."""
-    from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, hint, hot3d, visor
+    from handdata.converters import arctic, assemblyhands, dexycb, ego4d, egoexo4d, h2o, hint, ho3d, hot3d, visor
+    from handdata.samples.dexycb import write_dexycb_sample
+    from handdata.samples.ho3d import write_ho3d_sample
     from handdata.samples.arctic import write_arctic_sample
     from handdata.samples.assemblyhands import write_assemblyhands_sample
     from handdata.samples.ego4d import write_ego4d_sample
@@ -95,6 +99,11 @@ def _sources(raw: Path) -> dict:
         # after VISOR and Ego4D: HInt's sample holds frames of both (the overlap step finds them)
         "hint": ("hint", raw / "hint", hint.Options(ego4d_metadata=raw / "ego4d" / "ego4d.json"),
                  lambda: write_hint_sample(raw / "hint", visor=raw / "visor", ego4d=raw / "ego4d")),
+        # s0 val through one camera (41 frames), and HO-3D's evaluation split with its released ground truth
+        "dexycb": ("dexycb", raw / "dexycb", dexycb.Options(split="val", cameras=dexycb.SERIALS[:1]),
+                   lambda: write_dexycb_sample(raw / "dexycb", cameras=dexycb.SERIALS[:1])),
+        "ho3d": ("ho3d", raw / "ho3d", ho3d.Options(split="evaluation", evaluation_xyz=raw / "ho3d" / "evaluation_xyz.json"),
+                 lambda: write_ho3d_sample(raw / "ho3d")),
     }
 
 
@@ -137,6 +146,8 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     evaluations = score_baseline(directory)
     shared = overlap([directory / n for n in OVERLAP[0]], [directory / n for n in OVERLAP[1]],
                      out=directory / "overlap" / "hint.parquet", workers=workers)
+    objects = overlap([directory / OBJECT_OVERLAP[0]], [directory / OBJECT_OVERLAP[1]],
+                      out=directory / "overlap" / "ho3d.parquet", workers=workers)
     loader = run_loader(directory)
     lines, previews = [], {}
     for name in seconds:
@@ -144,8 +155,22 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
         lines.append(_line(name, directory / name, seconds[name], report))
         layers = list(read_manifest(directory / name).get("layers") or {})
         previews[name] = preview(directory / name, directory / "previews" / f"{name}.jpg", n=8, layers=layers).path
-    return DemoResult(directory, lines, evaluations, audit.report, shared.pairs, loader, previews,
-                      time.perf_counter() - started)
+    return DemoResult(directory, lines, evaluations, audit.report, shared.pairs,
+                      [objects.pairs, shared_objects(directory / OBJECT_OVERLAP[0], directory / OBJECT_OVERLAP[1])],
+                      loader, previews, time.perf_counter() - started)
+
+
+def shared_objects(dexycb: Path, ho3d: Path) -> list[str]:
+    """The YCB objects (by model name) that DexYCB's grasped objects and HO-3D's objects have in common."""
+    import json
+
+    import handdata
+
+    names = []
+    for path in (dexycb, ho3d):
+        metas = handdata.open(path).to_table(columns=["meta"]).column("meta").to_pylist()
+        names.append({json.loads(m).get("object") for m in metas} - {None})
+    return sorted(names[0] & names[1])
 
 
 def _line(name: str, path: Path, seconds: float, report) -> DatasetLine:
