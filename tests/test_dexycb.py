@@ -157,10 +157,21 @@ def test_image_bytes_mask_and_mano_are_the_files(rows, sample):
     assert row["right_mano_pose"] is None  # PCA coefficients: not the contract's axis-angle (module docstring)
 
 
-def test_bad_files_are_named(sample, tmp_path):
+@pytest.fixture(scope="module")
+def one_camera(tmp_path_factory):
+    """The sample with its first camera's files only (the tests that damage a tree copy this one: 41 frames)."""
+    return write_dexycb_sample(tmp_path_factory.mktemp("dexycb_one") / "root", cameras=dexycb.SERIALS[:1])
+
+
+def _copy(tree, tmp_path):
     root = tmp_path / "root"
-    shutil.copytree(sample.root, root)
-    options = dexycb.Options(setup="s0", split="val")
+    shutil.copytree(tree.root, root)
+    return root
+
+
+def test_bad_files_are_named(one_camera, tmp_path):
+    root = _copy(one_camera, tmp_path)
+    options = dexycb.Options(setup="s0", split="val", cameras=dexycb.SERIALS[:1])
     intrinsics = root / "calibration" / "intrinsics" / f"{dexycb.SERIALS[2]}_640x480.yml"
     good = intrinsics.read_text()
     intrinsics.write_text("color:\n  fx: [1, 2]\n  fy: 600.0\n  ppx: 320.0\n  ppy: 240.0\n")  # a list for a number
@@ -174,8 +185,8 @@ def test_bad_files_are_named(sample, tmp_path):
         convert("dexycb", root, tmp_path / "b", options, workers=1, limit=1)
     assert str(image) in str(failure.value)
     skipped = convert("dexycb", root, tmp_path / "c", options, workers=1, on_error="skip", limit=1)
-    assert skipped.manifest["counts"]["frames"] == 2 * 8 - 1 and skipped.errors[0]["file"] == str(image)
-    label = root / TOOLKIT_SAMPLE_9["color"].replace("color_", "labels_").replace(".jpg", ".npz")
+    assert skipped.manifest["counts"]["frames"] == 2 - 1 and skipped.errors[0]["file"] == str(image)
+    label = root / TOOLKIT_SAMPLE_0["color"].replace("color_000000", "labels_000001").replace(".jpg", ".npz")
     data = dict(np.load(label))
     np.savez(label, **{**data, "joint_3d": data["joint_3d"][:, :20]})  # 20 joints
     with pytest.raises(HanddataError, match="joint_3d") as failure:
@@ -216,19 +227,19 @@ def test_the_cli_exits_2_with_one_line_naming_the_file(sample, tmp_path, cli):
     assert len(lines) == 1 and f"{dexycb.SERIALS[0]}_640x480.yml" in lines[0]
 
 
-def test_the_audit_flags_a_2d_label_that_leaves_its_3d(sample, tmp_path):
+def test_the_audit_flags_a_2d_label_that_leaves_its_3d(one_camera, tmp_path):
     """DexYCB ships joint_2d beside joint_3d (whether one is K X of the other is not documented: formats §13): the
     audit's reprojection check is the one that catches a disagreement. The sample's 2D is the projection; one frame's
     is moved 25 px."""
     from handdata.quality.labels_audit import audit
 
-    root = tmp_path / "root"
-    shutil.copytree(sample.root, root)
+    root = _copy(one_camera, tmp_path)
     label = root / TOOLKIT_SAMPLE_0["color"].replace("color_", "labels_").replace(".jpg", ".npz")
     data = dict(np.load(label))
     np.savez(label, **{**data, "joint_2d": data["joint_2d"] + np.float32(25.0)})
-    convert("dexycb", root, tmp_path / "out", dexycb.Options(setup="s0", split="val"), workers=1, limit=1)
+    convert("dexycb", root, tmp_path / "out", dexycb.Options(setup="s0", split="val", cameras=dexycb.SERIALS[:1]),
+            workers=1, limit=1)
     summary = audit(tmp_path / "out", tmp_path / "report", layer=False)
     flagged = {(r["sample_id"], r["reason"]) for r in summary.flags.to_pylist()}
     assert flagged == {("dexycb/20200709-subject-01/20200709_140713/836212060125/0", "reprojection_2d")}
-    assert summary.hands == 16
+    assert summary.hands == 2
