@@ -334,7 +334,7 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
@@ -411,7 +411,8 @@ def _print_protocols(report: dict) -> None:
 @app.command("submit")
 @_handles_errors
 def submit_command(
-    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic or hot3d.")] = None,
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb or "
+                                                            "ho3d.")] = None,
     dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
     predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
@@ -421,10 +422,10 @@ def submit_command(
                                                        "(with DATASET: that it covers every scored hand).")] = None,
 ) -> None:
     """Write a benchmark's submission file, or check one before upload."""
-    from handdata.evaluation.submit import check, submit
+    from handdata.evaluation.submit import BENCHMARKS, check, submit
 
     if check_file is not None:
-        known = {"egoexo4d", "assemblyhands", "arctic", "hot3d"}
+        known = set(BENCHMARKS)
         if benchmark is not None and benchmark not in known and dataset is None:
             benchmark, dataset = None, Path(benchmark)  # handdata submit --check FILE DATASET
         result = check(check_file, benchmark, dataset, offset if offset else None)
@@ -649,6 +650,13 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         challenge = report["protocols"].get("hot3d")
         if challenge is not None and challenge["metrics"]["MPJPE"] is not None:
             shown.append(f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}")
+        for benchmark, metric, label in (("dexycb", ("procrustes", "mpjpe_mm"), "PA-MPJPE mm"),
+                                         ("ho3d", ("xyz_procrustes_al_mean3d",), "PA err cm")):
+            value = report["protocols"].get(benchmark, {}).get("metrics", {})
+            for key in metric:
+                value = value.get(key) if isinstance(value, dict) else None
+            if value is not None:
+                shown.append(f"{benchmark} {label} {value:.2f}")
         hamer = report["protocols"].get("hamer")
         if hamer is not None and name == "hint":
             shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")
@@ -661,6 +669,11 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
         typer.echo(f"  {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} of {pair.eval_rows} "
                    f"frames are training frames ({found})")
+    pairs, objects = result.object_overlap
+    for pair in pairs:
+        found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
+        typer.echo(f"YCB objects, not frames: {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} "
+                   f"of {pair.eval_rows} frames shared ({found}); objects in both: {', '.join(objects) or 'none'}")
     typer.echo(f"torch loader: {result.loader}")
     typer.echo(f"EpicHands audit report: {result.audit_report}")
     typer.echo(f"previews: {directory / 'previews'}; raw sample trees: {directory / 'raw'}; "

@@ -97,6 +97,14 @@ def joint_map(source: str, target: str = "mano21") -> np.ndarray:
     return np.array([names.index(n) if n in names else -1 for n in JOINT_ORDERS[target]], dtype=np.int64)
 
 
+def remap_from(order: tuple[str, ...]) -> np.ndarray:
+    """The index array MAP with `mano21[i] = source[MAP[i]]` for a source storing joints in `order` (mano21 names,
+    each once): for an order declared in a converter's own module."""
+    if sorted(order) != sorted(MANO21_NAMES):
+        raise ValueError(f"a source order must name each mano21 joint once, got {order}")
+    return np.array([order.index(name) for name in MANO21_NAMES], dtype=np.int64)
+
+
 def reorder(values: np.ndarray, source: str, target: str, axis: int = -2) -> np.ndarray:
     """`values` with their joint axis (default the second to last: (..., 21, D) joints; use -1 for (..., 21)
     validity) from order `source` to `target`; a joint the source lacks is NaN (floats) or False (bools)."""
@@ -132,6 +140,14 @@ ASSEMBLYHANDS21_TO_MANO21 = joint_map("assemblyhands21", "mano21")
 MANO21_TO_ASSEMBLYHANDS21 = joint_map("mano21", "assemblyhands21")
 UMETRACK21_TO_MANO21 = joint_map("umetrack21", "mano21")  # thumb1: -1
 MANO21_TO_UMETRACK21 = joint_map("mano21", "umetrack21")  # palm: -1
+HO3D_MANO_TO_SIMPLE = (0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20)
+"""HO-3D's `jointsMapManoToSimple` (shreyashampali/ho3d@2fd6ee1 vis_HO3D.py:44-49): simple[k] = ho3d[MAP[k]], the
+simple order being thumb to pinky, wrist first (OPENPOSE21_NAMES)."""
+HO3D21_NAMES: tuple[str, ...] = tuple(OPENPOSE21_NAMES[HO3D_MANO_TO_SIMPLE.index(i)] for i in range(NUM_JOINTS))
+"""HO-3D's and H2O-3D's joint order by name, derived from that map: MANO's 16 joints then the 5 tips."""
+JOINT_ORDERS["ho3d21"] = HO3D21_NAMES
+JOINT_ORDER_SOURCES["ho3d21"] = "shreyashampali/ho3d@2fd6ee1 vis_HO3D.py:44-49 jointsMapManoToSimple"
+HO3D_TO_MANO21 = joint_map("ho3d21", "mano21")
 ARCTIC_TO_MANO21 = np.arange(NUM_JOINTS)
 """ARCTIC's processed sequences and split files are already mano21."""
 
