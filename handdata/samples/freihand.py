@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
+from handdata.core.joints import MANO21_NAMES, OPENPOSE21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
 VERSIONS = ("gs", "hom", "sample", "auto")  # fh_utils.py:146-156, in file-number order
@@ -53,7 +53,7 @@ def _hand(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(xyz (21, 3) m in OpenPose order, K 3x3) of a right hand filling a 224 px crop, as FreiHAND's are."""
     mano21 = canonical_hand("right") @ _rotation(rng).T
     mano21 = mano21 - mano21.mean(0) + np.array([rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(0.5, 0.8)])
-    xyz = np.round(np.stack([mano21[MANO21_NAMES.index(name)] for name in OPENPOSE21_ORDER]), 5)
+    xyz = np.round(np.stack([mano21[MANO21_NAMES.index(name)] for name in OPENPOSE21_NAMES]), 5)
     f = np.round(rng.uniform(0.85, 1.1) * SIZE * xyz[:, 2].mean() / 0.16, 3)
     cx, cy = np.round(SIZE / 2 + rng.normal(0, 2, 2), 3)
     K = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
@@ -106,7 +106,7 @@ def write_freihand_sample(root: str | Path, training: int = 5, evaluation: int =
 def _write_image(path: Path, uv: np.ndarray, background: tuple[int, int, int]) -> None:
     image = np.empty((SIZE, SIZE, 3), np.uint8)
     image[:] = background
-    mano = [uv[OPENPOSE21_ORDER.index(name)] for name in MANO21_NAMES]
+    mano = [uv[OPENPOSE21_NAMES.index(name)] for name in MANO21_NAMES]
     for a, b in SKELETON_EDGES:
         cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), (230, 220, 200), 3)
     path.parent.mkdir(parents=True, exist_ok=True)

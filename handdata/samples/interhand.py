@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.core.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
+from handdata.core.joints import INTERHAND21_NAMES, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 from handdata.samples.assemblyhands import skeleton_text
 
@@ -84,7 +84,7 @@ def _world_hands(t: float) -> np.ndarray:
     out = np.zeros((42, 3))
     for offset, side, base in ((0, "right", (50.0, 40.0, 1000.0)), (21, "left", (-55.0, 45.0, 1010.0))):
         hand = canonical_hand(side) * 1000 + np.array(base) + 12 * np.array([np.sin(t), np.cos(t), np.sin(2 * t)])
-        for i, name in enumerate(INTERHAND21_ORDER):
+        for i, name in enumerate(INTERHAND21_NAMES):
             out[offset + i] = hand[MANO21_NAMES.index(name)]
     return np.round(out, 3)
 
@@ -193,8 +193,8 @@ def _write_image(path: Path, uv: np.ndarray, valid: np.ndarray, grey: bool, size
     w, h = size
     image = np.broadcast_to(np.linspace(50, 150, h, dtype=np.uint8)[:, None], (h, w)).copy()
     for offset in (0, 21):
-        mano = [uv[offset + INTERHAND21_ORDER.index(name)] for name in MANO21_NAMES]
-        ok = [bool(valid[offset + INTERHAND21_ORDER.index(name)]) for name in MANO21_NAMES]
+        mano = [uv[offset + INTERHAND21_NAMES.index(name)] for name in MANO21_NAMES]
+        ok = [bool(valid[offset + INTERHAND21_NAMES.index(name)]) for name in MANO21_NAMES]
         for a, b in SKELETON_EDGES:
             if ok[a] and ok[b]:
                 cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), 255, 2)
