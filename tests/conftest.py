@@ -20,9 +20,10 @@ ARCTIC_FRAMES = 26  # images 10..15 of each sequence (ARCTIC's split rule: 10 ..
 
 @pytest.fixture(scope="session")
 def arctic_sample(tmp_path_factory):
-    """A read-only ARCTIC tree: p1 and p2 splits, cropped and full images, processed sequences."""
+    """A read-only ARCTIC tree: p1 and p2 splits, cropped images, processed sequences (the full-resolution images,
+    2800x2000, are written only by the test that reads them: tests/test_arctic.py)."""
     root = tmp_path_factory.mktemp("arctic") / "arctic_data" / "data"
-    return write_arctic_sample(root, num_frames=ARCTIC_FRAMES, processed=True)
+    return write_arctic_sample(root, num_frames=ARCTIC_FRAMES, processed=True, image_sets=("cropped",))
 
 
 @pytest.fixture

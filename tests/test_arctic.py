@@ -158,10 +158,14 @@ def test_p1_allocentric_views_through_the_crop(arctic_sample, p1_out):
     np.testing.assert_allclose(u, j2[..., 0], atol=1e-2)
 
 
-def test_full_resolution_image_set(arctic_sample, tmp_path):
+def test_full_resolution_image_set(tmp_path):
+    from handdata.samples.arctic import write_arctic_sample
+
+    sample = write_arctic_sample(tmp_path / "arctic_data" / "data", num_frames=22, protocols=("p2",), image_sets=("full",),
+                                 splits={"train": ["s01/box_grab_01"], "val": [], "test": []})  # 2 egocentric images
     out = tmp_path / "full"
-    convert("arctic", arctic_sample.root, out, Options(image_set="full"), workers=1)
-    split = load_split(arctic_sample.root, "p2")
+    convert("arctic", sample.root, out, Options(image_set="full"), workers=1)
+    split = load_split(sample.root, "p2")
     table = read_table(out)
     row = table.slice(0, 1).to_pylist()[0]
     data = split["data_dict"][row["sequence"]]
