@@ -23,8 +23,9 @@ from handdata.execution.convert import convert
 
 pytestmark = pytest.mark.slow  # CI runs it (the README's command runs every test); `-m 'not slow'` leaves it out
 
-# each under both policies: 2 x 200 x 4 = 1,600 conversions in CI; HANDDATA_FUZZ_RUNS for a longer local search
-RUNS_PER_SOURCE = int(os.environ.get("HANDDATA_FUZZ_RUNS", 200))
+# Runs per source, each under both policies (and on until every kind of mutation and every annotation file has been
+# tried: Budget). The seeded sequence is the same at any count: HANDDATA_FUZZ_RUNS=200 runs the first 200 of it.
+RUNS_PER_SOURCE = 24
 
 
 @dataclass
@@ -136,53 +137,75 @@ def _replace(value: Any, path: tuple, new: Any) -> Any:
 _DELETE = object()
 
 
-def _array_mutation(rng: random.Random, array: np.ndarray) -> Any:
+def _array_mutation(rng: random.Random, array: np.ndarray) -> tuple[Any, str]:
+    """A damaged array and the kind of damage."""
     choice = rng.randrange(6)
     if choice == 0:
-        return array.reshape(-1)[: max(1, array.size // 2)]  # a wrong shape
+        return array.reshape(-1)[: max(1, array.size // 2)], "array-shape"  # a wrong shape
     if choice == 1:
         damaged = array.astype(np.float64).copy()
         damaged.reshape(-1)[rng.randrange(damaged.size)] = rng.choice([np.nan, np.inf, 1e30])
-        return damaged
+        return damaged, "array-non-finite"
     if choice == 2:
-        return array.astype(str)
+        return array.astype(str), "array-strings"
     if choice == 3:
-        return np.zeros((0,) + array.shape[1:])
+        return np.zeros((0,) + array.shape[1:]), "array-empty"
     if choice == 4:
-        return array[..., :-1] if array.ndim else array
-    return rng.choice(REPLACEMENTS)
+        return (array[..., :-1] if array.ndim else array), "array-cut"
+    return rng.choice(REPLACEMENTS), "array-replaced"
+
+
+# The kinds of damage mutate() does, by file type; each description starts with its kind ("kind: detail")
+KINDS = {
+    ".csv": {"truncate", "invalid-utf8", "csv-line"},
+    ".txt": {"truncate", "invalid-utf8", "token-delete", "token-insert", "token-replace"},
+    ".json": {"truncate", "invalid-utf8", "node-delete", "node-replace"},
+    ".npy": {"truncate", "invalid-utf8", "node-delete", "node-replace", "array-shape", "array-non-finite",
+             "array-strings", "array-empty", "array-cut", "array-replaced"},
+}
+
+
+def kind_of(what: str) -> str:
+    return what.split(":", 1)[0]
+
+
+def kinds_for(paths) -> set[str]:
+    return set().union(*(KINDS[Path(p).suffix] for p in paths))
 
 
 def mutate(path: Path, rng: random.Random) -> str:
-    """Damage one file in place; returns what was done (for the failure message)."""
+    """Damage one file in place; returns what was done, "kind: detail" (kinds: KINDS), for the failure message."""
     data = path.read_bytes()
     roll = rng.random()
     if roll < 0.12:
         cut = rng.randrange(len(data))
         path.write_bytes(data[:cut])
-        return f"truncated at {cut}"
+        return f"truncate: at byte {cut}"
     if roll < 0.2:
         at = rng.randrange(len(data))
         path.write_bytes(data[:at] + b"\xff\xfe\xc3" + data[at:])
-        return f"invalid UTF-8 at {at}"
+        return f"invalid-utf8: at byte {at}"
     if path.suffix == ".csv":
         lines = data.decode().splitlines()
         i = rng.randrange(len(lines))
         lines[i] = rng.choice(["", "x", "a,b,c", ",", "uid,-5", "uid,99999999999999999999", "\x00,1", "a," + "9" * 40])
         path.write_text("\n".join(lines))
-        return f"csv line {i} -> {lines[i]!r}"
+        return f"csv-line: line {i} -> {lines[i]!r}"
     if path.suffix == ".txt":  # whitespace-separated numbers (H2O)
         tokens = data.decode().split()
         i = rng.randrange(len(tokens))
         roll = rng.random()
         if roll < 0.2:
             del tokens[i]
+            kind = "token-delete"
         elif roll < 0.3:
             tokens.insert(i, "7")
+            kind = "token-insert"
         else:
             tokens[i] = rng.choice(["nan", "inf", "-inf", "abc", "1e400", "0x10", "1,5", "2", "-1", "\x00", "../x"])
+            kind = "token-replace"
         path.write_text(" ".join(tokens) + rng.choice(["", "\n", "\r\n"]))
-        return f"token {i} of {len(tokens)}"
+        return f"{kind}: token {i} of {len(tokens)}"
     if path.suffix == ".npy":
         value = np.load(path, allow_pickle=True).item()  # our own sample file, read to be damaged
     else:
@@ -193,18 +216,46 @@ def mutate(path: Path, rng: random.Random) -> str:
     for key in where:
         current = current if key == "<array>" else current[key]
     if isinstance(current, np.ndarray) and current.dtype != object:
-        new = _array_mutation(rng, current)
+        new, kind = _array_mutation(rng, current)
     elif rng.random() < 0.15 and where:
-        new = _DELETE
+        new, kind = _DELETE, "node-delete"
     else:
-        new = rng.choice(REPLACEMENTS)
+        new, kind = rng.choice(REPLACEMENTS), "node-replace"
     value = _replace(value, where, new)
     if path.suffix == ".npy":
         np.save(path, value, allow_pickle=True)
     else:
         path.write_text(json.dumps(value))  # NaN and Infinity as Python's json writes them
     shown = "deleted" if new is _DELETE else (repr(new)[:40] if not isinstance(new, np.ndarray) else f"array {new.shape}")
-    return f"{'.'.join(map(str, where)) or '<root>'} -> {shown}"
+    return f"{kind}: {'.'.join(map(str, where)) or '<root>'} -> {shown}"
+
+
+class Budget:
+    """How many seeded runs a fuzz test makes on one surface: at least `runs` (HANDDATA_FUZZ_RUNS for a longer
+    search), and on until every kind of mutation and every input has been tried once (at most `cap` x more)."""
+
+    def __init__(self, runs: int, kinds: set[str], inputs=(), cap: int = 20):
+        self.runs = int(os.environ.get("HANDDATA_FUZZ_RUNS", runs))
+        self.kinds, self.inputs, self.cap = set(kinds), set(map(str, inputs)), cap
+        self.kinds_seen: set[str] = set()
+        self.inputs_seen: set[str] = set()
+        self.done = 0
+
+    def __iter__(self):
+        while self.done < self.runs or not self.covered():
+            if self.done >= self.cap * max(self.runs, 1):
+                raise AssertionError(f"after {self.done} runs, kinds never tried: {sorted(self.kinds - self.kinds_seen)}, "
+                                     f"inputs never damaged: {sorted(self.inputs - self.inputs_seen)}")
+            yield self.done
+            self.done += 1
+
+    def saw(self, kind: str, input: Any = None) -> None:
+        self.kinds_seen.add(kind)
+        if input is not None:
+            self.inputs_seen.add(str(input))
+
+    def covered(self) -> bool:
+        return self.kinds <= self.kinds_seen and self.inputs <= self.inputs_seen
 
 
 def _names_a_source_file(named: str | None, root: Path) -> bool:
@@ -228,11 +279,13 @@ def test_mutated_annotations_end_in_a_summary_or_one_named_error(target, tmp_pat
     source = spec.source or name
     rng = random.Random(f"handdata-fuzz-{name}-{os.environ.get('HANDDATA_FUZZ_SEED', '')}")
     outcomes = {"done": 0, "skipped items": 0, "refused": 0}
-    for run in range(RUNS_PER_SOURCE):
+    budget = Budget(RUNS_PER_SOURCE, kinds_for(spec.files(root)), spec.files(root))
+    for run in budget:
         path = rng.choice(spec.files(root))
         original = path.read_bytes()
         try:
             what = mutate(path, rng)
+            budget.saw(kind_of(what), path)
             for policy in ("fail", "skip"):
                 out = tmp_path / f"out_{run}_{policy}"
                 try:
@@ -255,8 +308,8 @@ def test_mutated_annotations_end_in_a_summary_or_one_named_error(target, tmp_pat
                 shutil.rmtree(out, ignore_errors=True)
         finally:
             path.write_bytes(original)
-    print(f"\n  {source}: {2 * RUNS_PER_SOURCE} runs: {outcomes}")
-    assert sum(outcomes.values()) == 2 * RUNS_PER_SOURCE and outcomes["refused"] and outcomes["done"]
+    print(f"\n  {source}: {2 * budget.done} runs, kinds {sorted(budget.kinds_seen)}: {outcomes}")
+    assert sum(outcomes.values()) == 2 * budget.done and outcomes["refused"] and outcomes["done"]
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -281,9 +334,10 @@ def test_mutated_annotations_through_the_cli(target, tmp_path, cli, seed):
 
 
 def test_the_mutations_cover_every_kind():
-    """The mutator reaches truncation, invalid UTF-8, type swaps, nulls, NaN and huge numbers (seeded)."""
+    """The mutator reaches truncation, invalid UTF-8, type swaps, nulls, NaN and huge numbers (seeded), and every
+    kind KINDS names for each file type."""
     rng = random.Random(0)
-    seen = set()
+    seen, kinds = set(), set()
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -291,6 +345,33 @@ def test_the_mutations_cover_every_kind():
         for _ in range(400):
             path.write_text(json.dumps({"images": [{"id": 1, "w": 2.5, "name": "x"}], "n": 3}))
             what = mutate(path, rng)
-            seen.add(what.split(" ")[0] if what.startswith(("truncated", "invalid")) else what.split("-> ")[-1])
-    assert {"truncated", "invalid", "None", "'abc'", "nan", "1e+300", "deleted"} <= seen
+            kinds.add(kind_of(what))
+            seen.add(what.split("-> ")[-1])
+        assert kinds == KINDS[".json"]
+        for suffix, text in ((".csv", "video_uid,frame\nab,3\nab,20\n"), (".txt", "1 0.5 0.25 7 8\n")):
+            path = Path(tmp) / f"a{suffix}"
+            found = set()
+            for _ in range(60):
+                path.write_text(text)
+                found.add(kind_of(mutate(path, rng)))
+            assert found == KINDS[suffix], suffix
+        path = Path(tmp) / "a.npy"
+        found = set()
+        for _ in range(150):
+            np.save(path, {"data": {"a": np.arange(6.0).reshape(2, 3), "b": [np.ones(3)]}, "names": ["x"]},
+                    allow_pickle=True)
+            found.add(kind_of(mutate(path, rng)))
+        assert found == KINDS[".npy"]
+    assert {"None", "'abc'", "nan", "1e+300", "deleted"} <= seen
     assert any(math.isfinite(float(s)) and abs(float(s)) > 1e20 for s in seen if s.lstrip("-").isdigit())
+
+
+def test_a_budget_runs_on_until_every_kind_is_tried():
+    budget = Budget(2, {"a", "b"}, ["x"])
+    order = iter(["a", "a", "a", "b"])
+    runs = [budget.saw(next(order), "x") or run for run in budget]
+    assert runs == [0, 1, 2, 3] and budget.covered()
+    stuck = Budget(1, {"never"}, cap=3)
+    with pytest.raises(AssertionError, match="kinds never tried: \\['never'\\]"):
+        for _ in stuck:
+            stuck.saw("other")

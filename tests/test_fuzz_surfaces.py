@@ -1,11 +1,11 @@
 """Fuzzing the other inputs: a label stage's detector file, a predictions file, a dataset's manifest. Seeded
 mutations (test_fuzz.mutate for JSON; column-level damage for Parquet); each run must end in a result or one
-HanddataError whose message is one line, never another exception."""
+HanddataError whose message is one line, never another exception. Each surface has a budget of runs (test_fuzz.Budget:
+on until every kind of damage has been tried; HANDDATA_FUZZ_RUNS for a longer search)."""
 
 from __future__ import annotations
 
 import json
-import os
 import random
 import shutil
 
@@ -16,10 +16,10 @@ import pytest
 
 import handdata
 from handdata.io.errors import HanddataError
-from test_fuzz import mutate
+from test_fuzz import KINDS, Budget, kind_of, mutate
 
 pytestmark = pytest.mark.slow
-RUNS = int(os.environ.get("HANDDATA_FUZZ_RUNS", 200))
+RUNS = 24  # per surface (the seeded sequence is the same at any count: HANDDATA_FUZZ_RUNS=200 runs its first 200)
 
 
 def _ends_well(call, what: str):
@@ -46,9 +46,11 @@ def test_mutated_detector_files_end_in_a_layer_or_one_error(visor, demo_dir, tmp
     result = tmp_path / "result.json"
     rng = random.Random("handdata-fuzz-hands23")
     outcomes = {"layer": 0, "refused": 0}
-    for run in range(RUNS // 2):
+    budget = Budget(RUNS // 2, KINDS[".json"])
+    for run in budget:
         result.write_bytes(original)
         what = mutate(result, rng)
+        budget.saw(kind_of(what))
         for policy in ("fail", "skip"):
             got = _ends_well(lambda: label_hands23(visor, result, masks_dir=demo_dir / "raw/hands23/visor/masks",
                                                    on_error=policy, workers=1), f"run {run} {policy}: {what}")
@@ -60,7 +62,13 @@ PREDICTION_DAMAGE = ["drop", "rename", "nan", "inf", "huge", "shape", "type", "n
 
 
 def _damage(table: pa.Table, rng: random.Random) -> tuple[pa.Table, str]:
+    """A damaged copy and what was done, "kind: detail" (kinds: PREDICTION_DAMAGE)."""
     kind = rng.choice(PREDICTION_DAMAGE)
+    damaged, what = _damage_of_kind(table, kind, rng)
+    return damaged, f"{kind}: {what}"
+
+
+def _damage_of_kind(table: pa.Table, kind: str, rng: random.Random) -> tuple[pa.Table, str]:
     names = [c for c in table.column_names if c != "sample_id"]
     name = rng.choice(names)
     if kind == "drop":
@@ -100,8 +108,10 @@ def test_mutated_predictions_end_in_a_report_or_one_error(demo_dir, tmp_path):
     table = pq.read_table(demo_dir / "eval" / "h2o_mean_hand.parquet")
     rng = random.Random("handdata-fuzz-predictions")
     outcomes = {"report": 0, "refused": 0}
-    for run in range(RUNS):
+    budget = Budget(RUNS, set(PREDICTION_DAMAGE))
+    for run in budget:
         damaged, what = _damage(table, rng)
+        budget.saw(kind_of(what))
         path = tmp_path / f"p{run}.parquet"
         pq.write_table(damaged, path)
         got = _ends_well(lambda: evaluate(demo_dir / "h2o", path, protocol=rng.choice(["handdata", "all"])),
@@ -117,9 +127,11 @@ def test_mutated_manifests_open_or_are_refused(demo_dir, tmp_path):
     original = (folder / "manifest.json").read_bytes()
     rng = random.Random("handdata-fuzz-manifest")
     outcomes = {"read": 0, "refused": 0}
-    for run in range(RUNS):
+    budget = Budget(RUNS, KINDS[".json"])
+    for run in budget:
         (folder / "manifest.json").write_bytes(original)
         what = mutate(folder / "manifest.json", rng)
+        budget.saw(kind_of(what))
 
         def use():
             data = handdata.open(folder, decode=False)
@@ -150,11 +162,13 @@ def test_mutated_hot3d_clip_members_convert_or_are_refused(tmp_path):
     names = [n for n in original if n.endswith(".json") or n.endswith("__")]
     rng = random.Random("handdata-fuzz-hot3d")
     outcomes = {"converted": 0, "refused": 0}
-    for run in range(RUNS // 2):
+    budget = Budget(RUNS // 2, KINDS[".json"], names)
+    for run in budget:
         name = names[run % len(names)]
         member = tmp_path / "member.json"
         member.write_bytes(original[name])
         what = mutate(member, rng)
+        budget.saw(kind_of(what), name)
         with tarfile.open(tar, "w") as archive:
             for n, data in original.items():
                 data = member.read_bytes() if n == name else data
@@ -177,10 +191,12 @@ def test_mutated_hint_annotations_convert_or_are_refused(tmp_path):
     files = sorted(sample.root.glob("TEST_*/*.json"))
     rng = random.Random("handdata-fuzz-hint")
     outcomes = {"converted": 0, "refused": 0}
-    for run in range(RUNS // 2):
+    budget = Budget(RUNS // 2, KINDS[".json"], files)
+    for run in budget:
         path = files[run % len(files)]
         original = path.read_bytes()
         what = mutate(path, rng)
+        budget.saw(kind_of(what), path)
         for policy in ("fail", "skip"):
             got = _ends_well(lambda: convert("hint", sample.root, tmp_path / f"out{run}{policy}", hint.Options(),
                                              workers=1, on_error=policy), f"run {run} {policy}: {what}")
