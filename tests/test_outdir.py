@@ -158,8 +158,9 @@ def test_kill_9_of_the_main_process_leaves_no_process_and_places_nothing(tmp_pat
     from handdata.samples.arctic import write_arctic_sample
 
     root = tmp_path / "arctic"
-    write_arctic_sample(root, num_frames=220, splits={"train": [f"s01/box_grab_{i:02d}" for i in range(8)], "val": [],
-                                                      "test": []}, protocols=("p2",), image_sets=("cropped",))
+    # 8 units of 60 frames: the run is killed while a worker writes its first shard, 7 units still to go
+    write_arctic_sample(root, num_frames=80, splits={"train": [f"s01/box_grab_{i:02d}" for i in range(8)], "val": [],
+                                                     "test": []}, protocols=("p2",), image_sets=("cropped",))
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "handdata.cli", "convert", "arctic", str(root), str(out),
                              "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -20,6 +20,7 @@ from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.dataset.manifest import read_manifest
 
 ray = pytest.importorskip("ray")  # the [ray] extra; CI installs it (the README's test command)
+pytestmark = pytest.mark.slow  # a Ray cluster per module (seconds to start): CI runs it, the quick suite leaves it out
 
 
 @pytest.fixture(scope="module")

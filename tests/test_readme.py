@@ -149,6 +149,7 @@ def _marks(block: Block):
     return [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
 
 
+@pytest.mark.slow  # commands and scripts, seconds each (a Ray cluster among them): CI runs them
 @pytest.mark.parametrize("block", [pytest.param(b, id=b.name, marks=_marks(b)) for b in RUN])
 def test_each_block_runs(workdir, block):
     for extra, uses in EXTRAS.items():
