@@ -3,6 +3,7 @@ a re-run that finds everything done, and both notebooks executed against its out
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import subprocess
@@ -71,7 +72,10 @@ def test_the_reports_it_names_exist(demo):
         assert value > 0 and f"{metric} {value:.1f}" in stdout
         pix = result["protocols"]["wildhands"]["metrics"]["pix_err/h"]  # WildHands' own 2D measure, beside it
         assert pix > 0 and f"wildhands pix_err {pix:.2f}" in stdout
-    assert "torch loader: 3 batches of 8 crops 224x224" in stdout  # the test extras include torch
+    if importlib.util.find_spec("torch"):  # the test extras include torch
+        assert "torch loader: 3 batches of 8 crops 224x224" in stdout
+    else:  # CI's Python 3.10 leg (no torch wheel for it): the demo says how to add the step
+        assert re.search(r"torch loader: .*torch is not installed.*\[torch\]", stdout), stdout
     challenge = json.loads((directory / "eval" / "hot3d_mean_hand.json").read_text())["protocols"]["hot3d"]
     assert challenge["counts"]["scored"] == challenge["counts"]["entries"] > 0  # every entry has its baseline hand
     assert f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}" in stdout
