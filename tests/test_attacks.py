@@ -75,6 +75,7 @@ def test_a_manifest_path_out_of_the_dataset_is_refused_by_every_reader(demo, tmp
         handdata.open(demo / "visor", decode=False)[0]
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_links_planted_at_every_name_a_command_writes_are_never_followed(demo, tmp_path, cli):
     """A link at the output or temporary name, pointing at a file of the user's: the file is never written."""
     victim = tmp_path / "victim.txt"
@@ -289,6 +290,7 @@ def test_a_uri_shaped_out_is_never_a_local_folder(demo, tmp_path, cli, monkeypat
     assert not (tmp_path / "nosuchscheme:").exists()
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_duplicate_sample_ids_are_refused_by_the_writer(tmp_path):
     from handdata.samples.epichands import write_epichands_sample
     from handdata.converters import epichands

@@ -171,6 +171,7 @@ def test_export_images_refuses_a_file_for_a_folder(sample, tmp_path, cli):
     assert result.exit_code == 2 and "is a file, not a folder" in result.stderr
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 @pytest.mark.parametrize("codec", ["vp9", "h264"])
 def test_every_requested_frame_is_the_frame_at_that_index(codec, tmp_path):
     """Canonical Ego4D videos are VP9 with key frames far apart (and hidden alt-ref frames); H.264 adds B-frames and

@@ -70,6 +70,7 @@ def test_streamed_folder_scores_as_a_per_hand_loop(folder):
     assert report["counts"]["hands_3d_predicted"] == predicted
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_workers_give_the_numbers_of_one_process(folder, monkeypatch):
     import handdata.evaluation.protocol as protocol
 
@@ -163,6 +164,7 @@ def test_a_predictions_folder_of_mixed_columns_or_a_damaged_file_is_refused(fold
         evaluate(dataset, damaged)
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_each_protocol_reads_every_column_it_uses(demo_dir, monkeypatch):
     """The columns a protocol declares (Protocol.reads) are all it needs: its report is the same as with every
     column read, on each demo dataset it applies to (predictions: the GT moved)."""

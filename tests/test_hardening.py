@@ -104,6 +104,7 @@ RUNNER = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 @pytest.mark.parametrize("policy", ["skip", "fail"])
 def test_a_worker_that_crashes_does_not_abort_the_run(tmp_path, policy):
     import cv2

@@ -46,6 +46,7 @@ def trees(tmp_path_factory):
     return tmp, sample, ego4d
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_every_real_ego4d_name_is_parsed(real_dir, tmp_path):
     """ddshan/hint prep_HInt/ego4d_frame_names.json: each name split as prep_ego4d.py:141 splits it."""
     names = json.loads((real_dir / "hint" / "ego4d_frame_names.json").read_text())

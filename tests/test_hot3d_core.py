@@ -128,6 +128,7 @@ def test_fisheye624_equals_projectaria_tools(real_dir, device):
         np.testing.assert_allclose(rays(ours[ok]), rays(theirs[ok]), rtol=0, atol=1e-9, err_msg=stream)
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 @pytest.mark.parametrize("device", sorted(SEQUENCES))
 def test_fisheye624_round_trip_over_every_pixel(real_dir, device):
     """Every pixel of each real calibration: unproject then project within 1e-6 px. The pixels no forward ray

@@ -32,6 +32,7 @@ def _finite_or_none(value):
     return value
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 @settings(max_examples=400, deadline=None)
 @given(value=values, chunk=st.integers(1, 24), ascii_only=st.booleans())
 def test_non_finite_tokens_read_as_null_and_strings_are_untouched(value, chunk, ascii_only):

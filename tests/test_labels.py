@@ -90,6 +90,7 @@ def test_the_real_detections_land_on_the_epic_rows(demo, epic_visor):
             assert masks.area(row[f"{side}_det_mask"]) == int((png[:, :, 2] > 128).sum()) > 0
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_a_layer_reads_in_step_and_touches_no_image_bytes(tmp_path, monkeypatch):
     root = tmp_path / "visor"
     write_visor_sample(root, videos={"train": ["P01_01", "P02_03"]}, zipped=False)
@@ -126,6 +127,7 @@ def test_a_layer_reads_in_step_and_touches_no_image_bytes(tmp_path, monkeypatch)
     assert handdata.open(out).validate().ok
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_rerunning_replaces_the_layer_and_validate_notices_a_changed_file(tmp_path):
     root = tmp_path / "visor"
     write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
@@ -162,6 +164,7 @@ def test_an_ambiguous_image_name_is_an_error(tmp_path):
         label_hands23(out, tmp_path / "result.json")
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_a_mask_of_another_size_than_its_image(tmp_path):
     root = tmp_path / "visor"
     write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
@@ -176,6 +179,7 @@ def test_a_mask_of_another_size_than_its_image(tmp_path):
     assert len(summary.entry["errors"]) == 1
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_wildhands_files_become_the_same_kind_of_layer(tmp_path):
     root = tmp_path / "visor"
     write_visor_sample(root, videos={"train": ["P01_01", "P02_03"]}, zipped=False)
@@ -231,6 +235,7 @@ def test_a_wildhands_pickle_that_would_run_code_is_refused(tmp_path, cli):
     assert result.exit_code == 2 and "refused to unpickle posix.system" in result.stderr and not marker.exists()
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_the_cli_labels_and_info_shows_the_layer(tmp_path, cli):
     root = tmp_path / "visor"
     write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
@@ -244,6 +249,7 @@ def test_the_cli_labels_and_info_shows_the_layer(tmp_path, cli):
     assert cli("label", "hands23", out, "--detections", detections.result, "--name", "Bad Name").exit_code == 2
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_a_layer_on_an_object_store_out_is_the_local_layer(tmp_path, object_store):
     """OUT as a pyarrow.fs URI (the `test://` stand-in for s3:// or gs://): the layer files and the manifest's
     record of them are the bytes a local OUT gets; no .partial object is left."""

@@ -210,6 +210,7 @@ def test_two_ranks_by_two_workers_see_every_hand_once(small_arctic):
     assert sorted(seen) == sorted(expected) and len(seen) == len(expected)  # each hand exactly once
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_a_resumed_epoch_yields_exactly_the_rest(small_arctic):
     stream = FrameStream(small_arctic, batch_size=3, seed=5, shuffle_buffer=4)
     stream.set_epoch(2)

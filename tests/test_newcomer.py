@@ -108,6 +108,7 @@ def test_a_reference_dataset_whose_root_moved(demo, tmp_path, cli):
     assert cli("validate", out, "--root", moved).exit_code == 0
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_the_small_things(demo, tmp_path, cli, monkeypatch):
     result = cli("--version")
     assert result.exit_code == 0 and result.output.strip() == f"handdata {handdata.__version__}"

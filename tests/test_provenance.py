@@ -87,6 +87,7 @@ def test_a_discovery_file_concerns_every_unit(h2o):
     assert len(problems) == 1 and "every unit depends on it" in problems[0] and str(listing) in problems[0]
 
 
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_a_source_version_is_recorded(tmp_path):
     from handdata.converters import ego4d
     from handdata.samples.ego4d import write_ego4d_sample
