@@ -57,9 +57,11 @@ def test_the_first_block_is_install_and_demo_then_the_ci_line():
     first = _blocks("README.md")[0]
     lines = first.body.strip().splitlines()
     assert first.language == "bash" and lines[0] == "pip install -e . && handdata demo"
-    ci = (REPO / ".ci" / "run").read_text()
-    assert "grep -m1 -E '^pip install .*python -m pytest' README.md" in ci
-    assert "grep -m1 -E '^pip install -e \\. && handdata demo$' README.md" in ci
+    ci = (REPO / ".ci" / "run").read_text()  # .ci/run finds both lines by these patterns (grep -E), and runs them
+    patterns = re.findall(r"^\w+=\$\(readme_line '([^']+)'\)$", ci, flags=re.M)
+    assert patterns == [r"^pip install -e \. && handdata demo$", r"^pip install .*python -m pytest"]
+    readme = (REPO / "README.md").read_text().splitlines()
+    assert [next(line for line in readme if re.search(p, line)) for p in patterns] == lines[:2]
     assert re.match(r"^pip install torch==2\.13\.0 && pip install -e \"\.\[dev,hf,torch,ray,aria\]\" && python -m pytest -q$",
                     lines[1])
 
