@@ -160,3 +160,42 @@ def test_the_freihand_protocol_on_these_rows_equals_eval_py(outs, tmp_path):
     for key, value in EVAL_PY.items():
         assert report["metrics"][key] == pytest.approx(value, rel=1e-6), key
     assert report["counts"] == {"hands": 4, "hands_missing": 0}
+
+
+def test_the_pred_json_is_what_eval_py_reads(outs, tmp_path):
+    """`handdata submit freihand` on the predictions above: lmb-freiburg/freihand@5ea4ab9 eval.py main() run out of
+    tree on that very file (the stand-ins above) gave EVAL_PY's six numbers to the last digit, shape_is_mano False
+    (21 points per verts entry); its scores.txt: "xyz_mean3d: 2.708729, xyz_auc3d: 0.458033, xyz_al_mean3d:
+    1.235103, xyz_al_auc3d: 0.752525, mesh_mean3d: -100.000000, mesh_auc3d: -1.000000, ..., f_score_15: 0.280628".
+    Here: its reading, pred[0][sample] = the prediction in the OpenPose order, metres, camera frame."""
+    from handdata.evaluation.predictions import read_predictions
+    from handdata.evaluation.submit import check, submit
+
+    table = handdata.open(outs["evaluation"]).to_table(columns=["sample_id", "meta"])
+    path = write_predictions(tmp_path / "p.parquet", table.column("sample_id").to_pylist(),
+                             right_joints_3d=_predictions(handdata.open(outs["evaluation"]).to_table()))
+    summary = submit("freihand", outs["evaluation"], path, tmp_path / "pred.json")
+    xyz, verts = json.loads((tmp_path / "pred.json").read_text())
+    assert summary.hands == len(xyz) == len(verts) == 4 and xyz == verts
+    stored = fixed_list_to_numpy(read_predictions(path).column("right_joints_3d"))
+    samples = [json.loads(m)["sample"] for m in table.column("meta").to_pylist()]
+    assert sorted(samples) == [0, 1, 2, 3]
+    for row, sample in enumerate(samples):  # eval.py:194-197 reads pred[0][idx] against evaluation_xyz.json[idx]
+        inverse = np.argsort(OPENPOSE_MAP)  # mano21 -> OpenPose
+        np.testing.assert_array_equal(np.array(xyz[sample]), stored[row][inverse].astype(np.float64))
+    assert check(tmp_path / "pred.json", "freihand", outs["evaluation"]).ok
+    assert check(tmp_path / "pred.json").benchmark == "freihand"  # z > 0: not HO-3D's OpenGL file
+    flipped = [[[[x, -y, -z] for x, y, z in hand] for hand in part] for part in (xyz, verts)]
+    (tmp_path / "gl.json").write_text(json.dumps(flipped))
+    report = check(tmp_path / "gl.json", "freihand")
+    assert not report.ok and "not FreiHAND's camera frame" in report.problems[0]
+    training = handdata.open(outs["training"]).to_table()
+    on_training = write_predictions(tmp_path / "t.parquet", training.column("sample_id").to_pylist(),
+                                    right_joints_3d=_predictions(training))
+    with pytest.raises(HanddataError, match="not FreiHAND's evaluation set"):
+        submit("freihand", outs["training"], on_training, tmp_path / "training.json")
+    missing = write_predictions(tmp_path / "m.parquet", table.column("sample_id").to_pylist()[1:],
+                                right_joints_3d=_predictions(handdata.open(outs["evaluation"]).to_table())[1:])
+    with pytest.raises(HanddataError, match="eval.py:194-197"):
+        submit("freihand", outs["evaluation"], missing, tmp_path / "refused.json")
+    assert not (tmp_path / "refused.json").exists()

@@ -412,8 +412,8 @@ def _print_protocols(report: dict) -> None:
 @app.command("submit")
 @_handles_errors
 def submit_command(
-    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb or "
-                                                            "ho3d.")] = None,
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb, "
+                                                            "ho3d or freihand.")] = None,
     dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
     predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,

@@ -16,7 +16,7 @@
   False), `{side}_mano_shape` (10), `{side}_cam_t` (3), `object_rot` (3), `object_cam_t` (3), `object_radian`.
 - hot3d: the hand tracking challenge's pose track (`submit_hot3d`): MANO thetas and wrists of every ground-truth
   hand, in the scorer's order.
-- dexycb, ho3d: DexYCB's HPE result .txt and HO-3D's pred.json (`submit_joints`).
+- dexycb, ho3d, freihand: DexYCB's HPE result .txt, HO-3D's and FreiHAND's pred.json (`submit_joints`).
 `check(file)` reads a file back and says what the scorer would refuse or misread: structure, shapes, finite
 numbers, units (hand sizes), joint order (bone lengths), and, given the dataset, every hand the scorer needs.
 """
@@ -39,7 +39,7 @@ from handdata.core.joints import (ASSEMBLYHANDS42_SIDES, MANO21_TO_ASSEMBLYHANDS
                                    parents)
 from handdata.core.schema import SIDES
 
-BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d", "dexycb", "ho3d")
+BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d", "dexycb", "ho3d", "freihand")
 HAND_SIZE_M = (0.04, 0.4)  # the extent of a human hand's joints, metres: outside it, another unit
 ARCTIC_COLUMNS = {f"{s}_{c}": d for s in SIDES for c, d in (("mano_pose", 48), ("mano_shape", 10), ("cam_t", 3))}
 ARCTIC_COLUMNS.update({"object_rot": 3, "object_cam_t": 3, "object_radian": 1})
@@ -81,7 +81,7 @@ def submit(benchmark: str, dataset, predictions, out: str | Path, offset: bool =
         return SubmitSummary("hot3d", path, count, clips, ["the pose track's result_pose_hot3d.json: MANO "
                                                            "thetas and wrists of every ground-truth hand, in order"])
     data, pred = open_inputs(dataset, predictions)
-    if benchmark in ("dexycb", "ho3d"):
+    if benchmark in ("dexycb", "ho3d", "freihand"):
         try:
             return _joints_file(benchmark, data, pred, out)
         finally:
@@ -107,6 +107,11 @@ def _joints_file(benchmark: str, data, pred, out: Path) -> SubmitSummary:
         lines, labelled = submit_joints.write_dexycb(data, pred, out)
         return SubmitSummary("dexycb", out, lines, lines, [f"{labelled} labelled samples; score with the toolkit's "
                                                            "examples/evaluate_hpe.py --res_file"])
+    if benchmark == "freihand":
+        entries, _ = submit_joints.write_freihand(data, pred, out)
+        return SubmitSummary("freihand", out, entries, entries, ["camera metres, OpenPose order, the evaluation "
+                                                                 "samples' order; zip -j pred.zip pred.json for "
+                                                                 "Codalab, or eval.py with the released GT"])
     entries, _ = submit_joints.write_ho3d(data, pred, out)
     return SubmitSummary("ho3d", out, entries, entries, ["OpenGL metres in evaluation.txt's order; zip -j pred.zip "
                                                          "pred.json for Codalab, or eval.py with the released GT"])
@@ -255,11 +260,12 @@ def check(file: str | Path, benchmark: str | None = None, dataset=None, offset: 
         raise HanddataError(file, None, "no such file")
     benchmark = benchmark or ("arctic" if file.suffix == ".zip" else "hot3d" if file.name.endswith(".tar.gz")
                               else "dexycb" if file.suffix == ".txt" else _guess(file))
-    if benchmark in ("dexycb", "ho3d"):
+    if benchmark in ("dexycb", "ho3d", "freihand"):
         from handdata.evaluation import submit_joints
 
-        problems, facts = (submit_joints.check_dexycb if benchmark == "dexycb" else submit_joints.check_ho3d)(
-            file, dataset)
+        checker = {"dexycb": submit_joints.check_dexycb, "ho3d": submit_joints.check_ho3d,
+                   "freihand": submit_joints.check_freihand}[benchmark]
+        problems, facts = checker(file, dataset)
         return CheckReport(benchmark, file, problems, facts)
     if benchmark == "egoexo4d":
         return _check_egoexo4d(file, dataset, offset)
@@ -286,7 +292,13 @@ def _guess(file: Path) -> str:
     if isinstance(value, dict) and set(value) == {"annotations"}:
         return "assemblyhands"
     if isinstance(value, list):
-        return "ho3d" if len(value) == 2 and all(isinstance(v, list) for v in value) else "hot3d"
+        if not (len(value) == 2 and all(isinstance(v, list) for v in value)):
+            return "hot3d"
+        try:  # [xyz_list, verts_list]: HO-3D's OpenGL joints have z < 0, FreiHAND's camera-frame ones z > 0
+            in_front = bool((np.asarray(value[0][0], np.float64)[:, 2] > 0).all())
+        except (IndexError, TypeError, ValueError):
+            in_front = False
+        return "freihand" if in_front else "ho3d"
     return "egoexo4d"
 
 

@@ -1,4 +1,4 @@
-"""DexYCB's HPE result file and HO-3D's pred.json, written from joint predictions, and their checks.
+"""DexYCB's HPE result file, HO-3D's and FreiHAND's pred.json, written from joint predictions, and their checks.
 
 - dexycb: a text file, one line per sample, 64 comma-separated numbers: the toolkit's sample index, then the 21
   joints x, y, z in mm, camera frame, the toolkit's joint order (dex-ycb-toolkit@64551b0 README.md:392-395; read by
@@ -9,6 +9,11 @@
   refuses joints that all have z > 0), HO-3D's joint order (ho3d@2fd6ee1 eval.py:185-197, pred.py:55-68). handdata
   predictions have no mesh: each verts entry is the same 21 joints, which eval.py scores as a non-MANO point set
   (its mesh error is skipped, its F-scores then describe joints, not a mesh).
+- freihand: FreiHAND's Codalab pred.json, the same [xyz_list, verts_list] (lmb-freiburg/freihand@5ea4ab9 pred.py:44-59
+  dump, read by eval.py:186-197, which asserts one entry per line of evaluation_xyz.json): one entry per evaluation
+  sample in the annotation files' order (the row's meta `sample`), metres, the camera frame as given (OpenCV axes,
+  z > 0), the OpenPose order (utils/mano_utils.py:18-23). No mesh either: each verts entry is the 21 joints, which
+  eval.py takes for a non-MANO point set (shape_is_mano False: mesh errors -1, F-scores over the joints).
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from handdata.converters.dexycb import DEXYCB_TO_MANO21
-from handdata.core.joints import HO3D_TO_MANO21
+from handdata.core.joints import HO3D_TO_MANO21, MANO21_TO_OPENPOSE21
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import batches
 from handdata.io.atomic import write_atomic, write_json_atomic
@@ -32,6 +37,7 @@ OPENCV_TO_OPENGL = np.array([1.0, -1.0, -1.0])  # diag(1, -1, -1), its own inver
 MM = 1000.0
 HAND_SIZE_M = (0.04, 0.4)  # a human hand's joints span this, in metres
 HO3D_DB_SIZE = {"v2": 11524, "v3": 20137}  # utils/vis_utils.py db_size('evaluation'): eval.py asserts one of them
+FREIHAND_DB_SIZE = 3960  # fh_utils.py db_size('evaluation'): eval.py asserts as many entries as evaluation_xyz.json
 
 
 def _labelled(hand, i: int) -> bool:
@@ -119,16 +125,56 @@ def write_ho3d(data, pred, out: Path) -> tuple[int, int]:
                                     "one entry per line of evaluation.txt (eval.py:194-197)")
             gl = joints[TO_HO3D].astype(np.float64) * OPENCV_TO_OPENGL  # OpenCV -> HO-3D's OpenGL, mano21 -> HO-3D
             xyz[meta["list_index"]] = gl.tolist()
+    return _write_pred_json(xyz, data, out, "line {line} of evaluation.txt has no row: pred.json needs every "
+                            "listed frame, in order (convert the whole evaluation split)")
+
+
+def write_freihand(data, pred, out: Path) -> tuple[int, int]:
+    """(entries, entries): one per evaluation sample, in the order of evaluation_xyz.json."""
+    if data.manifest["source"].get("options", {}).get("split") != "evaluation":
+        raise HanddataError(data.path, None, "is not FreiHAND's evaluation set: its pred.json holds the evaluation "
+                            "samples (convert with --split evaluation)")
+    xyz: dict[int, list] = {}
+    for batch in batches(data, pred, fields={"joints_3d", "meta"}):
+        for i in range(len(batch)):
+            sample = batch.meta_of(i).get("sample")
+            if not isinstance(sample, int):
+                raise HanddataError(data.path, batch.sample_id[i], "no sample in meta: not a FreiHAND dataset "
+                                    "converted by handdata")
+            joints = batch.pred[("right", "3d")][i]
+            if not np.isfinite(joints).all():
+                raise HanddataError(pred.source, f"{batch.sample_id[i]} right hand", "no prediction: eval.py takes "
+                                    "one entry per evaluation sample (eval.py:194-197)")
+            xyz[sample] = joints[MANO21_TO_OPENPOSE21].astype(np.float64).tolist()  # camera metres, OpenPose order
+    return _write_pred_json(xyz, data, out, "evaluation sample {index} has no row: pred.json needs every sample, in "
+                            "order (convert the whole evaluation set)")
+
+
+def _write_pred_json(xyz: dict[int, list], data, out: Path, gap: str) -> tuple[int, int]:
+    """[xyz_list, verts_list] with entries 0..n-1 from xyz (the joints again as the point set); gap: the message
+    for the first index without an entry ({index}; {line}: its 1-based line)."""
     missing = sorted(set(range(max(xyz, default=-1) + 1)) - set(xyz))
     if missing:
-        raise HanddataError(data.path, None, f"line {missing[0] + 1} of evaluation.txt has no row: pred.json needs "
-                            "every listed frame, in order (convert the whole evaluation split)")
+        raise HanddataError(data.path, None, gap.format(index=missing[0], line=missing[0] + 1))
     ordered = [xyz[k] for k in range(len(xyz))]
     write_json_atomic(out, [ordered, ordered], indent=None)
     return len(ordered), len(ordered)
 
 
 def check_ho3d(file: Path, dataset=None) -> tuple[list[str], list[str]]:
+    sizes = ", ".join(f"{v} ({k})" for k, v in HO3D_DB_SIZE.items())
+    return _check_pred_json(file, dataset, opengl=True, whole=f"a whole evaluation split has {sizes}, which eval.py "
+                            "asserts")
+
+
+def check_freihand(file: Path, dataset=None) -> tuple[list[str], list[str]]:
+    return _check_pred_json(file, dataset, opengl=False, whole=f"the evaluation set has {FREIHAND_DB_SIZE}, which "
+                            "eval.py asserts")
+
+
+def _check_pred_json(file: Path, dataset, opengl: bool, whole: str) -> tuple[list[str], list[str]]:
+    """[xyz_list, verts_list]: shapes, numbers, hand sizes, the camera axes (HO-3D's OpenGL: z < 0; FreiHAND's
+    OpenCV: z > 0), and with `dataset`, one entry per row."""
     from handdata.io.jsonfiles import read_json
 
     value = read_json(file)
@@ -145,11 +191,12 @@ def check_ho3d(file: Path, dataset=None) -> tuple[list[str], list[str]]:
         if joints.shape != (21, 3) or points.ndim != 2 or points.shape[1:] != (3,) or not len(points):
             problems.append(f"entry {k}: expected 21 x 3 joints and N x 3 vertices, got {joints.shape}, {points.shape}")
             continue
-        if (joints[:, 2] > 0).all() or (points[:, 2] > 0).all():
+        if opengl and ((joints[:, 2] > 0).all() or (points[:, 2] > 0).all()):
             problems.append(f"entry {k}: every z > 0: not HO-3D's OpenGL frame (pred.py:44-46 refuses it)")
+        if not opengl and ((joints[:, 2] <= 0).any() or (points[:, 2] <= 0).any()):
+            problems.append(f"entry {k}: a z <= 0: not FreiHAND's camera frame (the hand is in front, z > 0)")
         problems += _hand_problems(f"entry {k}", joints)
-    sizes = ", ".join(f"{v} ({k})" for k, v in HO3D_DB_SIZE.items())
-    facts = [f"{len(xyz)} entries; a whole evaluation split has {sizes}, which eval.py asserts"]
+    facts = [f"{len(xyz)} entries; {whole}"]
     if dataset is not None:
         from handdata.dataset.open import Dataset
 
