@@ -112,7 +112,7 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = 
     from handdata.dataset.manifest import Manifest
     from handdata.dataset.shards import writer_options
     from handdata.evaluation import write_predictions
-    from handdata.io.atomic import sha256_file
+    from handdata.io.atomic import file_digest
 
     schema = frame_schema()
     parts = folder.parent / "predictions"  # a folder of Parquet files, one per shard
@@ -143,7 +143,7 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = 
         with pq.ParquetWriter(path, schema.arrow, **writer_options(schema.arrow)) as writer:
             writer.write_batch(batch)
         shards.append({"path": f"shards/{path.name}", "rows": n, "bytes": path.stat().st_size,
-                       "sha256": sha256_file(path), "row_groups": [n]})
+                       "sha256": file_digest(path), "row_groups": [n]})
         predicted = {f"{side}_joints_{kind}": fx[side][f"pred_{kind}"][:n] for side in SIDES for kind in ("3d", "2d")}
         write_predictions(parts / f"{k:05d}.parquet", ids, **predicted)  # float32, as a user's file is
     record = {"id": "bench", "shards": shards, "skipped": {}, "errors": [],

@@ -192,7 +192,8 @@ def test_3d_auc_bounds():
     # FreiHAND's EvalUtil: per joint, PCK(t) over 100 thresholds 0-50 mm, trapezoid area / 50; mean over joints
     thresholds = np.linspace(0, 50, 100)
     off = (thresholds >= 25.3).astype(float)  # a joint 25.3 mm off counts from that threshold on
-    expected = (1 * 1 + 20 * np.trapezoid(off, thresholds) / 50) / 21
+    area = sum((off[k] + off[k + 1]) / 2 * (thresholds[k + 1] - thresholds[k]) for k in range(len(off) - 1))
+    expected = (1 * 1 + 20 * area / 50) / 21
     assert auc_of(25.3) == pytest.approx(expected, abs=1e-9)
 
 

@@ -12,7 +12,7 @@ from handdata.converters.arctic import Options
 from handdata.execution.convert import convert
 from handdata.core.schema import frame_schema
 from handdata.dataset.shards import writer_options
-from handdata.io.atomic import sha256_file
+from handdata.io.atomic import file_digest
 from handdata.quality.validate import validate
 
 
@@ -87,7 +87,7 @@ def _rewrite(dataset, change, schema=None):
     schema = schema or table.schema
     with pq.ParquetWriter(path, schema, **writer_options(schema)) as writer:
         writer.write_table(table, row_group_size=table.num_rows)
-    entry.update(bytes=path.stat().st_size, sha256=sha256_file(path), row_groups=[table.num_rows])
+    entry.update(bytes=path.stat().st_size, sha256=file_digest(path), row_groups=[table.num_rows])
     (dataset / "manifest.json").write_text(json.dumps(manifest))
     return manifest
 

@@ -7,7 +7,7 @@ from types import ModuleType
 
 from handdata.io.errors import HanddataError
 
-EXTRAS = {"torch": "torch", "ray": "ray", "datasets": "hf", "projectaria_tools": "aria"}
+EXTRAS = {"torch": "torch", "ray": "ray", "datasets": "hf", "projectaria_tools": "aria", "av": "dev"}
 
 
 def require(module: str, needed_for: str) -> ModuleType:

@@ -265,7 +265,7 @@ def per_keypoint(errors: np.ndarray, valid: np.ndarray, thresholds: np.ndarray) 
     its valid errors and the AUC of its PCK curve (PCK(t) = share <= t; trapezoid area / trapezoid of ones); then
     the mean over the keypoints that have a measurement. errors, valid (N, J)."""
     means, medians, aucs, curves = [], [], [], []
-    norm = np.trapezoid(np.ones_like(thresholds), thresholds)
+    norm = trapezoid(np.ones_like(thresholds), thresholds)
     for j in range(errors.shape[1]):
         e = np.sort(errors[valid[:, j], j])
         if not len(e):
@@ -273,7 +273,7 @@ def per_keypoint(errors: np.ndarray, valid: np.ndarray, thresholds: np.ndarray) 
         curve = np.searchsorted(e, thresholds, side="right") / len(e)
         means.append(e.mean())
         medians.append(np.median(e))
-        aucs.append(np.trapezoid(curve, thresholds) / norm)
+        aucs.append(trapezoid(curve, thresholds) / norm)
         curves.append(curve)
     if not means:
         return {"mean": None, "median": None, "auc": None}
@@ -296,5 +296,11 @@ def threshold_bins(errors: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
     return bins
 
 
+def trapezoid(y: np.ndarray, x: np.ndarray) -> float:
+    """The trapezoidal rule's area under y(x), as numpy 2's np.trapezoid computes it (numpy 1.x names it trapz)."""
+    y, x = np.asarray(y, np.float64), np.asarray(x, np.float64)
+    return float((np.diff(x) * (y[1:] + y[:-1]) / 2.0).sum())
+
+
 def auc(curve: np.ndarray, thresholds: np.ndarray) -> float:
-    return float(np.trapezoid(curve, thresholds) / (thresholds[-1] - thresholds[0]))
+    return float(trapezoid(curve, thresholds) / (thresholds[-1] - thresholds[0]))

@@ -73,10 +73,18 @@ def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
     return write_atomic(path, json_bytes(value, indent))
 
 
-def sha256_file(path: str | Path) -> str:
-    """The hex SHA-256 of a file's bytes (the checksum every manifest records)."""
+def file_digest(path: str | Path, algorithm: str = "sha256") -> str:
+    """The hex digest of a file's bytes (SHA-256: the checksum every manifest records; `algorithm` another
+    hashlib name, e.g. a release's md5), read in 1 MiB blocks (hashlib.file_digest's way, which needs 3.11)."""
+    digest = hashlib.new(algorithm)
+    buffer = bytearray(1 << 20)
+    view = memoryview(buffer)
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+        while True:
+            n = f.readinto(buffer)
+            if not n:
+                return digest.hexdigest()
+            digest.update(view[:n])
 
 
 def _plain(value):

@@ -50,9 +50,12 @@ def read_json(path: str | Path, what: str = "file") -> Any:
 _TOKENS = re.compile(rb'-?Infinity|NaN')
 # Outside strings JSON has no N or I but in NaN and Infinity: the regex engine skips everything else, whole
 # strings included, and Python sees only those tokens (or the opening quote of a string this chunk cuts).
-_SKIP = re.compile(rb'(?:[^"NI]++|"(?:[^"\\]++|\\.)*+")*+')
+# Unrolled loops (normal* (special normal*)*): one way to match each byte, so a string the chunk cuts fails in
+# linear time without 3.11's possessive quantifiers (same matches; measured ~5% slower on number-heavy files,
+# 2x on string-heavy ones).
+_SKIP = re.compile(rb'[^"NI]*(?:"[^"\\]*(?:\\.[^"\\]*)*"[^"NI]*)*')
 _NONFINITE_AT = re.compile(rb'NaN|Infinity')
-_STRING_REST = re.compile(rb'(?:[^"\\]++|\\.)*+"')
+_STRING_REST = re.compile(rb'[^"\\]*(?:\\.[^"\\]*)*"')
 _TRAILING_BACKSLASHES = re.compile(rb'\\+$')
 _PREFIXES = {word[:k] for word in (b"-Infinity", b"Infinity", b"NaN") for k in range(1, len(word))}
 

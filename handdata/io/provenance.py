@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
-from handdata.io.atomic import sha256_file
+from handdata.io.atomic import file_digest
 
 _current: dict[str, dict] | None = None  # the open recording of this process (units run one at a time per process)
 
@@ -133,7 +133,7 @@ def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
         return f"{len(stats)} images where {summary['count']} were read"
     if _digest(f"{k}:{s['size']}:{s['mtime_ns']}" for k, s in stats) == summary["stat_digest"]:
         return None
-    content = _digest(f"{k}:{s['size']}:{sha256_file(Path(root) / k)}" for k, s in stats)
+    content = _digest(f"{k}:{s['size']}:{file_digest(Path(root) / k)}" for k, s in stats)
     return None if content == summary["content_digest"] else "image content changed (sha256)"
 
 
@@ -162,7 +162,7 @@ def changes(inputs: dict[str, dict], root: Path) -> list[tuple[str, str]]:
         if now["mtime_ns"] == entry.get("mtime_ns"):
             continue
         if entry.get("sha256"):
-            if sha256_file(path) != entry["sha256"]:
+            if file_digest(path) != entry["sha256"]:
                 out.append((rel, "content changed (sha256)"))
         else:
             out.append((rel, "modified (read in part: judged by its mtime)"))

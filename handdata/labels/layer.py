@@ -12,7 +12,6 @@ files, its shard files' checksums, and its counts. Re-running a stage replaces i
 
 from __future__ import annotations
 
-import hashlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +29,7 @@ from handdata.dataset.store import open_store
 from handdata.core.schema import load
 from handdata.dataset.shards import LABELS_DIR, open_shard, writer_options
 from handdata.dataset.manifest import MANIFEST, Manifest, listed_path
-from handdata.io.atomic import sha256_file
+from handdata.io.atomic import file_digest
 
 LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 # The frame columns a stage may read (image.path is the image's name; its bytes are never read).
@@ -61,9 +60,7 @@ class LayerSummary:
 def input_record(path: Path) -> dict:
     """How the manifest remembers an input file: path, size and sha256."""
     path = Path(path)
-    with open(path, "rb") as f:
-        digest = hashlib.file_digest(f, "sha256").hexdigest()
-    return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": digest}
+    return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": file_digest(path)}
 
 
 def read_frame_columns(dataset, manifest: dict):
@@ -196,7 +193,7 @@ def _run_jobs(jobs: Iterator[_ShardJob], folder: Path, run: RunOptions) -> list[
 
 
 def _shard_record(path: Path, groups: list[int]) -> dict:
-    return {"path": path.name, "rows": sum(groups), "bytes": path.stat().st_size, "sha256": sha256_file(path),
+    return {"path": path.name, "rows": sum(groups), "bytes": path.stat().st_size, "sha256": file_digest(path),
             "row_groups": groups}
 
 

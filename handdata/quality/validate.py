@@ -27,7 +27,7 @@ from handdata.execution.jobs import run_jobs
 from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema
 from handdata.dataset.shards import SHARDS_DIR
 from handdata.dataset.manifest import MANIFEST, read_manifest
-from handdata.io.atomic import sha256_file
+from handdata.io.atomic import file_digest
 
 MAX_PROBLEMS_PER_SHARD = 20
 
@@ -179,7 +179,7 @@ def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = 
     if path.stat().st_size != shard["bytes"]:
         check_.problem(f"size {path.stat().st_size} bytes, manifest says {shard['bytes']}")
         return check_
-    if sha256_file(path) != shard["sha256"]:
+    if file_digest(path) != shard["sha256"]:
         check_.problem("sha256 differs from the manifest (file changed or corrupt)")
         return check_
     schema = frame_schema()
@@ -300,7 +300,7 @@ def check_layers(dataset: Path, manifest: dict) -> list[str]:
             where = f"layer {name}: {shard['path']}"
             if not path.is_file():
                 problems.append(f"{where}: missing")
-            elif path.stat().st_size != shard["bytes"] or sha256_file(path) != shard["sha256"]:
+            elif path.stat().st_size != shard["bytes"] or file_digest(path) != shard["sha256"]:
                 problems.append(f"{where}: size or sha256 differs from the manifest (changed since the stage wrote it)")
             else:
                 problems += _check_layer_file(path, dataset / frame_shard["path"], schema, where)

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handdata.io.atomic import write_json_atomic
+from handdata.io.atomic import file_digest, write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.jsonfiles import read_json
 from handdata.io.paths import inside
@@ -139,11 +139,6 @@ class HashCache:
                 log.warning("the verify cache %s could not be written (%s): the next run hashes again", self.path, exc)
 
 
-def _digest(path: Path, algorithm: str) -> str:
-    with open(path, "rb") as f:
-        return hashlib.file_digest(f, algorithm).hexdigest()
-
-
 def verify(source: str, downloads: str | Path, checksums: str | Path | None = None, workers: int | None = None,
            progress: bool = False) -> VerifyReport:
     root = Path(downloads)
@@ -192,7 +187,7 @@ def verify(source: str, downloads: str | Path, checksums: str | Path | None = No
     total = sum(size for *_, size in to_hash)
     with tqdm(total=total, unit="B", unit_scale=True, desc="verify", disable=None if progress else True) as bar, \
             ThreadPoolExecutor(max_workers=max(1, workers or os.cpu_count() or 1)) as pool:
-        futures = [(item, pool.submit(_digest, item[1], item[0].algorithm)) for item in to_hash]
+        futures = [(item, pool.submit(file_digest, item[1], item[0].algorithm)) for item in to_hash]
         for (e, path, key, size), future in futures:
             try:
                 digest = future.result()

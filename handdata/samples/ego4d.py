@@ -21,6 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.core.extras import require
+
 FPS = 30.0
 CLIP_START = 15  # each video's clip starts at this canonical frame (clip frame c is video frame CLIP_START + c)
 VIDEOS = [  # (scenarios, (w, h) written, frames written, frames in the metadata, metadata (w, h), redacted (sec))
@@ -84,7 +86,7 @@ def write_video(path: Path, size: tuple[int, int], frames: int, fps: float = FPS
         return
     import fractions
 
-    import av  # the dev extra
+    av = require("av", f"a {codec} sample video")
 
     with av.open(str(path), "w") as container:
         stream = container.add_stream("libvpx-vp9" if codec == "vp9" else "libx264", rate=int(fps))

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import tarfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from handdata.core import fisheye, umetrack
+from handdata.core import fisheye, linalg, umetrack
 
 STREAMS = {"aria": ("214-1", "1201-1", "1201-2"), "quest3": ("1201-1", "1201-2")}
 LABELS = {"214-1": "camera-rgb", "1201-1": "camera-slam-left", "1201-2": "camera-slam-right"}
@@ -56,7 +57,7 @@ def synthetic_hand_model() -> dict:
     rest, axes, fingers = [], [], {}
     for j in range(4):
         rest.append(thumb[j])
-        axes.append(np.array(thumb_axes[j]) / np.linalg.norm(thumb_axes[j]))
+        axes.append(np.array(thumb_axes[j]) / linalg.norm(np.array(thumb_axes[j])))
     for name in ("index", "middle", "ring", "pinky"):
         base = np.array(bases[name], float)
         points = [base, base + (lengths[name][0], -2, 0)]
@@ -92,23 +93,36 @@ def synthetic_hand_model() -> dict:
 
 
 def _rotation(yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_euler("yxz", [yaw_deg, pitch_deg, roll_deg], degrees=True).as_matrix()
+    """Extrinsic rotations about y, then x, then z (degrees): R = Rz(roll) Rx(pitch) Ry(yaw)."""
+    (cy, sy), (cx, sx), (cz, sz) = ((math.cos(math.radians(a)), math.sin(math.radians(a)))
+                                    for a in (yaw_deg, pitch_deg, roll_deg))
+    about_y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    about_x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    about_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return linalg.matmul(about_z, linalg.matmul(about_x, about_y))
 
 
 def _pose_json(matrix: np.ndarray) -> dict:
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(matrix[:3, :3]).as_quat()
-    return {"quaternion_wxyz": [float(w), float(x), float(y), float(z)], "translation_xyz": matrix[:3, 3].tolist()}
+    """{quaternion_wxyz, translation_xyz} of a 4 x 4 (Shepperd's method: from the largest of the trace and the
+    diagonal, the quaternion's sign as it falls, not normalised to w >= 0)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    q = np.empty(4)  # x, y, z, w
+    i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2], trace]))
+    if i == 3:
+        q[:] = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], 1 + trace
+    else:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q[i], q[j], q[k], q[3] = 1 - trace + 2 * m[i, i], m[j, i] + m[i, j], m[k, i] + m[i, k], m[k, j] - m[j, k]
+    x, y, z, w = q / linalg.norm(q)
+    return {"quaternion_wxyz": [float(w), float(x), float(y), float(z)], "translation_xyz": m[:3, 3].tolist()}
 
 
 def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
     """T_world_from_crop_camera: at `centre`, +z towards `target`, +y as close to world +y (down) as it goes."""
-    z = (target - centre) / np.linalg.norm(target - centre)
+    z = (target - centre) / linalg.norm(target - centre)
     x = np.cross([0.0, 1, 0], z)
-    x /= np.linalg.norm(x)
+    x /= linalg.norm(x)
     out = np.eye(4)
     out[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
     out[:3, 3] = centre
@@ -153,7 +167,7 @@ def write_hot3d_sample(root: str | Path, *, frames: int = 12, seed: int = 0, han
                 wrist = np.eye(4)
                 wrist[:3, :3] = _rotation(yaw + rng.normal(0, 8), rng.normal(55, 5), rng.normal(0, 8))  # fingers up
                 place = [x if (frame, side) != (7, "left") else -0.5, 0.12 + rng.normal(0, 0.01), 0.25]
-                wrist[:3, 3] = world_from_device[:3, :3] @ place + world_from_device[:3, 3]  # frame 7: left far out
+                wrist[:3, 3] = linalg.transform(world_from_device, np.array([place]))[0]  # frame 7: left far out
                 angles = np.concatenate([rng.uniform(-0.1, 0.6, 20), [0.0, 0.0]])
                 world = umetrack.landmarks(model, angles[None], wrist[None], np.array([side == "right"]))[0]
                 pose = {"joint_angles": angles.tolist()}
@@ -167,9 +181,8 @@ def write_hot3d_sample(root: str | Path, *, frames: int = 12, seed: int = 0, han
                                           "wrist_xform": [*rng.normal(0, 1, 3).tolist(), *wrist[:3, 3].tolist()]}
                 crops[side] = {}
                 for stream, (params, (w, h), device_from_camera) in rigs.items():
-                    world_from_camera = world_from_device @ device_from_camera
-                    camera_from_world = np.linalg.inv(world_from_camera)
-                    points = world @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
+                    world_from_camera = linalg.matmul(world_from_device, device_from_camera)
+                    points = linalg.transform(linalg.rigid_inverse(world_from_camera), world)
                     uv = fisheye.project(points, params)
                     seen = np.isfinite(uv).all(1) & (uv[:, 0] > -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] > -0.5) & \
                         (uv[:, 1] < h - 0.5)
@@ -179,8 +192,8 @@ def write_hot3d_sample(root: str | Path, *, frames: int = 12, seed: int = 0, han
                         entry["boxes_amodal"][stream] = [*uv.min(0).tolist(), *uv.max(0).tolist()]
                     if visibility > 0.1:
                         look = _look_at(world_from_camera[:3, 3], world.mean(0))
-                        local = (world - look[:3, 3]) @ look[:3, :3]
-                        fov = 2 * np.arctan(np.abs(local[:, :2] / local[:, 2:]).max()) * 1.1
+                        local = linalg.transform(linalg.rigid_inverse(look), world)
+                        fov = 2 * math.atan(np.abs(local[:, :2] / local[:, 2:]).max()) * 1.1
                         crops[side][stream] = {"T_world_from_crop_camera": _pose_json(look), "crop_camera_fov": float(fov)}
                 hands[side] = entry
                 poses[side] = world
@@ -188,7 +201,7 @@ def write_hot3d_sample(root: str | Path, *, frames: int = 12, seed: int = 0, han
                 "label": LABELS[stream], "stream_id": stream, "serial_number": f"sample-{stream}", "image_width": w,
                 "image_height": h, "projection_model_type": "CameraModelType.FISHEYE624", "projection_params": params,
                 "T_device_from_camera": _pose_json(device_from_camera), "max_solid_angle": 1.48},
-                "T_world_from_camera": _pose_json(world_from_device @ device_from_camera)}
+                "T_world_from_camera": _pose_json(linalg.matmul(world_from_device, device_from_camera))}
                 for stream, (params, (w, h), device_from_camera) in rigs.items()}
             key = f"{frame:06d}"
             timestamp = 56752108188860 + frame * 33_333_333
@@ -197,7 +210,7 @@ def write_hot3d_sample(root: str | Path, *, frames: int = 12, seed: int = 0, han
             if split == "train":
                 members.append((f"{key}.hands.json", json.dumps(hands).encode()))
             for stream, (params, (w, h), device_from_camera) in rigs.items():
-                members.append((f"{key}.image_{stream}.jpg", _image(poses, world_from_device @ device_from_camera,
+                members.append((f"{key}.image_{stream}.jpg", _image(poses, linalg.matmul(world_from_device, device_from_camera),
                                                                    params, (w, h), stream == "214-1")))
             members.append((f"{key}.info.json", json.dumps({"device": {"aria": "Aria", "quest3": "Quest3"}[device],
                                                            "image_timestamps_ns": {s: timestamp for s in rigs}}).encode()))
@@ -217,9 +230,9 @@ def write_hot3d_sample(root: str | Path, *, frames: int = 12, seed: int = 0, han
 def _image(world_points: dict, world_from_camera: np.ndarray, params, size, colour: bool) -> bytes:
     w, h = size
     image = np.full((h, w, 3) if colour else (h, w), 70, np.uint8)
-    camera_from_world = np.linalg.inv(world_from_camera)
+    camera_from_world = linalg.rigid_inverse(world_from_camera)
     for points in world_points.values():
-        uv = fisheye.project(points @ camera_from_world[:3, :3].T + camera_from_world[:3, 3], params)
+        uv = fisheye.project(linalg.transform(camera_from_world, points), params)
         for a, b in BONES:
             if np.isfinite(uv[[a, b]]).all():
                 cv2.line(image, tuple(np.round(uv[a]).astype(int)), tuple(np.round(uv[b]).astype(int)),

@@ -268,8 +268,9 @@ def run_loader(directory: Path, batches: int = 3) -> str:
     """A few batches of hand crops (ARCTIC, AssemblyHands, VISOR with its grasp layer) through the torch loader."""
     try:
         import torch  # noqa: F401
-    except ImportError:
-        return "skipped: torch is not installed (pip install 'handdata[torch]'; see README)"
+    except ImportError:  # the base install: the demo still ends well, and says how to get this step
+        return 'not run, torch is not installed: pip install -e ".[torch]" in the clone (or pip install ' \
+            '"handdata[torch]") adds it'
     from handdata.loaders.torch import FrameStream, StreamLoader
 
     stream = FrameStream([directory / "arctic_p2", directory / "assemblyhands", directory / "visor"],
