@@ -4,6 +4,10 @@
     summary = handdata.convert("arctic", "arctic_data/data", "out/arctic_p2", protocol="p2", workers=8)
     ds = handdata.open("out/arctic_p2")
     ds[0]["right_joints_3d"]        # (21, 3) float32, metres, camera frame, mano21
+    handdata.write_predictions("pred.parquet", ids, right_joints_3d=joints)  # (n, 21, 3), NaN: no prediction
+    report = handdata.evaluate("out/arctic_p2", "pred.parquet", protocol="all", workers=8)
+
+The import is light (numpy, pyarrow and the rest load when a function is first called).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ __version__ = "0.1.0"
 
 from handdata.io.errors import HanddataError  # noqa: E402
 
-__all__ = ["HanddataError", "__version__", "convert", "open"]
+__all__ = ["HanddataError", "__version__", "convert", "evaluate", "open", "write_predictions"]
 
 
 def convert(source: str, root: str | Path, out: str | Path, *, row_group_bytes: int | None = None,
@@ -47,3 +51,30 @@ def open(dataset: str | Path, layers: Sequence[str] | None = None, decode: bool 
     from handdata.dataset.open import Dataset
 
     return Dataset(dataset, layers=layers, decode=decode, root=root)
+
+
+def evaluate(dataset: str | Path, predictions, protocol: str = "handdata", by: str | None = None,
+             exclude_flags: Sequence[str] = (), **run_options) -> dict:
+    """Score `predictions` (a Parquet file or folder written by `write_predictions`, or an Arrow table) on
+    `dataset` (the CLI's `handdata eval`): handdata.evaluation.evaluate, with RunOptions fields as keywords
+    (workers, executor, ray_address, ...). Returns the report ({"metrics", "counts", ...}; protocol="all":
+    {"protocols": {name: ...}, "not_applicable": ...})."""
+    import dataclasses
+
+    from handdata.core.options import RunOptions
+    from handdata.evaluation import evaluate as run_evaluate
+
+    unknown = sorted(set(run_options) - {f.name for f in dataclasses.fields(RunOptions)})
+    if unknown:
+        raise HanddataError(None, None, f"evaluate() got an unknown keyword {unknown[0]!r} (the run's options: "
+                            f"{', '.join(f.name for f in dataclasses.fields(RunOptions))})")
+    return run_evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags,
+                        run=RunOptions(**run_options))
+
+
+def __getattr__(name: str):
+    if name == "write_predictions":  # handdata.evaluation.write_predictions, imported when first asked for
+        from handdata.evaluation import write_predictions
+
+        return write_predictions
+    raise AttributeError(f"module 'handdata' has no attribute {name!r}")

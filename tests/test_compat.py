@@ -126,3 +126,45 @@ def test_no_construct_newer_than_python_3_10():
                              *map(str, SOURCES)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+SCRIPT_WITHOUT_GUARD = '''
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import handdata
+import handdata.evaluation.protocol
+from handdata.core.schema import fixed_list_to_numpy
+from handdata.labels.hands23 import label_hands23
+from handdata.samples.h2o import write_h2o_sample
+from handdata.samples.hands23 import write_hands23_result
+
+handdata.evaluation.protocol.PARALLEL_MIN_ROWS = 1  # score this small dataset in the workers as well
+root = Path(sys.argv[1])
+write_h2o_sample(root / "raw")
+summary = handdata.convert("h2o", root / "raw", root / "h2o", split="val", workers=2)
+detections = write_hands23_result(root / "h2o", root / "hands23")
+label_hands23(root / "h2o", detections.result, workers=2)
+table = handdata.open(root / "h2o").to_table(columns=["sample_id", "right_joints_3d"])
+truth = fixed_list_to_numpy(table.column("right_joints_3d"))
+handdata.write_predictions(root / "pred.parquet", table.column("sample_id").to_pylist(), right_joints_3d=truth)
+report = handdata.evaluate(root / "h2o", root / "pred.parquet", workers=2)
+valid = handdata.open(root / "h2o", layers=["hands23"]).validate(workers=2)
+print(summary.manifest["counts"]["frames"], report["metrics"]["mpjpe_mm"]["right"], valid.ok)
+'''
+
+
+@pytest.mark.slow  # four stages with 2 workers each: ~5 s on a quiet machine
+def test_a_script_without_a_main_guard_runs_to_the_end(tmp_path):
+    """multiprocessing's workers re-import the main script (as __mp_main__): without `if __name__ == "__main__":`
+    a script at top level would run again in each worker. The runner's workers do not import it (jobs.py)."""
+    script = tmp_path / "tour.py"
+    script.write_text(SCRIPT_WITHOUT_GUARD)
+    result = subprocess.run([sys.executable, str(script), str(tmp_path / "work")], capture_output=True, text=True,
+                            timeout=300, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    frames, mpjpe, valid = result.stdout.split()
+    assert int(frames) > 0 and float(mpjpe) == 0.0 and valid == "True"  # the ground truth scored against itself
+    assert "Traceback" not in result.stderr and "worker process died" not in result.stderr

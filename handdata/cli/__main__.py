@@ -1,3 +1,3 @@
-from handdata.cli.app import main
+from handdata.cli import main
 
 main()

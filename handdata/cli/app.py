@@ -1,7 +1,9 @@
 """The `handdata` command (DESIGN.md §3): each command parses options, calls one library function, prints.
 
 Exit codes: 0 done; 1 done, but items were skipped under --on-error skip; 2 bad input or usage (one line naming
-the file and what was wrong); 3 an internal error (a bug: rerun with --debug for the traceback).
+the file and what was wrong); 3 an internal error (a bug: rerun with --debug for the traceback); 130 interrupted
+(Ctrl-C: one line). `--debug` and `--verbose` go before or after the command; a stdout its reader closed
+(`handdata demo | head -1`) ends the command quietly, exit 0.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import functools
 import inspect
 import json
 import logging
+import os
 import sys
 import typing
 from pathlib import Path
@@ -26,8 +29,8 @@ class _OneLineErrors(typer.core.TyperGroup):
     """Usage errors (an unknown option, a bad value) as one line on stderr, exit 2, like every other bad input."""
 
     def main(self, *args, standalone_mode: bool = True, **kwargs):
-        from typer._click.exceptions import ClickException, NoArgsIsHelpError
-        from typer.exceptions import Abort
+        from typer import Abort
+        from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer >= 0.26 (its own click)
 
         try:
             code = super().main(*args, standalone_mode=False, **kwargs)
@@ -47,6 +50,10 @@ class _OneLineErrors(typer.core.TyperGroup):
                 raise
             typer.echo("aborted", err=True)
             sys.exit(1)
+        if code == 130:  # typer's exit code for a KeyboardInterrupt anywhere in the command (it prints nothing)
+            from handdata.cli import interrupted
+
+            interrupted()
         if standalone_mode:
             sys.exit(code if isinstance(code, int) else 0)
         return code
@@ -88,6 +95,7 @@ def _handles_errors(command: Callable) -> Callable:
             raise typer.Exit(2) from None
         except (typer.Exit, typer.Abort, KeyboardInterrupt):
             raise
+
         except Exception as exc:
             if _state["debug"]:
                 raise
@@ -674,8 +682,60 @@ def read_manifest_for_info(dataset: Path) -> dict:
     return read_manifest(dataset)
 
 
+GLOBAL_FLAGS = ("--debug", "--verbose", "-v")  # the callback's flags, taken wherever they are put
+
+
+def run(args: list[str]) -> None:
+    """The command line `args` (the console script's: handdata.cli.main)."""
+    options_end = args.index("--") if "--" in args else len(args)
+    flags = [a for a in args[:options_end] if a in GLOBAL_FLAGS]
+    rest = [a for k, a in enumerate(args) if not (k < options_end and a in GLOBAL_FLAGS)]
+    sys.stdout = _ReaderAware(sys.stdout)
+    code = 0
+    try:
+        try:
+            app(args=flags + rest, prog_name="handdata")
+        except SystemExit as exc:
+            code = exc.code
+        sys.stdout.flush()
+    except _StdoutClosed:  # the reader went away (| head): nothing more to say, and no error of its own
+        devnull = os.open(os.devnull, os.O_WRONLY)  # the interpreter's last flush then finds no broken pipe
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    sys.exit(code)
+
+
+class _StdoutClosed(BaseException):
+    """stdout's reader closed it. A BaseException: typer's own handler of a broken pipe (exit 1) and the commands'
+    handlers of errors let it through to `run`."""
+
+
+class _ReaderAware:
+    """sys.stdout, whose writes raise _StdoutClosed when the reader has gone (a BrokenPipeError)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            raise _StdoutClosed from None
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            raise _StdoutClosed from None
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main() -> None:
-    app(prog_name="handdata")
+    from handdata.cli import main as console_main
+
+    console_main()
 
 
 if __name__ == "__main__":

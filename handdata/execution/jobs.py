@@ -19,8 +19,11 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import multiprocessing.context
 import multiprocessing.forkserver
+from multiprocessing import popen_forkserver, spawn
 import queue as queue_module
+import signal
 import tempfile
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -47,10 +50,52 @@ def report_progress(rows: int) -> None:
 
 
 def worker_context() -> multiprocessing.context.BaseContext:
-    """A fork server with handdata preloaded (handdata.execution.preload)."""
+    """A fork server with handdata preloaded (handdata.execution.preload), whose workers do not import the
+    caller's `__main__` (see _WorkerProcess)."""
     mp = multiprocessing.get_context("forkserver")
     mp.set_forkserver_preload(["handdata.execution.preload"])
-    return mp
+    return _WorkerContext(mp)
+
+
+class _WorkerPopen(popen_forkserver.Popen):
+    """Starts a worker without the caller's `__main__` in its preparation data. multiprocessing re-imports the
+    main script in each worker it starts from a fork server (as `__mp_main__`), so a script that calls
+    handdata.convert(..., workers=2) at its top level, without `if __name__ == "__main__":`, would run again in
+    every worker (which dies: "daemonic processes are not allowed to have children"). A worker needs nothing of
+    the caller's script: every task is handdata's own and pickles by reference to handdata's modules."""
+
+    def _launch(self, process_obj) -> None:
+        original = spawn.get_preparation_data
+
+        def without_main(name):
+            data = original(name)
+            data.pop("init_main_from_path", None)
+            data.pop("init_main_from_name", None)
+            return data
+
+        spawn.get_preparation_data = without_main  # read once by _launch, in this thread
+        try:
+            super()._launch(process_obj)
+        finally:
+            spawn.get_preparation_data = original
+
+
+class _WorkerProcess(multiprocessing.context.ForkServerProcess):
+    @staticmethod
+    def _Popen(process_obj):
+        return _WorkerPopen(process_obj)
+
+
+class _WorkerContext:
+    """The fork-server context, whose Process is _WorkerProcess (ProcessPoolExecutor takes any such object)."""
+
+    def __init__(self, base):
+        self._base = base
+
+    def __getattr__(self, name):
+        return getattr(self._base, name)
+
+    Process = _WorkerProcess
 
 
 def start_workers() -> None:
@@ -120,6 +165,7 @@ def _in_process(task, jobs: Iterator, folder, on_progress, on_done) -> Iterator[
 def _init_worker(progress_queue) -> None:
     global _progress_queue
     die_with_parent()  # the fork server; it dies with the run
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the run stops them
     _progress_queue = progress_queue
     logging.basicConfig(level=logging.WARNING)
 
@@ -160,6 +206,10 @@ def _pool(task, jobs: Iterator, workers: int, folder, on_progress, on_done, more
                     on_done(result)
                 yield job, result
         _drain(progress_queue, on_progress)
+    except KeyboardInterrupt:  # Ctrl-C: the workers stop mid-job (what they write is staged, never in place)
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            process.terminate()
+        raise
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
     return broken

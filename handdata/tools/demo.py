@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.core.schema import SIDES, fixed_list_to_numpy
+from handdata.io.errors import HanddataError
 from handdata.dataset.manifest import read_manifest
 from handdata.tools.preview import preview
 
@@ -110,6 +111,12 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
 
     started = time.perf_counter()
     directory = Path(directory)
+    if directory.exists() and not directory.is_dir():
+        raise HanddataError(directory, None, "is a file: give a folder for the demo (made if it does not exist)")
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HanddataError(directory, None, f"cannot create the demo folder ({exc.strerror})") from None
     raw = directory / "raw"
     seconds: dict[str, float] = {}
     for name, (source, root, options, write) in _sources(raw).items():
