@@ -8,7 +8,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 REAL = Path(os.environ.get("HANDDATA_REAL", Path(__file__).resolve().parents[2] / "shared" / "real"))
+
+
+def no_value(value) -> bool:
+    """A fixed-size list value read with plain pyarrow (to_pylist) that holds nothing: NaN throughout (what handdata
+    writes, schemas/frame.json) or None (another writer's null)."""
+    if value is None:
+        return True
+    flat = np.asarray(value, dtype=np.float64).reshape(-1)
+    return bool(np.isnan(flat).all())
 
 
 @dataclass(frozen=True)

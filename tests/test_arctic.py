@@ -17,6 +17,8 @@ from handdata.execution.convert import convert
 from handdata.core.schema import fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest
 
+from cases import no_value
+
 
 def read_table(out: Path) -> pa.Table:
     return handdata.open(out).to_table()
@@ -97,7 +99,7 @@ def test_p2_values_match_the_split_file(arctic_sample, p2_out):
                 uv = data["2d"][f"joints.{side}"][vidx, 0] * 0.3
                 np.testing.assert_allclose(row[f"{side}_bbox"], [*uv.min(0), *uv.max(0)], rtol=1e-5)
             else:
-                assert row[f"{side}_bbox"] is None
+                assert no_value(row[f"{side}_bbox"])  # NaN: no box (schemas/frame.json)
             assert row[f"{side}_mask"] is None and row[f"{side}_contact"] is None
     assert seen_invalid["right"] and seen_invalid["left"]  # the sample's invalid frames came through
     counts = read_manifest(p2_out)["counts"]

@@ -17,6 +17,8 @@ from handdata.core.schema import fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
+from cases import no_value
+
 # formats/joints.md: canonical[i] = source[MAP[i]], per hand (left hand: the same MAP into joints 21..41)
 DOC_MAP = [20, 7, 6, 5, 11, 10, 9, 19, 18, 17, 15, 14, 13, 3, 2, 1, 0, 4, 8, 12, 16]
 
@@ -66,9 +68,9 @@ def test_joints_match_an_independent_computation(sample, table):
         for side, offset in (("right", 0), ("left", 21)):
             box = anns[image["id"]]["bbox"][side]
             assert row[f"{side}_valid"] is (box is not None)
-            assert row[f"{side}_bbox"] == (None if box is None else pytest.approx(box, rel=1e-6))
+            assert no_value(row[f"{side}_bbox"]) if box is None else row[f"{side}_bbox"] == pytest.approx(box, rel=1e-6)
             if Rt is None or frame is None:
-                assert row[f"{side}_joints_3d"] is None and not any(row[f"{side}_joints_valid"])
+                assert no_value(row[f"{side}_joints_3d"]) and not any(row[f"{side}_joints_valid"])
                 continue
             world = np.array(frame["world_coord"])[offset : offset + 21]  # mm, world
             R, t = np.array(Rt)[:, :3], np.array(Rt)[:, 3]
@@ -127,10 +129,10 @@ def test_edge_cases_are_counted(sample, table, out):
     # AssemblyHands joints 0 (thumb tip), 1 (thumb IP), 4 (index tip) are mano21 16, 15, 17
     assert [i for i, v in enumerate(valid) if not v] == [15, 16, 17]
     image_id, side = sample.null_box
-    assert rows[image_id][f"{side}_valid"] is False and rows[image_id][f"{side}_bbox"] is None
+    assert rows[image_id][f"{side}_valid"] is False and no_value(rows[image_id][f"{side}_bbox"])
     seq, key, cam = sample.dropped_extrinsics
     row = next(r for r in rows.values() if r["sequence"] == seq and r["camera"] == cam and r["frame"] == int(key))
-    assert row["right_joints_3d"] is None and row["right_valid"] and row["right_bbox"] is not None
+    assert no_value(row["right_joints_3d"]) and row["right_valid"] and not no_value(row["right_bbox"])
     counts = read_manifest(out)["counts"]
     assert counts["skipped"] == {"joints_no_extrinsics": 1, "joints_no_joint_3d": 4}
     assert counts["frames"] == 32 and counts["right"]["with_3d"] == 27
@@ -157,7 +159,8 @@ def test_calibration_keys_without_the_suffix(sample, tmp_path, table):
     path.write_text(json.dumps(calib))
     convert("assemblyhands", root, tmp_path / "out", workers=1)
     other = handdata.open(tmp_path / "out").to_table()
-    assert other.column("right_joints_3d").to_pylist() == table.column("right_joints_3d").to_pylist()
+    np.testing.assert_array_equal(fixed_list_to_numpy(other.column("right_joints_3d")),  # NaN where none, alike
+                                  fixed_list_to_numpy(table.column("right_joints_3d")))
 
 
 def test_bad_input(sample, tmp_path, cli):

@@ -18,6 +18,7 @@ import handdata
 from cases import CASES, convert_case
 from handdata.io.errors import HanddataError
 from handdata.dataset.pages import image_column_index, image_offsets
+from handdata.core.schema import frame_schema
 from test_rows_stable import read_with_pyarrow, table_digest
 
 
@@ -27,12 +28,18 @@ def converted(request, case_output):
     return request.param, out, root
 
 
-def _expected(value, typ: pa.DataType):
-    """A pyarrow row value in the form the API documents (numpy for fixed-size lists, dict for meta)."""
+def _expected(value, typ: pa.DataType, required: bool = False):
+    """A pyarrow row value in the form the API documents (numpy for fixed-size lists, dict for meta; None for an
+    optional fixed-size list without a value: NaN or -1 throughout, as stored, schemas/frame.json)."""
     if value is None:
         return None
     if pa.types.is_fixed_size_list(typ):
-        return np.array(value, dtype=np.float32 if not pa.types.is_boolean(_leaf(typ)) else bool)
+        leaf = _leaf(typ)
+        array = np.array(value, dtype=bool if pa.types.is_boolean(leaf) else np.int64 if pa.types.is_integer(leaf)
+                         else np.float32)
+        empty = np.isnan(array).all() if array.dtype.kind == "f" else (array == -1).all() if array.dtype.kind == "i" \
+            else False
+        return None if empty and not required else array
     return value
 
 
@@ -51,7 +58,7 @@ def test_rows_equal_pyarrow(converted):
         got = ds[i]
         assert list(got) == table.column_names
         for column in table.column_names:
-            expected = _expected(row[column], table.schema.field(column).type)
+            expected = _expected(row[column], table.schema.field(column).type, column in frame_schema().required)
             if column == "meta":
                 assert got[column] == json.loads(row[column])
             elif isinstance(expected, np.ndarray):
@@ -161,7 +168,7 @@ def test_an_other_schema_version_is_refused(tmp_path, case_output):
     manifest = json.loads((out / "manifest.json").read_text())
     manifest["schema_version"] = 99
     (out / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(HanddataError, match="written with schema version 99; this handdata reads version 3"):
+    with pytest.raises(HanddataError, match="written with schema version 99; this handdata reads version 4"):
         handdata.open(out)
 
 

@@ -19,6 +19,8 @@ from handdata.samples.ego4d import write_ego4d_sample
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
+from cases import no_value
+
 
 @pytest.fixture(scope="module")
 def sample(tmp_path_factory):
@@ -77,7 +79,7 @@ def test_frames_chosen_by_csv(sample, tmp_path):
     assert check_frames_match_the_video(sample, t) == 7
     row = t.slice(0, 1).to_pylist()[0]
     assert row["sample_id"] == f"ego4d/{row['sequence']}/0/{row['frame']}"
-    assert not row["right_valid"] and row["intrinsics"] is None and row["right_joints_3d"] is None
+    assert not row["right_valid"] and no_value(row["intrinsics"]) and no_value(row["right_joints_3d"])
     assert row["image"]["path"] == f"full_scale/{row['sequence']}.mp4#frame={row['frame']}"
     assert validate(out, workers=1).ok
 

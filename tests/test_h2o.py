@@ -14,6 +14,8 @@ from handdata.execution.convert import convert
 from handdata.samples.h2o import K, write_h2o_sample
 from handdata.core.schema import fixed_list_to_numpy
 
+from cases import no_value
+
 # formats/joints.md, the OpenPose / MediaPipe row (H2O): canonical[i] = source[MAP[i]]
 DOC_MAP = [0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3, 4, 8, 12, 16, 20]
 
@@ -51,7 +53,7 @@ def test_joints_equal_an_independent_reading(sample, val):
             j3 = fixed_list_to_numpy(val.column(f"{side}_joints_3d").slice(i, 1))
             if raw[side] is None:
                 seen_absent += 1
-                assert row[f"{side}_valid"] is False and row[f"{side}_joints_3d"] is None
+                assert row[f"{side}_valid"] is False and no_value(row[f"{side}_joints_3d"])
                 assert not any(row[f"{side}_joints_valid"])
                 continue
             assert row[f"{side}_valid"] is True
@@ -62,7 +64,8 @@ def test_joints_equal_an_independent_reading(sample, val):
 def test_left_hand_is_first_in_the_file(sample, val):
     """The sample places the left hand at negative x and the right at positive x (camera frame): a swapped reading
     would put the right column's wrist left of the image centre."""
-    right = fixed_list_to_numpy(val.column("right_joints_3d").drop_null())
+    right = fixed_list_to_numpy(val.column("right_joints_3d"))
+    right = right[~np.isnan(right).all((1, 2))]  # the frames that have the right hand (NaN: no value)
     left = fixed_list_to_numpy(val.column("left_joints_3d"))
     assert (right[:, 0, 0] > 0).all() and (left[:, 0, 0] < 0).all()
     line = (sample.root / "label_split" / "pose_val.txt").read_text().split()[0]
@@ -96,7 +99,7 @@ def test_image_bytes_mano_and_cam_pose(sample, val):
     np.testing.assert_allclose(meta["left_mano_flat_hand_mean"]["pose"], mano[4:52], atol=1e-9)
     np.testing.assert_allclose(row["left_mano_shape"], mano[52:62], atol=1e-6)
     np.testing.assert_allclose(row["right_mano_shape"], mano[114:124], atol=1e-6)
-    assert row["right_mano_pose"] is None  # flat_hand_mean=True pose is not the contract's (module docstring)
+    assert no_value(row["right_mano_pose"])  # flat_hand_mean=True pose is not the contract's (module docstring)
 
 
 def test_the_lowercase_mano_folder_is_read_too(val):
@@ -126,7 +129,7 @@ def test_a_flag_zero_hand_is_absent_whatever_the_file_holds(tmp_path, stored):
     convert("h2o", sample.root, tmp_path / "out", h2o.Options(split=h2o.Split.val), workers=1)
     table = handdata.open(tmp_path / "out").to_table()
     row = next(r for r in table.to_pylist() if r["frame"] == 23 and r["sequence"] == "subject3/k2/0")
-    assert row["right_valid"] is False and row["right_joints_3d"] is None and row["left_valid"] is True
+    assert row["right_valid"] is False and no_value(row["right_joints_3d"]) and row["left_valid"] is True
 
 
 def test_bad_files_are_named(tmp_path):

@@ -22,6 +22,8 @@ from handdata.io.errors import HanddataError
 from handdata.samples.hot3d import write_hot3d_sample
 from test_hot3d_core import _aria_formula, _cameras, _folder
 
+from cases import no_value
+
 # HOT3D's LANDMARK enum (hot3d/data_loaders/hand_common.py:20-66) by the mano21 joint each one is
 HOT3D_INDEX = {"thumb4": 0, "index4": 1, "middle4": 2, "ring4": 3, "pinky4": 4, "wrist": 5, "thumb2": 6, "thumb3": 7,
                "index1": 8, "index2": 9, "index3": 10, "middle1": 11, "middle2": 12, "middle3": 13, "ring1": 14,
@@ -71,7 +73,7 @@ def test_rows_are_the_tars_own_geometry(real_sample):
             camera = json.loads(members[f"{key}.cameras.json"])[stream]
             hands = json.loads(members[f"{key}.hands.json"])
             assert row["image"]["bytes"] == members[f"{key}.image_{stream}.jpg"]  # passed through
-            assert row["camera_model"] == "fisheye624" and row["intrinsics"] is None
+            assert row["camera_model"] == "fisheye624" and no_value(row["intrinsics"])
             params = np.array(camera["calibration"]["projection_params"])
             np.testing.assert_allclose(row["camera_params"], params, rtol=1e-6)  # float32 in the shards
             assert (row["image_width"], row["image_height"]) == (camera["calibration"]["image_width"],

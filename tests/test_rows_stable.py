@@ -62,6 +62,8 @@ def test_rows_are_unchanged(name, case_output):
     out, root = case_output(name)
     table = read_with_pyarrow(out)
     assert table.num_rows == recorded["rows"]
+    nulls = {f.name: table.column(f.name).null_count for f in table.schema if pa.types.is_fixed_size_list(f.type)}
+    assert not any(nulls.values()), f"nulls in fixed-size lists (pyarrow <= 25 cannot read them): {nulls}"
     digest = table_digest(table)
     changed = sorted(c for c in set(digest) | set(recorded["columns"]) if digest.get(c) != recorded["columns"].get(c))
     assert not changed, f"{name}: values changed in {changed}"

@@ -117,8 +117,8 @@ def test_the_real_correct_json_is_applied(sample, out, tmp_path, corrections):
 
 def test_no_geometry_beyond_masks(out):
     table = handdata.open(out).to_table()
-    assert table.column("intrinsics").null_count == table.num_rows
-    assert table.column("right_joints_3d").null_count == table.num_rows
+    assert np.isnan(fixed_list_to_numpy(table.column("intrinsics"))).all()  # NaN: unknown (schemas/frame.json)
+    assert np.isnan(fixed_list_to_numpy(table.column("right_joints_3d"))).all()
     assert np.isnan(fixed_list_to_numpy(table.column("left_joints_2d"))).all()
     assert not fixed_list_to_numpy(table.column("left_joints_valid")).any()
     assert validate(out, workers=1).ok

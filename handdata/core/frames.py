@@ -9,7 +9,9 @@ meta) and never builds a column. `assemble(frames, ctx)` owns everything else of
 - a joint marked valid must be finite: a row breaking that is an error naming the label file;
 - identity columns: `sample_id = {dataset}/{sequence}/{camera}/{frame}`, dataset, split, sequence, camera, frame;
 - defaults for what a source does not give: an absent side is `valid = false`, NaN 2D joints, all joints
-  invalid, nulls elsewhere; a row of NaN in an optional array (3D joints, box, intrinsics, MANO) means null;
+  invalid, no value elsewhere: NaN in float arrays (3D joints, box, intrinsics, MANO), -1 occlusion labels,
+  `joints_2d_valid` a copy of `joints_valid`, null strings and masks (a fixed-size list never holds a null:
+  core/schema.py says why); a row of NaN in an optional array is "no value";
 - the box rule: the source's box, else the mask's box, else the box of the valid 2D joints.
 Units are those of the schema (schemas/frame.json): pixels of the stored image, metres, camera frame.
 """
@@ -243,7 +245,7 @@ def _assemble_rows(frames: Frames, rows: np.ndarray, ctx: Context) -> pa.RecordB
         "meta": _meta(frames, rows, infos),
     })
     if frames.intrinsics is not None:
-        columns["intrinsics"] = _rows_or_null(frames.intrinsics, rows)
+        columns["intrinsics"] = _float_rows(frames.intrinsics, rows)
     if frames.distortion is not None:
         columns["distortion"] = [None if frames.distortion[i] is None else np.asarray(frames.distortion[i], np.float32)
                                  for i in rows]
@@ -277,13 +279,9 @@ def _float32(values) -> np.ndarray:
         return np.asarray(values, dtype=np.float64).astype(np.float32)
 
 
-def _rows_or_null(values: np.ndarray, rows: np.ndarray) -> list:
-    """Rows of an (N, ...) float array as float32 arrays; a row that is all NaN becomes null."""
-    values = _float32(np.asarray(values)[rows])
-    given = ~np.isnan(values.reshape(len(rows), -1)).all(1)
-    if given.all():
-        return values.astype(np.float32)
-    return [v.astype(np.float32) if g else None for v, g in zip(values, given)]
+def _float_rows(values: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Rows of an (N, ...) float array as float32 (a row that is all NaN: "no value", stored as it is)."""
+    return _float32(np.asarray(values)[rows])
 
 
 def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], ctx: Context
@@ -292,7 +290,7 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
     n = len(rows)
     if hand is None:  # not annotated: the schema's defaults
         return {"valid": np.zeros(n, bool), "joints_2d": np.full((n, NUM_JOINTS, 2), np.nan, np.float32),
-                "joints_valid": np.zeros((n, NUM_JOINTS), bool)}, {}
+                "joints_valid": np.zeros((n, NUM_JOINTS), bool), "joints_2d_valid": np.zeros((n, NUM_JOINTS), bool)}, {}
     valid = np.asarray(hand.valid, dtype=bool)[rows]
     joints_2d = (np.full((n, NUM_JOINTS, 2), np.nan) if hand.joints_2d is None
                  else np.asarray(hand.joints_2d, dtype=np.float64)[rows])
@@ -300,18 +298,20 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
     joints_valid = (np.zeros((n, NUM_JOINTS), bool) if hand.joints_valid is None
                     else np.asarray(hand.joints_valid, dtype=bool)[rows])
     bad = (joints_valid & ~np.isfinite(stored_2d).all(-1)).any(-1)
-    columns: dict[str, object] = {"valid": valid, "joints_2d": stored_2d, "joints_valid": joints_valid}
+    columns: dict[str, object] = {"valid": valid, "joints_2d": stored_2d, "joints_valid": joints_valid,
+                                  "joints_2d_valid": joints_valid}  # the 2D validity, unless the source has its own
     if hand.joints_3d is not None:
         joints_3d = np.asarray(hand.joints_3d, dtype=np.float64)[rows]
         has_3d = ~np.isnan(joints_3d).all((1, 2))
         bad |= has_3d & (joints_valid & ~np.isfinite(_float32(joints_3d)).all(-1)).any(-1)
-        columns["joints_3d"] = _rows_or_null(joints_3d, np.arange(n))
+        columns["joints_3d"] = _float_rows(joints_3d, np.arange(n))
     if hand.joints_2d_valid is not None:
         valid_2d = np.asarray(hand.joints_2d_valid, dtype=bool)[rows]
         bad |= (valid_2d & ~np.isfinite(stored_2d).all(-1)).any(-1)
         columns["joints_2d_valid"] = valid_2d
-    if hand.occluded is not None:
-        columns["joints_occluded"] = np.asarray(hand.occluded, dtype=bool)[rows]
+    if hand.occluded is not None:  # 1 occluded, 0 not, -1 no label (absent hands; the schema's default)
+        columns["joints_occluded"] = np.where(valid[:, None], np.asarray(hand.occluded, dtype=bool)[rows], -1
+                                              ).astype(np.int8)
     problems = {int(k): "joints marked valid are not finite" for k in np.flatnonzero(bad)}
     rles = _masks(hand.mask, rows, infos, ctx, problems) if hand.mask is not None else None
     if rles is not None:
@@ -319,11 +319,11 @@ def _side_columns(hand: Hand | None, rows: np.ndarray, infos: list[ImageInfo], c
     columns["bbox"] = _boxes(hand.bbox, rles, joints_2d, joints_valid, rows)
     for name in ("mano_pose", "mano_shape"):
         if getattr(hand, name) is not None:
-            columns[name] = _rows_or_null(getattr(hand, name), rows)
+            columns[name] = _float_rows(getattr(hand, name), rows)
     if hand.contact is not None:
         columns["contact"] = [hand.contact[i] for i in rows]
     if hand.eval_box is not None:
-        columns["eval_box"] = _rows_or_null(hand.eval_box, rows)
+        columns["eval_box"] = _float_rows(hand.eval_box, rows)
     return columns, problems
 
 

@@ -5,6 +5,12 @@ The JSON files are the language-neutral source of truth. Types there are a small
 `{"list": T}` (variable length), `{"list": T, "size": N}` (fixed size) or `{"struct": [{"name", "type"}, ...]}`.
 Every Arrow field is nullable (Hugging Face only keeps its features for nullable fields); "required" columns
 are checked to hold no nulls before anything is written.
+
+A fixed-size list column never holds a null: where a row has no value it holds NO_VALUE of its leaf type (NaN
+floats, False bools, -1 integers; DESIGN §5). pyarrow up to 25 (the newest for Python 3.10) cannot read back a
+null entry of a fixed_size_list column, nor a null struct holding one ("Expected all lists to be of size=N but
+index i had size=0"), and 15-24 cannot write one; NaN rows also decode faster. `given(column)` says which rows
+of an optional fixed-size column hold a value (not null, not all NO_VALUE), in files of any writer.
 """
 
 from __future__ import annotations
@@ -22,6 +28,8 @@ from handdata.io.errors import HanddataError
 
 _NUMPY_DTYPES = {pa.float32(): np.float32, pa.int32(): np.int32, pa.int64(): np.int64, pa.int8(): np.int8,
                  pa.bool_(): np.bool_}
+
+NO_VALUE = {"f": float("nan"), "b": False, "i": -1, "u": 0}  # by numpy dtype kind: "this row has no value"
 
 _PRIMITIVES = {
     "string": pa.string(),
@@ -60,12 +68,17 @@ class TableSchema:
                 raise HanddataError(where, field.name, f"type {column.type} is not the contract's {field.type}")
             if field.name in self.required and column.null_count:
                 raise HanddataError(where, field.name, f"{column.null_count} null value(s) in a required column")
+            if column.null_count and pa.types.is_fixed_size_list(field.type):
+                raise HanddataError(where, field.name, f"{column.null_count} null value(s) in a fixed-size list "
+                                    "column (pyarrow <= 25 cannot read them back): write NO_VALUE (NaN) instead")
 
     def batch(self, columns: Mapping[str, Any], num_rows: int) -> pa.RecordBatch:
-        """Build a record batch from per-column values; a nullable column left out is all null.
+        """Build a record batch from per-column values; a nullable column left out is all null (all NO_VALUE
+        for a fixed-size list).
 
         A value is a numpy array (fixed-size lists as arrays of shape (N, *sizes)), a list whose None entries
-        are nulls (its other entries numpy arrays or Python values), or a pyarrow array.
+        are nulls (NO_VALUE in a fixed-size list; its other entries numpy arrays or Python values), or a pyarrow
+        array.
         """
         unknown = set(columns) - set(self.names)
         if unknown:
@@ -76,6 +89,8 @@ class TableSchema:
                 arrays.append(to_arrow(columns[field.name], field.type, num_rows, field.name))
             elif field.name in self.required:
                 raise ValueError(f"required column {field.name} not given")
+            elif pa.types.is_fixed_size_list(field.type):
+                arrays.append(_fixed_list_array([None] * num_rows, field.type, num_rows, field.name))
             else:
                 arrays.append(pa.nulls(num_rows, field.type))
         return pa.RecordBatch.from_arrays(arrays, schema=self.arrow)
@@ -87,6 +102,10 @@ def to_arrow(value: Any, typ: pa.DataType, num_rows: int, name: str = "") -> pa.
         array = value.combine_chunks() if isinstance(value, pa.ChunkedArray) else value
         if array.type != typ:
             array = array.cast(typ)
+        if array.null_count and pa.types.is_fixed_size_list(typ):  # as NO_VALUE rows (module docstring)
+            values = fixed_list_to_numpy(array)
+            values[~array.is_valid().to_numpy(zero_copy_only=False)] = NO_VALUE[values.dtype.kind]
+            array = _fixed_list_array(values, typ, len(array), name)
     elif pa.types.is_fixed_size_list(typ) and isinstance(value, (np.ndarray, list)):
         array = _fixed_list_array(value, typ, num_rows, name)
     elif pa.types.is_struct(typ) and isinstance(value, list):
@@ -109,25 +128,22 @@ def _struct_array(values: list, typ: pa.StructType, num_rows: int, name: str) ->
 
 
 def _fixed_list_array(value: np.ndarray | list, typ: pa.DataType, num_rows: int, name: str) -> pa.Array:
-    """Zero-copy from a contiguous (N, *sizes) array; a list may hold None for null rows."""
+    """Zero-copy from a contiguous (N, *sizes) array; a list may hold None for rows without a value (NO_VALUE)."""
     shape = fixed_list_shape(typ)
-    leaf = _leaf_type(typ)
-    null_rows = None
+    dtype = _NUMPY_DTYPES[_leaf_type(typ)]
     if isinstance(value, list):
-        null_rows = np.array([v is None for v in value], dtype=bool)
-        filler = np.zeros(shape, dtype=_NUMPY_DTYPES[leaf])
-        value = np.stack([filler if v is None else np.asarray(v) for v in value]) if value else filler[:0]
-    values = np.ascontiguousarray(value, dtype=_NUMPY_DTYPES[leaf])
+        filler = np.full(shape, NO_VALUE[np.dtype(dtype).kind], dtype=dtype)
+        value = np.stack([filler if v is None else np.asarray(v) for v in value]) if value else filler[None][:0]
+    values = np.ascontiguousarray(value, dtype=dtype)
     if values.shape != (num_rows, *shape):
         raise ValueError(f"column {name}: expected shape {(num_rows, *shape)}, got {values.shape}")
     levels = [typ]
     while pa.types.is_fixed_size_list(levels[-1].value_type):
         levels.append(levels[-1].value_type)
-    array: pa.Array = pa.array(values.reshape(-1), type=leaf)
-    for level in reversed(levels[1:]):
+    array: pa.Array = pa.array(values.reshape(-1), type=_leaf_type(typ))
+    for level in reversed(levels):
         array = pa.FixedSizeListArray.from_arrays(array, type=level)
-    mask = pa.array(null_rows) if null_rows is not None and null_rows.any() else None
-    return pa.FixedSizeListArray.from_arrays(array, type=typ, mask=mask)
+    return array
 
 
 def fixed_list_shape(typ: pa.DataType) -> tuple[int, ...]:
@@ -159,6 +175,21 @@ def fixed_list_to_numpy(column: pa.Array | pa.ChunkedArray) -> np.ndarray:
         values = values.copy()
         values[~column.is_valid().to_numpy(zero_copy_only=False)] = np.nan
     return values
+
+
+def given(column: pa.Array | pa.ChunkedArray, values: np.ndarray | None = None) -> np.ndarray:
+    """Per row, whether an optional fixed-size list column holds a value: not null (another writer's "none") and
+    not NO_VALUE throughout (handdata's: NaN floats, -1 integers; a bool column's False is a value). `values`:
+    fixed_list_to_numpy(column), when the caller has it."""
+    if isinstance(column, pa.ChunkedArray):
+        column = column.combine_chunks()
+    valid = column.is_valid().to_numpy(zero_copy_only=False)
+    values = (fixed_list_to_numpy(column) if values is None else values).reshape(len(column), -1)
+    if values.dtype.kind == "f":
+        valid &= ~np.isnan(values).all(1)
+    elif values.dtype.kind == "i":
+        valid &= ~(values == NO_VALUE["i"]).all(1)
+    return valid
 
 
 def _bools(flat: pa.BooleanArray) -> np.ndarray:
@@ -227,14 +258,15 @@ def frame_schema() -> TableSchema:
 SIDES = ("right", "left")
 
 
-def column_shape_and_kind(name: str) -> tuple[str, tuple[int, ...]] | None:
-    """(numpy dtype kind "f", "b" or "i", value shape) of a frame or labels column of numbers, None otherwise."""
+def column_shape_and_kind(name: str) -> tuple[np.dtype, tuple[int, ...]] | None:
+    """(numpy dtype, value shape) of a frame or labels column of numbers (a list's own dtype: float32, bool, int8;
+    int64 for an integer number), None otherwise."""
     for schema in (frame_schema(), load("labels")):
         if name in schema.arrow.names:
             typ = schema.arrow.field(name).type
             shape = fixed_list_shape(typ) if pa.types.is_fixed_size_list(typ) else ()
-            leaf = _leaf_type(typ)
-            kind = ("f" if pa.types.is_floating(leaf) else "b" if pa.types.is_boolean(leaf)
-                    else "i" if pa.types.is_integer(leaf) else None)
-            return (kind, shape) if kind else None
+            dtype = _NUMPY_DTYPES.get(_leaf_type(typ))
+            if dtype is not None and not shape and np.dtype(dtype).kind == "i":
+                dtype = np.int64  # a number column's values come as Python ints
+            return (np.dtype(dtype), shape) if dtype is not None else None
     return None

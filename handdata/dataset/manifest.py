@@ -50,12 +50,14 @@ def count_batch(batch, counts: dict) -> None:
     """Add a batch's frames and per-side hands (valid; valid with 3D joints; valid with a mask) to `counts`."""
     import pyarrow.compute as pc
 
+    from handdata.core.schema import given
+
     counts["frames"] += batch.num_rows
     for side in SIDES:
         valid = batch.column(f"{side}_valid").fill_null(False)
-        has_3d = pc.and_(valid, pc.is_valid(batch.column(f"{side}_joints_3d")))
+        has_3d = valid.to_numpy(zero_copy_only=False) & given(batch.column(f"{side}_joints_3d"))
         counts[side]["valid"] += pc.sum(valid).as_py() or 0
-        counts[side]["with_3d"] += pc.sum(has_3d).as_py() or 0
+        counts[side]["with_3d"] += int(has_3d.sum())
         has_mask = pc.and_(valid, pc.is_valid(batch.column(f"{side}_mask")))
         counts[side]["with_mask"] += pc.sum(has_mask).as_py() or 0
 

@@ -4,8 +4,8 @@ Random access goes through a row-group index built from the manifest: `ds[i]` re
 row group that holds row i (only the columns asked for, from a kept-open file; row groups stay in a cache
 bounded in bytes), and slices the row's image bytes straight out of the memory-mapped file (`handdata.dataset.pages`:
 the bytes are stored verbatim), so a random row costs about what reading a loose JPEG does. A row comes back
-with fixed-size lists as numpy arrays ((21, 2) float32 joints, (21,) bool validity, ...), nulls as None, `meta`
-as a dict, and the image as an RGB uint8 array (H, W, 3), or with `decode=False` as `{"bytes", "path"}`. Label layers (`layers=[...]`) are files aligned row for row and row
+with fixed-size lists as numpy arrays ((21, 2) float32 joints, (21,) bool validity, ...), nulls and optional
+lists without a value (stored as NaN: core/schema.py) as None, `meta` as a dict, and the image as an RGB uint8 array (H, W, 3), or with `decode=False` as `{"bytes", "path"}`. Label layers (`layers=[...]`) are files aligned row for row and row
 group for row group with the frame shards; they are read in step, never joined on strings.
 """
 
@@ -30,7 +30,7 @@ from handdata.io.errors import HanddataError, first_line
 from handdata.io.media import decode
 from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.io.paths import read_under
-from handdata.core.schema import fixed_list_to_numpy, frame_schema
+from handdata.core.schema import NO_VALUE, fixed_list_to_numpy, frame_schema, given, load
 from handdata.dataset.shards import LABELS_DIR
 from handdata.dataset.manifest import dataset_file, read_manifest
 
@@ -49,8 +49,8 @@ class Dataset:
     `to_table`, `to_pandas`, `validate`, `info`. Views made by `select`, `filter`, `with_format` and
     `with_transform` share the folder; nothing is copied.
 
-    Formats (`with_format`): "python" (the default: fixed-size lists as numpy arrays, nulls as None, `meta` a
-    dict), "numpy" (arrays, never None: a missing list or number is NaN / False / -1 of its shape; batches and
+    Formats (`with_format`): "python" (the default: fixed-size lists as numpy arrays, nulls and optional lists
+    without a value (NaN or -1 throughout, as stored) as None, `meta` a dict), "numpy" (arrays, never None: a missing list or number is NaN / False / -1 of its shape; batches and
     columns stacked into arrays), "torch" (every value a tensor, a
     number or a string, so `torch.utils.data.default_collate` takes the rows: a missing list or number is NaN
     for floats, False for bools, -1 for integers, "" for anything else; `meta` and masks are their JSON text;
@@ -378,14 +378,14 @@ class Dataset:
         return pa.concat_tables(tables) if tables else frame_schema().arrow.empty_table()
 
     def to_pandas(self, columns: Sequence[str] | None = None) -> pd.DataFrame:
-        """A DataFrame of the rows; fixed-size lists come out as numpy arrays of their shape."""
+        """A DataFrame of the rows; fixed-size lists come out as numpy arrays of their shape (None without a value)."""
         table = self.to_table(columns)
         frame = {}
         for name in table.column_names:
             column = table.column(name)
             if pa.types.is_fixed_size_list(column.type):
-                values = fixed_list_to_numpy(column)
-                valid = column.is_valid().to_numpy(zero_copy_only=False)
+                values = fixed_list_to_numpy(column)  # None where a row has no value, as the python rows
+                valid = column.is_valid().to_numpy(zero_copy_only=False) if name in _REQUIRED else given(column, values)
                 frame[name] = [v if ok else None for v, ok in zip(values, valid)]
             else:
                 frame[name] = column.to_pandas()
@@ -457,9 +457,9 @@ class _Group:
     def column(self, name: str) -> Any:
         if name not in self._converted:
             column = self.table.column(name).combine_chunks()
-            if pa.types.is_fixed_size_list(column.type):
+            if pa.types.is_fixed_size_list(column.type):  # the python form's None: a row without a value
                 values = fixed_list_to_numpy(column)
-                valid = column.is_valid().to_numpy(zero_copy_only=False)
+                valid = column.is_valid().to_numpy(zero_copy_only=False) if name in _REQUIRED else given(column, values)
                 self._converted[name] = (values, valid)
             elif name == "image":
                 self._converted[name] = column
@@ -531,7 +531,8 @@ def _torch():
     return require("torch", "format 'torch'")
 
 
-_MISSING = {"f": float("nan"), "b": False, "i": -1, "u": 0}
+_MISSING = NO_VALUE
+_REQUIRED = frame_schema().required | load("labels").required
 
 
 def _torch_value(value, name: str):
@@ -556,14 +557,14 @@ def _null_kind(name: str):
     found = column_shape_and_kind(name)
     if found is None:
         return None
-    kind, shape = found
+    dtype, shape = found
     torch = _torch()
-    dtype = {"f": torch.float32, "b": torch.bool, "i": torch.int64, "u": torch.int64}[kind]
-    return kind, shape, dtype
+    return dtype.kind, shape, getattr(torch, "bool" if dtype.kind == "b" else dtype.name)
 
 
 def _numpy_value(value, name: str):
-    """A missing list or number as an array of its shape: NaN floats, False bools, -1 integers (one "no value")."""
+    """A missing list or number as an array of its shape and the column's dtype: NaN floats, False bools, -1
+    integers (one "no value")."""
     if value is not None:
         return value
     from handdata.core.schema import column_shape_and_kind
@@ -571,8 +572,8 @@ def _numpy_value(value, name: str):
     found = column_shape_and_kind(name)
     if found is None:
         return value
-    kind, shape = found
-    return np.full(shape, _MISSING[kind], dtype={"f": np.float32, "b": bool, "i": np.int64, "u": np.int64}[kind])
+    dtype, shape = found
+    return np.full(shape, _MISSING[dtype.kind], dtype=dtype)
 
 
 def _stack_numpy(values: list):

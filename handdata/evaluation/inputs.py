@@ -18,7 +18,7 @@ import pyarrow as pa
 
 from handdata.core.joints import NUM_JOINTS
 from handdata.io.errors import HanddataError
-from handdata.core.schema import SIDES, fixed_list_to_numpy
+from handdata.core.schema import SIDES, fixed_list_to_numpy, given
 from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionPart, Predictions, joints
 
 log = logging.getLogger(__name__)
@@ -58,7 +58,7 @@ class Hands:
     joints_2d: np.ndarray  # (n, 21, 2) stored-image pixels
     joints_valid: np.ndarray  # (n, 21) the joint's validity (3D where the row has 3D), and the hand present
     joints_2d_valid: np.ndarray  # (n, 21) 2D validity: `{side}_joints_2d_valid`, else joints_valid
-    occluded: np.ndarray  # (n, 21) HInt's occlusion label (False where there is none)
+    occluded: np.ndarray  # (n, 21) HInt's occlusion label is 1 (False where it is 0 or there is none)
     has_occlusion: np.ndarray  # (n,) the row has occlusion labels
     bbox: np.ndarray  # (n, 4)
     eval_box: np.ndarray  # (n, 4)
@@ -158,13 +158,13 @@ def _batch(table: pa.Table, start: int, pred: dict, exclude: set[str] = frozense
             return np.full((n, *shape), np.nan)
         return fixed_list_to_numpy(table.column(name)).astype(np.float64, copy=False).reshape(n, *shape)
 
-    def bools(name, fallback):
+    def bools(name, fallback):  # a null row (another writer's files) is the fallback's
         if name not in table.column_names:
             return fallback
         column = table.column(name)
         values = fixed_list_to_numpy(column).astype(bool, copy=False).reshape(n, NUM_JOINTS)
-        given = column.is_valid().to_numpy(zero_copy_only=False)
-        return np.where(given[:, None], values, fallback) if not given.all() else values
+        valid = column.is_valid().to_numpy(zero_copy_only=False)
+        return np.where(valid[:, None], values, fallback) if not valid.all() else values
 
     def numbers(name):
         return table.column(name).to_numpy() if name in table.column_names else np.full(n, -1)
@@ -177,13 +177,15 @@ def _batch(table: pa.Table, start: int, pred: dict, exclude: set[str] = frozense
                                  dtype=bool)
         annotated = bools(f"{side}_joints_valid", np.zeros((n, NUM_JOINTS), bool))
         valid = annotated & present[:, None]
-        occluded_column = f"{side}_joints_occluded"
-        has_occlusion = (table.column(occluded_column).is_valid().to_numpy(zero_copy_only=False)
-                         if occluded_column in table.column_names else np.zeros(n, bool))
+        occluded_column = f"{side}_joints_occluded"  # int8: 1 occluded, 0 not, -1 no label
+        labels = (fixed_list_to_numpy(table.column(occluded_column)).reshape(n, NUM_JOINTS)
+                  if occluded_column in table.column_names else np.full((n, NUM_JOINTS), -1, np.int8))
+        has_occlusion = given(table.column(occluded_column), labels) if occluded_column in table.column_names \
+            else np.zeros(n, bool)
         hands[side] = Hands(present=present, joints_3d=arr(f"{side}_joints_3d", (NUM_JOINTS, 3)),
                             joints_2d=arr(f"{side}_joints_2d", (NUM_JOINTS, 2)), joints_valid=valid,
                             joints_2d_valid=bools(f"{side}_joints_2d_valid", annotated) & present[:, None],
-                            occluded=bools(occluded_column, np.zeros((n, NUM_JOINTS), bool)),
+                            occluded=labels == 1,
                             has_occlusion=has_occlusion, bbox=arr(f"{side}_bbox", (4,)),
                             eval_box=arr(f"{side}_eval_box", (4,)), annotated=annotated)
     meta = table.column("meta").combine_chunks() if "meta" in table.column_names else pa.nulls(n, pa.string())

@@ -35,7 +35,7 @@ from handdata.io.atomic import write_atomic, write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.evaluation.inputs import batches
 from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21, MANO21_PARENTS, OPENPOSE21_ORDER, OPENPOSE21_TO_MANO21
-from handdata.core.schema import SIDES
+from handdata.core.schema import SIDES, given
 
 BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d")
 TO_OPENPOSE = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[TO_OPENPOSE[k]]
@@ -332,7 +332,7 @@ def _egoexo4d_coverage(value: dict, dataset) -> list[str]:
         metas = table.column("meta").to_pylist()
         frames = table.column("frame").to_pylist()
         needed = {side: [bool(p) and h for p, h in zip(table.column(f"{side}_valid").to_pylist(),
-                                                        table.column(f"{side}_joints_3d").is_valid().to_pylist())]
+                                                        given(table.column(f"{side}_joints_3d")).tolist())]
                   for side in SIDES}
         for i in range(table.num_rows):  # frame by frame, right then left: the order evaluate.py reads them in
             for side in SIDES:

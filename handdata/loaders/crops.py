@@ -30,7 +30,7 @@ from handdata.dataset.open import Dataset
 from handdata.loaders import perspective
 from handdata.io.errors import HanddataError
 from handdata.io.media import decode, probe
-from handdata.core.schema import SIDES
+from handdata.core.schema import SIDES, given
 
 SIZE = 224
 CROP_SCALE = {"assemblyhands": 1.75}  # assembly_dataset.py: 1.75; every other WildHands dataset: 1.5
@@ -147,7 +147,7 @@ class HandCrops:
                 [f"{s}_audit_flags" for s in SIDES] if audited else []))
             for side_index, side in enumerate(SIDES):
                 valid = table.column(f"{side}_valid").to_numpy(zero_copy_only=False)
-                has_box = table.column(f"{side}_bbox").is_valid().to_numpy(zero_copy_only=False)
+                has_box = given(table.column(f"{side}_bbox"))
                 keep = valid & has_box
                 if audited:  # hands the audit flagged for one of exclude_flags are left out
                     keep &= np.array([not (set(f or ()) & self.exclude_flags)

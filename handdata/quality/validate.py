@@ -24,7 +24,7 @@ from handdata.io.paths import read_under
 from handdata.core.options import RunOptions
 from handdata.dataset.manifest import Manifest, count_batch, dataset_file, empty_counts
 from handdata.execution.jobs import run_jobs
-from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema
+from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema, given
 from handdata.dataset.shards import SHARDS_DIR
 from handdata.dataset.manifest import MANIFEST, read_manifest
 from handdata.io.atomic import file_digest
@@ -221,6 +221,11 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
         nulls = table.column(name).null_count
         if nulls:
             check_.problem(f"{nulls} null value(s) in required column {name}")
+    for field in schema.arrow:
+        if pa.types.is_fixed_size_list(field.type) and field.name not in schema.required \
+                and table.column(field.name).null_count:
+            check_.problem(f"{table.column(field.name).null_count} null value(s) in {field.name}: a fixed-size list "
+                           "holds NaN for 'no value' (pyarrow <= 25 cannot read a null there)")
     ids = [str(i) for i in table.column("sample_id").to_pylist()]
     check_.sample_ids.extend(ids)
     check_.rows += table.num_rows
@@ -257,17 +262,14 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
         joints_valid = fixed_list_to_numpy(table.column(f"{side}_joints_valid")).astype(bool)
         joints_2d = fixed_list_to_numpy(table.column(f"{side}_joints_2d"))
         bad = (joints_valid & ~np.isfinite(joints_2d).all(-1)).any(-1)
-        joints_3d_col = table.column(f"{side}_joints_3d")
-        has_3d = joints_3d_col.is_valid().to_numpy(zero_copy_only=False)
-        if has_3d.any():
-            joints_3d = fixed_list_to_numpy(joints_3d_col)
-            bad |= has_3d & (joints_valid & ~np.isfinite(joints_3d).all(-1)).any(-1)
+        joints_3d = fixed_list_to_numpy(table.column(f"{side}_joints_3d"))
+        has_3d = given(table.column(f"{side}_joints_3d"), joints_3d)
+        bad |= has_3d & (joints_valid & ~np.isfinite(joints_3d).all(-1)).any(-1)
         for row in np.flatnonzero(bad)[:3]:
             check_.problem(f"row {ids[row]}: {side} joints not finite where valid")
-        bbox_col = table.column(f"{side}_bbox")
-        has_box = bbox_col.is_valid().to_numpy(zero_copy_only=False)
+        boxes = fixed_list_to_numpy(table.column(f"{side}_bbox"))
+        has_box = given(table.column(f"{side}_bbox"), boxes)
         if has_box.any():
-            boxes = fixed_list_to_numpy(bbox_col)
             disordered = has_box & ~((boxes[:, 0] <= boxes[:, 2]) & (boxes[:, 1] <= boxes[:, 3]))
             for row in np.flatnonzero(disordered)[:3]:
                 check_.problem(f"row {ids[row]}: {side}_bbox is not x0 <= x1, y0 <= y1")

@@ -88,7 +88,7 @@ def _tile(data, i: int, layers: list[str], height: int) -> np.ndarray:
         for j, point in enumerate(uv):
             if not np.isfinite(point).all():
                 continue
-            if occluded is not None and occluded[j]:
+            if occluded is not None and occluded[j] == 1:  # 1 occluded, 0 not, -1 no label
                 r = 3 * thick
                 cv2.line(image, _pt(point - r), _pt(point + r), colour, thick)
                 cv2.line(image, _pt(point + [r, -r]), _pt(point + [-r, r]), colour, thick)

@@ -65,7 +65,7 @@ from handdata.loaders.wildhands import official
 from handdata.loaders.wildhands.classes import (MEAN_BETA, NO_GRASP, SWITCHES, OfficialClass, hand_source,
                                                 official_class)
 from handdata.io.media import decode, probe
-from handdata.core.schema import SIDES
+from handdata.core.schema import SIDES, given
 
 SHORT = {"right": "r", "left": "l"}
 FIDELITIES = ("official", "sharp")
@@ -166,7 +166,7 @@ class WildHandsFrames:
                 table = ds.to_table(columns=[f"{s}_{c}" for s in SIDES for c in (box, "valid")])
                 has = np.zeros(table.num_rows, bool)
                 for side in SIDES:
-                    present = table.column(f"{side}_{box}").is_valid().to_numpy(zero_copy_only=False)
+                    present = given(table.column(f"{side}_{box}"))
                     if box == "bbox":
                         present &= table.column(f"{side}_valid").to_numpy(zero_copy_only=False)
                     has |= present
