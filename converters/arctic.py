@@ -37,7 +37,7 @@ from typing import Iterator
 
 import numpy as np
 
-from handdata.core import geometry
+from handdata.core import geometry, linalg
 from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
 from handdata.io.errors import HanddataError
@@ -464,7 +464,8 @@ def _object_poses(gt: dict, views: np.ndarray, vidx: np.ndarray, slots: np.ndarr
         else:
             out.append(None)
             continue
-        trans = world2cam[:3, :3] @ (gt["obj_trans"][v] / 1000.0) + world2cam[:3, 3]
+        # written out in a fixed order (core/linalg.py): a BLAS product's last bits would depend on the CPU
+        trans = linalg.transform(world2cam, (gt["obj_trans"][v] / 1000.0)[None])[0]
         out.append({"name": name, "articulation_rad": float(gt["obj_arti"][v]),
                     "rot_cam": [float(x) for x in gt["obj_rot_cam"][v, slot]], "trans_cam_m": [float(x) for x in trans]})
     return out

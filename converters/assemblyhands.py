@@ -37,7 +37,7 @@ from typing import Iterator
 import ijson
 import numpy as np
 
-from handdata.core import geometry
+from handdata.core import geometry, linalg
 from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
 from handdata.io.errors import HanddataError
@@ -349,8 +349,7 @@ def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
 
 def camera_frame_joints(world_mm: np.ndarray, extrinsics: np.ndarray) -> np.ndarray:
     """World joints (N, J, 3) in mm -> camera frame (N, J, 3) in metres: X_cam = R X + t, then / 1000."""
-    R, t = extrinsics[:, :, :3], extrinsics[:, :, 3]
-    return (np.einsum("nij,nkj->nki", R, world_mm) + t[:, None, :]) / MM_PER_M
+    return linalg.transform(extrinsics, world_mm) / MM_PER_M  # products in a fixed order (core/linalg.py)
 
 
 def _frames(data: dict[str, np.ndarray], K: np.ndarray, job: AssemblyHandsUnit, ctx: Context) -> Frames:

@@ -44,7 +44,7 @@ from typing import Any, Iterator
 import ijson
 import numpy as np
 
-from handdata.core import geometry
+from handdata.core import geometry, linalg
 from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
 from handdata.io.errors import HanddataError, ImageMode
@@ -430,7 +430,7 @@ def _raw_arrays(job: EgoExoUnit, cameras: _CameraPose, ctx: Context) -> dict[str
     extrinsics = np.array(extrinsics).reshape(n, 3, 4)
     world[~np.isfinite(world[:, :, :1]).all(-1).repeat(21, 2)] = np.nan  # no wrist: nothing of that hand
     world[implausible_joints(world)] = np.nan
-    cam = np.einsum("nij,nhkj->nhki", extrinsics[:, :, :3], world) + extrinsics[:, None, None, :, 3]
+    cam = linalg.transform(extrinsics[:, None], world)  # (n, 2, 21, 3) camera frame; fixed-order products
     with np.errstate(invalid="ignore", divide="ignore"):
         projected = geometry.project(cam, K[:, None, :])
     in_image = _in_image(projected)  # the baseline's test: a joint behind the camera can pass it (z < 0 flips x, y)

@@ -49,7 +49,7 @@ from typing import Iterator
 
 import numpy as np
 
-from handdata.core import fisheye, umetrack
+from handdata.core import fisheye, linalg, umetrack
 from handdata.core.context import Context
 from handdata.core.converter import Unit, unit_id
 from handdata.core.frames import Frames, Hand, ImageRef
@@ -246,7 +246,7 @@ def _object(value, tar: Path, item: str) -> dict:
 
 def _matrix(pose: dict) -> np.ndarray:
     """4 x 4 from {quaternion_wxyz, translation_xyz}."""
-    w, x, y, z = pose["quaternion_wxyz"] / np.linalg.norm(pose["quaternion_wxyz"])
+    w, x, y, z = pose["quaternion_wxyz"] / linalg.norm(pose["quaternion_wxyz"])  # not np.linalg: a BLAS dot
     out = np.eye(4)
     out[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
                    [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
@@ -302,7 +302,7 @@ def _frame_rows(archive, key: str, parts: dict, job: ClipUnit, model, betas, ctx
             raise HanddataError(job.tar, f"{key}.cameras.json: {stream}",
                                 f"projection model {calibration['projection_model_type']!r}: only FISHEYE624 is known")
         world_from_camera = _matrix(camera["T_world_from_camera"])
-        camera_from_world = np.linalg.inv(world_from_camera)
+        camera_from_world = linalg.rigid_inverse(world_from_camera)  # the toolkit's SE3 inverse, without LAPACK
         params = calibration["projection_params"]
         row = {"frame": int(key), "stream": stream, "image": _read(archive, image, job.tar),
                "size": (int(calibration["image_width"]), int(calibration["image_height"])), "params": params,
@@ -330,7 +330,7 @@ def _frame_rows(archive, key: str, parts: dict, job: ClipUnit, model, betas, ctx
                 ctx.observe(f"{stream}_hands_without_crop_camera", int(crop is None))
             if side not in world or visibility <= 0:
                 continue
-            points = world[side] @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]  # world -> camera, m
+            points = linalg.transform(camera_from_world, world[side])  # world -> camera, m (core/linalg.py: no BLAS)
             joints, known = umetrack.to_mano21(points)
             uv = fisheye.project(joints, params)
             box = (hand["boxes_amodal"] or {}).get(stream)

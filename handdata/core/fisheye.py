@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from handdata.core import linalg
+
 NEWTON_STEPS = 20
 
 
@@ -77,7 +79,7 @@ def project(points: np.ndarray, params) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         a = points[..., :2] / z[..., None]
         r = np.linalg.norm(a, axis=-1)
-        theta = np.arctan(r)
+        theta = linalg.arctan(r)  # not np.arctan: its last bits depend on the CPU and numpy (core/linalg.py)
         scale = np.where(r > 1e-12, _radial(theta, k) / np.where(r > 1e-12, r, 1), 1.0)  # theta_d / r -> 1 at r = 0
         pixels = _distort(a * scale[..., None], p, s) * f + c
     return np.where((z > 0)[..., None], pixels, np.nan)

@@ -1,4 +1,5 @@
-"""Small float64 products whose bits do not depend on the CPU: what lands in rows, `meta` and sample files.
+"""Small float64 products (and an arctan) whose bits do not depend on the CPU: what lands in rows, `meta` and
+sample files.
 
 numpy hands `@`, `np.dot`, `np.matmul`, `einsum(optimize=True)`, a 1-D `np.linalg.norm` and `np.linalg.inv/solve`
 to BLAS or LAPACK, and OpenBLAS picks its kernel by the CPU (Haswell, SkylakeX, Zen): the same product differs
@@ -6,6 +7,11 @@ in its last bits from one machine to the next, so the same unit converted on two
 bytes. Here every product is written out as elementwise multiplications and additions in a fixed order (index
 0 first), which IEEE arithmetic rounds the same way everywhere. Use these wherever a converted value or a
 written sample value comes out of a product; a product only used at run time (loaders, metrics) may use `@`.
+
+numpy's own float64 arctan, tan, arccos, exp... differ in their last bits between CPUs with and without AVX-512
+and between numpy 1.x and 2.x (SIMD kernels picked at run time; measured: numpy 1.26 and 2.4 on AVX-512 and with
+it disabled, NPY_DISABLE_CPU_FEATURES, give three different arctan results); sin, cos and sqrt agree everywhere.
+`arctan` here is Cephes' (a rational approximation, within 2.5e-16 relative) in the same plain arithmetic.
 """
 
 from __future__ import annotations
@@ -59,3 +65,31 @@ def norm(vectors: np.ndarray) -> np.ndarray:
     for k in range(1, vectors.shape[-1]):
         total = total + vectors[..., k] * vectors[..., k]
     return np.sqrt(total)
+
+
+_ATAN_P = (-8.750608600031904122785e-1, -1.615753718733365076637e1, -7.500855792314704667340e1,
+           -1.228866684490136173410e2, -6.485021904942025371773e1)
+_ATAN_Q = (2.485846490142306297962e1, 1.650270098316988542046e2, 4.328810604912902668951e2,
+           4.853903996359136964868e2, 1.945506571482613964425e2)
+_TAN_3PI_8 = 2.41421356237309504880  # tan(3 pi / 8)
+_MOREBITS = 6.123233995736765886130e-17  # pi / 2 - float64(pi / 2)
+
+
+def arctan(x: np.ndarray) -> np.ndarray:
+    """np.arctan in a fixed arithmetic (Cephes atan.c: reduce to |x| <= 0.66, then x + x z P(z) / Q(z), z = x^2)."""
+    x = np.asarray(x, dtype=np.float64)
+    sign, a = np.sign(x), np.abs(x)
+    big, mid = a > _TAN_3PI_8, (a > 0.66) & (a <= _TAN_3PI_8)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        reduced = np.where(big, -1.0 / a, np.where(mid, (a - 1.0) / (a + 1.0), a))
+    offset = np.where(big, np.pi / 2, np.where(mid, np.pi / 4, 0.0))
+    more = np.where(big, _MOREBITS, np.where(mid, 0.5 * _MOREBITS, 0.0))
+    z = reduced * reduced
+    p = _ATAN_P[0]
+    for c in _ATAN_P[1:]:
+        p = p * z + c
+    q = z + _ATAN_Q[0]
+    for c in _ATAN_Q[1:]:
+        q = q * z + c
+    out = offset + ((reduced * (z * p / q) + reduced) + more)  # Cephes' order of operations
+    return np.where(np.isinf(a), np.pi / 2, out) * sign

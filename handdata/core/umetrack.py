@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handdata.core import linalg
 from handdata.core.joints import MANO21_NAMES
 from handdata.io.fields import Array, Num, Optional, Record, check
 
@@ -81,12 +82,13 @@ def bone_frames(model: HandModel, joint_angles: np.ndarray, wrist: np.ndarray) -
     rotation = axis_angle_to_matrix(model.rotation_axes[None] * angles[..., None])  # (N, 20, 3, 3)
     local = np.tile(np.eye(4), (n, NUM_ANGLES, 1, 1))
     local[..., :3, :3] = rotation
-    local[..., :3, 3] = model.rest_positions[None] - (rotation @ model.rest_positions[None, :, :, None])[..., 0]
+    # products written out (core/linalg.py): the landmarks land in rows, and BLAS's last bits depend on the CPU
+    local[..., :3, 3] = model.rest_positions[None] - linalg.matmul(rotation, model.rest_positions[None, :, :, None])[..., 0]
     frames = [wrist, wrist]
     for finger in range(5):
         chain = wrist
         for j in range(4):
-            chain = chain @ local[:, 4 * finger + j]
+            chain = linalg.matmul(chain, local[:, 4 * finger + j])
             if j >= 1:
                 frames.append(chain)
     return np.stack(frames, 1)
@@ -98,8 +100,12 @@ def landmarks(model: HandModel, joint_angles: np.ndarray, wrist: np.ndarray, rig
     wrist[np.asarray(right, bool), :, 0] *= -1  # the model is a left hand: a right hand mirrors it
     frames = bone_frames(model, joint_angles, wrist)  # (N, 17, 4, 4)
     rest = np.concatenate([model.landmark_rest, np.ones((21, 1))], -1)  # (21, 4)
-    carried = np.einsum("nbij,lj->nlbi", frames, rest)  # each landmark carried by each bone frame
-    return np.einsum("nlbi,lb->nli", carried, model.skinning)[..., :3]
+    carried = linalg.matmul(frames[:, None], rest[None, :, None, :, None])[..., 0]  # (N, 21, 17, 4): each landmark
+    # carried by each bone frame, then weighted by the skinning, bone 0 first (a fixed order, as linalg's products)
+    out = carried[:, :, 0] * model.skinning[None, :, 0, None]
+    for b in range(1, carried.shape[2]):
+        out = out + carried[:, :, b] * model.skinning[None, :, b, None]
+    return out[..., :3]
 
 
 def to_mano21(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.core import linalg
 from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES
 
 SAMPLE_SPLITS = {
@@ -51,12 +52,12 @@ def canonical_hand(side: str) -> np.ndarray:
     joints = np.zeros((21, 3))
     for finger, base in bases.items():
         base = np.array(base)
-        direction = base / np.linalg.norm(base)
+        direction = base / linalg.norm(base)
         curl = np.array([0.0, 0.0, 0.35])
         points = [base]
         for segment in lengths.get(finger, (0.04, 0.025, 0.02)):
             direction = direction + curl
-            direction /= np.linalg.norm(direction)
+            direction /= linalg.norm(direction)
             points.append(points[-1] + segment * direction)
         for k, point in enumerate(points, start=1):
             joints[MANO21_NAMES.index(f"{finger}{k}")] = point
@@ -71,13 +72,13 @@ def _rotation(axis_angle: np.ndarray) -> np.ndarray:
 
 def _look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
     """4x4 world -> camera (OpenCV axes) for a camera at `eye` looking at `target`."""
-    z = (target - eye) / np.linalg.norm(target - eye)
+    z = (target - eye) / linalg.norm(target - eye)
     x = np.cross(np.array([0.0, -1.0, 0.0]), z)
-    x /= np.linalg.norm(x)
+    x /= linalg.norm(x)
     y = np.cross(z, x)
     R = np.stack([x, y, z])
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, -R @ eye
+    T[:3, :3], T[:3, 3] = R, -linalg.matmul(R, eye)
     return T
 
 
@@ -113,7 +114,7 @@ def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator,
     for side, base in (("right", np.array([0.08, 0.05, 0.45])), ("left", np.array([-0.09, 0.06, 0.5]))):
         hand = canonical_hand(side)
         spin = rng.normal(0, 0.4, 3)
-        world[side] = np.stack([hand @ _rotation(spin * ti).T + base + 0.03 * np.sin(6 * ti + np.arange(3))
+        world[side] = np.stack([linalg.transform(_rotation(spin * ti), hand) + base + 0.03 * np.sin(6 * ti + np.arange(3))
                                 for ti in t[:, 0]])
     world2ego = np.repeat(np.eye(4)[None], T, axis=0)
     world2ego[:, :3, 3] = 0.01 * np.sin(3 * t + np.array([0.0, 1.0, 2.0]))
@@ -121,11 +122,10 @@ def make_sequence(misc_subject: dict, num_frames: int, rng: np.random.Generator,
     Ks = [np.repeat(K_ego[None], T, 0)] + [np.repeat(np.asarray(k)[None], T, 0) for k in misc_subject["intris_mat"]]
 
     def to_cam(points: np.ndarray, view: int) -> np.ndarray:  # (T, J, 3) world -> camera of `view`
-        M = cams[view]
-        return np.einsum("tij,tkj->tki", M[:, :3, :3], points) + M[:, None, :3, 3]
+        return linalg.transform(cams[view], points)
 
     def to_px(points_cam: np.ndarray, view: int) -> np.ndarray:
-        uvw = np.einsum("tij,tkj->tki", Ks[view], points_cam)
+        uvw = linalg.transform(Ks[view], points_cam)
         return uvw[..., :2] / uvw[..., 2:]
 
     def distorted_px(points_cam: np.ndarray) -> np.ndarray:
@@ -206,7 +206,8 @@ def _arti_rotation(angle: float) -> np.ndarray:
 
 def _move_object(template: dict, t: np.ndarray, cams: list, to_px, distorted_px, cam_coord: dict, two_d: dict,
                  params: dict, rng: np.random.Generator) -> None:
-    """Object motion in the world, then what ARCTIC's processing makes of it per view (formats §3.3, §4.1)."""
+    """Object motion in the world, then what ARCTIC's processing makes of it per view (formats §3.3, §4.1).
+    Products through core/linalg.py, as everywhere in the samples: what they write must not depend on the CPU."""
     T = len(t)
     arti = 0.3 + 0.5 * (0.5 + 0.5 * np.sin(2 * np.pi * t + rng.uniform(0, 6)))
     rot = rng.normal(0, 0.4, 3)[None] + np.outer(t, rng.normal(0, 0.5, 3))
@@ -215,12 +216,11 @@ def _move_object(template: dict, t: np.ndarray, cams: list, to_px, distorted_px,
     rot_cam = np.zeros((T, NUM_VIEWS, 3))
     for i in range(T):
         R = _rotation(rot[i])
-        lid = template["bbox_top"] @ _arti_rotation(arti[i]).T
-        corners[i] = (np.concatenate([lid, template["bbox_bottom"]]) @ R.T + trans_mm[i]) / 1000  # world, m
+        lid = linalg.transform(_arti_rotation(arti[i]), template["bbox_top"])
+        corners[i] = (linalg.transform(R, np.concatenate([lid, template["bbox_bottom"]])) + trans_mm[i]) / 1000  # world, m
         for v in range(NUM_VIEWS):
-            rot_cam[i, v] = cv2.Rodrigues(cams[v][i, :3, :3] @ R)[0][:, 0]
-    per_view = [np.einsum("tij,tkj->tki", cams[v][:, :3, :3], corners) + cams[v][:, None, :3, 3]
-                for v in range(NUM_VIEWS)]
+            rot_cam[i, v] = cv2.Rodrigues(linalg.matmul(cams[v][i, :3, :3], R))[0][:, 0]
+    per_view = [linalg.transform(cams[v], corners) for v in range(NUM_VIEWS)]
     cam_coord["bbox3d"] = np.stack(per_view + [per_view[0]], axis=1).astype(np.float32)
     two_d["bbox3d"] = np.stack([to_px(per_view[v], v) for v in range(NUM_VIEWS)] + [distorted_px(per_view[0])],
                                axis=1).astype(np.float32)
@@ -244,7 +244,7 @@ def write_object_templates(root: Path, names: set[str]) -> None:
             "bbox_top": template["bbox_top"].tolist(), "bbox_bottom": template["bbox_bottom"].tolist(),
             "keypoints_top": template["bbox_top"].tolist(), "keypoints_bottom": template["bbox_bottom"].tolist(),
             "mocap_top": template["bbox_top"][:4].tolist(), "mocap_bottom": template["bbox_bottom"][:4].tolist()}))
-        meta[name] = {"diameter": float(np.linalg.norm(np.ptp(template["vertices"], axis=0)) / 1000)}
+        meta[name] = {"diameter": float(linalg.norm(np.ptp(template["vertices"], axis=0)) / 1000)}
     (root / "meta" / "object_meta.json").write_text(json.dumps(meta))
 
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.core import linalg
 from handdata.core.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
@@ -67,7 +68,7 @@ def _camera_pose(camera_index: int, t: float) -> np.ndarray:
     R = cv2.Rodrigues(np.array([0.2, yaw, 0.0]))[0]
     centre = np.array([0.0, 0.0, 0.0])
     eye = np.array([0.0, -250.0, -380.0]) + 10 * np.array([np.sin(t), np.cos(t), 0])
-    t_vec = -R @ eye + R @ centre
+    t_vec = -linalg.matmul(R, eye) + linalg.matmul(R, centre)  # core/linalg.py: no BLAS in what is written
     return np.hstack([R, t_vec[:, None]])
 
 
@@ -103,7 +104,7 @@ def write_assemblyhands_sample(root: str | Path, split: str = "train", frames_pe
                 Rt = _camera_pose(c, t)
                 calib[seq]["extrinsics"][key][cam + CALIB_SUFFIX] = Rt.round(6).tolist()
                 image_id += 1
-                Xc = world @ Rt[:, :3].T + Rt[:, 3]
+                Xc = linalg.transform(Rt, world)
                 uv = Xc[:, :2] / Xc[:, 2:] * np.diag(np.array(K[cam]))[:2] + np.array(K[cam])[:2, 2]
                 joint_valid = np.ones(42, dtype=int)
                 boxes = {}

@@ -27,6 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.core import linalg
 from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
@@ -57,9 +58,9 @@ def _hand(side: str, rng: np.random.Generator) -> np.ndarray:
     openpose = np.stack([mano[MANO21_NAMES.index(name)] for name in OPENPOSE21_ORDER])
     angle = rng.normal(0, 0.2)
     c, s = np.cos(angle), np.sin(angle)
-    rotation = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]])
+    rotation = linalg.matmul(np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]), np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]))
     base = np.array([0.09 if side == "right" else -0.1, 0.12, 0.42]) + rng.normal(0, 0.01, 3)
-    return openpose @ rotation.T + base
+    return linalg.transform(rotation, openpose) + base  # core/linalg.py: no BLAS in what is written
 
 
 def _pose(rng: np.random.Generator) -> np.ndarray:
@@ -135,7 +136,7 @@ def _frame(name: str, frame: int, truth: dict, E: np.ndarray, aria: str, rng):
     valid: dict = {}
     hands_2d = {}
     for side, joints in truth.items():
-        uv = (joints @ K.T)[:, :2] / joints[:, 2:]
+        uv = linalg.transform(K, joints)[:, :2] / joints[:, 2:]
         annotated = np.ones(21, bool)
         views = np.full(21, 4)
         written = joints.copy()
@@ -143,7 +144,7 @@ def _frame(name: str, frame: int, truth: dict, E: np.ndarray, aria: str, rng):
         ok = np.ones(21, bool)
         if name == "cmu_bike01_2" and frame == 0 and side == "right":
             written[20] = joints[19] + 5 * (joints[20] - joints[19])  # the last bone 5x longer (> 8 cm), annotated
-            uv_written[20] = (written[20] @ K.T)[:2] / written[20][2] + rng.uniform(-2, 2, 2)  # where it projects
+            uv_written[20] = linalg.transform(K, written[20:21])[0, :2] / written[20][2] + rng.uniform(-2, 2, 2)  # where it projects
             ok[20] = False
         if name == "cmu_bike01_2" and frame == 3 and side == "left":
             annotated[:] = False
@@ -158,7 +159,7 @@ def _frame(name: str, frame: int, truth: dict, E: np.ndarray, aria: str, rng):
             annotated[8:] = False
         if name == "unc_music_04-26-23_02_5" and frame == 6:
             annotated[:] = False
-        world = (written - t) @ R  # camera -> world: X_w = R^T (X_c - t)
+        world = linalg.transform(R.T, written - t)  # camera -> world: X_w = R^T (X_c - t)
         missing_2d_wrist = name == "unc_music_04-26-23_02_5" and frame == 0 and side == "right"
         for j, joint in enumerate(NAMES):
             key = f"{side}_{joint}"
@@ -186,7 +187,7 @@ def _processed_frame(uid: str, name: str, frame: int, truth: dict, valid: dict, 
             continue
         j3 = np.where(valid[side][:, None], truth[side], np.nan)
         j3[0] = truth[side][0]
-        uv = (truth[side] @ K.T)[:, :2] / truth[side][:, 2:]
+        uv = linalg.transform(K, truth[side])[:, :2] / truth[side][:, 2:]
         box = np.clip([*(uv[valid[side]].min(0) - 20), *(uv[valid[side]].max(0) + 20)], 0, SIZE - 1)
         entry.update({f"{side}_hand_3d": j3.tolist(), f"{side}_hand_2d": hands_2d[side].tolist(),
                       f"{side}_hand_bbox": box.tolist(), f"{side}_hand_valid_3d": valid[side].tolist()})
@@ -197,7 +198,7 @@ def _processed_frame(uid: str, name: str, frame: int, truth: dict, valid: dict, 
 def _write_image(path: Path, hands: list) -> None:
     image = np.full((SIZE, SIZE, 3), 60, np.uint8)
     for joints in hands:
-        uv = (joints @ K.T)[:, :2] / joints[:, 2:]
+        uv = linalg.transform(K, joints)[:, :2] / joints[:, 2:]
         mano = np.stack([uv[OPENPOSE21_ORDER.index(name)] for name in MANO21_NAMES])
         for a, b in SKELETON_EDGES:
             cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), (220, 200, 180), 2)

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.core import linalg
 from handdata.converters.epichands import MIN_VISIBLE
 from handdata.core.joints import INTERHAND21_ORDER, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
@@ -45,7 +46,7 @@ def _hand_2d(side: str, centre: tuple[float, float], size: float, angle: float) 
     hand = canonical_hand(side)[:, :2]
     hand = (hand - hand[0]) / np.ptp(hand, axis=0).max()
     c, s = np.cos(angle), np.sin(angle)
-    return hand @ np.array([[c, -s], [s, c]]).T * size + np.asarray(centre)
+    return linalg.matmul(hand, np.array([[c, -s], [s, c]]).T) * size + np.asarray(centre)  # no BLAS: core/linalg.py
 
 
 def _outline(joints: np.ndarray, margin: int = 24) -> list[list[float]]:

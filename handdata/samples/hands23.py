@@ -12,6 +12,7 @@ detection, so that some detections are left unassigned.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -82,7 +83,8 @@ def write_hands23_result(dataset: str | Path, out: str | Path, seed: int = 0) ->
 
 def _prediction(hand_id: int, side: str, box: np.ndarray, rng: np.random.Generator) -> dict:
     logits = rng.normal(0, 2, 8)
-    scores = np.exp(logits) / np.exp(logits).sum()
+    exp = np.array([math.exp(v) for v in logits])  # libm's: numpy's float64 exp differs with AVX-512 (core/linalg.py)
+    scores = exp / exp.sum()
     grasp = int(np.argmax(scores))
     in_contact = rng.random() < 0.6
     return {

@@ -193,7 +193,7 @@ def write_hot3d_sample(root: str | Path, *, frames: int = 12, seed: int = 0, han
                     if visibility > 0.1:
                         look = _look_at(world_from_camera[:3, 3], world.mean(0))
                         local = linalg.transform(linalg.rigid_inverse(look), world)
-                        fov = 2 * math.atan(np.abs(local[:, :2] / local[:, 2:]).max()) * 1.1
+                        fov = 2 * float(linalg.arctan(np.abs(local[:, :2] / local[:, 2:]).max())) * 1.1
                         crops[side][stream] = {"T_world_from_crop_camera": _pose_json(look), "crop_camera_fov": float(fov)}
                 hands[side] = entry
                 poses[side] = world
