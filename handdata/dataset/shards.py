@@ -86,7 +86,7 @@ def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",
     """ParquetWriter keyword arguments: embedded media raw (no compression, statistics or dictionary), every
     other column zstd; dictionaries only for top-level strings that repeat (dataset, sequence, camera ...),
     statistics only for top-level scalars (the ones a reader can filter on)."""
-    leaves = _leaf_paths(schema)
+    leaves = _leaf_paths(schema.remove_metadata())  # pyarrow < 16 cannot hash a schema with metadata
     top = {p: schema.field(p.split(".")[0]) for p in leaves}
     is_bytes = [p.split(".")[0] in image_columns and p.endswith(".bytes") for p in leaves]
     scalars = [p for p in leaves if "." not in p]
