@@ -168,3 +168,26 @@ def test_a_script_without_a_main_guard_runs_to_the_end(tmp_path):
     frames, mpjpe, valid = result.stdout.split()
     assert int(frames) > 0 and float(mpjpe) == 0.0 and valid == "True"  # the ground truth scored against itself
     assert "Traceback" not in result.stderr and "worker process died" not in result.stderr
+
+
+def test_predictions_with_nulls_from_another_writer(case_output, tmp_path):
+    """handdata writes NaN for "no prediction"; another writer's nulls read as the same on pyarrow >= 26, and on
+    pyarrow <= 25 (the newest for Python 3.10), which cannot read them back, stop with one line saying so."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    dataset, _ = case_output("h2o_val")
+    table = handdata.open(dataset).to_table(columns=["sample_id", "right_joints_3d", "right_valid"])
+    truth = table.column("right_joints_3d").to_pylist()
+    present = table.column("right_valid").to_pylist()
+    joints = pa.array([t if p else None for t, p in zip(truth, present)], pa.list_(pa.list_(pa.float32(), 3), 21))
+    pq.write_table(pa.table({"sample_id": table.column("sample_id"), "right_joints_3d": joints}), tmp_path / "p.parquet")
+    if int(pa.__version__.split(".")[0]) >= 26:
+        report = handdata.evaluate(dataset, tmp_path / "p.parquet", workers=1)
+        right = sum(present)  # every right hand predicted (its truth), every left one missing: a null is none
+        assert report["metrics"]["mpjpe_mm"]["right"] == 0.0 and report["metrics"]["mpjpe_mm"]["left"] is None
+        assert report["counts"]["hands_predicted"] == right == report["counts"]["hands"] - report["counts"]["hands_missing"]
+    else:
+        with pytest.raises(handdata.HanddataError, match="a null in a fixed-size list, which this pyarrow cannot "
+                                                         "read back: write NaN"):
+            handdata.evaluate(dataset, tmp_path / "p.parquet", workers=1)

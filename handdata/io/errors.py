@@ -37,8 +37,13 @@ class HanddataError(Exception):
 
 
 def first_line(exc: BaseException, limit: int = 160) -> str:
-    """What a library's exception says, for a one-line error: its first line, at most `limit` characters."""
-    return str(exc).splitlines()[0][:limit] if str(exc) else type(exc).__name__
+    """What a library's exception says, for a one-line error: its first line, at most `limit` characters (and what
+    it means, where a library's words do not say it)."""
+    line = str(exc).splitlines()[0][:limit] if str(exc) else type(exc).__name__
+    if "Expected all lists to be of size=" in line:  # pyarrow <= 25 reading a null in a fixed-size list
+        line += ("; a null in a fixed-size list, which this pyarrow cannot read back: write NaN for 'no value' "
+                 "(handdata.write_predictions does), or read it with pyarrow >= 26")
+    return line
 
 
 class EnvironmentFailure(HanddataError):
