@@ -59,8 +59,10 @@ class ImageTransform:
     def intrinsics(self, k: np.ndarray) -> np.ndarray:
         """Map (..., 4) fx, fy, cx, cy of the source image to the stored image (the projection commutes)."""
         k = np.asarray(k, dtype=np.float64)
-        return np.stack([k[..., 0] * self.scale_x, k[..., 1] * self.scale_y,
-                         (k[..., 2] - self.origin_x) * self.scale_x, (k[..., 3] - self.origin_y) * self.scale_y], -1)
+        # float64 throughout: numpy 1.x computes a 0-d float64 times a float32 array in float32, numpy 2 in float64
+        ox, oy, sx, sy = (np.asarray(v, dtype=np.float64) for v in (self.origin_x, self.origin_y, self.scale_x,
+                                                                     self.scale_y))
+        return np.stack([k[..., 0] * sx, k[..., 1] * sy, (k[..., 2] - ox) * sx, (k[..., 3] - oy) * sy], -1)
 
 
 def resize(scale: float) -> ImageTransform:
