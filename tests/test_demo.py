@@ -3,6 +3,7 @@ a re-run that finds everything done, and both notebooks executed against its out
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import subprocess
@@ -16,7 +17,8 @@ import pytest
 from handdata.dataset.manifest import read_manifest
 
 REPO = Path(__file__).resolve().parents[1]
-NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "hot3d", "hint", "epichands"]
+NAMES = ["arctic_p2", "assemblyhands", "assemblyhands_val", "visor", "ego4d", "h2o", "egoexo4d", "hot3d", "hint", "epichands",
+         "dexycb", "ho3d"]
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +73,10 @@ def test_the_reports_it_names_exist(demo):
         assert value > 0 and f"{metric} {value:.1f}" in stdout
         pix = result["protocols"]["wildhands"]["metrics"]["pix_err/h"]  # WildHands' own 2D measure, beside it
         assert pix > 0 and f"wildhands pix_err {pix:.2f}" in stdout
-    assert "torch loader: 3 batches of 8 crops 224x224" in stdout  # the test extras include torch
+    if importlib.util.find_spec("torch"):  # the test extras include torch
+        assert "torch loader: 3 batches of 8 crops 224x224" in stdout
+    else:  # CI's Python 3.10 leg (no torch wheel for it): the demo says how to add the step
+        assert re.search(r"torch loader: .*torch is not installed.*\[torch\]", stdout), stdout
     challenge = json.loads((directory / "eval" / "hot3d_mean_hand.json").read_text())["protocols"]["hot3d"]
     assert challenge["counts"]["scored"] == challenge["counts"]["entries"] > 0  # every entry has its baseline hand
     assert f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}" in stdout
@@ -120,3 +125,23 @@ def test_the_notebooks_run_on_the_demo_output(demo, notebook, tmp_path, monkeypa
         assert "object" in glb.geometry and len(glb.geometry) == 1 + 2 * 41
     else:
         assert figures == ["audit_checks.png", "audit_flagged.png", "audit_values.png"]
+
+
+def test_dexycb_and_ho3d_share_ycb_objects_not_frames(demo):
+    directory, stdout = demo
+    objects = []
+    for name in ("dexycb", "ho3d"):  # the objects named in each dataset's rows, read with pyarrow alone
+        manifest = read_manifest(directory / name)
+        metas = [m for s in manifest["shards"] for m in pq.read_table(directory / name / s["path"]).column("meta").to_pylist()]
+        objects.append({json.loads(m)["object"] for m in metas if "object" in json.loads(m)})
+    shared = sorted(objects[0] & objects[1])
+    assert shared  # the sample trees plant common YCB objects
+    rows = pq.read_table(directory / "overlap" / "ho3d.parquet").num_rows
+    assert rows == 0 and (f"YCB objects, not frames: ho3d <- dexycb: 0 of 10 frames shared (none); objects in both: "
+                          f"{', '.join(shared)}") in stdout
+    for name, protocol, key in (("dexycb", "dexycb", ("procrustes", "mpjpe_mm")),
+                                ("ho3d", "ho3d", ("xyz_procrustes_al_mean3d",))):
+        value = json.loads((directory / "eval" / f"{name}_mean_hand.json").read_text())["protocols"][protocol]["metrics"]
+        for k in key:
+            value = value[k]
+        assert value > 0 and f"{protocol} {'PA-MPJPE mm' if protocol == 'dexycb' else 'PA err cm'} {value:.2f}" in stdout

@@ -24,6 +24,7 @@ import typer.core
 
 from handdata.io.errors import HanddataError, OnError
 from handdata.core.options import RunOptions, field_type, flag_name
+from handdata.dataset.store import location
 
 class _OneLineErrors(typer.core.TyperGroup):
     """Usage errors (an unknown option, a bad value) as one line on stderr, exit 2, like every other bad input."""
@@ -336,12 +337,12 @@ def epichands_audit_command(
 @app.command("eval")
 @_handles_errors
 def eval_command(
-    dataset: Annotated[Path, typer.Argument(help="The converted evaluation dataset.")],
+    dataset: Annotated[str, typer.Argument(help="The converted evaluation dataset (a folder or its pyarrow.fs URI).")],
     predictions: Annotated[Path, typer.Argument(help="Parquet file or folder (handdata.write_predictions): sample_id, "
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
@@ -352,7 +353,7 @@ def eval_command(
     from handdata.io.atomic import write_json_atomic
     from handdata.evaluation import evaluate
 
-    report = evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
+    report = evaluate(location(dataset), predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
                       run=RunOptions(workers=workers))
     if protocol == "all":
         _print_protocols(report)
@@ -418,7 +419,8 @@ def _print_protocols(report: dict) -> None:
 @app.command("submit")
 @_handles_errors
 def submit_command(
-    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic or hot3d.")] = None,
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb or "
+                                                            "ho3d.")] = None,
     dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
     predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
@@ -428,10 +430,10 @@ def submit_command(
                                                        "(with DATASET: that it covers every scored hand).")] = None,
 ) -> None:
     """Write a benchmark's submission file, or check one before upload."""
-    from handdata.evaluation.submit import check, submit
+    from handdata.evaluation.submit import BENCHMARKS, check, submit
 
     if check_file is not None:
-        known = {"egoexo4d", "assemblyhands", "arctic", "hot3d"}
+        known = set(BENCHMARKS)
         if benchmark is not None and benchmark not in known and dataset is None:
             benchmark, dataset = None, Path(benchmark)  # handdata submit --check FILE DATASET
         result = check(check_file, benchmark, dataset, offset if offset else None)
@@ -498,7 +500,7 @@ def _short(path: str, width: int = 28) -> str:
 
 @app.command("preview")
 @_handles_errors
-def preview_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def preview_command(dataset: DatasetOrUri,
                     out: Annotated[Path, typer.Option("--out", help="The sheet to write (.png or .jpg); a .json "
                                                       "beside it lists the tiles.")],
                     n: Annotated[int, typer.Option("--n", min=1, help="Rows to show, taken evenly.")] = 16,
@@ -507,18 +509,18 @@ def preview_command(dataset: Annotated[Path, typer.Argument(help="A handdata dat
     """A contact sheet: rows with their joints, boxes, masks and label layers drawn, a legend, sample ids."""
     from handdata.tools.preview import preview
 
-    summary = preview(dataset, out, n=n, layers=layers or ())
+    summary = preview(location(dataset), out, n=n, layers=layers or ())
     typer.echo(f"{len(summary.tiles)} rows: {summary.path}")
 
 
 @app.command("export-images")
 @_handles_errors
-def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def export_images_command(dataset: DatasetOrUri,
                           directory: Annotated[Path, typer.Argument(help="Where to write the images.")]) -> None:
     """Write the images as files named by sample_id, with image_list.txt (a detector's input)."""
     from handdata.tools.export import export_images
 
-    summary = export_images(dataset, directory)
+    summary = export_images(location(dataset), directory)
     typer.echo(f"{summary.images} images ({summary.bytes / 1e6:.1f} MB) in {directory}; list: "
                f"{directory / 'image_list.txt'}, ids: {directory / 'sample_ids.tsv'}")
 
@@ -528,12 +530,12 @@ def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handda
 
 @app.command("info")
 @_handles_errors
-def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def info_command(dataset: DatasetOrUri,
                  as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False) -> None:
     """Summarize a dataset: source, rows, shards, counts, layers, errors."""
     from handdata.quality.validate import info
 
-    summary = info(dataset)
+    summary = info(location(dataset))
     if as_json:
         typer.echo(json.dumps(summary, indent=1))
         return
@@ -561,7 +563,7 @@ def info_command(dataset: Annotated[Path, typer.Argument(help="A handdata datase
 
 @app.command("validate")
 @_handles_errors
-def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata dataset folder.")],
+def validate_command(dataset: DatasetOrUri,
                      workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
                      ray_address: RayAddress = None,
                      root: Annotated[Optional[Path], typer.Option("--root", help="--images reference datasets: where "
@@ -571,7 +573,8 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
     """Check shards against the manifest and the schema; decode every image; with --source, the source files."""
     from handdata.quality.validate import validate
 
-    report = validate(dataset, RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True),
+    report = validate(location(dataset), RunOptions(workers=workers, executor=executor, ray_address=ray_address,
+                                                    progress=True),
                       root=root, source=source)
     for problem in report.problems:
         typer.echo(problem, err=True)
@@ -655,6 +658,13 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         challenge = report["protocols"].get("hot3d")
         if challenge is not None and challenge["metrics"]["MPJPE"] is not None:
             shown.append(f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}")
+        for benchmark, metric, label in (("dexycb", ("procrustes", "mpjpe_mm"), "PA-MPJPE mm"),
+                                         ("ho3d", ("xyz_procrustes_al_mean3d",), "PA err cm")):
+            value = report["protocols"].get(benchmark, {}).get("metrics", {})
+            for key in metric:
+                value = value.get(key) if isinstance(value, dict) else None
+            if value is not None:
+                shown.append(f"{benchmark} {label} {value:.2f}")
         hamer = report["protocols"].get("hamer")
         if hamer is not None and name == "hint":
             shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")
@@ -667,6 +677,11 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
         typer.echo(f"  {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} of {pair.eval_rows} "
                    f"frames are training frames ({found})")
+    pairs, objects = result.object_overlap
+    for pair in pairs:
+        found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
+        typer.echo(f"YCB objects, not frames: {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} "
+                   f"of {pair.eval_rows} frames shared ({found}); objects in both: {', '.join(objects) or 'none'}")
     typer.echo(f"torch loader: {result.loader}")
     typer.echo(f"EpicHands audit report: {result.audit_report}")
     typer.echo(f"previews: {directory / 'previews'}; raw sample trees: {directory / 'raw'}; "
@@ -676,7 +691,7 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         raise typer.Exit(2)
 
 
-def read_manifest_for_info(dataset: Path) -> dict:
+def read_manifest_for_info(dataset: str) -> dict:
     from handdata.dataset.manifest import read_manifest
 
     return read_manifest(dataset)

@@ -75,16 +75,20 @@ def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
 
 def file_digest(path: str | Path, algorithm: str = "sha256") -> str:
     """The hex digest of a file's bytes (SHA-256: the checksum every manifest records; `algorithm` another
-    hashlib name, e.g. a release's md5), read in 1 MiB blocks (hashlib.file_digest's way, which needs 3.11)."""
-    digest = hashlib.new(algorithm)
-    buffer = bytearray(1 << 20)
-    view = memoryview(buffer)
+    hashlib name, e.g. a release's md5)."""
     with open(path, "rb") as f:
-        while True:
-            n = f.readinto(buffer)
-            if not n:
-                return digest.hexdigest()
-            digest.update(view[:n])
+        return stream_digest(f, algorithm)
+
+
+def stream_digest(f, algorithm: str = "sha256", chunk: int = 8 << 20) -> str:
+    """The hex digest of what a binary file object (a local file, a pyarrow.fs stream) reads to its end, in chunks
+    (hashlib.file_digest is Python 3.11+)."""
+    digest = hashlib.new(algorithm)
+    while True:
+        data = f.read(chunk)
+        if not data:
+            return digest.hexdigest()
+        digest.update(data)
 
 
 def _plain(value):
