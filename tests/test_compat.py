@@ -12,6 +12,7 @@ from __future__ import annotations
 import ast
 import importlib
 import importlib.metadata
+import importlib.util
 import pkgutil
 import re
 import shutil
@@ -28,7 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 SOURCES = [REPO / "handdata", REPO / "converters"]
 # distribution -> the module it installs (pyproject's base dependencies)
 BASE = {"numpy": "numpy", "opencv-python-headless": "cv2", "pandas": "pandas", "pyarrow": "pyarrow",
-        "pycocotools": "pycocotools", "trimesh": "trimesh", "typer": "typer", "tqdm": "tqdm", "ijson": "ijson"}
+        "pycocotools": "pycocotools", "trimesh": "trimesh", "typer": "typer", "tqdm": "tqdm", "ijson": "ijson",
+        "pyyaml": "yaml"}
 
 
 def _requirements() -> tuple[set[str], dict[str, set[str]]]:
@@ -119,10 +121,8 @@ def test_every_module_imports():
 
 
 def test_no_construct_newer_than_python_3_10():
-    vermin = shutil.which("vermin", path=str(Path(sys.executable).parent)) or shutil.which("vermin")
-    if vermin is None:
-        pytest.skip("vermin is not installed: it is in the dev extra (pip install -e '.[dev]')")
-    result = subprocess.run([vermin, "-t=3.10-", "--violations", "--no-tips", "--eval-annotations",
+    assert importlib.util.find_spec("vermin"), "vermin is not installed: it is in the dev extra (pip install -e '.[dev]')"
+    result = subprocess.run([sys.executable, "-c", "import sys, vermin; sys.exit(vermin.main())", "-t=3.10-", "--violations", "--no-tips", "--eval-annotations",
                              *map(str, SOURCES)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stdout + result.stderr

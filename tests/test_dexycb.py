@@ -123,7 +123,7 @@ def test_joints_sides_and_validity_are_the_toolkits(rows):
     assert np.flatnonzero(left).tolist() == TOOLKIT_LEFT
     assert np.flatnonzero(~right & ~left).tolist() == TOOLKIT_NO_HAND  # joint_3d all -1: no hand, not -1
     no_hand = table.slice(TOOLKIT_NO_HAND[0], 1).to_pylist()[0]
-    assert no_hand["right_joints_3d"] is None and not any(no_hand["right_joints_valid"])
+    assert np.isnan(np.array(no_hand["right_joints_3d"], float)).all() and not any(no_hand["right_joints_valid"])
     assert np.isnan(np.array(no_hand["right_joints_2d"], float)).all()
     j3, j2 = [], []
     for i in range(table.num_rows):
@@ -154,7 +154,7 @@ def test_image_bytes_mask_and_mano_are_the_files(rows, sample):
     np.testing.assert_array_equal(np.array(meta["mano_pca_pose"], np.float32), label["pose_m"][0])
     betas = yaml.safe_load((sample.root / "calibration" / "mano_20200709_subject_01" / "mano.yml").read_text())
     np.testing.assert_allclose(row["right_mano_shape"], betas["betas"], rtol=1e-6)
-    assert row["right_mano_pose"] is None  # PCA coefficients: not the contract's axis-angle (module docstring)
+    assert np.isnan(row["right_mano_pose"]).all()  # PCA coefficients: not the contract's axis-angle (module docstring)
 
 
 @pytest.fixture(scope="module")

@@ -99,7 +99,7 @@ def test_rows_equal_the_official_reading(tables, trees, release, split):
         np.testing.assert_allclose(row["intrinsics"], k4, atol=1e-3)  # camMat, per frame
         for side in ("right", "left"):
             if side not in hands:
-                assert row[f"{side}_valid"] is False and row[f"{side}_joints_3d"] is None
+                assert row[f"{side}_valid"] is False and np.isnan(np.array(row[f"{side}_joints_3d"], float)).all()
                 continue
             wrist_gl, uv, box = hands[side]
             assert row[f"{side}_valid"] is True
@@ -137,7 +137,8 @@ def test_every_joint_equals_the_pickle_read_independently(tables, trees, release
 
 def test_the_unannotated_frame_is_a_row_without_a_hand(tables):
     row = next(r for r in tables[("ho3d", "train")] if (r["sequence"], r["frame"]) == ("ABF10", 6))
-    assert row["right_valid"] is False and row["right_joints_3d"] is None and not any(row["right_joints_valid"])
+    assert row["right_valid"] is False and np.isnan(np.array(row["right_joints_3d"], float)).all() \
+        and not any(row["right_joints_valid"])
     assert np.isnan(np.array(row["right_joints_2d"], float)).all()
 
 

@@ -39,6 +39,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from handdata.core.extras import require
 from handdata.core.joints import JOINT_ORDERS
 from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_schema, given, load
 from handdata.dataset import rows as forms
@@ -882,9 +883,7 @@ def _offsets(offsets, columns: list[str]):
 
 def _pad_value(pad: np.ndarray, form: str):
     if form == "torch":
-        import torch
-
-        return torch.from_numpy(pad.copy())
+        return require("torch", 'with_format("torch")').from_numpy(pad.copy())
     return pad.copy() if form == "numpy" else pad.tolist()
 
 

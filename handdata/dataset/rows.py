@@ -22,6 +22,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from handdata.core import joints
+from handdata.core.extras import require
 from handdata.core.schema import JOINT_AXIS_COLUMNS, ROW_FORM_SIZES, feature, frame_schema, load
 
 FORMAT_NAMES = {None: "python", "python": "python", "numpy": "numpy", "np": "numpy", "torch": "torch",
@@ -34,6 +35,8 @@ _MISSING = {"f": np.nan, "b": False, "i": -1, "u": 0}
 def format_name(type: str | None) -> str:  # noqa: A002 (datasets' name)
     if type not in FORMAT_NAMES:
         raise ValueError(f"format {type!r}: expected one of python, numpy, torch (or None, np, pt)")
+    if FORMAT_NAMES[type] == "torch":
+        require("torch", 'with_format("torch")')  # named here, once, before any row is read
     return FORMAT_NAMES[type]
 
 
