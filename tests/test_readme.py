@@ -144,16 +144,8 @@ EXTRAS = {"torch": re.compile(r"^\s*(import|from) torch\b", re.M), "ray": re.com
 
 # The tour's convert(..., workers=2) at a script's top level: the worker start re-runs the script's __main__
 # (issue 29, item 5, on branch rel-compat). Strict: the day it passes, this mark must go.
-NOT_YET = {("README.md", 1): "issue 29 item 5: a script without a main guard dies in its worker processes"}
-
-
-def _marks(block: Block):
-    reason = NOT_YET.get((block.page, block.index))
-    return [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
-
-
 @pytest.mark.slow  # commands and scripts, seconds each (a Ray cluster among them): CI runs them
-@pytest.mark.parametrize("block", [pytest.param(b, id=b.name, marks=_marks(b)) for b in RUN])
+@pytest.mark.parametrize("block", [pytest.param(b, id=b.name) for b in RUN])
 def test_each_block_runs(workdir, block):
     for extra, uses in EXTRAS.items():
         if uses.search(block.body) and importlib.util.find_spec(extra) is None:
