@@ -37,7 +37,7 @@ from handdata.io.errors import HanddataError
 from handdata.evaluation.inputs import batches
 from handdata.core.joints import (ASSEMBLYHANDS42_SIDES, MANO21_TO_ASSEMBLYHANDS21, MANO21_TO_OPENPOSE21, OPENPOSE21_NAMES,
                                    parents)
-from handdata.core.schema import SIDES
+from handdata.core.schema import SIDES, given
 
 BENCHMARKS = ("egoexo4d", "assemblyhands", "arctic", "hot3d", "dexycb", "ho3d")
 HAND_SIZE_M = (0.04, 0.4)  # the extent of a human hand's joints, metres: outside it, another unit
@@ -360,7 +360,7 @@ def _egoexo4d_coverage(value: dict, dataset) -> list[str]:
         metas = table.column("meta").to_pylist()
         frames = table.column("frame").to_pylist()
         needed = {side: [bool(p) and h for p, h in zip(table.column(f"{side}_valid").to_pylist(),
-                                                        table.column(f"{side}_joints_3d").is_valid().to_pylist())]
+                                                        given(table.column(f"{side}_joints_3d")).tolist())]
                   for side in SIDES}
         for i in range(table.num_rows):  # frame by frame, right then left: the order evaluate.py reads them in
             for side in SIDES:
