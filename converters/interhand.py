@@ -24,9 +24,9 @@ facebookresearch/InterHand2.6M@5d0e456 data/InterHand2.6M/dataset.py:38-108, who
   tool/MANO_world_to_camera/convert.py:72 reads) are in meta; joints where they differ are counted.
 - Sides: `hand_type` names the hands the image annotates (right, left, both for interacting) -> `{side}_valid`.
   The release fills the world_coord of joints it does not annotate with [1, 1, 1] mm: those joints have no value
-  (NaN), and a side the image does not name and with no valid joint keeps no arrays. The annotation's box is one
-  hand's for a single-hand image (its `{side}_bbox`); an interacting image's covers both hands and stays in meta
-  (its hands get their valid joints' boxes).
+  (NaN), and a side the image does not name and with no valid joint has no values (NaN arrays). The annotation's
+  box is one hand's for a single-hand image (its `{side}_bbox`); an interacting image's covers both hands and stays
+  in meta (its hands get their valid joints' boxes).
 - MANO NeuralAnnot fits are smplx MANO with use_pca=False and flat_hand_mean=False (convert.py:32), the schema's
   convention: `{side}_mano_shape` as given, `{side}_mano_pose` with the global orient turned into the camera frame
   (R_cam = camrot R_world, convert.py:101-104) and the 45 articulation values as given. `trans` is in world
@@ -47,7 +47,7 @@ from typing import Iterator
 import ijson
 import numpy as np
 
-from handdata.core import geometry
+from handdata.core import geometry, linalg
 from handdata.core.context import Context
 from handdata.core.converter import Unit, unit_id
 from handdata.core.frames import Frames, Hand, ImageRef
@@ -385,7 +385,7 @@ def world_to_camera_m(world_mm: np.ndarray, camrot: np.ndarray, campos_mm: np.nd
     """(N, J, 3) world mm -> camera metres. dataset.py:77 via common/utils/transforms.py:25-27 world2cam:
     X_cam = camrot (X_world - campos): campos is the camera centre in world mm, camrot the world -> camera
     rotation (tool/MANO_world_to_camera/convert.py:66-67 writes the same as t = -camrot campos)."""
-    return geometry.rotate(camrot, world_mm - campos_mm[:, None, :]) / MM_PER_M
+    return linalg.transform(camrot, world_mm - campos_mm[:, None, :]) / MM_PER_M
 
 
 def _frames(job: InterHandUnit, data: dict, cam: dict, joints: dict, mano: dict | None, ctx: Context) -> Frames:
@@ -441,7 +441,7 @@ def _mano_columns(mano: dict | None, s: int, camrot: np.ndarray, named: np.ndarr
     pose = mano["pose"][:, s].copy()
     given = np.isfinite(pose).all(1) & named
     world_orient = geometry.axis_angle_to_matrix(np.nan_to_num(pose[:, :3]))
-    pose[:, :3] = geometry.matrix_to_axis_angle(geometry.compose(camrot, world_orient))  # convert.py:101-104
+    pose[:, :3] = geometry.matrix_to_axis_angle(linalg.matmul(camrot, world_orient))  # convert.py:101-104
     pose[~given] = np.nan
     return pose, np.where(given[:, None], mano["shape"][:, s], np.nan)
 

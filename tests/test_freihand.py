@@ -22,7 +22,7 @@ import pytest
 
 import handdata
 from handdata.converters import freihand as converter
-from handdata.core.schema import fixed_list_to_numpy
+from handdata.core.schema import fixed_list_to_numpy, given
 from handdata.dataset.manifest import read_manifest
 from handdata.evaluation import evaluate, write_predictions
 from handdata.execution.convert import convert
@@ -136,9 +136,9 @@ def test_evaluation_without_its_annotations(sample, tmp_path):
     (root / "evaluation_xyz.json").unlink()
     done = convert("freihand", root, tmp_path / "out", converter.Options(split="evaluation"), workers=1)
     table = handdata.open(tmp_path / "out").to_table()
-    assert table.num_rows == 4 and table.column("right_joints_3d").null_count == 4
+    assert table.num_rows == 4 and not given(table.column("right_joints_3d")).any()
     assert not any(any(v) for v in table.column("right_joints_valid").to_pylist())
-    assert table.column("intrinsics").null_count == 0
+    assert given(table.column("intrinsics")).all()
     assert done.manifest["counts"]["observed"]["samples_without_xyz"] == 4
     with pytest.raises(HanddataError, match="training_xyz.json: missing annotation file"):
         (root / "training_xyz.json").unlink()

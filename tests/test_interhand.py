@@ -25,8 +25,10 @@ import pyarrow as pa
 import pytest
 
 import handdata
+from cases import no_value
 from evaluation_fixture import batch, interhand
 from handdata.converters import interhand as converter
+from handdata.core.schema import given
 from handdata.dataset.manifest import read_manifest
 from handdata.evaluation import PROTOCOLS
 from handdata.execution.convert import convert
@@ -86,7 +88,7 @@ def test_rows_are_the_official_loaders_reading(samples, tables, outs):
             assert row[f"{side}_valid"] is (o["hand_type"] in (side, "interacting"))
             expected_valid = valid[offset : offset + 21][DOC_MAP] > 0
             assert row[f"{side}_joints_valid"] == expected_valid.tolist()
-            j3 = np.array(row[f"{side}_joints_3d"] or np.full((21, 3), np.nan), float)
+            j3 = np.array(row[f"{side}_joints_3d"], float)  # schema v4: NaN where no value, never null
             j2 = np.array(row[f"{side}_joints_2d"], float)
             want3, want2 = cam_m[offset : offset + 21][DOC_MAP], uv[offset : offset + 21][DOC_MAP]
             np.testing.assert_allclose(j3[expected_valid], want3[expected_valid], atol=1e-6, rtol=0)  # metres
@@ -126,7 +128,7 @@ def test_the_releases_pitfalls(samples, tables, outs):
     capture, idx, joints = sample.partial
     for row in frame(capture, idx):
         assert [i for i, v in enumerate(row["right_joints_valid"]) if not v] == sorted(DOC_MAP.index(j) for j in joints)
-        assert row["left_joints_3d"] is None and not row["left_valid"]  # the other side holds placeholders only
+        assert no_value(row["left_joints_3d"]) and not row["left_valid"]  # the other side holds placeholders only
     assert {json.loads(r["meta"])["image_id"] for r in rows if json.loads(r["meta"])["hand_type_valid"] == 0} == set(
         sample.type_not_valid)
     capture, idx, joints = sample.joint_3d_disagrees
@@ -134,7 +136,7 @@ def test_the_releases_pitfalls(samples, tables, outs):
         meta = json.loads(row["meta"])
         assert [meta["joint_valid_3d"][j] for j in joints] == [0, 0] and all(row["left_joints_valid"])
     for row in frame(*sample.no_mano):
-        assert row["left_mano_pose"] is None and row["left_mano_shape"] is None and row["left_valid"]
+        assert no_value(row["left_mano_pose"]) and no_value(row["left_mano_shape"]) and row["left_valid"]
     capture, camera = sample.transposed
     for row in (r for r in rows if r["camera"] == camera):
         assert (row["image_width"], row["image_height"]) == (334, 512)  # the JPEG's, not the data file's
@@ -163,7 +165,7 @@ def test_mano_columns_are_the_official_camera_frame_conversion(samples, tables):
         for side in ("right", "left"):
             given = None if params is None else params[side]
             if given is None:
-                assert row[f"{side}_mano_pose"] is None
+                assert no_value(row[f"{side}_mano_pose"])
                 continue
             root = cv2.Rodrigues(camrot @ cv2.Rodrigues(np.array(given["pose"][:3]))[0])[0][:, 0]
             np.testing.assert_allclose(row[f"{side}_mano_pose"][:3], root, atol=2e-6)
@@ -198,7 +200,7 @@ def test_bad_input_is_one_line_naming_the_file(samples, tmp_path, cli):
     assert result.exit_code == 1 and {str(camera_file), str(image)} <= {e["file"] for e in manifest["errors"]}
     assert manifest["counts"]["observed"]["mano_file_absent"] == 1
     table = handdata.open(tmp_path / "b").to_table(columns=["right_mano_pose", "right_joints_3d"])
-    assert table.column("right_mano_pose").null_count == table.num_rows > table.column("right_joints_3d").null_count
+    assert not given(table.column("right_mano_pose")).any() and given(table.column("right_joints_3d")).any()
     data_file = root / "annotations/train/InterHand2.6M_train_data.json"
     data_file.write_text(data_file.read_text()[:-40])
     result = cli("convert", "interhand", root, tmp_path / "c", "--workers", "1")

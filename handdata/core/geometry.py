@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handdata.core import linalg
+
 
 def intrinsics_from_matrix(K: np.ndarray) -> np.ndarray:
     """(..., 3, 3) camera matrices -> (..., 4) fx, fy, cx, cy. Skew must be zero (all sources here)."""
@@ -176,29 +178,14 @@ def weak_perspective_intrinsics(image_size: tuple[int, int], focal: float = 1000
     return np.array([focal, focal, w / 2, h / 2])
 
 
-# Rotations, written out element by element: no BLAS product decides a last bit of a stored value.
-
-
-def rotate(R: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """R (..., 3, 3) applied to points (..., N, 3): (R X) for each point, as (..., N, 3)."""
-    R = np.asarray(R, dtype=np.float64)[..., None, :, :]
-    p = np.asarray(points, dtype=np.float64)
-    return np.stack([R[..., i, 0] * p[..., 0] + R[..., i, 1] * p[..., 1] + R[..., i, 2] * p[..., 2]
-                     for i in range(3)], -1)
-
-
-def compose(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """The product A B of (..., 3, 3) matrices."""
-    A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
-    return np.stack([np.stack([A[..., i, 0] * B[..., 0, j] + A[..., i, 1] * B[..., 1, j] + A[..., i, 2] * B[..., 2, j]
-                               for j in range(3)], -1) for i in range(3)], -2)
+# Rotations in core/linalg.py's fixed arithmetic: no BLAS product or SIMD arctan decides a stored value's last bit.
 
 
 def axis_angle_to_matrix(aa: np.ndarray, identity_below: float = 0.0) -> np.ndarray:
     """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3) rotation matrices; the identity for angles below
     `identity_below` (and for a zero vector; UmeTrack's toolkit: below 1e-6)."""
     aa = np.asarray(aa, dtype=np.float64)
-    theta = np.sqrt(aa[..., 0] * aa[..., 0] + aa[..., 1] * aa[..., 1] + aa[..., 2] * aa[..., 2])
+    theta = linalg.norm(aa)
     small = (theta < identity_below) | (theta == 0)
     k = aa / np.where(small, 1.0, theta)[..., None]
     kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
@@ -232,6 +219,7 @@ def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
     sign = np.where(w < 0, -1.0, 1.0)  # the quaternion with w >= 0: angle in [0, pi]
     w, x, y, z = w * sign, x * sign, y * sign, z * sign
     norm = np.sqrt(x * x + y * y + z * z)
-    angle = 2 * np.arctan2(norm, w)
+    with np.errstate(divide="ignore", invalid="ignore"):  # w = 0: an angle of pi (arctan(inf) = pi / 2)
+        angle = 2 * linalg.arctan(norm / w)  # = 2 arctan2(norm, w) for w >= 0; numpy's arctan2 varies by CPU
     scale = np.where(norm > 0, angle / np.where(norm > 0, norm, 1.0), 2.0)  # small angles: 2 sin(a/2) ~ a
     return np.stack([x * scale, y * scale, z * scale], -1)

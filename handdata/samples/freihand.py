@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.core import linalg
 from handdata.core.joints import MANO21_NAMES, OPENPOSE21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 
@@ -51,7 +52,7 @@ def _rotation(rng: np.random.Generator) -> np.ndarray:
 
 def _hand(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(xyz (21, 3) m in OpenPose order, K 3x3) of a right hand filling a 224 px crop, as FreiHAND's are."""
-    mano21 = canonical_hand("right") @ _rotation(rng).T
+    mano21 = linalg.transform(_rotation(rng), canonical_hand("right"))  # written out: xyz lands in the files
     mano21 = mano21 - mano21.mean(0) + np.array([rng.normal(0, 0.01), rng.normal(0, 0.01), rng.uniform(0.5, 0.8)])
     xyz = np.round(np.stack([mano21[MANO21_NAMES.index(name)] for name in OPENPOSE21_NAMES]), 5)
     f = np.round(rng.uniform(0.85, 1.1) * SIZE * xyz[:, 2].mean() / 0.16, 3)

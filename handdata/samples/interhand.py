@@ -33,6 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from handdata.core import linalg
 from handdata.core.joints import INTERHAND21_NAMES, MANO21_NAMES, SKELETON_EDGES
 from handdata.samples.arctic import canonical_hand
 from handdata.samples.assemblyhands import skeleton_text
@@ -185,7 +186,7 @@ def _mano(rng: np.random.Generator) -> dict:
 def _project(world_mm: np.ndarray, cam: dict, camera: str) -> np.ndarray:
     """(42, 2) pixels: X_cam = camrot (X_world - campos), then the pinhole with focal, princpt."""
     R, c = np.array(cam["camrot"][camera]), np.array(cam["campos"][camera])
-    xc = (world_mm - c) @ R.T
+    xc = linalg.transform(R, world_mm - c)  # written out: the boxes land in the data file
     return xc[:, :2] / xc[:, 2:] * np.array(cam["focal"][camera]) + np.array(cam["princpt"][camera])
 
 
