@@ -36,6 +36,7 @@ from handdata.io.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, St
 from handdata.core.frames import Frames, ImageRef
 from handdata.io.jsonfiles import read_json, streaming
 from handdata.io.media import encode_jpeg
+from handdata.io.paths import open_text, regular_file
 from handdata.core.options import SourceOptions, option
 
 log = logging.getLogger(__name__)
@@ -130,8 +131,8 @@ def source_version(root: Path, options) -> str | None:
     """ego4d.json's own "version" (e.g. "v2"), recorded in the manifest's provenance (the file is streamed: the
     key comes first in the release)."""
     try:
-        with open(metadata_path(root), "rb") as f:
-            for key, event, value in ijson.parse(f):
+        with streaming(metadata_path(root)) as f:
+            for key, event, value in ijson.parse(f, use_float=True):
                 if key == "version" and event in ("string", "number"):
                     return str(value)
                 if key == "videos":
@@ -180,7 +181,7 @@ def read_frames_csv(path: Path) -> dict[str, list[int]]:
     """video_uid, frame rows (a header line is allowed) -> uid -> sorted frame numbers."""
     frames: dict[str, set[int]] = defaultdict(set)
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with open_text(path) as f:
             for line, row in enumerate(csv.reader(f), start=1):
                 if not row or (line == 1 and row[0].strip() == "video_uid"):
                     continue
@@ -249,7 +250,7 @@ class FrameReader:
     conversion), a seek across long ones."""
 
     def __init__(self, path: str | Path):
-        self.path = str(path)
+        self.path = str(regular_file(path))  # OpenCV opens it by name: a FIFO or a link out of ROOT refused first
         self.capture = cv2.VideoCapture(self.path)
         if not self.capture.isOpened():
             raise HanddataError(path, None, "unreadable video (OpenCV cannot open it)")

@@ -33,6 +33,7 @@ from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
+from handdata.io.paths import read_regular
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.core.joints import OPENPOSE21_TO_MANO21
 from handdata.core.options import SourceOptions, option
@@ -78,7 +79,7 @@ def explain_empty(root: Path, options: Options) -> str | None:
 def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     listing = root / "label_split" / f"pose_{options.split.value}.txt"
     try:
-        data = listing.read_bytes()
+        data = read_regular(listing)
         provenance.note(listing, data)
         lines = data.decode("utf-8").splitlines()
     except FileNotFoundError:
@@ -112,7 +113,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 def _numbers(path: Path, count: int) -> np.ndarray:
     """A text file of `count` whitespace-separated numbers."""
     try:
-        data = path.read_bytes()
+        data = read_regular(path)
         text = data.decode("utf-8")
     except FileNotFoundError:
         raise HanddataError(path, None, "missing") from None

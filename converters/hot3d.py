@@ -58,6 +58,7 @@ from handdata.core.schema import SIDES
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
 from handdata.io.jsonfiles import read_json
+from handdata.io.paths import open_regular
 from handdata.io.fields import Array, MapOf, Num, Optional, Record, Str, check
 
 DATASET = "hot3d"
@@ -170,11 +171,16 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
     job: ClipUnit = unit.payload
     try:
-        archive = tarfile.open(job.tar, "r:")  # random access: the headers are read, the data only when asked
+        file = open_regular(job.tar)
+    except OSError as exc:
+        raise HanddataError(job.tar, None, f"not a readable tar ({exc})") from None
+    try:
+        archive = tarfile.open(fileobj=file, mode="r:")  # random access: headers read, data only when asked
         provenance.note(job.tar)  # its members are read: size and mtime
     except (tarfile.TarError, OSError) as exc:
+        file.close()
         raise HanddataError(job.tar, None, f"not a readable tar ({exc})") from None
-    with archive:
+    with file, archive:
         members = _members(archive, job.tar, ctx)
         model, betas = _shapes(archive, members.pop(SHAPES, None), job.tar)
         frames = sorted(k for k in members if k != SHAPES)

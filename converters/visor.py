@@ -40,6 +40,7 @@ from handdata.io.fields import AnyOf, Int, ListOf, MapOf, Optional, Record, Spec
 from handdata.core.frames import Frames, Hand, ImageRef, Polygons
 from handdata.io.jsonfiles import read_json
 from handdata.io.media import ZipArchive
+from handdata.io.paths import open_text
 from handdata.core.options import SourceOptions, option
 from handdata.core.schema import SIDES
 
@@ -142,7 +143,7 @@ def load_corrections(path: Path) -> dict[str, dict[str, str]]:
 def load_classes(path: Path) -> dict[int, str]:
     """EPIC_100_noun_classes_v2.csv: id -> key (e.g. 300 -> 'hand:left')."""
     try:
-        with open(path, newline="", encoding="utf-8") as f:
+        with open_text(path) as f:
             rows = list(csv.DictReader(f))
     except FileNotFoundError:
         raise HanddataError(path, None, "missing file (--classes)") from None

@@ -71,7 +71,7 @@ def test_a_manifest_path_out_of_the_dataset_is_refused_by_every_reader(demo, tmp
     shard = demo / "visor" / handdata.open(demo / "visor").shards[0]["path"]  # the one row 0 is in
     shard.unlink()
     shard.symlink_to(outside)
-    with pytest.raises(HanddataError, match="outside the dataset folder"):
+    with pytest.raises(HanddataError, match="outside the folder"):
         handdata.open(demo / "visor", decode=False)[0]
 
 

@@ -176,16 +176,18 @@ def listed_path(rel, named_in: str | Path | None) -> str:
 
 def dataset_file(folder: str | Path, rel, where: str | Path | None = None) -> Path:
     """The local file a manifest path names in dataset `folder`: inside it as written and once resolved (a
-    symbolic link out of the folder is refused), HanddataError otherwise."""
+    symbolic link out of the folder is refused), and a regular file where it exists (handdata.io.paths);
+    HanddataError otherwise. A missing file is left to the caller to name."""
+    from handdata.io.paths import stat_regular
+
     folder = Path(folder)
     path = folder / listed_path(rel, where or folder / MANIFEST)
     try:
-        real = path.resolve()
+        stat_regular(path, folder)
+    except FileNotFoundError:
+        pass
     except OSError as exc:
-        raise HanddataError(path, None, f"cannot be resolved ({exc.strerror})") from None
-    if not real.is_relative_to(folder.resolve()):
-        raise HanddataError(path, None, f"resolves to {real}, outside the dataset folder {folder} (a symbolic "
-                                        "link?): not read")
+        raise HanddataError(path, None, f"cannot be read ({exc.strerror})") from None
     return path
 
 

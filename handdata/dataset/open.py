@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 from handdata.io.errors import HanddataError, first_line
 from handdata.io.media import decode
 from handdata.dataset.pages import image_column_index, image_offsets
-from handdata.io.paths import read_under
+from handdata.io.paths import open_regular, read_under
 from handdata.core.schema import fixed_list_to_numpy, frame_schema
 from handdata.dataset.shards import LABELS_DIR
 from handdata.dataset.manifest import dataset_file, read_manifest
@@ -415,7 +415,7 @@ class _ShardFile:
         self.path = path
         try:
             self.parquet = pq.ParquetFile(path, memory_map=True, pre_buffer=False)
-            with open(path, "rb") as f:
+            with open_regular(path) as f:
                 self.map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         except (OSError, ValueError, pa.ArrowException) as exc:
             raise HanddataError(path, None, f"unreadable shard ({exc})") from None

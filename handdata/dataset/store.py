@@ -27,6 +27,7 @@ from typing import Iterator
 from handdata.dataset.manifest import WORK_DIR
 from handdata.io.atomic import json_bytes, write_atomic
 from handdata.io.errors import HanddataError, first_line
+from handdata.io.paths import open_regular
 
 log = logging.getLogger(__name__)
 
@@ -92,9 +93,11 @@ class LocalStore:
         return self._p(rel).is_symlink()
 
     def read_bytes(self, rel: str) -> bytes | None:
+        """The file's bytes (a regular file inside OUT: handdata.io.paths), None when it is not there."""
         try:
-            return self._p(rel).read_bytes()
-        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            with open_regular(self._p(rel), self.path) as f:
+                return f.read()
+        except (FileNotFoundError, NotADirectoryError):
             return None
 
     def size(self, rel: str) -> int | None:
@@ -118,7 +121,7 @@ class LocalStore:
         os.replace(local, self._p(rel))
 
     def open_input(self, rel: str):
-        return open(self._p(rel), "rb")
+        return open_regular(self._p(rel), self.path)
 
     def staging(self, rel: str) -> Path:
         """A new, empty local folder in which to build the folder `rel` (beside it: the same file system)."""

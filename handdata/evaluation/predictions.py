@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 from handdata.core.joints import NUM_JOINTS
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.io.errors import HanddataError, first_line
+from handdata.io.paths import regular_file
 
 log = logging.getLogger(__name__)
 PREDICTION_COLUMNS = {f"{side}_joints_{kind}": (side, kind) for side in SIDES for kind in ("3d", "2d")}
@@ -88,7 +89,7 @@ class PredictionSource:
 
     def _open(self, path: Path) -> pq.ParquetFile:
         try:
-            return pq.ParquetFile(path, pre_buffer=False, buffer_size=READ_BUFFER)
+            return pq.ParquetFile(regular_file(path), pre_buffer=False, buffer_size=READ_BUFFER)
         except (pa.ArrowException, OSError) as exc:
             raise HanddataError(path, None, f"not readable as Parquet ({first_line(exc)})") from None
 
@@ -360,7 +361,7 @@ def read_predictions(path: str | Path) -> pa.Table:
     """A predictions file or folder, whole (for submissions that need every column at once)."""
     path = _existing(path)
     try:
-        return pq.read_table(path, memory_map=True)
+        return pq.read_table(path if path.is_dir() else regular_file(path), memory_map=True)
     except (pa.ArrowException, OSError) as exc:
         raise HanddataError(path, None, f"not readable as Parquet ({first_line(exc)})") from None
 

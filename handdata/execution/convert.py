@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from handdata.core.converter import Unit
 from handdata.core.context import Context
-from handdata.io import provenance
+from handdata.io import paths, provenance
 from handdata.io.errors import EnvironmentFailure, HanddataError, ImageMode, OnError
 from handdata.dataset.card import write_card
 from handdata.core.frames import assemble
@@ -84,6 +84,7 @@ class _Job:
     images: ImageMode
     row_group_bytes: int
     file_bytes: int
+    root: str  # the source ROOT: every file read under it stays inside it (handdata.io.paths.confined)
 
 
 # ---------------------------------------------------------------------------------------------- one unit
@@ -102,7 +103,7 @@ def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_pr
                          file_bytes=job.file_bytes)
     seen: set[str] = set()
     try:
-        with provenance.recording() as inputs:
+        with paths.confined(job.root), provenance.recording() as inputs:
             for frames in converter.convert(job.unit, ctx):
                 for batch in assemble(frames, ctx):
                     schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
@@ -227,7 +228,7 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             selection = _Selection(done, run.limit)
             ctx = Context(run.on_error, run.images, scratch=store.scratch_dir, select=selection)
             started = time.perf_counter()
-            with provenance.recording() as discovery_inputs:
+            with paths.confined(root), provenance.recording() as discovery_inputs:
                 units = converter.units(root, options, ctx)
             discovered = time.perf_counter()
             write_run_file(store, source_record)  # only after a discovery that worked (a failed one locks no options)
@@ -246,7 +247,7 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
                 log.warning("%s: new units change the frame shards; the label layers %s are dropped (run the label "
                             "stages again)", store.display, ", ".join(finished["layers"]))
             log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
-            jobs = [_Job(source, u, run.on_error, run.images, row_group_bytes, file_bytes) for u in todo]
+            jobs = [_Job(source, u, run.on_error, run.images, row_group_bytes, file_bytes, str(root)) for u in todo]
             failures: list[dict] = []
             bar = tqdm(total=sum(u.frames for u in todo) or None, unit="frame", desc=f"{source} units 0/{len(todo)}",
                        disable=None if run.progress else True, dynamic_ncols=True)
@@ -286,7 +287,7 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             version = getattr(converter, "source_version", None)
             manifest = Manifest.build(source_record, records, errors, ctx.skipped, ctx.observed,
                                       provenance={"discovery": provenance.summarise(discovery_inputs, root),
-                                                  "version": version(root, options) if version else None})
+                                                  "version": _version(version, root, options)})
             write_card(store, manifest, converter)
             manifest.write(store)
             clear_work(store)
@@ -302,6 +303,14 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
     seconds = {"discovery": discovered - started, "conversion": converted - discovered,
                "total": time.perf_counter() - started}
     return manifest, {"converted": len(jobs), "resumed": len(units) - len(jobs), "seconds": seconds}
+
+
+def _version(version, root: Path, options: SourceOptions) -> str | None:
+    """The source's own version, where its converter reads one (under ROOT, as every read of the run)."""
+    if version is None:
+        return None
+    with paths.confined(root):
+        return version(root, options)
 
 
 def _check_root_level(converter, root: Path) -> None:

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import BinaryIO, Callable
 
 from handdata.io.errors import HanddataError
+from handdata.io.paths import open_regular
 
 
 def check_target(path: Path) -> None:
@@ -75,7 +76,7 @@ def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
 
 def sha256_file(path: str | Path) -> str:
     """The hex SHA-256 of a file's bytes (the checksum every manifest records)."""
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 

@@ -13,6 +13,7 @@ import ijson
 
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
+from handdata.io.paths import open_regular
 
 
 def _yajl_reason(exc: Exception) -> str:
@@ -29,7 +30,8 @@ def _yajl_reason(exc: Exception) -> str:
 def read_json(path: str | Path, what: str = "file") -> Any:
     """The parsed file; HanddataError('missing <what>' / 'malformed JSON (...)' / 'not UTF-8') naming it."""
     try:
-        data = Path(path).read_bytes()
+        with open_regular(path) as f:
+            data = f.read()
         provenance.note(path, data)
         text = data.decode("utf-8")
         return json.loads(text)
@@ -129,7 +131,7 @@ def streaming(path: str | Path, what: str = "file") -> Iterator[BinaryIO]:
     """Open a large JSON file for ijson (non-finite tokens read as null); a missing file, a parse error or bytes
     that are not UTF-8 become one clear line naming the file."""
     try:
-        f = open(path, "rb")
+        f = open_regular(path)
     except FileNotFoundError:
         raise HanddataError(path, None, f"missing {what}") from None
     except OSError as exc:

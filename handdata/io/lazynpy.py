@@ -21,6 +21,7 @@ import numpy as np
 
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
+from handdata.io.paths import open_regular
 from handdata.io.safepickle import RefusedGlobal, check_global
 
 log = logging.getLogger(__name__)
@@ -87,7 +88,7 @@ class LazyNpy:
     def __init__(self, path: str | Path):
         self.path = Path(path)
         try:
-            self._file = open(self.path, "rb")
+            self._file = open_regular(self.path)
         except OSError as exc:
             raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
         provenance.note(self.path)  # read in part (the arrays a unit needs): size and mtime

@@ -22,6 +22,7 @@ import pyarrow as pa
 
 from handdata.io import provenance
 from handdata.io.errors import HanddataError, ImageMode
+from handdata.io.paths import open_regular, stat_regular
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -107,7 +108,7 @@ def _probe_png(data: bytes, where: str | Path) -> ImageInfo:
 def probe_file(path: str | Path) -> ImageInfo:
     """Probe a file reading only its header and last bytes (for --images reference)."""
     try:
-        with open(path, "rb") as f:
+        with open_regular(path) as f:
             head = f.read(_HEADER_READ)
             size = os.fstat(f.fileno()).st_size
             f.seek(max(size - 64, 0))
@@ -120,7 +121,7 @@ def probe_file(path: str | Path) -> ImageInfo:
         info = probe(head, path, check_end=False)
     except HanddataError:
         if len(head) < size:  # a header longer than the first read: read it all
-            with open(path, "rb") as f:
+            with open_regular(path) as f:
                 return probe(f.read(), path)
         raise
     if not _has_end_marker(info.format, tail):
@@ -131,7 +132,7 @@ def probe_file(path: str | Path) -> ImageInfo:
 def read_image(path: str | Path) -> tuple[bytes, ImageInfo]:
     """The file's bytes, verbatim, and its probed header."""
     try:
-        with open(path, "rb") as f:
+        with open_regular(path) as f:
             data = f.read()
     except FileNotFoundError:
         raise HanddataError(path, None, "missing image") from None
@@ -174,24 +175,25 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
             rels.append(rel)
         data = pa.nulls(len(rels), pa.binary())
     else:
-        sizes, stats = [], []
-        for path, _ in files:
+        sizes, stats, refused = [], [], {}
+        for i, (path, _) in enumerate(files):  # sized by what the files are (a FIFO or a link out of ROOT: refused)
             try:
-                stats.append(os.stat(path))
+                stats.append(stat_regular(path))
                 sizes.append(stats[-1].st_size)
-            except OSError:
+            except (OSError, HanddataError) as exc:
                 stats.append(None)
                 sizes.append(-1)
+                refused[i] = exc if isinstance(exc, HanddataError) else HanddataError(path, None, "missing image")
         buffer = np.empty(max(sum(s for s in sizes if s > 0), 1), dtype=np.uint8)
         offsets = [0]
         for i, ((path, rel), size) in enumerate(zip(files, sizes)):
             try:
-                if size < 0:
-                    raise HanddataError(path, None, "missing image")
+                if i in refused:
+                    raise refused[i]
                 start = offsets[-1]
                 view = memoryview(buffer)[start : start + size]
-                with open(path, "rb") as f:
-                    if f.readinto(view) != size:
+                with open_regular(path) as f:
+                    if os.fstat(f.fileno()).st_size != size or f.readinto(view) != size:
                         raise HanddataError(path, None, "file changed size while being read")
                 provenance.note(path, view, kind="image", stat=stats[i])
                 info = _probe_buffer(view, path)
@@ -264,8 +266,13 @@ class ZipArchive:
     def __init__(self, path: str | Path, by_path: bool = False):
         self.path = Path(path)
         try:
-            self._zip = zipfile.ZipFile(self.path)
+            self._file = open_regular(self.path)
+        except OSError as exc:
+            raise HanddataError(self.path, None, f"unreadable zip ({exc})") from None
+        try:
+            self._zip = zipfile.ZipFile(self._file)
         except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+            self._file.close()
             raise HanddataError(self.path, None, f"unreadable zip ({exc})") from None
         provenance.note(self.path)  # members are read, not the whole file: size and mtime
         files = [info for info in self._zip.infolist() if not info.is_dir()]
@@ -302,6 +309,7 @@ class ZipArchive:
 
     def close(self) -> None:
         self._zip.close()
+        self._file.close()
 
 
 def encode_jpeg(image: np.ndarray, quality: int = 95) -> bytes:

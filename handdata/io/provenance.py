@@ -114,20 +114,28 @@ def _digest(lines) -> str:
     return h.hexdigest()
 
 
+def _now(root: Path, rel: str) -> dict | str:
+    """Size and mtime of the file `rel` names under ROOT as a conversion would read it (inside ROOT once resolved,
+    a regular file: handdata.io.paths), or what keeps it from being read."""
+    from handdata.io.errors import HanddataError
+    from handdata.io.paths import inside, stat_regular
+
+    try:
+        st = stat_regular(inside(Path(root), rel, "manifest.json"), root)
+    except HanddataError as exc:
+        return exc.reason
+    except OSError:
+        return "missing"
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
 def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
     """What changed in a unit's images (their paths under ROOT, from its rows), or None."""
-    from handdata.io.errors import HanddataError
-    from handdata.io.paths import inside
-
     stats = []
     for rel in sorted(images):
-        try:
-            inside(Path(root), rel, "a shard's image.path")
-        except HanddataError:
-            return f"image path {rel!r} leaves ROOT: not checked"
-        now = _stat(Path(root) / rel)
-        if now is None:
-            return f"image {rel} is missing"
+        now = _now(root, rel)
+        if isinstance(now, str):
+            return f"image {rel}: {now}"
         stats.append((rel, now))
     if len(stats) != summary["count"]:
         return f"{len(stats)} images where {summary['count']} were read"
@@ -149,12 +157,9 @@ def changes(inputs: dict[str, dict], root: Path) -> list[tuple[str, str]]:
             path = inside(Path(root), rel, "manifest.json", "provenance")
         except HanddataError:
             continue  # an input outside ROOT (e.g. --keypoints elsewhere): recorded, not checked here
-        if path.is_symlink():
-            out.append((rel, "now a symbolic link: not read"))
-            continue
-        now = _stat(path)
-        if now is None:
-            out.append((rel, "missing"))
+        now = _now(root, rel)  # a link out of ROOT on the way, a FIFO, a device: named, never read
+        if isinstance(now, str):
+            out.append((rel, now))
             continue
         if now["size"] != entry.get("size"):
             out.append((rel, f"size {entry.get('size')} -> {now['size']} bytes"))

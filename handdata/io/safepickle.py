@@ -14,6 +14,7 @@ from typing import Any, BinaryIO
 
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
+from handdata.io.paths import open_regular, read_regular
 
 _NUMPY_MODULES = ("numpy.core.multiarray", "numpy._core.multiarray", "numpy.core.numeric", "numpy._core.numeric",
                   "numpy")
@@ -59,7 +60,7 @@ def load(file: BinaryIO, where: str | Path) -> Any:
 def load_path(path: str | Path) -> Any:
     """A whole pickle file (WildHands' .pkl) read with the restricted unpickler."""
     try:
-        data = Path(path).read_bytes()
+        data = read_regular(path)
     except FileNotFoundError:
         raise HanddataError(path, None, "missing file") from None
     except OSError as exc:
@@ -79,10 +80,15 @@ class SafeNpz:
 
         self.path = Path(path)
         try:
-            self._zip = zipfile.ZipFile(self.path)
+            self._file = open_regular(self.path)
         except FileNotFoundError:
             raise HanddataError(path, None, "missing file") from None
+        except OSError as exc:
+            raise HanddataError(path, None, f"not a readable .npz ({exc})") from None
+        try:
+            self._zip = zipfile.ZipFile(self._file)
         except (zipfile.BadZipFile, OSError, ValueError) as exc:
+            self._file.close()
             raise HanddataError(path, None, f"not a readable .npz ({exc})") from None
         self._members = {n[: -len(".npy")] if n.endswith(".npy") else n: n for n in self._zip.namelist()}
 
@@ -128,3 +134,4 @@ class SafeNpz:
 
     def close(self) -> None:
         self._zip.close()
+        self._file.close()

@@ -32,6 +32,7 @@ from handdata.io.jsonfiles import read_json
 from handdata.labels.join import RowIndex
 from handdata.labels.layer import LayerSummary, input_record, read_frame_columns, write_layer
 from handdata.io.media import probe
+from handdata.io.paths import read_regular
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest
 
@@ -132,7 +133,7 @@ def _detection(pred: dict, file_name: str, masks_dir: Path | None, path: Path) -
 def read_mask(path: Path, size: tuple[int, int]) -> dict:
     """A Hands23 mask PNG (3-channel 0/255) as RLE; its header is checked before any decoding."""
     try:
-        data = path.read_bytes()
+        data = read_regular(path, root=path.parent)  # the masks folder: a link out of it is not read
     except OSError as exc:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
     info = probe(data, path)

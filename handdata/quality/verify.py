@@ -30,7 +30,7 @@ from tqdm import tqdm
 from handdata.io.atomic import write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.jsonfiles import read_json
-from handdata.io.paths import inside
+from handdata.io.paths import confined, inside, open_regular, stat_regular
 
 log = logging.getLogger(__name__)
 HEX = {"sha256": 64, "sha1": 40}
@@ -140,7 +140,7 @@ class HashCache:
 
 
 def _digest(path: Path, algorithm: str) -> str:
-    with open(path, "rb") as f:
+    with open_regular(path) as f:
         return hashlib.file_digest(f, algorithm).hexdigest()
 
 
@@ -160,15 +160,12 @@ def verify(source: str, downloads: str | Path, checksums: str | Path | None = No
     cache = HashCache(root)
     to_hash = []
     for e in expected:
-        try:  # a listed path stays inside DOWNLOADS, as written and once resolved (a link out is not followed)
+        try:  # a listed path stays inside DOWNLOADS, as written and once resolved, and names a regular file
             path = inside(root, e.rel, checksums, e.rel)
-            if path.is_symlink() or (path.exists() and not path.resolve().is_relative_to(root.resolve())):
-                raise HanddataError(path, None, "a symbolic link: not read")
+            stat = stat_regular(path, root)
         except HanddataError as exc:
             report.problems.append({"path": e.rel, "status": "refused", "detail": exc.reason})
             continue
-        try:
-            stat = path.stat()
         except FileNotFoundError:
             report.problems.append({"path": e.rel, "status": "missing", "detail": "listed, not downloaded"})
             continue
@@ -196,6 +193,9 @@ def verify(source: str, downloads: str | Path, checksums: str | Path | None = No
         for (e, path, key, size), future in futures:
             try:
                 digest = future.result()
+            except HanddataError as exc:  # replaced by a FIFO or a link since it was looked at
+                report.problems.append({"path": e.rel, "status": "refused", "detail": exc.reason})
+                continue
             except OSError as exc:
                 report.problems.append({"path": e.rel, "status": "unreadable", "detail": exc.strerror or str(exc)})
                 continue
@@ -254,7 +254,8 @@ def _by_discovery(source: str, root: Path) -> VerifyReport:
         with tempfile.TemporaryDirectory(prefix="handdata-verify-") as scratch:
             ctx = Context(on_error=OnError.skip, scratch=Path(scratch), select=lambda ids: set())  # extract nothing
             try:
-                units = converter.units(root, options, ctx)
+                with confined(root):  # what discovery reads stays in DOWNLOADS, as in a conversion
+                    units = converter.units(root, options, ctx)
             except HanddataError as exc:
                 if exc.path is None:  # an option the source needs (EpicHands' --keypoints): not the download's fault
                     raise HanddataError(None, None, f"verify {source} without --checksums runs its discovery, which "
