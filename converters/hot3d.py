@@ -38,7 +38,6 @@ truth has an entry for (those with a crop camera; write_annotations_files.py:94-
 
 from __future__ import annotations
 
-import json
 import re
 import tarfile
 from collections import defaultdict
@@ -57,7 +56,7 @@ from handdata.core.options import SourceOptions, option
 from handdata.core.schema import SIDES
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
-from handdata.io.jsonfiles import read_json
+from handdata.io.jsonfiles import parse, read_json
 from handdata.io.paths import open_regular
 from handdata.io.fields import Array, MapOf, Num, Optional, Record, Str, check
 
@@ -224,11 +223,7 @@ def _read(archive: tarfile.TarFile, info: tarfile.TarInfo, tar: Path) -> bytes:
 
 
 def _json(archive, info, tar: Path):
-    data = _read(archive, info, tar)
-    try:
-        return json.loads(data)
-    except (ValueError, RecursionError) as exc:
-        raise HanddataError(tar, info.name, f"not JSON ({str(exc)[:80]})") from None
+    return parse(_read(archive, info, tar), tar, info.name)
 
 
 def _shapes(archive, info, tar: Path) -> tuple[umetrack.HandModel | None, list | None]:

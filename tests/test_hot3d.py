@@ -207,7 +207,7 @@ def _copy(synthetic, tmp_path) -> Path:
 
 
 @pytest.mark.parametrize("member,data,says", [
-    ("000002.hands.json", b"{not json", "not JSON"),
+    ("000002.hands.json", b"{not json", "malformed JSON"),
     ("000002.cameras.json", b"[]", "expected {stream: camera}"),
     ("000002.hands.json", json.dumps({"left": {"umetrack_pose": {"joint_angles": [0.1] * 7,
                                                                  "T_world_from_wrist": None}}}).encode(), "joint_angles")])

@@ -52,7 +52,7 @@ def test_streaming_reads_a_file_with_nan(tmp_path):
 @pytest.mark.parametrize("content, message", [
     (b"\xff\xfe{}", r"not UTF-8 text \(byte 0\)"),
     (b'{"a": [1, 2', "malformed JSON"),
-    (b"[" * 100000 + b"]" * 100000, "malformed JSON"),
+    (b"[" * 100000 + b"]" * 100000, "JSON nested more than 256 levels deep"),
 ])
 def test_bad_files_are_one_line_naming_them(tmp_path, content, message):
     path = tmp_path / "bad.json"

@@ -12,7 +12,6 @@ manifest is a finished dataset.
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from pathlib import Path
 from typing import Iterable
@@ -89,12 +88,9 @@ class Manifest(dict):
 
     @classmethod
     def parse(cls, data: bytes, where: str | Path) -> "Manifest":
-        try:
-            value = json.loads(data)
-        except json.JSONDecodeError as exc:
-            raise HanddataError(where, None, f"malformed JSON ({exc.msg} at line {exc.lineno})") from None
-        except UnicodeDecodeError:
-            raise HanddataError(where, None, "not UTF-8 text") from None
+        from handdata.io.jsonfiles import parse
+
+        value = parse(data, where)
         if not isinstance(value, dict) or value.get("format") != FORMAT:
             found = value.get("format") if isinstance(value, dict) else type(value).__name__
             raise HanddataError(where, None, f"format is {found!r}, expected {FORMAT!r}")

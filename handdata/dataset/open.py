@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 from handdata.io.errors import HanddataError, first_line
 from handdata.io.media import decode
 from handdata.dataset.pages import image_column_index, image_offsets
+from handdata.io.jsonfiles import parse
 from handdata.io.paths import open_regular, read_under
 from handdata.core.schema import fixed_list_to_numpy, frame_schema
 from handdata.dataset.shards import LABELS_DIR
@@ -486,7 +487,7 @@ class _Group:
                 values, valid = value
                 out[name] = values[k] if valid[k] else None
             elif name == "meta":
-                out[name] = json.loads(value[k]) if value[k] is not None else None
+                out[name] = parse(value[k], dataset.path, f"row {out.get('sample_id', k)}: meta") if value[k] is not None else None
             elif name == "distortion":
                 out[name] = None if value[k] is None else np.asarray(value[k], dtype=np.float32)
             else:

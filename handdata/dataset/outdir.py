@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import errno
 import fcntl
-import json
 import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import parse
 from handdata.dataset.shards import LABELS_DIR, SHARDS_DIR
 from handdata.dataset.manifest import MANIFEST, WORK_DIR, Manifest, listed_path
 
@@ -60,8 +60,8 @@ def inspect_out(store) -> OutState:
     data = store.read_bytes(f"{WORK_DIR}/{RUN_FILE}")
     if data is not None:
         try:
-            run = json.loads(data)
-        except (ValueError, UnicodeDecodeError):
+            run = parse(data, f"{out}/{WORK_DIR}/{RUN_FILE}")
+        except HanddataError:
             run = None
         if isinstance(run, dict) and run.get("format") == RUN_FORMAT and isinstance(run.get("source"), dict):
             return OutState("unfinished", run=run)
@@ -184,9 +184,9 @@ def unit_records(store, state: OutState) -> dict[str, dict]:
         if not name.endswith(".json"):
             continue
         try:
-            record = json.loads(store.read_bytes(f"{WORK_DIR}/units/{name}"))
+            record = parse(store.read_bytes(f"{WORK_DIR}/units/{name}"), name)
             records[record["id"]] = record
-        except (ValueError, KeyError, TypeError, OSError):
+        except (HanddataError, KeyError, TypeError, OSError):
             continue  # a torn or foreign record: that unit is converted again
     return {uid: r for uid, r in records.items() if _shards_present(store, r)}
 

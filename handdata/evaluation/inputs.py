@@ -7,7 +7,6 @@ bounded by a batch of each.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -18,6 +17,7 @@ import pyarrow as pa
 
 from handdata.core.joints import NUM_JOINTS
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import parse
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionPart, Predictions, joints
 
@@ -85,7 +85,7 @@ class Batch:
 
     def meta_of(self, i: int) -> dict:
         value = self.meta[i].as_py()
-        return json.loads(value) if value else {}
+        return parse(value, "the dataset's meta column", f"row {i}") if value else {}
 
 
 def batches(dataset, predictions: Predictions | PredictionPart, batch_rows: int = BATCH_ROWS,

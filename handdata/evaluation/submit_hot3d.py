@@ -180,7 +180,7 @@ def check(file: Path, dataset=None) -> tuple[list[str], list[str]]:
 
 
 def _load(file: Path) -> Any:
-    from handdata.io.jsonfiles import read_json
+    from handdata.io.jsonfiles import parse, read_json
 
     if file.name.endswith(".tar.gz") or file.suffix == ".tar":
         try:
@@ -193,8 +193,5 @@ def _load(file: Path) -> Any:
                 text = tar.extractfile(member).read()
         except (tarfile.TarError, OSError, EOFError) as exc:
             raise HanddataError(file, None, f"not a readable tar ({exc})") from None
-        try:
-            return json.loads(text)
-        except ValueError as exc:
-            raise HanddataError(file, MEMBER, f"not JSON ({str(exc)[:80]})") from None
+        return parse(text, file, MEMBER)
     return read_json(file)

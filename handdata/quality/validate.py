@@ -10,7 +10,6 @@ the dataset: no sample_id twice, and the manifest's counts equal the ones recomp
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import parse
 from handdata.io.media import decode_strict
 from handdata.io.paths import read_under
 from handdata.core.options import RunOptions
@@ -273,10 +273,10 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
                 check_.problem(f"row {ids[row]}: {side}_bbox is not x0 <= x1, y0 <= y1")
     for row, meta in enumerate(table.column("meta").to_pylist()):
         try:
-            if not isinstance(json.loads(meta), dict):
-                raise ValueError
-        except (TypeError, ValueError):
-            check_.problem(f"row {ids[row]}: meta is not a JSON object")
+            if not isinstance(parse(meta, check_.path, ids[row]), dict):
+                raise HanddataError(check_.path, ids[row], "not an object")
+        except (TypeError, HanddataError) as exc:
+            check_.problem(f"row {ids[row]}: meta is not a JSON object ({getattr(exc, 'reason', 'null')})")
 
 
 def check_layers(dataset: Path, manifest: dict) -> list[str]:
