@@ -112,7 +112,7 @@ def test_links_planted_at_every_name_a_command_writes_are_never_followed(demo, t
     for name in ("flags.parquet", "summary.json", "report.html"):
         plant(tmp_path / "audit" / name)
     result = cli("epichands", "audit", demo / "epichands", "--report", tmp_path / "audit")
-    _one_line_exit_2(result, "symbolic link")
+    _one_line_exit_2(result, "not an earlier audit report")
     plant(demo / "visor" / "README.md")  # the card, rewritten by a label stage
     _one_line_exit_2(cli("label", "hands23", demo / "visor", "--detections", demo / "raw/hands23/visor/result.json"))
     assert victim.read_text() == "precious"
@@ -161,7 +161,7 @@ def test_output_at_a_node_that_is_not_a_file_is_refused_and_left_alone(demo, tmp
     _one_line_exit_2(cli("eval", demo / "h2o", predictions, "--json", tmp_path / "missing" / "r.json"), "folder")
     (tmp_path / "a_file").write_text("x")
     _one_line_exit_2(cli("eval", demo / "h2o", predictions, "--json", tmp_path / "a_file" / "r.json"),
-                     "Not a directory")
+                     "a_file: is a file, not a folder")
     _one_line_exit_2(cli("eval", demo / "h2o", predictions, "--json", tmp_path), "folder")
 
 

@@ -341,9 +341,11 @@ def eval_command(
     workers: Workers = None,
 ) -> None:
     """Score predictions under a benchmark's own protocol (the report names its source and choices)."""
-    from handdata.io.atomic import write_json_atomic
+    from handdata.io.atomic import check_output, json_bytes, write_atomic
     from handdata.evaluation import evaluate
 
+    if json_path is not None:
+        check_output(json_path, parents=False)  # before the work: a link, a folder or a file on the way is refused
     report = evaluate(dataset, predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
                       run=RunOptions(workers=workers))
     if protocol == "all":
@@ -351,7 +353,7 @@ def eval_command(
     else:
         _print_report(report)
     if json_path is not None:
-        write_json_atomic(json_path, report)
+        write_atomic(json_path, json_bytes(report))
         typer.echo(f"report: {json_path}")
 
 
@@ -439,7 +441,9 @@ def submit_command(
     if benchmark is None or dataset is None or predictions is None or out is None:
         raise HanddataError(None, None, "usage: handdata submit BENCHMARK DATASET PREDICTIONS --out FILE, or "
                                         "handdata submit --check FILE [BENCHMARK] [DATASET]")
-    summary = submit(benchmark, dataset, predictions, out, offset=offset)
+    from handdata.io.atomic import check_output
+
+    summary = submit(benchmark, dataset, predictions, check_output(out, parents=False), offset=offset)
     typer.echo(f"{summary.hands} hands in {summary.frames} frames: {summary.out}")
     for note in summary.notes:
         typer.echo(f"  {note}")

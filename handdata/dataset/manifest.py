@@ -12,6 +12,7 @@ manifest is a finished dataset.
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from pathlib import Path
 from typing import Iterable
@@ -21,6 +22,7 @@ from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, 
 
 MANIFEST = "manifest.json"
 FORMAT = "handdata"
+LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")  # a layer's name is its folder's, labels/<name>: never a path
 WORK_DIR = "_work"
 SIDES = ("right", "left")
 
@@ -97,6 +99,11 @@ class Manifest(dict):
         manifest = cls(value)
         for rel in manifest.listed_files():  # every file it names stays inside the dataset folder, for every reader
             listed_path(rel, where)
+        layers = manifest.get("layers")
+        for name in layers if isinstance(layers, dict) else ():  # a name that is a path would leave labels/
+            if not isinstance(name, str) or not LAYER_NAME.fullmatch(name):
+                raise HanddataError(where, f"layer {str(name)[:60]!r}", "a layer name is lowercase letters, digits "
+                                    "and _ (it names the folder labels/<name>)")
         return manifest
 
     def listed_files(self) -> list:

@@ -45,10 +45,7 @@ def inspect_out(store) -> OutState:
     children = set(store.listdir())
     if not children:
         return OutState("new")
-    linked = [name for name in (SHARDS_DIR, LABELS_DIR, WORK_DIR, MANIFEST) if store.is_link(name)]
-    if linked:  # what handdata writes or deletes there would land in the link's target
-        raise HanddataError(f"{out}/{linked[0]}", None, "is a symbolic link: handdata writes and deletes only in "
-                            "folders it made; give OUT as the real folder")
+    refuse_links(store)
     if MANIFEST in children:
         manifest = Manifest.parse(store.read_bytes(MANIFEST), f"{out}/{MANIFEST}")
         stray = _stray_shards(store, manifest)
@@ -70,6 +67,15 @@ def inspect_out(store) -> OutState:
     shown = ", ".join(sorted(children)[:3]) + (" ..." if len(children) > 3 else "")
     raise HanddataError(out, None, f"not empty and not a handdata dataset (holds {shown}); use an empty or new "
                         "folder (nothing here was changed)")
+
+
+def refuse_links(store, also: tuple[str, ...] = ()) -> None:
+    """HanddataError when a name handdata writes or deletes in OUT (shards/, labels/, _work/, manifest.json, the
+    card, and `also`) is a symbolic link: what it wrote there would land in the link's target."""
+    linked = [name for name in (SHARDS_DIR, LABELS_DIR, WORK_DIR, MANIFEST, CARD, *also) if store.is_link(name)]
+    if linked:
+        raise HanddataError(f"{store.display}/{linked[0]}", None, "is a symbolic link: handdata writes and deletes "
+                            "only in folders it made; give OUT as the real folder")
 
 
 def _stray_shards(store, manifest: dict) -> list[str]:

@@ -32,7 +32,7 @@ from handdata.core.options import RunOptions
 from handdata.execution.jobs import run_jobs
 from handdata.dataset.manifest import dataset_file
 from handdata.dataset.shards import row_groups
-from handdata.io.atomic import write_atomic
+from handdata.io.atomic import check_output, write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.media import decode
 
@@ -254,6 +254,8 @@ def overlap(datasets: list[str | Path], against: list[str | Path], out: str | Pa
     if not datasets or not against:
         raise HanddataError(None, None, "overlap needs at least one dataset and one --against dataset")
     run = RunOptions.of(run, run_options)
+    if out is not None:
+        out = check_output(out)  # before the work: a link, a folder or a file on the way is refused
     prints = {str(d): fingerprints(d, run) for d in dict.fromkeys(map(str, [*datasets, *against]))}
     pairs, tables = [], []
     for train in map(str, datasets):
@@ -263,9 +265,5 @@ def overlap(datasets: list[str | Path], against: list[str | Path], out: str | Pa
             tables.append(table)
     shared = pa.concat_tables(tables)
     if out is not None:
-        out = Path(out)
-        if out.is_dir():
-            raise HanddataError(out, None, "is a folder; --out names the Parquet file to write")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(out, lambda f: pq.write_table(shared, f))
+        write_atomic(out, lambda f: pq.write_table(shared, f), parents=True)
     return OverlapReport(pairs, Path(out) if out is not None else None, shared)

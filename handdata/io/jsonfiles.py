@@ -127,10 +127,11 @@ def parse(data: bytes | str, where: str | Path | None, item: object = None) -> A
         raise HanddataError(where, item, f"malformed JSON ({type(exc).__name__}: {str(exc)[:80]})") from None
 
 
-def read_json(path: str | Path, what: str = "file") -> Any:
-    """The parsed file; HanddataError('missing <what>' / 'malformed JSON (...)' / 'not UTF-8') naming it."""
+def read_json(path: str | Path, what: str = "file", root: str | Path | None = None) -> Any:
+    """The parsed file; HanddataError('missing <what>' / 'malformed JSON (...)' / 'not UTF-8') naming it. `root`:
+    the folder it must stay inside once resolved (handdata.io.paths.open_regular)."""
     try:
-        with open_regular(path) as f:
+        with open_regular(path, root) as f:
             data = f.read()
         provenance.note(path, data)
         return parse(data, path)

@@ -13,7 +13,6 @@ files, its shard files' checksums, and its counts. Re-running a stage replaces i
 from __future__ import annotations
 
 import hashlib
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping, Protocol
@@ -29,10 +28,10 @@ from handdata.io.errors import EnvironmentFailure, HanddataError, OnError, first
 from handdata.dataset.store import open_store
 from handdata.core.schema import load
 from handdata.dataset.shards import LABELS_DIR, open_shard, writer_options
-from handdata.dataset.manifest import MANIFEST, Manifest, listed_path
+from handdata.dataset.manifest import LAYER_NAME, MANIFEST, Manifest, listed_path
+from handdata.dataset.outdir import refuse_links
 from handdata.io.atomic import sha256_file
 
-LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
 # The frame columns a stage may read (image.path is the image's name; its bytes are never read).
 FRAME_COLUMNS = ("sample_id", "dataset", "sequence", "camera", "frame", "image.path", "image_width", "image_height",
                  "right_valid", "right_bbox", "right_mask", "left_valid", "left_bbox", "left_mask")
@@ -93,10 +92,11 @@ def write_layer(dataset, name: str, labeler: Labeler, entry: dict, run: RunOptio
         raise HanddataError(None, None, f"--name {name!r}: a layer name is lowercase letters, digits and _")
     schema = load("labels")
     store = open_store(dataset)
+    rel = f"{LABELS_DIR}/{name}"
     try:
+        refuse_links(store, (LABELS_DIR, rel))  # as convert: what the stage writes or deletes stays in the dataset
         with store.lock():
             manifest = Manifest.read(store)
-            rel = f"{LABELS_DIR}/{name}"
             staged = store.staging(rel)
             try:
                 results = _run_jobs(_jobs(store, manifest, labeler, run.on_error), staged, run)

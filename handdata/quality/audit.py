@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,16 +31,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from handdata.core import geometry
 
 from handdata.core import masks
-from handdata.io.atomic import write_atomic
+from handdata.io.atomic import replacing
 from handdata.io.errors import HanddataError
 from handdata.core.joints import FINGERS, MANO21_NAMES, SKELETON_EDGES, typical_bone_lengths
 from handdata.core.schema import SIDES
-from handdata.quality.labels_audit import THRESHOLDS as SHAPE_THRESHOLDS
+from handdata.quality.labels_audit import THRESHOLDS as SHAPE_THRESHOLDS, report_files, report_folder
 
 CHECKS = {
     "outside_image": "joint outside the image",
@@ -160,10 +158,7 @@ def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int 
     from handdata.dataset.open import Dataset
 
     min_visible = MIN_VISIBLE if min_visible is None else min_visible
-    report_dir = Path(report_dir)
-    if report_dir.exists() and not report_dir.is_dir():
-        raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
-    report_dir.mkdir(parents=True, exist_ok=True)
+    report_dir = report_folder(report_dir)
     ds = Dataset(dataset, decode=False).select(
         ["sample_id", "image_width", "image_height"] + [f"{s}_{c}" for s in SIDES for c in
                                                          ("valid", "joints_2d", "joints_valid", "mask")])
@@ -189,18 +184,18 @@ def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int 
             counts[code]["hands"] += 1
         for joint, code, _ in hand.flags:
             counts[code]["joints"] += joint >= 0
-    _write_flags(report_dir / "flags.parquet", audits)
     flagged = [h for h in audits if h.flags]
     summary = {"dataset": str(dataset), "hands": len(audits), "hands_flagged": len(flagged), "min_visible": min_visible,
                "checks": {code: {"meaning": CHECKS[code], **counts[code]} for code in CHECKS},
                "thresholds": {"mask_tolerance": MASK_TOLERANCE, "duplicate_fraction": DUPLICATE_FRACTION,
                               "collapsed_px": COLLAPSED_PX, "bone_ratio": BONE_RATIO, "reversal_cosine": REVERSAL_COSINE}}
-    _write_text(report_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
-    _write_text(report_dir / "report.html", _report_html(dataset, summary, audits, flagged[:gallery]))
+    with replacing(report_files(report_dir, _flags_table(audits), summary,
+                                _report_html(dataset, summary, audits, flagged[:gallery])), parents=True):
+        pass
     return AuditResult(report_dir / "report.html", len(audits), len(flagged), counts)
 
 
-def _write_flags(path: Path, audits: list[HandAudit]) -> None:
+def _flags_table(audits: list[HandAudit]) -> pa.Table:
     rows = [(h.sample_id, h.side, j, code, v) for h in audits for j, code, v in h.flags]
     table = pa.table({"sample_id": pa.array([r[0] for r in rows], pa.string()),
                       "side": pa.array([r[1] for r in rows], pa.string()),
@@ -209,16 +204,12 @@ def _write_flags(path: Path, audits: list[HandAudit]) -> None:
                       "code": pa.array([r[3] for r in rows], pa.string()),
                       "value": pa.array([r[4] for r in rows], pa.float32()),
                       "unit": pa.array([_flag_unit(r[3]) for r in rows], pa.string())})
-    write_atomic(path, lambda f: pq.write_table(table, f))
+    return table
 
 
 def _flag_unit(code: str) -> str:
     """The unit of a flag's `value`: the joint's own measure (px, ratio, cosine), or the hand's count."""
     return {"in_other_mask": "px", "too_few_visible": "joints"}.get(code, MEASURES[code][1])
-
-
-def _write_text(path: Path, text: str) -> None:
-    write_atomic(path, text)
 
 
 # ------------------------------------------------------------------------------------------------- report

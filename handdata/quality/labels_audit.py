@@ -38,8 +38,9 @@ import pyarrow.parquet as pq
 from handdata.core import fisheye, geometry
 from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES, finger_chains
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.io.atomic import write_atomic
+from handdata.io.atomic import output_folder, replacing
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import read_json
 
 log = logging.getLogger(__name__)
 THRESHOLDS = {  # reason -> (threshold, unit, why)
@@ -382,9 +383,7 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
     """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer."""
     from handdata.dataset.open import Dataset
 
-    report_dir = Path(report_dir)
-    if report_dir.exists() and not report_dir.is_dir():
-        raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
+    report_dir = report_folder(report_dir)
     ds = Dataset(dataset, decode=False)
     rows, hands = _load(ds)
     flags, measures = audit_flags(rows, hands)
@@ -397,8 +396,6 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
         "value": pa.array([f[4] for f in flags], pa.float32()),
         "threshold": pa.array([f[5] for f in flags], pa.float32()),
         "unit": pa.array([THRESHOLDS[f[3]][1] for f in flags], pa.string())})
-    report_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(report_dir / "flags.parquet", lambda f: pq.write_table(table, f))
     hands_total = int(sum(hands[s]["present"].sum() for s in SIDES))
     by_hand: dict[tuple[int, str], set[str]] = {}
     for f in flags:
@@ -407,11 +404,39 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
     summary = {"dataset": str(dataset), "hands": hands_total, "hands_flagged": len(by_hand),
                "checks": {r: {"hands": counts[r], "threshold": t, "unit": u, "why": why}
                           for r, (t, u, why) in THRESHOLDS.items()}}
-    write_atomic(report_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
-    write_atomic(report_dir / "report.html", _report(ds, summary, measures, flags, rows, gallery))
-    if layer:
-        _write_layer(ds, by_hand, hands, rows)
+    with replacing(report_files(report_dir, table, summary, _report(ds, summary, measures, flags, rows, gallery)),
+                   parents=True):  # the report lands only with the layer: a failure leaves neither changed
+        if layer:
+            _write_layer(ds, by_hand, hands, rows)
     return AuditSummary(report_dir / "report.html", hands_total, len(by_hand), counts, table)
+
+
+REPORT_FILES = ("flags.parquet", "summary.json", "report.html")
+REPORT_FORMAT = "handdata-audit-report"  # summary.json's "format": what makes a folder an earlier report
+
+
+def report_folder(folder: str | Path) -> Path:
+    """An audit's --report folder, looked at before the work: new, empty, or an earlier audit report and nothing
+    else (handdata.io.atomic.output_folder): the report never replaces a file of the user's."""
+    return output_folder(folder, _earlier_report, "an earlier audit report")
+
+
+def _earlier_report(folder: Path) -> set[str] | None:
+    try:
+        summary = read_json(folder / "summary.json", root=folder)  # a link out of the folder is not read
+    except HanddataError:
+        return None
+    legacy = {"dataset", "hands", "hands_flagged", "checks"}  # a report written before summaries had a format
+    if isinstance(summary, dict) and (summary.get("format") == REPORT_FORMAT or legacy <= set(summary)):
+        return set(REPORT_FILES)
+    return None
+
+
+def report_files(folder: Path, flags: pa.Table, summary: dict, html: str) -> dict:
+    """An audit report's files (flags.parquet, summary.json, report.html), for handdata.io.atomic.replacing."""
+    return {folder / "flags.parquet": lambda f: pq.write_table(flags, f),
+            folder / "summary.json": json.dumps({"format": REPORT_FORMAT, **summary}, indent=1) + "\n",
+            folder / "report.html": html}
 
 
 def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery: int) -> str:

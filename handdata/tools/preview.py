@@ -4,8 +4,9 @@ Rows are taken evenly over the dataset (the same ones every time). Each tile kee
 packed in rows of a common height, each row scaled to the sheet's width (no letterbox bars). Drawn per hand: the
 GT box, the 2D joints and bones (a filled dot a valid joint, a ring an invalid one, a cross an occluded one), the
 mask outline; per label layer, in that layer's colour, its detection box (dashed), its mask outline and its grasp
-class. Under each tile, its sample_id; above the sheet, a legend. A JSON beside the image lists each tile's
-place and sample_id (for tests and tools).
+class. Under each tile, its sample_id; above the sheet, a legend. A JSON beside the image (X.json for X.png)
+lists each tile's place and sample_id (for tests and tools); a file there that is not an earlier preview's list
+is never replaced.
 """
 
 from __future__ import annotations
@@ -20,14 +21,16 @@ import numpy as np
 from handdata.core import masks
 from handdata.core.joints import SKELETON_EDGES
 from handdata.core.schema import SIDES
-from handdata.io.atomic import write_atomic, write_json_atomic
+from handdata.io.atomic import check_output, check_owned, json_bytes, replacing
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import read_json
 
 SIDE_COLOURS = {"right": (0, 140, 255), "left": (255, 200, 0)}  # BGR: orange right, cyan left
 LAYER_COLOURS = [(80, 220, 80), (220, 80, 220), (80, 80, 240), (240, 240, 80)]  # BGR, one per layer in order
 GRASP_NAMES = ("NP-Palm", "NP-Fin", "Pow-Pris", "Pre-Pris", "Pow-Circ", "Pre-Circ", "Lat", "Other")
 CAPTION = 22  # px under each tile for its sample_id
 LEGEND = 34  # px above the sheet
+TILES_FORMAT = "handdata-preview-tiles"  # the tile list's "format": what makes it a preview's own file
 
 
 @dataclass
@@ -44,6 +47,8 @@ def preview(dataset: str | Path, out: str | Path, n: int = 16, layers: Sequence[
     out = Path(out)
     if out.suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise HanddataError(out, None, "give a .png or .jpg file")
+    check_output(out)  # before the work: no link, no folder, no file on the way; the tile list beside it ours
+    tiles_json = check_owned(out.with_suffix(".json"), _earlier_tiles, "an earlier preview's tile list")
     data = Dataset(dataset, layers=list(layers), decode=False)
     if not len(data):
         raise HanddataError(dataset, None, "has no rows to preview")
@@ -54,13 +59,23 @@ def preview(dataset: str | Path, out: str | Path, n: int = 16, layers: Sequence[
     for tile in placed:
         tile["box"][1] += LEGEND
         tile["box"][3] += LEGEND
-    out.parent.mkdir(parents=True, exist_ok=True)
     ok, encoded = cv2.imencode(out.suffix.lower(), sheet)
     if not ok:
         raise HanddataError(out, None, "could not encode the sheet")
-    write_atomic(out, encoded.tobytes())
-    write_json_atomic(out.with_suffix(".json"), {"dataset": str(dataset), "layers": list(layers), "tiles": placed})
+    listing = {"format": TILES_FORMAT, "dataset": str(dataset), "layers": list(layers), "tiles": placed}
+    with replacing({out: encoded.tobytes(), tiles_json: json_bytes(listing)}, parents=True):
+        pass
     return PreviewSummary(out, placed)
+
+
+def _earlier_tiles(path: Path) -> bool:
+    """Whether `path` is the tile list a preview wrote (with its format, or, before it had one, its three keys)."""
+    try:
+        value = read_json(path)
+    except HanddataError:
+        return False
+    return isinstance(value, dict) and (value.get("format") == TILES_FORMAT or set(value) == {"dataset", "layers",
+                                                                                              "tiles"})
 
 
 def _tile(data, i: int, layers: list[str], height: int) -> np.ndarray:
