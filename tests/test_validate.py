@@ -106,7 +106,7 @@ def _only(dataset, fragment):
 def test_schema_mismatch(dataset):
     _rewrite(dataset, lambda t: t.drop_columns(["right_contact"]))
     problems = validate(dataset, workers=1).problems  # the shard is not read further: its rows are not counted
-    assert "schema differs from frame v3 in ['right_contact']" in problems[0] and "counts frames" in problems[1]
+    assert "schema differs from frame v3 in right_contact" in problems[0] and "counts frames" in problems[1]
 
 
 def test_missing_huggingface_metadata(dataset):

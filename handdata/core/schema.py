@@ -204,7 +204,10 @@ def _hf_feature(spec: Any, named: Mapping[str, Any]) -> Any:
 @cache
 def load(name: str) -> TableSchema:
     """The declared schema `schemas/{name}.json` ("frame" or "labels")."""
-    text = resources.files("handdata.schemas").joinpath(f"{name}.json").read_text()
+    try:
+        text = resources.files("handdata.schemas").joinpath(f"{name}.json").read_text()
+    except (FileNotFoundError, IsADirectoryError):
+        raise HanddataError(None, None, f"no table schema {name!r} (this handdata knows frame and labels)") from None
     spec = json.loads(text)
     named = spec.get("types", {})
     fields, features, docs = [], {}, {}

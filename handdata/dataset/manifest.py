@@ -33,14 +33,22 @@ class _Any(Spec):
 
 
 COUNT = Int(0, 1 << 48)  # rows, bytes: far beyond any dataset, within what numpy and Arrow index
+SHA256 = Str(r"[0-9a-f]{64}")
 SIDE_COUNTS = Record(valid=COUNT, with_3d=COUNT, with_mask=COUNT)
+SHARD = Record(path=Str(), rows=COUNT, bytes=COUNT, sha256=SHA256, row_groups=Optional(ListOf(COUNT)))
+INPUT = Record(size=COUNT, mtime_ns=Int(), sha256=Optional(SHA256))  # a source file read (handdata.io.provenance)
+INPUTS = Record(files=Optional(MapOf(Str(), INPUT)),
+                images=Optional(Record(count=COUNT, stat_digest=SHA256, content_digest=SHA256)))
 FIELDS = Record(
     format=Str(), schema_version=Int(0, 1 << 20), source=Record(root=Str(), dataset=Str()),
-    shards=ListOf(Record(path=Str(), rows=COUNT, bytes=COUNT, sha256=Str(r"[0-9a-f]{64}"),
-                         row_groups=Optional(ListOf(COUNT)))),
+    shards=ListOf(SHARD),
     counts=Record(frames=COUNT, right=SIDE_COUNTS, left=SIDE_COUNTS), errors=ListOf(_Any()),
-    layers=Optional(MapOf(Str(), _Any())),
+    layers=Optional(MapOf(Str(), Record(shards=ListOf(SHARD), schema=Optional(Str(r"[a-z][a-z0-9_]{0,39}")),
+                                        schema_version=Optional(Int(0, 1 << 20))))),
+    units=Optional(ListOf(Record(id=Str(), shards=ListOf(SHARD), inputs=Optional(INPUTS)))),
+    provenance=Optional(Record(discovery=Optional(INPUTS))),
 )
+EMPTY = {"layers": {}, "units": []}  # what a manifest without them (or with null) has: none
 
 
 def empty_counts() -> dict:
@@ -86,6 +94,9 @@ class Manifest(dict):
             raise HanddataError(where, None, f"no manifest: not a handdata dataset{hint}")
         manifest = cls.parse(data, where)
         manifest.check(where)  # every reader gets the keys it reads, of the types it expects
+        for key, empty in EMPTY.items():
+            if manifest.get(key) is None:
+                manifest[key] = type(empty)()
         return manifest
 
     @classmethod

@@ -32,7 +32,7 @@ from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.io.jsonfiles import parse
 from handdata.io.paths import open_regular, read_under
 from handdata.core.schema import fixed_list_to_numpy, frame_schema
-from handdata.dataset.shards import LABELS_DIR
+from handdata.dataset.shards import LABELS_DIR, count_differences, schema_difference
 from handdata.dataset.manifest import dataset_file, read_manifest
 
 log = logging.getLogger(__name__)
@@ -77,7 +77,7 @@ class Dataset:
         self.format, self.transform = format, transform
         self._columns = list(columns) if columns is not None else None
         self._rows = rows
-        self._index: tuple[np.ndarray, list[tuple[int, int]]] | None = None
+        self._index: tuple[np.ndarray, list[tuple[int, int]], int] | None = None
         self._files: OrderedDict = OrderedDict()
         self._groups: OrderedDict = OrderedDict()
         self._group_bytes = 0
@@ -97,7 +97,7 @@ class Dataset:
         return names + [c for c in self._layer_columns() if self._columns is None or c in self._columns]
 
     def __len__(self) -> int:
-        return len(self._rows) if self._rows is not None else sum(s["rows"] for s in self.shards)
+        return len(self._rows) if self._rows is not None else self._row_groups()[2]
 
     def __repr__(self) -> str:
         layers = f", layers={list(self.layers)}" if self.layers else ""
@@ -177,7 +177,9 @@ class Dataset:
         values = dict(path=self.path, layers=self.layers, decode=self.decode, columns=self._columns, rows=self._rows,
                       format=self.format, transform=self.transform, root=self._root_given)
         values.update(changes)
-        return Dataset(**values)
+        view = Dataset(**values)
+        view._index = self._index  # the same folder: its footers were read once
+        return view
 
     def slice(self, start: int, stop: int) -> "Dataset":
         """A view of rows start..stop of this view (read a row group at a time, like the whole)."""
@@ -196,25 +198,30 @@ class Dataset:
         if not -n <= i < n:
             raise IndexError(f"row {i} of a dataset of {n} rows")
         row = int(self._rows[i % n]) if self._rows is not None else i % n
-        starts, groups = self._row_groups()
+        starts, groups, _ = self._row_groups()
         g = bisect.bisect_right(starts, row) - 1
         group = self._group(g, groups[g])
         return group.row(row - int(starts[g]), self.decode if decode is None else decode, self)
 
-    def _row_groups(self) -> tuple[np.ndarray, list[tuple[int, int]]]:
-        """(first row of each row group over the whole dataset, (shard, row group) of each)."""
+    def _row_groups(self) -> tuple[np.ndarray, list[tuple[int, int]], int]:
+        """(first row of each row group over the whole dataset, (shard, row group) of each, rows in all), from
+        the shard files' footers: the manifest's rows and row groups are checked against them, never trusted to
+        size or index anything (a file of another schema, or of other rows, is a HanddataError naming it)."""
         if self._index is None:
             starts, groups, offset = [], [], 0
             for s, shard in enumerate(self.shards):
-                sizes = shard.get("row_groups")
-                if sizes is None:  # written before the manifest listed them: read the footer
-                    metadata = self._file(s).metadata
-                    sizes = [metadata.row_group(k).num_rows for k in range(metadata.num_row_groups)]
-                for k, size in enumerate(sizes):
+                parquet = self._file(s)
+                problem = schema_difference(parquet, frame_schema()) or next(iter(count_differences(parquet, shard)),
+                                                                              None)
+                if problem is not None:
+                    raise HanddataError(self._shard_path(s), None, f"{problem}: not the file the manifest lists "
+                                        "(run handdata validate)")
+                metadata = parquet.metadata
+                for k in range(metadata.num_row_groups):
                     starts.append(offset)
                     groups.append((s, k))
-                    offset += size
-            self._index = (np.array(starts, dtype=np.int64), groups)
+                    offset += metadata.row_group(k).num_rows
+            self._index = (np.array(starts, dtype=np.int64), groups, offset)
         return self._index
 
     def _file(self, shard: int, layer: str | None = None) -> pq.ParquetFile:
@@ -353,8 +360,8 @@ class Dataset:
 
     def _iter_tables(self, columns: list[str] | None, with_row: bool = True) -> Iterator[pa.Table]:
         """Each row group with the rows of this view (in order), with their dataset row numbers as `__row`."""
-        starts, groups = self._row_groups()
-        ends = np.append(starts[1:], sum(s["rows"] for s in self.shards))
+        starts, groups, total = self._row_groups()
+        ends = np.append(starts[1:], total)
         readers: dict = {}  # the current shard's (and its layers') readers, opened once for its row groups
         for g, (shard, k) in enumerate(groups):
             first = int(starts[g])

@@ -48,6 +48,7 @@ def inspect_out(store) -> OutState:
     refuse_links(store)
     if MANIFEST in children:
         manifest = Manifest.parse(store.read_bytes(MANIFEST), f"{out}/{MANIFEST}")
+        manifest.check(f"{out}/{MANIFEST}")  # what --overwrite deletes is read from it: of the types it expects
         stray = _stray_shards(store, manifest)
         if stray:
             raise HanddataError(f"{out}/{SHARDS_DIR}", None, f"holds files the manifest does not list "

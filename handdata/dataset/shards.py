@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from handdata.dataset.manifest import dataset_file, read_manifest
 from handdata.io.errors import HanddataError, first_line
-from handdata.core.schema import TableSchema
+from handdata.core.schema import TableSchema, frame_schema
 
 ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
 FILE_BYTES = 1 << 30  # start a new file once a shard holds this many bytes
@@ -205,12 +205,38 @@ def iter_batches(dataset: str | Path, columns: list[str] | None = None,
             yield from batches
 
 
+def schema_difference(parquet: pq.ParquetFile, schema: TableSchema) -> str | None:
+    """How a shard file's columns differ from `schema` (None when they are the same)."""
+    arrow = parquet.schema_arrow
+    if arrow.remove_metadata() == schema.arrow.remove_metadata():
+        return None
+    differing = [f.name for f in schema.arrow if f.name not in arrow.names or arrow.field(f.name) != f]
+    shown = ", ".join(differing[:4]) + (f" and {len(differing) - 4} more" if len(differing) > 4 else "")
+    return f"schema differs from {schema.name} v{schema.version} in {shown or 'column order'}"
+
+
+def count_differences(parquet: pq.ParquetFile, entry: dict) -> list[str]:
+    """Where a shard file's rows and row groups differ from its manifest entry (what readers index it by)."""
+    out = []
+    if parquet.metadata.num_rows != entry["rows"]:
+        out.append(f"{parquet.metadata.num_rows} rows, manifest says {entry['rows']}")
+    groups = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
+    if entry.get("row_groups") is not None and entry["row_groups"] != groups:
+        out.append(f"row groups of {groups} rows, manifest says {entry['row_groups']}")
+    return out
+
+
 def open_shard(path: str | Path | object, where: str | Path | None = None) -> pq.ParquetFile:
-    """A shard file (a path or an open file) as Parquet; a damaged one is a HanddataError naming it."""
+    """A frame shard file (a path or an open file) as Parquet; a damaged one, or one of another schema, is a
+    HanddataError naming it."""
     try:
-        return pq.ParquetFile(path, pre_buffer=False)
+        parquet = pq.ParquetFile(path, pre_buffer=False)
     except (pa.ArrowException, OSError, ValueError) as exc:
         raise HanddataError(where or path, None, f"unreadable shard ({first_line(exc)})") from None
+    difference = schema_difference(parquet, frame_schema())
+    if difference is not None:
+        raise HanddataError(where or path, None, f"{difference}: not a frame shard of this handdata")
+    return parquet
 
 
 def row_groups(path: str | Path, columns: list[str] | None = None, batch_size: int = 1 << 16):

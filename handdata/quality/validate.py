@@ -25,7 +25,7 @@ from handdata.core.options import RunOptions
 from handdata.dataset.manifest import Manifest, count_batch, dataset_file, empty_counts
 from handdata.execution.jobs import run_jobs
 from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema
-from handdata.dataset.shards import SHARDS_DIR
+from handdata.dataset.shards import SHARDS_DIR, count_differences, schema_difference
 from handdata.dataset.manifest import MANIFEST, read_manifest
 from handdata.io.atomic import sha256_file
 
@@ -130,13 +130,14 @@ def source_changes(dataset: Path, manifest: dict, root: Path) -> list[str]:
         return [f"{root}: the source ROOT is not a folder"]
     if "provenance" not in manifest:
         return [f"{dataset / MANIFEST}: no provenance (converted before handdata recorded it): convert again to record it"]
+    discovery = (manifest["provenance"] or {}).get("discovery") or {}
     problems = [f"{root / rel}: {what} since the conversion (read at discovery: every unit depends on it)"
-                for rel, what in provenance.changes(manifest["provenance"].get("discovery", {}).get("files", {}), root)]
+                for rel, what in provenance.changes(discovery.get("files") or {}, root)]
     for unit in manifest["units"]:
         inputs = unit.get("inputs") or {}
         problems += [f"unit {unit['id']}: {root / rel}: {what} since the conversion"
-                     for rel, what in provenance.changes(inputs.get("files", {}), root)]
-        if "images" in inputs:
+                     for rel, what in provenance.changes(inputs.get("files") or {}, root)]
+        if inputs.get("images"):
             paths = [p for s in unit["shards"] for p in pq.read_table(dataset_file(dataset, s["path"]),
                                                                        columns=["image.path"]).column(0).to_pylist()]
             what = provenance.image_changes(inputs["images"], paths, root)
@@ -188,18 +189,14 @@ def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = 
     except (pa.ArrowException, OSError) as exc:
         check_.problem(f"not a readable Parquet file ({exc})")
         return check_
-    arrow = parquet.schema_arrow
-    if arrow.remove_metadata() != schema.arrow.remove_metadata():
-        differing = [f.name for f in schema.arrow if f.name not in arrow.names or arrow.field(f.name) != f]
-        check_.problem(f"schema differs from frame v{schema.version} in {differing or 'column order'}")
+    difference = schema_difference(parquet, schema)
+    if difference is not None:
+        check_.problem(difference)
         return check_
-    if b"huggingface" not in (arrow.metadata or {}):
+    if b"huggingface" not in (parquet.schema_arrow.metadata or {}):
         check_.problem("no huggingface features metadata (images would not decode in datasets)")
-    if parquet.metadata.num_rows != shard["rows"]:
-        check_.problem(f"{parquet.metadata.num_rows} rows, manifest says {shard['rows']}")
-    groups = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
-    if shard.get("row_groups") is not None and shard["row_groups"] != groups:
-        check_.problem(f"row groups of {groups} rows, manifest says {shard['row_groups']}")
+    for difference in count_differences(parquet, shard):
+        check_.problem(difference)
     first = 0
     for i in range(parquet.num_row_groups):
         table = parquet.read_row_group(i)

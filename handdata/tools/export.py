@@ -15,10 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from handdata.io.atomic import write_atomic
+from handdata.io.atomic import make_folder, output_folder, write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.media import probe
-from handdata.io.paths import read_under
+from handdata.io.paths import read_regular, read_under
 from handdata.dataset.shards import iter_batches
 from handdata.dataset.manifest import MANIFEST, read_manifest
 
@@ -46,25 +46,22 @@ def export_names(sample_ids: Iterable[str]) -> dict[str, str]:
     return names
 
 
+def _earlier_export(directory: Path) -> set[str] | None:
+    """The files an earlier export wrote in `directory` (its sample_ids.tsv lists them), or None."""
+    try:
+        listing = read_regular(directory / "sample_ids.tsv", directory).decode("utf-8")
+    except (OSError, HanddataError, UnicodeDecodeError):
+        return None
+    return {line.split("\t", 1)[0] for line in listing.splitlines() if line} | {"sample_ids.tsv", "image_list.txt"}
+
+
 def _clear_previous_export(directory: Path) -> None:
-    """The output-folder rule of convert: a folder is new (empty), or an earlier export (which is replaced:
-    its listed files removed), or refused; old and new images are never mixed."""
-    present = {p.name for p in directory.iterdir()}
-    if not present:
-        return
-    listing = directory / "sample_ids.tsv"
-    if listing.is_file() and not listing.is_symlink():
-        written = {line.split("\t", 1)[0] for line in listing.read_text().splitlines() if line}
-        ours = written | {"sample_ids.tsv", "image_list.txt"}
-        if present <= ours:
-            for name in sorted(present):
-                path = directory / name
-                if path.is_file() or path.is_symlink():
-                    path.unlink()
-            return
-    shown = ", ".join(sorted(present)[:3]) + (" ..." if len(present) > 3 else "")
-    raise HanddataError(directory, None, f"is not empty and not an earlier export (holds {shown}); give an empty or "
-                        "new folder (nothing here was changed)")
+    """The output-folder rule (handdata.io.atomic.output_folder): a folder is new (empty), or an earlier export
+    (which is replaced: its listed files removed), or refused; old and new images are never mixed."""
+    output_folder(directory, _earlier_export, "an earlier export")
+    for path in sorted(directory.iterdir()):
+        if path.is_file() or path.is_symlink():
+            path.unlink()
 
 
 @dataclass
@@ -78,13 +75,7 @@ def export_images(dataset: str | Path, directory: str | Path) -> ExportSummary:
     dataset, directory = Path(dataset), Path(directory)
     manifest = read_manifest(dataset)
     root = Path(manifest["source"].get("root", "."))
-    if directory.exists() and not directory.is_dir():
-        raise HanddataError(directory, None, "is a file, not a folder: give a folder for the images")
-    try:
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise HanddataError(directory, None, f"cannot create the folder ({exc.strerror})") from None
-    _clear_previous_export(directory)
+    _clear_previous_export(make_folder(directory))
     ids = [i for b in iter_batches(dataset, columns=["sample_id"], manifest=manifest)
            for i in b.column("sample_id").to_pylist()]
     names = export_names(ids)
