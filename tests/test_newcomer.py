@@ -103,7 +103,7 @@ def test_a_reference_dataset_whose_root_moved(demo, tmp_path, cli):
         handdata.open(out)[0]
     assert handdata.open(out, root=moved)[0]["image"].ndim == 3
     result = cli("validate", out)
-    assert result.exit_code == 2 and "validate --root NEW_ROOT" in result.stderr
+    assert result.exit_code == 1 and "validate --root NEW_ROOT" in result.stderr
     assert len([line for line in result.stderr.splitlines() if "not there" in line]) <= len(handdata.open(out).shards)
     assert cli("validate", out, "--root", moved).exit_code == 0
 

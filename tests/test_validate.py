@@ -37,7 +37,7 @@ def test_a_changed_shard_is_caught(dataset, cli):
     path.write_bytes(bytes(data))
     report = validate(dataset, workers=1)
     assert any("sha256 differs" in p for p in report.problems)
-    assert cli("validate", dataset).exit_code == 2
+    assert cli("validate", dataset).exit_code == 1
 
 
 def test_manifest_counts_and_duplicate_rows_are_caught(dataset):

@@ -573,8 +573,8 @@ def validate_command(dataset: Annotated[Path, typer.Argument(help="A handdata da
         typer.echo(problem, err=True)
     status = "ok" if report.ok else f"{len(report.problems)} problem(s)"
     typer.echo(f"{dataset}: {report.rows} rows, {report.images} images decoded, {report.shards} shards: {status}")
-    if not report.ok:
-        raise typer.Exit(2)
+    if not report.ok:  # a check that found problems, as verify and submit --check (a bad manifest is 2)
+        raise typer.Exit(1)
 
 
 @app.command("audit")
