@@ -83,13 +83,31 @@ def _check_folders(folder: Path) -> None:
 def make_folder(folder: str | Path) -> Path:
     """An output folder, made with its parents where missing; a file on the way, or a folder that cannot be made
     (permission, a read-only or full disk), is a HanddataError naming it."""
-    folder = Path(folder)
+    _make_folders(Path(folder))
+    return Path(folder)
+
+
+def _make_folders(folder: Path) -> list[Path]:
+    """make_folder, returning the folders it made (outermost first)."""
     _check_folders(folder)
+    missing = [place for place in [folder, *folder.parents] if not place.exists()][::-1]
+    made = []
     try:
-        folder.mkdir(parents=True, exist_ok=True)
+        for place in missing:
+            place.mkdir(exist_ok=True)
+            made.append(place)
     except OSError as exc:
+        _remove_empty(made)
         raise EnvironmentFailure(exc.filename or folder, None, f"cannot create the folder ({exc.strerror})") from None
-    return folder
+    return made
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    for place in reversed(folders):
+        try:
+            place.rmdir()
+        except OSError:
+            pass
 
 
 Data = Union[bytes, str, Callable[[BinaryIO], None]]  # what a file is written from: bytes, text, or a writer
@@ -120,12 +138,13 @@ def replacing(files: Mapping[str | Path, Data], mode: int = 0o644, parents: bool
     the block ends without an error they are renamed into place, otherwise removed. A write that fails (a full
     disk) or an error in the block leaves every one of them as it was. `parents`: make missing folders."""
     temps: dict[Path, Path] = {}
+    made: list[Path] = []  # folders made for the files: removed again if they are not written
     try:
         for path, data in files.items():
             path = Path(path)
             check_target(path)
             if parents:
-                make_folder(path.parent)
+                made += _make_folders(path.parent)
             elif not path.parent.is_dir():
                 raise HanddataError(path, None, "its folder does not exist" if not path.parent.exists()
                                     else "its folder is not a folder")
@@ -137,12 +156,14 @@ def replacing(files: Mapping[str | Path, Data], mode: int = 0o644, parents: bool
             except OSError as exc:
                 raise EnvironmentFailure(path, None, f"cannot be replaced ({exc.strerror})") from None
             del temps[path]
+        made = []
     finally:
         for tmp in temps.values():
             try:
                 os.unlink(tmp)
             except OSError:
                 pass
+        _remove_empty(made)
 
 
 def _temporary(path: Path, data: Data, mode: int) -> Path:
