@@ -9,7 +9,6 @@ folders it changes (the session's demo run is shared, read only).
 from __future__ import annotations
 
 import errno
-import io
 import json
 import os
 import shutil
@@ -17,7 +16,6 @@ import signal
 from pathlib import Path
 
 import ijson
-import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from hypothesis import given, settings, strategies as st

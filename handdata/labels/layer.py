@@ -12,7 +12,6 @@ files, its shard files' checksums, and its counts. Re-running a stage replaces i
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping, Protocol
@@ -60,8 +59,7 @@ class LayerSummary:
 def input_record(path: Path) -> dict:
     """How the manifest remembers an input file: path, size and sha256."""
     path = Path(path)
-    with open(path, "rb") as f:
-        digest = hashlib.file_digest(f, "sha256").hexdigest()
+    digest = sha256_file(path)  # a regular file (handdata.io.paths): a FIFO named as an input is refused
     return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": digest}
 
 

@@ -9,7 +9,6 @@ trans_cam_m per row in `meta["object"]`.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -18,7 +17,8 @@ import trimesh
 
 from handdata.io.errors import HanddataError
 from handdata.core.joints import SKELETON_EDGES
-from handdata.io.paths import inside
+from handdata.io.jsonfiles import parse, read_json
+from handdata.io.paths import inside, regular_file
 
 SIDE_COLORS = {"right": (220, 60, 60, 255), "left": (60, 110, 220, 255)}
 OBJECT_COLOR = (200, 200, 200, 255)
@@ -49,7 +49,7 @@ def row_scene(row: dict, arctic_root: str | Path | None = None) -> trimesh.Scene
             for k, mesh in enumerate(hand_meshes(np.asarray(joints, dtype=np.float64), color)):
                 scene.add_geometry(mesh, geom_name=f"{side}_{k}")
     meta = row.get("meta")
-    meta = json.loads(meta) if isinstance(meta, str) else (meta or {})
+    meta = parse(meta, "a row's meta", row.get("sample_id")) if isinstance(meta, str) else (meta or {})
     if arctic_root is not None and meta.get("object"):
         scene.add_geometry(arctic_object(arctic_root, meta["object"]), geom_name="object")
     return scene
@@ -68,12 +68,13 @@ def arctic_object(arctic_root: str | Path, pose: dict) -> trimesh.Trimesh:
     """The object of an ARCTIC row (`meta["object"]`), posed in that row's camera frame."""
     folder = inside(Path(arctic_root) / "meta" / "object_vtemplates", str(pose["name"]), None)
     mesh_path, parts_path = folder / "mesh.obj", folder / "parts.json"
-    for path in (mesh_path, parts_path):
-        if not path.is_file():
-            raise HanddataError(path, None, "missing (ARCTIC's meta/object_vtemplates)")
+    try:  # regular files inside the ARCTIC root (handdata.io.paths), then read
+        mesh_path, parts_path = (regular_file(path, arctic_root) for path in (mesh_path, parts_path))
+    except FileNotFoundError as exc:
+        raise HanddataError(exc.filename, None, "missing (ARCTIC's meta/object_vtemplates)") from None
     try:
         mesh = trimesh.load(mesh_path, process=False, force="mesh")
-        parts = np.array(json.loads(parts_path.read_text()), dtype=bool)
+        parts = np.array(read_json(parts_path, "object part flags", root=arctic_root), dtype=bool)
     except (ValueError, OSError) as exc:
         raise HanddataError(folder, None, f"unreadable template ({exc})") from None
     if parts.shape != (len(mesh.vertices),):
