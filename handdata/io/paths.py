@@ -11,6 +11,7 @@ manifests):
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 import stat
@@ -20,7 +21,46 @@ from typing import BinaryIO, Iterator
 
 from handdata.io.errors import HanddataError
 
-_confined: tuple[str, str] | None = None  # (absolute, real) ROOT of the conversion running in this process
+class _Root:
+    """A root folder, and the real places of the folders under it that files were looked up in (a conversion reads
+    thousands of files from a few folders: each file then costs one system call, not one per path component)."""
+
+    FOLDERS = 4096  # folders remembered
+
+    def __init__(self, root: str | Path):
+        self.shown, self.absolute, self.real = root, os.path.abspath(root), os.path.realpath(root)
+        self.prefixes = tuple(p.rstrip(os.sep) + os.sep for p in (self.absolute, self.real))
+        self.folders: dict[str, str] = {}
+
+    def holds(self, written: str) -> bool:
+        """Whether a path (absolute, as written: before `..` is resolved) names a place under this root."""
+        if written.startswith(self.prefixes) or written in (self.absolute, self.real):
+            return True
+        return ".." in written and os.path.normpath(written).startswith(self.prefixes)
+
+    def resolve(self, written: str, path: str | Path, item: object, last: bool = True) -> str:
+        """The real path of `written`, refused (HanddataError naming `path`) when it leaves the root. `last` False:
+        its last component is left as it is (the caller opens it without following a link, and resolves it with
+        `inside` only if it is one)."""
+        folder, name = os.path.split(written)
+        if ".." in written.split(os.sep) or not name:
+            return self.inside(os.path.realpath(written), path, item)
+        real_folder = self.folders.get(folder)
+        if real_folder is None:
+            real_folder = os.path.realpath(folder)
+            if len(self.folders) < self.FOLDERS:
+                self.folders[folder] = real_folder
+        real = self.inside(os.path.join(real_folder, name), path, item)
+        return self.inside(os.path.realpath(real), path, item) if last and os.path.islink(real) else real
+
+    def inside(self, real: str, path: str | Path, item: object) -> str:
+        if not _under(real, self.real):
+            raise HanddataError(path, item, f"resolves to {real}, outside the folder {self.shown} (a symbolic link?): "
+                                "not read")
+        return real
+
+
+_confined: _Root | None = None  # the ROOT of the conversion running in this process
 
 
 @contextmanager
@@ -29,7 +69,7 @@ def confined(root: str | Path | None) -> Iterator[None]:
     conversion's discovery or unit runs at a time per process, as provenance.recording)."""
     global _confined
     previous = _confined
-    _confined = None if root is None else (os.path.abspath(root), os.path.realpath(root))
+    _confined = None if root is None else _Root(root)
     try:
         yield
     finally:
@@ -56,23 +96,21 @@ def real_path(path: str | Path, root: str | Path | None = None, item: object = N
     """Where `path` really is. A path under `root` (by default the ROOT `confined` set, for the paths under it)
     must resolve inside it: a symbolic link out of it, at the file or at a folder on the way, is a HanddataError
     naming the path. Other paths (files the user named elsewhere) are returned as they are."""
-    return _resolve(path, root, item)[0]
+    return Path(_resolve(path, root, item)[0])
 
 
-def _resolve(path: str | Path, root: str | Path | None, item: object) -> tuple[Path, bool]:
+def _bounds(path: str | Path, root: str | Path | None) -> tuple[str, _Root | None]:
+    """(the path made absolute as written, the root it must stay in or None)."""
+    written = os.fspath(path)
+    written = written if os.path.isabs(written) else os.path.join(os.getcwd(), written)
+    bounds = _Root(root) if root is not None else _confined
+    return written, bounds if bounds is not None and (root is not None or bounds.holds(written)) else None
+
+
+def _resolve(path: str | Path, root: str | Path | None, item: object) -> tuple[str, bool]:
     """(real_path, whether it was resolved inside a root)."""
-    absolute = os.path.abspath(path)
-    if root is not None:
-        bounds = (os.path.abspath(root), os.path.realpath(root))
-    elif _confined is not None and (_under(absolute, _confined[0]) or _under(absolute, _confined[1])):
-        bounds = _confined
-    else:
-        return Path(path), False
-    real = os.path.realpath(absolute)
-    if not _under(real, bounds[1]):
-        raise HanddataError(path, item, f"resolves to {real}, outside the folder {root if root is not None else bounds[0]} "
-                            "(a symbolic link?): not read")
-    return Path(real), True
+    written, bounds = _bounds(path, root)
+    return (written, False) if bounds is None else (bounds.resolve(written, path, item), True)
 
 
 def _refuse(path: str | Path, mode: int, item: object) -> None:
@@ -82,12 +120,21 @@ def _refuse(path: str | Path, mode: int, item: object) -> None:
         raise HanddataError(path, item, "is not a regular file (a FIFO, a socket or a device): not read")
 
 
-def _open_fd(path: str | Path, root: str | Path | None, item: object) -> tuple[int, Path]:
-    real, resolved = _resolve(path, root, item)
+def _open_fd(path: str | Path, root: str | Path | None, item: object) -> tuple[int, str]:
+    written, bounds = _bounds(path, root)
     flags = os.O_RDONLY | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NONBLOCK", 0)
-    if resolved:  # no link is left on the way: one appearing now is not followed
-        flags |= getattr(os, "O_NOFOLLOW", 0)
-    fd = os.open(real, flags)
+    if bounds is None:
+        real = written
+        fd = os.open(real, flags)
+    else:  # the folders resolved inside the root, the file opened without following a link (one system call)
+        real = bounds.resolve(written, path, item, last=False)
+        try:
+            fd = os.open(real, flags | getattr(os, "O_NOFOLLOW", 0))
+        except OSError as exc:
+            if exc.errno != errno.ELOOP:
+                raise
+            real = bounds.inside(os.path.realpath(real), path, item)  # a link at the file: where it leads
+            fd = os.open(real, flags | getattr(os, "O_NOFOLLOW", 0))
     try:
         _refuse(path, os.fstat(fd).st_mode, item)
         os.set_blocking(fd, True)
@@ -110,12 +157,19 @@ def regular_file(path: str | Path, root: str | Path | None = None, item: object 
     raises FileNotFoundError."""
     fd, real = _open_fd(path, root, item)
     os.close(fd)
-    return real
+    return Path(real)
 
 
 def stat_regular(path: str | Path, root: str | Path | None = None, item: object = None) -> os.stat_result:
     """The stat of `path` checked as `open_regular` checks it, without opening it (OSError when it is missing)."""
-    st = os.stat(real_path(path, root, item))
+    written, bounds = _bounds(path, root)
+    if bounds is None:
+        st = os.stat(written)
+    else:
+        real = bounds.resolve(written, path, item, last=False)
+        st = os.lstat(real)
+        if stat.S_ISLNK(st.st_mode):  # a link at the file: where it leads, inside the root
+            st = os.stat(bounds.inside(os.path.realpath(real), path, item))
     _refuse(path, st.st_mode, item)
     return st
 
