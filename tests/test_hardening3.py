@@ -180,7 +180,7 @@ def test_6_audit_reports_go_only_to_a_new_empty_or_earlier_report_folder(demo_di
     for name in ("flags.parquet", "report.html"):
         (report / name).write_text("old")
     (report / "summary.json").write_text(json.dumps({"dataset": "x", "hands": 1, "hands_flagged": 0, "checks": {}}))
-    result = cli("audit", h2o, "--report", report)
+    result = cli("audit", h2o, "--report", report, "--no-layer")
     assert result.exit_code == 0, result.output
     assert sorted(p.name for p in report.iterdir()) == ["flags.parquet", "report.html", "summary.json"]
     assert pq.read_table(report / "flags.parquet").column_names[0] == "sample_id"
