@@ -59,8 +59,7 @@ class LayerSummary:
 def input_record(path: Path) -> dict:
     """How the manifest remembers an input file: path, size and sha256."""
     path = Path(path)
-    digest = sha256_file(path)  # a regular file (handdata.io.paths): a FIFO named as an input is refused
-    return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": digest}
+    return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": sha256_file(path)}  # regular files only
 
 
 def read_frame_columns(dataset, manifest: dict):

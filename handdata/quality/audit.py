@@ -159,7 +159,7 @@ def audit_dataset(dataset: str | Path, report_dir: str | Path, min_visible: int 
 
     min_visible = MIN_VISIBLE if min_visible is None else min_visible
     report_dir = report_folder(report_dir)
-    ds = Dataset(dataset, decode=False).select(
+    ds = Dataset(dataset, decode=False).select_columns(
         ["sample_id", "image_width", "image_height"] + [f"{s}_{c}" for s in SIDES for c in
                                                          ("valid", "joints_2d", "joints_valid", "mask")])
     audits: list[HandAudit] = []
