@@ -271,6 +271,12 @@ def test_8_10_deep_json_and_long_numbers_are_one_line_wherever_json_is_read(demo
     shutil.copytree(demo_dir / "raw/hot3d", hot3d, symlinks=True)
     (hot3d / "clip_splits.json").write_bytes(b'{"train": [' + b"9" * 5000 + b"]}")
     _one_line_exit_2(cli("convert", "hot3d", hot3d, tmp_path / "o"), "clip_splits.json: JSON number of more than")
+    hint = _copy(demo_dir, tmp_path, "raw/hint")  # a HInt annotation under --on-error skip: that frame skipped
+    annotation = sorted(hint.glob("TEST_epick_img/*.json"))[0]
+    annotation.write_bytes(b"[" + b"1" * 5000 + b"]")
+    result = cli("convert", "hint", hint, tmp_path / "hi", "--source", "epick", "--on-error", "skip", "--workers", "1")
+    assert result.exit_code == 1, result.output
+    assert f"{annotation}: JSON number of more than {MAX_DIGITS} digits: refused" in result.output
     detections = tmp_path / "result.json"
     detections.write_bytes(b'{"images": [{"hand_id": ' + b"1" * 5000 + b"}]}")
     _one_line_exit_2(cli("label", "hands23", demo_dir / "visor", "--detections", detections), "result.json: JSON number")
