@@ -142,7 +142,7 @@ def test_4_a_layer_named_as_a_path_never_leaves_out(demo_dir, tmp_path, cli):
     victim.mkdir()  # empty: what clear() once removed with rmdir
 
     def path_as_name(manifest):
-        manifest["layers"] = {"../../victim": {"schema": "labels", "schema_version": 3, "shards": []}}
+        manifest["layers"] = {"../../victim": {"schema": "labels", "schema_version": 4, "shards": []}}
 
     _edit_manifest(h2o, path_as_name)
     source = json.loads((h2o / "manifest.json").read_text())["source"]
@@ -354,7 +354,7 @@ def test_11_manifest_claims_never_size_or_index_anything(demo_dir, tmp_path, cli
     shutil.copy(other_schema, shard)
     for args in (("eval", folder, predictions), ("export-images", folder, tmp_path / "e"),
                  ("preview", folder, "--out", tmp_path / "s.png")):
-        _one_line_exit_2(cli(*args), f"{shard.name}: schema differs from frame v3 in dataset, split, sequence, camera "
+        _one_line_exit_2(cli(*args), f"{shard.name}: schema differs from frame v4 in dataset, split, sequence, camera "
                                      "and ")
 
 

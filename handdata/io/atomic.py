@@ -210,10 +210,12 @@ def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
     return write_atomic(path, json_bytes(value, indent))
 
 
-def sha256_file(path: str | Path) -> str:
-    """The hex SHA-256 of a file's bytes (the checksum every manifest records)."""
+def file_digest(path: str | Path, algorithm: str = "sha256") -> str:
+    """The hex digest of a regular file's bytes (SHA-256: the checksum every manifest records; `algorithm` another
+    hashlib name, e.g. a release's md5). A FIFO or a device is a HanddataError, never read (io.paths.open_regular);
+    a link out of the ROOT being converted is refused."""
     with open_regular(path) as f:
-        return stream_digest(f)
+        return stream_digest(f, algorithm)
 
 
 def stream_digest(f, algorithm: str = "sha256", chunk: int = 8 << 20) -> str:
