@@ -37,7 +37,7 @@ def test_a_changed_shard_is_caught(dataset, cli):
     path.write_bytes(bytes(data))
     report = validate(dataset, workers=1)
     assert any("sha256 differs" in p for p in report.problems)
-    assert cli("validate", dataset).exit_code == 2
+    assert cli("validate", dataset).exit_code == 1
 
 
 def test_manifest_counts_and_duplicate_rows_are_caught(dataset):
@@ -106,7 +106,7 @@ def _only(dataset, fragment):
 def test_schema_mismatch(dataset):
     _rewrite(dataset, lambda t: t.drop_columns(["right_contact"]))
     problems = validate(dataset, workers=1).problems  # the shard is not read further: its rows are not counted
-    assert "schema differs from frame v4 in ['right_contact']" in problems[0] and "counts frames" in problems[1]
+    assert "schema differs from frame v4 in right_contact" in problems[0] and "counts frames" in problems[1]
 
 
 def test_missing_huggingface_metadata(dataset):

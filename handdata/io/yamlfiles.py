@@ -14,6 +14,7 @@ import yaml
 
 from handdata.io import provenance
 from handdata.io.errors import HanddataError, first_line
+from handdata.io.paths import open_regular
 
 MAX_BYTES = 4 << 20  # a calibration or meta file is a few hundred bytes
 _LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml's parser where PyYAML was built with it
@@ -23,14 +24,10 @@ def read_yaml(path: str | Path, what: str = "file") -> Any:
     """The parsed file; HanddataError('missing <what>' / 'malformed YAML (...)') naming it."""
     path = Path(path)
     try:
-        if not path.is_file():
-            raise FileNotFoundError if not path.exists() else IsADirectoryError
-        with open(path, "rb") as f:
+        with open_regular(path) as f:  # a regular file, inside ROOT (handdata.io.paths)
             data = f.read(MAX_BYTES + 1)
     except FileNotFoundError:
         raise HanddataError(path, None, f"missing {what}") from None
-    except IsADirectoryError:
-        raise HanddataError(path, None, f"is not a regular file, expected a YAML {what}") from None
     except OSError as exc:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
     if len(data) > MAX_BYTES:

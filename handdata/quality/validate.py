@@ -10,7 +10,6 @@ the dataset: no sample_id twice, and the manifest's counts equal the ones recomp
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,13 +18,14 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.io.errors import HanddataError, first_line
+from handdata.io.jsonfiles import parse
 from handdata.io.media import decode_strict
 from handdata.io.paths import read_under
 from handdata.core.options import RunOptions
 from handdata.dataset.manifest import Manifest, count_batch, empty_counts, listed_path
 from handdata.execution.jobs import run_jobs
 from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema, given
-from handdata.dataset.shards import SHARDS_DIR
+from handdata.dataset.shards import SHARDS_DIR, count_differences, schema_difference
 from handdata.dataset.manifest import MANIFEST, read_manifest
 from handdata.dataset.store import location, open_store
 
@@ -134,13 +134,14 @@ def source_changes(store, manifest: dict, root: Path) -> list[str]:
     if "provenance" not in manifest:
         return [f"{store.display}/{MANIFEST}: no provenance (converted before handdata recorded it): convert again to "
                 "record it"]
+    discovery = (manifest["provenance"] or {}).get("discovery") or {}
     problems = [f"{root / rel}: {what} since the conversion (read at discovery: every unit depends on it)"
-                for rel, what in provenance.changes(manifest["provenance"].get("discovery", {}).get("files", {}), root)]
+                for rel, what in provenance.changes(discovery.get("files") or {}, root)]
     for unit in manifest["units"]:
         inputs = unit.get("inputs") or {}
         problems += [f"unit {unit['id']}: {root / rel}: {what} since the conversion"
-                     for rel, what in provenance.changes(inputs.get("files", {}), root)]
-        if "images" in inputs:
+                     for rel, what in provenance.changes(inputs.get("files") or {}, root)]
+        if inputs.get("images"):
             paths = [p for s in unit["shards"] for p in pq.read_table(store.source(listed_path(s["path"], None)),
                                                                        columns=["image.path"]).column(0).to_pylist()]
             what = provenance.image_changes(inputs["images"], paths, root)
@@ -197,18 +198,14 @@ def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = 
     except (pa.ArrowException, OSError) as exc:
         check_.problem(f"not a readable Parquet file ({exc})")
         return check_
-    arrow = parquet.schema_arrow
-    if arrow.remove_metadata() != schema.arrow.remove_metadata():
-        differing = [f.name for f in schema.arrow if f.name not in arrow.names or arrow.field(f.name) != f]
-        check_.problem(f"schema differs from frame v{schema.version} in {differing or 'column order'}")
+    difference = schema_difference(parquet, schema)
+    if difference is not None:
+        check_.problem(difference)
         return check_
-    if b"huggingface" not in (arrow.metadata or {}):
+    if b"huggingface" not in (parquet.schema_arrow.metadata or {}):
         check_.problem("no huggingface features metadata (images would not decode in datasets)")
-    if parquet.metadata.num_rows != shard["rows"]:
-        check_.problem(f"{parquet.metadata.num_rows} rows, manifest says {shard['rows']}")
-    groups = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
-    if shard.get("row_groups") is not None and shard["row_groups"] != groups:
-        check_.problem(f"row groups of {groups} rows, manifest says {shard['row_groups']}")
+    for difference in count_differences(parquet, shard):
+        check_.problem(difference)
     first = 0
     for i in range(parquet.num_row_groups):
         table = parquet.read_row_group(i)
@@ -284,10 +281,10 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
                 check_.problem(f"row {ids[row]}: {side}_bbox is not x0 <= x1, y0 <= y1")
     for row, meta in enumerate(table.column("meta").to_pylist()):
         try:
-            if not isinstance(json.loads(meta), dict):
-                raise ValueError
-        except (TypeError, ValueError):
-            check_.problem(f"row {ids[row]}: meta is not a JSON object")
+            if not isinstance(parse(meta, check_.path, ids[row]), dict):
+                raise HanddataError(check_.path, ids[row], "not an object")
+        except (TypeError, HanddataError) as exc:
+            check_.problem(f"row {ids[row]}: meta is not a JSON object ({getattr(exc, 'reason', 'null')})")
 
 
 def check_layers(store, manifest: dict) -> list[str]:

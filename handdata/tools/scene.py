@@ -9,7 +9,6 @@ trans_cam_m per row in `meta["object"]`.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import cv2
@@ -18,7 +17,8 @@ import trimesh
 
 from handdata.io.errors import HanddataError
 from handdata.core.joints import SKELETON_EDGES
-from handdata.io.paths import inside
+from handdata.io.jsonfiles import read_json
+from handdata.io.paths import inside, regular_file
 from handdata.dataset.rows import meta as row_meta
 
 SIDE_COLORS = {"right": (220, 60, 60, 255), "left": (60, 110, 220, 255)}
@@ -68,12 +68,13 @@ def arctic_object(arctic_root: str | Path, pose: dict) -> trimesh.Trimesh:
     """The object of an ARCTIC row (`meta["object"]`), posed in that row's camera frame."""
     folder = inside(Path(arctic_root) / "meta" / "object_vtemplates", str(pose["name"]), None)
     mesh_path, parts_path = folder / "mesh.obj", folder / "parts.json"
-    for path in (mesh_path, parts_path):
-        if not path.is_file():
-            raise HanddataError(path, None, "missing (ARCTIC's meta/object_vtemplates)")
+    try:  # regular files inside the ARCTIC root (handdata.io.paths), then read
+        mesh_path, parts_path = (regular_file(path, arctic_root) for path in (mesh_path, parts_path))
+    except FileNotFoundError as exc:
+        raise HanddataError(exc.filename, None, "missing (ARCTIC's meta/object_vtemplates)") from None
     try:
         mesh = trimesh.load(mesh_path, process=False, force="mesh")
-        parts = np.array(json.loads(parts_path.read_text()), dtype=bool)
+        parts = np.array(read_json(parts_path, "object part flags", root=arctic_root), dtype=bool)
     except (ValueError, OSError) as exc:
         raise HanddataError(folder, None, f"unreadable template ({exc})") from None
     if parts.shape != (len(mesh.vertices),):
