@@ -38,7 +38,6 @@ truth has an entry for (those with a crop camera; write_annotations_files.py:94-
 
 from __future__ import annotations
 
-import json
 import re
 import tarfile
 from collections import defaultdict
@@ -57,7 +56,8 @@ from handdata.core.options import SourceOptions, option
 from handdata.core.schema import SIDES
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
-from handdata.io.jsonfiles import read_json
+from handdata.io.jsonfiles import parse, read_json
+from handdata.io.paths import open_regular
 from handdata.io.fields import Array, MapOf, Num, Optional, Record, Str, check
 
 DATASET = "hot3d"
@@ -170,11 +170,16 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 def convert(unit: Unit, ctx: Context) -> Iterator[Frames]:
     job: ClipUnit = unit.payload
     try:
-        archive = tarfile.open(job.tar, "r:")  # random access: the headers are read, the data only when asked
+        file = open_regular(job.tar)
+    except OSError as exc:
+        raise HanddataError(job.tar, None, f"not a readable tar ({exc})") from None
+    try:
+        archive = tarfile.open(fileobj=file, mode="r:")  # random access: headers read, data only when asked
         provenance.note(job.tar)  # its members are read: size and mtime
     except (tarfile.TarError, OSError) as exc:
+        file.close()
         raise HanddataError(job.tar, None, f"not a readable tar ({exc})") from None
-    with archive:
+    with file, archive:
         members = _members(archive, job.tar, ctx)
         model, betas = _shapes(archive, members.pop(SHAPES, None), job.tar)
         frames = sorted(k for k in members if k != SHAPES)
@@ -218,11 +223,7 @@ def _read(archive: tarfile.TarFile, info: tarfile.TarInfo, tar: Path) -> bytes:
 
 
 def _json(archive, info, tar: Path):
-    data = _read(archive, info, tar)
-    try:
-        return json.loads(data)
-    except (ValueError, RecursionError) as exc:
-        raise HanddataError(tar, info.name, f"not JSON ({str(exc)[:80]})") from None
+    return parse(_read(archive, info, tar), tar, info.name)
 
 
 def _shapes(archive, info, tar: Path) -> tuple[umetrack.HandModel | None, list | None]:
