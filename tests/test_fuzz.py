@@ -17,7 +17,7 @@ from typing import Any, Callable
 import numpy as np
 import pytest
 
-from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, visor
+from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, freihand, h2o, interhand, visor
 from handdata.io.errors import HanddataError
 from handdata.execution.convert import convert
 
@@ -81,6 +81,18 @@ def _egoexo4d_raw(root: Path) -> None:
     (root / "annotation/manual/ego_pose_gt_anno_val_public.json").unlink()
 
 
+def _interhand(root: Path) -> None:
+    from handdata.samples.interhand import write_interhand_sample
+
+    write_interhand_sample(root, "train", frames_per_sequence=1)
+
+
+def _freihand(root: Path) -> None:
+    from handdata.samples.freihand import write_freihand_sample
+
+    write_freihand_sample(root, training=2, evaluation=1)
+
+
 TARGETS = {
     "arctic": Target(_arctic, lambda r: [r / "meta/misc.json", r / "splits/p2_train.npy"], lambda r: arctic.Options()),
     "assemblyhands": Target(_assemblyhands, lambda r: sorted((r / "annotations/train").glob("*.json")),
@@ -98,6 +110,10 @@ TARGETS = {
     "egoexo4d_raw": Target(_egoexo4d_raw, lambda r: [*sorted((r / "annotations/ego_pose/val").rglob("*.json")),
                                                      r / "annotations/splits.json"],
                            lambda r: egoexo4d.Options(), source="egoexo4d"),
+    "interhand": Target(_interhand, lambda r: sorted((r / "annotations/train").glob("*.json")),
+                        lambda r: interhand.Options()),
+    "freihand": Target(_freihand, lambda r: [r / f"training_{kind}.json" for kind in ("K", "xyz", "mano")],
+                       lambda r: freihand.Options(versions="gs")),
 }
 
 REPLACEMENTS = [None, "abc", "None", "", float("nan"), float("inf"), -1, 0, 1e300, 2**70, -(2**70), 1e11, [], {},
