@@ -17,15 +17,17 @@ from __future__ import annotations
 import io
 import json
 import tarfile
-from pathlib import Path
+import zlib
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
 
 from handdata.evaluation.hot3d import EVERY_N_FRAMES, STREAM_RANK
+from handdata.evaluation.submit import SubmitSummary, Verify, numbers
 from handdata.io.atomic import write_atomic
-from handdata.io.errors import HanddataError
+from handdata.io.errors import HanddataError, first_line
 
 SIDE_ORDER = ("left", "right")  # decode_hand_crop_params' order (dataset.py:92-93): the GT's order in a frame
 MEMBER = "result_pose_hot3d.json"
@@ -34,11 +36,9 @@ MAX_TRANSLATION_M = 20.0  # a wrist farther from the world origin than this is i
 
 def entries(dataset) -> list[tuple[str, int, str]]:
     """(clip, frame, side) of every ground-truth entry, in the scorer's order."""
-    from handdata.dataset.open import Dataset
+    from handdata.evaluation.submit import open_dataset
 
-    data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
-    if data.manifest["source"]["dataset"] != "hot3d":
-        raise HanddataError(data.path, None, f"a {data.manifest['source']['dataset']} dataset, not HOT3D")
+    data = open_dataset(dataset, "hot3d")
     out = []
     for row in data.to_table(columns=["sequence", "frame", "meta"]).to_pylist():
         if row["frame"] % EVERY_N_FRAMES == 0 and row["meta"]:
@@ -48,9 +48,8 @@ def entries(dataset) -> list[tuple[str, int, str]]:
     return sorted(out, key=lambda e: (e[0], e[1], SIDE_ORDER.index(e[2])))
 
 
-def write(dataset, predictions: str | Path, out: str | Path) -> tuple[Path, int, int]:
-    """The submission for `dataset`'s entries: (file, entries, clips)."""
-    out = Path(out)
+def write(dataset, predictions: str | Path, out: Path, verify: Verify, offset: bool = False) -> SubmitSummary:
+    """The submission for `dataset`'s entries, as a .json or (OUT ending in .tar.gz) the tar the scorer takes."""
     wanted = entries(dataset)
     found = _mano_predictions(Path(predictions))
     items, missing = [], []
@@ -65,11 +64,11 @@ def write(dataset, predictions: str | Path, out: str | Path) -> tuple[Path, int,
         raise HanddataError(predictions, missing[0], f"no MANO prediction for {len(missing)} of {len(wanted)} ground-"
                             "truth hands: the scorer compares entries by position, so each one is needed")
     text = json.dumps(items, indent=1).encode()
-    if out.name.endswith(".tar.gz"):
-        write_atomic(out, lambda f: _tar(f, text))
-    else:
-        write_atomic(out, text)
-    return out, len(items), len({i["sequence_name"] for i in items})
+    write_atomic(out, (lambda f: _tar(f, text)) if out.name.endswith(".tar.gz") else text, verify=verify)
+    frames = len({(i["sequence_name"], i["frame_id"]) for i in items})
+    clips = len({i["sequence_name"] for i in items})
+    return SubmitSummary("hot3d", out, len(items), frames, [f"the pose track's {MEMBER}: MANO thetas and wrists of "
+                                                           f"every ground-truth hand of {clips} clips, in order"])
 
 
 def _tar(f, text: bytes) -> None:
@@ -110,14 +109,10 @@ def _mano_predictions(path: Path) -> dict[tuple[str, int, str], tuple[list, list
 
 
 def _pose_problem(theta: Any, wrist: Any) -> str | None:
-    try:
-        theta, wrist = np.asarray(theta, dtype=np.float64), np.asarray(wrist, dtype=np.float64)
-    except (TypeError, ValueError):
-        return "mano_theta and wrist_xform must be lists of numbers"
-    if theta.shape != (15,) or wrist.shape != (6,):
-        return f"mano_theta has shape {theta.shape} (15: MANO's PCA coefficients), wrist_xform {wrist.shape} (6)"
-    if not (np.isfinite(theta).all() and np.isfinite(wrist).all()):
-        return "NaN or infinite values"
+    theta, wrist = numbers(theta, (15,)), numbers(wrist, (6,))
+    if isinstance(theta, str) or isinstance(wrist, str):
+        return "; ".join(f"{name}: {why}" for name, why in (("mano_theta", theta), ("wrist_xform", wrist))
+                         if isinstance(why, str)) + " (15 MANO PCA coefficients, 6 wrist numbers)"
     if np.abs(wrist[3:]).max() > MAX_TRANSLATION_M:
         return f"wrist translation {wrist[3:].round(1).tolist()}: more than {MAX_TRANSLATION_M} m (millimetres?)"
     if np.linalg.norm(wrist[:3]) > 2 * np.pi + 1e-6:
@@ -125,12 +120,17 @@ def _pose_problem(theta: Any, wrist: Any) -> str | None:
     return None
 
 
-def check(file: Path, dataset=None) -> tuple[list[str], list[str]]:
+def _whole(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and float(value).is_integer()
+
+
+def check(file: Path, dataset=None, offset: bool | None = None) -> tuple[list[str], list[str]]:
     """(problems, facts) of a pose-track submission (.json, or the .tar.gz holding result_pose_hot3d.json)."""
-    value = _load(file)
-    problems, facts = [], []
+    value, problems, facts = _load(file)
+    if value is None:
+        return problems, facts
     if not isinstance(value, list):
-        return [f"{file}: expected a JSON list of entries"], facts
+        return problems + [f"{MEMBER}: expected a JSON list of entries"], facts
     by_clip: dict[str, list[tuple[int, str]]] = {}
     for k, item in enumerate(value):
         where = f"entry {k}"
@@ -145,56 +145,84 @@ def check(file: Path, dataset=None) -> tuple[list[str], list[str]]:
         if missing:
             problems.append(f"{where}: missing {', '.join(missing)}")
             continue
-        if not isinstance(item["frame_id"], int) or item["hand_side"] not in (0, 1):
-            problems.append(f"{where}: frame_id must be an integer and hand_side 0 (left) or 1 (right)")
+        # the scorer sorts by frame_id and tests hand_side == 1 on a float tensor (evaluation.py:55,64;
+        # mano_hand_model.py:238): any whole number sorts, and 0 or 1 (or 1.0) is a side
+        if not isinstance(item["sequence_name"], str) or not _whole(item["frame_id"]) or \
+                not _whole(item["hand_side"]) or item["hand_side"] not in (0, 1):
+            problems.append(f"{where}: sequence_name must be a string, frame_id a whole number and hand_side 0 "
+                            "(left) or 1 (right)")
             continue
+        frame = int(item["frame_id"])
         problem = _pose_problem(item["mano_theta"], item["wrist_xform"])
         if problem:
-            problems.append(f"{where} ({item['sequence_name']} frame {item['frame_id']}): {problem}")
-        if item["frame_id"] % EVERY_N_FRAMES:
-            problems.append(f"{where}: frame {item['frame_id']} is not scored (every 10th frame only; the README "
-                            "asks for only the frames evaluated)")
-        by_clip.setdefault(str(item["sequence_name"]), []).append((item["frame_id"], SIDE_ORDER[item["hand_side"]]))
+            problems.append(f"{where} ({item['sequence_name']} frame {frame}): {problem}")
+        if frame % EVERY_N_FRAMES:
+            problems.append(f"{where}: frame {frame} is not scored (every 10th frame only; the README asks for only "
+                            "the frames evaluated)")
+        by_clip.setdefault(item["sequence_name"], []).append((frame, SIDE_ORDER[int(item["hand_side"])]))
     facts.append(f"{len(value)} entries over {len(by_clip)} clips")
     if dataset is not None:
-        expected: dict[str, list[tuple[int, str]]] = {}
-        for clip, frame, side in entries(dataset):
-            expected.setdefault(clip, []).append((frame, side))
-        for clip in sorted(set(expected) - set(by_clip)):
-            problems.append(f"{clip}: no entries (the scorer raises on a clip it cannot find, evaluation.py:128)")
-        for clip, got in sorted(by_clip.items()):
-            want = expected.get(clip)
-            if want is None:
-                problems.append(f"{clip}: not a clip of this dataset")
-                continue
-            ordered = sorted(got, key=lambda e: e[0])  # the scorer's stable sort by frame_id
-            for k, (a, b) in enumerate(zip(ordered, want)):
-                if a != b:
-                    problems.append(f"{clip}: its entry {k} (frame {a[0]} {a[1]}) would be compared with frame "
-                                    f"{b[0]} {b[1]}: entries are matched by position")
-                    break
-            if len(ordered) != len(want):
-                problems.append(f"{clip}: {len(ordered)} entries for {len(want)} ground-truth hands")
-        facts.append(f"the dataset has {sum(map(len, expected.values()))} ground-truth hands in {len(expected)} clips")
+        problems += _coverage(by_clip, dataset, facts)
     return problems, facts
 
 
-def _load(file: Path) -> Any:
-    from handdata.io.jsonfiles import read_json
+def _coverage(by_clip: dict[str, list[tuple[int, str]]], dataset, facts: list[str]) -> list[str]:
+    problems = []
+    expected: dict[str, list[tuple[int, str]]] = {}
+    for clip, frame, side in entries(dataset):
+        expected.setdefault(clip, []).append((frame, side))
+    for clip in sorted(set(expected) - set(by_clip)):
+        problems.append(f"{clip}: no entries (the scorer raises on a clip it cannot find, evaluation.py:128)")
+    for clip, got in sorted(by_clip.items()):
+        want = expected.get(clip)
+        if want is None:
+            problems.append(f"{clip}: not a clip of this dataset")
+            continue
+        ordered = sorted(got, key=lambda e: e[0])  # the scorer's stable sort by frame_id
+        for k, (a, b) in enumerate(zip(ordered, want)):
+            if a != b:
+                problems.append(f"{clip}: its entry {k} (frame {a[0]} {a[1]}) would be compared with frame "
+                                f"{b[0]} {b[1]}: entries are matched by position")
+                break
+        if len(ordered) != len(want):
+            problems.append(f"{clip}: {len(ordered)} entries for {len(want)} ground-truth hands")
+    facts.append(f"the dataset has {sum(map(len, expected.values()))} ground-truth hands in {len(expected)} clips")
+    return problems
 
-    if file.name.endswith(".tar.gz") or file.suffix == ".tar":
-        try:
-            with tarfile.open(file) as tar:
-                member = next((m for m in tar.getmembers() if Path(m.name).name == MEMBER and m.isfile()), None)
-                if member is None:
-                    raise HanddataError(file, None, f"holds no {MEMBER} (the scorer skips it: no HOT3D score)")
-                if member.size > 1 << 30:
-                    raise HanddataError(file, MEMBER, "larger than 1 GB")
-                text = tar.extractfile(member).read()
-        except (tarfile.TarError, OSError, EOFError) as exc:
-            raise HanddataError(file, None, f"not a readable tar ({exc})") from None
-        try:
-            return json.loads(text)
-        except ValueError as exc:
-            raise HanddataError(file, MEMBER, f"not JSON ({str(exc)[:80]})") from None
-    return read_json(file)
+
+def _load(file: Path) -> tuple[Any, list[str], list[str]]:
+    """(the entries, or None; problems; facts) of a .json, or of the tar's member the scorer reads: it extracts the
+    whole tar and opens <folder>/result_pose_hot3d.json (evaluation.py:37-43, 84-89), so only a regular file of
+    that name at the tar's root counts, and of several the last extracted (the one left on disk)."""
+    from handdata.io.jsonfiles import loads_json
+
+    with open(file, "rb") as f:
+        head = f.read(512)
+    if not (head[:2] == b"\x1f\x8b" or head[257:262] == b"ustar"):  # gzip, or a plain tar
+        from handdata.io.jsonfiles import read_json
+
+        return read_json(file, "submission"), [], []
+    problems, facts = [], []
+    try:
+        with tarfile.open(file) as tar:
+            named = [m for m in tar.getmembers() if PurePosixPath(m.name).name == MEMBER]
+            at_root = [m for m in named if m.name in (MEMBER, f"./{MEMBER}")]
+            for member in named:
+                if member not in at_root:
+                    problems.append(f"member {member.name!r}: the scorer reads only {MEMBER} at the tar's root "
+                                    "(evaluation.py:84): this one is not scored")
+            if not at_root:
+                return None, problems + [f"holds no {MEMBER} at its root: the scorer finds no pose file and gives "
+                                         "no HOT3D score (evaluation.py:84-86)"], facts
+            member = at_root[-1]  # extraction writes them in order: the last one is what the scorer reads
+            if len(at_root) > 1:
+                facts.append(f"{len(at_root)} members named {MEMBER}: the scorer's extraction keeps the last, "
+                             "which is the one checked")
+            if not member.isfile():
+                return None, problems + [f"{member.name}: not a regular file (a link or a folder)"], facts
+            if member.size > 1 << 30:
+                return None, problems + [f"{member.name}: larger than 1 GB"], facts
+            text = tar.extractfile(member).read()
+    except (tarfile.TarError, OSError, EOFError, zlib.error) as exc:
+        raise HanddataError(file, None, f"not a readable tar ({first_line(exc)})") from None
+    return loads_json(text, file, MEMBER), problems, facts

@@ -30,21 +30,26 @@ def read_json(path: str | Path, what: str = "file") -> Any:
     """The parsed file; HanddataError('missing <what>' / 'malformed JSON (...)' / 'not UTF-8') naming it."""
     try:
         data = Path(path).read_bytes()
-        provenance.note(path, data)
-        text = data.decode("utf-8")
-        return json.loads(text)
     except FileNotFoundError:
         raise HanddataError(path, None, f"missing {what}") from None
     except IsADirectoryError:
         raise HanddataError(path, None, f"is a folder, expected a JSON {what}") from None
     except OSError as exc:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
+    provenance.note(path, data)
+    return loads_json(data, path)
+
+
+def loads_json(data: bytes, path: str | Path, item: object = None) -> Any:
+    """JSON bytes read from `path` (or its member `item`, as a tar's) parsed; HanddataError naming them."""
+    try:
+        return json.loads(data.decode("utf-8"))
     except UnicodeDecodeError as exc:
-        raise HanddataError(path, None, f"not UTF-8 text (byte {exc.start})") from None
+        raise HanddataError(path, item, f"not UTF-8 text (byte {exc.start})") from None
     except json.JSONDecodeError as exc:
-        raise HanddataError(path, None, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
+        raise HanddataError(path, item, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
     except RecursionError:
-        raise HanddataError(path, None, "malformed JSON (nested too deeply)") from None
+        raise HanddataError(path, item, "malformed JSON (nested too deeply)") from None
 
 
 _TOKENS = re.compile(rb'-?Infinity|NaN')
