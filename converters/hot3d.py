@@ -29,7 +29,9 @@ no thumb CMC landmark (its thumb starts at the MCP, "thumb intermediate"; the pa
 mano21's `thumb1` is always invalid. 2D joints are the Fisheye624 projection (`camera_model` fisheye624,
 `camera_params` the calibration's own numbers; `intrinsics` is null: no pinhole describes these images). A hand
 is `{side}_valid` in a stream's row when it has an UmeTrack pose, the clip has its hand model and its modelled
-visibility in that stream is above 0; a joint is valid where it is in front of the camera. `{side}_bbox` is the
+visibility in that stream is above 0 (a hand with a pose that a stream does not see keeps its joints there, with
+`{side}_valid` false: the challenge's ground truth has it all the same); a joint is valid where it is in front of
+the camera. `{side}_bbox` is the
 amodal box HOT3D gives for the stream. Meta keeps the MANO PCA `thetas`, `wrist_xform` and the clip's betas (no
 MANO files needed to store them), the visibility, the crop camera and T_world_from_camera; one row per frame
 (the first converted stream of 214-1, 1201-1, 1201-2) lists in `hot3d_entry` the hands the challenge's ground
@@ -328,17 +330,20 @@ def _frame_rows(archive, key: str, parts: dict, job: ClipUnit, model, betas, ctx
                     "fov_rad": crop["crop_camera_fov"]}}
             if side in world:  # an annotated hand this stream has no crop camera for (visibility <= 0.1)
                 ctx.observe(f"{stream}_hands_without_crop_camera", int(crop is None))
-            if side not in world or visibility <= 0:
+            if side not in world:
                 continue
+            # the pose is the source's in every stream; a stream that does not see the hand keeps it with
+            # {side}_valid false (the challenge's entry has a ground truth whatever the visibility)
             points = world[side] @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]  # world -> camera, m
             joints, known = umetrack.to_mano21(points)
             uv = fisheye.project(joints, params)
             box = (hand["boxes_amodal"] or {}).get(stream)
             row["hands"][side] = {"joints_3d": np.where(known[:, None], joints, np.nan), "joints_2d": uv,
-                                  "valid": known & np.isfinite(uv).all(1),
+                                  "valid": known & np.isfinite(uv).all(1), "seen": visibility > 0,
                                   "bbox": box if box is not None else np.full(4, np.nan)}
-            ctx.observe(f"{stream}_hands_umetrack")
-            ctx.observe(f"{stream}_hands_mano", int(hand["mano_pose"] is not None))
+            if visibility > 0:
+                ctx.observe(f"{stream}_hands_umetrack")
+                ctx.observe(f"{stream}_hands_mano", int(hand["mano_pose"] is not None))
         rows.append(row)
     return rows
 
@@ -350,7 +355,7 @@ def _frames(rows: list[dict], job: ClipUnit) -> Frames:
         def get(key, default, side=side):
             return [r["hands"][side][key] if side in r["hands"] else default for r in rows]
 
-        hands[side] = Hand(valid=np.array([side in r["hands"] for r in rows]),
+        hands[side] = Hand(valid=np.array([side in r["hands"] and r["hands"][side]["seen"] for r in rows]),
                            joints_3d=np.stack(get("joints_3d", np.full((21, 3), np.nan))),
                            joints_2d=np.stack(get("joints_2d", np.full((21, 2), np.nan))),
                            joints_valid=np.stack(get("valid", np.zeros(21, bool))),

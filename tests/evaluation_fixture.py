@@ -88,7 +88,7 @@ def batch(fixture: dict, dataset: str, with_occlusion: bool = False):
                            joints_valid=h["joints_valid"], joints_2d_valid=h["joints_2d_valid"] & h["present"][:, None],
                            occluded=h["occluded"] if with_occlusion else np.zeros((n, 21), bool),
                            has_occlusion=h["present"] & with_occlusion, bbox=h["bbox"], eval_box=np.full((n, 4), np.nan),
-                           annotated=h["joints_valid"])
+                           annotated=h["joints_valid"], excluded=np.zeros(n, bool))
     pred = {(side, kind): fixture[side][f"pred_{kind}"] for side in SIDES for kind in ("3d", "2d")}
     ids = np.array([f"{dataset}/s/0/{i}" for i in range(n)], dtype=object)
     return Batch(start=0, sample_id=ids, dataset=np.array([dataset] * n, dtype=object),

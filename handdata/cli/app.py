@@ -333,7 +333,9 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each; exit 1 "
+                                          "when one that applies cannot score the predictions: it is named).")
+                        ] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
@@ -353,6 +355,8 @@ def eval_command(
     if json_path is not None:
         write_json_atomic(json_path, report)
         typer.echo(f"report: {json_path}")
+    if report.get("not_scored"):  # --protocol all: done, but a protocol that applies could not score them
+        raise typer.Exit(1)
 
 
 def _value(metrics: dict, path: tuple[str, ...]):
@@ -405,6 +409,8 @@ def _print_protocols(report: dict) -> None:
         typer.echo(f"  {name:<14} {shown or '-'}")
     for name, why in report["not_applicable"].items():
         typer.echo(f"  {name:<14} not applicable: {why}")
+    for name, why in report["not_scored"].items():
+        typer.echo(f"  {name:<14} not scored: {why}")
 
 
 @app.command("submit")

@@ -25,6 +25,7 @@ from handdata.core.options import RunOptions
 from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionSource, Predictions, align, read_predictions
 from handdata.evaluation.protocol import Protocol, score
 from handdata.core.joints import NUM_JOINTS
+from handdata.core.schema import SIDES
 
 log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
@@ -50,16 +51,46 @@ def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | Non
     with ThreadPoolExecutor(1) as pool:  # the predictions' ids are read while the dataset's are (pyarrow frees the GIL)
         theirs = pool.submit(source.column, "sample_id") if "sample_id" in source.column_names else None
         ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
-        return data, align(source, ids, ids_read=theirs.result() if theirs is not None else None)
+        pred = align(source, ids, ids_read=theirs.result() if theirs is not None else None)
+    _every_hand_has_a_row(data, pred, ids)
+    return data, pred
+
+
+def _every_hand_has_a_row(data, pred: Predictions, ids: pa.Array) -> None:
+    """A dataset row with a GT hand that the predictions do not list is refused: the predictions are of another
+    set (a part, or another dataset's); "no prediction" is said with a row of NaN (write_predictions' None)."""
+    if len(pred.rows) == len(ids):  # ids are known and given once (align): every row is there
+        return
+    listed = np.zeros(len(ids), bool)
+    listed[pred.rows] = True
+    table = data.to_table(columns=[f"{side}_valid" for side in SIDES])
+    with_hand = np.zeros(len(ids), bool)
+    for side in SIDES:
+        with_hand |= table.column(f"{side}_valid").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+    absent = with_hand & ~listed
+    if absent.any():
+        raise HanddataError(pred.source, f"sample_id {ids[int(np.argmax(absent))].as_py()}", f"not listed: the "
+                            f"predictions have rows for {int(listed.sum())} of the dataset's {len(ids)} samples and "
+                            f"leave out {int(absent.sum())} with a GT hand (a hand without a prediction is a row of "
+                            "NaN, write_predictions' None; to score part of a dataset, eval a view of it: "
+                            "handdata.open(...).slice/filter)")
 
 
 def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None,
              exclude_flags: Sequence[str] = (), run: RunOptions | None = None) -> dict[str, Any]:
     """The report: {"dataset", "predictions", "protocol", "metrics", "counts"[, "by"]}, or with protocol="all"
-    {"dataset", "predictions", "protocols": {name: {...}}, "not_applicable": {name: why}}. `exclude_flags`: hands
-    the audit layer (handdata audit) flagged for one of these reasons are left out, as if the dataset had none.
-    `run`: the workers that score a large dataset folder (RunOptions; default all cores)."""
+    {"dataset", "predictions", "protocols": {name: {...}}, "not_applicable": {name: why}, "not_scored": {name:
+    why}} (`not_applicable`: defined on other datasets or prediction kinds; `not_scored`: it applies, but its rules
+    refuse these predictions, or no GT hand it scores has one). `exclude_flags`: hands the audit layer (handdata
+    audit) flagged for one of these reasons are left out, as if the dataset had none. `run`: the workers that
+    score a large dataset folder (RunOptions; default all cores). HanddataError when nothing can be scored: a
+    protocol that refuses them, predictions that leave GT hands without a row (a hand without a prediction is
+    a row with NaN), none of the GT hands predicted."""
     run = run or RunOptions()
+    if exclude_flags:
+        from handdata.quality.labels_audit import check_reasons
+
+        check_reasons(exclude_flags, "--exclude-flags")
     data, pred = open_inputs(dataset, predictions, audit=bool(exclude_flags), run=run)
     try:
         return report(data, pred, protocol, by, exclude_flags, run)
@@ -84,14 +115,36 @@ def report(data, pred: Predictions, protocol: str = "handdata", by: str | None =
     if not chosen:
         raise HanddataError(pred.source, None, f"--protocol {protocol}: {skipped[names[0]]}")
     scores = score(data, pred, chosen, by, exclude_flags, run)
+    refused = {name: _refusal(result, pred.source) for name, result in scores.items()}
+    refused = {name: error for name, error in refused.items() if error is not None}
     head = {"dataset": str(data.path), "predictions": pred.source,
             **({"exclude_flags": sorted(exclude_flags)} if exclude_flags else {})}
+    scored = [p for p in chosen if p.name not in refused]
+    if not scored:
+        raise refused[chosen[0].name]
     if protocol != "all":
         result = {**head, "protocol": chosen[0].record(), **scores[chosen[0].name]}
         _warn_missing(result)
         return result
-    return {**head, "protocols": {p.name: {"protocol": p.record(), **scores[p.name]} for p in chosen},
-            "not_applicable": skipped}
+    return {**head, "protocols": {p.name: {"protocol": p.record(), **scores[p.name]} for p in scored},
+            "not_applicable": skipped, "not_scored": {name: error.reason for name, error in refused.items()}}
+
+
+def _refusal(result: dict, source: str) -> HanddataError | None:
+    """Why a protocol gave no number: its rule refused the predictions, or no hand it scores was predicted."""
+    if "refused" in result:
+        return result["refused"]
+    if not _any_number(result["metrics"]):
+        counts = ", ".join(f"{k} {v}" for k, v in result["counts"].items())
+        return HanddataError(source, None, f"no GT hand this protocol scores has a prediction: nothing scored "
+                             f"(counts: {counts})")
+    return None
+
+
+def _any_number(value) -> bool:
+    if isinstance(value, dict):
+        return any(_any_number(v) for v in value.values())
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and not np.isnan(value)
 
 
 def _warn_missing(result: dict) -> None:

@@ -4,8 +4,10 @@ scripts/write_annotations_files.py:78-138).
 
 Entries: one per (clip, frame, hand) for every 10th frame (frame % 10 == 0: the README's `--every-n-frames 10`,
 counted in tar order, which is frame order), for the hands the ground truth has an entry for: those with a crop
-camera (`hot3d_entry` in the frame's meta, written by the converter). Each entry is scored on one row: the first
-stream (214-1, 1201-1, 1201-2) whose row has the hand and a prediction for it. Landmarks: the toolkit's 19
+camera (`hot3d_entry` in the frame's meta, written by the converter), whatever their visibility. Each entry is
+scored on one row: the first stream (214-1, 1201-1, 1201-2) whose row has the hand's joints (a stream that does not
+see it has them too, with `{side}_valid` false) and a prediction for it; `handdata submit hot3d` takes the MANO
+prediction of the same first stream, so both score the same prediction. Landmarks: the toolkit's 19
 (`LANDMARKS_TO_EVAL`: the 20 canonical UmeTrack landmarks without the wrist, "MANO's wrist location is very
 different from UmeTrack's"), as mano21 joints by name; absolute, no alignment (distances are the same in the
 world and in the row's camera frame, where handdata keeps joints), millimetres. Per clip: MPJPE (mean over
@@ -51,7 +53,7 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         hand = batch.hands[side]
         gt = hand.joints_3d[:, EVAL_JOINTS]
         pred = batch.pred[(side, "3d")][:, EVAL_JOINTS]
-        has_gt = scored & hand.present & np.isfinite(gt).all((1, 2))
+        has_gt = scored & ~hand.excluded & np.isfinite(gt).all((1, 2))  # seen in this stream or not (the GT's rule)
         predicted = np.isfinite(pred).all((1, 2))
         out[f"{side}_entry"] = entries[side]
         out[f"{side}_candidate"] = has_gt & predicted

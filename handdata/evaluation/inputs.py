@@ -63,6 +63,7 @@ class Hands:
     bbox: np.ndarray  # (n, 4)
     eval_box: np.ndarray  # (n, 4)
     annotated: np.ndarray  # (n, 21) the source's own per-joint validity, the hand's presence left out
+    excluded: np.ndarray  # (n,) left out by --exclude-flags (then not `present`)
 
 
 @dataclass
@@ -172,9 +173,11 @@ def _batch(table: pa.Table, start: int, pred: dict, exclude: set[str] = frozense
     hands = {}
     for side in SIDES:
         present = table.column(f"{side}_valid").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+        excluded = np.zeros(n, bool)
         if exclude and f"{side}_audit_flags" in table.column_names:  # flagged by the audit: left out
-            present &= ~np.array([bool(set(f or ()) & exclude) for f in table.column(f"{side}_audit_flags").to_pylist()],
-                                 dtype=bool)
+            excluded = np.array([bool(set(f or ()) & exclude) for f in table.column(f"{side}_audit_flags").to_pylist()],
+                                dtype=bool)
+            present &= ~excluded
         annotated = bools(f"{side}_joints_valid", np.zeros((n, NUM_JOINTS), bool))
         valid = annotated & present[:, None]
         occluded_column = f"{side}_joints_occluded"
@@ -185,7 +188,7 @@ def _batch(table: pa.Table, start: int, pred: dict, exclude: set[str] = frozense
                             joints_2d_valid=bools(f"{side}_joints_2d_valid", annotated) & present[:, None],
                             occluded=bools(occluded_column, np.zeros((n, NUM_JOINTS), bool)),
                             has_occlusion=has_occlusion, bbox=arr(f"{side}_bbox", (4,)),
-                            eval_box=arr(f"{side}_eval_box", (4,)), annotated=annotated)
+                            eval_box=arr(f"{side}_eval_box", (4,)), annotated=annotated, excluded=excluded)
     meta = table.column("meta").combine_chunks() if "meta" in table.column_names else pa.nulls(n, pa.string())
     return Batch(start=start, sample_id=table.column("sample_id").to_numpy(zero_copy_only=False),
                  dataset=table.column("dataset").to_numpy(zero_copy_only=False),

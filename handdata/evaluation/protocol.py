@@ -56,6 +56,7 @@ class Protocol:
         return None
 
 
+REFUSED = "__refused"  # per-row values' key: {protocol: (first row, HanddataError)} of protocols that refused the rows
 JOB_ROWS = 1 << 16  # dataset rows per scoring job, at least (whole row groups): small jobs end the run evenly
 PARALLEL_MIN_ROWS = 1 << 18  # smaller datasets are scored in this process (a pool costs more than it saves)
 
@@ -71,8 +72,12 @@ def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str 
     task = _RowValues(names, by, tuple(exclude_flags))
     found = _in_workers(dataset, predictions, task, run) if uses_workers(dataset, run) else \
         task.of(dataset, predictions)
+    refused = found.pop(REFUSED, {})
     out = {}
     for protocol in protocols:
+        if protocol.name in refused:
+            out[protocol.name] = {"refused": refused[protocol.name][1]}
+            continue
         values = {k.split(":", 1)[1]: v for k, v in found.items() if k.startswith(f"{protocol.name}:")}
         n = len(next(iter(values.values()))) if values else 0
         result = protocol.reduce(values, np.ones(n, bool))
@@ -104,8 +109,9 @@ class _RowValues:
     def __init__(self, names: list[str], by: str | None, exclude_flags: tuple[str, ...]):
         self.names, self.by, self.exclude_flags = names, by, exclude_flags
 
-    def of(self, dataset, predictions) -> dict[str, np.ndarray]:
-        """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row} over the rows."""
+    def of(self, dataset, predictions) -> dict:
+        """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row, REFUSED: {protocol:
+        (row, HanddataError)} of the protocols whose rules refuse these predictions (they stop there)}."""
         from handdata.evaluation import PROTOCOLS
 
         part = predictions if isinstance(predictions, PredictionPart) else predictions.part()
@@ -114,14 +120,22 @@ class _RowValues:
         if self.by not in (None, "dataset"):
             fields.add("groups")
         units = UnitsCheck(part.source)
+        refused: dict[str, tuple[int, HanddataError]] = {}
         for batch in batches(dataset, part, exclude_flags=self.exclude_flags, fields=fields | {"joints_valid"}):
             units.add(batch)
             for name in self.names:
-                store.put(batch.start - part.a, {f"{name}:{k}": v for k, v in PROTOCOLS[name].rows(batch).items()})
+                if name in refused:
+                    continue
+                try:
+                    values = PROTOCOLS[name].rows(batch)
+                except HanddataError as exc:  # this protocol's rule (egoexo4d: every GT hand predicted)
+                    refused[name] = (batch.start, HanddataError(exc.path or part.source, exc.item, exc.reason))
+                    continue
+                store.put(batch.start - part.a, {f"{name}:{k}": v for k, v in values.items()})
             if self.by is not None:
                 store.put(batch.start - part.a, {"__by": batch.groups[self.by]})
         units.check()
-        return store.arrays
+        return {**store.arrays, REFUSED: refused}
 
     def __call__(self, job, folder) -> tuple[dict, list]:
         from handdata.dataset.open import Dataset
@@ -157,6 +171,10 @@ def _in_workers(dataset, predictions: Predictions, task: _RowValues, run: RunOpt
     jobs = [(str(dataset.path), tuple(dataset.layers), a, b, predictions.part(a, b))
             for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
     store = _Store(len(dataset))
+    refused: dict[str, tuple[int, HanddataError]] = {}
     for job, values in run_jobs(task, jobs, run or RunOptions(), name=lambda j: f"rows {j[2]}..{j[3]}"):
+        for name, (row, error) in values.pop(REFUSED).items():
+            if name not in refused or row < refused[name][0]:  # the first refused row, as one process finds it
+                refused[name] = (row, error)
         store.put(job[2], values)
-    return store.arrays
+    return {**store.arrays, REFUSED: refused}

@@ -105,12 +105,9 @@ class HandCrops:
         self.crop = crop
         self.exclude_flags = set(exclude_flags)
         if self.exclude_flags:
-            from handdata.quality.labels_audit import THRESHOLDS
+            from handdata.quality.labels_audit import check_reasons
 
-            unknown = sorted(self.exclude_flags - set(THRESHOLDS))
-            if unknown:
-                raise HanddataError(None, None, f"exclude_flags: unknown reason {unknown[0]!r} (the audit's: "
-                                    f"{', '.join(THRESHOLDS)})")
+            check_reasons(sorted(self.exclude_flags))
             if "audit" not in layers:
                 raise HanddataError(None, None, "exclude_flags reads the audit layer: give layers=[..., 'audit'] "
                                     "(handdata audit DATASET writes it)")

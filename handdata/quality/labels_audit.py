@@ -63,6 +63,18 @@ PARENTS = np.array([p for p, _ in SKELETON_EDGES])
 CHILDREN = np.array([c for _, c in SKELETON_EDGES])
 
 
+def check_reasons(names, option: str = "exclude_flags") -> None:
+    """HanddataError naming the first of `names` that is not a reason the audit gives (THRESHOLDS), with a close one."""
+    import difflib
+
+    for name in names:
+        if name not in THRESHOLDS:
+            close = difflib.get_close_matches(str(name), list(THRESHOLDS), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise HanddataError(None, None, f"{option}: unknown reason {name!r}{hint}; the audit's: "
+                                f"{', '.join(THRESHOLDS)}")
+
+
 @dataclass
 class AuditSummary:
     report: Path
