@@ -177,3 +177,74 @@ def test_the_check_names_what_the_scorer_would_misread(fixture, tmp_path):
     mm = [{**e, "wrist_xform": [*e["wrist_xform"][:3], 250.0, 80.0, 400.0]} for e in good]
     (tmp_path / "mm.json").write_text(json.dumps(mm))
     assert any("millimetres" in p for p in check(tmp_path / "mm.json", "hot3d").problems)
+
+
+# An entry whose hand no stream sees (visibility 0 in every stream, its crop cameras kept): the toolkit's GT has it
+# (write_annotations_files.py:90-138 writes one entry per hand with a crop camera, whatever its visibility).
+# facebookresearch/hand_tracking_toolkit@ffb20d0 evaluation.py evaluate() run out of tree on `handdata submit hot3d`'s
+# tar for this fixture, against the GT tar its scripts/write_annotations_files.py --every-n-frames 10 wrote from the
+# clips; stood in for: MANO forward kinematics (licensed files): each submitted theta named the landmarks predicted
+# for its row (the joints below, moved to the world by the row's T_world_from_camera).
+OFFICIAL_BLIND = {"MPJPE": 18.62640380859375, "PCK_AUC": 62.76315498352051, "FINGERTIP_PCK_AUC": 63.0}  # 8 entries
+BEFORE_BLIND_MPJPE = 17.67362540053109  # handdata eval before the fix: 6 of the 8 entries, "2 GT hands have no prediction"
+
+
+def _blind(tar, frame: int, side: str) -> None:
+    """Visibility 0 in every stream for `side` in `frame`, its crop cameras kept."""
+    def change(name, data):
+        if name != f"{frame:06d}.hands.json":
+            return data
+        hands = json.loads(data)
+        hands[side]["visibilities_modeled"] = {s: 0.0 for s in hands[side]["visibilities_modeled"]}
+        return json.dumps(hands).encode()
+    _rewrite_members(tar, change)
+
+
+def _rewrite_members(tar, change) -> None:
+    import io
+    import tarfile
+
+    with tarfile.open(tar) as t:
+        members = [(m.name, change(m.name, t.extractfile(m).read())) for m in t.getmembers()]
+    with tarfile.open(tar, "w", format=tarfile.USTAR_FORMAT) as t:
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.size, info.mtime, info.mode = len(data), 1_700_000_000, 0o644
+            t.addfile(info, io.BytesIO(data))
+
+
+def test_an_entry_no_stream_sees_is_scored_as_the_toolkit_scores_it(tmp_path, cli):
+    from handdata.core.joints import MANO21_NAMES
+
+    sample = write_hot3d_sample(tmp_path / "clips", frames=11, clips=(("train", "aria", 1), ("train", "quest3", 4)))
+    _blind(sample.root / "train_aria/clip-000001.tar", 10, "left")
+    _blind(sample.root / "train_quest3/clip-000004.tar", 10, "right")
+    convert("hot3d", sample.root, tmp_path / "ds", workers=1)
+    table = handdata.open(tmp_path / "ds").to_table()
+    blind = [r for r in table.to_pylist() if r["frame"] == 10 and r["sequence"] == "clip-000001"]
+    assert not any(r["left_valid"] for r in blind) and all(r["left_joints_3d"] is not None for r in blind)
+    rng = np.random.default_rng(7)  # the out-of-tree run's draws: GT + N(0, 12 mm) on every row's joints
+    thumb1 = MANO21_NAMES.index("thumb1")  # HOT3D has no landmark there: NaN in every row
+    joints = {"sample_id": [], "right_joints_3d": [], "left_joints_3d": []}
+    mano = {"sample_id": [], **{f"{s}_mano_{c}": [] for s in ("right", "left") for c in ("theta", "wrist_xform")}}
+    for r in table.to_pylist():
+        joints["sample_id"].append(r["sample_id"])
+        mano["sample_id"].append(r["sample_id"])
+        for side in ("right", "left"):
+            j = None if r[f"{side}_joints_3d"] is None else np.array(r[f"{side}_joints_3d"], float)
+            given = j is not None and np.isfinite(np.delete(j, thumb1, 0)).all()
+            if given:
+                j[np.isnan(j)] = 0.0
+                j = j + rng.normal(0, 0.012, j.shape)
+            joints[f"{side}_joints_3d"].append(j.tolist() if given else None)
+            mano[f"{side}_mano_theta"].append([0.5] * 15 if given else None)
+            mano[f"{side}_mano_wrist_xform"].append([0.1, 0.2, 0.3, 0.0, 0.0, 0.0] if given else None)
+    pq.write_table(pa.table(joints), tmp_path / "joints.parquet")
+    pq.write_table(pa.table(mano), tmp_path / "mano.parquet")
+    result = evaluate(tmp_path / "ds", tmp_path / "joints.parquet", protocol="hot3d")
+    assert result["counts"] == {"entries": 8, "scored": 8, "hands_missing": 0, "sequences": 2}
+    for key, value in OFFICIAL_BLIND.items():  # the official numbers are float32
+        assert result["metrics"][key] == pytest.approx(value, rel=1e-6), key
+    assert result["metrics"]["MPJPE"] != pytest.approx(BEFORE_BLIND_MPJPE, rel=1e-3)
+    printed = cli("submit", "hot3d", tmp_path / "ds", tmp_path / "mano.parquet", "--out", tmp_path / "s.tar.gz")
+    assert printed.exit_code == 0 and "8 hands in 4 frames" in printed.output and "of 2 clips" in printed.output

@@ -45,6 +45,7 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
         aligned = metrics.similarity_align(pred, g, valid, min_joints=2)  # p_mpjpe aligns 2 joints too
         out[f"{side}_pa"] = np.where(scored, metrics.hand_means(metrics.joint_errors(aligned, g), valid) * MM, np.nan)
         out[f"{side}_scored"] = scored
+        out[f"{side}_few"] = scored & (valid.sum(1) < 2)
     return out
 
 
@@ -54,7 +55,8 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
 
     return {"metrics": {"mpjpe_mm": over_hands("mpjpe"), "mpjpe_offset_mm": over_hands("offset"),
                         "pa_mpjpe_mm": over_hands("pa")},
-            "counts": {"hands": int(sum((v[f"{s}_scored"] & rows).sum() for s in SIDES))}}
+            "counts": {"hands": int(sum((v[f"{s}_scored"] & rows).sum() for s in SIDES)),
+                       "hands_under_2_valid_joints": int(sum((v[f"{s}_few"] & rows).sum() for s in SIDES))}}
 
 
 PROTOCOL = Protocol(
@@ -71,5 +73,9 @@ PROTOCOL = Protocol(
     kinds=frozenset({"3d"}),
     reads=frozenset({"joints_3d", "joints_valid"}),
     rows=rows, reduce=reduce,
+    departs=("a GT hand with fewer than 2 valid 3D joints (counts: hands_under_2_valid_joints): evaluate.py's "
+             "p_mpjpe divides by a zero norm and raises LinAlgError ('SVD did not converge') with one such joint, and "
+             "makes both final means NaN with none (evaluate.py:47-81, 129-130; run out of tree); here MPJPE scores "
+             "its one valid joint and PA-MPJPE leaves the hand out",),
     quoted_by="the Ego-Exo4D hand pose challenge (EvalAI) and its baselines",
 )

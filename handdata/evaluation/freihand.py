@@ -1,13 +1,13 @@
-"""The `freihand` protocol: FreiHAND's keypoint scores (lmb-freiburg/freihand@5ea4ab97, eval.py:71-94, 222-283,
-utils/eval_util.py:16-100).
+"""The `freihand` protocol: FreiHAND's keypoint scores (lmb-freiburg/freihand@5ea4ab97, eval.py:71-94, 222-284,
+utils/eval_util.py:4-94).
 
 - unaligned: || P - G || in the camera frame, absolute (no root subtraction);
 - aligned: the prediction mapped onto the GT by align_w_scale: both centred and scaled to unit norm (+ 1e-8),
   scipy's orthogonal_procrustes (a reflection may be chosen), the singular values' sum as scale;
 - EvalUtil: per keypoint the mean and the median error and the AUC of its PCK curve over 100 thresholds 0-50 mm;
   each the mean over keypoints; reported as scores.txt does, errors in cm.
-FreiHAND feeds every keypoint as visible; on a dataset with invalid joints only the valid ones are fed and used
-for the alignment.
+FreiHAND feeds every keypoint as visible and aligns on all 21 (eval.py:224-228, 244, 253-257); on a dataset with
+invalid joints only the valid ones are fed and used for the alignment (a departure: FreiHAND's GT has all 21).
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
 PROTOCOL = Protocol(
     name="freihand",
     title="FreiHAND's keypoint error and AUC, unaligned and aligned",
-    source="lmb-freiburg/freihand@5ea4ab97 eval.py:71-94, 222-283; utils/eval_util.py:16-100",
+    source="lmb-freiburg/freihand@5ea4ab97 eval.py:71-94, 222-284; utils/eval_util.py:4-94",
     choices={"root": "none: absolute camera-frame keypoints (unaligned)",
              "alignment": "aligned: unit-norm scaling + orthogonal Procrustes (reflections allowed) + scale",
              "joints": "every keypoint (here: the valid ones)",
@@ -67,5 +67,8 @@ PROTOCOL = Protocol(
     kinds=frozenset({"3d"}),
     reads=frozenset({"joints_3d", "joints_valid"}),
     rows=rows, reduce=reduce,
+    departs=("only a hand's valid joints are fed to EvalUtil and used for the alignment: FreiHAND feeds all 21 as "
+             "visible and aligns on all 21 (eval.py:224-228, 244, 253-257), its GT having every joint; on a dataset "
+             "whose hands all have 21 valid joints the two are the same",),
     quoted_by="FreiHAND (ICCV 2019) and every paper on its Codalab leaderboard (aligned numbers)",
 )

@@ -145,5 +145,5 @@ def _coverage(coords: dict, annotations: dict, data) -> tuple[list[str], int]:
         problems = problems[:1] + [f"... and {len(problems) - 1} more frames missing"]
     if unboxed:
         problems.append(f"{unboxed[0]}: not zeros, but no camera has its box (README.md:27: fill in 0s); "
-                        f"{len(unboxed)} such hands")
+                        f"{len(unboxed)} hand(s) like it")
     return problems, unpredicted
