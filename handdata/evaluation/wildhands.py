@@ -124,8 +124,11 @@ def reduce(v: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if three_d.any():
         out["mpjpe/ra/h"] = metrics.nanmean(_nanmean_pair(v["ra_r"], v["ra_l"])[three_d])
+        predicted = any(((v[f"valid_{s}"] & ~v[f"missing_3d_{s}"]) & three_d).any() for s in SHORT.values())
         for key, name in (("pa", "ra"), ("abs", "abs"), ("rao", "rao")):
             if key != "pa" and not np.isfinite(v[f"{key}_r"][three_d]).any() and not np.isfinite(v[f"{key}_l"][three_d]).any():
+                continue
+            if not predicted:  # the 0 mm of invalid hands (reproduced below) is no score when no valid hand is predicted
                 continue
             out[f"mpjpe/pa/{name}/r"] = metrics.nanmean(v[f"{key}_r"][three_d])
             out[f"mpjpe/pa/{name}/l"] = metrics.nanmean(v[f"{key}_l"][three_d])
