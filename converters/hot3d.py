@@ -73,7 +73,8 @@ MEMBER = re.compile(r"^(?P<frame>\d{6})\.(?P<kind>image_(?P<stream>\d+-\d+)\.jpg
 SHAPES = "__hand_shapes.json__"
 MAX_MEMBER = 256 << 20  # bytes: no clip member is this large
 FRAMES_PER_BATCH = 16  # frames whose images are held at once
-POSE = Record(quaternion_wxyz=Array(((4,),), min=-1.01, max=1.01), translation_xyz=Array(((3,),), min=-1e4, max=1e4))
+POSE = Record(quaternion_wxyz=Array(((4,),), min=-1.01, max=1.01, norm=(0.99, 1.01)),  # a rotation: unit norm
+              translation_xyz=Array(((3,),), min=-1e4, max=1e4))
 CAMERA = Record(calibration=Record(label=Str(), image_width=Num(above=0, max=100_000),
                                    image_height=Num(above=0, max=100_000), projection_model_type=Str(),
                                    projection_params=Array(((15,), (16,)), min=-1e6, max=1e6)),
@@ -154,6 +155,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     streams = {"rgb": RGB, "slam": MONO, "all": RGB + MONO}[options.streams.value]
     tracks = clip_tracks(root)
     out = []
+    seen: dict[str, Path] = {}  # clip name -> its tar: one clip id is one recording (its sample ids are the clip's)
     for device in ("aria", "quest3") if options.device is Device.all else (options.device.value,):
         folder = root / f"{options.split.value}_{device}"
         wanted = tuple(s for s in STREAM_ORDER if s in streams and (device == "aria" or s in MONO))
@@ -163,6 +165,11 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
             if tar.is_symlink() or not tar.is_file():
                 ctx.error(HanddataError(tar, None, "not a regular file (a link or a folder): refused"))
                 continue
+            if tar.stem in seen:
+                ctx.error(HanddataError(tar, None, f"the clip id of {seen[tar.stem].relative_to(root)} too: one id is "
+                                        "one recording (its sample ids would repeat); this one is not converted"))
+                continue
+            seen[tar.stem] = tar
             number = int(tar.stem.split("-")[-1]) if tar.stem.split("-")[-1].isdigit() else -1
             out.append(Unit(unit_id(device, tar.stem), ClipUnit(root, options.split.value, device, tar, wanted,
                                                                 tracks.get((device, number), ()))))

@@ -260,3 +260,34 @@ def test_each_row_names_the_clip_splits_that_list_its_clip(synthetic, tmp_path):
     with pytest.raises(HanddataError) as caught:
         convert("hot3d", root, tmp_path / "bad", workers=1)
     assert "clip_splits.json" in str(caught.value) and "integer clip ids" in str(caught.value)
+
+
+def test_one_clip_id_in_two_device_folders_is_refused(synthetic, tmp_path):
+    """clip-000002 under train_aria/ and train_quest3/: its sample ids (hot3d/<clip>/<stream>/<frame>) would repeat
+    (the mono streams are on both devices)."""
+    root = _copy(synthetic, tmp_path)
+    shutil.copy(root / "train_quest3" / "clip-000002.tar", root / "train_aria" / "clip-000002.tar")
+    with pytest.raises(HanddataError, match=r"train_quest3/clip-000002.tar: the clip id of "
+                                            r"train_aria/clip-000002.tar too: one id is one recording"):
+        convert("hot3d", root, tmp_path / "out", workers=1)
+    summary = convert("hot3d", root, tmp_path / "skip", workers=1, on_error="skip")
+    assert len(summary.errors) == 1 and summary.manifest["counts"]["frames"] == 10 * 3 + 10 * 2  # the two in train_aria/
+    ids = handdata.open(tmp_path / "skip").to_table(columns=["sample_id"]).column("sample_id").to_pylist()
+    assert len(ids) == len(set(ids))
+
+
+def test_a_zero_quaternion_is_an_error_naming_its_member(synthetic, tmp_path):
+    root = _copy(synthetic, tmp_path)
+    tar = root / "train_aria" / "clip-000001.tar"
+
+    def zero(members):
+        cameras = json.loads(members["000004.cameras.json"])
+        cameras["214-1"]["T_world_from_camera"]["quaternion_wxyz"] = [0.0, 0.0, 0.0, 0.0]
+        return {**members, "000004.cameras.json": json.dumps(cameras).encode()}
+    _rewrite(tar, zero)
+    with pytest.raises(HanddataError, match=r"000004.cameras.json: 214-1: T_world_from_camera.quaternion_wxyz: "
+                                            r"norm 0, expected 0.99 to 1.01"):
+        convert("hot3d", root, tmp_path / "out", workers=1)
+    convert("hot3d", root, tmp_path / "skip", workers=1, on_error="skip")
+    for row in handdata.open(tmp_path / "skip", decode=False).to_table(columns=["meta"]).to_pylist():
+        json.loads(row["meta"], parse_constant=lambda token: pytest.fail(f"{token} in meta: not JSON"))

@@ -152,6 +152,7 @@ class Array(Spec):
     min: float | None = None
     max: float | None = None
     nulls: bool = False  # a null (or NaN) number is a value the source left out: NaN; infinities are refused
+    norm: tuple[float, float] | None = None  # the Euclidean norm (of a vector) within [lo, hi]: a unit quaternion
 
     def __call__(self, value, path=""):
         if self.nulls:
@@ -173,6 +174,9 @@ class Array(Spec):
         finite = array[np.isfinite(array)]
         if (self.min is not None and (finite < self.min).any()) or (self.max is not None and (finite > self.max).any()):
             raise Invalid(path, f"values outside [{self.min}, {self.max}]")
+        if self.norm is not None and not self.norm[0] <= float(np.sqrt((array * array).sum())) <= self.norm[1]:
+            raise Invalid(path, f"norm {float(np.sqrt((array * array).sum())):.4g}, expected {self.norm[0]} to "
+                          f"{self.norm[1]} (a unit quaternion)")
         return array.astype(np.int64) if self.integer else array
 
     def _shapes(self) -> str:
