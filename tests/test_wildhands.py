@@ -28,6 +28,7 @@ from handdata.tools.export import export_names  # noqa: E402
 from handdata.labels.wildhands import label_wildhands  # noqa: E402
 from handdata.loaders.wildhands import WildHandsFrames, WildHandsTransform  # noqa: E402
 from handdata.samples.wildhands import write_wildhands_files  # noqa: E402
+from handdata.loaders.wildhands.classes import hand_source, official_class  # noqa: E402
 
 OFFICIAL = json.loads((Path(__file__).parent / "data" / "wildhands_official.json").read_text())
 FOLDER = {"arctic": "arctic_p2", "assemblyhands": "assemblyhands_val"}  # the demo folders the table was made from
@@ -292,7 +293,14 @@ def test_a_flip_mirrors_the_inputs_and_swaps_the_hands(demo):
 
 
 def test_dense_kpe_is_the_official_layout(demo):
-    inputs, _, meta = _frames(demo, "arctic/pose", pos_enc="dense")[0]
+    """`pos_enc="dense"`: the classes compute the center and corner angles only `if 'center' in args.pos_enc` /
+    `'corner'` (assembly_dataset.py:474-494): the keys are the official table's without them, with the dense ones."""
+    inputs, targets, meta = _frames(demo, "arctic/pose", pos_enc="dense")[0]
+    official = OFFICIAL["classes"]["arctic/pose"]["keys"]
+    angles = {f"{s}_{k}_angle" for s in "rl" for k in ("center", "corner")}
+    assert set(inputs) == set(official["inputs"]) - angles | {f"{s}_dense_{k}" for s in "rl" for k in ("angle", "mask")}
+    assert set(targets) == set(official["targets"]) - {f"{k}.{s}" for s in "rl" for k in ("center", "corner")}
+    assert set(meta) == set(official["meta_info"])
     x0, y0, x1, y1 = (int(v) for v in inputs["r_bbox"])
     k = meta["intrinsics"]
     assert inputs["r_dense_angle"][0, 3, 5] == pytest.approx(np.arctan2(x0 + 3 - k[0, 2], k[0, 0]), abs=1e-6)
@@ -324,3 +332,26 @@ def test_what_no_official_class_reads_is_refused(demo, tmp_path):
     with pytest.raises(HanddataError, match="unoccluded hands only.*--modal"):
         WildHandsFrames(bare, task="mask", layers=["wildhands"])
     assert len(WildHandsFrames(bare, task="mask", layers=["wildhands"], unoccluded_filter=False))
+
+
+def test_assemblyhands_frames_without_joints_are_no_samples(demo):
+    """The converter keeps AssemblyHands images whose frame has no 3D (or no extrinsics) with their boxes and no
+    joints; the official class reads every frame's joint_3d and extrinsics at load and raises without them
+    (assembly_dataset.py:219-231), so they are no samples; a joint is valid only where the row places it."""
+    frames = _frames(demo, "assemblyhands/pose")
+    ds = frames.datasets[0]
+    table = ds.to_table(columns=["right_joints_3d", "left_joints_3d", "right_joints_valid", "left_joints_valid"])
+    with_3d = [i for i in range(table.num_rows) if table.column("right_joints_3d")[i].is_valid
+               or table.column("left_joints_3d")[i].is_valid]
+    skipped = ds.manifest["counts"]["skipped"]
+    assert table.num_rows - len(with_3d) == skipped["joints_no_joint_3d"] + skipped["joints_no_extrinsics"] == 5
+    assert frames.index[:, 1].tolist() == with_3d
+    for i, row in enumerate(with_3d):
+        _, targets, _ = frames[i]
+        for side, s in (("right", "r"), ("left", "l")):
+            flags = np.array(table.column(f"{side}_joints_valid")[row].as_py(), np.float32)
+            assert (targets[f"joints_valid_{s}"] >= flags).all()  # valid where the row says so (and its hand absent)
+    row = next(i for i in range(table.num_rows) if i not in with_3d)  # a frame without joints, as a plain row
+    spec = official_class("assemblyhands", "pose")
+    hand = hand_source(spec, ds[row], "right", {}, "predicted")
+    assert ds[row]["meta"]["joint_valid"] == [1] * 42 and hand.joints_valid.sum() == 0

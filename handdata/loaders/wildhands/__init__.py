@@ -4,7 +4,8 @@
 classes of ap229997/hands@83032775 return them (src/datasets/*_dataset.py; which class stands in for which dataset
 and task, with its constants: `classes.CLASSES`), so that `HandsLight`, `process_data_light` and
 `compute_loss_light` train on a `default_collate` batch unchanged. Keys (pos_enc "center+corner_latent", the
-official default; "dense" adds r_dense_angle / r_dense_mask):
+official default; "dense" and "dense_latent" give r_dense_angle / r_dense_mask instead of the center and corner
+angles and targets, as the classes do):
 - inputs: img, r_img, l_img (3, 224, 224) float32, ImageNet-normalised; r_bbox, l_bbox (the crop boxes in the 224 px
   letterbox, int16); r_bbox_og, l_bbox_og; r_center_angle (2), r_corner_angle (8) and the left ones (the KPE angles);
 - targets: mano.pose.{r,l} (48), mano.beta.{r,l} (10), mano.j2d.norm.{r,l} (21, 2) in [-1, 1] of the letterbox,
@@ -45,8 +46,9 @@ Where the official code has a bug that changes supervision, the evident intent i
    epic_seg_dataset.py:139): the box is clipped to the image.
 6. H2O's absent hand projects (0, 0, 0) into NaN, cast to a huge negative integer (h2o_dataset.py:111-119): it
    is the (0, 0) pixel here, as the other classes' dummy hands; its joints are invalid either way.
-Rows: "pose" every row; "grasp" and "mask" the rows with a hand box (the official grasp and mask files list the
-images that have one).
+Rows: "pose" every row (AssemblyHands: the rows with 3D joints, the frames its class can load: it reads every
+frame's extrinsics and joint_3d, assembly_dataset.py:219-231, and raises without them); "grasp" and "mask" the rows
+with a hand box (the official grasp and mask files list the images that have one).
 """
 
 from __future__ import annotations
@@ -159,7 +161,11 @@ class WildHandsFrames:
         """(n, 2) dataset, row of every sample."""
         parts = []
         for d, ds in enumerate(self.datasets):
-            if self.options.task == "pose":
+            if self.options.task == "pose" and official_class(ds.manifest["source"]["dataset"], "pose").needs_3d:
+                table = ds.to_table(columns=[f"{s}_joints_3d" for s in SIDES])  # the frames the class can load
+                rows = np.flatnonzero(np.logical_or.reduce([table.column(c).is_valid().to_numpy(zero_copy_only=False)
+                                                            for c in table.column_names]))
+            elif self.options.task == "pose":
                 rows = np.arange(len(ds))
             else:
                 box = "det_bbox" if ds.layers else "bbox"
@@ -250,9 +256,11 @@ def wildhands_sample(row: dict, dataset: Dataset, spec: OfficialClass, options: 
         inputs[f"{s}_img"] = normalise(crop_image)
         inputs[f"{s}_bbox"] = crop_box
         centre_angle, corner_angle = official.kpe_angles(kpe_box, k_kpe)
-        inputs[f"{s}_center_angle"], inputs[f"{s}_corner_angle"] = centre_angle, corner_angle
-        targets[f"center.{s}"], targets[f"corner.{s}"] = centre_angle, corner_angle
-        if options.pos_enc.startswith("dense"):
+        if "center" in options.pos_enc:  # the classes' `if 'center' in args.pos_enc` (assembly_dataset.py:474-494)
+            inputs[f"{s}_center_angle"], targets[f"center.{s}"] = centre_angle, centre_angle
+        if "corner" in options.pos_enc:
+            inputs[f"{s}_corner_angle"], targets[f"corner.{s}"] = corner_angle, corner_angle
+        if "dense" in options.pos_enc:  # (assembly_dataset.py:496-515)
             k4 = (k_kpe[0, 0], k_kpe[1, 1], k_kpe[0, 2], k_kpe[1, 2])
             inputs[f"{s}_dense_angle"], inputs[f"{s}_dense_mask"] = geometry.kpe_dense(crop_box, k4)
     inputs = {k: inputs[k] for k in ("img", "r_img", "l_img", "r_bbox", "l_bbox", "r_bbox_og", "l_bbox_og",

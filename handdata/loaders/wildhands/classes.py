@@ -16,6 +16,7 @@ import numpy as np
 
 from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21
 
+
 TASKS = ("pose", "grasp", "mask")
 NO_GRASP = 8  # "no grasp": the classifier's ninth class (epic_grasp_dataset.py:430-436)
 # The dummy betas of the classes without MANO fits, "mean value from val set" (epic_dataset.py:228-229)
@@ -63,6 +64,7 @@ class OfficialClass:
     integer_centre: bool = False  # AssemblyHands: the letterbox centre is (W // 2, H // 2) for points and image
     bbox_og: str = "box224"  # inputs["r_bbox_og"]: "box224" ([x0, y0, w, h] int16 in 224 px) or "image" (the source
     # box x0, y0, x1, y1 in image px, int16: the grasp and mask classes)
+    needs_3d: bool = False  # the class loads only frames with 3D joints (the rows without them are not samples)
 
 
 def _switches(*on: str) -> tuple[int, ...]:
@@ -77,7 +79,8 @@ CLASSES: dict[tuple[str, str], OfficialClass] = {
     ("assemblyhands", "pose"): OfficialClass(
         "assembly", "assembly_dataset.py:371-392 (boxes), 403 (scale 1.75), 688-712 (switches, validity)",
         _switches("is_j2d_loss", "is_j3d_loss"), box="source", crop_scale=1.75, validity="box", valid_type=int,
-        joints_valid="annotation", joints_valid_dtype="float32", integer_centre=True, jitter=True),
+        joints_valid="annotation", joints_valid_dtype="float32", integer_centre=True, jitter=True,
+        needs_3d=True),  # it reads every frame's extrinsics and joint_3d at load (:219-231): KeyError without them
     ("h2o", "pose"): OfficialClass(
         "h2o3d", "h2o_dataset.py:164-179 (boxes), 181 (scale), 224-233, 475-497 (switches, validity)",
         _switches("is_j2d_loss", "is_j3d_loss", "is_beta_loss", "is_pose_loss", "is_cam_loss"),
@@ -151,12 +154,15 @@ def hand_source(spec: OfficialClass, row: dict, side: str, box_layer_columns: di
     if spec.name == "egoexo":  # a joint without a 2D annotation is (0, 0) (ego_exo_dataset.py:107-109)
         joints_2d = np.where(annotated[:, None], joints_2d, 0.0)
     hand = HandSource(joints_2d=joints_2d, joints_valid=annotated.astype(np.float64), valid=float(present))
-    if spec.name == "assembly":  # the raw ego_data joint_valid, not the hand's presence (assembly_dataset.py:707)
+    if spec.name == "assembly":  # the raw ego_data joint_valid, not the hand's presence (assembly_dataset.py:707),
+        # where the row gives the joint a position: a frame kept without joints, or a joint behind the camera, has
+        # none (the raw flag says 1 there; the class never loads such a frame)
         raw = meta.get("joint_valid")
         if raw is not None:
             raw = np.asarray(raw, bool)
-            part = raw[:21] if side == "right" else raw[21:]
-            hand.joints_valid = part[ASSEMBLYHANDS_TO_MANO21].astype(np.float64)
+            part = (raw[:21] if side == "right" else raw[21:])[ASSEMBLYHANDS_TO_MANO21]
+            placed = np.isfinite(np.asarray(joints, np.float64)).all(1) if joints is not None else np.zeros(21, bool)
+            hand.joints_valid = (part & placed).astype(np.float64)
         box = row.get(f"{side}_bbox")
         hand.box = np.asarray(box, np.float64) if present and box is not None else None
     if spec.validity == "visible":
