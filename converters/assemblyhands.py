@@ -301,11 +301,16 @@ def _read_joints(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Con
     """Stream annotations[seq]; write <seq>.joints.npz: the frames any camera of the sequence needs, with
     (42, 3) world mm (NaN where missing) and (42,) validity."""
     by_seq = _units_by_sequence(frames)
+    listed = 0
     with streaming(path, "annotation file") as f:
         for seq, seq_joints in ijson.kvitems(f, "annotations", use_float=True):
+            listed += 1
             if seq not in by_seq:
                 continue
-            seq_joints = seq_joints if isinstance(seq_joints, dict) else {}
+            if not isinstance(seq_joints, dict):
+                ctx.error(HanddataError(path, f"annotations.{seq}", "expected {\"%06d\" frame: {world_coord, "
+                                        "joint_valid}}: its frames have no 3D"), unit=unit_id(seq, by_seq[seq][0][0]))
+                seq_joints = {}
             needed = np.unique(np.concatenate([frame_idx for _, frame_idx in by_seq[seq]]))
             world = np.full((len(needed), NUM_JOINTS, 3), np.nan)
             valid_3d = np.zeros((len(needed), NUM_JOINTS), dtype=bool)
@@ -322,6 +327,9 @@ def _read_joints(path: Path, frames: dict[tuple[str, str], np.ndarray], ctx: Con
                 # joint_valid is stored as (42,) or (42, 1) (UNVERIFIED): reshape(-1) reads both
                 valid_3d[i] = True if entry["joint_valid"] is None else entry["joint_valid"].reshape(-1) > 0
             np.savez(ctx.scratch / f"{unit_id(seq)}.joints.npz", frame_idx=needed, world=world, valid_3d=valid_3d)
+    if not listed:  # a list, another file, or an empty object: no frame would have 3D
+        raise HanddataError(path, None, "holds no annotations {seq: {\"%06d\" frame: {world_coord, joint_valid}}} "
+                            "(not AssemblyHands' joint_3d file?)")
 
 
 # ------------------------------------------------------------------------------------------------ convert

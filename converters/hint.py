@@ -178,7 +178,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     if not present:
         return []
     stems = {folder: _pairs(root / folder, ctx) for folder in present}  # each folder listed once
-    clips = None
+    clips, metadata = None, None
     if any("_ego4d_" in f for f in present):
         metadata = options.ego4d_metadata or (root / "ego4d.json" if (root / "ego4d.json").is_file() else None)
         wanted_clips = {s.split("_", 1)[0] for f in present if "_ego4d_" in f for s in stems[f]}
@@ -202,9 +202,12 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     unmapped = sum(1 for u in out for im in u.payload.images if im.source == "ego4d_clip")
     if unmapped:
         ctx.observe("ego4d_clip_not_mapped", unmapped)
-        log.warning("%s: %d Ego4D images keep their clip's identity (clip_uid, clip frame): %s; give --ego4d-metadata "
-                    "(Ego4D's ego4d.json) to map them to their canonical videos", root, unmapped,
-                    "no ego4d.json" if not clips else "their clips are not in ego4d.json")
+        if metadata:
+            log.warning("%s: %d Ego4D images keep their clip's identity (clip_uid, clip frame): their clips are not "
+                        "in the ego4d.json given (%s): another Ego4D release?", root, unmapped, metadata)
+        else:
+            log.warning("%s: %d Ego4D images keep their clip's identity (clip_uid, clip frame): no ego4d.json; give "
+                        "--ego4d-metadata (Ego4D's ego4d.json) to map them to their canonical videos", root, unmapped)
     return out
 
 
@@ -252,12 +255,17 @@ def _clip_starts(path: Path, wanted: set[str]) -> dict[str, tuple[str, int, int 
     """clip_uid -> (video_uid, video_start_frame, video_end_frame) for the `wanted` clips, from ego4d.json's clips[]
     (streamed: the file is large)."""
     out = {}
+    listed = 0
     with streaming(path, "Ego4D metadata (ego4d.json)") as f:
         for index, clip in enumerate(ijson.items(f, "clips.item", use_float=True)):
+            listed += isinstance(clip, dict) and "clip_uid" in clip
             if not isinstance(clip, dict) or clip.get("clip_uid") not in wanted:
                 continue
             clip = check(CLIP, clip, path, f"clips[{index}]")
             out[clip["clip_uid"]] = (clip["video_uid"], clip["video_start_frame"], clip["video_end_frame"])
+    if not listed:  # another file, or another shape: no clip would be mapped
+        raise HanddataError(path, None, "holds no clips[] of {clip_uid, video_uid, video_start_frame, ...}: not "
+                            "Ego4D's ego4d.json")
     return out
 
 

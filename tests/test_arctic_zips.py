@@ -66,3 +66,22 @@ def test_a_damaged_member_is_named(trees, tmp_path):
     with pytest.raises(HanddataError) as caught:  # a zip cannot be referenced in place
         convert("arctic", root, tmp_path / "ref", arctic.Options(protocol="p2"), workers=1, images="reference")
     assert "--images embed" in str(caught.value)
+
+
+def test_an_encrypted_member_is_an_item_error(trees, tmp_path):
+    from zips import mark_encrypted
+
+    _, _, zipped = trees
+    root = tmp_path / "arctic_data" / "data"
+    shutil.copytree(zipped, root)
+    archive = sorted((root / "cropped_images_zips").rglob("*.zip"))[0]
+    with zipfile.ZipFile(archive) as source:
+        name = sorted(n for n in source.namelist() if n.split("/")[-2] == "0")[0]  # an egocentric (p2) image
+    mark_encrypted(archive, name)
+    with pytest.raises(HanddataError, match="encrypted zip member"):
+        convert("arctic", root, tmp_path / "out", arctic.Options(protocol="p2"), workers=1)
+    whole = convert("arctic", zipped, tmp_path / "whole", arctic.Options(protocol="p2"), workers=1)
+    skipped = convert("arctic", root, tmp_path / "skip", arctic.Options(protocol="p2"), workers=1, on_error="skip")
+    assert skipped.manifest["counts"]["frames"] == whole.manifest["counts"]["frames"] - 1
+    assert len(skipped.errors) == 1 and skipped.errors[0]["file"] == str(archive)
+    assert "encrypted" in skipped.errors[0]["reason"] and name.split("/", 1)[-1] in skipped.errors[0]["item"]

@@ -193,3 +193,21 @@ def test_bad_input(sample, tmp_path, cli):
     (root / "annotations/train/assemblyhands_train_joint_3d_v1-1.json").unlink()
     result = cli("convert", "assemblyhands", root, tmp_path / "c", "--on-error", "skip")
     assert result.exit_code == 2 and "joint_3d_v1-1.json: missing annotation file" in result.stderr
+
+
+def test_a_joint_3d_file_of_another_shape_is_refused(sample, tmp_path, cli):
+    """A joint_3d file that is a list (or whose sequence is one) would leave every frame without 3D, exit 0."""
+    root = tmp_path / "assembly"
+    shutil.copytree(sample.root, root)
+    path = root / "annotations/train/assemblyhands_train_joint_3d_v1-1.json"
+    joints = json.loads(path.read_text())
+    path.write_text(json.dumps(list(joints["annotations"].values())))
+    result = cli("convert", "assemblyhands", root, tmp_path / "a", "--on-error", "skip")
+    assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1
+    assert f"{path}: holds no annotations {{seq:" in result.stderr
+    seq = next(iter(joints["annotations"]))
+    path.write_text(json.dumps({"annotations": {**joints["annotations"], seq: [1, 2]}}))
+    result = cli("convert", "assemblyhands", root, tmp_path / "b", "--on-error", "skip")
+    assert result.exit_code == 1
+    errors = read_manifest(tmp_path / "b")["errors"]
+    assert [e["item"] for e in errors] == [f"annotations.{seq}"] and "its frames have no 3D" in errors[0]["reason"]

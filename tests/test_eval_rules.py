@@ -82,3 +82,19 @@ def test_egoexo4d_names_its_departure_for_hands_under_two_valid_joints():
     assert counts["hands_under_2_valid_joints"] == few >= 1
     assert any("LinAlgError" in d and "hands_under_2_valid_joints" in d for d in protocol.record()["departs"])
     assert any("all 21" in d for d in PROTOCOLS["freihand"].record()["departs"])
+
+
+@pytest.mark.parametrize("values,needle", [
+    (np.full((2, 21, 3), 1e39), "right_joints_3d: values beyond 1e\\+06"),  # float32 would make it inf
+    ([[["a", "b", "c"]] * 21, None], "right_joints_3d: expected 2 hands of 21 x 3 numbers"),
+    ([[[0.1, 0.2, 0.3]] * 20 + [[0.1]], None], "right_joints_3d: expected 2 hands of 21 x 3 numbers"),
+    ([np.full((21, 3), np.inf), None], "sample_id a: right_joints_3d: infinite values"),
+], ids=["over-float32", "strings", "ragged", "inf"])
+def test_write_predictions_refuses_what_eval_would(tmp_path, values, needle):
+    from handdata.io.errors import HanddataError
+
+    with pytest.raises(HanddataError, match=needle):
+        write_predictions(tmp_path / "p.parquet", ["a", "b"], right_joints_3d=values)
+    with pytest.raises(HanddataError, match="sample_id a: given more than once"):
+        write_predictions(tmp_path / "p.parquet", ["a", "b", "a"], right_joints_3d=np.zeros((3, 21, 3)))
+    assert not (tmp_path / "p.parquet").exists()

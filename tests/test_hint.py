@@ -237,3 +237,32 @@ def test_bad_input_is_named_under_the_error_policy(tmp_path, cli, change, says):
     assert result.exit_code == 1 and str(bad) in result.output
     rows = handdata.open(tmp_path / "b").to_table(columns=["meta"]).column("meta").to_pylist()
     assert bad.stem not in "".join(rows) and len(rows) == 1  # the one good image of the folder is converted
+
+
+@pytest.mark.parametrize("metadata", [[], {"clips": {}}, {"videos": [{"video_uid": "v"}]}, {"clips": [1, "x"]}])
+def test_an_ego4d_metadata_of_another_shape_is_refused(tmp_path, metadata):
+    """--ego4d-metadata names a file that is not ego4d.json ({"clips": [{clip_uid, video_uid, ...}]}): exit 2
+    naming it, not a silent fall back to the clips' identities."""
+    folder = tmp_path / "TEST_ego4d_img"
+    folder.mkdir()
+    stem = "00ccfa33-b669-420a-ba8d-4767a1565f23_06520a38-4e3d-4b20-b450-b2e7dbe69ead_3118_post_frame_r"
+    (folder / f"{stem}.jpg").touch()
+    (folder / f"{stem}.json").touch()
+    (tmp_path / "meta.json").write_text(json.dumps(metadata))
+    options = hint.Options(split="test", source="ego4d", folders="img", ego4d_metadata=tmp_path / "meta.json")
+    with pytest.raises(HanddataError, match=r"meta.json: holds no clips\[\] of \{clip_uid, video_uid"):
+        hint.units(tmp_path, options, Context())
+
+
+def test_clips_missing_from_the_ego4d_metadata_given_are_named_as_such(tmp_path, caplog):
+    folder = tmp_path / "TEST_ego4d_img"
+    folder.mkdir()
+    stem = "00ccfa33-b669-420a-ba8d-4767a1565f23_06520a38-4e3d-4b20-b450-b2e7dbe69ead_3118_post_frame_r"
+    (folder / f"{stem}.jpg").touch()
+    (folder / f"{stem}.json").touch()
+    (tmp_path / "meta.json").write_text(json.dumps({"clips": [{"clip_uid": "another", "video_uid": "v",
+                                                                "video_start_frame": 0, "video_end_frame": 10}]}))
+    options = hint.Options(split="test", source="ego4d", folders="img", ego4d_metadata=tmp_path / "meta.json")
+    units = hint.units(tmp_path, options, Context())
+    assert units[0].payload.images[0].source == "ego4d_clip"
+    assert "their clips are not in the ego4d.json given" in caplog.text and "give --ego4d-metadata" not in caplog.text

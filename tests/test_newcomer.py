@@ -72,7 +72,7 @@ def test_write_predictions_takes_arrays_and_nan_for_no_prediction(demo, tmp_path
     path = write_predictions(tmp_path / "p.parquet", ids, right_joints_3d=joints)
     report = evaluate(demo / "h2o", path)
     assert report["counts"]["hands_missing"] >= 1 and report["metrics"]["mpjpe_mm"]["right"] == pytest.approx(0, abs=1e-3)
-    with pytest.raises(HanddataError, match="not finite"):
+    with pytest.raises(HanddataError, match="right_joints_3d: infinite values"):  # the reader's rule
         bad = joints.copy()
         bad[1, 3, 0] = np.inf
         write_predictions(tmp_path / "q.parquet", ids, right_joints_3d=bad)

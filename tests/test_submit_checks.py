@@ -15,7 +15,6 @@ import io
 import json
 import os
 import pickle
-import struct
 import tarfile
 import zipfile
 from pathlib import Path
@@ -28,6 +27,7 @@ import pytest
 import handdata
 from handdata.evaluation.submit import check, submit
 from handdata.io.errors import HanddataError
+from zips import mark_encrypted
 
 SIDES = ("right", "left")
 
@@ -153,16 +153,6 @@ def test_an_arctic_member_the_leaderboard_cannot_load_is_a_problem(good, tmp_pat
     assert len([line for line in err.splitlines() if not line.startswith("problem: ")]) == 0  # one line each
 
 
-def _central_entry(archive_bytes: bytes, index: int) -> int:
-    """The offset of the zip's `index`-th central directory entry (from the end-of-central-directory record)."""
-    end = archive_bytes.rfind(b"PK\x05\x06")
-    offset = struct.unpack("<I", archive_bytes[end + 16:end + 20])[0]
-    for _ in range(index):
-        name, extra, comment = struct.unpack("<HHH", archive_bytes[offset + 28:offset + 34])
-        offset += 46 + name + extra + comment
-    return offset
-
-
 def test_unreadable_arctic_members_are_problems(good, tmp_path, cli):
     data = bytearray(good["arctic"].read_bytes())
     with zipfile.ZipFile(good["arctic"]) as archive:
@@ -171,9 +161,8 @@ def test_unreadable_arctic_members_are_problems(good, tmp_path, cli):
     crc = bytearray(data)
     crc[start + 20] ^= 0xFF  # a byte of the first member's data: its CRC no longer holds
     (tmp_path / "crc.zip").write_bytes(bytes(crc))
-    encrypted = bytearray(data)
-    encrypted[_central_entry(bytes(data), 0) + 8] |= 0x1  # the central directory's "encrypted" flag
-    (tmp_path / "enc.zip").write_bytes(bytes(encrypted))
+    (tmp_path / "enc.zip").write_bytes(bytes(data))
+    mark_encrypted(tmp_path / "enc.zip", first.filename)
     for name, expected in (("crc.zip", "Bad CRC-32"), ("enc.zip", "encrypted")):
         code, err = _exit(cli, "submit", "--check", tmp_path / name, "arctic")
         assert code == 1 and f"{first.filename}: unreadable (" in err and expected in err, err

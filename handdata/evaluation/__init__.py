@@ -162,10 +162,17 @@ def write_predictions(path: str | Path, sample_ids: Sequence[str], right_joints_
     prediction", written as 21 NaN joints (eval reads a null the same way, but pyarrow decodes fixed-size lists
     with null rows 1.6x slower). Row groups of ROW_GROUP_ROWS, coordinates without a dictionary (they never
     repeat)."""
+    from handdata.evaluation.predictions import check_values
     from handdata.io.atomic import write_atomic
 
-    n = len(sample_ids)
-    columns = {"sample_id": pa.array([str(s) for s in sample_ids], pa.string())}
+    ids = [str(s) for s in sample_ids]
+    n = len(ids)
+    seen: set[str] = set()
+    for sample in ids:
+        if sample in seen:
+            raise HanddataError(path, f"sample_id {sample}", "given more than once (one row per sample)")
+        seen.add(sample)
+    columns = {"sample_id": pa.array(ids, pa.string())}
     given = {"right_joints_3d": right_joints_3d, "left_joints_3d": left_joints_3d,
              "right_joints_2d": right_joints_2d, "left_joints_2d": left_joints_2d}
     for name, values in given.items():
@@ -174,14 +181,14 @@ def write_predictions(path: str | Path, sample_ids: Sequence[str], right_joints_
         dims = 3 if name.endswith("3d") else 2
         if isinstance(values, list):
             values = [np.full((NUM_JOINTS, dims), np.nan) if v is None else v for v in values]
-        array = np.asarray(values, np.float64)
+        try:
+            array = np.asarray(values, np.float64)
+        except (TypeError, ValueError, OverflowError):
+            raise HanddataError(path, name, f"expected {n} hands of {NUM_JOINTS} x {dims} numbers (None or NaN for "
+                                "no prediction)") from None
         if array.shape != (n, NUM_JOINTS, dims):
             raise HanddataError(path, name, f"expected shape ({n}, {NUM_JOINTS}, {dims}), got {array.shape}")
-        missing = np.isnan(array).all((1, 2))
-        if (~np.isfinite(array[~missing])).any():
-            first = int(np.flatnonzero(~missing & ~np.isfinite(array).all((1, 2)))[0])
-            raise HanddataError(path, f"{name} of {sample_ids[first]}", "not finite (NaN for all 21 joints is 'no "
-                                "prediction'; anything else must be a number)")
+        check_values(array, str(path), name, lambda k: ids[k])  # the reader's rule: NaN hands, else finite, bounded
         flat = pa.array(array.astype(np.float32).reshape(-1))
         inner = pa.FixedSizeListArray.from_arrays(flat, dims)
         columns[name] = pa.FixedSizeListArray.from_arrays(inner, NUM_JOINTS)  # a missing hand: NaN throughout

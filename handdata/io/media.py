@@ -291,6 +291,8 @@ class ZipArchive:
         if info.file_size > MAX_IMAGE_BYTES:
             raise HanddataError(self.path, name, f"zip member declares {info.file_size} bytes, more than an image "
                                 f"can be ({MAX_IMAGE_BYTES})")
+        if info.flag_bits & 0x1:  # zipfile would ask for a password (RuntimeError)
+            raise HanddataError(self.path, name, "encrypted zip member (password-protected): not readable")
         try:
             with self._zip.open(info) as member:
                 data = member.read(MAX_IMAGE_BYTES + 1)
