@@ -124,3 +124,32 @@ def test_eval_leaves_flagged_hands_out(planted, tmp_path):
     with pytest.raises(HanddataError) as caught:
         evaluate(tmp_path / "h2o_out", tmp_path / "gt_as_predictions.parquet", exclude_flags=["side_swap"])
     assert "has no audit layer" in str(caught.value)
+
+
+def test_the_audit_reads_the_rows_under_the_lock_it_writes_the_layer_with(demo_dir, tmp_path, monkeypatch):
+    """A concurrent `convert --overwrite` holds the dataset's lock: the audit stops before reading a row (it used to
+    compute its flags first, then fail with KeyError or write the old rows' flags); while it computes them, the
+    lock is held (a convert started then is refused)."""
+    import shutil
+
+    import handdata.quality.labels_audit as labels_audit
+    from handdata.dataset.outdir import OutputLock
+
+    dataset = tmp_path / "h2o"
+    shutil.copytree(demo_dir / "h2o", dataset)
+    computed = []
+    real = labels_audit.audit_flags
+
+    def flags_while_another_run_tries(rows, hands):
+        with pytest.raises(HanddataError, match="another handdata run .* is writing here"):
+            with OutputLock(dataset):
+                pass
+        computed.append(len(rows["sample_id"]))
+        return real(rows, hands)
+    monkeypatch.setattr(labels_audit, "audit_flags", flags_while_another_run_tries)
+    with OutputLock(dataset):  # the other run
+        with pytest.raises(HanddataError, match="another handdata run .* is writing here"):
+            audit(dataset, tmp_path / "report")
+    assert computed == [] and not (tmp_path / "report").exists()
+    audit(dataset, tmp_path / "report")
+    assert computed == [8] and "audit" in handdata.open(dataset).manifest["layers"]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator, Mapping, Protocol
@@ -84,43 +85,55 @@ def read_frame_columns(dataset, manifest: dict):
                 yield s, k, table.set_column(i, "image_path", paths)
 
 
-def write_layer(dataset, name: str, labeler: Labeler, entry: dict, run: RunOptions | None = None) -> LayerSummary:
-    """Write layer `name` of `dataset` (a folder or a pyarrow.fs URI) with `labeler`; `entry` is what the manifest
-    records besides the files (stage, options, inputs, counts, errors); the jobs' counts and errors are added to
-    it. `run`: how the jobs run and the error policy (RunOptions)."""
-    run = run if run is not None else RunOptions()
-    if not LAYER_NAME.fullmatch(name):
-        raise HanddataError(None, None, f"--name {name!r}: a layer name is lowercase letters, digits and _")
-    schema = load("labels")
+@contextmanager
+def locked(dataset) -> Iterator:
+    """The dataset's store, its lock held: a stage that reads the dataset to make its labels (the audit) reads it
+    under the lock it writes the layer with (`write_layer(..., store=...)`), so no other run changes it between."""
     store = open_store(dataset)
     try:
         with store.lock():
-            manifest = Manifest.read(store)
-            rel = f"{LABELS_DIR}/{name}"
-            staged = store.staging(rel)
-            try:
-                results = _run_jobs(_jobs(store, manifest, labeler, run.on_error), staged, run)
-                shards = [_shard_record(staged / r.shard, r.row_groups) for r in results]
-                store.commit_folder(staged, rel)
-            except OSError as exc:
-                store.discard_staging(staged)
-                raise EnvironmentFailure.from_os_error(exc, store.display) from None
-            except BaseException:
-                store.discard_staging(staged)
-                raise
-            counts = dict(entry.get("counts", {}))  # the stage's own, in its order; what the jobs counted added in
-            errors = list(entry.get("errors", []))
-            for r in results:
-                for key, n in sorted(r.observed.items()):
-                    counts[key] = counts.get(key, 0) + n
-                errors += r.errors
-            entry = {"schema": schema.name, "schema_version": schema.version, **entry, "counts": counts,
-                     "errors": errors, "shards": [dict(s, path=f"{rel}/{s['path']}") for s in shards]}
-            manifest = manifest.with_layer(name, entry)
-            write_card(store, manifest, _converter(manifest))
-            manifest.write(store)
+            yield store
     finally:
         store.close()
+
+
+def write_layer(dataset, name: str, labeler: Labeler, entry: dict, run: RunOptions | None = None,
+                store=None) -> LayerSummary:
+    """Write layer `name` of `dataset` (a folder or a pyarrow.fs URI) with `labeler`; `entry` is what the manifest
+    records besides the files (stage, options, inputs, counts, errors); the jobs' counts and errors are added to
+    it. `run`: how the jobs run and the error policy (RunOptions). `store`: the dataset's store from `locked`
+    (its lock already held), else it is opened and locked here."""
+    run = run if run is not None else RunOptions()
+    if not LAYER_NAME.fullmatch(name):
+        raise HanddataError(None, None, f"--name {name!r}: a layer name is lowercase letters, digits and _")
+    if store is None:
+        with locked(dataset) as held:
+            return write_layer(dataset, name, labeler, entry, run, store=held)
+    schema = load("labels")  # what follows runs under the lock `store` holds
+    manifest = Manifest.read(store)
+    rel = f"{LABELS_DIR}/{name}"
+    staged = store.staging(rel)
+    try:
+        results = _run_jobs(_jobs(store, manifest, labeler, run.on_error), staged, run)
+        shards = [_shard_record(staged / r.shard, r.row_groups) for r in results]
+        store.commit_folder(staged, rel)
+    except OSError as exc:
+        store.discard_staging(staged)
+        raise EnvironmentFailure.from_os_error(exc, store.display) from None
+    except BaseException:
+        store.discard_staging(staged)
+        raise
+    counts = dict(entry.get("counts", {}))  # the stage's own, in its order; what the jobs counted added in
+    errors = list(entry.get("errors", []))
+    for r in results:
+        for key, n in sorted(r.observed.items()):
+            counts[key] = counts.get(key, 0) + n
+        errors += r.errors
+    entry = {"schema": schema.name, "schema_version": schema.version, **entry, "counts": counts,
+             "errors": errors, "shards": [dict(s, path=f"{rel}/{s['path']}") for s in shards]}
+    manifest = manifest.with_layer(name, entry)
+    write_card(store, manifest, _converter(manifest))
+    manifest.write(store)
     return LayerSummary(store.display, name, entry)
 
 

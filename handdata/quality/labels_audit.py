@@ -391,12 +391,23 @@ def _project_rows(rows: dict, which: np.ndarray, points: np.ndarray) -> np.ndarr
 
 
 def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40) -> AuditSummary:
-    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer."""
-    from handdata.dataset.open import Dataset
+    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer. With the
+    layer, the dataset's lock is taken before its rows are read and held until the layer is written: the flags are
+    those of the rows the layer is aligned with (another run writing the dataset meanwhile is refused)."""
+    from contextlib import nullcontext
+
+    from handdata.labels.layer import locked
 
     report_dir = Path(report_dir)
     if report_dir.exists() and not report_dir.is_dir():
         raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
+    with locked(dataset) if layer else nullcontext() as store:
+        return _audit(dataset, report_dir, store, gallery)
+
+
+def _audit(dataset, report_dir: Path, store, gallery: int) -> AuditSummary:
+    from handdata.dataset.open import Dataset
+
     ds = Dataset(dataset, decode=False)
     rows, hands = _load(ds)
     flags, measures = audit_flags(rows, hands)
@@ -421,8 +432,8 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
                           for r, (t, u, why) in THRESHOLDS.items()}}
     write_atomic(report_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
     write_atomic(report_dir / "report.html", _report(ds, summary, measures, flags, rows, gallery))
-    if layer:
-        _write_layer(ds, by_hand, hands, rows)
+    if store is not None:
+        _write_layer(ds, by_hand, hands, rows, store)
     return AuditSummary(report_dir / "report.html", hands_total, len(by_hand), counts, table)
 
 
@@ -457,15 +468,15 @@ def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery:
             f"</h2>{''.join(tiles)}</body></html>")
 
 
-def _write_layer(ds, by_hand: dict, hands: dict, rows: dict) -> None:
+def _write_layer(ds, by_hand: dict, hands: dict, rows: dict, store) -> None:
     """The `audit` label layer: `{side}_audit_flags` per row (the reasons; empty for an audited hand without any,
-    null where there is no hand)."""
+    null where there is no hand), written under the lock `store` holds."""
     from handdata.labels.layer import write_layer
 
     index = {sid: i for i, sid in enumerate(rows["sample_id"])}
     write_layer(ds.path, "audit", _Flags(by_hand, index, {s: hands[s]["present"] for s in SIDES}),
                 {"stage": "audit", "options": {"thresholds": {r: t for r, (t, _, _) in THRESHOLDS.items()}},
-                 "inputs": [], "counts": {}})
+                 "inputs": [], "counts": {}}, store=store)
 
 
 @dataclass
