@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
+from pathlib import Path
 
 import pytest
 
@@ -157,3 +159,44 @@ def test_a_list_cannot_make_verify_read_outside_the_download(tmp_path, monkeypat
     report = verify("arctic", tmp_path / "dl", tmp_path / "list.json")
     assert {(p["path"], p["status"]) for p in report.problems} == {("../secret.txt", "refused"), ("link.zip", "refused")}
     assert report.hashed_bytes == 0
+
+
+@pytest.mark.parametrize("listed,needle", [
+    ('{"sequences": {"P0003": ["hand_pose.zip"]}}', "sequences.P0003: expected {type: {filename, sha1sum}}"),
+    ('{"sequences": {"P0003": "hand_pose.zip"}}', "sequences.P0003: expected {type: {filename, sha1sum}}"),
+    ('{"sequences": {"P0003": {"mano": {"filename": 5, "sha1sum": "%s"}}}}' % ("0" * 40),
+     "sequences.P0003.mano: filename: expected a string"),
+    ('[{"uid": "t1", "paths": [{"relative_path": "a.mp4", "size": 1e999}]}]', "paths[0]: size: expected a whole"),
+    ('[{"uid": "t1", "paths": [{"relative_path": "a.mp4", "size": NaN}]}]', "paths[0]: size: expected a whole"),
+    ('[{"uid": "t1", "paths": [{"relative_path": "a.mp4", "size": 1%s}]}]' % ("0" * 400), "size: expected a whole"),
+    ('[{"uid": "t1", "paths": ["a.mp4"]}]', "paths[0]: expected an object"),
+], ids=["types-list", "types-string", "filename-int", "size-1e999", "size-nan", "size-400-digits", "path-string"])
+def test_a_list_entry_of_another_shape_is_named(tmp_path, cli, listed, needle):
+    (tmp_path / "dl").mkdir()
+    (tmp_path / "list.json").write_text(listed)
+    result = cli("verify", "hot3d", tmp_path / "dl", "--checksums", tmp_path / "list.json")
+    assert result.exit_code == 2 and len(result.stderr.strip().splitlines()) == 1, result.output
+    assert "list.json" in result.stderr and needle in result.stderr, result.stderr
+
+
+def test_a_damaged_cache_is_rebuilt(download, cli):
+    """The cache under XDG_CACHE_HOME/handdata/verify (the fixture's tmp dir) is only saved work: a damaged one is
+    ignored, and rewritten whole."""
+    root, listed = download
+    assert cli("verify", "arctic", root, "--checksums", listed).exit_code == 0
+    cache = next(Path(os.environ["XDG_CACHE_HOME"]).glob("handdata/verify/*.json"))
+    for damage in (b"{not json", b"[" * 100000, b"[1, 2]", b"\xff\xfe"):
+        cache.write_bytes(damage)
+        result = cli("verify", "arctic", root, "--checksums", listed)
+        assert result.exit_code == 0 and ", 0 from the cache" in result.output, (damage[:8], result.output)
+        assert isinstance(json.loads(cache.read_text()), dict)
+    assert ", 0 from the cache" not in cli("verify", "arctic", root, "--checksums", listed).output
+
+
+@pytest.mark.parametrize("source,says", [("hot3d", "finds nothing of hot3d here, in any split"),
+                                         ("hint", "finds nothing of hint here, in any split"),
+                                         ("h2o", "label_split/pose_train.txt (split train: missing")])
+def test_an_empty_folder_does_not_hold(tmp_path, cli, source, says):
+    (tmp_path / "empty").mkdir()
+    result = cli("verify", source, tmp_path / "empty")
+    assert result.exit_code == 1 and "all hold" not in result.output and says in result.stderr

@@ -37,6 +37,11 @@ def _show(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+def _finite(value: Real) -> bool:
+    """A finite number (a Python int of any size is one; math.isfinite would overflow on it)."""
+    return isinstance(value, int) or math.isfinite(value)
+
+
 class Spec:
     def __call__(self, value: Any, path: str = "") -> Any:
         raise NotImplementedError
@@ -50,7 +55,7 @@ class Int(Spec):
     max: int | None = None
 
     def __call__(self, value, path=""):
-        if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value) or value != int(value):
+        if isinstance(value, bool) or not isinstance(value, Real) or not _finite(value) or value != int(value):
             raise Invalid(path, f"expected a whole number{self._range()}, got {_show(value)}")
         number = int(value)
         if (self.min is not None and number < self.min) or (self.max is not None and number > self.max):
@@ -72,7 +77,8 @@ class Num(Spec):
     above: float | None = None
 
     def __call__(self, value, path=""):
-        if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
+        if isinstance(value, bool) or not isinstance(value, Real) or not _finite(value) or isinstance(value, int) \
+                and abs(value) > 1e300:
             raise Invalid(path, f"expected a finite number, got {_show(value)}")
         if ((self.min is not None and value < self.min) or (self.max is not None and value > self.max)
                 or (self.above is not None and value <= self.above)):

@@ -18,7 +18,6 @@ Hashes are computed in parallel over files (threads: hashlib releases the GIL), 
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -29,7 +28,8 @@ from tqdm import tqdm
 
 from handdata.io.atomic import write_json_atomic
 from handdata.io.errors import HanddataError
-from handdata.io.jsonfiles import read_json
+from handdata.io.fields import Int, Optional, Record, Str, check
+from handdata.io.jsonfiles import loads_json, read_json
 from handdata.io.paths import inside
 
 log = logging.getLogger(__name__)
@@ -60,26 +60,35 @@ class VerifyReport:
         return not self.problems
 
 
+MAX_SIZE = 1 << 50  # bytes: no file of a download is a petabyte
+HOT3D_ENTRY = Record(filename=Str(), sha1sum=Str())
+EGOEXO_PATH = Record(relative_path=Str(), size=Optional(Int(0, MAX_SIZE)))
+
+
 def read_checksums(path: Path) -> tuple[str, list[Expected]]:
-    """(kind, expected files) of a release's integrity list; an unknown shape is an error naming the file."""
+    """(kind, expected files) of a release's integrity list; an unknown shape, or an entry of the known shape that
+    holds something else (a size that is not a whole number of bytes, a sequence that is not an object), is an
+    error naming the file and the entry."""
     value = read_json(path, "checksum list")
     if isinstance(value, dict) and isinstance(value.get("sequences"), dict):
         out = []
         for seq, types in value["sequences"].items():
-            for kind, entry in (types or {}).items():
-                if isinstance(entry, dict) and isinstance(entry.get("filename"), str):
-                    out.append(Expected(f"{seq}/{entry['filename']}", "sha1", _hex(entry.get("sha1sum"), "sha1", path, seq), None))
+            if not isinstance(types, dict):
+                raise HanddataError(path, f"sequences.{seq}", "expected {type: {filename, sha1sum}}")
+            for kind, entry in types.items():
+                entry = check(HOT3D_ENTRY, entry, path, f"sequences.{seq}.{kind}")
+                out.append(Expected(f"{seq}/{entry['filename']}", "sha1", _hex(entry["sha1sum"], "sha1", path, seq),
+                                    None))
         return "hot3d", out
     if isinstance(value, dict) and value and all(isinstance(v, str) for v in value.values()):
         return ("arctic" if all(k.startswith("/") for k in value) else "oakink"), [
             Expected(k.lstrip("/"), "sha256", _hex(v, "sha256", path, k), None) for k, v in value.items()]
     if isinstance(value, list) and all(isinstance(t, dict) and isinstance(t.get("paths"), list) for t in value):
         out = []
-        for take in value:
-            for item in take["paths"]:
-                rel, size = item.get("relative_path"), item.get("size")
-                if isinstance(rel, str):
-                    out.append(Expected(rel, None, None, int(size) if isinstance(size, (int, float)) else None))
+        for k, take in enumerate(value):
+            for j, item in enumerate(take["paths"]):
+                item = check(EGOEXO_PATH, item, path, f"[{k}] (uid {take.get('uid')}) paths[{j}]")
+                out.append(Expected(item["relative_path"], None, None, item["size"]))
         return "egoexo4d", out
     raise HanddataError(path, None, "not a checksum list handdata knows (ARCTIC/OakInk {path: sha256}, HOT3D's "
                         "download-URL JSON, Ego-Exo4D's manifest.json)")
@@ -111,10 +120,12 @@ class HashCache:
         base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "handdata" / "verify"
         self.path = base / (hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:16] + ".json")
         try:
-            self.entries = json.loads(self.path.read_text()) if self.path.is_file() else {}
-        except (OSError, ValueError):
+            self.entries = loads_json(self.path.read_bytes(), self.path) if self.path.is_file() else {}
+        except (OSError, ValueError, HanddataError) as exc:  # damaged: the cache only saves work, it is rebuilt
+            log.warning("the verify cache %s is unreadable (%s): ignored, and rewritten", self.path, exc)
             self.entries = {}
         if not isinstance(self.entries, dict):
+            log.warning("the verify cache %s is not an object: ignored, and rewritten", self.path)
             self.entries = {}
         self.changed = False
 
@@ -267,6 +278,12 @@ def _by_discovery(source: str, root: Path) -> VerifyReport:
         for error in ctx.errors:
             report.problems.append({"path": error.get("file") or str(root), "status": "missing",
                                     "detail": f"split {split}: {error.get('reason')}"})
+    if not report.listed and not report.problems:  # nothing of the source here: not a download that holds
+        explain = getattr(converter, "explain_empty", None)
+        hint = explain(root, converter.Options()) if explain is not None and _constructs(converter) else None
+        report.problems.append({"path": str(root), "status": "missing", "detail": "the converter's discovery finds "
+                                f"nothing of {source} here, in any split ({converter.ROOT_HELP.rstrip('.')})"
+                                + (f"; {hint}" if hint else "")})
     return report
 
 
