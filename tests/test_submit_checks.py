@@ -269,7 +269,7 @@ def test_a_hot3d_tar_is_checked_as_the_scorer_extracts_it(good, tmp_path, cli):
     assert code == 0
     code, err = _exit(cli, "submit", "--check", _tar(tmp_path / "s.tar.gz", [("result_pose_hot3d.json", b"[" * 100000)]),
                       "hot3d")
-    assert code == 2 and "result_pose_hot3d.json: malformed JSON (nested too deeply)" in err
+    assert code == 2 and "s.tar.gz: result_pose_hot3d.json: " in err and "nested" in err
 
 
 def test_a_hot3d_hand_side_is_what_the_scorers_test_reads(good, tmp_path):

@@ -4,9 +4,9 @@ One module per benchmark holds its writer and its check: `submit_egoexo4d` (EGO4
 evaluate.py), `submit_assemblyhands` (HANDS23's two-hand JSON), `submit_arctic` (the leaderboard's zip of .pt
 files), `submit_hot3d` (the hand tracking challenge's pose track). What they share is here:
 
-- `submit(benchmark, dataset, predictions, out)` writes through `write_atomic` and runs the benchmark's check,
-  against the dataset, on the finished temporary file before it replaces OUT: a file that `--check` would flag
-  is never written (HanddataError: exit 2).
+- `submit(benchmark, dataset, predictions, out)` writes the file privately first and runs the benchmark's check
+  on it, against the dataset, before `write_atomic` puts it at OUT: a file that `--check` would flag is never
+  written (HanddataError: exit 2).
 - `check(file, benchmark, dataset)` says what the scorer would refuse or misread: the structure, shapes and
   numbers it reads, units (the hands' median size), joint order (bone lengths) and, given the dataset (read: a
   dataset of another source is an error), every hand or frame the scorer needs, in the order it reads them.
@@ -16,12 +16,14 @@ files), `submit_hot3d` (the hand tracking challenge's pose track). What they sha
 from __future__ import annotations
 
 import importlib
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, BinaryIO, Callable, Union
 
 import numpy as np
 
+from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Array, Invalid
 
@@ -62,13 +64,19 @@ def submit(benchmark: str, dataset, predictions, out: str | Path, offset: bool =
     module = _module(benchmark)
     out = Path(out)
 
-    def verify(tmp: Path) -> None:  # the finished file, before it replaces `out`
-        report = check(tmp, benchmark, dataset, offset=offset if benchmark == "egoexo4d" else None)
-        if report.problems:
-            raise HanddataError(out, None, f"not written: its check finds {len(report.problems)} problem(s), the "
-                                f"first: {report.problems[0]}")
+    def write_checked(data: bytes | Callable[[BinaryIO], None]) -> None:
+        """The file written privately first and checked against the dataset; `out` is written only if it holds."""
+        with tempfile.TemporaryDirectory(prefix="handdata-submit-") as folder:
+            written = Path(folder) / out.name
+            with open(written, "wb") as f:
+                data(f) if callable(data) else f.write(data)
+            report = check(written, benchmark, dataset, offset=offset if benchmark == "egoexo4d" else None)
+            if report.problems:
+                raise HanddataError(out, None, f"not written: its check finds {len(report.problems)} problem(s), "
+                                    f"the first: {report.problems[0]}")
+            write_atomic(out, written.read_bytes())
 
-    return module.write(dataset, predictions, out, verify, offset=offset)
+    return module.write(dataset, predictions, out, write_checked, offset=offset)
 
 
 def check(file: str | Path, benchmark: str | None = None, dataset=None, offset: bool | None = None) -> CheckReport:
@@ -148,4 +156,4 @@ def bone_order_problem(hands: list[np.ndarray], own: np.ndarray, other: np.ndarr
     return []
 
 
-Verify = Callable[[Path], None]
+WriteChecked = Callable[[Union[bytes, Callable[[BinaryIO], None]]], None]  # submit's: OUT written if its check holds

@@ -17,6 +17,7 @@ the dataset, compares each folder's image names and tensor lengths with the data
 from __future__ import annotations
 
 import io
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -25,8 +26,7 @@ import numpy as np
 import pyarrow as pa
 
 from handdata.core.schema import SIDES
-from handdata.evaluation.submit import SubmitSummary, Verify, open_dataset
-from handdata.io.atomic import write_atomic
+from handdata.evaluation.submit import SubmitSummary, WriteChecked, open_dataset
 from handdata.io.errors import HanddataError, first_line
 
 COLUMNS = {f"{s}_{c}": d for s in SIDES for c, d in (("mano_pose", 48), ("mano_shape", 10), ("cam_t", 3))}
@@ -41,7 +41,7 @@ FLOAT16_MAX = 65504.0  # the largest finite float16: the leaderboard's files sto
 MAX_MEMBER_BYTES = 1 << 26  # 64 MB: a sequence's largest tensor (pose, 288 bytes a frame) is far smaller
 
 
-def write(dataset, predictions, out: Path, verify: Verify, offset: bool = False) -> SubmitSummary:
+def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     from handdata.core.extras import require
     from handdata.evaluation.predictions import read_predictions
 
@@ -67,7 +67,7 @@ def write(dataset, predictions, out: Path, verify: Verify, offset: bool = False)
             raise HanddataError(source, f"sample_id {ids[int(np.argmax(bad))]}", f"{side}_mano_pose: not a rotation "
                                 "(an axis-angle too large to turn into a matrix)")
     row_of = {sample: k for k, sample in enumerate(ids)}
-    write_atomic(out, lambda f: _zip(f, task, folders, row_of, values, pose, torch), verify=verify)
+    write_checked(lambda f: _zip(f, task, folders, row_of, values, pose, torch))
     return SubmitSummary("arctic", out, 2 * len(ids), len(ids), [f"task {task}, {len(folders)} sequence-views: "
                                                                  "upload the zip on the leaderboard"])
 
@@ -227,7 +227,9 @@ def _load(archive: zipfile.ZipFile, name: str, torch):
     except (zipfile.BadZipFile, zlib.error, NotImplementedError, EOFError, OSError) as exc:
         return f"{name}: unreadable ({first_line(exc)})"
     try:
-        return torch.load(io.BytesIO(data), weights_only=True)
+        with warnings.catch_warnings():  # its warnings on foreign pickles (protocol 4, ...): the problem says it
+            warnings.simplefilter("ignore")
+            return torch.load(io.BytesIO(data), weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch.load's errors on foreign bytes have no common base
         return f"{name}: not a file torch.load reads as tensors ({type(exc).__name__}: {first_line(exc, 100)})"
 

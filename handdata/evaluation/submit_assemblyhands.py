@@ -18,15 +18,15 @@ import numpy as np
 from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import UnitsCheck, batches
-from handdata.evaluation.submit import SubmitSummary, Verify, load_json, numbers, units_problem
-from handdata.io.atomic import json_bytes, write_atomic
+from handdata.evaluation.submit import SubmitSummary, WriteChecked, load_json, numbers, units_problem
+from handdata.io.atomic import json_bytes
 from handdata.io.errors import HanddataError
 
 TO_ASSEMBLY = np.argsort(ASSEMBLYHANDS_TO_MANO21)
 MM = 1000.0
 
 
-def write(dataset, predictions, out: Path, verify: Verify, offset: bool = False) -> SubmitSummary:
+def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     from handdata.evaluation import open_inputs
     from handdata.evaluation.submit import open_dataset
 
@@ -46,7 +46,7 @@ def write(dataset, predictions, out: Path, verify: Verify, offset: bool = False)
         hands += int((counts[(seq, frame)] > 0).sum())
         unpredicted += int((boxed[(seq, frame)] & (counts[(seq, frame)] == 0)).sum())
         annotations.setdefault(seq, {})[f"{frame:06d}"] = {"world_coord": mean.round(4).tolist()}
-    write_atomic(out, json_bytes({"annotations": annotations}, indent=None), verify=verify)
+    write_checked(json_bytes({"annotations": annotations}, indent=None))
     notes = ["world mm, right 0-20 and left 21-41 in AssemblyHands' order; zip it for the server"]
     if unpredicted:
         notes.append(f"{unpredicted} hands with a GT box have no prediction in any camera: written as zeros")

@@ -18,9 +18,9 @@ import numpy as np
 from handdata.core.joints import MANO21_PARENTS, OPENPOSE21_TO_MANO21
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import UnitsCheck, batches
-from handdata.evaluation.submit import (SubmitSummary, Verify, bone_order_problem, load_json, numbers,
+from handdata.evaluation.submit import (SubmitSummary, WriteChecked, bone_order_problem, load_json, numbers,
                                         units_problem)
-from handdata.io.atomic import json_bytes, write_atomic
+from handdata.io.atomic import json_bytes
 from handdata.io.errors import HanddataError
 
 TO_OPENPOSE = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[TO_OPENPOSE[k]]
@@ -28,7 +28,7 @@ OPENPOSE_PARENTS = np.array([-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14
 KEYS = tuple(f"{side}_hand_3d" for side in SIDES)
 
 
-def write(dataset, predictions, out: Path, verify: Verify, offset: bool = False) -> SubmitSummary:
+def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     from handdata.evaluation import open_inputs
     from handdata.evaluation.submit import open_dataset
 
@@ -40,7 +40,7 @@ def write(dataset, predictions, out: Path, verify: Verify, offset: bool = False)
         result, hands = _entries(data, pred, offset)
     finally:
         pred.close()
-    write_atomic(out, json_bytes(result, indent=None), verify=verify)
+    write_checked(json_bytes(result, indent=None))
     note = ("wrist-relative joints: score with evaluate.py --offset" if offset else
             "absolute camera-frame joints: score with evaluate.py without --offset")
     return SubmitSummary("egoexo4d", out, hands, sum(len(f) for f in result.values()), [note])

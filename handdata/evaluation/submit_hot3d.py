@@ -25,8 +25,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from handdata.evaluation.hot3d import EVERY_N_FRAMES, STREAM_RANK
-from handdata.evaluation.submit import SubmitSummary, Verify, numbers
-from handdata.io.atomic import write_atomic
+from handdata.evaluation.submit import SubmitSummary, WriteChecked, numbers
 from handdata.io.errors import HanddataError, first_line
 
 SIDE_ORDER = ("left", "right")  # decode_hand_crop_params' order (dataset.py:92-93): the GT's order in a frame
@@ -48,7 +47,7 @@ def entries(dataset) -> list[tuple[str, int, str]]:
     return sorted(out, key=lambda e: (e[0], e[1], SIDE_ORDER.index(e[2])))
 
 
-def write(dataset, predictions: str | Path, out: Path, verify: Verify, offset: bool = False) -> SubmitSummary:
+def write(dataset, predictions: str | Path, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     """The submission for `dataset`'s entries, as a .json or (OUT ending in .tar.gz) the tar the scorer takes."""
     wanted = entries(dataset)
     found = _mano_predictions(Path(predictions))
@@ -64,7 +63,7 @@ def write(dataset, predictions: str | Path, out: Path, verify: Verify, offset: b
         raise HanddataError(predictions, missing[0], f"no MANO prediction for {len(missing)} of {len(wanted)} ground-"
                             "truth hands: the scorer compares entries by position, so each one is needed")
     text = json.dumps(items, indent=1).encode()
-    write_atomic(out, (lambda f: _tar(f, text)) if out.name.endswith(".tar.gz") else text, verify=verify)
+    write_checked((lambda f: _tar(f, text)) if out.name.endswith(".tar.gz") else text)
     frames = len({(i["sequence_name"], i["frame_id"]) for i in items})
     clips = len({i["sequence_name"] for i in items})
     return SubmitSummary("hot3d", out, len(items), frames, [f"the pose track's {MEMBER}: MANO thetas and wrists of "
@@ -194,7 +193,7 @@ def _load(file: Path) -> tuple[Any, list[str], list[str]]:
     """(the entries, or None; problems; facts) of a .json, or of the tar's member the scorer reads: it extracts the
     whole tar and opens <folder>/result_pose_hot3d.json (evaluation.py:37-43, 84-89), so only a regular file of
     that name at the tar's root counts, and of several the last extracted (the one left on disk)."""
-    from handdata.io.jsonfiles import loads_json
+    from handdata.io.jsonfiles import parse
 
     with open(file, "rb") as f:
         head = f.read(512)
@@ -225,4 +224,4 @@ def _load(file: Path) -> tuple[Any, list[str], list[str]]:
             text = tar.extractfile(member).read()
     except (tarfile.TarError, OSError, EOFError, zlib.error) as exc:
         raise HanddataError(file, None, f"not a readable tar ({first_line(exc)})") from None
-    return loads_json(text, file, MEMBER), problems, facts
+    return parse(text, file, MEMBER), problems, facts

@@ -34,10 +34,8 @@ def check_target(path: Path) -> None:
         raise HanddataError(path, None, f"is {kind}: not replaced; give a file path")
 
 
-def write_atomic(path: str | Path, data: bytes | str | Callable[[BinaryIO], None], mode: int = 0o644,
-                 verify: Callable[[Path], None] | None = None) -> Path:
-    """Write bytes (or text, or what `data(file)` writes) to `path` atomically; returns `path`. `verify(tmp)` reads
-    the finished temporary file before it replaces `path`: what it raises leaves `path` as it was."""
+def write_atomic(path: str | Path, data: bytes | str | Callable[[BinaryIO], None], mode: int = 0o644) -> Path:
+    """Write bytes (or text, or what `data(file)` writes) to `path` atomically; returns `path`."""
     path = Path(path)
     check_target(path)
     if not path.parent.is_dir():
@@ -56,8 +54,6 @@ def write_atomic(path: str | Path, data: bytes | str | Callable[[BinaryIO], None
                 f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
             os.fsync(f.fileno())
-        if verify is not None:
-            verify(tmp)
         os.replace(tmp, path)
     except BaseException:
         try:

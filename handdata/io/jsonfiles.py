@@ -26,30 +26,33 @@ def _yajl_reason(exc: Exception) -> str:
     return f"malformed JSON ({first})"
 
 
+def parse(data: bytes | str, where: str | Path | None, item: object = None) -> Any:
+    """A JSON text in memory (a file's bytes, a tar member): json.loads; HanddataError naming `where` (and `item`)
+    for malformed JSON or text that is not UTF-8."""
+    try:
+        return json.loads(data.decode("utf-8") if isinstance(data, bytes) else data)
+    except UnicodeDecodeError as exc:
+        raise HanddataError(where, item, f"not UTF-8 text (byte {exc.start})") from None
+    except json.JSONDecodeError as exc:
+        raise HanddataError(where, item, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
+    except RecursionError:
+        raise HanddataError(where, item, "malformed JSON (nested too deeply)") from None
+    except ValueError as exc:  # an integer past Python's bound
+        raise HanddataError(where, item, f"malformed JSON ({str(exc)[:80]})") from None
+
+
 def read_json(path: str | Path, what: str = "file") -> Any:
     """The parsed file; HanddataError('missing <what>' / 'malformed JSON (...)' / 'not UTF-8') naming it."""
     try:
         data = Path(path).read_bytes()
+        provenance.note(path, data)
+        return parse(data, path)
     except FileNotFoundError:
         raise HanddataError(path, None, f"missing {what}") from None
     except IsADirectoryError:
         raise HanddataError(path, None, f"is a folder, expected a JSON {what}") from None
     except OSError as exc:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
-    provenance.note(path, data)
-    return loads_json(data, path)
-
-
-def loads_json(data: bytes, path: str | Path, item: object = None) -> Any:
-    """JSON bytes read from `path` (or its member `item`, as a tar's) parsed; HanddataError naming them."""
-    try:
-        return json.loads(data.decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise HanddataError(path, item, f"not UTF-8 text (byte {exc.start})") from None
-    except json.JSONDecodeError as exc:
-        raise HanddataError(path, item, f"malformed JSON ({exc.msg}, line {exc.lineno})") from None
-    except RecursionError:
-        raise HanddataError(path, item, "malformed JSON (nested too deeply)") from None
 
 
 _TOKENS = re.compile(rb'-?Infinity|NaN')

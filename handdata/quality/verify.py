@@ -29,7 +29,7 @@ from tqdm import tqdm
 from handdata.io.atomic import write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Int, Optional, Record, Str, check
-from handdata.io.jsonfiles import loads_json, read_json
+from handdata.io.jsonfiles import parse, read_json
 from handdata.io.paths import inside
 
 log = logging.getLogger(__name__)
@@ -120,7 +120,7 @@ class HashCache:
         base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "handdata" / "verify"
         self.path = base / (hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:16] + ".json")
         try:
-            self.entries = loads_json(self.path.read_bytes(), self.path) if self.path.is_file() else {}
+            self.entries = parse(self.path.read_bytes(), self.path) if self.path.is_file() else {}
         except (OSError, ValueError, HanddataError) as exc:  # damaged: the cache only saves work, it is rebuilt
             log.warning("the verify cache %s is unreadable (%s): ignored, and rewritten", self.path, exc)
             self.entries = {}
