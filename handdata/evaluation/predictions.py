@@ -338,7 +338,7 @@ def check_values(values: np.ndarray, source: str, name: str, id_of: Callable[[in
     """Every joint of a given hand is finite and under MAX_COORDINATE: NaN for all 21 is "no prediction", anything
     else an error. One pass finds the hands to look at: those whose sum of squares is not under MAX_COORDINATE^2
     (NaN, infinite, or large)."""
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(len(values), int(np.prod(values.shape[1:])))
     with np.errstate(invalid="ignore", over="ignore"):  # a sum of squares under MAX^2: every value under MAX
         suspect = np.flatnonzero(~(np.einsum("nj,nj->n", flat, flat) <= MAX_COORDINATE ** 2))
     if not len(suspect):
