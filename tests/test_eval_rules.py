@@ -56,7 +56,7 @@ def test_predictions_for_none_of_the_hands_score_nothing_and_say_so(demo_dir, tm
     ids = pq.read_table(demo_dir / "eval/h2o_mean_hand.parquet").column("sample_id").to_pylist()
     write_predictions(tmp_path / "nan.parquet", ids, right_joints_3d=[None] * len(ids))
     _one_line(cli("eval", demo_dir / "h2o", tmp_path / "nan.parquet"), 2, "nan.parquet",
-              "no GT hand this protocol scores has a prediction: nothing scored")
+              "no GT hand this protocol scores has both a prediction and the joints it needs: nothing scored")
     _one_line(cli("eval", demo_dir / "h2o", tmp_path / "nan.parquet", "--protocol", "all"), 2, "nothing scored")
 
 

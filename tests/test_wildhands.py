@@ -153,7 +153,7 @@ def test_numbers_are_the_official_classes(compared):
 def test_render_valid_is_each_sides_own_unoccluded_box(demo):
     """The fix of epic_seg_dataset.py:500-501 (render_valid_r from left_valid): each side's own box and label."""
     frames = _frames(demo, "visor/mask")
-    layer = frames.datasets[0].select([f"{s}_{c}" for s in ("right", "left") for c in ("det_bbox", "unoccluded",
+    layer = frames.datasets[0].select_columns([f"{s}_{c}" for s in ("right", "left") for c in ("det_bbox", "unoccluded",
                                                                                            "det_mask")])
     swapped = 0
     for i, (_, row) in enumerate(frames.index):
@@ -354,4 +354,4 @@ def test_assemblyhands_frames_without_joints_are_no_samples(demo):
     row = next(i for i in range(table.num_rows) if i not in with_3d)  # a frame without joints, as a plain row
     spec = official_class("assemblyhands", "pose")
     hand = hand_source(spec, ds[row], "right", {}, "predicted")
-    assert ds[row]["meta"]["joint_valid"] == [1] * 42 and hand.joints_valid.sum() == 0
+    assert json.loads(ds[row]["meta"])["joint_valid"] == [1] * 42 and hand.joints_valid.sum() == 0

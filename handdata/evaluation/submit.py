@@ -2,7 +2,8 @@
 
 One module per benchmark holds its writer and its check: `submit_egoexo4d` (EGO4D/ego-exo4d-egopose's
 evaluate.py), `submit_assemblyhands` (HANDS23's two-hand JSON), `submit_arctic` (the leaderboard's zip of .pt
-files), `submit_hot3d` (the hand tracking challenge's pose track). What they share is here:
+files), `submit_hot3d` (the hand tracking challenge's pose track), `submit_dexycb` (dex-ycb-toolkit's HPE result
+.txt), `submit_ho3d` (HO-3D's pred.json). What they share is here:
 
 - `submit(benchmark, dataset, predictions, out)` writes the file privately first and runs the benchmark's check
   on it, against the dataset, before `write_atomic` puts it at OUT: a file that `--check` would flag is never
@@ -27,7 +28,8 @@ from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Array, Invalid
 
-BENCHMARKS = {"egoexo4d": "egoexo4d", "assemblyhands": "assemblyhands", "arctic": "arctic", "hot3d": "hot3d"}
+BENCHMARKS = {"egoexo4d": "egoexo4d", "assemblyhands": "assemblyhands", "arctic": "arctic", "hot3d": "hot3d",
+              "dexycb": "dexycb", "ho3d": "ho3d"}
 """benchmark -> the handdata source its datasets are converted from"""
 HAND_SIZE_M = (0.01, 0.25)  # the hands' median size (hand_size_m), metres: outside it, the file is in another unit
 
@@ -110,10 +112,14 @@ def _guess(file: Path) -> str:
         return "arctic"
     if file.name.endswith((".tar.gz", ".tar")):
         return "hot3d"
+    if file.suffix == ".txt":
+        return "dexycb"
     value = load_json(file)
     if isinstance(value, dict) and set(value) == {"annotations"}:
         return "assemblyhands"
-    return "hot3d" if isinstance(value, list) else "egoexo4d"
+    if isinstance(value, list):
+        return "ho3d" if len(value) == 2 and all(isinstance(v, list) for v in value) else "hot3d"
+    return "egoexo4d"
 
 
 def load_json(file: Path) -> Any:

@@ -15,14 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from handdata.core.joints import ASSEMBLYHANDS_TO_MANO21
+from handdata.core.joints import ASSEMBLYHANDS42_SIDES, MANO21_TO_ASSEMBLYHANDS21
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import UnitsCheck, batches
 from handdata.evaluation.submit import SubmitSummary, WriteChecked, load_json, numbers, units_problem
 from handdata.io.atomic import json_bytes
 from handdata.io.errors import HanddataError
 
-TO_ASSEMBLY = np.argsort(ASSEMBLYHANDS_TO_MANO21)
 MM = 1000.0
 
 
@@ -86,7 +85,7 @@ def _world_sums(data, pred) -> tuple[dict, dict, dict, int]:
                     continue
                 rotation, translation = extrinsics[:, :3], extrinsics[:, 3]
                 world = (joints * MM - translation) @ rotation  # camera (m) -> world (mm): R^T (x - t)
-                sums[key][k * 21 : (k + 1) * 21] += world[TO_ASSEMBLY]
+                sums[key][ASSEMBLYHANDS42_SIDES[side]] += world[MANO21_TO_ASSEMBLYHANDS21]
                 counts[key][k] += 1
     units.check()
     return sums, counts, boxed, unmapped
@@ -109,7 +108,7 @@ def check(file: Path, dataset, offset: bool | None = None) -> tuple[list[str], l
                 problems.append(f"{seq} {frame}: world_coord: {array} (mm)")
                 continue
             coords[(seq, frame)] = array
-            hands += [array[k * 21 : (k + 1) * 21] for k in range(2) if array[k * 21 : (k + 1) * 21].any()]
+            hands += [array[ASSEMBLYHANDS42_SIDES[s]] for s in SIDES if array[ASSEMBLYHANDS42_SIDES[s]].any()]
     problems += units_problem(hands, MM, "world millimetres")
     facts.append(f"{len(coords)} frames, {len(hands)} hands predicted")
     if dataset is not None:
@@ -137,7 +136,7 @@ def _coverage(coords: dict, annotations: dict, data) -> tuple[list[str], int]:
                 problems.append(f"{seq} frame {key[1]}: missing (the template lists every frame)")
             continue
         for k, side in enumerate(SIDES):
-            given = coords[key][k * 21 : (k + 1) * 21].any()
+            given = coords[key][ASSEMBLYHANDS42_SIDES[side]].any()
             if given and not sides[k]:
                 unboxed.append(f"{seq} frame {key[1]} {side}")
             unpredicted += int(sides[k] and not given)

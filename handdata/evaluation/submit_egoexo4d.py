@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handdata.core.joints import MANO21_PARENTS, OPENPOSE21_TO_MANO21
+from handdata.core.joints import MANO21_TO_OPENPOSE21, parents
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import UnitsCheck, batches
 from handdata.evaluation.submit import (SubmitSummary, WriteChecked, bone_order_problem, load_json, numbers,
@@ -23,8 +23,7 @@ from handdata.evaluation.submit import (SubmitSummary, WriteChecked, bone_order_
 from handdata.io.atomic import json_bytes
 from handdata.io.errors import HanddataError
 
-TO_OPENPOSE = np.argsort(OPENPOSE21_TO_MANO21)  # openpose[k] = mano21[TO_OPENPOSE[k]]
-OPENPOSE_PARENTS = np.array([-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19])
+OPENPOSE_PARENTS = parents("openpose21")
 KEYS = tuple(f"{side}_hand_3d" for side in SIDES)
 
 
@@ -70,7 +69,7 @@ def _entries(data, pred, offset: bool) -> tuple[dict, int]:
                     raise HanddataError(data.path, batch.sample_id[i], "no take_uid in meta: not an Ego-Exo4D dataset")
                 value = joints[i] - joints[i, 0] if offset else joints[i]
                 result.setdefault(take, {}).setdefault(str(int(batch.frame[i])), {})[f"{side}_hand_3d"] = \
-                    value[TO_OPENPOSE].round(7).tolist()  # 0.1 µm
+                    value[MANO21_TO_OPENPOSE21].round(7).tolist()  # 0.1 µm
                 hands += 1
     units.check()
     return result, hands
@@ -105,7 +104,7 @@ def check(file: Path, dataset, offset: bool | None = None) -> tuple[list[str], l
             problems.append("the joints are " + ("wrist-relative" if relative else "absolute") + " but the check was "
                             "asked for " + ("--offset" if offset else "absolute joints"))
         problems += units_problem(hands, 1.0, "metres")
-        problems += bone_order_problem(hands[:200], OPENPOSE_PARENTS, np.array(MANO21_PARENTS),
+        problems += bone_order_problem(hands[:200], OPENPOSE_PARENTS, parents("mano21"),
                                        "OpenPose (wrist, thumb 1-4, index 1-4, ...)", "mano21")
     if dataset is not None:
         problems += _coverage(value, dataset)

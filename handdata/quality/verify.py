@@ -26,7 +26,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from handdata.io.atomic import write_json_atomic
+from handdata.io.atomic import stream_digest, write_json_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Int, Optional, Record, Str, check
 from handdata.io.jsonfiles import parse, read_json
@@ -152,7 +152,7 @@ class HashCache:
 
 def _digest(path: Path, algorithm: str) -> str:
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, algorithm).hexdigest()
+        return stream_digest(f, algorithm)
 
 
 def verify(source: str, downloads: str | Path, checksums: str | Path | None = None, workers: int | None = None,
