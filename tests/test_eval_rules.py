@@ -24,7 +24,7 @@ def _one_line(result, code: int, *needles: str) -> None:
 
 def _egoexo_without_one_hand(demo_dir, tmp_path):
     table = pq.read_table(demo_dir / "eval/egoexo4d_mean_hand.parquet").to_pydict()
-    first = next(i for i, v in enumerate(table["right_joints_3d"]) if v is not None)
+    first = next(i for i, v in enumerate(table["right_joints_3d"]) if v is not None and np.isfinite(v).all())
     table["right_joints_3d"][first] = None  # "no prediction" for one GT hand
     pq.write_table(pa.table(table), tmp_path / "p.parquet")
     return tmp_path / "p.parquet", table["sample_id"][first]

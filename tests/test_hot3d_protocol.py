@@ -222,7 +222,7 @@ def test_an_entry_no_stream_sees_is_scored_as_the_toolkit_scores_it(tmp_path, cl
     convert("hot3d", sample.root, tmp_path / "ds", workers=1)
     table = handdata.open(tmp_path / "ds").to_table()
     blind = [r for r in table.to_pylist() if r["frame"] == 10 and r["sequence"] == "clip-000001"]
-    assert not any(r["left_valid"] for r in blind) and all(r["left_joints_3d"] is not None for r in blind)
+    assert not any(r["left_valid"] for r in blind) and all(np.isfinite(np.array(r["left_joints_3d"], float)).any() for r in blind)
     rng = np.random.default_rng(7)  # the out-of-tree run's draws: GT + N(0, 12 mm) on every row's joints
     thumb1 = MANO21_NAMES.index("thumb1")  # HOT3D has no landmark there: NaN in every row
     joints = {"sample_id": [], "right_joints_3d": [], "left_joints_3d": []}

@@ -305,6 +305,11 @@ def test_one_wild_joint_is_not_a_unit_error(good, tmp_path):
     assert len(problems) == 1 and "the hands' median size is 5" in problems[0] and "another unit" in problems[0]
 
 
+def _has_3d(joints) -> bool:
+    """A row's joints_3d holds a hand: not null (another writer's "none") nor NaN throughout (handdata's, schema v4)."""
+    return joints is not None and bool(np.isfinite(np.array(joints, float)).any())
+
+
 def _unbox(dataset: Path, side: str, frames: dict) -> None:
     """Set `{side}_valid` false (no box) on the rows of each (sequence, frame) in `frames`, in cameras[:k] of it."""
     for shard in sorted((dataset / "shards").glob("*.parquet")):
@@ -328,14 +333,14 @@ def test_assemblyhands_hands_without_a_box_are_zeros(good, tmp_path):
     table = handdata.open(dataset).to_table(columns=["sequence", "frame", "camera", "left_valid", "left_joints_3d"])
     cameras: dict = {}
     for r in table.to_pylist():
-        if r["left_valid"] and r["left_joints_3d"] is not None:
+        if r["left_valid"] and _has_3d(r["left_joints_3d"]):
             cameras.setdefault((r["sequence"], r["frame"]), []).append(r["camera"])
     (none, all_cameras), (some, several) = [(k, v) for k, v in sorted(cameras.items()) if len(v) > 1][:2]
     _unbox(dataset, "left", {none: all_cameras, some: several[:1]})
     rows = handdata.open(dataset).to_table(columns=["sample_id", "sequence", "frame", "camera", "left_joints_3d"])
     predictions = {"sample_id": rows.column("sample_id").to_pylist(), "right_joints_3d": [], "left_joints_3d": []}
     for r in rows.to_pylist():
-        joints = np.array(r["left_joints_3d"], float) if r["left_joints_3d"] is not None else np.full((21, 3), 0.1)
+        joints = np.array(r["left_joints_3d"], float) if _has_3d(r["left_joints_3d"]) else np.full((21, 3), 0.1)
         joints = np.where(np.isfinite(joints), joints, joints[:1])
         unboxed = {none: all_cameras, some: several[:1]}.get((r["sequence"], r["frame"]), [])
         if r["camera"] in unboxed:

@@ -29,6 +29,7 @@ from handdata.labels.wildhands import label_wildhands  # noqa: E402
 from handdata.loaders.wildhands import WildHandsFrames, WildHandsTransform  # noqa: E402
 from handdata.samples.wildhands import write_wildhands_files  # noqa: E402
 from handdata.loaders.wildhands.classes import hand_source, official_class  # noqa: E402
+from handdata.core.schema import given  # noqa: E402
 
 OFFICIAL = json.loads((Path(__file__).parent / "data" / "wildhands_official.json").read_text())
 FOLDER = {"arctic": "arctic_p2", "assemblyhands": "assemblyhands_val"}  # the demo folders the table was made from
@@ -341,8 +342,7 @@ def test_assemblyhands_frames_without_joints_are_no_samples(demo):
     frames = _frames(demo, "assemblyhands/pose")
     ds = frames.datasets[0]
     table = ds.to_table(columns=["right_joints_3d", "left_joints_3d", "right_joints_valid", "left_joints_valid"])
-    with_3d = [i for i in range(table.num_rows) if table.column("right_joints_3d")[i].is_valid
-               or table.column("left_joints_3d")[i].is_valid]
+    with_3d = np.flatnonzero(given(table.column("right_joints_3d")) | given(table.column("left_joints_3d"))).tolist()
     skipped = ds.manifest["counts"]["skipped"]
     assert table.num_rows - len(with_3d) == skipped["joints_no_joint_3d"] + skipped["joints_no_extrinsics"] == 5
     assert frames.index[:, 1].tolist() == with_3d

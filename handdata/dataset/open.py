@@ -6,7 +6,8 @@ row group that holds row i (only the columns asked for; row groups stay in a cac
 row's image bytes alone: sliced out of the memory-mapped file for a local folder, read as the one data page that
 holds them for a dataset on an object store (`handdata.dataset.shardfile`), so a random row costs about what
 reading a loose JPEG does. Rows come in a form (`with_format`, `handdata.dataset.rows`): "python" (the Arrow row,
-fixed-size lists as numpy arrays, a null None, the image RGB uint8 (H, W, 3)), "numpy" and "torch" (never None,
+fixed-size lists as numpy arrays, a null and an optional list without a value (NaN or -1 throughout, as stored:
+core/schema.py) None, the image RGB uint8 (H, W, 3)), "numpy" and "torch" (never None,
 one rule, so that `DataLoader(ds.with_format("torch"))` collates; torch images CHW uint8). `meta` is its JSON
 text in every form. Label layers (`layers=[...]`) are files aligned row for row and row group for row group with
 the frame shards; they are read in step, never joined on strings.
@@ -38,8 +39,9 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from handdata.core.extras import require
 from handdata.core.joints import JOINT_ORDERS
-from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_schema
+from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_schema, given, load
 from handdata.dataset import rows as forms
 from handdata.dataset.manifest import MANIFEST, Manifest, dataset_file, read_manifest
 from handdata.dataset.shardfile import LocalShard, LruCache, RemoteShard
@@ -635,9 +637,8 @@ class Dataset:
         for name in table.column_names:
             column = table.column(name)
             if pa.types.is_fixed_size_list(column.type):
-                values = fixed_list_to_numpy(column)
-                valid = column.is_valid().to_numpy(zero_copy_only=False)
-                frame[name] = [v if ok else None for v, ok in zip(values, valid)]
+                values = fixed_list_to_numpy(column)  # None where a row has no value, as the python rows
+                frame[name] = [v if ok else None for v, ok in zip(values, _has_value(name, column, values))]
             else:
                 frame[name] = column.to_pandas()
         return pd.DataFrame(frame)
@@ -736,10 +737,9 @@ class _Group:
         with self._lock:
             if name not in self._converted:
                 column = self.table.column(name).combine_chunks()
-                if pa.types.is_fixed_size_list(column.type):
+                if pa.types.is_fixed_size_list(column.type):  # the python form's None: a row without a value
                     values = fixed_list_to_numpy(column)
-                    valid = column.is_valid().to_numpy(zero_copy_only=False)
-                    self._converted[name] = (values, valid)
+                    self._converted[name] = (values, _has_value(name, column, values))
                 elif name == "image":
                     self._converted[name] = column
                 else:
@@ -883,9 +883,7 @@ def _offsets(offsets, columns: list[str]):
 
 def _pad_value(pad: np.ndarray, form: str):
     if form == "torch":
-        import torch
-
-        return torch.from_numpy(pad.copy())
+        return require("torch", 'with_format("torch")').from_numpy(pad.copy())
     return pad.copy() if form == "numpy" else pad.tolist()
 
 
@@ -910,6 +908,14 @@ def _check_layer_version(where: str, name: str, entry: dict) -> None:
         raise HanddataError(where, f"layer {name}", f"written with {schema.name} schema version "
                             f"{entry.get('schema_version')}; this handdata reads version {schema.version} (run the "
                             "label stage again)")
+
+
+def _has_value(name: str, column: pa.Array, values: np.ndarray) -> np.ndarray:
+    """Per row of a fixed-size list column: not null, and for an optional column not NaN / -1 throughout (what
+    handdata writes for "no value": core/schema.py); the python form gives None elsewhere."""
+    if name in frame_schema().required | load("labels").required:
+        return column.is_valid().to_numpy(zero_copy_only=False)
+    return given(column, values)
 
 
 def _check_version(where: str, manifest: dict) -> None:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from handdata.core.joints import MANO21_TO_OPENPOSE21, parents
-from handdata.core.schema import SIDES
+from handdata.core.schema import SIDES, given
 from handdata.evaluation.inputs import UnitsCheck, batches
 from handdata.evaluation.submit import (SubmitSummary, WriteChecked, bone_order_problem, load_json, numbers,
                                         units_problem)
@@ -119,7 +119,7 @@ def _coverage(value: dict, data) -> list[str]:
         metas = table.column("meta").to_pylist()
         frames = table.column("frame").to_pylist()
         needed = {side: [bool(p) and h for p, h in zip(table.column(f"{side}_valid").to_pylist(),
-                                                        table.column(f"{side}_joints_3d").is_valid().to_pylist())]
+                                                        given(table.column(f"{side}_joints_3d")).tolist())]
                   for side in SIDES}
         for i in range(table.num_rows):  # frame by frame, right then left: the order evaluate.py reads them in
             for side in SIDES:

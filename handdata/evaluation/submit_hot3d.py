@@ -95,7 +95,7 @@ def _mano_predictions(path: Path) -> dict[tuple[str, int, str], tuple[list, list
         clip, stream, frame = parts[1], parts[2], int(parts[3])
         for side in SIDE_ORDER:
             theta, wrist = row.get(f"{side}_mano_theta"), row.get(f"{side}_mano_wrist_xform")
-            if theta is None or wrist is None:
+            if _absent(theta) or _absent(wrist):  # a null or NaN throughout: no prediction (core/schema.py)
                 continue
             problem = _pose_problem(theta, wrist)
             if problem:
@@ -105,6 +105,12 @@ def _mano_predictions(path: Path) -> dict[tuple[str, int, str], tuple[list, list
             if key not in best or rank < best[key][0]:
                 best[key] = (rank, ([float(v) for v in theta], [float(v) for v in wrist]))
     return {k: v for k, (_, v) in best.items()}
+
+
+def _absent(value: Any) -> bool:
+    """A null, or a list of NaN throughout (how handdata's files say "no value", schema v4)."""
+    return value is None or (isinstance(value, list) and len(value) > 0
+                             and all(isinstance(v, float) and v != v for v in value))
 
 
 def _pose_problem(theta: Any, wrist: Any) -> str | None:

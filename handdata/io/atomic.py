@@ -73,10 +73,11 @@ def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
     return write_atomic(path, json_bytes(value, indent))
 
 
-def sha256_file(path: str | Path) -> str:
-    """The hex SHA-256 of a file's bytes (the checksum every manifest records)."""
+def file_digest(path: str | Path, algorithm: str = "sha256") -> str:
+    """The hex digest of a file's bytes (SHA-256: the checksum every manifest records; `algorithm` another
+    hashlib name, e.g. a release's md5)."""
     with open(path, "rb") as f:
-        return stream_digest(f)
+        return stream_digest(f, algorithm)
 
 
 def stream_digest(f, algorithm: str = "sha256", chunk: int = 8 << 20) -> str:

@@ -67,7 +67,7 @@ from handdata.loaders.wildhands import official
 from handdata.loaders.wildhands.classes import (MEAN_BETA, NO_GRASP, SWITCHES, OfficialClass, hand_source,
                                                 official_class)
 from handdata.io.media import decode, probe
-from handdata.core.schema import SIDES
+from handdata.core.schema import SIDES, given
 from handdata.dataset.rows import meta as row_meta
 
 SHORT = {"right": "r", "left": "l"}
@@ -164,8 +164,7 @@ class WildHandsFrames:
         for d, ds in enumerate(self.datasets):
             if self.options.task == "pose" and official_class(ds.manifest["source"]["dataset"], "pose").needs_3d:
                 table = ds.to_table(columns=[f"{s}_joints_3d" for s in SIDES])  # the frames the class can load
-                rows = np.flatnonzero(np.logical_or.reduce([table.column(c).is_valid().to_numpy(zero_copy_only=False)
-                                                            for c in table.column_names]))
+                rows = np.flatnonzero(np.logical_or.reduce([given(table.column(c)) for c in table.column_names]))
             elif self.options.task == "pose":
                 rows = np.arange(len(ds))
             else:
@@ -173,7 +172,7 @@ class WildHandsFrames:
                 table = ds.to_table(columns=[f"{s}_{c}" for s in SIDES for c in (box, "valid")])
                 has = np.zeros(table.num_rows, bool)
                 for side in SIDES:
-                    present = table.column(f"{side}_{box}").is_valid().to_numpy(zero_copy_only=False)
+                    present = given(table.column(f"{side}_{box}"))
                     if box == "bbox":
                         present &= table.column(f"{side}_valid").to_numpy(zero_copy_only=False)
                     has |= present
