@@ -30,6 +30,7 @@ from handdata.io.errors import HanddataError
 from zips import mark_encrypted
 
 SIDES = ("right", "left")
+MEMBER = "result_pose_hot3d.json"
 
 
 def _arctic_predictions(dataset: Path, path: Path, ids=None) -> dict:
@@ -361,3 +362,18 @@ def test_assemblyhands_hands_without_a_box_are_zeros(good, tmp_path):
     problems = check(tmp_path / "x.json", "assemblyhands", dataset).problems
     assert problems == [f"{none[0]} frame {none[1]:06d} left: not zeros, but no camera has its box (README.md:27: "
                         "fill in 0s); 1 hand(s) like it"]
+
+
+def test_a_hot3d_hand_of_nan_is_no_prediction(good, tmp_path):
+    """Schema v4's "no value" (NaN throughout, as handdata writes an absent hand) is read as the null it replaces:
+    the same submission, not a problem naming a NaN theta."""
+    table = pq.read_table(good["dir"] / "hot3d.parquet")
+    columns = {"sample_id": table.column("sample_id")}
+    for name in table.column_names[1:]:
+        width = len(next(v for v in table.column(name).to_pylist() if v is not None))
+        columns[name] = [[float("nan")] * width if v is None else v for v in table.column(name).to_pylist()]
+    assert any(v[0] != v[0] for v in columns["left_mano_theta"])  # the file has absent hands, now as NaN
+    pq.write_table(pa.table(columns), tmp_path / "nan.parquet")
+    out = submit("hot3d", good["demo"] / "hot3d", tmp_path / "nan.parquet", tmp_path / "s.tar.gz").out
+    with tarfile.open(out) as a, tarfile.open(good["hot3d"]) as b:
+        assert a.extractfile(MEMBER).read() == b.extractfile(MEMBER).read()
