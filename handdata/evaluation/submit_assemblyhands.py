@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from handdata.core import linalg
 from handdata.core.joints import ASSEMBLYHANDS42_SIDES, MANO21_TO_ASSEMBLYHANDS21
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import UnitsCheck, batches
@@ -84,7 +85,7 @@ def _world_sums(data, pred) -> tuple[dict, dict, dict, int]:
                     unmapped += 1
                     continue
                 rotation, translation = extrinsics[:, :3], extrinsics[:, 3]
-                world = (joints * MM - translation) @ rotation  # camera (m) -> world (mm): R^T (x - t)
+                world = linalg.matmul(joints * MM - translation, rotation)  # camera (m) -> world (mm): R^T (x - t)
                 sums[key][ASSEMBLYHANDS42_SIDES[side]] += world[MANO21_TO_ASSEMBLYHANDS21]
                 counts[key][k] += 1
     units.check()
