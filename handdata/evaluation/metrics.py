@@ -261,7 +261,7 @@ def nanmean(values: np.ndarray) -> float | None:
 
 
 def per_keypoint(errors: np.ndarray, valid: np.ndarray, thresholds: np.ndarray) -> dict:
-    """FreiHAND's EvalUtil.get_measures (utils/eval_util.py:60-100): per keypoint index, the mean and the median of
+    """FreiHAND's EvalUtil.get_measures (utils/eval_util.py:53-94): per keypoint index, the mean and the median of
     its valid errors and the AUC of its PCK curve (PCK(t) = share <= t; trapezoid area / trapezoid of ones); then
     the mean over the keypoints that have a measurement. errors, valid (N, J)."""
     means, medians, aucs, curves = [], [], [], []
