@@ -16,7 +16,7 @@ records, read from the same JSON (nothing on disk changes), so that code stops r
 
 from __future__ import annotations
 
-import json
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +27,7 @@ from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, 
 
 MANIFEST = "manifest.json"
 FORMAT = "handdata"
+LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")  # a layer's name is its folder's, labels/<name>: never a path
 WORK_DIR = "_work"
 SIDES = ("right", "left")
 
@@ -37,14 +38,22 @@ class _Any(Spec):
 
 
 COUNT = Int(0, 1 << 48)  # rows, bytes: far beyond any dataset, within what numpy and Arrow index
+SHA256 = Str(r"[0-9a-f]{64}")
 SIDE_COUNTS = Record(valid=COUNT, with_3d=COUNT, with_mask=COUNT)
+SHARD = Record(path=Str(), rows=COUNT, bytes=COUNT, sha256=SHA256, row_groups=Optional(ListOf(COUNT)))
+INPUT = Record(size=COUNT, mtime_ns=Int(), sha256=Optional(SHA256))  # a source file read (handdata.io.provenance)
+INPUTS = Record(files=Optional(MapOf(Str(), INPUT)),
+                images=Optional(Record(count=COUNT, stat_digest=SHA256, content_digest=SHA256)))
 FIELDS = Record(
     format=Str(), schema_version=Int(0, 1 << 20), source=Record(root=Str(), dataset=Str()),
-    shards=ListOf(Record(path=Str(), rows=COUNT, bytes=COUNT, sha256=Str(r"[0-9a-f]{64}"),
-                         row_groups=Optional(ListOf(COUNT)))),
+    shards=ListOf(SHARD),
     counts=Record(frames=COUNT, right=SIDE_COUNTS, left=SIDE_COUNTS), errors=ListOf(_Any()),
-    layers=Optional(MapOf(Str(), _Any())),
+    layers=Optional(MapOf(Str(), Record(shards=ListOf(SHARD), schema=Optional(Str(r"[a-z][a-z0-9_]{0,39}")),
+                                        schema_version=Optional(Int(0, 1 << 20))))),
+    units=Optional(ListOf(Record(id=Str(), shards=ListOf(SHARD), inputs=Optional(INPUTS)))),
+    provenance=Optional(Record(discovery=Optional(INPUTS))),
 )
+EMPTY = {"layers": {}, "units": []}  # what a manifest without them (or with null) has: none
 
 
 def empty_counts() -> dict:
@@ -251,22 +260,27 @@ class Manifest(dict):
             raise HanddataError(where, None, f"no manifest: not a handdata dataset{hint}")
         manifest = cls.parse(data, where)
         manifest.check(where)  # every reader gets the keys it reads, of the types it expects
+        for key, empty in EMPTY.items():
+            if manifest.get(key) is None:
+                manifest[key] = type(empty)()
         return manifest
 
     @classmethod
     def parse(cls, data: bytes, where: str | Path) -> "Manifest":
-        try:
-            value = json.loads(data)
-        except json.JSONDecodeError as exc:
-            raise HanddataError(where, None, f"malformed JSON ({exc.msg} at line {exc.lineno})") from None
-        except UnicodeDecodeError:
-            raise HanddataError(where, None, "not UTF-8 text") from None
+        from handdata.io.jsonfiles import parse
+
+        value = parse(data, where)
         if not isinstance(value, dict) or value.get("format") != FORMAT:
             found = value.get("format") if isinstance(value, dict) else type(value).__name__
             raise HanddataError(where, None, f"format is {found!r}, expected {FORMAT!r}")
         manifest = cls(value)
         for rel in manifest.listed_files():  # every file it names stays inside the dataset folder, for every reader
             listed_path(rel, where)
+        layers = manifest.get("layers")
+        for name in layers if isinstance(layers, dict) else ():  # a name that is a path would leave labels/
+            if not isinstance(name, str) or not LAYER_NAME.fullmatch(name):
+                raise HanddataError(where, f"layer {str(name)[:60]!r}", "a layer name is lowercase letters, digits "
+                                    "and _ (it names the folder labels/<name>)")
         return manifest
 
     def listed_files(self) -> list:
@@ -342,16 +356,18 @@ def listed_path(rel, named_in: str | Path | None) -> str:
 
 def dataset_file(folder: str | Path, rel, where: str | Path | None = None) -> Path:
     """The local file a manifest path names in dataset `folder`: inside it as written and once resolved (a
-    symbolic link out of the folder is refused), HanddataError otherwise."""
+    symbolic link out of the folder is refused), and a regular file where it exists (handdata.io.paths);
+    HanddataError otherwise. A missing file is left to the caller to name."""
+    from handdata.io.paths import stat_regular
+
     folder = Path(folder)
     path = folder / listed_path(rel, where or folder / MANIFEST)
     try:
-        real = path.resolve()
+        stat_regular(path, folder)
+    except FileNotFoundError:
+        pass
     except OSError as exc:
-        raise HanddataError(path, None, f"cannot be resolved ({exc.strerror})") from None
-    if not real.is_relative_to(folder.resolve()):
-        raise HanddataError(path, None, f"resolves to {real}, outside the dataset folder {folder} (a symbolic "
-                                        "link?): not read")
+        raise HanddataError(path, None, f"cannot be read ({exc.strerror})") from None
     return path
 
 

@@ -45,7 +45,7 @@ from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_sc
 from handdata.dataset import rows as forms
 from handdata.dataset.manifest import MANIFEST, Manifest, dataset_file, read_manifest
 from handdata.dataset.shardfile import LocalShard, LruCache, RemoteShard
-from handdata.dataset.shards import LABELS_DIR
+from handdata.dataset.shards import LABELS_DIR, count_differences, schema_difference
 from handdata.dataset.store import LocalStore, location, open_store
 from handdata.io.errors import ColumnNotFound, HanddataError, first_line
 from handdata.io.media import decode
@@ -93,7 +93,7 @@ class Dataset:
         if columns is not None:
             self._columns = self._known(columns)
         self._rows = None if rows is None else np.asarray(rows, np.int64)
-        self._index: tuple[np.ndarray, list[tuple[int, int]]] | None = None
+        self._index: tuple[np.ndarray, list[tuple[int, int]], int] | None = None
         self._windows: tuple | None = None
         self._offsets = _offsets(offsets, self.column_names)
         # --images reference: the source tree the rows' image paths are under; `root` when it has moved
@@ -165,7 +165,7 @@ class Dataset:
                 "output_all_columns": self._output_all, "joint_order": self._joint_order or "mano21"}
 
     def __len__(self) -> int:
-        return len(self._rows) if self._rows is not None else sum(s["rows"] for s in self.shards)
+        return len(self._rows) if self._rows is not None else self._row_groups()[2]
 
     def __repr__(self) -> str:
         layers = f", layers={list(self.layers)}" if self.layers else ""
@@ -252,25 +252,29 @@ class Dataset:
         return self._folder_row(int(row), self.decode if decode is None else decode)
 
     def _folder_row(self, row: int, decode_image: bool) -> dict[str, Any]:
-        starts, groups = self._row_groups()
+        starts, groups, _ = self._row_groups()
         g = bisect.bisect_right(starts, row) - 1
         group = self._group(g, groups[g])
         return group.row(row - int(starts[g]), decode_image, self)
 
-    def _row_groups(self) -> tuple[np.ndarray, list[tuple[int, int]]]:
-        """(first row of each row group over the whole dataset, (shard, row group) of each)."""
+    def _row_groups(self) -> tuple[np.ndarray, list[tuple[int, int]], int]:
+        """(first row of each row group over the whole dataset, (shard, row group) of each, rows in all), from
+        the shard files' footers: the manifest's rows and row groups are checked against them, never trusted to
+        size or index anything (a file of another schema, or of other rows, is a HanddataError naming it)."""
         if self._index is None:
             starts, groups, offset = [], [], 0
             for s, shard in enumerate(self.shards):
-                sizes = shard.get("row_groups")
-                if sizes is None:  # written before the manifest listed them: read the footer
-                    metadata = self._shard_file(s).parquet.metadata
-                    sizes = [metadata.row_group(k).num_rows for k in range(metadata.num_row_groups)]
-                for k, size in enumerate(sizes):
+                parquet = self._shard_file(s).parquet
+                problem = schema_difference(parquet, frame_schema()) or next(iter(count_differences(parquet, shard)),
+                                                                              None)
+                if problem is not None:
+                    raise HanddataError(self._where(self._shard_rel(s)), None, f"{problem}: not the file the manifest "
+                                        "lists (run handdata validate)")
+                for k in range(parquet.metadata.num_row_groups):
                     starts.append(offset)
                     groups.append((s, k))
-                    offset += size
-            self._index = (np.array(starts, dtype=np.int64), groups)
+                    offset += parquet.metadata.row_group(k).num_rows
+            self._index = (np.array(starts, dtype=np.int64), groups, offset)
         return self._index
 
     def _shard_rel(self, shard: int, layer: str | None = None) -> str:
@@ -604,8 +608,8 @@ class Dataset:
             yield table.take(pa.array(inverse))
 
     def _ordered_tables(self, rows: np.ndarray | None, columns: list[str] | None, with_row: bool) -> Iterator[pa.Table]:
-        starts, groups = self._row_groups()
-        ends = np.append(starts[1:], sum(s["rows"] for s in self.shards))
+        starts, groups, total = self._row_groups()
+        ends = np.append(starts[1:], total)
         readers: dict = {}  # the current shard's (and its layers') readers, opened once for its row groups
         for g, (shard, k) in enumerate(groups):
             first = int(starts[g])

@@ -23,6 +23,7 @@ import numpy as np
 
 from handdata.core import joints
 from handdata.core.extras import require
+from handdata.io.jsonfiles import parse
 from handdata.core.schema import JOINT_AXIS_COLUMNS, ROW_FORM_SIZES, feature, frame_schema, load
 
 FORMAT_NAMES = {None: "python", "python": "python", "numpy": "numpy", "np": "numpy", "torch": "torch",
@@ -186,4 +187,4 @@ def numpy_column(name: str, values: np.ndarray | list, valid: np.ndarray | None,
 def meta(row: Mapping) -> dict:
     """A row's `meta` as a dict (it is JSON text in every form; {} when the row has none)."""
     text = row.get("meta")
-    return json.loads(text) if text else {}
+    return parse(text, "meta", row.get("sample_id")) if text else {}  # bounded (handdata.io.jsonfiles)
