@@ -29,7 +29,9 @@ no thumb CMC landmark (its thumb starts at the MCP, "thumb intermediate"; the pa
 mano21's `thumb1` is always invalid. 2D joints are the Fisheye624 projection (`camera_model` fisheye624,
 `camera_params` the calibration's own numbers; `intrinsics` is null: no pinhole describes these images). A hand
 is `{side}_valid` in a stream's row when it has an UmeTrack pose, the clip has its hand model and its modelled
-visibility in that stream is above 0; a joint is valid where it is in front of the camera. `{side}_bbox` is the
+visibility in that stream is above 0 (a hand with a pose that a stream does not see keeps its joints there, with
+`{side}_valid` false: the challenge's ground truth has it all the same); a joint is valid where it is in front of
+the camera. `{side}_bbox` is the
 amodal box HOT3D gives for the stream. Meta keeps the MANO PCA `thetas`, `wrist_xform` and the clip's betas (no
 MANO files needed to store them), the visibility, the crop camera and T_world_from_camera; one row per frame
 (the first converted stream of 214-1, 1201-1, 1201-2) lists in `hot3d_entry` the hands the challenge's ground
@@ -71,7 +73,8 @@ MEMBER = re.compile(r"^(?P<frame>\d{6})\.(?P<kind>image_(?P<stream>\d+-\d+)\.jpg
 SHAPES = "__hand_shapes.json__"
 MAX_MEMBER = 256 << 20  # bytes: no clip member is this large
 FRAMES_PER_BATCH = 16  # frames whose images are held at once
-POSE = Record(quaternion_wxyz=Array(((4,),), min=-1.01, max=1.01), translation_xyz=Array(((3,),), min=-1e4, max=1e4))
+POSE = Record(quaternion_wxyz=Array(((4,),), min=-1.01, max=1.01, norm=(0.99, 1.01)),  # a rotation: unit norm
+              translation_xyz=Array(((3,),), min=-1e4, max=1e4))
 CAMERA = Record(calibration=Record(label=Str(), image_width=Num(above=0, max=100_000),
                                    image_height=Num(above=0, max=100_000), projection_model_type=Str(),
                                    projection_params=Array(((15,), (16,)), min=-1e6, max=1e6)),
@@ -152,6 +155,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     streams = {"rgb": RGB, "slam": MONO, "all": RGB + MONO}[options.streams.value]
     tracks = clip_tracks(root)
     out = []
+    seen: dict[str, Path] = {}  # clip name -> its tar: one clip id is one recording (its sample ids are the clip's)
     for device in ("aria", "quest3") if options.device is Device.all else (options.device.value,):
         folder = root / f"{options.split.value}_{device}"
         wanted = tuple(s for s in STREAM_ORDER if s in streams and (device == "aria" or s in MONO))
@@ -161,6 +165,11 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
             if tar.is_symlink() or not tar.is_file():
                 ctx.error(HanddataError(tar, None, "not a regular file (a link or a folder): refused"))
                 continue
+            if tar.stem in seen:
+                ctx.error(HanddataError(tar, None, f"the clip id of {seen[tar.stem].relative_to(root)} too: one id is "
+                                        "one recording (its sample ids would repeat); this one is not converted"))
+                continue
+            seen[tar.stem] = tar
             number = int(tar.stem.split("-")[-1]) if tar.stem.split("-")[-1].isdigit() else -1
             out.append(Unit(unit_id(device, tar.stem), ClipUnit(root, options.split.value, device, tar, wanted,
                                                                 tracks.get((device, number), ()))))
@@ -329,17 +338,20 @@ def _frame_rows(archive, key: str, parts: dict, job: ClipUnit, model, betas, ctx
                     "fov_rad": crop["crop_camera_fov"]}}
             if side in world:  # an annotated hand this stream has no crop camera for (visibility <= 0.1)
                 ctx.observe(f"{stream}_hands_without_crop_camera", int(crop is None))
-            if side not in world or visibility <= 0:
+            if side not in world:
                 continue
+            # the pose is the source's in every stream; a stream that does not see the hand keeps it with
+            # {side}_valid false (the challenge's entry has a ground truth whatever the visibility)
             points = linalg.transform(camera_from_world, world[side])  # world -> camera, m (core/linalg.py: no BLAS)
             joints, known = umetrack.to_mano21(points)
             uv = fisheye.project(joints, params)
             box = (hand["boxes_amodal"] or {}).get(stream)
             row["hands"][side] = {"joints_3d": np.where(known[:, None], joints, np.nan), "joints_2d": uv,
-                                  "valid": known & np.isfinite(uv).all(1),
+                                  "valid": known & np.isfinite(uv).all(1), "seen": visibility > 0,
                                   "bbox": box if box is not None else np.full(4, np.nan)}
-            ctx.observe(f"{stream}_hands_umetrack")
-            ctx.observe(f"{stream}_hands_mano", int(hand["mano_pose"] is not None))
+            if visibility > 0:
+                ctx.observe(f"{stream}_hands_umetrack")
+                ctx.observe(f"{stream}_hands_mano", int(hand["mano_pose"] is not None))
         rows.append(row)
     return rows
 
@@ -351,7 +363,7 @@ def _frames(rows: list[dict], job: ClipUnit) -> Frames:
         def get(key, default, side=side):
             return [r["hands"][side][key] if side in r["hands"] else default for r in rows]
 
-        hands[side] = Hand(valid=np.array([side in r["hands"] for r in rows]),
+        hands[side] = Hand(valid=np.array([side in r["hands"] and r["hands"][side]["seen"] for r in rows]),
                            joints_3d=np.stack(get("joints_3d", np.full((21, 3), np.nan))),
                            joints_2d=np.stack(get("joints_2d", np.full((21, 2), np.nan))),
                            joints_valid=np.stack(get("valid", np.zeros(21, bool))),
