@@ -194,8 +194,10 @@ def test_the_pred_json_is_what_eval_py_reads(outs, tmp_path):
                                     right_joints_3d=_predictions(training))
     with pytest.raises(HanddataError, match="not FreiHAND's evaluation set"):
         submit("freihand", outs["training"], on_training, tmp_path / "training.json")
-    missing = write_predictions(tmp_path / "m.parquet", table.column("sample_id").to_pylist()[1:],
-                                right_joints_3d=_predictions(handdata.open(outs["evaluation"]).to_table())[1:])
+    one_left_out = _predictions(handdata.open(outs["evaluation"]).to_table())
+    one_left_out[1] = np.nan  # "no prediction" for sample row 1
+    missing = write_predictions(tmp_path / "m.parquet", table.column("sample_id").to_pylist(),
+                                right_joints_3d=one_left_out)
     with pytest.raises(HanddataError, match="eval.py:194-197"):
         submit("freihand", outs["evaluation"], missing, tmp_path / "refused.json")
     assert not (tmp_path / "refused.json").exists()

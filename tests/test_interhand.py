@@ -270,3 +270,15 @@ def test_overlap_tells_the_splits_captures_apart(outs, tmp_path):
     report = overlap([outs["train"]], [outs["test"]], out=tmp_path / "shared.parquet", workers=1)
     assert [(p.eval_rows, p.eval_rows_shared, p.counts) for p in report.pairs] == [
         (7, 0, {"identity": 0, "bytes": 0, "perceptual": 0})]
+
+
+def test_no_prediction_at_all_scores_nothing(outs, tmp_path):
+    """An image without any predicted hand is a missing prediction, not a handedness error: predictions of NaN
+    only give no number, and eval says so (the official code has a prediction for every image)."""
+    from handdata.evaluation import evaluate, write_predictions
+    from handdata.io.errors import HanddataError
+
+    ids = handdata.open(outs["test"]).to_table(columns=["sample_id"]).column("sample_id").to_pylist()
+    path = write_predictions(tmp_path / "nan.parquet", ids, right_joints_3d=[None] * len(ids))
+    with pytest.raises(HanddataError, match="nothing scored"):
+        evaluate(outs["test"], path, protocol="interhand")

@@ -10,8 +10,9 @@ data/InterHand2.6M/dataset.py:145-272, `Dataset.evaluate`, run by main/test.py).
   not frame-weighted; the sides' slots are averaged alike whatever they hold.
 - MRRPE: on interacting images whose two wrists are valid, || (pred left root - pred right root) - (GT left root -
   GT right root) || (:177-190), the mean over them (:243).
-- Handedness accuracy over images with hand_type_valid (meta; a row without it counts): right when only the right
-  hand is predicted, left alike, interacting when both are (:213-221, the predicted probabilities > 0.5).
+- Handedness accuracy over images with hand_type_valid (meta; a row without it counts) and a prediction: right when
+  only the right hand is predicted, left alike, interacting when both are (:213-221, the predicted probabilities
+  > 0.5). An image with no hand predicted is a missing prediction (counted), not a handedness error.
 Units: mm (the annotation's).
 """
 
@@ -63,7 +64,7 @@ def rows(batch: Batch) -> dict[str, np.ndarray]:
     relative = metrics.lengths((roots["left"][2] - roots["right"][2]) - (roots["left"][1] - roots["right"][1])) * MM
     out["mrrpe"] = np.where(pair, relative, np.nan)
     out["mrrpe_missing"] = interacting & roots["right"][0] & roots["left"][0] & ~pair
-    typed = (out["single"] | interacting) & _hand_type_valid(batch)
+    typed = (out["single"] | interacting) & _hand_type_valid(batch) & (predicted["right"] | predicted["left"])
     same = (predicted["right"] == present["right"]) & (predicted["left"] == present["left"])
     out["handedness"] = typed & same
     out["handedness_counted"] = typed
@@ -114,13 +115,14 @@ PROTOCOL = Protocol(
              "missing_hands": "left out and counted (the official code has a prediction for every image)",
              "subsets": "single: images with one hand (hand_type right or left); interacting: both",
              "mrrpe": "interacting images with both wrists valid: the error of left root - right root",
-             "handedness": "images with hand_type_valid: the predicted hands (finite ones) are the GT's sides",
+             "handedness": "images with hand_type_valid and a prediction: the predicted hands (finite ones) are the "
+                           "GT's sides",
              "units": "mm"},
     headline=(("MPJPE all mm", ("mpjpe_all_mm",)), ("MPJPE single mm", ("mpjpe_single_mm",)),
               ("MPJPE interacting mm", ("mpjpe_interacting_mm",)), ("MRRPE mm", ("mrrpe_mm",))),
     kinds=frozenset({"3d"}),
     reads=frozenset({"joints_3d", "annotated", "meta"}),
-    rows=rows, reduce=reduce,
+    rows=rows, reduce=reduce, datasets=("interhand",),
     departs=("the predictions are 3D already: the official code lifts its heatmap (x, y, relative depth) with the GT "
              "root depth (or RootNet's) and the GT intrinsics first (:167-198); per joint it then compares the same "
              "root-relative positions, and its MRRPE the same root difference",

@@ -64,6 +64,18 @@ PARENTS = np.array([p for p, _ in SKELETON_EDGES])
 CHILDREN = np.array([c for _, c in SKELETON_EDGES])
 
 
+def check_reasons(names, option: str = "exclude_flags") -> None:
+    """HanddataError naming the first of `names` that is not a reason the audit gives (THRESHOLDS), with a close one."""
+    import difflib
+
+    for name in names:
+        if name not in THRESHOLDS:
+            close = difflib.get_close_matches(str(name), list(THRESHOLDS), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise HanddataError(None, None, f"{option}: unknown reason {name!r}{hint}; the audit's: "
+                                f"{', '.join(THRESHOLDS)}")
+
+
 @dataclass
 class AuditSummary:
     report: Path
@@ -380,10 +392,21 @@ def _project_rows(rows: dict, which: np.ndarray, points: np.ndarray) -> np.ndarr
 
 
 def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40) -> AuditSummary:
-    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer."""
-    from handdata.dataset.open import Dataset
+    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer. With the
+    layer, the dataset's lock is taken before its rows are read and held until the layer is written: the flags are
+    those of the rows the layer is aligned with (another run writing the dataset meanwhile is refused)."""
+    from contextlib import nullcontext
+
+    from handdata.labels.layer import locked
 
     report_dir = report_folder(report_dir)
+    with locked(dataset, "audit") if layer else nullcontext() as store:
+        return _audit(dataset, report_dir, store, gallery)
+
+
+def _audit(dataset, report_dir: Path, store, gallery: int) -> AuditSummary:
+    from handdata.dataset.open import Dataset
+
     ds = Dataset(dataset, decode=False)
     rows, hands = _load(ds)
     flags, measures = audit_flags(rows, hands)
@@ -406,8 +429,8 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
                           for r, (t, u, why) in THRESHOLDS.items()}}
     with replacing(report_files(report_dir, table, summary, _report(ds, summary, measures, flags, rows, gallery)),
                    parents=True):  # the report lands only with the layer: a failure leaves neither changed
-        if layer:
-            _write_layer(ds, by_hand, hands, rows)
+        if store is not None:
+            _write_layer(ds, by_hand, hands, rows, store)
     return AuditSummary(report_dir / "report.html", hands_total, len(by_hand), counts, table)
 
 
@@ -470,15 +493,15 @@ def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery:
             f"</h2>{''.join(tiles)}</body></html>")
 
 
-def _write_layer(ds, by_hand: dict, hands: dict, rows: dict) -> None:
+def _write_layer(ds, by_hand: dict, hands: dict, rows: dict, store) -> None:
     """The `audit` label layer: `{side}_audit_flags` per row (the reasons; empty for an audited hand without any,
-    null where there is no hand)."""
+    null where there is no hand), written under the lock `store` holds."""
     from handdata.labels.layer import write_layer
 
     index = {sid: i for i, sid in enumerate(rows["sample_id"])}
     write_layer(ds.path, "audit", _Flags(by_hand, index, {s: hands[s]["present"] for s in SIDES}),
                 {"stage": "audit", "options": {"thresholds": {r: t for r, (t, _, _) in THRESHOLDS.items()}},
-                 "inputs": [], "counts": {}})
+                 "inputs": [], "counts": {}}, store=store)
 
 
 @dataclass
