@@ -28,7 +28,7 @@ from pathlib import Path
 sys.path.insert(0, sys.argv[5])  # benchmarks/: the worker-memory poller
 from workers import WorkerPeak
 from handdata.converters.arctic import Options
-from handdata.execution.convert import convert
+from handdata.converters import convert
 
 if __name__ == "__main__":
     root, out, workers, executor = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]

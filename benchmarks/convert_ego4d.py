@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from handdata.converters.ego4d import FrameReader, Options
-from handdata.execution.convert import convert
+from handdata.converters import convert
 
 
 def write_video(path: Path, seconds: int, size=(1920, 1080), fps=30.0) -> int:

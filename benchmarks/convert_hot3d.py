@@ -19,7 +19,7 @@ from pathlib import Path
 
 from workers import WorkerPeak
 
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.hot3d import write_hot3d_sample
 
 

@@ -23,7 +23,7 @@ from pycocotools import mask as coco_mask
 
 from handdata.core import masks
 from handdata.converters.visor import frame_hands
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.visor import SPARSE, _blob, _entity, _paint
 
 

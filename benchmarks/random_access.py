@@ -44,7 +44,7 @@ def main() -> None:
     import handdata
     from handdata.dataset import open as dataset_module
     from handdata.converters.arctic import Options
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
     from handdata.dataset.shards import ROW_GROUP_BYTES
 
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:

@@ -29,3 +29,11 @@ def get(name: str) -> ModuleType:
         return CONVERTERS[name]
     except KeyError:
         raise HanddataError(None, None, f"unknown source {name!r}; known sources: {', '.join(CONVERTERS)}") from None
+
+
+def convert(source: str, root, out, options=None, run=None, **run_options):
+    """Convert the `source` dataset at `root` into a handdata dataset at `out`: the runner
+    (handdata.execution.convert.convert) with the converter of that name; its arguments and result."""
+    from handdata.execution.convert import convert as run_converter
+
+    return run_converter(get(source), root, out, options, run, **run_options)

@@ -40,7 +40,7 @@ def convert(source: str, root: str | Path, out: str | Path, *, row_group_bytes: 
     run_fields = {f.name for f in dataclasses.fields(RunOptions)}
     run = RunOptions(**{k: v for k, v in options.items() if k in run_fields})
     typed = get(source).Options.from_kwargs(**{k: v for k, v in options.items() if k not in run_fields})
-    return run_convert(source, root, out, typed, run, row_group_bytes=row_group_bytes or ROW_GROUP_BYTES,
+    return run_convert(get(source), root, out, typed, run, row_group_bytes=row_group_bytes or ROW_GROUP_BYTES,
                        file_bytes=file_bytes or FILE_BYTES)
 
 

@@ -145,7 +145,7 @@ CASES = {
 def convert_case(name: str, tmp: Path, real: Path = REAL) -> tuple[Path, Path]:
     """Write case `name`'s sample tree under tmp/root and convert it to tmp/out; returns (out, root)."""
     from handdata.converters import get
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
 
     case = CASES[name]
     root = tmp / "root"

@@ -13,7 +13,7 @@ import pytest
 import handdata
 
 from handdata.converters.arctic import Options
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.core.schema import fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest
 

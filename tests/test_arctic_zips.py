@@ -9,7 +9,7 @@ import zipfile
 import pytest
 
 from handdata.converters import arctic
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
 from handdata.samples.arctic import write_arctic_sample, zip_images
 

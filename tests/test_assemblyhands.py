@@ -11,7 +11,7 @@ import pytest
 
 import handdata
 
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.core.schema import fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest

@@ -294,7 +294,7 @@ def test_a_uri_shaped_out_is_never_a_local_folder(demo, tmp_path, cli, monkeypat
 def test_duplicate_sample_ids_are_refused_by_the_writer(tmp_path):
     from handdata.samples.epichands import write_epichands_sample
     from handdata.converters import epichands
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
 
     sample = write_epichands_sample(tmp_path, frames_per_video=3)
     with open(tmp_path / "epic_hands" / "hands_5000.pkl", "rb") as f:

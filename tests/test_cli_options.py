@@ -84,7 +84,7 @@ def _other_value(cls, field: dataclasses.Field, tmp_path: Path):
 
 @pytest.mark.parametrize("source", sorted(CONVERTERS))
 def test_convert_passes_every_source_and_run_option(source, cli, monkeypatch, tmp_path):
-    import handdata.execution.convert as convert_module
+    import handdata.converters as convert_module
 
     module = CONVERTERS[source]
     argv, values = [], {}

@@ -12,7 +12,7 @@ import pytest
 from handdata.converters import CONVERTERS, arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, hot3d, visor
 from handdata.converters import dexycb, ho3d
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.samples.ego4d import write_ego4d_sample

@@ -23,7 +23,7 @@ from handdata.converters import dexycb
 from handdata.core.context import Context
 from handdata.core.joints import MANO21_NAMES
 from handdata.core.schema import fixed_list_to_numpy
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
 from handdata.samples.dexycb import write_dexycb_sample
 

@@ -8,7 +8,7 @@ import pytest
 
 from handdata.execution import convert as run
 from handdata.converters import arctic, assemblyhands
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.arctic import write_arctic_sample
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 

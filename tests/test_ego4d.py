@@ -14,7 +14,7 @@ import handdata
 
 from handdata.converters.ego4d import Options
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.ego4d import write_ego4d_sample
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate

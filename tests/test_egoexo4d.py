@@ -13,7 +13,7 @@ import pytest
 import handdata
 from handdata.converters import egoexo4d
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.egoexo4d import K, write_egoexo4d_sample
 from handdata.core.schema import fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest

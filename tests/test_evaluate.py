@@ -16,7 +16,7 @@ from handdata.io.errors import HanddataError
 from handdata.evaluation import PROTOCOLS, evaluate
 from handdata.evaluation.predictions import align
 from handdata.evaluation.protocol import score
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.core.schema import fixed_list_to_numpy
 
 N = 6

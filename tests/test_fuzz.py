@@ -19,7 +19,7 @@ import pytest
 
 from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, h2o, visor
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 
 pytestmark = pytest.mark.slow  # CI runs it (the README's command runs every test); `-m 'not slow'` leaves it out
 

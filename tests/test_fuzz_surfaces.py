@@ -152,7 +152,7 @@ def test_mutated_hot3d_clip_members_convert_or_are_refused(tmp_path):
     import io
     import tarfile
 
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
     from handdata.samples.hot3d import write_hot3d_sample
 
     write_hot3d_sample(tmp_path / "clips", frames=2, clips=(("train", "aria", 1),))
@@ -184,7 +184,7 @@ def test_mutated_hot3d_clip_members_convert_or_are_refused(tmp_path):
 
 def test_mutated_hint_annotations_convert_or_are_refused(tmp_path):
     from handdata.converters import hint
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
     from handdata.samples.hint import write_hint_sample
 
     sample = write_hint_sample(tmp_path / "hint", per_folder=2)

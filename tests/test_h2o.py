@@ -10,7 +10,7 @@ import pytest
 import handdata
 from handdata.io.errors import HanddataError
 from handdata.converters import h2o
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.h2o import K, write_h2o_sample
 from handdata.core.schema import fixed_list_to_numpy
 

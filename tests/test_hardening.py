@@ -14,7 +14,7 @@ import pytest
 
 import handdata
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 
 
 def test_an_assemblyhands_file_name_leaving_the_root_is_an_item_error(tmp_path):
@@ -99,7 +99,7 @@ RUNNER = textwrap.dedent('''
         return mp
 
     jobs.worker_context = with_plugin
-    summary = run.convert("crashing", sys.argv[1], sys.argv[2], workers=2, on_error=sys.argv[3])
+    summary = run.convert(crashing, sys.argv[1], sys.argv[2], workers=2, on_error=sys.argv[3])
     print(summary.counts["frames"], [e["unit"] for e in summary.errors], summary.errors[0]["reason"])
 ''')
 

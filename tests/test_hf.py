@@ -5,7 +5,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from handdata.converters.arctic import Options
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.dataset.shards import shard_paths
 
 

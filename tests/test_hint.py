@@ -18,7 +18,7 @@ from handdata.core.context import Context
 from handdata.core.joints import MANO21_NAMES
 from handdata.evaluation import evaluate
 from handdata.evaluation.overlap import overlap
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
 from handdata.samples.ego4d import CLIP_START, write_ego4d_sample
 from handdata.samples.hint import write_hint_sample

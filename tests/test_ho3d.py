@@ -19,7 +19,7 @@ import pytest
 import handdata
 from handdata.converters import ho3d
 from handdata.core.joints import HO3D21_NAMES, MANO21_NAMES
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
 from handdata.samples.ho3d import write_ho3d_sample
 

@@ -17,7 +17,7 @@ import handdata
 from handdata.converters import hot3d
 from handdata.core import umetrack
 from handdata.core.joints import MANO21_NAMES
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
 from handdata.samples.hot3d import write_hot3d_sample
 from test_hot3d_core import _aria_formula, _cameras, _folder

@@ -19,7 +19,7 @@ import pytest
 
 import handdata
 from handdata.evaluation import evaluate
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.hot3d import write_hot3d_sample
 
 OFFICIAL = {"clip-000001": {"entries": 6, "MPJPE": 17.498835731080383, "PCK_AUC": 65.03508771929825,

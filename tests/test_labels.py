@@ -16,7 +16,7 @@ from handdata.core.context import Context
 from handdata.io.errors import HanddataError
 from handdata.labels.hands23 import label_hands23, parse_result
 from handdata.labels.wildhands import label_wildhands
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.hands23 import write_hands23_result
 from handdata.samples.visor import write_visor_from_images, write_visor_sample
 from handdata.samples.wildhands import write_wildhands_files

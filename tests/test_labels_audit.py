@@ -12,7 +12,7 @@ import pytest
 
 import handdata
 from handdata.converters import arctic
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
 from handdata.quality.labels_audit import audit
 from handdata.samples.arctic import write_arctic_sample

@@ -14,8 +14,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 REPO = Path(__file__).resolve().parents[1]
 SOURCES = {"handdata": REPO / "handdata", "handdata.converters": REPO / "converters"}
 
@@ -40,8 +38,6 @@ def _modules() -> dict[str, Path]:
 
 
 MODULES = _modules()
-TODAY = pytest.mark.xfail(strict=True, reason="issue 32: ten imports run upward, the middle packages form one "
-                          "cycle, five packages hold circles; removed as they are fixed")
 
 
 def _resolve(name: str) -> str | None:
@@ -134,13 +130,16 @@ def test_every_module_is_in_a_layer():
     assert not unknown, f"packages missing from DESIGN's layers (add them to DESIGN.md §1 and here): {unknown}"
 
 
-@TODAY
+def _allowed_upward(source: str, target: str, names: tuple[str, ...]) -> bool:
+    """The intended upward import, or `__version__` from the package root."""
+    return (source, target) in INTENDED_UPWARD or (target == "handdata" and bool(names)
+                                                   and set(names) <= ROOT_NAMES_FOR_ALL)
+
+
 def test_imports_run_downward():
     upward = []
     for source, target, line, names in EDGES:
-        if (source, target) in INTENDED_UPWARD:
-            continue
-        if target == "handdata" and _package(source) != "" and set(names) <= ROOT_NAMES_FOR_ALL and names:
+        if _allowed_upward(source, target, names):
             continue
         src, dst = _package(source), _package(target)
         if src != dst and LAYERS[dst] > LAYERS[src]:
@@ -149,11 +148,10 @@ def test_imports_run_downward():
     assert not upward, "imports that run up DESIGN's layers:\n" + "\n".join(upward)
 
 
-@TODAY
 def test_no_cycle_between_packages():
     graph: dict[str, set[str]] = {}
-    for source, target, _, _ in EDGES:
-        if (source, target) in INTENDED_UPWARD:
+    for source, target, _, names in EDGES:
+        if _allowed_upward(source, target, names):
             continue
         src, dst = _package(source), _package(target)
         if src != dst:
@@ -162,7 +160,6 @@ def test_no_cycle_between_packages():
         " <-> ".join(c) for c in _cycles(graph))
 
 
-@TODAY
 def test_no_circle_inside_a_package():
     circles = []
     for package in sorted({_package(m) for m in MODULES}):

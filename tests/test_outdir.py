@@ -17,7 +17,7 @@ import pytest
 from handdata.dataset import shards
 from handdata.converters.arctic import Options
 from handdata.io.errors import EnvironmentFailure, HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 
 
 def tree(folder: Path) -> dict[str, bytes]:

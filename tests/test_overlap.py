@@ -10,7 +10,7 @@ import pytest
 
 from handdata.converters import epichands, visor
 from handdata.evaluation.overlap import overlap, perceptual_hash
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.epichands import write_epichands_sample
 from handdata.samples.visor import write_visor_sample
 

@@ -82,7 +82,7 @@ def test_a_pinhole_crop_looking_down_the_axis_has_wildhands_box_kpe():
 
 
 def test_hot3d_rows_are_cut_with_a_perspective_camera(tmp_path):
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
     from handdata.loaders.crops import HandCrops
     from handdata.samples.hot3d import write_hot3d_sample
 

@@ -88,7 +88,7 @@ def test_ho3d_equals_eval_py(ho3d, run):
 
 def test_ho3d_on_the_released_root_only_split_scores_nothing_and_says_so(case_output, ho3d, tmp_path):
     from handdata.converters import ho3d as converter
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
 
     _, root = case_output("ho3d_evaluation_gt")
     convert("ho3d", root, tmp_path / "root_only", converter.Options(split="evaluation"), workers=1)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from handdata.dataset.manifest import read_manifest
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.quality.validate import validate
 from handdata.samples.h2o import write_h2o_sample
 

@@ -15,7 +15,7 @@ import pytest
 from handdata.dataset import store as store_module
 from handdata.converters import arctic, assemblyhands
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.dataset.manifest import read_manifest
 
@@ -71,7 +71,7 @@ KILLED_DRIVER = textwrap.dedent("""
 
     run.place_shards = place_then_die
     ray.init(address=sys.argv[3], log_to_driver=False)
-    run.convert("arctic", sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), executor="ray", row_group_bytes=1)
+    run.convert(arctic, sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), executor="ray", row_group_bytes=1)
 """)
 
 

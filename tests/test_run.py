@@ -18,7 +18,7 @@ import handdata
 from handdata.converters.arctic import Options
 from handdata.io.errors import HanddataError
 from handdata.dataset.outdir import OutputLock
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.dataset.shards import iter_batches
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
@@ -58,7 +58,7 @@ KILLER = textwrap.dedent("""
                     os._exit(137)
 
     run.assemble = dying
-    run.convert("arctic", sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
+    run.convert(arctic, sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
 """)
 
 

@@ -19,7 +19,7 @@ import pytest
 
 import handdata
 from handdata.converters import arctic
-from handdata.execution.convert import convert
+from handdata.converters import convert
 
 pytest.importorskip("moto")
 pafs = pytest.importorskip("pyarrow.fs")
@@ -93,7 +93,7 @@ KILLER = textwrap.dedent("""
                     os._exit(137)
 
     run.assemble = dying
-    run.convert("arctic", sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
+    run.convert(arctic, sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
 """)
 
 

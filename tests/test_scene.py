@@ -11,7 +11,7 @@ import trimesh
 import handdata
 from handdata.converters import arctic
 from handdata.io.errors import HanddataError
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.tools.scene import arctic_object, hand_meshes, pose_arctic_points, row_scene
 
 

@@ -23,7 +23,7 @@ import handdata
 from handdata.evaluation import evaluate
 from handdata.evaluation.submit import check
 from handdata.core.joints import ASSEMBLYHANDS21_TO_MANO21, OPENPOSE21_TO_MANO21
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.core.schema import fixed_list_to_numpy
 
 SIDES = ("right", "left")

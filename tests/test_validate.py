@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from handdata.converters.arctic import Options
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.core.schema import frame_schema
 from handdata.dataset.shards import writer_options
 from handdata.io.atomic import file_digest

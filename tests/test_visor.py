@@ -13,7 +13,7 @@ from skimage.draw import polygon as fill_polygon
 
 from handdata.core import masks
 from handdata.converters.visor import Options
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.visor import write_visor_sample
 from handdata.core.schema import fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest

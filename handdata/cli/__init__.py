@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import sys
 
-INTERRUPTED = "interrupted: run the same command again to resume"
+from handdata.cli.interrupt import INTERRUPTED, interrupted  # noqa: F401 (public here too)
 
 
 def main() -> None:
@@ -24,14 +24,6 @@ def _import_hint(message: str) -> str:
     if "pyarrow requires NumPy 2" in message:  # pyarrow 26's wheels refuse numpy 1.x, its metadata allows it
         return ' (beside numpy 1.x: pip install "pyarrow<26")'
     return " (pip install -e . in the clone installs what handdata needs)"
-
-
-def interrupted() -> None:
-    """Ctrl-C: one line on stderr, exit 130 (128 + SIGINT, as a shell reports it)."""
-    try:
-        print(INTERRUPTED, file=sys.stderr, flush=True)
-    finally:
-        sys.exit(130)
 
 
 def __getattr__(name: str):

@@ -52,7 +52,7 @@ class _OneLineErrors(typer.core.TyperGroup):
             typer.echo("aborted", err=True)
             sys.exit(1)
         if code == 130:  # typer's exit code for a KeyboardInterrupt anywhere in the command (it prints nothing)
-            from handdata.cli import interrupted
+            from handdata.cli.interrupt import interrupted
 
             interrupted()
         if standalone_mode:
@@ -188,7 +188,7 @@ def _register_converters() -> None:
 
 
 def _convert(source: str, root: Path, out: Path, options, **run_values) -> None:
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
 
     summary = convert(source, root, out, options, RunOptions(**run_values, progress=True))
     manifest = summary.manifest
@@ -748,9 +748,14 @@ class _ReaderAware:
 
 
 def main() -> None:
-    from handdata.cli import main as console_main
+    """`python -m handdata.cli.app`: the commands, with Ctrl-C said in one line (the console script is
+    handdata.cli.main, which also turns a broken install into one line)."""
+    from handdata.cli.interrupt import interrupted
 
-    console_main()
+    try:
+        run(sys.argv[1:])
+    except KeyboardInterrupt:
+        interrupted()
 
 
 if __name__ == "__main__":

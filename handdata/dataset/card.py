@@ -7,14 +7,16 @@ the source dataset, which the shards inherit: they hold its images and labels.
 from __future__ import annotations
 
 from pathlib import Path
-from types import ModuleType
 
 from handdata.core.schema import frame_schema
 
+CARD = "README.md"
 GENERIC_LICENSE = "the source dataset's own licence applies to these shards: they hold its images and labels"
+_LICENCE_START, _LICENCE_END = "\n## Licence\n\n", "\n\n## Columns\n"
+_CARD_BYTES = 1 << 20  # a card read back for its licence: far above what card_text writes
 
 
-def card_text(manifest: dict, converter: ModuleType | None = None) -> str:
+def card_text(manifest: dict, license_note: str = GENERIC_LICENSE) -> str:
     source = manifest["source"]
     split = (source.get("options") or {}).get("split") or "train"
     counts = manifest["counts"]
@@ -22,7 +24,6 @@ def card_text(manifest: dict, converter: ModuleType | None = None) -> str:
     configs = [f"- config_name: default\n  data_files:\n  - split: {split}\n    path: shards/*.parquet"]
     configs += [f"- config_name: {name}\n  data_files:\n  - split: {split}\n    path: labels/{name}/*.parquet"
                 for name in sorted(layers)]
-    license_note = getattr(converter, "LICENSE", GENERIC_LICENSE)
     options = ", ".join(f"{k}={v}" for k, v in (source.get("options") or {}).items() if v not in (None, [], ()))
     hands = "\n".join(f"| {side} | {counts[side]['valid']} | {counts[side]['with_3d']} | {counts[side]['with_mask']} |"
                       for side in ("right", "left"))
@@ -74,10 +75,24 @@ One row per stored image, both hands as columns (`schemas/frame.json`, version {
 """
 
 
-def write_card(out, manifest: dict, converter: ModuleType | None = None) -> None:
+def write_card(out, manifest: dict, license_note: str | None = None) -> None:
     """Write OUT/README.md atomically (it is rewritten with the manifest, e.g. when a layer is added); `out` is a
-    folder or a handdata.dataset.store Store."""
+    folder or a handdata.dataset.store Store. `license_note`: the source's terms (its converter's LICENSE); None
+    keeps those of the card already there (a stage that adds a layer does not know the source's converter)."""
     from handdata.dataset.store import LocalStore
 
     store = out if hasattr(out, "write_atomic") else LocalStore(Path(out))
-    store.write_atomic("README.md", card_text(manifest, converter).encode())
+    note = license_note if license_note is not None else card_license(store)
+    store.write_atomic(CARD, card_text(manifest, note).encode())
+
+
+def card_license(store) -> str:
+    """The licence section of the card in `store`, as card_text wrote it; GENERIC_LICENSE where there is no card
+    of ours (absent, a symbolic link, too large, or without the section)."""
+    size = store.size(CARD)
+    if size is None or size > _CARD_BYTES or store.is_link(CARD):
+        return GENERIC_LICENSE
+    text = (store.read_bytes(CARD) or b"").decode("utf-8", errors="replace")
+    start = text.find(_LICENCE_START)
+    end = text.find(_LICENCE_END, start + len(_LICENCE_START)) if start >= 0 else -1
+    return text[start + len(_LICENCE_START):end] if end >= 0 else GENERIC_LICENSE

@@ -22,12 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
+from handdata.dataset.layout import MANIFEST, WORK_DIR, dataset_file, listed_path  # noqa: F401 (the names' home)
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, check
 
-MANIFEST = "manifest.json"
 FORMAT = "handdata"
-WORK_DIR = "_work"
 SIDES = ("right", "left")
 
 
@@ -73,6 +72,18 @@ def add_counts(total: dict, part: dict) -> None:
             add_counts(total.setdefault(key, {}), value)
         else:
             total[key] = total.get(key, 0) + value
+
+
+@dataclass(frozen=True)
+class ShardInfo:
+    """A manifest `shards` entry; `path` is relative to the dataset folder."""
+
+    path: str
+    rows: int
+    bytes: int
+    sha256: str
+    unit: str
+    row_groups: list[int] = field(default_factory=list)  # rows of each row group, in order: the random-access index
 
 
 @dataclass(frozen=True)
@@ -204,9 +215,7 @@ class Manifest(dict):
 
     @property
     def shards(self) -> list:
-        """The shard files (handdata.dataset.shards.ShardInfo: path, rows, bytes, sha256, unit, row_groups)."""
-        from handdata.dataset.shards import ShardInfo
-
+        """The shard files (ShardInfo: path, rows, bytes, sha256, unit, row_groups)."""
         return [ShardInfo(s["path"], s["rows"], s["bytes"], s["sha256"], s.get("unit", ""),
                           list(s.get("row_groups") or [])) for s in self.get("shards") or []]
 
@@ -331,28 +340,6 @@ class Manifest(dict):
     def write(self, store) -> None:
         """manifest.json through `store` (a local folder or a URI), atomically."""
         store.write_json(MANIFEST, dict(self))
-
-
-def listed_path(rel, named_in: str | Path | None) -> str:
-    """A path a manifest lists (a shard, a layer file), relative to OUT and inside it (HanddataError otherwise)."""
-    from handdata.io.paths import inside
-
-    return inside(Path("/"), rel, named_in).relative_to("/").as_posix()
-
-
-def dataset_file(folder: str | Path, rel, where: str | Path | None = None) -> Path:
-    """The local file a manifest path names in dataset `folder`: inside it as written and once resolved (a
-    symbolic link out of the folder is refused), HanddataError otherwise."""
-    folder = Path(folder)
-    path = folder / listed_path(rel, where or folder / MANIFEST)
-    try:
-        real = path.resolve()
-    except OSError as exc:
-        raise HanddataError(path, None, f"cannot be resolved ({exc.strerror})") from None
-    if not real.is_relative_to(folder.resolve()):
-        raise HanddataError(path, None, f"resolves to {real}, outside the dataset folder {folder} (a symbolic "
-                                        "link?): not read")
-    return path
 
 
 def read_manifest(location) -> Manifest:

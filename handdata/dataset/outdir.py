@@ -9,21 +9,18 @@ unfinished run, its shard files and scratch space; a file handdata did not write
 
 from __future__ import annotations
 
-import errno
-import fcntl
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from handdata.io.errors import HanddataError
-from handdata.dataset.shards import LABELS_DIR, SHARDS_DIR
-from handdata.dataset.manifest import MANIFEST, WORK_DIR, Manifest, listed_path
+from handdata.dataset.layout import CARD, LABELS_DIR, MANIFEST, SHARDS_DIR, WORK_DIR, listed_path
+from handdata.dataset.manifest import Manifest
+from handdata.dataset.store import OutputLock  # noqa: F401 (OUT's lock, taken through store.lock())
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "handdata-run"
-CARD = "README.md"
 WORK_ENTRIES = {"lock", RUN_FILE, f".{RUN_FILE}.tmp", "scratch", "tmp", "units"}
 
 
@@ -75,62 +72,6 @@ def inspect_out(store) -> OutState:
 def _stray_shards(store, manifest: dict) -> list[str]:
     listed = {Path(s.get("path", "")).name for s in manifest.get("shards", []) if isinstance(s, dict)}
     return [name for name in store.listdir(SHARDS_DIR) if name not in listed]
-
-
-class OutputLock:
-    """Exclusive lock on a dataset folder (flock on OUT/_work/lock, released by the kernel if the process dies);
-    a second writer is refused with a clear message. The lock file is opened without following a link, and
-    removed (with an empty _work/) when the holder is done, so a finished folder holds no lock file."""
-
-    def __init__(self, out: Path):
-        self.path = out / WORK_DIR / "lock"
-        self._fd: int | None = None
-
-    def __enter__(self) -> "OutputLock":
-        for _ in range(3):  # the file a holder removed as we opened it is not the lock: open the new one
-            self._fd = self._open()
-            try:
-                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(self._fd)
-                self._fd = None
-                try:
-                    holder = self.path.read_text().strip() or "another process"
-                except OSError:
-                    holder = "another process"
-                raise HanddataError(self.path.parent.parent, None, f"another handdata run ({holder}) is writing "
-                                    "here; wait for it or use another OUT") from None
-            try:
-                same = os.fstat(self._fd).st_ino == os.stat(self.path, follow_symlinks=False).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                os.ftruncate(self._fd, 0)
-                os.write(self._fd, f"pid {os.getpid()}".encode())
-                return self
-            os.close(self._fd)
-            self._fd = None
-        raise HanddataError(self.path.parent.parent, None, "its lock file keeps changing: another handdata run?")
-
-    def _open(self) -> int:
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            return os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
-        except OSError as exc:
-            if exc.errno == errno.ELOOP:
-                raise HanddataError(self.path, None, "is a symbolic link: not followed") from None
-            raise HanddataError(self.path.parent.parent, None, f"cannot write here ({exc.strerror})") from None
-
-    def __exit__(self, *exc) -> None:
-        if self._fd is not None:
-            try:
-                os.unlink(self.path)  # still holding it: no one else can have taken it
-                self.path.parent.rmdir()  # _work/, when nothing else is left in it
-            except OSError:
-                pass
-            fcntl.flock(self._fd, fcntl.LOCK_UN)
-            os.close(self._fd)
-            self._fd = None
 
 
 def clear(store, state: OutState) -> None:

@@ -9,7 +9,6 @@ other columns zstd; row groups sized in bytes; files capped in bytes; the schema
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Iterator
@@ -17,27 +16,14 @@ from typing import Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.dataset.manifest import dataset_file, listed_path, read_manifest
+from handdata.dataset.layout import LABELS_DIR, SHARDS_DIR, dataset_file, listed_path  # noqa: F401
+from handdata.dataset.manifest import ShardInfo, read_manifest
 from handdata.io.errors import HanddataError, first_line
 from handdata.core.schema import TableSchema
 
 ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
 FILE_BYTES = 1 << 30  # start a new file once a shard holds this many bytes
-SHARDS_DIR = "shards"
-LABELS_DIR = "labels"
 UNIQUE_STRINGS = frozenset({"sample_id", "meta"})  # one value per row: a dictionary would only cost
-
-
-@dataclass(frozen=True)
-class ShardInfo:
-    """A manifest `shards` entry; `path` is relative to the dataset folder."""
-
-    path: str
-    rows: int
-    bytes: int
-    sha256: str
-    unit: str
-    row_groups: list[int] = field(default_factory=list)  # rows of each row group, in order: the random-access index
 
 
 class _HashingFile:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
+import fcntl
 import json
 import logging
 import os
@@ -25,7 +27,7 @@ import tempfile
 from pathlib import Path, PurePosixPath
 from typing import Iterator
 
-from handdata.dataset.manifest import WORK_DIR
+from handdata.dataset.layout import WORK_DIR, dataset_file
 from handdata.io.atomic import json_bytes, stream_digest, write_atomic
 from handdata.io.errors import HanddataError, first_line
 
@@ -140,8 +142,6 @@ class LocalStore:
     def open_input(self, rel: str):
         """A file of the dataset, for reading: inside OUT as named and once resolved (no link out), and a regular
         file (HanddataError otherwise)."""
-        from handdata.dataset.manifest import dataset_file
-
         path = dataset_file(self.path, rel)
         try:
             f = open(path, "rb")
@@ -154,8 +154,6 @@ class LocalStore:
 
     def source(self, rel: str):
         """What pyarrow reads a dataset file from: its local path (memory-mappable), checked as open_input."""
-        from handdata.dataset.manifest import dataset_file
-
         path = dataset_file(self.path, rel)
         if self.kind(rel) == "file" and not path.is_file():
             raise HanddataError(path, None, "is not a regular file: not read")
@@ -206,8 +204,6 @@ class LocalStore:
             pass
 
     def lock(self):
-        from handdata.dataset.outdir import OutputLock
-
         return OutputLock(self.path)
 
     def close(self) -> None:
@@ -380,3 +376,59 @@ def _exchange(a: Path, b: Path) -> bool:
         return False
     at_fdcwd, rename_exchange = -100, 2
     return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+class OutputLock:
+    """Exclusive lock on a dataset folder (flock on OUT/_work/lock, released by the kernel if the process dies);
+    a second writer is refused with a clear message. The lock file is opened without following a link, and
+    removed (with an empty _work/) when the holder is done, so a finished folder holds no lock file."""
+
+    def __init__(self, out: Path):
+        self.path = out / WORK_DIR / "lock"
+        self._fd: int | None = None
+
+    def __enter__(self) -> "OutputLock":
+        for _ in range(3):  # the file a holder removed as we opened it is not the lock: open the new one
+            self._fd = self._open()
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(self._fd)
+                self._fd = None
+                try:
+                    holder = self.path.read_text().strip() or "another process"
+                except OSError:
+                    holder = "another process"
+                raise HanddataError(self.path.parent.parent, None, f"another handdata run ({holder}) is writing "
+                                    "here; wait for it or use another OUT") from None
+            try:
+                same = os.fstat(self._fd).st_ino == os.stat(self.path, follow_symlinks=False).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                os.ftruncate(self._fd, 0)
+                os.write(self._fd, f"pid {os.getpid()}".encode())
+                return self
+            os.close(self._fd)
+            self._fd = None
+        raise HanddataError(self.path.parent.parent, None, "its lock file keeps changing: another handdata run?")
+
+    def _open(self) -> int:
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            return os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise HanddataError(self.path, None, "is a symbolic link: not followed") from None
+            raise HanddataError(self.path.parent.parent, None, f"cannot write here ({exc.strerror})") from None
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            try:
+                os.unlink(self.path)  # still holding it: no one else can have taken it
+                self.path.parent.rmdir()  # _work/, when nothing else is left in it
+            except OSError:
+                pass
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+            os.close(self._fd)
+            self._fd = None

@@ -10,7 +10,6 @@ Predictions are written with `write_predictions` (the Parquet schema is describe
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -23,35 +22,14 @@ from handdata.evaluation import (arctic, assemblyhands, egoexo4d, freihand, hame
                                  wildhands)
 from handdata.evaluation import dexycb, ho3d
 from handdata.core.options import RunOptions
-from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionSource, Predictions, align, read_predictions
-from handdata.evaluation.protocol import Protocol, score
+from handdata.evaluation.predictions import PREDICTION_COLUMNS, Predictions, read_predictions  # noqa: F401
+from handdata.evaluation.protocol import Protocol, open_inputs, score  # noqa: F401 (open_inputs: public here)
 from handdata.core.joints import NUM_JOINTS
 
 log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
     handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer, hot3d, dexycb, ho3d)}
 ROW_GROUP_ROWS = 1 << 16  # a predictions file's row groups: what a worker scoring a range of rows reads around it
-
-
-def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | None = None) -> tuple[Any, Predictions]:
-    """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table.
-    `audit`: with the audit label layer (its flags). `run`: how scoring will run (its workers start now)."""
-    from handdata.dataset.open import Dataset
-    from handdata.evaluation.protocol import uses_workers
-    from handdata.execution.jobs import start_workers
-
-    data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
-    if audit and "audit" not in data.manifest.get("layers", {}):
-        raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
-    if audit:
-        data = data.with_layers(["audit"])
-    if run is not None and uses_workers(data, run):
-        start_workers()  # the fork server imports handdata while the ids are read
-    source = PredictionSource.of(predictions)
-    with ThreadPoolExecutor(1) as pool:  # the predictions' ids are read while the dataset's are (pyarrow frees the GIL)
-        theirs = pool.submit(source.column, "sample_id") if "sample_id" in source.column_names else None
-        ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
-        return data, align(source, ids, ids_read=theirs.result() if theirs is not None else None)
 
 
 def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None,

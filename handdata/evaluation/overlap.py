@@ -120,9 +120,9 @@ def _reduce_for(data: bytes) -> int:
 
 def fingerprint_shard(dataset: str, shard: str) -> dict:
     """The fingerprints of one shard's rows (a worker's job; streamed in batches of 64 rows)."""
-    from handdata import open as open_dataset
+    from handdata.dataset.open import Dataset
 
-    data = open_dataset(dataset, decode=False)
+    data = Dataset(dataset, decode=False)
     ids, keys, shas, hashes, thumbs, decoded = [], [], [], [], [], []
     rel = listed_path(shard, None)
     for batch in (b for _, batches in row_groups(data.store.source(rel), COLUMNS, 64, f"{data.store.display}/{rel}")
@@ -154,9 +154,9 @@ class _Fingerprint:
 
 
 def fingerprints(dataset: str | Path, run: RunOptions | None = None) -> Fingerprints:
-    from handdata import open as open_dataset
+    from handdata.dataset.open import Dataset
 
-    data = open_dataset(dataset, decode=False)
+    data = Dataset(dataset, decode=False)
     jobs = [(str(dataset), s["path"]) for s in data.shards]
     done = {id(job): part for job, part in run_jobs(_Fingerprint(), jobs, run or RunOptions(), name=lambda j: j[1],
                                                     bar=f"fingerprints {str(dataset).rstrip('/').rsplit('/', 1)[-1].split('?')[0]}", total=len(jobs))}

@@ -12,6 +12,7 @@ in place as they come back (the reduction sees the same arrays either way).
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -19,7 +20,7 @@ import numpy as np
 
 from handdata.core.options import Executor, RunOptions
 from handdata.evaluation.inputs import GROUPS, Batch, UnitsCheck, batches
-from handdata.evaluation.predictions import PredictionPart, Predictions
+from handdata.evaluation.predictions import PredictionPart, Predictions, PredictionSource, align
 from handdata.io.errors import HanddataError
 
 log = logging.getLogger(__name__)
@@ -67,8 +68,7 @@ def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str 
     PARALLEL_MIN_ROWS rows; else in this process. The numbers do not depend on how the rows were split."""
     if by is not None and by not in GROUPS:
         raise HanddataError(None, None, f"--by {by!r}: expected one of {', '.join(GROUPS)}")
-    names = [p.name for p in protocols]
-    task = _RowValues(names, by, tuple(exclude_flags))
+    task = _RowValues(list(protocols), by, tuple(exclude_flags))
     found = _in_workers(dataset, predictions, task, run) if uses_workers(dataset, run) else \
         task.of(dataset, predictions)
     out = {}
@@ -101,23 +101,21 @@ class _RowValues:
     """Every protocol's per-row values over a dataset (or a range of its rows) and its predictions; as a task of
     the job runner, a job is (dataset folder, its layers, rows a..b, the predictions' part for them)."""
 
-    def __init__(self, names: list[str], by: str | None, exclude_flags: tuple[str, ...]):
-        self.names, self.by, self.exclude_flags = names, by, exclude_flags
+    def __init__(self, protocols: list[Protocol], by: str | None, exclude_flags: tuple[str, ...]):
+        self.protocols, self.by, self.exclude_flags = protocols, by, exclude_flags
 
     def of(self, dataset, predictions) -> dict[str, np.ndarray]:
         """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row} over the rows."""
-        from handdata.evaluation import PROTOCOLS
-
         part = predictions if isinstance(predictions, PredictionPart) else predictions.part()
         store = _Store(part.b - part.a)
-        fields = set().union(*(PROTOCOLS[name].reads for name in self.names))
+        fields = set().union(*(protocol.reads for protocol in self.protocols))
         if self.by not in (None, "dataset"):
             fields.add("groups")
         units = UnitsCheck(part.source)
         for batch in batches(dataset, part, exclude_flags=self.exclude_flags, fields=fields | {"joints_valid"}):
             units.add(batch)
-            for name in self.names:
-                store.put(batch.start - part.a, {f"{name}:{k}": v for k, v in PROTOCOLS[name].rows(batch).items()})
+            for protocol in self.protocols:
+                store.put(batch.start - part.a, {f"{protocol.name}:{k}": v for k, v in protocol.rows(batch).items()})
             if self.by is not None:
                 store.put(batch.start - part.a, {"__by": batch.groups[self.by]})
         units.check()
@@ -132,6 +130,26 @@ class _RowValues:
     @staticmethod
     def failure(job, message: str):
         raise HanddataError(job[0], f"rows {job[2]}..{job[3]}", f"scoring them, {message}")
+
+
+def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | None = None) -> tuple[Any, Predictions]:
+    """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table.
+    `audit`: with the audit label layer (its flags). `run`: how scoring will run (its workers start now)."""
+    from handdata.dataset.open import Dataset
+    from handdata.execution.jobs import start_workers
+
+    data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
+    if audit and "audit" not in data.manifest.get("layers", {}):
+        raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
+    if audit:
+        data = data.with_layers(["audit"])
+    if run is not None and uses_workers(data, run):
+        start_workers()  # the fork server imports handdata while the ids are read
+    source = PredictionSource.of(predictions)
+    with ThreadPoolExecutor(1) as pool:  # the predictions' ids are read while the dataset's are (pyarrow frees the GIL)
+        theirs = pool.submit(source.column, "sample_id") if "sample_id" in source.column_names else None
+        ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
+        return data, align(source, ids, ids_read=theirs.result() if theirs is not None else None)
 
 
 def uses_workers(dataset, run: RunOptions | None) -> bool:

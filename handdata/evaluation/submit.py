@@ -67,7 +67,7 @@ class CheckReport:
 
 
 def submit(benchmark: str, dataset, predictions, out: str | Path, offset: bool = False) -> SubmitSummary:
-    from handdata.evaluation import open_inputs
+    from handdata.evaluation.protocol import open_inputs
 
     if benchmark not in BENCHMARKS:
         raise HanddataError(None, None, f"unknown benchmark {benchmark!r}; expected one of {', '.join(BENCHMARKS)}")

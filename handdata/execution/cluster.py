@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
 from handdata.io.errors import EnvironmentFailure, HanddataError
-from handdata.execution.jobs import WORKER_DIED
+from handdata.execution.procs import WORKER_DIED
 
 log = logging.getLogger(__name__)
 IN_FLIGHT_PER_CPU = 2

@@ -17,7 +17,8 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from types import ModuleType
+from typing import Callable, Iterator
 
 from tqdm import tqdm
 
@@ -78,7 +79,8 @@ class UnitResult:
 
 @dataclass(frozen=True)
 class _Job:
-    converter: str
+    dataset: str  # the converter's DATASET, for messages
+    convert: Callable[[Unit, Context], Iterator]  # the converter's convert (pickled by reference: module, name)
     unit: Unit
     on_error: OnError
     images: ImageMode
@@ -92,9 +94,6 @@ class _Job:
 def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_progress) -> UnitResult:
     """Convert one unit into its shard files in `folder`. Bad input comes back as `failure`, never half-written
     output. What the converter reads is recorded (`inputs`, handdata.io.provenance)."""
-    from handdata.converters import get
-
-    converter = get(job.converter)
     schema = frame_schema()
     ctx = Context(job.on_error, job.images, unit=job.unit.id)
     result = UnitResult(job.unit.id, counts=empty_counts())
@@ -103,9 +102,9 @@ def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_pr
     seen: set[str] = set()
     try:
         with provenance.recording() as inputs:
-            for frames in converter.convert(job.unit, ctx):
+            for frames in job.convert(job.unit, ctx):
                 for batch in assemble(frames, ctx):
-                    schema.check(batch, f"converter {job.converter}, unit {job.unit.id}")
+                    schema.check(batch, f"converter {job.dataset}, unit {job.unit.id}")
                     _refuse_repeated_ids(batch, seen, job)
                     count_batch(batch, result.counts)
                     writer.write(batch)
@@ -171,18 +170,21 @@ def _describe_difference(old: dict, new: dict) -> str:
 # ------------------------------------------------------------------------------------------------ convert
 
 
-def convert(source: str, root: str | Path, out: str | Path, options: SourceOptions | None = None,
+def convert(converter: ModuleType, root: str | Path, out: str | Path, options: SourceOptions | None = None,
             run: RunOptions | None = None, *, row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES,
             **run_options) -> RunSummary:
-    """Convert a source dataset at `root` into a handdata dataset at `out` (see DESIGN.md §3, §4, §8). `run` is
-    how (RunOptions); its fields may instead be given as keywords (workers=2, on_error="skip", ...).
+    """Convert a source dataset at `root` with `converter` (a module of handdata.converters, or any module that
+    follows handdata/core/converter.py's protocol) into a handdata dataset at `out` (see DESIGN.md §3, §4, §8).
+    `run` is how (RunOptions); its fields may instead be given as keywords (workers=2, on_error="skip", ...).
+    By source name: handdata.converters.convert.
 
     Raises HanddataError for bad input (under on_error="fail") or an unusable OUT. Under on_error="skip",
     bad items and units are listed in the manifest's `errors` and the run completes.
     """
-    from handdata.converters import get
-
-    converter = get(source)
+    if isinstance(converter, str):
+        raise TypeError(f"convert() takes the converter module; by name: "
+                        f"handdata.converters.convert({converter!r}, ...)")
+    source = converter.DATASET
     options = options if options is not None else converter.Options()
     if not isinstance(options, converter.Options):
         raise TypeError(f"options for {source} must be {converter.__name__}.Options, got {type(options).__name__}")
@@ -204,7 +206,7 @@ def convert(source: str, root: str | Path, out: str | Path, options: SourceOptio
     except OSError as exc:
         raise HanddataError(store.display, None, f"cannot create the output folder ({exc.strerror})") from None
     if run.worker_count() > 1 and run.executor is Executor.local:
-        start_workers()  # the fork server imports handdata while discovery runs
+        start_workers(converter.__name__)  # the fork server imports handdata and the converter while discovery runs
     try:
         manifest, summary_args = _run_locked(store, source, root, converter, options, source_record, run,
                                              row_group_bytes, file_bytes, discard_on_failure=was_new, created=created)
@@ -246,7 +248,8 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
                 log.warning("%s: new units change the frame shards; the label layers %s are dropped (run the label "
                             "stages again)", store.display, ", ".join(finished["layers"]))
             log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
-            jobs = [_Job(source, u, run.on_error, run.images, row_group_bytes, file_bytes) for u in todo]
+            jobs = [_Job(source, converter.convert, u, run.on_error, run.images, row_group_bytes, file_bytes)
+                    for u in todo]
             failures: list[dict] = []
             bar = tqdm(total=sum(u.frames for u in todo) or None, unit="frame", desc=f"{source} units 0/{len(todo)}",
                        disable=None if run.progress else True, dynamic_ncols=True)
@@ -287,7 +290,7 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             manifest = Manifest.build(source_record, records, errors, ctx.skipped, ctx.observed,
                                       provenance={"discovery": provenance.summarise(discovery_inputs, root),
                                                   "version": version(root, options) if version else None})
-            write_card(store, manifest, converter)
+            write_card(store, manifest, getattr(converter, "LICENSE", None))
             manifest.write(store)
             clear_work(store)
         except OSError as exc:  # reading errors are HanddataErrors by now: this is writing OUT

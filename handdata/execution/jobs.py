@@ -31,11 +31,11 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
 from handdata.core.options import Executor, RunOptions
-from handdata.execution.procs import die_with_parent
+from handdata.execution.procs import WORKER_DIED, die_with_parent
 
 log = logging.getLogger(__name__)
 IN_FLIGHT_PER_WORKER = 2
-WORKER_DIED = "its worker process died (a crash in a C library on its input?); the other jobs were run"
+PRELOAD = ["handdata.execution.preload"]  # what the fork server imports before it forks a worker (start_workers)
 
 _progress_queue = None  # in a pool worker: where report_progress sends its counts
 _local_progress: Callable[[int], None] | None = None  # in this process (one worker): the caller's callback
@@ -53,7 +53,7 @@ def worker_context() -> multiprocessing.context.BaseContext:
     """A fork server with handdata preloaded (handdata.execution.preload), whose workers do not import the
     caller's `__main__` (see _WorkerProcess)."""
     mp = multiprocessing.get_context("forkserver")
-    mp.set_forkserver_preload(["handdata.execution.preload"])
+    mp.set_forkserver_preload(list(PRELOAD))
     return _WorkerContext(mp)
 
 
@@ -98,8 +98,10 @@ class _WorkerContext:
     Process = _WorkerProcess
 
 
-def start_workers() -> None:
-    """Start the fork server now (it imports handdata while the caller goes on, e.g. with discovery)."""
+def start_workers(*preload: str) -> None:
+    """Start the fork server now (it imports handdata, and the modules named in `preload`, e.g. the converter of a
+    run, while the caller goes on, e.g. with discovery)."""
+    PRELOAD.extend(name for name in preload if name not in PRELOAD)
     worker_context()
     multiprocessing.forkserver.ensure_running()
 

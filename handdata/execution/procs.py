@@ -1,4 +1,5 @@
-"""Helper processes die with their parent: nothing of a killed run goes on writing."""
+"""Worker processes: they die with their parent (nothing of a killed run goes on writing), and what a job whose
+worker died becomes (WORKER_DIED, said by the local pool and the Ray runner alike)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import signal
 import sys
 
 _PR_SET_PDEATHSIG = 1
+WORKER_DIED = "its worker process died (a crash in a C library on its input?); the other jobs were run"
 
 
 def die_with_parent() -> None:

@@ -13,7 +13,7 @@ from collections import defaultdict
 from pathlib import Path, PurePosixPath
 
 from handdata.io.errors import HanddataError
-from handdata.tools.export import export_names
+from handdata.core.file_names import export_names
 
 HANDS23_EPIC_PREFIX = re.compile(r"^EK_\d{4}_(?=P\d+_\d+_frame_\d+\.jpg$)")  # formats §2.1: EK_0010_P04_101_frame_...
 

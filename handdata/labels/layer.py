@@ -114,7 +114,7 @@ def write_layer(dataset, name: str, labeler: Labeler, entry: dict, run: RunOptio
             entry = {"schema": schema.name, "schema_version": schema.version, **entry, "counts": counts,
                      "errors": errors, "shards": [dict(s, path=f"{rel}/{s['path']}") for s in shards]}
             manifest = manifest.with_layer(name, entry)
-            write_card(store, manifest, _converter(manifest))
+            write_card(store, manifest)  # the licence of the card there stays
             manifest.write(store)
     finally:
         store.close()
@@ -196,8 +196,3 @@ def _shard_record(path: Path, groups: list[int]) -> dict:
     return {"path": path.name, "rows": sum(groups), "bytes": path.stat().st_size, "sha256": file_digest(path),
             "row_groups": groups}
 
-
-def _converter(manifest: dict):
-    from handdata.converters import CONVERTERS
-
-    return CONVERTERS.get(manifest.get("source", {}).get("dataset"))

@@ -125,7 +125,7 @@ class HandCrops:
         self.crop = crop
         self.exclude_flags = set(exclude_flags)
         if self.exclude_flags:
-            from handdata.quality.labels_audit import THRESHOLDS
+            from handdata.core.audit_flags import THRESHOLDS
 
             unknown = sorted(self.exclude_flags - set(THRESHOLDS))
             if unknown:

@@ -27,7 +27,7 @@ def build(out: str | Path, keypoints: str | Path, visor: str | Path, detections:
     options = epichands.Options(keypoints=keypoints, detections=detections, min_visible=min_visible, min_iou=min_iou,
                                 correct=correct)
     run = RunOptions.of(run, run_options)
-    summary = convert("epichands", visor, out, options, run)
+    summary = convert(epichands, visor, out, options, run)
     if detections is not None:  # the detections that kept each hand, as a layer (never one for a removed hand)
         label_hands23(out, detections, name="hands23", min_iou=min_iou, assign_without_gt=False,
                       run=dataclasses.replace(run, overwrite=False, limit=None))

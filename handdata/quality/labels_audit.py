@@ -36,23 +36,15 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.core import fisheye, geometry
-from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES, finger_chains
+from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
+from handdata.core.audit_flags import THRESHOLDS
+from handdata.quality.hand_report import HandAudit, crop_jpeg, histogram_svg
+from handdata.quality.shape_rules import shape_checks
 
 log = logging.getLogger(__name__)
-THRESHOLDS = {  # reason -> (threshold, unit, why)
-    "bone_length_3d": (0.25, "ratio", "bones keep their length; 25% is beyond fitting noise and foreshortening-free"),
-    "reprojection_2d": (8.0, "px", "max(8 px, 8% of the hand's 2D size): annotation noise is a few px"),
-    "temporal_jump": (0.01, "m", "1 cm of acceleration in one frame, and 10 MADs above the sequence's own"),
-    "frame_offset": (0.6, "ratio", "another offset's error below 60% of the aligned one's: a time shift"),
-    "side_swap": (2.0, "ratio", "twice closer to the other hand than to its own, before and after"),
-    "outside_image": (0.0, "px", "a valid joint outside the image"),
-    "duplicate_joint": (0.01, "of the hand's size", "two joints at one place (at least 1 px)"),
-    "collapsed_hand": (8.0, "px", "all valid joints within 8 px"),
-    "finger_order": (-0.8, "cosine", "a finger doubling back (consecutive bones opposite)"),
-}
 REPROJECTION_FRACTION = 0.08
 JUMP_MADS = 10.0
 OFFSETS = range(-3, 4)
@@ -243,70 +235,6 @@ def _two_d_flags(h: dict, size: np.ndarray, side: str, measures: dict) -> list[t
         _three_d_duplicates(h, side, h["present"] & has_3d)
 
 
-def shape_checks(j2: np.ndarray, valid: np.ndarray, present: np.ndarray, size: np.ndarray
-                 ) -> tuple[list[tuple], dict[str, np.ndarray]]:
-    """The 2D keypoint rules the EpicHands audit introduced, vectorised over hands (n, 21, 2) px with validity
-    (n, 21), presence (n,) and image sizes (n, 2): a valid joint outside the image (outside_image); all valid
-    joints within 8 px (collapsed_hand: the shape rules below then say nothing); two joints closer than 1% of the
-    hand's size, at least 1 px (duplicate_joint); a finger doubling back, consecutive bones with a cosine below -0.8
-    (finger_order, bones shorter than the duplicate limit left out). Returns ([(hand, joint or -1, reason, value,
-    threshold)], {reason: (n,) each hand's worst measure, NaN where not measured})."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # hands without valid joints give all-NaN slices
-        return _shape_checks(j2, valid, present, size)
-
-
-def _shape_checks(j2: np.ndarray, valid: np.ndarray, present: np.ndarray, size: np.ndarray
-                  ) -> tuple[list[tuple], dict[str, np.ndarray]]:
-    n = len(j2)
-    out: list[tuple] = []
-    j2 = np.where(valid[..., None], j2, np.nan)
-    measures = {code: np.full(n, np.nan) for code in ("outside_image", "duplicate_joint", "collapsed_hand",
-                                                        "finger_order")}
-    w, hgt = size[:, 0:1].astype(float), size[:, 1:2].astype(float)
-    with np.errstate(invalid="ignore"):
-        outside = np.fmax.reduce([-j2[..., 0], j2[..., 0] - (w - 1), -j2[..., 1], j2[..., 1] - (hgt - 1)])
-    has = present & valid.any(1)
-    measures["outside_image"][has] = np.maximum(np.nanmax(np.where(valid, outside, -np.inf), axis=1), 0)[has]
-    for i, j in zip(*np.nonzero(valid & (outside > 0))):
-        out.append((int(i), int(j), "outside_image", float(outside[i, j]), 0.0))
-    count = valid.sum(1)
-    with np.errstate(invalid="ignore"):
-        extent = np.nanmax(j2, axis=1) - np.nanmin(j2, axis=1)
-    span = np.hypot(extent[:, 0], extent[:, 1])
-    several = present & (count > 1)
-    measures["collapsed_hand"][several] = span[several]
-    collapsed = several & (span < THRESHOLDS["collapsed_hand"][0])
-    for i in np.flatnonzero(collapsed):
-        out.append((int(i), -1, "collapsed_hand", float(span[i]), THRESHOLDS["collapsed_hand"][0]))
-    shape = several & ~collapsed
-    limit = np.maximum(1.0, THRESHOLDS["duplicate_joint"][0] * np.nan_to_num(span))
-    first, second = np.triu_indices(21, 1)  # the 210 joint pairs
-    for start in range(0, n, 100_000):  # in chunks: (n, 210) distances
-        sel = slice(start, start + 100_000)
-        x, y = j2[sel, :, 0].astype(np.float32), j2[sel, :, 1].astype(np.float32)
-        gaps = np.sqrt((x[:, first] - x[:, second]) ** 2 + (y[:, first] - y[:, second]) ** 2)  # NaN: never close
-        closest = np.nanmin(np.where(np.isfinite(gaps), gaps, np.inf), axis=1)
-        measures["duplicate_joint"][sel] = np.where(shape[sel] & np.isfinite(closest), closest, np.nan)
-        close = (gaps < limit[sel, None]) & shape[sel, None]
-        for i, pair in zip(*np.nonzero(close)):
-            for joint in (first[pair], second[pair]):
-                out.append((int(i + start), int(joint), "duplicate_joint", float(gaps[i, pair]), float(limit[i + start])))
-    worst = np.ones(n)
-    for chain in finger_chains():
-        for a, b, c in zip(chain, chain[1:], chain[2:]):
-            u, v = j2[:, b] - j2[:, a], j2[:, c] - j2[:, b]
-            nu, nv = np.sqrt((u ** 2).sum(-1)), np.sqrt((v ** 2).sum(-1))
-            with np.errstate(invalid="ignore", divide="ignore"):
-                cosine = (u * v).sum(-1) / (nu * nv)
-            ok = shape & np.isfinite(cosine) & (nu >= limit) & (nv >= limit)
-            worst = np.where(ok, np.minimum(worst, cosine), worst)
-            for i in np.flatnonzero(ok & (cosine < THRESHOLDS["finger_order"][0])):
-                out.append((int(i), int(b), "finger_order", float(cosine[i]), THRESHOLDS["finger_order"][0]))
-    measures["finger_order"][shape] = worst[shape]
-    return out, measures
-
-
 def _three_d_duplicates(h: dict, side: str, hands: np.ndarray) -> list[tuple]:
     out = []
     rows = np.flatnonzero(hands)
@@ -417,9 +345,8 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
 def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery: int) -> str:
     import html
 
-    from handdata.quality.audit import HandAudit, _crop_jpeg, _histogram_svg
 
-    figures = "".join(_histogram_svg(list(measures[r][np.isfinite(measures[r])]), r, THRESHOLDS[r][1],
+    figures = "".join(histogram_svg(list(measures[r][np.isfinite(measures[r])]), r, THRESHOLDS[r][1],
                                      THRESHOLDS[r][0]) for r in THRESHOLDS if len(measures[r]))
     table = "".join(f"<tr><td><code>{r}</code></td><td>{html.escape(c['why'])}</td><td>{c['threshold']} "
                     f"{html.escape(c['unit'])}</td><td>{c['hands']}</td></tr>" for r, c in summary["checks"].items())
@@ -431,7 +358,7 @@ def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery:
     decoded = ds.__class__(ds.path, decode=True)
     for hand in list(shown.values())[:gallery]:
         try:
-            image = _crop_jpeg(decoded, hand)
+            image = crop_jpeg(decoded, hand)
         except Exception:  # noqa: BLE001 - a picture that cannot be drawn leaves its tile out, not the report
             continue
         reasons = ", ".join(sorted({c for _, c, _ in hand.flags}))

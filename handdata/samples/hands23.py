@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from handdata.core import masks
-from handdata.tools.export import export_names
+from handdata.core.file_names import export_names
 from handdata.labels.layer import read_frame_columns
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest

@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from handdata.core import masks
-from handdata.tools.export import export_names
+from handdata.core.file_names import export_names
 from handdata.labels.layer import read_frame_columns
 from handdata.samples.hands23 import RESULT_GRASP_NAMES
 from handdata.core.schema import SIDES, fixed_list_to_numpy

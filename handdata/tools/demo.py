@@ -112,7 +112,7 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     from handdata.quality.audit import audit_dataset
     from handdata.quality.epichands_testset import build
     from handdata.labels.hands23 import label_hands23
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
     from handdata.samples.epichands import write_epichands_sample
     from handdata.samples.hands23 import write_hands23_result
     from handdata.quality.validate import validate

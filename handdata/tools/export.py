@@ -4,17 +4,16 @@ Each image is written under a file-system-safe name made from its sample_id (no 
 Hands23 cuts a file name at its first dot to name its masks), with `image_list.txt` (one file name a line, for
 the detector's --image_list_txt) and `sample_ids.tsv` (file name, sample_id) to map detections back to rows.
 Names are unique: two ids that read the same once made safe (`visor/P01_01/0/140` and `visor__P01_01__0__140`)
-get the second a short hash of its id (`export_names`, which the label stage uses to join detections back).
+get the second a short hash of its id (handdata.core.file_names.export_names: the label stages join detections
+back by it).
 """
 
 from __future__ import annotations
 
-import hashlib
-import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
+from handdata.core.file_names import export_names, safe_name  # noqa: F401 (their home: core)
 from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.media import probe
@@ -23,28 +22,7 @@ from handdata.dataset.shards import iter_batches
 from handdata.dataset.manifest import MANIFEST, read_manifest
 from handdata.dataset.store import location, open_store
 
-_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
 EXTENSIONS = {"jpeg": ".jpg", "png": ".png"}
-
-
-def safe_name(sample_id: str) -> str:
-    """'ego4d/0a1b-.../0/120' -> 'ego4d__0a1b-...__0__120': '/' becomes '__', anything else unsafe '-'."""
-    return "__".join(_UNSAFE.sub("-", part) for part in sample_id.split("/"))
-
-
-def export_names(sample_ids: Iterable[str]) -> dict[str, str]:
-    """sample_id -> file stem, unique over the dataset (in dataset order, so it is the same on every call)."""
-    names: dict[str, str] = {}
-    used: set[str] = set()
-    for sample_id in sample_ids:
-        if not sample_id:
-            raise HanddataError(None, None, "an empty sample_id cannot name a file")
-        name = safe_name(sample_id)
-        if name in used:
-            name = f"{name}-{hashlib.sha256(sample_id.encode()).hexdigest()[:10]}"
-        used.add(name)
-        names[sample_id] = name
-    return names
 
 
 def _clear_previous_export(directory: Path) -> None:

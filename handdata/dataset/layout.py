@@ -1,0 +1,39 @@
+"""Where things are in a dataset folder (DESIGN.md §4): the names of its files and folders, and the one rule by
+which a path that a manifest lists becomes a file inside OUT (never outside it).
+
+    OUT/manifest.json  OUT/README.md (the card)  OUT/shards/  OUT/labels/<layer>/  OUT/_work/ (a run's, until done)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from handdata.io.errors import HanddataError
+
+MANIFEST = "manifest.json"
+CARD = "README.md"
+SHARDS_DIR = "shards"
+LABELS_DIR = "labels"
+WORK_DIR = "_work"
+
+
+def listed_path(rel, named_in: str | Path | None) -> str:
+    """A path a manifest lists (a shard, a layer file), relative to OUT and inside it (HanddataError otherwise)."""
+    from handdata.io.paths import inside
+
+    return inside(Path("/"), rel, named_in).relative_to("/").as_posix()
+
+
+def dataset_file(folder: str | Path, rel, where: str | Path | None = None) -> Path:
+    """The local file a manifest path names in dataset `folder`: inside it as written and once resolved (a
+    symbolic link out of the folder is refused), HanddataError otherwise."""
+    folder = Path(folder)
+    path = folder / listed_path(rel, where or folder / MANIFEST)
+    try:
+        real = path.resolve()
+    except OSError as exc:
+        raise HanddataError(path, None, f"cannot be resolved ({exc.strerror})") from None
+    if not real.is_relative_to(folder.resolve()):
+        raise HanddataError(path, None, f"resolves to {real}, outside the dataset folder {folder} (a symbolic "
+                                        "link?): not read")
+    return path
