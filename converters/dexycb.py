@@ -42,7 +42,7 @@ from handdata.core import masks
 from handdata.core.context import Context
 from handdata.core.converter import Unit, unit_id
 from handdata.core.frames import Frames, Hand, ImageRef
-from handdata.core.joints import remap_from
+from handdata.core.joints import DEXYCB21_NAMES, DEXYCB21_TO_MANO21, DEXYCB_TOOLKIT_JOINTS
 from handdata.core.options import SourceOptions, option
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
@@ -68,15 +68,8 @@ YCB_CLASSES = {1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box
                21: "061_foam_brick"}  # dex_ycb.py:35-57: the YCB models' names (HO-3D's objName spells them alike)
 SEQUENCES_PER_SUBJECT = 100  # dex_ycb.py:210 asserts it
 SIZE = (640, 480)  # dex_ycb.py:118-119
-# dex_ycb.py:59-81 (_MANO_JOINTS), each named by its mano21 name: mcp/pip/dip/tip = 1/2/3/4 (thumb: CMC = 1)
-TOOLKIT_JOINTS = ("wrist", "thumb_mcp", "thumb_pip", "thumb_dip", "thumb_tip", "index_mcp", "index_pip", "index_dip",
-                  "index_tip", "middle_mcp", "middle_pip", "middle_dip", "middle_tip", "ring_mcp", "ring_pip",
-                  "ring_dip", "ring_tip", "little_mcp", "little_pip", "little_dip", "little_tip")
-_LEVEL = {"mcp": 1, "pip": 2, "dip": 3, "tip": 4}
-DEXYCB21_ORDER = tuple(name if name == "wrist" else
-                       f"{name.split('_')[0].replace('little', 'pinky')}{_LEVEL[name.split('_')[1]]}"
-                       for name in TOOLKIT_JOINTS)
-DEXYCB_TO_MANO21 = remap_from(DEXYCB21_ORDER)
+# dex_ycb.py:59-81 (_MANO_JOINTS), each named by its mano21 name (handdata.core.joints: the order and its maps)
+TOOLKIT_JOINTS, DEXYCB21_ORDER, DEXYCB_TO_MANO21 = DEXYCB_TOOLKIT_JOINTS, DEXYCB21_NAMES, DEXYCB21_TO_MANO21
 HAND_LABEL = 255  # seg: 0 background, 1-21 YCB objects, 255 hand (README.md:155)
 NO_HAND = -1.0  # joint_3d / joint_2d of a frame without a hand label (README.md:159-161)
 MAX_FRAMES = 100_000

@@ -227,9 +227,10 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     import handdata.quality.labels_audit as labels_audit
 
     seen = _record(monkeypatch, labels_audit, "audit")
-    assert cli("audit", tmp_path / "d", "--report", tmp_path / "r", "--no-layer").exit_code == 0
-    assert seen["args"] == (tmp_path / "d", tmp_path / "r") and seen["kwargs"] == {"layer": False}
-    CHECKED["audit"] = {"dataset", "report", "layer"}
+    assert cli("audit", tmp_path / "d", "--report", tmp_path / "r", "--no-layer", *RUN_FLAGS).exit_code == 0
+    assert seen["args"] == (tmp_path / "d", tmp_path / "r")
+    assert seen["kwargs"] == {"layer": False, "run": RunOptions(**RUN_VALUES, progress=True)}
+    CHECKED["audit"] = {"dataset", "report", "layer", *RUN_VALUES}
 
 
 def test_every_option_is_checked():

@@ -124,3 +124,22 @@ def test_eval_leaves_flagged_hands_out(planted, tmp_path):
     with pytest.raises(HanddataError) as caught:
         evaluate(tmp_path / "h2o_out", tmp_path / "gt_as_predictions.parquet", exclude_flags=["side_swap"])
     assert "has no audit layer" in str(caught.value)
+
+
+def test_the_checks_as_jobs_of_whole_sequences_give_the_one_pass_flags(planted, monkeypatch):
+    """handdata audit runs whole sequences as jobs of the runner (here a job per sequence, in two worker processes):
+    the flags, in their order, and the measures are those of one pass over the whole dataset."""
+    from handdata.core.options import RunOptions
+    from handdata.quality import labels_audit
+
+    tmp, _, _ = planted
+    rows, hands = labels_audit._load(tmp / "out")
+    whole, measures = labels_audit.audit_flags(rows, hands)
+    monkeypatch.setattr(labels_audit, "JOB_ROWS", 1)
+    assert len(labels_audit._sequence_jobs(rows)) == 2
+    flags, parts = labels_audit._checks_as_jobs(rows, hands, RunOptions(workers=2))
+    assert {f[3] for f in whole} >= {"bone_length_3d", "frame_offset", "side_swap", "reprojection_2d"}
+    assert flags == whole
+    assert set(parts) == set(measures)
+    for reason, values in measures.items():
+        assert np.array_equal(np.sort(parts[reason]), np.sort(values), equal_nan=True), reason

@@ -590,12 +590,14 @@ def audit_command(dataset: Annotated[Path, typer.Argument(help="A handdata datas
                   report: Annotated[Path, typer.Option("--report", help="The folder for flags.parquet, summary.json "
                                                        "and report.html.")],
                   layer: Annotated[bool, typer.Option("--layer/--no-layer", help="Write the audit label layer "
-                                                      "(loaders and eval can then leave flagged hands out).")] = True
-                  ) -> None:
+                                                      "(loaders and eval can then leave flagged hands out).")] = True,
+                  workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
+                  ray_address: RayAddress = None) -> None:
     """Check every hand's labels (3D bones, 2D against 3D, time, sides, 2D shape): a reason per flagged hand."""
     from handdata.quality.labels_audit import audit
 
-    result = audit(dataset, report, layer=layer)
+    result = audit(dataset, report, layer=layer,
+                   run=RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True))
     for reason, count in result.counts.items():
         if count:
             typer.echo(f"  {reason:<16} {count} hands")

@@ -148,6 +148,22 @@ HO3D21_NAMES: tuple[str, ...] = tuple(OPENPOSE21_NAMES[HO3D_MANO_TO_SIMPLE.index
 JOINT_ORDERS["ho3d21"] = HO3D21_NAMES
 JOINT_ORDER_SOURCES["ho3d21"] = "shreyashampali/ho3d@2fd6ee1 vis_HO3D.py:44-49 jointsMapManoToSimple"
 HO3D_TO_MANO21 = joint_map("ho3d21", "mano21")
+MANO21_TO_HO3D21 = joint_map("mano21", "ho3d21")
+DEXYCB_TOOLKIT_JOINTS = (
+    "wrist", "thumb_mcp", "thumb_pip", "thumb_dip", "thumb_tip", "index_mcp", "index_pip", "index_dip", "index_tip",
+    "middle_mcp", "middle_pip", "middle_dip", "middle_tip", "ring_mcp", "ring_pip", "ring_dip", "ring_tip",
+    "little_mcp", "little_pip", "little_dip", "little_tip",
+)  # fmt: skip
+"""DexYCB's joint order as its toolkit names it (NVlabs/dex-ycb-toolkit dex_ycb.py:59-81 _MANO_JOINTS)."""
+_LEVEL = {"mcp": 1, "pip": 2, "dip": 3, "tip": 4}  # mano21's joint numbers (thumb: CMC = 1)
+DEXYCB21_NAMES: tuple[str, ...] = tuple(
+    name if name == "wrist" else f"{name.split('_')[0].replace('little', 'pinky')}{_LEVEL[name.split('_')[1]]}"
+    for name in DEXYCB_TOOLKIT_JOINTS)
+"""DexYCB's order under mano21's names: the wrist, then each finger from the thumb to the little finger."""
+JOINT_ORDERS["dexycb21"] = DEXYCB21_NAMES
+JOINT_ORDER_SOURCES["dexycb21"] = "NVlabs/dex-ycb-toolkit dex_ycb.py:59-81 _MANO_JOINTS"
+DEXYCB21_TO_MANO21 = joint_map("dexycb21", "mano21")
+MANO21_TO_DEXYCB21 = joint_map("mano21", "dexycb21")
 ARCTIC_TO_MANO21 = np.arange(NUM_JOINTS)
 """ARCTIC's processed sequences and split files are already mano21."""
 

@@ -23,11 +23,11 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from handdata.dataset.layout import MANIFEST, WORK_DIR, dataset_file, listed_path  # noqa: F401 (the names' home)
+from handdata.core.schema import SIDES
 from handdata.io.errors import HanddataError
 from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, check
 
 FORMAT = "handdata"
-SIDES = ("right", "left")
 
 
 class _Any(Spec):

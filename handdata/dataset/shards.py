@@ -88,12 +88,19 @@ def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",
 
 
 class ShardWriter:
-    """Writes one unit's batches into files `<unit>-NNNNN.parquet`, placed in `dest` only when complete."""
+    """The one Parquet writer of handdata's files (frame shards, label layers): writes batches into files
+    `<unit>-NNNNN.parquet`, placed in `dest` only when complete, hashed as they are written.
+
+    Frame shards: `write(batch)`, row groups of about `row_group_bytes`, a new file past `file_bytes`. A label layer
+    file (`name=`, one file of that name): `write_row_group(table)`, each call one row group, so that the layer's
+    row groups are the frame shard's."""
 
     def __init__(self, tmp_dir: Path, unit: str, schema: TableSchema, dest: str = SHARDS_DIR,
-                 row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES):
+                 row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES, name: str | None = None):
         """Files are written in `tmp_dir` (a local folder); their records name them `dest/<file>`."""
-        self.unit, self.schema, self.dest = unit, schema, dest
+        self.unit, self.schema, self.dest, self.name = unit, schema, dest, name
+        if name is not None:
+            file_bytes = 1 << 62  # one file, never split
         self.row_group_bytes, self.file_bytes = row_group_bytes, file_bytes
         self.tmp_dir = Path(tmp_dir)
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -131,14 +138,19 @@ class ShardWriter:
         self._pending = rest.to_batches() if rest.num_rows else []
         self._pending_bytes = table.nbytes * rest.num_rows // max(table.num_rows, 1)
 
+    def write_row_group(self, table: pa.Table) -> None:
+        """`table` as one row group of its own (after what `write` left pending)."""
+        self._flush_row_groups(final=True)
+        self._write_row_group(table)
+
     def _write_row_group(self, table: pa.Table) -> None:
         if self._writer is None:
-            name = f"{self.unit}-{len(self.shards):05d}.parquet"
+            name = self.name or f"{self.unit}-{len(self.shards):05d}.parquet"
             tmp = self.tmp_dir / name
             self._tmp_paths.append(tmp)
             self._file = _HashingFile(tmp)
             self._writer = pq.ParquetWriter(self._file, self.schema.arrow, **self._options)
-        self._writer.write_table(table, row_group_size=table.num_rows)
+        self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
         self._file_rows += table.num_rows
         self._group_rows.append(table.num_rows)
         if self._file.size >= self.file_bytes:

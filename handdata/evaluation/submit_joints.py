@@ -19,15 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from handdata.converters.dexycb import DEXYCB_TO_MANO21
-from handdata.core.joints import HO3D_TO_MANO21
+from handdata.core.joints import MANO21_TO_DEXYCB21, MANO21_TO_HO3D21
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import batches
 from handdata.io.atomic import write_atomic, write_json_atomic
 from handdata.io.errors import HanddataError
 
-TO_TOOLKIT = np.argsort(DEXYCB_TO_MANO21)  # toolkit[k] = mano21[TO_TOOLKIT[k]]
-TO_HO3D = np.argsort(HO3D_TO_MANO21)
 OPENCV_TO_OPENGL = np.array([1.0, -1.0, -1.0])  # diag(1, -1, -1), its own inverse
 MM = 1000.0
 HAND_SIZE_M = (0.04, 0.4)  # a human hand's joints span this, in metres
@@ -58,7 +55,7 @@ def write_dexycb(data, pred, out: Path) -> tuple[int, int]:
                                             "toolkit asserts a line for every labelled sample (hpe_eval.py:161)")
                     continue
                 if hand.present[i] or needed:
-                    mm = joints[TO_TOOLKIT].astype(np.float64) * MM  # metres -> mm, mano21 -> the toolkit's order
+                    mm = joints[MANO21_TO_DEXYCB21].astype(np.float64) * MM  # metres -> mm, mano21 -> the toolkit's order
                     lines[index] = ",".join([str(index)] + [repr(float(v)) for v in mm.reshape(-1)])
     write_atomic(out, "".join(f"{lines[k]}\n" for k in sorted(lines)))
     return len(lines), labelled
@@ -117,7 +114,7 @@ def write_ho3d(data, pred, out: Path) -> tuple[int, int]:
             if not np.isfinite(joints).all():
                 raise HanddataError(pred.source, f"{batch.sample_id[i]} right hand", "no prediction: eval.py takes "
                                     "one entry per line of evaluation.txt (eval.py:194-197)")
-            gl = joints[TO_HO3D].astype(np.float64) * OPENCV_TO_OPENGL  # OpenCV -> HO-3D's OpenGL, mano21 -> HO-3D
+            gl = joints[MANO21_TO_HO3D21].astype(np.float64) * OPENCV_TO_OPENGL  # OpenCV -> HO-3D's OpenGL, mano21 -> HO-3D
             xyz[meta["list_index"]] = gl.tolist()
     missing = sorted(set(range(max(xyz, default=-1) + 1)) - set(xyz))
     if missing:

@@ -27,8 +27,8 @@ from handdata.core.context import Context
 from handdata.io.errors import EnvironmentFailure, HanddataError, OnError, first_line
 from handdata.dataset.store import open_store
 from handdata.core.schema import load
-from handdata.dataset.shards import LABELS_DIR, open_shard, writer_options
-from handdata.dataset.manifest import MANIFEST, Manifest, listed_path
+from handdata.dataset.shards import LABELS_DIR, ShardWriter, open_shard
+from handdata.dataset.manifest import MANIFEST, Manifest, ShardInfo, listed_path
 from handdata.io.atomic import file_digest
 
 LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")
@@ -97,7 +97,7 @@ def write_layer(dataset, name: str, labeler: Labeler, entry: dict, run: RunOptio
             staged = store.staging(rel)
             try:
                 results = _run_jobs(_jobs(store, manifest, labeler, run.on_error), staged, run)
-                shards = [_shard_record(staged / r.shard, r.row_groups) for r in results]
+                shards = [_shard_record(r.file) for r in results]
                 store.commit_folder(staged, rel)
             except OSError as exc:
                 store.discard_staging(staged)
@@ -133,7 +133,7 @@ class _ShardJob:
 @dataclass
 class _ShardResult:
     shard: str
-    row_groups: list[int]
+    file: ShardInfo  # the layer file as written: rows, bytes, sha256 and row groups
     errors: list[dict]
     observed: dict
 
@@ -157,26 +157,26 @@ def _job(manifest: dict, s: int, row0: int, tables: list, labeler: Labeler, on_e
 
 
 class _LabelTask:
-    """One frame shard's layer file, written in `folder`."""
+    """One frame shard's layer file, written in `folder` (ShardWriter: one row group per frame row group)."""
 
     def __call__(self, job: _ShardJob, folder: Path) -> tuple[_ShardResult, list[str]]:
         schema = load("labels")
         ctx = Context(job.on_error)
-        folder.mkdir(parents=True, exist_ok=True)
-        writer = pq.ParquetWriter(folder / job.shard, schema.arrow, **writer_options(schema.arrow, image_columns=()))
-        row0, groups = job.row0, []
+        writer = ShardWriter(folder, job.shard, schema, dest="", name=job.shard)
+        row0 = job.row0
         try:
             for k, table in enumerate(job.tables):
                 columns = dict(job.labeler(table, row0, ctx))
                 columns["sample_id"] = table.column("sample_id")
                 batch = schema.batch(columns, table.num_rows)
                 schema.check(batch, f"label layer row group {k} of {job.shard}")
-                writer.write_table(pa.Table.from_batches([batch]), row_group_size=max(table.num_rows, 1))
-                groups.append(table.num_rows)
+                writer.write_row_group(pa.Table.from_batches([batch]))
                 row0 += table.num_rows
-        finally:
-            writer.close()
-        return _ShardResult(job.shard, groups, ctx.errors, dict(ctx.observed)), [job.shard]
+            [written] = writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+        return _ShardResult(job.shard, written, ctx.errors, dict(ctx.observed)), [job.shard]
 
     @staticmethod
     def failure(job: _ShardJob, message: str):
@@ -192,7 +192,8 @@ def _run_jobs(jobs: Iterator[_ShardJob], folder: Path, run: RunOptions) -> list[
     return [done[shard] for shard in order]
 
 
-def _shard_record(path: Path, groups: list[int]) -> dict:
-    return {"path": path.name, "rows": sum(groups), "bytes": path.stat().st_size, "sha256": file_digest(path),
-            "row_groups": groups}
+def _shard_record(file: ShardInfo) -> dict:
+    """The manifest's record of a layer file (a frame shard's record without `unit`)."""
+    return {"path": Path(file.path).name, "rows": file.rows, "bytes": file.bytes, "sha256": file.sha256,
+            "row_groups": file.row_groups}
 

@@ -36,11 +36,12 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.core import fisheye, geometry
-from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES
+from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES, finger_chains
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.io.atomic import write_atomic
 from handdata.io.errors import HanddataError
 from handdata.core.audit_flags import THRESHOLDS
+from handdata.core.options import RunOptions
 from handdata.quality.hand_report import HandAudit, crop_jpeg, histogram_svg
 from handdata.quality.shape_rules import shape_checks
 
@@ -127,14 +128,19 @@ def _neighbours(rows: dict, order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return prev, nxt
 
 
-def audit_flags(rows: dict, hands: dict) -> tuple[list[tuple], dict[str, np.ndarray]]:
-    """Every check over every hand: ([(row, side, joint, reason, value, threshold)], {reason: per-hand measures})."""
+def audit_flags(rows: dict, hands: dict, swap_in_3d: dict[str, bool] | None = None
+                ) -> tuple[list[tuple], dict[str, np.ndarray]]:
+    """Every check over every hand: ([(row, side, joint, reason, value, threshold)], {reason: per-hand measures}).
+    `swap_in_3d`: per side, whether side_swap compares hands in 3D (default: where any hand of the side has 3D;
+    a job over part of a dataset is given the whole dataset's answer)."""
+    if swap_in_3d is None:
+        swap_in_3d = {side: bool(np.isfinite(hands[side]["j3"]).any()) for side in SIDES}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN hands (no 3D, absent sides) are expected
-        return _audit_flags(rows, hands)
+        return _audit_flags(rows, hands, swap_in_3d)
 
 
-def _audit_flags(rows: dict, hands: dict) -> tuple[list[tuple], dict[str, np.ndarray]]:
+def _audit_flags(rows: dict, hands: dict, swap_in_3d: dict[str, bool]) -> tuple[list[tuple], dict[str, np.ndarray]]:
     from concurrent.futures import ThreadPoolExecutor
 
     flags: list[tuple] = []
@@ -142,7 +148,7 @@ def _audit_flags(rows: dict, hands: dict) -> tuple[list[tuple], dict[str, np.nda
     order = _order(rows)
     prev, nxt = _neighbours(rows, order)
     with ThreadPoolExecutor(max_workers=2) as pool:  # the sides in parallel: numpy releases the GIL
-        done = list(pool.map(lambda side: _side_flags(rows, hands, side, prev, nxt), SIDES))
+        done = list(pool.map(lambda side: _side_flags(rows, hands, side, prev, nxt, swap_in_3d[side]), SIDES))
     for side_flags, side_measures, _ in done:
         flags += side_flags
         for reason, values in side_measures.items():
@@ -152,7 +158,7 @@ def _audit_flags(rows: dict, hands: dict) -> tuple[list[tuple], dict[str, np.nda
     return flags, {k: np.asarray(v, np.float64) for k, v in measures.items()}
 
 
-def _side_flags(rows: dict, hands: dict, side: str, prev: np.ndarray, nxt: np.ndarray
+def _side_flags(rows: dict, hands: dict, side: str, prev: np.ndarray, nxt: np.ndarray, swap_in_3d: bool
                 ) -> tuple[list, dict, np.ndarray]:
     """The per-hand checks of one side: (flags, {reason: measures}, (n, 21) reprojection errors in px)."""
     flags: list[tuple] = []
@@ -204,7 +210,7 @@ def _side_flags(rows: dict, hands: dict, side: str, prev: np.ndarray, nxt: np.nd
     use3 = np.isfinite(h["j3"]).any((1, 2))
     points = np.where(use3[:, None, None], np.nan_to_num(h["j3"]), 0)
     other_points = np.nan_to_num(other["j3"])
-    if not use3.any():
+    if not swap_in_3d:
         points, other_points = np.nan_to_num(h["j2"]), np.nan_to_num(other["j2"])
     both = (prev >= 0) & (nxt >= 0) & present & other["present"][p] & other["present"][q] & present[p] & present[q]
     own_prev = np.linalg.norm(points - points[p], axis=-1).mean(1)
@@ -306,8 +312,101 @@ def _project_rows(rows: dict, which: np.ndarray, points: np.ndarray) -> np.ndarr
     return _project(sub, points)
 
 
-def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40) -> AuditSummary:
-    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer."""
+# ------------------------------------------------------------------------------------ the checks as jobs
+
+JOB_ROWS = 1 << 16  # rows per job, at least (whole sequences: every check looks within one sequence at most)
+_SIDE_SECTIONS = ("bone_length_3d", "reprojection_2d", "temporal_jump", "side_swap", "outside_image",
+                  "collapsed_hand", "duplicate_joint", "finger_order")  # _side_flags' order; 3D duplicates last
+
+
+def _sequence_jobs(rows: dict, job_rows: int | None = None) -> list[np.ndarray]:
+    """The dataset's rows in jobs of whole sequences (sorted by name), each about `job_rows` rows or more; the
+    rows of a job in dataset order."""
+    job_rows = JOB_ROWS if job_rows is None else job_rows
+    sequences = rows["sequence"].astype(str)
+    names, which = np.unique(sequences, return_inverse=True)
+    sizes = np.bincount(which, minlength=len(names))
+    jobs, current, count = [], [], 0
+    for k in range(len(names)):
+        current.append(k)
+        count += sizes[k]
+        if count >= job_rows:
+            jobs.append(np.flatnonzero(np.isin(which, current)))
+            current, count = [], 0
+    if current:
+        jobs.append(np.flatnonzero(np.isin(which, current)))
+    return jobs
+
+
+def _take(rows: dict, hands: dict, idx: np.ndarray) -> tuple[dict, dict]:
+    part = {k: ([v[i] for i in idx] if isinstance(v, list) else v[idx]) for k, v in rows.items()}
+    return part, {side: {k: v[idx] for k, v in h.items()} for side, h in hands.items()}
+
+
+@dataclass
+class _AuditJob:
+    rows: np.ndarray  # the dataset rows it checks
+    columns: dict  # their columns (_load's rows)
+    hands: dict  # their hands (_load's hands)
+
+
+@dataclass
+class _AuditTask:
+    """The checks of one job's sequences; flags come back with dataset row numbers."""
+
+    swap_in_3d: dict
+
+    def __call__(self, job: _AuditJob, folder) -> tuple[tuple[list, dict], list]:
+        flags, measures = audit_flags(job.columns, job.hands, self.swap_in_3d)
+        return ([(int(job.rows[i]), *rest) for i, *rest in flags], measures), []
+
+    @staticmethod
+    def failure(job: _AuditJob, message: str):
+        raise HanddataError(None, f"rows {job.rows[0]}..{job.rows[-1]}", f"auditing them, {message}")
+
+
+def _checks_as_jobs(rows: dict, hands: dict, run: RunOptions) -> tuple[list[tuple], dict[str, np.ndarray]]:
+    """audit_flags over the whole dataset, as jobs of whole sequences on the job runner; the flags in the order
+    one pass over the dataset gives them, the measures (histograms) concatenated."""
+    swap_in_3d = {side: bool(np.isfinite(hands[side]["j3"]).any()) for side in SIDES}
+    parts = _sequence_jobs(rows)
+    if len(parts) <= 1:
+        return audit_flags(rows, hands, swap_in_3d)
+    from handdata.execution.jobs import run_jobs
+
+    jobs = (_AuditJob(idx, *_take(rows, hands, idx)) for idx in parts)
+    done = {job.rows[0]: result for job, result in run_jobs(_AuditTask(swap_in_3d), jobs, run, bar="audit",
+                                                            name=lambda j: f"rows {j.rows[0]}", total=len(parts))}
+    results = [done[idx[0]] for idx in parts]
+    flags = sorted((f for found, _ in results for f in found), key=lambda f: _flag_order(f, rows, hands))
+    measures = {reason: np.concatenate([m[reason] for _, m in results]) for reason in THRESHOLDS}
+    return flags, measures
+
+
+def _flag_order(flag: tuple, rows: dict, hands: dict) -> tuple:
+    """Where a flag stands in one pass over the whole dataset (audit_flags): per side its sections in order, rows
+    ascending in each (finger_order: by the finger's joint first); then frame_offset, by (sequence, camera, frame)."""
+    row, side, joint, reason = flag[:4]
+    if reason == "frame_offset":
+        return (1, str(rows["sequence"][row]), str(rows["camera"][row]), int(rows["frame"][row]), row,
+                SIDES.index(side))
+    section = len(_SIDE_SECTIONS) if reason == "duplicate_joint" and _has_3d(hands[side], row) else \
+        _SIDE_SECTIONS.index(reason)
+    return (0, SIDES.index(side), section, _FINGER_ORDER.get(joint, 0) if reason == "finger_order" else 0, row)
+
+
+_FINGER_ORDER = {joint: k for k, joint in enumerate(b for chain in finger_chains() for b in chain[1:-1])}
+"""finger_order's joint (the middle one of three along a finger) -> its place in shape_checks' loop."""
+
+
+def _has_3d(hand: dict, row: int) -> bool:
+    return bool(np.isfinite(hand["j3"][row]).all(-1).any())
+
+
+def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40,
+          run: RunOptions | None = None) -> AuditSummary:
+    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer. `run`:
+    how the checks and the layer run (RunOptions: workers, executor; jobs of whole sequences)."""
     from handdata.dataset.open import Dataset
 
     report_dir = Path(report_dir)
@@ -315,7 +414,7 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
         raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
     ds = Dataset(dataset, decode=False)
     rows, hands = _load(ds)
-    flags, measures = audit_flags(rows, hands)
+    flags, measures = _checks_as_jobs(rows, hands, run if run is not None else RunOptions())
     table = pa.table({
         "sample_id": pa.array([rows["sample_id"][f[0]] for f in flags], pa.string()),
         "side": pa.array([f[1] for f in flags], pa.string()),
@@ -338,7 +437,7 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
     write_atomic(report_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
     write_atomic(report_dir / "report.html", _report(ds, summary, measures, flags, rows, gallery))
     if layer:
-        _write_layer(ds, by_hand, hands, rows)
+        _write_layer(ds, by_hand, hands, rows, run)
     return AuditSummary(report_dir / "report.html", hands_total, len(by_hand), counts, table)
 
 
@@ -372,7 +471,7 @@ def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery:
             f"</h2>{''.join(tiles)}</body></html>")
 
 
-def _write_layer(ds, by_hand: dict, hands: dict, rows: dict) -> None:
+def _write_layer(ds, by_hand: dict, hands: dict, rows: dict, run: RunOptions | None) -> None:
     """The `audit` label layer: `{side}_audit_flags` per row (the reasons; empty for an audited hand without any,
     null where there is no hand)."""
     from handdata.labels.layer import write_layer
@@ -380,7 +479,7 @@ def _write_layer(ds, by_hand: dict, hands: dict, rows: dict) -> None:
     index = {sid: i for i, sid in enumerate(rows["sample_id"])}
     write_layer(ds.path, "audit", _Flags(by_hand, index, {s: hands[s]["present"] for s in SIDES}),
                 {"stage": "audit", "options": {"thresholds": {r: t for r, (t, _, _) in THRESHOLDS.items()}},
-                 "inputs": [], "counts": {}})
+                 "inputs": [], "counts": {}}, run)
 
 
 @dataclass
