@@ -9,12 +9,12 @@ unfinished run, its shard files and scratch space; a file handdata did not write
 
 from __future__ import annotations
 
-import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import parse
 from handdata.dataset.layout import CARD, LABELS_DIR, MANIFEST, SHARDS_DIR, WORK_DIR, listed_path
 from handdata.dataset.manifest import Manifest
 from handdata.dataset.store import OutputLock  # noqa: F401 (OUT's lock, taken through store.lock())
@@ -42,12 +42,10 @@ def inspect_out(store) -> OutState:
     children = set(store.listdir())
     if not children:
         return OutState("new")
-    linked = [name for name in (SHARDS_DIR, LABELS_DIR, WORK_DIR, MANIFEST) if store.is_link(name)]
-    if linked:  # what handdata writes or deletes there would land in the link's target
-        raise HanddataError(f"{out}/{linked[0]}", None, "is a symbolic link: handdata writes and deletes only in "
-                            "folders it made; give OUT as the real folder")
+    refuse_links(store)
     if MANIFEST in children:
         manifest = Manifest.parse(store.read_bytes(MANIFEST), f"{out}/{MANIFEST}")
+        manifest.check(f"{out}/{MANIFEST}")  # what --overwrite deletes is read from it: of the types it expects
         stray = _stray_shards(store, manifest)
         if stray:
             raise HanddataError(f"{out}/{SHARDS_DIR}", None, f"holds files the manifest does not list "
@@ -57,8 +55,8 @@ def inspect_out(store) -> OutState:
     data = store.read_bytes(f"{WORK_DIR}/{RUN_FILE}")
     if data is not None:
         try:
-            run = json.loads(data)
-        except (ValueError, UnicodeDecodeError):
+            run = parse(data, f"{out}/{WORK_DIR}/{RUN_FILE}")
+        except HanddataError:
             run = None
         if isinstance(run, dict) and run.get("format") == RUN_FORMAT and isinstance(run.get("source"), dict):
             return OutState("unfinished", run=run)
@@ -67,6 +65,15 @@ def inspect_out(store) -> OutState:
     shown = ", ".join(sorted(children)[:3]) + (" ..." if len(children) > 3 else "")
     raise HanddataError(out, None, f"not empty and not a handdata dataset (holds {shown}); use an empty or new "
                         "folder (nothing here was changed)")
+
+
+def refuse_links(store, also: tuple[str, ...] = ()) -> None:
+    """HanddataError when a name handdata writes or deletes in OUT (shards/, labels/, _work/, manifest.json, the
+    card, and `also`) is a symbolic link: what it wrote there would land in the link's target."""
+    linked = [name for name in (SHARDS_DIR, LABELS_DIR, WORK_DIR, MANIFEST, CARD, *also) if store.is_link(name)]
+    if linked:
+        raise HanddataError(f"{store.display}/{linked[0]}", None, "is a symbolic link: handdata writes and deletes "
+                            "only in folders it made; give OUT as the real folder")
 
 
 def _stray_shards(store, manifest: dict) -> list[str]:
@@ -125,9 +132,9 @@ def unit_records(store, state: OutState) -> dict[str, dict]:
         if not name.endswith(".json"):
             continue
         try:
-            record = json.loads(store.read_bytes(f"{WORK_DIR}/units/{name}"))
+            record = parse(store.read_bytes(f"{WORK_DIR}/units/{name}"), name)
             records[record["id"]] = record
-        except (ValueError, KeyError, TypeError, OSError):
+        except (HanddataError, KeyError, TypeError, OSError):
             continue  # a torn or foreign record: that unit is converted again
     return {uid: r for uid, r in records.items() if _shards_present(store, r)}
 

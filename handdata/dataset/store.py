@@ -21,7 +21,6 @@ import logging
 import os
 import shutil
 import socket
-import stat
 import sys
 import tempfile
 from pathlib import Path, PurePosixPath
@@ -30,6 +29,7 @@ from typing import Iterator
 from handdata.dataset.layout import WORK_DIR, dataset_file
 from handdata.io.atomic import json_bytes, stream_digest, write_atomic
 from handdata.io.errors import HanddataError, first_line
+from handdata.io.paths import open_regular
 
 log = logging.getLogger(__name__)
 
@@ -114,9 +114,11 @@ class LocalStore:
         return self._p(rel).is_symlink()
 
     def read_bytes(self, rel: str) -> bytes | None:
+        """The file's bytes (a regular file inside OUT: handdata.io.paths), None when it is not there."""
         try:
-            return self._p(rel).read_bytes()
-        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            with open_regular(self._p(rel), self.path) as f:
+                return f.read()
+        except (FileNotFoundError, NotADirectoryError):
             return None
 
     def size(self, rel: str) -> int | None:
@@ -141,23 +143,17 @@ class LocalStore:
 
     def open_input(self, rel: str):
         """A file of the dataset, for reading: inside OUT as named and once resolved (no link out), and a regular
-        file (HanddataError otherwise)."""
+        file (handdata.io.paths; HanddataError otherwise)."""
         path = dataset_file(self.path, rel)
         try:
-            f = open(path, "rb")
+            return open_regular(path, self.path)
         except OSError as exc:
             raise HanddataError(path, None, f"cannot be read ({exc.strerror or exc})") from None
-        if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-            f.close()
-            raise HanddataError(path, None, "is not a regular file: not read")
-        return f
 
     def source(self, rel: str):
-        """What pyarrow reads a dataset file from: its local path (memory-mappable), checked as open_input."""
-        path = dataset_file(self.path, rel)
-        if self.kind(rel) == "file" and not path.is_file():
-            raise HanddataError(path, None, "is not a regular file: not read")
-        return path
+        """What pyarrow reads a dataset file from: its local path (memory-mappable), checked as open_input
+        (dataset_file: inside OUT once resolved, and a regular file where it exists)."""
+        return dataset_file(self.path, rel)
 
     def sha256(self, rel: str) -> str:
         with self.open_input(rel) as f:

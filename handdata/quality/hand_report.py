@@ -1,4 +1,5 @@
-"""The pieces of an audit's HTML report: a flagged hand (HandAudit), a histogram of a measure with its threshold
+"""An audit's report: its folder and files (report_folder, report_files: flags.parquet, summary.json,
+report.html), and the pieces of its HTML: a flagged hand (HandAudit), a histogram of a measure with its threshold
 (SVG), and a hand's crop with its skeleton drawn and its flagged joints ringed (a base64 JPEG). Used by both
 audits (handdata.quality.labels_audit, handdata.quality.audit)."""
 
@@ -6,13 +7,20 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from handdata.core import geometry, masks
 from handdata.core.joints import FINGERS, MANO21_NAMES, SKELETON_EDGES
+from handdata.io.atomic import output_folder
+from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import read_json
 
 FINGER_COLOURS = {"thumb": (60, 60, 230), "index": (40, 200, 240), "middle": (70, 200, 70), "ring": (230, 160, 40),
                   "pinky": (200, 80, 200)}  # BGR
@@ -98,3 +106,31 @@ def crop_jpeg(ds, hand: HandAudit) -> str:
     scale = 240 / max(crop.shape[:2])
     crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     return base64.b64encode(cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, 85])[1].tobytes()).decode()
+
+
+REPORT_FILES = ("flags.parquet", "summary.json", "report.html")
+REPORT_FORMAT = "handdata-audit-report"  # summary.json's "format": what makes a folder an earlier report
+
+
+def report_folder(folder: str | Path) -> Path:
+    """An audit's --report folder, looked at before the work: new, empty, or an earlier audit report and nothing
+    else (handdata.io.atomic.output_folder): the report never replaces a file of the user's."""
+    return output_folder(folder, _earlier_report, "an earlier audit report")
+
+
+def _earlier_report(folder: Path) -> set[str] | None:
+    try:
+        summary = read_json(folder / "summary.json", root=folder)  # a link out of the folder is not read
+    except HanddataError:
+        return None
+    legacy = {"dataset", "hands", "hands_flagged", "checks"}  # a report written before summaries had a format
+    if isinstance(summary, dict) and (summary.get("format") == REPORT_FORMAT or legacy <= set(summary)):
+        return set(REPORT_FILES)
+    return None
+
+
+def report_files(folder: Path, flags: pa.Table, summary: dict, page: str) -> dict:
+    """An audit report's files (flags.parquet, summary.json, report.html), for handdata.io.atomic.replacing."""
+    return {folder / "flags.parquet": lambda f: pq.write_table(flags, f),
+            folder / "summary.json": json.dumps({"format": REPORT_FORMAT, **summary}, indent=1) + "\n",
+            folder / "report.html": page}

@@ -24,7 +24,6 @@ Outputs in DIR: flags.parquet (sample_id, side, joint, reason, value, threshold,
 
 from __future__ import annotations
 
-import json
 import logging
 import warnings
 from dataclasses import dataclass
@@ -33,16 +32,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from handdata.core import fisheye, geometry
 from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES, finger_chains
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.io.atomic import write_atomic
+from handdata.io.atomic import replacing
 from handdata.io.errors import HanddataError
 from handdata.core.audit_flags import THRESHOLDS
 from handdata.core.options import RunOptions
-from handdata.quality.hand_report import HandAudit, crop_jpeg, histogram_svg
+from handdata.quality.hand_report import HandAudit, crop_jpeg, histogram_svg, report_files, report_folder
 from handdata.quality.shape_rules import shape_checks
 
 log = logging.getLogger(__name__)
@@ -409,9 +407,7 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
     how the checks and the layer run (RunOptions: workers, executor; jobs of whole sequences)."""
     from handdata.dataset.open import Dataset
 
-    report_dir = Path(report_dir)
-    if report_dir.exists() and not report_dir.is_dir():
-        raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
+    report_dir = report_folder(report_dir)
     ds = Dataset(dataset, decode=False)
     rows, hands = _load(ds)
     flags, measures = _checks_as_jobs(rows, hands, run if run is not None else RunOptions())
@@ -424,8 +420,6 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
         "value": pa.array([f[4] for f in flags], pa.float32()),
         "threshold": pa.array([f[5] for f in flags], pa.float32()),
         "unit": pa.array([THRESHOLDS[f[3]][1] for f in flags], pa.string())})
-    report_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(report_dir / "flags.parquet", lambda f: pq.write_table(table, f))
     hands_total = int(sum(hands[s]["present"].sum() for s in SIDES))
     by_hand: dict[tuple[int, str], set[str]] = {}
     for f in flags:
@@ -434,10 +428,10 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
     summary = {"dataset": str(dataset), "hands": hands_total, "hands_flagged": len(by_hand),
                "checks": {r: {"hands": counts[r], "threshold": t, "unit": u, "why": why}
                           for r, (t, u, why) in THRESHOLDS.items()}}
-    write_atomic(report_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
-    write_atomic(report_dir / "report.html", _report(ds, summary, measures, flags, rows, gallery))
-    if layer:
-        _write_layer(ds, by_hand, hands, rows, run)
+    with replacing(report_files(report_dir, table, summary, _report(ds, summary, measures, flags, rows, gallery)),
+                   parents=True):  # the report lands only with the layer: a failure leaves neither changed
+        if layer:
+            _write_layer(ds, by_hand, hands, rows, run)
     return AuditSummary(report_dir / "report.html", hands_total, len(by_hand), counts, table)
 
 
