@@ -31,7 +31,8 @@ import numpy as np
 from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
 from handdata.io import provenance
-from handdata.io.errors import HanddataError, ImageMode
+from handdata.io.errors import HanddataError
+from handdata.core.options import ImageMode
 from handdata.io.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, Str, check
 from handdata.core.frames import Frames, ImageRef
 from handdata.io.jsonfiles import read_json, streaming

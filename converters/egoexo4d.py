@@ -47,7 +47,8 @@ import numpy as np
 from handdata.core import geometry, linalg
 from handdata.core.converter import Unit, unit_id
 from handdata.core.context import Context
-from handdata.io.errors import HanddataError, ImageMode
+from handdata.io.errors import HanddataError
+from handdata.core.options import ImageMode
 from handdata.io.fields import MAX_FRAME, Array, Int, Invalid, ListOf, Num, Optional, Record, Str, check
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.core.joints import OPENPOSE21_TO_MANO21

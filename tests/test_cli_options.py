@@ -17,7 +17,7 @@ import typer.main
 from handdata.cli.app import app
 from handdata.converters import CONVERTERS
 from handdata.core.options import Executor, RunOptions, field_type, flag_name
-from handdata.io.errors import ImageMode, OnError
+from handdata.core.options import ImageMode, OnError
 
 CHECKED: dict[str, set[str]] = {}  # command -> the parameters a test below gave a non-default value
 

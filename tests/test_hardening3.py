@@ -110,7 +110,7 @@ def test_2_every_reader_of_a_root_opens_its_files_as_the_paths_rule_says(tmp_pat
     on the way, a link inside ROOT is followed, a file the user named elsewhere is read as it is."""
     from handdata.io.jsonfiles import read_json
     from handdata.io.media import ZipArchive, load_images
-    from handdata.io.errors import ImageMode
+    from handdata.core.options import ImageMode
     import zipfile
 
     root, elsewhere = tmp_path / "root", tmp_path / "elsewhere"

@@ -22,7 +22,8 @@ from typing import Annotated, Callable, List, Optional
 import typer
 import typer.core
 
-from handdata.io.errors import HanddataError, OnError
+from handdata.io.errors import HanddataError
+from handdata.core.options import OnError
 from handdata.core.options import RunOptions, field_type, flag_name
 from handdata.dataset.store import location
 

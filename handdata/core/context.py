@@ -8,7 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable
 
-from handdata.io.errors import HanddataError, ImageMode, OnError
+from handdata.io.errors import HanddataError
+from handdata.core.options import ImageMode, OnError
 
 
 @dataclass

@@ -31,7 +31,8 @@ from handdata.core import geometry
 
 from handdata.core import masks
 from handdata.core.context import Context
-from handdata.io.errors import HanddataError, ImageMode
+from handdata.io.errors import HanddataError
+from handdata.core.options import ImageMode
 from handdata.core.joints import NUM_JOINTS
 from handdata.io.media import IMAGE_TYPE, ImageInfo, LoadedImages, ZipArchive, images_from_bytes, load_images
 from handdata.io.paths import inside

@@ -21,8 +21,22 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from handdata.io.errors import HanddataError, ImageMode, OnError
+from handdata.io.errors import HanddataError
 
+
+
+class OnError(str, Enum):
+    """--on-error: what bad input in one item does (handdata.io.errors: the contract; core.context applies it)."""
+
+    fail = "fail"
+    skip = "skip"
+
+
+class ImageMode(str, Enum):
+    """--images: a conversion stores each image's bytes in the shards (embed) or only its path under ROOT."""
+
+    embed = "embed"
+    reference = "reference"
 
 def option(default: Any, help: str, *, min: float | None = None, flag: str | None = None, cli: bool = True) -> Any:
     """A dataclass field with its CLI help; `min` bounds numbers; `flag` overrides `--field-name`; cli=False keeps

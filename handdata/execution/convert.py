@@ -25,7 +25,8 @@ from tqdm import tqdm
 from handdata.core.converter import Unit
 from handdata.core.context import Context
 from handdata.io import paths, provenance
-from handdata.io.errors import EnvironmentFailure, HanddataError, ImageMode, OnError
+from handdata.io.errors import EnvironmentFailure, HanddataError
+from handdata.core.options import ImageMode, OnError
 from handdata.dataset.card import write_card
 from handdata.core.frames import assemble
 from handdata.core.options import Executor, RunOptions, SourceOptions

@@ -1,5 +1,5 @@
-"""Bad input and the error policy: HanddataError, EnvironmentFailure, OnError, ImageMode (the run context that
-applies them item by item is handdata.core.context.Context).
+"""Bad input and the error policy: HanddataError, EnvironmentFailure (the policy, --on-error, is
+handdata.core.options.OnError; the run context that applies it item by item is handdata.core.context.Context).
 
 The contract, once for every stage (as webdataset's handlers): code that meets bad input in one item (a frame,
 an image) builds a HanddataError naming the file, the item and what was expected, and hands it to
@@ -11,7 +11,6 @@ from discovery. Expected gaps that are not errors (an ARCTIC image with no GT ro
 
 from __future__ import annotations
 
-from enum import Enum
 from pathlib import Path
 
 
@@ -54,16 +53,6 @@ class EnvironmentFailure(HanddataError):
     def from_os_error(cls, exc: OSError, fallback: str | Path) -> "EnvironmentFailure":
         return cls(exc.filename or fallback, None, f"cannot write ({exc.strerror or exc}); fix it and run the same "
                    "command again to resume")
-
-
-class OnError(str, Enum):
-    fail = "fail"
-    skip = "skip"
-
-
-class ImageMode(str, Enum):
-    embed = "embed"
-    reference = "reference"
 
 
 class ColumnNotFound(HanddataError, KeyError):

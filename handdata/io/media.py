@@ -21,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 
 from handdata.io import provenance
-from handdata.io.errors import HanddataError, ImageMode
+from handdata.io.errors import HanddataError
 from handdata.io.paths import open_regular, stat_regular
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -154,16 +154,17 @@ class LoadedImages:
     errors: list[HanddataError]
 
 
-def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
+def load_images(files: list[tuple[Path, str]], mode: str) -> LoadedImages:
     """Read (absolute path, path relative to the dataset root) files into an `image` column.
 
     embed: each file is read once, straight into the buffer that becomes the Arrow binary column (one copy of
     the bytes, no re-encoding); reference: only headers and ends are read, bytes are null. A missing, short or
-    truncated file is an error for that item, not for the batch.
+    truncated file is an error for that item, not for the batch. `mode`: "embed" or "reference" (a
+    handdata.core.options.ImageMode is its value).
     """
     ok = np.zeros(len(files), dtype=bool)
     infos, errors, rels = [], [], []
-    if mode is ImageMode.reference:
+    if mode == "reference":
         for i, (path, rel) in enumerate(files):
             try:
                 infos.append(probe_file(path))

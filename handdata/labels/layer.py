@@ -22,7 +22,8 @@ from handdata.dataset.card import write_card
 from handdata.core.options import RunOptions
 from handdata.execution.jobs import run_jobs
 from handdata.core.context import Context
-from handdata.io.errors import EnvironmentFailure, HanddataError, OnError, first_line
+from handdata.io.errors import EnvironmentFailure, HanddataError, first_line
+from handdata.core.options import OnError
 from handdata.dataset.store import open_store
 from handdata.core.schema import load
 from handdata.dataset.shards import LABELS_DIR, ShardWriter, open_shard

@@ -235,7 +235,7 @@ def _by_discovery(source: str, root: Path) -> VerifyReport:
 
     from handdata.converters import get
     from handdata.core.context import Context
-    from handdata.io.errors import OnError
+    from handdata.core.options import OnError
 
     converter = get(source)
     default = getattr(converter.Options(), "split", None) if _constructs(converter) else None
