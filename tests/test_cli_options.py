@@ -128,7 +128,7 @@ def test_label_commands(cli, monkeypatch, tmp_path):
 
 
 def test_epichands_commands(cli, monkeypatch, tmp_path):
-    import handdata.quality.audit as audit
+    import handdata.quality.epichands_audit as audit
     import handdata.quality.epichands_testset as testset
 
     seen = _record(monkeypatch, testset, "build")

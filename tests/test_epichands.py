@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import handdata
-from handdata.quality.audit import audit_dataset
+from handdata.quality.epichands_audit import audit_dataset
 from handdata.quality.epichands_testset import build, filter_counts
 from handdata.samples.epichands import write_epichands_sample
 

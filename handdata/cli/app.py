@@ -324,7 +324,7 @@ def epichands_audit_command(
                                              "(default 4: WildHands' loader).")] = 4,
 ) -> None:
     """Check every hand's 2D keypoints (outside image or mask, side swap, duplicates, bones, finger order)."""
-    from handdata.quality.audit import audit_dataset
+    from handdata.quality.epichands_audit import audit_dataset
 
     result = audit_dataset(dataset, report, min_visible=min_visible)
     typer.echo(f"{result.hands} hands checked, {result.flagged} flagged: " + ", ".join(

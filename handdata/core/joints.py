@@ -198,7 +198,7 @@ TYPICAL_BONE_MM: dict[tuple[str, str], float] = {
     ("wrist", "pinky1"): 67, ("pinky1", "pinky2"): 32, ("pinky2", "pinky3"): 20, ("pinky3", "pinky4"): 19,
 }
 """An adult hand's bone lengths in mm (anthropometric averages, rounded): only their proportions are used, to
-judge a bone against the rest of its own hand (handdata.quality.audit)."""
+judge a bone against the rest of its own hand (handdata.quality.epichands_audit)."""
 
 
 def typical_bone_lengths() -> np.ndarray:

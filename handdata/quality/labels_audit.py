@@ -14,7 +14,7 @@ Each check has a reason code, a per-hand measure and a threshold (all in THRESHO
   side_swap        a hand closer (mean joint distance, 3D, else 2D) to the other side's hand in the previous and
                    next frames than to its own, by a factor 2: left and right exchanged in that frame. value: ratio
   outside_image, duplicate_joint, collapsed_hand, finger_order: the 2D checks of the EpicHands audit
-                   (handdata.quality.audit), vectorised, on hands whose 2D is annotated alone (no 3D); a hand
+                   (handdata.quality.epichands_audit), vectorised, on hands whose 2D is annotated alone (no 3D); a hand
                    with 3D is checked for duplicate joints in 3D (within 1% of its 3D size).
 Outputs in DIR: flags.parquet (sample_id, side, joint, reason, value, threshold, unit), summary.json, report.html
 (histograms of each measure with its threshold, and a gallery of flagged hands), and a label layer `audit` with

@@ -109,7 +109,7 @@ def _sources(raw: Path) -> dict:
 
 
 def run_demo(directory: str | Path, workers: int | None = None, progress: bool = False) -> DemoResult:
-    from handdata.quality.audit import audit_dataset
+    from handdata.quality.epichands_audit import audit_dataset
     from handdata.quality.epichands_testset import build
     from handdata.labels.hands23 import label_hands23
     from handdata.converters import convert
