@@ -1,4 +1,4 @@
-"""Benchmark: the audit's checks (handdata.quality.labels_audit.audit_flags) over 1,000,000 hands (500,000 rows, both
+"""Benchmark: the audit's checks (handdata.quality.audit.audit_flags) over 1,000,000 hands (500,000 rows, both
 hands: 1,000 sequences of 500 frames, smooth 3D motion, pinhole cameras), against the floor of one numpy pass
 over the same 3D joints (the bone lengths alone), in the same process.
 Run: python benchmarks/audit.py [--rows 500000]
@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from handdata.core.joints import SKELETON_EDGES
-from handdata.quality.labels_audit import audit_flags
+from handdata.quality.audit import audit_flags
 
 
 def synthetic(rows: int, per_sequence: int = 500) -> tuple[dict, dict]:

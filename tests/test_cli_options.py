@@ -224,9 +224,9 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     assert seen["args"] == ("arctic", tmp_path / "dl", tmp_path / "c.json")
     assert seen["kwargs"] == {"workers": 3, "progress": True}
     CHECKED["verify"] = {"source", "downloads", "checksums", "workers"}
-    import handdata.quality.labels_audit as labels_audit
+    import handdata.quality.audit as audit_module
 
-    seen = _record(monkeypatch, labels_audit, "audit")
+    seen = _record(monkeypatch, audit_module, "audit")
     assert cli("audit", tmp_path / "d", "--report", tmp_path / "r", "--no-layer", *RUN_FLAGS).exit_code == 0
     assert seen["args"] == (tmp_path / "d", tmp_path / "r")
     assert seen["kwargs"] == {"layer": False, "run": RunOptions(**RUN_VALUES, progress=True)}

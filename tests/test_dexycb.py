@@ -231,7 +231,7 @@ def test_the_audit_flags_a_2d_label_that_leaves_its_3d(one_camera, tmp_path):
     """DexYCB ships joint_2d beside joint_3d (whether one is K X of the other is not documented: formats §13): the
     audit's reprojection check is the one that catches a disagreement. The sample's 2D is the projection; one frame's
     is moved 25 px."""
-    from handdata.quality.labels_audit import audit
+    from handdata.quality.audit import audit
 
     root = _copy(one_camera, tmp_path)
     label = root / TOOLKIT_SAMPLE_0["color"].replace("color_", "labels_").replace(".jpg", ".npz")

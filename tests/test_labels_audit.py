@@ -14,7 +14,7 @@ import handdata
 from handdata.converters import arctic
 from handdata.converters import convert
 from handdata.io.errors import HanddataError
-from handdata.quality.labels_audit import audit
+from handdata.quality.audit import audit
 from handdata.samples.arctic import write_arctic_sample
 
 INDEX3, INDEX4 = 3, 17  # mano21 (ARCTIC stores mano21)
@@ -130,14 +130,14 @@ def test_the_checks_as_jobs_of_whole_sequences_give_the_one_pass_flags(planted, 
     """handdata audit runs whole sequences as jobs of the runner (here a job per sequence, in two worker processes):
     the flags, in their order, and the measures are those of one pass over the whole dataset."""
     from handdata.core.options import RunOptions
-    from handdata.quality import labels_audit
+    from handdata.quality import audit as audit_module
 
     tmp, _, _ = planted
-    rows, hands = labels_audit._load(tmp / "out")
-    whole, measures = labels_audit.audit_flags(rows, hands)
-    monkeypatch.setattr(labels_audit, "JOB_ROWS", 1)
-    assert len(labels_audit._sequence_jobs(rows)) == 2
-    flags, parts = labels_audit._checks_as_jobs(rows, hands, RunOptions(workers=2))
+    rows, hands = audit_module._load(tmp / "out")
+    whole, measures = audit_module.audit_flags(rows, hands)
+    monkeypatch.setattr(audit_module, "JOB_ROWS", 1)
+    assert len(audit_module._sequence_jobs(rows)) == 2
+    flags, parts = audit_module._checks_as_jobs(rows, hands, RunOptions(workers=2))
     assert {f[3] for f in whole} >= {"bone_length_3d", "frame_offset", "side_swap", "reprojection_2d"}
     assert flags == whole
     assert set(parts) == set(measures)

@@ -599,7 +599,7 @@ def audit_command(dataset: Annotated[Path, typer.Argument(help="A handdata datas
                   workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
                   ray_address: RayAddress = None) -> None:
     """Check every hand's labels (3D bones, 2D against 3D, time, sides, 2D shape): a reason per flagged hand."""
-    from handdata.quality.labels_audit import audit
+    from handdata.quality.audit import audit
 
     result = audit(dataset, report, layer=layer,
                    run=RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True))

@@ -1,6 +1,6 @@
 """The reasons `handdata audit` flags a hand for, with each reason's threshold, unit and why: the values of the
 audit label layer's `{side}_audit_flags` column, which `HandCrops(exclude_flags=...)` and `handdata eval
---exclude-flags` name (the checks themselves: handdata.quality.labels_audit)."""
+--exclude-flags` name (the checks themselves: handdata.quality.audit)."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """An audit's report: its folder and files (report_folder, report_files: flags.parquet, summary.json,
 report.html), and the pieces of its HTML: a flagged hand (HandAudit), a histogram of a measure with its threshold
 (SVG), and a hand's crop with its skeleton drawn and its flagged joints ringed (a base64 JPEG). Used by both
-audits (handdata.quality.labels_audit, handdata.quality.epichands_audit)."""
+audits (handdata.quality.audit, handdata.quality.epichands_audit)."""
 
 from __future__ import annotations
 

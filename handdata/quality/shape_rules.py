@@ -1,6 +1,6 @@
 """The 2D shape rules of a hand's keypoints, vectorised over hands: a joint outside the image, a collapsed hand,
 two joints at one place, a finger doubling back. Both audits apply them: the audit of every dataset
-(handdata.quality.labels_audit) and the EpicHands audit (handdata.quality.epichands_audit); thresholds in
+(handdata.quality.audit) and the EpicHands audit (handdata.quality.epichands_audit); thresholds in
 handdata.core.audit_flags."""
 
 from __future__ import annotations
