@@ -1,11 +1,17 @@
-"""Shard files and the manifest: the Parquet writer, atomic placement, checksums, and reading back.
+"""Shard files: the one Parquet writer (ShardWriter), placing finished files, and reading shards back.
 
-On disk (DESIGN.md §4): OUT/shards/<unit-id>-NNNNN.parquet, OUT/manifest.json. A shard is written under
-OUT/_work/tmp/ and renamed into OUT/shards/ once complete, so a killed run leaves no half file visible.
-Parquet settings follow Hugging Face's writer: image bytes uncompressed, plain-encoded and without statistics;
-other columns zstd; row groups sized in bytes; files capped in bytes; the schema's `huggingface` metadata kept.
+On disk (DESIGN.md §4; names in handdata.dataset.layout): a unit's frame rows in OUT/shards/<unit-id>-NNNNN.parquet
+(a new file past FILE_BYTES), a label layer's in OUT/labels/<layer>/<the frame shard's file name>, with the frame
+shard's row groups. A file is written in the store's tmp_dir (OUT/_work/tmp/ for a folder, a local temporary folder
+for a URI) and hashed as it is written; the process holding OUT's lock then puts it in place (`place_shards`:
+os.replace, or an upload and a move), so a killed run leaves no half file visible. The manifest lists each file
+with its rows, bytes, sha256 and row groups.
+Parquet settings (`writer_options`, after Hugging Face's writer): image bytes uncompressed, plain-encoded, without
+statistics or dictionary, in data pages v1 (handdata.dataset.pages finds an image's bytes from the page headers);
+other columns zstd, dictionaries only for repeating top-level strings, statistics for top-level scalars; a page
+index; row groups of about ROW_GROUP_BYTES (a random row costs one row group read); the schema's `huggingface`
+metadata kept.
 """
-
 from __future__ import annotations
 
 import hashlib
