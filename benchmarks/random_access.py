@@ -78,7 +78,7 @@ def main() -> None:
         def read_rows(dataset, decode):
             def run():
                 for i in order:
-                    dataset.get(i, decode=decode)
+                    dataset.raw_row(i, decode=decode)
             return run
 
         loose_bytes, loose_decoded = rate(len(order), read_loose), rate(len(order), decode_loose)

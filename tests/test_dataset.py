@@ -306,3 +306,17 @@ def test_validate_and_info_of_a_view_cover_the_view(arctic_two_shards, tmp_path)
     assert not whole.ok and any("sha256" in p for p in whole.problems)
     info = view.info()
     assert info["view"]["rows"] == first["rows"] and info["rows"] == len(data)
+
+
+def test_raw_row_is_the_row_as_stored_and_get_its_deprecated_name(case_output):
+    """ds[i] is the row in the view's form through its transform; raw_row(i) the row as stored (python form,
+    mano21), whatever the view's transform; get(i), its former name, still answers, with a DeprecationWarning."""
+    out, _ = case_output("arctic_p2")
+    ds = handdata.open(out, decode=False).with_transform(lambda row: {"sample_id": row["sample_id"] + "!"})
+    raw = ds.raw_row(1)
+    assert ds[1] == {"sample_id": raw["sample_id"] + "!"}
+    assert raw["sample_id"] == read_with_pyarrow(out).column("sample_id")[1].as_py()
+    with pytest.warns(DeprecationWarning, match="raw_row"):
+        old = ds.get(1)
+    assert old["sample_id"] == raw["sample_id"] and np.array_equal(old["right_joints_3d"], raw["right_joints_3d"],
+                                                                    equal_nan=True)

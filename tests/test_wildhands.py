@@ -194,7 +194,7 @@ def test_official_crops_are_the_blurred_letterbox_upsampled(demo):
     checked = 0
     for i in range(len(frames)):
         inputs, _, _ = frames[i]
-        row = ds.get(int(frames.index[i, 1]), decode=True)
+        row = ds.raw_row(int(frames.index[i, 1]), decode=True)
         letterbox = _letterbox_independent(row["image"].astype(np.float32), blur=True)
         assert _psnr(_denormalise(inputs["img"]), letterbox) > 35
         h, w = row["image"].shape[:2]

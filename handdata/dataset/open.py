@@ -27,6 +27,7 @@ import difflib
 import json
 import logging
 import threading
+import warnings
 from collections.abc import Mapping
 from math import ceil, floor
 from pathlib import Path
@@ -206,7 +207,7 @@ class Dataset:
                         f"{type(key).__name__}")
 
     def _row(self, i: int) -> dict[str, Any]:
-        row = self._window_row(i) if self._offsets is not None else self._formed(self.get(i), self._output_all)
+        row = self._window_row(i) if self._offsets is not None else self._formed(self.raw_row(i), self._output_all)
         return self.transform(row) if self.transform is not None else row
 
     def _formed(self, row: dict, output_all: bool) -> dict:
@@ -229,7 +230,7 @@ class Dataset:
         where they stack)."""
         self._known([name])
         if name == "image":
-            return forms.stack([forms.convert({"image": self.get(i)["image"]}, self._form)["image"]
+            return forms.stack([forms.convert({"image": self.raw_row(i)["image"]}, self._form)["image"]
                                 for i in range(len(self))], self._form)
         column = self.to_table([name]).column(name)
         if pa.types.is_fixed_size_list(column.type):
@@ -239,13 +240,20 @@ class Dataset:
         values = [_python_value(name, v) for v in column.to_pylist()]
         return forms.numpy_column(name, values, None, self._form, self._joint_order)
 
-    def get(self, i: int, decode: bool | None = None) -> dict[str, Any]:
-        """Row i as the python form gives it (no transform, mano21); `decode` overrides the dataset's setting."""
+    def raw_row(self, i: int, decode: bool | None = None) -> dict[str, Any]:
+        """Row i as stored, in the python form (numpy arrays, mano21), without this view's form, joint order or
+        transform (`ds[i]` applies them); `decode` overrides the dataset's setting."""
         n = len(self)
         if not -n <= i < n:
             raise IndexError(f"row {i} of a dataset of {n} rows")
         row = int(self._rows[i % n]) if self._rows is not None else i % n
         return self._folder_row(row, self.decode if decode is None else decode)
+
+    def get(self, i: int, decode: bool | None = None) -> dict[str, Any]:
+        """Deprecated: `raw_row` (the name says how it differs from `ds[i]`)."""
+        warnings.warn("Dataset.get is deprecated: use Dataset.raw_row (row i as stored) or ds[i] (in the view's "
+                      "form, through its transform)", DeprecationWarning, stacklevel=2)
+        return self.raw_row(i, decode)
 
     def folder_row(self, row: int, decode: bool | None = None) -> dict[str, Any]:
         """Row `row` of the folder (not of this view: a window's neighbours are folder rows), in the python form."""
@@ -700,7 +708,7 @@ class Dataset:
             out = {name: forms.stack([f[name] for f in frames], self._form) for name in frames[0]}
             out["is_pad"] = _pad_value(pad, self._form)
             return out
-        out = self._formed(self.get(i), self._output_all)
+        out = self._formed(self.raw_row(i), self._output_all)
         for name, offsets in spec.items():
             rows, pad = self.window_rows(i, offsets)
             values = [self._formed(self._folder_row(int(r), self.decode), True)[name] for r in rows]
@@ -793,7 +801,7 @@ class _LazyRow(Mapping):
         if dataset.transform is not None or dataset._offsets is not None:
             self._values, self._image = dataset._row(i), None
             return
-        raw = dataset.get(i, decode=False)
+        raw = dataset.raw_row(i, decode=False)
         image = raw.get("image")
         if image is not None:
             raw["image"] = None  # the key stays; its value is made on first read
