@@ -11,7 +11,6 @@ import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import pytest
 import handdata
 from handdata.converters import arctic
 from handdata.converters import convert
+from test_run import KILLER  # a run killed inside its second unit; here its OUT is an s3:// URI
 
 pytest.importorskip("moto")
 pafs = pytest.importorskip("pyarrow.fs")
@@ -79,22 +79,6 @@ def _local(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-KILLER = textwrap.dedent("""
-    import os, sys
-    from handdata.converters import arctic
-    from handdata.execution import convert as run
-    real_assemble = run.assemble
-
-    def dying(frames, ctx):  # dies abruptly inside the second unit
-        for batch in real_assemble(frames, ctx):
-            for i in range(batch.num_rows):
-                yield batch.slice(i, 1)
-                if frames.sequence == "s01/laptop_use_02" and i == 2:
-                    os._exit(137)
-
-    run.assemble = dying
-    run.convert(arctic, sys.argv[1], sys.argv[2], arctic.Options(protocol="p1"), workers=1, row_group_bytes=1)
-""")
 
 
 def test_convert_kill_resume_and_label_on_s3_are_the_local_bytes(s3, arctic_sample, tmp_path):
