@@ -52,7 +52,7 @@ def report(data, pred: Predictions, protocol: str = "handdata", by: str | None =
     unknown = [n for n in names if n not in PROTOCOLS]
     if unknown:
         raise HanddataError(None, None, f"--protocol {unknown[0]!r}: expected one of {', '.join(PROTOCOLS)} or all")
-    datasets = {data.manifest["source"]["dataset"]}
+    datasets = {data.manifest.source.dataset}
     chosen, skipped = [], {}
     for name in names:
         why = PROTOCOLS[name].applies(pred.kinds, datasets)

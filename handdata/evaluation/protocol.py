@@ -139,7 +139,7 @@ def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | Non
     from handdata.execution.jobs import start_workers
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
-    if audit and "audit" not in data.manifest.get("layers", {}):
+    if audit and "audit" not in data.manifest.layer_names:
         raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
     if audit:
         data = data.with_layers(["audit"])

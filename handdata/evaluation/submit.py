@@ -101,7 +101,7 @@ def _joints_file(benchmark: str, data, pred, out: Path) -> SubmitSummary:
     if "3d" not in pred.kinds:
         raise HanddataError(pred.source, None, f"{benchmark} scores 3D joints: the predictions have no "
                             "{right,left}_joints_3d")
-    if data.manifest["source"]["dataset"] != benchmark:
+    if data.manifest.source.dataset != benchmark:
         raise HanddataError(data.path, None, f"is a {data.manifest['source']['dataset']} dataset, not {benchmark}")
     if benchmark == "dexycb":
         lines, labelled = submit_joints.write_dexycb(data, pred, out)

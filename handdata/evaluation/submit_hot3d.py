@@ -37,7 +37,7 @@ def entries(dataset) -> list[tuple[str, int, str]]:
     from handdata.dataset.open import Dataset
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
-    if data.manifest["source"]["dataset"] != "hot3d":
+    if data.manifest.source.dataset != "hot3d":
         raise HanddataError(data.path, None, f"a {data.manifest['source']['dataset']} dataset, not HOT3D")
     out = []
     for row in data.to_table(columns=["sequence", "frame", "meta"]).to_pylist():

@@ -136,7 +136,7 @@ class HandCrops:
                                     "(handdata audit DATASET writes it)")
         sources = datasets if isinstance(datasets, (list, tuple)) else [datasets]
         self.datasets = [self._open(d, layers) for d in sources]
-        known = {name for ds in self.datasets for name in ds.manifest.get("layers", {})}
+        known = {name for ds in self.datasets for name in ds.manifest.layer_names}
         unknown = [layer for layer in layers if layer not in known]
         if unknown:  # read where present, but a name no dataset has is a typo, not an absent layer
             raise HanddataError(None, None, f"no dataset of these has a label layer {unknown[0]!r} (layers: "
@@ -148,7 +148,7 @@ class HandCrops:
     @staticmethod
     def _open(dataset, layers: Sequence[str]) -> Dataset:
         base = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
-        have = [layer for layer in layers if layer in base.manifest.get("layers", {})]
+        have = [layer for layer in layers if layer in base.manifest.layer_names]
         columns = ["sample_id", "dataset", "image", "image_width", "image_height", "intrinsics"] + [
             c for c in ("camera_model", "camera_params") if c in base.column_names] + [
             f"{s}_{c}" for s in SIDES for c in HAND_COLUMNS]

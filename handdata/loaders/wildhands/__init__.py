@@ -109,7 +109,7 @@ class WildHandsTransform:
         self.wants_rng = augment
 
     def __call__(self, row: dict, dataset: Dataset, rng: np.random.Generator | None = None):
-        spec = official_class(dataset.manifest["source"]["dataset"], self.options.task)
+        spec = official_class(dataset.manifest.source.dataset, self.options.task)
         from_layer = bool(dataset.layers) and self.options.task != "pose"
         return wildhands_sample(row, dataset, spec, self.options, from_layer, rng if self.options.augment else None)
 
@@ -132,15 +132,15 @@ class WildHandsFrames:
                  noise_factor: float = 0.4):
         sources = datasets if isinstance(datasets, (list, tuple)) else [datasets]
         opened = [d if isinstance(d, Dataset) else Dataset(d, decode=False) for d in sources]
-        everywhere = {name for ds in opened for name in ds.manifest.get("layers", {})}
+        everywhere = {name for ds in opened for name in ds.manifest.layer_names}
         unknown = [name for name in layers if name not in everywhere]
         if unknown:  # a layer no dataset has is a typo, not a layer some datasets lack
             raise HanddataError(None, None, f"no dataset has a label layer {unknown[0]!r} (layers: "
                                 f"{', '.join(sorted(everywhere)) or 'none'})")
         self.datasets = []
         for base in opened:
-            have = [name for name in layers if name in base.manifest.get("layers", {})] if task != "pose" else []
-            official_class(base.manifest["source"]["dataset"], task)  # refused here when no class reads it
+            have = [name for name in layers if name in base.manifest.layer_names] if task != "pose" else []
+            official_class(base.manifest.source.dataset, task)  # refused here when no class reads it
             self.datasets.append(base.raw(have[:1]))
         if mask_source is None:
             mask_source = "predicted" if any(_layer_has(ds, "det_mask") for ds in self.datasets) else "gt"
@@ -149,7 +149,7 @@ class WildHandsFrames:
         self.options = self.transform.options
         if task == "mask" and unoccluded_filter:
             for ds in self.datasets:
-                if ds.manifest["source"]["dataset"] == "visor" and not _layer_has(ds, "unoccluded"):
+                if ds.manifest.source.dataset == "visor" and not _layer_has(ds, "unoccluded"):
                     raise HanddataError(ds.path, None, "WildHands trains masks on unoccluded hands only "
                                         "(modal_amodal_annot.pkl): add it with `handdata label wildhands ... --modal "
                                         "FILE`, or pass unoccluded_filter=False")
