@@ -142,6 +142,9 @@ def test_rerunning_replaces_the_layer_and_validate_notices_a_changed_file(tmp_pa
     assert summary.counts["right_matched"] == 0 and not list((out / "labels").glob(".*"))
     assert handdata.open(out).validate().ok
     assert "config_name: hands23" in (out / "README.md").read_text()
+    from handdata.converters import visor  # the card rewritten with the layer keeps the source's licence
+
+    assert f"## Licence\n\n{visor.LICENSE}\n\n## Columns" in (out / "README.md").read_text()
     path = out / layer["shards"][0]["path"]
     path.write_bytes(path.read_bytes()[:-10] + b"0123456789")
     assert any("layer hands23" in p and "sha256" in p for p in handdata.open(out).validate().problems)
@@ -268,3 +271,27 @@ def test_a_layer_on_an_object_store_out_is_the_local_layer(tmp_path, object_stor
     assert files(remote) == files(local) and len(files(local)) >= 1
     assert read_manifest(remote)["layers"] == read_manifest(local)["layers"]
     assert not list(remote.rglob("*.partial")) and handdata.open(remote).validate().ok
+
+
+def test_a_card_rewritten_without_the_converter_keeps_only_a_licence_of_its_own(tmp_path):
+    """write_card(license_note=None), as a label stage calls it, keeps the licence section of the card there; a
+    card that is a symbolic link (out of the folder) is not read for its licence, and not written through."""
+    from handdata.dataset.card import GENERIC_LICENSE, card_license, write_card
+    from handdata.dataset.store import LocalStore
+
+    root = tmp_path / "visor"
+    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
+    out = tmp_path / "out"
+    convert("visor", root, out, workers=1)
+    manifest = json.loads((out / "manifest.json").read_text())
+    (out / "README.md").write_text((out / "README.md").read_text().replace("CC BY-NC 4.0", "TERMS-X"))
+    write_card(out, manifest)
+    assert "TERMS-X" in (out / "README.md").read_text()
+    outside = tmp_path / "elsewhere.md"
+    outside.write_text("## Licence\n\nSECRET\n\n## Columns\n")
+    (out / "README.md").unlink()
+    (out / "README.md").symlink_to(outside)
+    assert card_license(LocalStore(out)) == GENERIC_LICENSE
+    with pytest.raises(HanddataError, match="README.md: is a symbolic link"):
+        write_card(out, manifest)
+    assert outside.read_text() == "## Licence\n\nSECRET\n\n## Columns\n"

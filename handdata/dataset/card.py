@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from handdata.core.schema import frame_schema
+from handdata.dataset.layout import CARD
 
-CARD = "README.md"
 GENERIC_LICENSE = "the source dataset's own licence applies to these shards: they hold its images and labels"
 _LICENCE_START, _LICENCE_END = "\n## Licence\n\n", "\n\n## Columns\n"
 _CARD_BYTES = 1 << 20  # a card read back for its licence: far above what card_text writes
