@@ -92,9 +92,9 @@ def test_ho3d_on_the_released_root_only_split_scores_nothing_and_says_so(case_ou
 
     _, root = case_output("ho3d_evaluation_gt")
     convert("ho3d", root, tmp_path / "root_only", converter.Options(split="evaluation"), workers=1)
-    report = evaluate(tmp_path / "root_only", ho3d[1]["full"], protocol="ho3d")
-    assert report["counts"] == {"hands": 0, "hands_missing": 0, "hands_root_only": 10}
-    assert report["metrics"]["xyz_mean3d"] is None
+    with pytest.raises(HanddataError) as caught:  # no number: one line with the counts, never an empty report
+        evaluate(tmp_path / "root_only", ho3d[1]["full"], protocol="ho3d")
+    assert "nothing scored (counts: hands 0, hands_missing 0, hands_root_only 10)" in str(caught.value)
 
 
 def test_the_dexycb_result_file_is_what_the_toolkit_reads(dexycb, tmp_path):

@@ -4,6 +4,8 @@ audit label layer's `{side}_audit_flags` column, which `HandCrops(exclude_flags=
 
 from __future__ import annotations
 
+from handdata.io.errors import HanddataError
+
 THRESHOLDS = {  # reason -> (threshold, unit, why)
     "bone_length_3d": (0.25, "ratio", "bones keep their length; 25% is beyond fitting noise and foreshortening-free"),
     "reprojection_2d": (8.0, "px", "max(8 px, 8% of the hand's 2D size): annotation noise is a few px"),
@@ -15,3 +17,15 @@ THRESHOLDS = {  # reason -> (threshold, unit, why)
     "collapsed_hand": (8.0, "px", "all valid joints within 8 px"),
     "finger_order": (-0.8, "cosine", "a finger doubling back (consecutive bones opposite)"),
 }
+
+
+def check_reasons(names, option: str = "exclude_flags") -> None:
+    """HanddataError naming the first of `names` that is not a reason the audit gives (THRESHOLDS), with a close one."""
+    import difflib
+
+    for name in names:
+        if name not in THRESHOLDS:
+            close = difflib.get_close_matches(str(name), list(THRESHOLDS), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise HanddataError(None, None, f"{option}: unknown reason {name!r}{hint}; the audit's: "
+                                f"{', '.join(THRESHOLDS)}")

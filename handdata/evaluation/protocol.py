@@ -17,8 +17,10 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+import pyarrow as pa
 
 from handdata.core.options import Executor, RunOptions
+from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import GROUPS, Batch, UnitsCheck, batches
 from handdata.evaluation.predictions import PredictionPart, Predictions, PredictionSource, align
 from handdata.io.errors import HanddataError
@@ -57,6 +59,7 @@ class Protocol:
         return None
 
 
+REFUSED = "__refused"  # per-row values' key: {protocol: (first row, HanddataError)} of protocols that refused the rows
 JOB_ROWS = 1 << 16  # dataset rows per scoring job, at least (whole row groups): small jobs end the run evenly
 PARALLEL_MIN_ROWS = 1 << 18  # smaller datasets are scored in this process (a pool costs more than it saves)
 
@@ -71,8 +74,12 @@ def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str 
     task = _RowValues(list(protocols), by, tuple(exclude_flags))
     found = _in_workers(dataset, predictions, task, run) if uses_workers(dataset, run) else \
         task.of(dataset, predictions)
+    refused = found.pop(REFUSED, {})
     out = {}
     for protocol in protocols:
+        if protocol.name in refused:
+            out[protocol.name] = {"refused": refused[protocol.name][1]}
+            continue
         values = {k.split(":", 1)[1]: v for k, v in found.items() if k.startswith(f"{protocol.name}:")}
         n = len(next(iter(values.values()))) if values else 0
         result = protocol.reduce(values, np.ones(n, bool))
@@ -104,22 +111,32 @@ class _RowValues:
     def __init__(self, protocols: list[Protocol], by: str | None, exclude_flags: tuple[str, ...]):
         self.protocols, self.by, self.exclude_flags = protocols, by, exclude_flags
 
-    def of(self, dataset, predictions) -> dict[str, np.ndarray]:
-        """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row} over the rows."""
+    def of(self, dataset, predictions) -> dict:
+        """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row, REFUSED: {protocol:
+        (row, HanddataError)} of the protocols whose rules refuse these predictions (they stop there)}."""
         part = predictions if isinstance(predictions, PredictionPart) else predictions.part()
         store = _Store(part.b - part.a)
         fields = set().union(*(protocol.reads for protocol in self.protocols))
         if self.by not in (None, "dataset"):
             fields.add("groups")
         units = UnitsCheck(part.source)
+        refused: dict[str, tuple[int, HanddataError]] = {}
         for batch in batches(dataset, part, exclude_flags=self.exclude_flags, fields=fields | {"joints_valid"}):
             units.add(batch)
             for protocol in self.protocols:
-                store.put(batch.start - part.a, {f"{protocol.name}:{k}": v for k, v in protocol.rows(batch).items()})
+                name = protocol.name
+                if name in refused:
+                    continue
+                try:
+                    values = protocol.rows(batch)
+                except HanddataError as exc:  # this protocol's rule (egoexo4d: every GT hand predicted)
+                    refused[name] = (batch.start, HanddataError(exc.path or part.source, exc.item, exc.reason))
+                    continue
+                store.put(batch.start - part.a, {f"{name}:{k}": v for k, v in values.items()})
             if self.by is not None:
                 store.put(batch.start - part.a, {"__by": batch.groups[self.by]})
         units.check()
-        return store.arrays
+        return {**store.arrays, REFUSED: refused}
 
     def __call__(self, job, folder) -> tuple[dict, list]:
         from handdata.dataset.open import Dataset
@@ -149,7 +166,29 @@ def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | Non
     with ThreadPoolExecutor(1) as pool:  # the predictions' ids are read while the dataset's are (pyarrow frees the GIL)
         theirs = pool.submit(source.column, "sample_id") if "sample_id" in source.column_names else None
         ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
-        return data, align(source, ids, ids_read=theirs.result() if theirs is not None else None)
+        pred = align(source, ids, ids_read=theirs.result() if theirs is not None else None)
+    _every_hand_has_a_row(data, pred, ids)
+    return data, pred
+
+
+def _every_hand_has_a_row(data, pred: Predictions, ids: pa.Array) -> None:
+    """A dataset row with a GT hand that the predictions do not list is refused: the predictions are of another
+    set (a part, or another dataset's); "no prediction" is said with a row of NaN (write_predictions' None)."""
+    if len(pred.rows) == len(ids):  # ids are known and given once (align): every row is there
+        return
+    listed = np.zeros(len(ids), bool)
+    listed[pred.rows] = True
+    table = data.to_table(columns=[f"{side}_valid" for side in SIDES])
+    with_hand = np.zeros(len(ids), bool)
+    for side in SIDES:
+        with_hand |= table.column(f"{side}_valid").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+    absent = with_hand & ~listed
+    if absent.any():
+        raise HanddataError(pred.source, f"sample_id {ids[int(np.argmax(absent))].as_py()}", f"not listed: the "
+                            f"predictions have rows for {int(listed.sum())} of the dataset's {len(ids)} samples and "
+                            f"leave out {int(absent.sum())} with a GT hand (a hand without a prediction is a row of "
+                            "NaN, write_predictions' None; to score part of a dataset, eval a view of it: "
+                            "handdata.open(...).slice/filter)")
 
 
 def uses_workers(dataset, run: RunOptions | None) -> bool:
@@ -175,6 +214,10 @@ def _in_workers(dataset, predictions: Predictions, task: _RowValues, run: RunOpt
     jobs = [(str(dataset.path), tuple(dataset.layers), a, b, predictions.part(a, b))
             for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
     store = _Store(len(dataset))
+    refused: dict[str, tuple[int, HanddataError]] = {}
     for job, values in run_jobs(task, jobs, run or RunOptions(), name=lambda j: f"rows {j[2]}..{j[3]}"):
+        for name, (row, error) in values.pop(REFUSED).items():
+            if name not in refused or row < refused[name][0]:  # the first refused row, as one process finds it
+                refused[name] = (row, error)
         store.put(job[2], values)
-    return store.arrays
+    return {**store.arrays, REFUSED: refused}

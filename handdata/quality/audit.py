@@ -38,7 +38,7 @@ from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES, finger_chains
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.io.atomic import replacing
 from handdata.io.errors import HanddataError
-from handdata.core.audit_flags import THRESHOLDS
+from handdata.core.audit_flags import THRESHOLDS, check_reasons  # noqa: F401 (check_reasons: read here too)
 from handdata.core.options import RunOptions
 from handdata.quality.hand_report import HandAudit, crop_jpeg, histogram_svg, report_files, report_folder
 from handdata.quality.shape_rules import shape_checks
@@ -404,10 +404,21 @@ def _has_3d(hand: dict, row: int) -> bool:
 def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40,
           run: RunOptions | None = None) -> AuditSummary:
     """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer. `run`:
-    how the checks and the layer run (RunOptions: workers, executor; jobs of whole sequences)."""
-    from handdata.dataset.open import Dataset
+    how the checks and the layer run (RunOptions: workers, executor; jobs of whole sequences). With the layer, the
+    dataset's lock is taken before its rows are read and held until the layer is written: the flags are those of
+    the rows the layer is aligned with (another run writing the dataset meanwhile is refused)."""
+    from contextlib import nullcontext
+
+    from handdata.labels.layer import locked
 
     report_dir = report_folder(report_dir)
+    with locked(dataset, "audit") if layer else nullcontext() as store:
+        return _audit(dataset, report_dir, store, gallery, run)
+
+
+def _audit(dataset, report_dir: Path, store, gallery: int, run: RunOptions | None) -> AuditSummary:
+    from handdata.dataset.open import Dataset
+
     ds = Dataset(dataset, decode=False)
     rows, hands = _load(ds)
     flags, measures = _checks_as_jobs(rows, hands, run if run is not None else RunOptions())
@@ -430,8 +441,8 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
                           for r, (t, u, why) in THRESHOLDS.items()}}
     with replacing(report_files(report_dir, table, summary, _report(ds, summary, measures, flags, rows, gallery)),
                    parents=True):  # the report lands only with the layer: a failure leaves neither changed
-        if layer:
-            _write_layer(ds, by_hand, hands, rows, run)
+        if store is not None:
+            _write_layer(ds, by_hand, hands, rows, store, run)
     return AuditSummary(report_dir / "report.html", hands_total, len(by_hand), counts, table)
 
 
@@ -465,15 +476,15 @@ def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery:
             f"</h2>{''.join(tiles)}</body></html>")
 
 
-def _write_layer(ds, by_hand: dict, hands: dict, rows: dict, run: RunOptions | None) -> None:
+def _write_layer(ds, by_hand: dict, hands: dict, rows: dict, store, run: RunOptions | None) -> None:
     """The `audit` label layer: `{side}_audit_flags` per row (the reasons; empty for an audited hand without any,
-    null where there is no hand)."""
+    null where there is no hand), written under the lock `store` holds."""
     from handdata.labels.layer import write_layer
 
     index = {sid: i for i, sid in enumerate(rows["sample_id"])}
     write_layer(ds.path, "audit", _Flags(by_hand, index, {s: hands[s]["present"] for s in SIDES}),
                 {"stage": "audit", "options": {"thresholds": {r: t for r, (t, _, _) in THRESHOLDS.items()}},
-                 "inputs": [], "counts": {}}, run)
+                 "inputs": [], "counts": {}}, run, store=store)
 
 
 @dataclass
