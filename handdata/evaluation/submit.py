@@ -107,6 +107,19 @@ def open_dataset(dataset, source: str):
     return data
 
 
+def open_joints_3d(dataset, predictions, benchmark: str):
+    """(the dataset, its aligned predictions) for a benchmark that scores 3D joints: open_dataset, then
+    evaluation.protocol.open_inputs; HanddataError (the predictions closed) when they hold no 3D joints."""
+    from handdata.evaluation.protocol import open_inputs
+
+    data, pred = open_inputs(open_dataset(dataset, benchmark), predictions)
+    if "3d" not in pred.kinds:
+        pred.close()
+        raise HanddataError(pred.source, None, f"{benchmark} scores 3D joints: the predictions have no "
+                            "{right,left}_joints_3d")
+    return data, pred
+
+
 def _guess(file: Path) -> str:
     if file.suffix == ".zip":
         return "arctic"

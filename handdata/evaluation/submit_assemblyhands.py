@@ -21,20 +21,15 @@ from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import UnitsCheck, batches
 from handdata.evaluation.submit import SubmitSummary, WriteChecked, load_json, numbers, units_problem
 from handdata.io.atomic import json_bytes
-from handdata.io.errors import HanddataError
 
 MM = 1000.0
 
 
 def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
-    from handdata.evaluation.protocol import open_inputs
-    from handdata.evaluation.submit import open_dataset
+    from handdata.evaluation.submit import open_joints_3d
 
-    data, pred = open_inputs(open_dataset(dataset, "assemblyhands"), predictions)
+    data, pred = open_joints_3d(dataset, predictions, "assemblyhands")
     try:
-        if "3d" not in pred.kinds:
-            raise HanddataError(pred.source, None, "assemblyhands scores 3D joints: the predictions have no "
-                                "{right,left}_joints_3d")
         sums, counts, boxed, unmapped = _world_sums(data, pred)
     finally:
         pred.close()

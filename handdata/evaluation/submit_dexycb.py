@@ -28,14 +28,10 @@ def _labelled(hand, i: int) -> bool:
 
 def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     """One line per hand predicted; refuses predictions that leave a labelled sample out (the scorer asserts)."""
-    from handdata.evaluation.protocol import open_inputs
-    from handdata.evaluation.submit import open_dataset
+    from handdata.evaluation.submit import open_joints_3d
 
-    data, pred = open_inputs(open_dataset(dataset, "dexycb"), predictions)
+    data, pred = open_joints_3d(dataset, predictions, "dexycb")
     try:
-        if "3d" not in pred.kinds:
-            raise HanddataError(pred.source, None, "dexycb scores 3D joints: the predictions have no "
-                                "{right,left}_joints_3d")
         lines, labelled = _lines(data, pred)
     finally:
         pred.close()

@@ -28,14 +28,10 @@ KEYS = tuple(f"{side}_hand_3d" for side in SIDES)
 
 
 def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
-    from handdata.evaluation.protocol import open_inputs
-    from handdata.evaluation.submit import open_dataset
+    from handdata.evaluation.submit import open_joints_3d
 
-    data, pred = open_inputs(open_dataset(dataset, "egoexo4d"), predictions)
+    data, pred = open_joints_3d(dataset, predictions, "egoexo4d")
     try:
-        if "3d" not in pred.kinds:
-            raise HanddataError(pred.source, None, "egoexo4d scores 3D joints: the predictions have no "
-                                "{right,left}_joints_3d")
         result, hands = _entries(data, pred, offset)
     finally:
         pred.close()

@@ -25,14 +25,10 @@ HO3D_DB_SIZE = {"v2": 11524, "v3": 20137}  # utils/vis_utils.py db_size('evaluat
 
 def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     """One entry per listed evaluation frame, in evaluation.txt's order."""
-    from handdata.evaluation.protocol import open_inputs
-    from handdata.evaluation.submit import open_dataset
+    from handdata.evaluation.submit import open_joints_3d
 
-    data, pred = open_inputs(open_dataset(dataset, "ho3d"), predictions)
+    data, pred = open_joints_3d(dataset, predictions, "ho3d")
     try:
-        if "3d" not in pred.kinds:
-            raise HanddataError(pred.source, None, "ho3d scores 3D joints: the predictions have no "
-                                "{right,left}_joints_3d")
         ordered = _entries(data, pred)
     finally:
         pred.close()
