@@ -44,7 +44,7 @@ def main() -> None:
     import handdata
     from handdata.dataset import open as dataset_module
     from handdata.converters.arctic import Options
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
     from handdata.dataset.shards import ROW_GROUP_BYTES
 
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
@@ -78,7 +78,7 @@ def main() -> None:
         def read_rows(dataset, decode):
             def run():
                 for i in order:
-                    dataset.get(i, decode=decode)
+                    dataset.raw_row(i, decode=decode)
             return run
 
         loose_bytes, loose_decoded = rate(len(order), read_loose), rate(len(order), decode_loose)

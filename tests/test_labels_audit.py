@@ -12,9 +12,9 @@ import pytest
 
 import handdata
 from handdata.converters import arctic
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
-from handdata.quality.labels_audit import audit
+from handdata.quality.audit import audit
 from handdata.samples.arctic import write_arctic_sample
 
 INDEX3, INDEX4 = 3, 17  # mano21 (ARCTIC stores mano21)
@@ -126,27 +126,46 @@ def test_eval_leaves_flagged_hands_out(planted, tmp_path):
     assert "has no audit layer" in str(caught.value)
 
 
+def test_the_checks_as_jobs_of_whole_sequences_give_the_one_pass_flags(planted, monkeypatch):
+    """handdata audit runs whole sequences as jobs of the runner (here a job per sequence, in two worker processes):
+    the flags, in their order, and the measures are those of one pass over the whole dataset."""
+    from handdata.core.options import RunOptions
+    from handdata.quality import audit as audit_module
+
+    tmp, _, _ = planted
+    rows, hands = audit_module._load(tmp / "out")
+    whole, measures = audit_module.audit_flags(rows, hands)
+    monkeypatch.setattr(audit_module, "JOB_ROWS", 1)
+    assert len(audit_module._sequence_jobs(rows)) == 2
+    flags, parts = audit_module._checks_as_jobs(rows, hands, RunOptions(workers=2))
+    assert {f[3] for f in whole} >= {"bone_length_3d", "frame_offset", "side_swap", "reprojection_2d"}
+    assert flags == whole
+    assert set(parts) == set(measures)
+    for reason, values in measures.items():
+        assert np.array_equal(np.sort(parts[reason]), np.sort(values), equal_nan=True), reason
+
+
 def test_the_audit_reads_the_rows_under_the_lock_it_writes_the_layer_with(demo_dir, tmp_path, monkeypatch):
     """A concurrent `convert --overwrite` holds the dataset's lock: the audit stops before reading a row (it used to
     compute its flags first, then fail with KeyError or write the old rows' flags); while it computes them, the
     lock is held (a convert started then is refused)."""
     import shutil
 
-    import handdata.quality.labels_audit as labels_audit
+    import handdata.quality.audit as audit_module
     from handdata.dataset.outdir import OutputLock
 
     dataset = tmp_path / "h2o"
     shutil.copytree(demo_dir / "h2o", dataset)
     computed = []
-    real = labels_audit.audit_flags
+    real = audit_module.audit_flags
 
-    def flags_while_another_run_tries(rows, hands):
+    def flags_while_another_run_tries(rows, hands, *rest):
         with pytest.raises(HanddataError, match="another handdata run .* is writing here"):
             with OutputLock(dataset):
                 pass
         computed.append(len(rows["sample_id"]))
-        return real(rows, hands)
-    monkeypatch.setattr(labels_audit, "audit_flags", flags_while_another_run_tries)
+        return real(rows, hands, *rest)
+    monkeypatch.setattr(audit_module, "audit_flags", flags_while_another_run_tries)
     with OutputLock(dataset):  # the other run
         with pytest.raises(HanddataError, match="another handdata run .* is writing here"):
             audit(dataset, tmp_path / "report")

@@ -22,7 +22,8 @@ from typing import Annotated, Callable, List, Optional
 import typer
 import typer.core
 
-from handdata.io.errors import HanddataError, OnError
+from handdata.io.errors import HanddataError
+from handdata.core.options import OnError
 from handdata.core.options import RunOptions, field_type, flag_name
 from handdata.dataset.store import location
 
@@ -52,7 +53,7 @@ class _OneLineErrors(typer.core.TyperGroup):
             typer.echo("aborted", err=True)
             sys.exit(1)
         if code == 130:  # typer's exit code for a KeyboardInterrupt anywhere in the command (it prints nothing)
-            from handdata.cli import interrupted
+            from handdata.cli.interrupt import interrupted
 
             interrupted()
         if standalone_mode:
@@ -188,7 +189,7 @@ def _register_converters() -> None:
 
 
 def _convert(source: str, root: Path, out: Path, options, **run_values) -> None:
-    from handdata.execution.convert import convert
+    from handdata.converters import convert
 
     summary = convert(source, root, out, options, RunOptions(**run_values, progress=True))
     manifest = summary.manifest
@@ -323,7 +324,7 @@ def epichands_audit_command(
                                              "(default 4: WildHands' loader).")] = 4,
 ) -> None:
     """Check every hand's 2D keypoints (outside image or mask, side swap, duplicates, bones, finger order)."""
-    from handdata.quality.audit import audit_dataset
+    from handdata.quality.epichands_audit import audit_dataset
 
     result = audit_dataset(dataset, report, min_visible=min_visible)
     typer.echo(f"{result.hands} hands checked, {result.flagged} flagged: " + ", ".join(
@@ -600,12 +601,14 @@ def audit_command(dataset: Annotated[Path, typer.Argument(help="A handdata datas
                   report: Annotated[Path, typer.Option("--report", help="The folder for flags.parquet, summary.json "
                                                        "and report.html.")],
                   layer: Annotated[bool, typer.Option("--layer/--no-layer", help="Write the audit label layer "
-                                                      "(loaders and eval can then leave flagged hands out).")] = True
-                  ) -> None:
+                                                      "(loaders and eval can then leave flagged hands out).")] = True,
+                  workers: Workers = None, executor: Executor = RUN_OPTIONS["executor"][1],
+                  ray_address: RayAddress = None) -> None:
     """Check every hand's labels (3D bones, 2D against 3D, time, sides, 2D shape): a reason per flagged hand."""
-    from handdata.quality.labels_audit import audit
+    from handdata.quality.audit import audit
 
-    result = audit(dataset, report, layer=layer)
+    result = audit(dataset, report, layer=layer,
+                   run=RunOptions(workers=workers, executor=executor, ray_address=ray_address, progress=True))
     for reason, count in result.counts.items():
         if count:
             typer.echo(f"  {reason:<16} {count} hands")
@@ -758,9 +761,14 @@ class _ReaderAware:
 
 
 def main() -> None:
-    from handdata.cli import main as console_main
+    """`python -m handdata.cli.app`: the commands, with Ctrl-C said in one line (the console script is
+    handdata.cli.main, which also turns a broken install into one line)."""
+    from handdata.cli.interrupt import interrupted
 
-    console_main()
+    try:
+        run(sys.argv[1:])
+    except KeyboardInterrupt:
+        interrupted()
 
 
 if __name__ == "__main__":
