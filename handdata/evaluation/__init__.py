@@ -11,7 +11,6 @@ Predictions are written with `write_predictions` (the Parquet schema is describe
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -24,58 +23,14 @@ from handdata.evaluation import (arctic, assemblyhands, egoexo4d, freihand, hame
                                  wildhands)
 from handdata.evaluation import dexycb, ho3d, interhand
 from handdata.core.options import RunOptions
-from handdata.evaluation.predictions import PREDICTION_COLUMNS, PredictionSource, Predictions, align, read_predictions
-from handdata.evaluation.protocol import Protocol, score
+from handdata.evaluation.predictions import PREDICTION_COLUMNS, Predictions, read_predictions  # noqa: F401
+from handdata.evaluation.protocol import Protocol, open_inputs, score  # noqa: F401 (open_inputs: public here)
 from handdata.core.joints import NUM_JOINTS
-from handdata.core.schema import SIDES
 
 log = logging.getLogger(__name__)
 PROTOCOLS: dict[str, Protocol] = {m.PROTOCOL.name: m.PROTOCOL for m in (
     handdata_protocol, wildhands, arctic, egoexo4d, assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, interhand)}
 ROW_GROUP_ROWS = 1 << 16  # a predictions file's row groups: what a worker scoring a range of rows reads around it
-
-
-def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | None = None) -> tuple[Any, Predictions]:
-    """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table.
-    `audit`: with the audit label layer (its flags). `run`: how scoring will run (its workers start now)."""
-    from handdata.dataset.open import Dataset
-    from handdata.evaluation.protocol import uses_workers
-    from handdata.execution.jobs import start_workers
-
-    data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
-    if audit and "audit" not in data.manifest.get("layers", {}):
-        raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
-    if audit:
-        data = data.with_layers(["audit"])
-    if run is not None and uses_workers(data, run):
-        start_workers()  # the fork server imports handdata while the ids are read
-    source = PredictionSource.of(predictions)
-    with ThreadPoolExecutor(1) as pool:  # the predictions' ids are read while the dataset's are (pyarrow frees the GIL)
-        theirs = pool.submit(source.column, "sample_id") if "sample_id" in source.column_names else None
-        ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
-        pred = align(source, ids, ids_read=theirs.result() if theirs is not None else None)
-    _every_hand_has_a_row(data, pred, ids)
-    return data, pred
-
-
-def _every_hand_has_a_row(data, pred: Predictions, ids: pa.Array) -> None:
-    """A dataset row with a GT hand that the predictions do not list is refused: the predictions are of another
-    set (a part, or another dataset's); "no prediction" is said with a row of NaN (write_predictions' None)."""
-    if len(pred.rows) == len(ids):  # ids are known and given once (align): every row is there
-        return
-    listed = np.zeros(len(ids), bool)
-    listed[pred.rows] = True
-    table = data.to_table(columns=[f"{side}_valid" for side in SIDES])
-    with_hand = np.zeros(len(ids), bool)
-    for side in SIDES:
-        with_hand |= table.column(f"{side}_valid").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
-    absent = with_hand & ~listed
-    if absent.any():
-        raise HanddataError(pred.source, f"sample_id {ids[int(np.argmax(absent))].as_py()}", f"not listed: the "
-                            f"predictions have rows for {int(listed.sum())} of the dataset's {len(ids)} samples and "
-                            f"leave out {int(absent.sum())} with a GT hand (a hand without a prediction is a row of "
-                            "NaN, write_predictions' None; to score part of a dataset, eval a view of it: "
-                            "handdata.open(...).slice/filter)")
 
 
 def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = None,
@@ -90,7 +45,7 @@ def evaluate(dataset, predictions, protocol: str = "handdata", by: str | None = 
     a row with NaN), none of the GT hands predicted."""
     run = run or RunOptions()
     if exclude_flags:
-        from handdata.quality.labels_audit import check_reasons
+        from handdata.core.audit_flags import check_reasons
 
         check_reasons(exclude_flags, "--exclude-flags")
     data, pred = open_inputs(dataset, predictions, audit=bool(exclude_flags), run=run)
@@ -106,7 +61,7 @@ def report(data, pred: Predictions, protocol: str = "handdata", by: str | None =
     unknown = [n for n in names if n not in PROTOCOLS]
     if unknown:
         raise HanddataError(None, None, f"--protocol {unknown[0]!r}: expected one of {', '.join(PROTOCOLS)} or all")
-    datasets = {data.manifest["source"]["dataset"]}
+    datasets = {data.manifest.source.dataset}
     chosen, skipped = [], {}
     for name in names:
         why = PROTOCOLS[name].applies(pred.kinds, datasets)
