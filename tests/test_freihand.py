@@ -25,7 +25,7 @@ from handdata.converters import freihand as converter
 from handdata.core.schema import fixed_list_to_numpy, given
 from handdata.dataset.manifest import read_manifest
 from handdata.evaluation import evaluate, write_predictions
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.io.errors import HanddataError
 from handdata.samples.freihand import FreiHANDSample
 

@@ -31,7 +31,7 @@ from handdata.converters import interhand as converter
 from handdata.core.schema import given
 from handdata.dataset.manifest import read_manifest
 from handdata.evaluation import PROTOCOLS
-from handdata.execution.convert import convert
+from handdata.converters import convert
 from handdata.samples.interhand import write_interhand_sample
 
 OFFICIAL = json.loads((Path(__file__).parent / "data" / "interhand_official.json").read_text())

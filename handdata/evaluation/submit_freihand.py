@@ -24,18 +24,14 @@ FREIHAND_DB_SIZE = 3960  # fh_utils.py db_size('evaluation'): eval.py asserts as
 
 def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     """One entry per evaluation sample, in the order of evaluation_xyz.json."""
-    from handdata.evaluation import open_inputs
-    from handdata.evaluation.submit import open_dataset
+    from handdata.evaluation.submit import open_dataset, open_joints_3d
 
     data = open_dataset(dataset, "freihand")
     if (data.manifest["source"].get("options") or {}).get("split") != "evaluation":
         raise HanddataError(data.path, None, "is not FreiHAND's evaluation set: its pred.json holds the evaluation "
                             "samples (convert with --split evaluation)")
-    data, pred = open_inputs(data, predictions)
+    data, pred = open_joints_3d(data, predictions, "freihand")
     try:
-        if "3d" not in pred.kinds:
-            raise HanddataError(pred.source, None, "freihand scores 3D joints: the predictions have no "
-                                "right_joints_3d")
         ordered = _entries(data, pred)
     finally:
         pred.close()
