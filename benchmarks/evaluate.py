@@ -5,8 +5,10 @@ GT columns batch by batch from Arrow), against a per-hand loop written the way t
 tenth of the hands and scaled. No Parquet is read: the time is the metric code's. Then `--folder-rows N` (default
 1,000,000): a dataset folder of N rows in the shard layout (tests/evaluation_fixture.write_folder: the frame
 schema, tiny JPEGs, 65,536-row shards) and predictions for every hand (handdata.write_predictions), scored by
-`handdata eval` end to end in a fresh process, with the workers it starts: wall time, the main process's peak
-memory and the largest worker's (VmHWM). The first part on one core:
+`handdata eval` end to end in a fresh process, with the workers it starts: wall time, CPU, the main process's
+peak memory and the largest worker's (VmHWM), against its floor run interleaved with it: the decode of the columns
+eval reads (of the shards and of the predictions, to numpy) in as many processes. `--small`: CI's size. The first
+part on one core:
 OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/evaluate.py
 """
 
@@ -26,6 +28,8 @@ import pyarrow as pa  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from evaluation_fixture import hands as fixture_hands, write_folder  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from floors import load, median, ratio  # noqa: E402
 
 from handdata.evaluation import PROTOCOLS  # noqa: E402
 from handdata.evaluation.predictions import align  # noqa: E402
@@ -108,39 +112,103 @@ if __name__ == "__main__":
         start = time.perf_counter()
         evaluate(sys.argv[1], sys.argv[2], protocol=sys.argv[3], run=RunOptions(workers=int(sys.argv[5])))
         took = time.perf_counter() - start
+    cpu = peak.own_cpu_s + peak.cpu_s
     # VmHWM, not ru_maxrss: Linux carries ru_maxrss across exec, so it would be the benchmark's own peak
     hwm = [line for line in open("/proc/self/status") if line.startswith("VmHWM")][0].split()[1]
-    print(took, int(hwm) / 1024, peak.mb)
+    print(took, int(hwm) / 1024, peak.mb, cpu)
 """
 
 
-def folder_benchmark(rows: int) -> None:
+DECODE_IN_A_CHILD = """
+import sys, time
+from multiprocessing import get_context
+from pathlib import Path
+import pyarrow as pa
+import pyarrow.parquet as pq
+sys.path.insert(0, sys.argv[4])
+from workers import WorkerPeak
+
+def to_numpy(column):  # a column as numpy values: fixed-size lists flattened to their leaf values
+    for chunk in column.chunks:
+        while pa.types.is_fixed_size_list(chunk.type) or pa.types.is_list(chunk.type):
+            chunk = chunk.flatten()
+        chunk.to_numpy(zero_copy_only=False)
+
+def decode(job):  # one shard's columns that eval reads, and the predictions' columns for its rows
+    shard, columns, predictions = job
+    table = pq.read_table(shard, columns=[c for c in columns if c in pq.read_schema(shard).names])
+    for name in table.column_names:
+        to_numpy(table.column(name))
+    pred = pq.read_table(predictions)
+    for name in pred.column_names:
+        to_numpy(pred.column(name))
+    return table.num_rows
+
+if __name__ == "__main__":
+    folder, predictions, columns, workers = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3].split(","), int(sys.argv[5])
+    with WorkerPeak() as peak:
+        start = time.perf_counter()
+        jobs = [(str(s), columns, str(p)) for s, p in zip(sorted((folder / "shards").glob("*.parquet")),
+                                                           sorted(predictions.glob("*.parquet")))]
+        if workers > 1:
+            with get_context("fork").Pool(workers) as pool:
+                rows = sum(pool.imap_unordered(decode, jobs))
+        else:
+            rows = sum(map(decode, jobs))
+        took = time.perf_counter() - start
+    print(took, peak.own_cpu_s + peak.cpu_s)
+"""
+
+
+def folder_benchmark(rows: int, repeat: int, protocols: tuple[str, ...]) -> None:
     import subprocess
     import tempfile
+
+    from handdata.evaluation.inputs import columns_for
+    from handdata.evaluation.protocol import PARALLEL_MIN_ROWS
 
     with tempfile.TemporaryDirectory() as tmp:
         made = time.perf_counter()
         folder, predictions, _ = write_folder(Path(tmp) / "dataset", rows)
         size = sum(p.stat().st_size for p in folder.rglob("*.parquet")) / 1e6
+        workers = 2 if rows >= PARALLEL_MIN_ROWS else 1  # below, eval scores in its own process
         print(f"{rows:,} rows in the shard layout ({size:.0f} MB, predictions "
               f"{sum(p.stat().st_size for p in predictions.iterdir()) / 1e6:.0f} MB; written in "
-              f"{time.perf_counter() - made:.0f} s), all cores (2 workers here) unless said")
-        script = Path(tmp) / "score.py"  # a file, not -c: the fork server re-imports the main module
-        script.write_text(SCORE_IN_A_CHILD)
-        for protocol, workers in (("handdata", 2), ("handdata", 1), ("wildhands", 2)):
-            proc = subprocess.run([sys.executable, str(script), str(folder), str(predictions), protocol,
-                                   str(Path(__file__).parent), str(workers)],
-                                  capture_output=True, text=True, check=True)
-            seconds, main_mb, worker_mb = map(float, proc.stdout.split()[-3:])
-            print(f"  handdata eval --protocol {protocol:<10} --workers {workers}: {seconds:6.2f} s, peak "
-                  f"{main_mb:5.0f} MB (main process), {worker_mb:5.0f} MB (largest worker)")
+              f"{time.perf_counter() - made:.0f} s), {workers} process(es); medians of {repeat}, interleaved; {load()}")
+        script, floor_script = Path(tmp) / "score.py", Path(tmp) / "decode.py"  # files, not -c: the fork server
+        script.write_text(SCORE_IN_A_CHILD)                                    # re-imports the main module
+        floor_script.write_text(DECODE_IN_A_CHILD)
+        here = str(Path(__file__).parent)
+        for protocol in protocols:
+            columns = columns_for(PROTOCOLS[protocol].reads | {"joints_valid"})
+            evals, floors = [], []
+            for _ in range(repeat):
+                proc = subprocess.run([sys.executable, str(script), str(folder), str(predictions), protocol, here,
+                                       str(workers)], capture_output=True, text=True, check=True)
+                evals.append(list(map(float, proc.stdout.split()[-4:])))
+                proc = subprocess.run([sys.executable, str(floor_script), str(folder), str(predictions),
+                                       ",".join(columns), here, str(workers)], capture_output=True, text=True, check=True)
+                floors.append(list(map(float, proc.stdout.split()[-2:])))
+            seconds, main_mb, worker_mb, cpu = (median(v) for v in zip(*evals))
+            floor_s, floor_cpu = (median(v) for v in zip(*floors))
+            print(f"  handdata eval --protocol {protocol:<10} --workers {workers}: {seconds:6.2f} s ({cpu:.2f} s CPU), "
+                  f"peak {main_mb:5.0f} MB (main process), {worker_mb:5.0f} MB (largest worker) | decode floor (the "
+                  f"{len(columns)} columns it reads and the predictions, to numpy): {floor_s:6.2f} s ({floor_cpu:.2f} s CPU)")
+            ratio(f"eval --protocol {protocol} on {rows:,} rows / decode of its columns ({workers} processes, wall)",
+                  floor_s / seconds, 0.5, f"CPU {floor_cpu / cpu:.2f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=66_000)
     parser.add_argument("--folder-rows", type=int, default=1_000_000, help="0: skip the dataset-folder run")
+    parser.add_argument("--repeat", type=int, default=5, help="runs of eval and of its decode floor, interleaved")
+    parser.add_argument("--small", action="store_true", help="CI's size: only the folder run, on one 65,536-row "
+                        "shard (scored in one process: a pool starts from PARALLEL_MIN_ROWS), the handdata protocol, 3 runs")
     args = parser.parse_args()
+    if args.small:
+        folder_benchmark(1 << 16, 3, ("handdata",))
+        return
     made = time.perf_counter()
     fx = fixture_hands(0, n=args.frames, missing=False)  # egoexo4d refuses a scored hand without a prediction
     hands = int(fx["right"]["present"].sum() + fx["left"]["present"].sum())
@@ -164,7 +232,7 @@ def main() -> None:
         print(f"  {name:<14} on {DATASET_OF[name]:<14} {took:6.2f} s  ({hands / took:9,.0f} hands/s, "
               f"{loop / took:5.1f}x the loop)  {label} {value:.3f}")
     if args.folder_rows:
-        folder_benchmark(args.folder_rows)
+        folder_benchmark(args.folder_rows, args.repeat, ("handdata", "wildhands"))
 
 
 if __name__ == "__main__":

@@ -14,7 +14,8 @@ Then WildHands frames (`handdata.loaders.wildhands`: the 224 px letterbox and bo
 the same frames: the baseline is WildHands' own loading of the loose JPEG (read_img: cv2.imread, RGB, float32;
 rgb_processing: the full-resolution blur and the letterbox warp; crop_and_pad twice), and a bare one (cv2.imread
 and three warps, no blur); the adapter in both fidelities, map-style and streaming (FrameStream, items="frames");
-the floor: the one decode per frame the sharp fidelity makes.
+the floor of each fidelity: its one decode per frame (official: the full image, as read_img; sharp: at the JPEG
+reduction its finest output needs), in a DataLoader with the same workers, nothing else made or sent back.
 Run: python benchmarks/loader.py [--frames 600] [--skip-crops]
 """
 
@@ -29,12 +30,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from floors import load, median, ratio
+
 
 def write_dataset(folder: Path, frames: int) -> Path:
     import handdata
     from handdata.samples.arctic import write_arctic_sample
 
-    per_sequence = 100
+    per_sequence = min(100, frames)
     splits = {"train": [f"s01/box_grab_{i:02d}" for i in range(-(-frames // per_sequence))], "val": [], "test": []}
     root = folder / "arctic_data" / "data"
     write_arctic_sample(root, num_frames=per_sequence + 20, splits=splits, protocols=("p2",), image_sets=("full",),
@@ -55,7 +58,12 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=600)
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--skip-crops", action="store_true", help="only the WildHands frames")
+    parser.add_argument("--repeat", type=int, default=5, help="runs of each WildHands loader, interleaved (medians)")
+    parser.add_argument("--small", action="store_true", help="CI's size: 32 frames, only the WildHands streams "
+                        "and their floors with 2 workers, 3 runs")
     args = parser.parse_args()
+    if args.small:
+        args.frames, args.skip_crops, args.repeat = 32, True, 3
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
         out = write_dataset(Path(tmp), args.frames)
         if not args.skip_crops:
@@ -205,33 +213,57 @@ def wildhands_rates(out: Path, args) -> None:
                 out_images.append(cv2.warpAffine(image, m, (224, 224)))
             return {"img": np.stack(out_images)}, {}, {}
 
-    decoding = 0.0
+    blobs, scales = [], []  # each frame's bytes, and the JPEG reduction the sharp fidelity decodes it at
     for i in range(len(ds)):
-        data = ds[i]["image"]["bytes"]
         path, letterbox, boxes, side = jobs[i]
-        r = min([decode_scale(side)] + [decode_scale((b[2] - b[0]) * side / 224) for b in boxes])
-        start = time.perf_counter()
-        cv2.imdecode(np.frombuffer(data, np.uint8), {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
-                                                     4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[r])
-        decoding += time.perf_counter() - start
-    floor = len(ds) / decoding
-    print(f"\nWildHands frames (letterbox + 2 crops), {len(ds)} frames; floor (the sharp fidelity's decodes): "
-          f"{floor:.0f} frames/s")
-    for workers in (1, 2):
+        blobs.append(np.frombuffer(ds[i]["image"]["bytes"], np.uint8))
+        scales.append(min([decode_scale(side)] + [decode_scale((b[2] - b[0]) * side / 224) for b in boxes]))
+    flags = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4,
+             8: cv2.IMREAD_REDUCED_COLOR_8}
+
+    class Decodes(Dataset):  # the floor: each frame's one decode (official: at full size; sharp: reduced), in the
+        def __init__(self, full: bool):  # same DataLoader and workers, nothing else made or sent back
+            self.full = full
+
+        def __len__(self):
+            return len(blobs)
+
+        def __getitem__(self, i):
+            cv2.imdecode(blobs[i], cv2.IMREAD_COLOR if self.full else flags[scales[i]])
+            return {"img": np.zeros(1, np.uint8)}, {}, {}
+
+    print(f"\nWildHands frames (letterbox + 2 crops), {len(ds)} frames; medians of {args.repeat} interleaved runs; "
+          f"{load()}")
+    for workers in (2,) if args.small else (1, 2):
         kw = {"batch_size": args.batch_size, "num_workers": workers}
-        figures = {"baseline": frame_rate(DataLoader(Loose(), shuffle=True, **kw)),
-                   "bare loose (no blur)": frame_rate(DataLoader(Bare(), shuffle=True, **kw))}
+        makers = {"baseline": lambda: DataLoader(Loose(), shuffle=True, **kw),
+                  "bare loose (no blur)": lambda: DataLoader(Bare(), shuffle=True, **kw),
+                  "floor sharp": lambda: DataLoader(Decodes(full=False), shuffle=True, **kw),
+                  "floor official": lambda: DataLoader(Decodes(full=True), shuffle=True, **kw)}
         for fidelity in ("sharp", "official"):
-            figures[f"map {fidelity}"] = frame_rate(DataLoader(frames[fidelity], shuffle=True, **kw))
-            stream = FrameStream(out, items="frames", batch_size=args.batch_size,
-                                 transform=WildHandsTransform(fidelity=fidelity))
-            figures[f"stream {fidelity}"] = frame_rate(StreamLoader(stream, num_workers=workers))
-        base = figures.pop("baseline")
-        print(f"{workers} worker(s): baseline (WildHands' loading of the loose file) {base:.0f} frames/s")
+            makers[f"map {fidelity}"] = lambda f=fidelity: DataLoader(frames[f], shuffle=True, **kw)
+            makers[f"stream {fidelity}"] = lambda f=fidelity: StreamLoader(FrameStream(
+                out, items="frames", batch_size=args.batch_size, transform=WildHandsTransform(fidelity=f)),
+                num_workers=workers)
+        if args.small:
+            makers = {k: v for k, v in makers.items() if k.startswith(("floor", "stream"))}
+        runs = {name: [] for name in makers}
+        for _ in range(args.repeat):
+            for name, make in makers.items():
+                runs[name].append(frame_rate(make()))
+        figures = {name: median(values) for name, values in runs.items()}
+        base = figures.pop("baseline", None)
+        print(f"{workers} worker(s)" + (f": baseline (WildHands' loading of the loose file) {base:.0f} frames/s"
+                                        if base else ""))
         for name, value in figures.items():
-            print(f"  {name:<20} {value:7.0f} frames/s  {value / base:5.2f}x baseline")
-        print(f"  loader / floor (1 process equivalent): stream sharp {figures['stream sharp'] / workers / floor:.2f}")
-    print("targets: stream sharp >= 1.5x baseline; within 1.25x of the decode floor (loader/floor >= 0.8)")
+            print(f"  {name:<20} {value:7.0f} frames/s" + (f"  {value / base:5.2f}x baseline" if base else ""))
+        if workers == 2:
+            for fidelity in ("sharp", "official"):
+                for kind in ("stream", "map"):
+                    if f"{kind} {fidelity}" in figures:
+                        ratio(f"loader {kind} {fidelity} / its decode floor ({workers} workers, {len(ds)} frames)",
+                              figures[f"{kind} {fidelity}"] / figures[f"floor {fidelity}"], 0.8)
+    print("targets: stream sharp >= 1.5x baseline; each fidelity >= 0.8 of its decode floor with 2 workers")
 
 
 if __name__ == "__main__":
