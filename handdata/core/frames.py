@@ -134,10 +134,12 @@ def assemble(frames: Frames, ctx: Context, batch_bytes: int = BATCH_BYTES) -> It
     """Frame-schema record batches for `frames`, in order, without the rows that had an error."""
     _check_shapes(frames)
     start, budget, n = 0, 0, len(frames)
+    sizes = np.zeros(n, np.int64)  # each image's size, from the one stat made of it (load_images reuses it)
     for i, ref in enumerate(frames.images):
-        budget += ref.size_hint()
+        sizes[i] = ref.size_hint()
+        budget += sizes[i]
         if budget >= batch_bytes or i == n - 1:
-            batch = _assemble_rows(frames, np.arange(start, i + 1), ctx)
+            batch = _assemble_rows(frames, np.arange(start, i + 1), ctx, sizes)
             if batch is not None:
                 yield batch
             start, budget = i + 1, 0
@@ -163,18 +165,19 @@ def _check_shapes(frames: Frames) -> None:
                 raise ValueError(f"{side}.{name}: {len(value)} values for {n} frames")
 
 
-def _load(frames: Frames, rows: np.ndarray, ctx: Context) -> LoadedImages:
+def _load(frames: Frames, rows: np.ndarray, ctx: Context, sizes: np.ndarray | None = None) -> LoadedImages:
     """The image column for `rows`; `ok` says which rows got one (the others' errors are in `errors`)."""
     refs = [frames.images[i] for i in rows]
     bad = np.array([r.problem is not None for r in refs])
     if bad.any():
-        good = _load(frames, rows[~bad], ctx) if (~bad).any() else LoadedImages(
+        good = _load(frames, rows[~bad], ctx, sizes) if (~bad).any() else LoadedImages(
             pa.array([], type=IMAGE_TYPE), [], np.zeros(0, bool), [])
         ok = np.zeros(len(refs), bool)
         ok[~bad] = good.ok
         return LoadedImages(good.column, good.infos, ok, [r.problem for r in refs if r.problem] + good.errors)
     if all(r.file is not None for r in refs):
-        return load_images([(r.file, r.rel) for r in refs], ctx.images)
+        return load_images([(r.file, r.rel) for r in refs], ctx.images,
+                           None if sizes is None else sizes[rows].tolist())
     if ctx.images is ImageMode.reference:
         container = next((r.archive.path for r in refs if r.archive is not None), None)
         raise HanddataError(container, None, "--images reference needs image files of their own; these images "
@@ -203,8 +206,9 @@ def _item(frames: Frames, row: int) -> str:
     return f"{frames.sequence} camera {camera} frame {frames.frame[row]}"
 
 
-def _assemble_rows(frames: Frames, rows: np.ndarray, ctx: Context) -> pa.RecordBatch | None:
-    loaded = _load(frames, rows, ctx)
+def _assemble_rows(frames: Frames, rows: np.ndarray, ctx: Context,
+                   sizes: np.ndarray | None = None) -> pa.RecordBatch | None:
+    loaded = _load(frames, rows, ctx, sizes)
     for exc in loaded.errors:
         ctx.error(exc)
     rows = rows[loaded.ok]

@@ -154,11 +154,13 @@ class LoadedImages:
     errors: list[HanddataError]
 
 
-def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
+def load_images(files: list[tuple[Path, str]], mode: ImageMode, sizes: list[int] | None = None) -> LoadedImages:
     """Read (absolute path, path relative to the dataset root) files into an `image` column.
 
     embed: each file is read once, straight into the buffer that becomes the Arrow binary column (one copy of
-    the bytes, no re-encoding); reference: only headers and ends are read, bytes are null. A missing, short or
+    the bytes, no re-encoding), sized by `sizes` (the caller's stat of each file, 0 where it had none; stat here
+    when not given) and checked against the open file's own fstat (its provenance stat too: one path lookup to
+    open it, no second stat); reference: only headers and ends are read, bytes are null. A missing, short or
     truncated file is an error for that item, not for the batch.
     """
     ok = np.zeros(len(files), dtype=bool)
@@ -175,30 +177,30 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
             rels.append(rel)
         data = pa.nulls(len(rels), pa.binary())
     else:
-        sizes, stats, refused = [], [], {}
-        for i, (path, _) in enumerate(files):  # sized by what the files are (a FIFO or a link out of ROOT: refused)
-            try:
-                stats.append(stat_regular(path))
-                sizes.append(stats[-1].st_size)
-            except (OSError, HanddataError) as exc:
-                stats.append(None)
-                sizes.append(-1)
-                refused[i] = exc if isinstance(exc, HanddataError) else HanddataError(path, None, "missing image")
-        buffer = np.empty(max(sum(s for s in sizes if s > 0), 1), dtype=np.uint8)
+        if sizes is None:
+            sizes = []
+            for path, _ in files:
+                try:
+                    sizes.append(os.stat(path).st_size)
+                except OSError:
+                    sizes.append(0)
+        buffer = np.empty(max(sum(sizes), 1), dtype=np.uint8)  # a file's bytes land where its size says
         offsets = [0]
         for i, ((path, rel), size) in enumerate(zip(files, sizes)):
-            try:
-                if i in refused:
-                    raise refused[i]
-                start = offsets[-1]
-                view = memoryview(buffer)[start : start + size]
+            start = offsets[-1]
+            try:  # one open (confined to ROOT, a link out refused), its fstat: a regular file, and the size
                 with open_regular(path) as f:
-                    if os.fstat(f.fileno()).st_size != size or f.readinto(view) != size:
+                    st = os.fstat(f.fileno())
+                    if st.st_size != size or f.readinto(memoryview(buffer)[start : start + size]) != size:
                         raise HanddataError(path, None, "file changed size while being read")
-                provenance.note(path, view, kind="image", stat=stats[i])
+                view = memoryview(buffer)[start : start + size]
+                provenance.note(path, view, kind="image", stat=st)
                 info = _probe_buffer(view, path)
             except HanddataError as exc:
                 errors.append(exc)
+                continue
+            except FileNotFoundError:
+                errors.append(HanddataError(path, None, "missing image"))
                 continue
             except OSError as exc:
                 errors.append(HanddataError(path, None, f"cannot read image ({exc.strerror})"))

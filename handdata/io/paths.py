@@ -16,7 +16,7 @@ import io
 import os
 import stat
 from contextlib import contextmanager
-from pathlib import Path, PurePosixPath, PureWindowsPath
+from pathlib import Path, PureWindowsPath
 from typing import BinaryIO, Iterator
 
 from handdata.io.errors import HanddataError
@@ -82,8 +82,9 @@ def inside(root: Path, rel: str, named_in: str | Path | None, item: object = Non
     if not isinstance(rel, str) or not rel:
         raise HanddataError(named_in, item, f"expected a relative file path, got {rel!r}")
     rel = str(rel)  # a numpy string prints as np.str_(...)
-    posix = PurePosixPath(rel.replace("\\", "/"))
-    if posix.is_absolute() or PureWindowsPath(rel).drive or ".." in posix.parts or "\x00" in rel:
+    posix = rel.replace("\\", "/")
+    # by string (a conversion checks thousands): absolute, '..' as a component, a NUL, or a drive (only with ':')
+    if posix.startswith("/") or ".." in posix.split("/") or "\x00" in rel or (":" in rel and PureWindowsPath(rel).drive):
         raise HanddataError(named_in, item, f"path {rel!r} leaves the dataset root (absolute, or with '..')")
     return Path(root) / posix
 

@@ -88,11 +88,10 @@ def summarise(inputs: dict[str, dict], root: Path) -> dict:
     """What a unit's manifest entry keeps: {"files": {path: {size, mtime_ns, sha256}}, "images": {count, bytes,
     stat_digest, content_digest}}, paths relative to ROOT where they are under it. Images are summarised (a unit
     has thousands): `stat_digest` over their (path, size, mtime), `content_digest` over (path, size, sha256)."""
-    root = Path(root).resolve()
+    keyed = _keys(Path(root))
     files, images = {}, []
     for path, entry in inputs.items():
-        resolved = Path(path).resolve()
-        key = resolved.relative_to(root).as_posix() if resolved.is_relative_to(root) else str(resolved)
+        key = keyed(path)
         record = {k: entry[k] for k in ("size", "mtime_ns", "sha256")}
         if entry.get("kind") == "image":
             images.append((key, record))
@@ -105,6 +104,27 @@ def summarise(inputs: dict[str, dict], root: Path) -> dict:
                          "stat_digest": _digest(f"{k}:{r['size']}:{r['mtime_ns']}" for k, r in images),
                          "content_digest": _digest(f"{k}:{r['size']}:{r['sha256']}" for k, r in images)}
     return out
+
+
+def _keys(root: Path):
+    """path -> its manifest key: relative to ROOT (POSIX) where it lies under it, else its real path. ROOT is
+    resolved once; a path under ROOT as written (readers join ROOT and a relative path checked by io.paths.inside,
+    and open it only where it resolves inside ROOT) is cut by prefix, without a system call: the key is the path
+    the rows and validate --source name it by. Only the others are resolved (one walk each)."""
+    real = root.resolve()
+    prefixes = tuple(dict.fromkeys(p.rstrip(os.sep) + os.sep for p in (os.path.abspath(root), str(real))))
+
+    def key(path: str) -> str:
+        written = os.fspath(path)
+        if ".." not in written.split(os.sep):  # a '..' after a link is not folded by name: resolved below
+            written = os.path.abspath(written)
+            for prefix in prefixes:
+                if written.startswith(prefix):
+                    return written[len(prefix):].replace(os.sep, "/")
+        resolved = Path(path).resolve()
+        return resolved.relative_to(real).as_posix() if resolved.is_relative_to(real) else str(resolved)
+
+    return key
 
 
 def _digest(lines) -> str:
