@@ -17,7 +17,7 @@ import typer.main
 from handdata.cli.app import app
 from handdata.converters import CONVERTERS
 from handdata.core.options import Executor, RunOptions, field_type, flag_name
-from handdata.io.errors import ImageMode, OnError
+from handdata.core.options import ImageMode, OnError
 
 CHECKED: dict[str, set[str]] = {}  # command -> the parameters a test below gave a non-default value
 
@@ -84,7 +84,7 @@ def _other_value(cls, field: dataclasses.Field, tmp_path: Path):
 
 @pytest.mark.parametrize("source", sorted(CONVERTERS))
 def test_convert_passes_every_source_and_run_option(source, cli, monkeypatch, tmp_path):
-    import handdata.execution.convert as convert_module
+    import handdata.converters as convert_module
 
     module = CONVERTERS[source]
     argv, values = [], {}
@@ -128,7 +128,7 @@ def test_label_commands(cli, monkeypatch, tmp_path):
 
 
 def test_epichands_commands(cli, monkeypatch, tmp_path):
-    import handdata.quality.audit as audit
+    import handdata.quality.epichands_audit as audit
     import handdata.quality.epichands_testset as testset
 
     seen = _record(monkeypatch, testset, "build")
@@ -224,12 +224,13 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     assert seen["args"] == ("arctic", tmp_path / "dl", tmp_path / "c.json")
     assert seen["kwargs"] == {"workers": 3, "progress": True}
     CHECKED["verify"] = {"source", "downloads", "checksums", "workers"}
-    import handdata.quality.labels_audit as labels_audit
+    import handdata.quality.audit as audit_module
 
-    seen = _record(monkeypatch, labels_audit, "audit")
-    assert cli("audit", tmp_path / "d", "--report", tmp_path / "r", "--no-layer").exit_code == 0
-    assert seen["args"] == (tmp_path / "d", tmp_path / "r") and seen["kwargs"] == {"layer": False}
-    CHECKED["audit"] = {"dataset", "report", "layer"}
+    seen = _record(monkeypatch, audit_module, "audit")
+    assert cli("audit", tmp_path / "d", "--report", tmp_path / "r", "--no-layer", *RUN_FLAGS).exit_code == 0
+    assert seen["args"] == (tmp_path / "d", tmp_path / "r")
+    assert seen["kwargs"] == {"layer": False, "run": RunOptions(**RUN_VALUES, progress=True)}
+    CHECKED["audit"] = {"dataset", "report", "layer", *RUN_VALUES}
 
 
 def test_every_option_is_checked():

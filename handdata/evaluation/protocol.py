@@ -12,14 +12,17 @@ in place as they come back (the reduction sees the same arrays either way).
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
+import pyarrow as pa
 
 from handdata.core.options import Executor, RunOptions
+from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import GROUPS, Batch, UnitsCheck, batches
-from handdata.evaluation.predictions import PredictionPart, Predictions
+from handdata.evaluation.predictions import PredictionPart, Predictions, PredictionSource, align
 from handdata.io.errors import HanddataError
 
 log = logging.getLogger(__name__)
@@ -68,8 +71,7 @@ def score(dataset, predictions: Predictions, protocols: list[Protocol], by: str 
     PARALLEL_MIN_ROWS rows; else in this process. The numbers do not depend on how the rows were split."""
     if by is not None and by not in GROUPS:
         raise HanddataError(None, None, f"--by {by!r}: expected one of {', '.join(GROUPS)}")
-    names = [p.name for p in protocols]
-    task = _RowValues(names, by, tuple(exclude_flags))
+    task = _RowValues(list(protocols), by, tuple(exclude_flags))
     found = _in_workers(dataset, predictions, task, run) if uses_workers(dataset, run) else \
         task.of(dataset, predictions)
     refused = found.pop(REFUSED, {})
@@ -106,28 +108,27 @@ class _RowValues:
     """Every protocol's per-row values over a dataset (or a range of its rows) and its predictions; as a task of
     the job runner, a job is (dataset folder, its layers, rows a..b, the predictions' part for them)."""
 
-    def __init__(self, names: list[str], by: str | None, exclude_flags: tuple[str, ...]):
-        self.names, self.by, self.exclude_flags = names, by, exclude_flags
+    def __init__(self, protocols: list[Protocol], by: str | None, exclude_flags: tuple[str, ...]):
+        self.protocols, self.by, self.exclude_flags = protocols, by, exclude_flags
 
     def of(self, dataset, predictions) -> dict:
         """{"protocol:key": (rows,) or (rows, ...) array, "__by": the --by key of each row, REFUSED: {protocol:
         (row, HanddataError)} of the protocols whose rules refuse these predictions (they stop there)}."""
-        from handdata.evaluation import PROTOCOLS
-
         part = predictions if isinstance(predictions, PredictionPart) else predictions.part()
         store = _Store(part.b - part.a)
-        fields = set().union(*(PROTOCOLS[name].reads for name in self.names))
+        fields = set().union(*(protocol.reads for protocol in self.protocols))
         if self.by not in (None, "dataset"):
             fields.add("groups")
         units = UnitsCheck(part.source)
         refused: dict[str, tuple[int, HanddataError]] = {}
         for batch in batches(dataset, part, exclude_flags=self.exclude_flags, fields=fields | {"joints_valid"}):
             units.add(batch)
-            for name in self.names:
+            for protocol in self.protocols:
+                name = protocol.name
                 if name in refused:
                     continue
                 try:
-                    values = PROTOCOLS[name].rows(batch)
+                    values = protocol.rows(batch)
                 except HanddataError as exc:  # this protocol's rule (egoexo4d: every GT hand predicted)
                     refused[name] = (batch.start, HanddataError(exc.path or part.source, exc.item, exc.reason))
                     continue
@@ -146,6 +147,48 @@ class _RowValues:
     @staticmethod
     def failure(job, message: str):
         raise HanddataError(job[0], f"rows {job[2]}..{job[3]}", f"scoring them, {message}")
+
+
+def open_inputs(dataset, predictions, audit: bool = False, run: RunOptions | None = None) -> tuple[Any, Predictions]:
+    """(the dataset, its aligned predictions): a folder or an open Dataset; a Parquet path or an Arrow table.
+    `audit`: with the audit label layer (its flags). `run`: how scoring will run (its workers start now)."""
+    from handdata.dataset.open import Dataset
+    from handdata.execution.jobs import start_workers
+
+    data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
+    if audit and "audit" not in data.manifest.layer_names:
+        raise HanddataError(data.path, None, "has no audit layer: run handdata audit on it before --exclude-flags")
+    if audit:
+        data = data.with_layers(["audit"])
+    if run is not None and uses_workers(data, run):
+        start_workers()  # the fork server imports handdata while the ids are read
+    source = PredictionSource.of(predictions)
+    with ThreadPoolExecutor(1) as pool:  # the predictions' ids are read while the dataset's are (pyarrow frees the GIL)
+        theirs = pool.submit(source.column, "sample_id") if "sample_id" in source.column_names else None
+        ids = data.to_table(columns=["sample_id"]).column("sample_id").combine_chunks()
+        pred = align(source, ids, ids_read=theirs.result() if theirs is not None else None)
+    _every_hand_has_a_row(data, pred, ids)
+    return data, pred
+
+
+def _every_hand_has_a_row(data, pred: Predictions, ids: pa.Array) -> None:
+    """A dataset row with a GT hand that the predictions do not list is refused: the predictions are of another
+    set (a part, or another dataset's); "no prediction" is said with a row of NaN (write_predictions' None)."""
+    if len(pred.rows) == len(ids):  # ids are known and given once (align): every row is there
+        return
+    listed = np.zeros(len(ids), bool)
+    listed[pred.rows] = True
+    table = data.to_table(columns=[f"{side}_valid" for side in SIDES])
+    with_hand = np.zeros(len(ids), bool)
+    for side in SIDES:
+        with_hand |= table.column(f"{side}_valid").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
+    absent = with_hand & ~listed
+    if absent.any():
+        raise HanddataError(pred.source, f"sample_id {ids[int(np.argmax(absent))].as_py()}", f"not listed: the "
+                            f"predictions have rows for {int(listed.sum())} of the dataset's {len(ids)} samples and "
+                            f"leave out {int(absent.sum())} with a GT hand (a hand without a prediction is a row of "
+                            "NaN, write_predictions' None; to score part of a dataset, eval a view of it: "
+                            "handdata.open(...).slice/filter)")
 
 
 def uses_workers(dataset, run: RunOptions | None) -> bool:
