@@ -50,11 +50,19 @@ def test_a_file_where_the_demo_folder_goes(tmp_path):
     assert result.stderr == f"error: {file}: is a file: give a folder for the demo (made if it does not exist)\n"
 
 
+def _terminal_signals() -> None:
+    """The child starts as from a terminal, SIGINT at its default: a process that starts with SIGINT ignored keeps
+    it ignored (Python installs no KeyboardInterrupt handler then, as for `nohup` and a shell's background jobs),
+    and an earlier test in this pytest process (Ray, a process pool) may have left it ignored here."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt(args: list, ready) -> subprocess.CompletedProcess:
     """Start the command in a process group of its own, wait until `ready(stderr lines so far)`, then Ctrl-C the
     group (as a terminal does) and return what it did (stderr without -X importtime's lines)."""
     process = subprocess.Popen([*COMMAND[:1], "-X", "importtime", *COMMAND[1:], *map(str, args)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                               preexec_fn=_terminal_signals)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(process.stderr), daemon=True)
     reader.start()
