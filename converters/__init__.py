@@ -6,6 +6,7 @@ from types import ModuleType
 
 from handdata.converters import arctic, assemblyhands, ego4d, egoexo4d, epichands, h2o, hint, hot3d, visor
 from handdata.converters import dexycb, ho3d
+from handdata.converters import freihand, interhand
 from handdata.io.errors import HanddataError
 
 CONVERTERS: dict[str, ModuleType] = {
@@ -20,6 +21,8 @@ CONVERTERS: dict[str, ModuleType] = {
     hot3d.DATASET: hot3d,
     dexycb.DATASET: dexycb,
     ho3d.DATASET: ho3d,
+    interhand.DATASET: interhand,
+    freihand.DATASET: freihand,
 }
 
 

@@ -118,6 +118,18 @@ def _ho3d(release):
     return lambda root: write_ho3d_sample(root, release=release)
 
 
+def _interhand(root):
+    from handdata.samples.interhand import write_interhand_sample
+
+    return write_interhand_sample(root)
+
+
+def _freihand(root):
+    from handdata.samples.freihand import write_freihand_sample
+
+    return write_freihand_sample(root)
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -139,6 +151,8 @@ CASES = {
     "dexycb_s0_val": Case("dexycb", _dexycb, {"setup": "s0", "split": "val"}),
     "ho3d_evaluation_gt": Case("ho3d", _ho3d("ho3d"), {"split": "evaluation",
                                                        "evaluation_xyz": "{root}/evaluation_xyz.json"}),
+    "interhand": Case("interhand", _interhand, {}),
+    "freihand": Case("freihand", _freihand, {}),
 }
 
 

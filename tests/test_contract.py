@@ -24,6 +24,9 @@ from handdata.samples.hot3d import write_hot3d_sample
 from handdata.samples.visor import write_visor_sample
 from handdata.samples.dexycb import write_dexycb_sample
 from handdata.samples.ho3d import write_ho3d_sample
+from handdata.converters import freihand, interhand
+from handdata.samples.freihand import write_freihand_sample
+from handdata.samples.interhand import write_interhand_sample
 from handdata.dataset.manifest import read_manifest
 from handdata.quality.validate import validate
 
@@ -72,6 +75,10 @@ CASES = {
                    dexycb.Options(split="val", cameras=dexycb.SERIALS[:1]),
                    lambda r: _truncate(next((r / "20200709-subject-01").rglob("color_000000.jpg")))),
     "ho3d": Case(write_ho3d_sample, ho3d.Options(), lambda r: _truncate(r / "train" / "ABF10" / "rgb" / "0002.jpg")),
+    "interhand": Case(lambda r: write_interhand_sample(r, frames_per_sequence=2), interhand.Options(),
+                      lambda r: _truncate(r / "images/train/Capture7/0115_rocker_backside/cam400012/image29590.jpg")),
+    "freihand": Case(lambda r: write_freihand_sample(r, training=3), freihand.Options(),
+                     lambda r: _truncate(r / "training" / "rgb" / "00032561.jpg")),
 }
 
 

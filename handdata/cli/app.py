@@ -343,9 +343,9 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, or all (one line "
-                                          "each; exit 1 when one that applies cannot score the predictions: it is "
-                                          "named).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, interhand, or all "
+                                          "(one line each; exit 1 when one that applies cannot score the "
+                                          "predictions: it is named).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
@@ -428,8 +428,8 @@ def _print_protocols(report: dict) -> None:
 @app.command("submit")
 @_handles_errors
 def submit_command(
-    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb or "
-                                                            "ho3d.")] = None,
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb, "
+                                                            "ho3d or freihand.")] = None,
     dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
     predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
@@ -681,6 +681,12 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         hamer = report["protocols"].get("hamer")
         if hamer is not None and name == "hint":
             shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")
+        benchmark = report["protocols"].get(name) if name in ("interhand", "freihand") else None
+        if benchmark is not None:  # the benchmark's own headline numbers
+            from handdata.evaluation import PROTOCOLS
+
+            shown += [f"{name} {label} {_value(benchmark['metrics'], path):.2f}" for label, path in
+                      PROTOCOLS[name].headline[:2] if _value(benchmark["metrics"], path) is not None]
         counts = own["counts"]
         scored = counts["hands_predicted"] if name.endswith("unflagged") else counts["hands"]
         typer.echo(f"  {name:<20} {', '.join(shown)} ({scored} hands) -> "

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from handdata.core import linalg
+
 
 def intrinsics_from_matrix(K: np.ndarray) -> np.ndarray:
     """(..., 3, 3) camera matrices -> (..., 4) fx, fy, cx, cy. Skew must be zero (all sources here)."""
@@ -174,3 +176,50 @@ def weak_perspective_intrinsics(image_size: tuple[int, int], focal: float = 1000
     the principal point at the centre): (fx, fy, cx, cy)."""
     w, h = image_size
     return np.array([focal, focal, w / 2, h / 2])
+
+
+# Rotations in core/linalg.py's fixed arithmetic: no BLAS product or SIMD arctan decides a stored value's last bit.
+
+
+def axis_angle_to_matrix(aa: np.ndarray, identity_below: float = 0.0) -> np.ndarray:
+    """Rodrigues: (..., 3) axis x angle (rad) -> (..., 3, 3) rotation matrices; the identity for angles below
+    `identity_below` (and for a zero vector; UmeTrack's toolkit: below 1e-6)."""
+    aa = np.asarray(aa, dtype=np.float64)
+    theta = linalg.norm(aa)
+    small = (theta < identity_below) | (theta == 0)
+    k = aa / np.where(small, 1.0, theta)[..., None]
+    kx, ky, kz = k[..., 0], k[..., 1], k[..., 2]
+    c, s = np.cos(theta), np.sin(theta)
+    v = 1 - c
+    out = np.stack([c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s,
+                    kx * ky * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s,
+                    kx * kz * v - ky * s, ky * kz * v + kx * s, c + kz * kz * v], -1).reshape(*aa.shape[:-1], 3, 3)
+    return np.where(small[..., None, None], np.eye(3), out)
+
+
+def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 3) axis x angle, angle in [0, pi] (through the unit quaternion,
+    taken from the largest of its four components: stable near 0 and near pi)."""
+    R = np.asarray(R, dtype=np.float64)
+    m = {(i, j): R[..., i, j] for i in range(3) for j in range(3)}
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    candidates = np.stack([  # 4 |q_c|^2 - 1 for c = w, x, y, z
+        trace, 2 * m[0, 0] - trace, 2 * m[1, 1] - trace, 2 * m[2, 2] - trace], -1)
+    pick = np.argmax(candidates, axis=-1)
+    half = np.sqrt(np.maximum(np.take_along_axis(candidates, pick[..., None], -1)[..., 0] + 1, 1e-300)) / 2  # |q_c|
+    d = 4 * half
+    w = np.select([pick == 0, pick == 1, pick == 2], [half, (m[2, 1] - m[1, 2]) / d, (m[0, 2] - m[2, 0]) / d],
+                  (m[1, 0] - m[0, 1]) / d)
+    x = np.select([pick == 0, pick == 1, pick == 2], [(m[2, 1] - m[1, 2]) / d, half, (m[0, 1] + m[1, 0]) / d],
+                  (m[0, 2] + m[2, 0]) / d)
+    y = np.select([pick == 0, pick == 1, pick == 2], [(m[0, 2] - m[2, 0]) / d, (m[0, 1] + m[1, 0]) / d, half],
+                  (m[1, 2] + m[2, 1]) / d)
+    z = np.select([pick == 0, pick == 1, pick == 2], [(m[1, 0] - m[0, 1]) / d, (m[0, 2] + m[2, 0]) / d,
+                                                      (m[1, 2] + m[2, 1]) / d], half)
+    sign = np.where(w < 0, -1.0, 1.0)  # the quaternion with w >= 0: angle in [0, pi]
+    w, x, y, z = w * sign, x * sign, y * sign, z * sign
+    norm = np.sqrt(x * x + y * y + z * z)
+    with np.errstate(divide="ignore", invalid="ignore"):  # w = 0: an angle of pi (arctan(inf) = pi / 2)
+        angle = 2 * linalg.arctan(norm / w)  # = 2 arctan2(norm, w) for w >= 0; numpy's arctan2 varies by CPU
+    scale = np.where(norm > 0, angle / np.where(norm > 0, norm, 1.0), 2.0)  # small angles: 2 sin(a/2) ~ a
+    return np.stack([x * scale, y * scale, z * scale], -1)

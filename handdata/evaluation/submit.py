@@ -3,7 +3,8 @@
 One module per benchmark holds its writer and its check: `submit_egoexo4d` (EGO4D/ego-exo4d-egopose's
 evaluate.py), `submit_assemblyhands` (HANDS23's two-hand JSON), `submit_arctic` (the leaderboard's zip of .pt
 files), `submit_hot3d` (the hand tracking challenge's pose track), `submit_dexycb` (dex-ycb-toolkit's HPE result
-.txt), `submit_ho3d` (HO-3D's pred.json). What they share is here:
+.txt), `submit_ho3d` (HO-3D's pred.json), `submit_freihand` (FreiHAND's pred.json, the format HO-3D's re-purposes).
+What they share is here:
 
 - `submit(benchmark, dataset, predictions, out)` writes the file privately first and runs the benchmark's check
   on it, against the dataset, before `write_atomic` puts it at OUT: a file that `--check` would flag is never
@@ -29,7 +30,7 @@ from handdata.io.errors import HanddataError
 from handdata.io.fields import Array, Invalid
 
 BENCHMARKS = {"egoexo4d": "egoexo4d", "assemblyhands": "assemblyhands", "arctic": "arctic", "hot3d": "hot3d",
-              "dexycb": "dexycb", "ho3d": "ho3d"}
+              "dexycb": "dexycb", "ho3d": "ho3d", "freihand": "freihand"}
 """benchmark -> the handdata source its datasets are converted from"""
 HAND_SIZE_M = (0.01, 0.25)  # the hands' median size (hand_size_m), metres: outside it, the file is in another unit
 
@@ -131,7 +132,11 @@ def _guess(file: Path) -> str:
     if isinstance(value, dict) and set(value) == {"annotations"}:
         return "assemblyhands"
     if isinstance(value, list):
-        return "ho3d" if len(value) == 2 and all(isinstance(v, list) for v in value) else "hot3d"
+        if not (len(value) == 2 and all(isinstance(v, list) for v in value)):
+            return "hot3d"
+        first = numbers(value[0][0], (21, 3)) if value[0] else "empty"  # [xyz_list, verts_list]
+        in_front = not isinstance(first, str) and bool((first[:, 2] > 0).all())
+        return "freihand" if in_front else "ho3d"  # FreiHAND's camera frame has z > 0, HO-3D's OpenGL one z < 0
     return "egoexo4d"
 
 
@@ -173,6 +178,38 @@ def bone_order_problem(hands: list[np.ndarray], own: np.ndarray, other: np.ndarr
     if hands and total(own) > total(other):
         return [f"the joints look like {other_name} order, not {own_name}: their bones are shorter read that way"]
     return []
+
+
+def xyz_verts_problems(value: Any, frame_problem: Callable[[np.ndarray, np.ndarray], str | None]
+                       ) -> tuple[list[str], int]:
+    """(problems, entries) of a pred.json = [xyz_list, verts_list] (FreiHAND's eval.py:186-197, HO-3D's copy of
+    it): pairs of 21 x 3 joints and N x 3 points, in metres; `frame_problem(joints, points)` says when an entry is
+    not in the benchmark's camera frame."""
+    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(v, list) for v in value)):
+        return ["expected [xyz_list, verts_list] (eval.py:194)"], 0
+    xyz, verts = value
+    problems = [] if len(xyz) == len(verts) else [f"{len(xyz)} xyz entries but {len(verts)} verts entries"]
+    hands = []
+    for k, (joints, points) in enumerate(zip(xyz, verts)):
+        joints, points = numbers(joints, (21, 3)), numbers(points, (None, 3))
+        if isinstance(joints, str) or isinstance(points, str) or not len(points):
+            why = joints if isinstance(joints, str) else points if isinstance(points, str) else "no vertices"
+            problems.append(f"entry {k}: expected 21 x 3 joints and N x 3 vertices: {why}")
+            continue
+        frame = frame_problem(joints, points)
+        if frame:
+            problems.append(f"entry {k}: {frame}")
+        hands.append(joints)
+    return problems + units_problem(hands, 1.0, "metres"), len(xyz)
+
+
+def ordered_entries(entries: dict[int, Any], missing: Callable[[int], HanddataError]) -> list:
+    """entries[0], entries[1], ...: a pred.json's list in its scorer's order; `missing(k)` is raised for the first
+    index without one."""
+    gaps = sorted(set(range(max(entries, default=-1) + 1)) - set(entries))
+    if gaps:
+        raise missing(gaps[0])
+    return [entries[k] for k in range(len(entries))]
 
 
 WriteChecked = Callable[[Union[bytes, Callable[[BinaryIO], None]]], None]  # submit's: OUT written if its check holds

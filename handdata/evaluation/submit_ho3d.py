@@ -15,7 +15,7 @@ import numpy as np
 
 from handdata.core.joints import MANO21_TO_HO3D21
 from handdata.evaluation.inputs import batches
-from handdata.evaluation.submit import SubmitSummary, WriteChecked, load_json, numbers, units_problem
+from handdata.evaluation.submit import SubmitSummary, WriteChecked, load_json, ordered_entries, xyz_verts_problems
 from handdata.io.atomic import json_bytes
 from handdata.io.errors import HanddataError
 
@@ -52,34 +52,23 @@ def _entries(data, pred) -> list:
                                     "one entry per line of evaluation.txt (eval.py:194-197)")
             gl = joints[MANO21_TO_HO3D21].astype(np.float64) * OPENCV_TO_OPENGL  # OpenCV -> HO-3D's OpenGL, mano21 -> HO-3D
             xyz[meta["list_index"]] = gl.tolist()
-    missing = sorted(set(range(max(xyz, default=-1) + 1)) - set(xyz))
-    if missing:
-        raise HanddataError(data.path, None, f"line {missing[0] + 1} of evaluation.txt has no row: pred.json needs "
-                            "every listed frame, in order (convert the whole evaluation split)")
-    return [xyz[k] for k in range(len(xyz))]
+    return ordered_entries(xyz, lambda k: HanddataError(data.path, None, f"line {k + 1} of evaluation.txt has no "
+                                                        "row: pred.json needs every listed frame, in order (convert "
+                                                        "the whole evaluation split)"))
 
 
 def check(file: Path, dataset=None, offset: bool | None = None) -> tuple[list[str], list[str]]:
-    value = load_json(file)
-    if not (isinstance(value, list) and len(value) == 2 and all(isinstance(v, list) for v in value)):
-        return ["expected [xyz_list, verts_list] (eval.py:194)"], []
-    xyz, verts = value
-    problems = [] if len(xyz) == len(verts) else [f"{len(xyz)} xyz entries but {len(verts)} verts entries"]
-    hands = []
-    for k, (joints, points) in enumerate(zip(xyz, verts)):
-        joints, points = numbers(joints, (21, 3)), numbers(points, (None, 3))
-        if isinstance(joints, str) or isinstance(points, str) or not len(points):
-            why = joints if isinstance(joints, str) else points if isinstance(points, str) else "no vertices"
-            problems.append(f"entry {k}: expected 21 x 3 joints and N x 3 vertices: {why}")
-            continue
-        if (joints[:, 2] > 0).all() or (points[:, 2] > 0).all():
-            problems.append(f"entry {k}: every z > 0: not HO-3D's OpenGL frame (pred.py:44-46 refuses it)")
-        hands.append(joints)
-    problems += units_problem(hands, 1.0, "metres")
+    problems, entries = xyz_verts_problems(load_json(file), _opengl_problem)
     sizes = ", ".join(f"{v} ({k})" for k, v in HO3D_DB_SIZE.items())
-    facts = [f"{len(xyz)} entries; a whole evaluation split has {sizes}, which eval.py asserts"]
+    facts = [f"{entries} entries; a whole evaluation split has {sizes}, which eval.py asserts"]
     if dataset is not None:
-        if len(dataset) != len(xyz):
-            problems.append(f"{len(xyz)} entries for the dataset's {len(dataset)} evaluation frames")
+        if len(dataset) != entries:
+            problems.append(f"{entries} entries for the dataset's {len(dataset)} evaluation frames")
         facts.append(f"coverage checked against {dataset.path}")
     return problems, facts
+
+
+def _opengl_problem(joints: np.ndarray, points: np.ndarray) -> str | None:
+    if (joints[:, 2] > 0).all() or (points[:, 2] > 0).all():
+        return "every z > 0: not HO-3D's OpenGL frame (pred.py:44-46 refuses it)"
+    return None

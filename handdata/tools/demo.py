@@ -29,6 +29,7 @@ from handdata.tools.preview import preview
 log = logging.getLogger(__name__)
 TRAIN = ("arctic_p2", "assemblyhands")  # where the baseline's mean hand comes from
 EVALUATED = ("h2o", "assemblyhands_val", "egoexo4d", "hot3d", "epichands", "hint", "dexycb", "ho3d")
+EVALUATED += ("interhand", "freihand")  # InterHand2.6M test, FreiHAND evaluation
 OVERLAP = (("visor", "ego4d"), ("hint",))  # training sets, and the evaluation set they share frames with
 OBJECT_OVERLAP = ("dexycb", "ho3d")  # two YCB-object datasets: they share objects, not frames
 
@@ -80,6 +81,9 @@ def _sources(raw: Path) -> dict:
     from handdata.samples.hint import write_hint_sample
     from handdata.samples.hot3d import write_hot3d_sample
     from handdata.samples.visor import write_visor_sample
+    from handdata.converters import freihand, interhand
+    from handdata.samples.freihand import write_freihand_sample
+    from handdata.samples.interhand import write_interhand_sample
 
     arctic_root = raw / "arctic" / "arctic_data" / "data"
     return {
@@ -105,6 +109,10 @@ def _sources(raw: Path) -> dict:
                    lambda: write_dexycb_sample(raw / "dexycb", cameras=dexycb.SERIALS[:1])),
         "ho3d": ("ho3d", raw / "ho3d", ho3d.Options(split="evaluation", evaluation_xyz=raw / "ho3d" / "evaluation_xyz.json"),
                  lambda: write_ho3d_sample(raw / "ho3d")),
+        "interhand": ("interhand", raw / "interhand", interhand.Options(split="test"),
+                      lambda: write_interhand_sample(raw / "interhand", "test", frames_per_sequence=2)),
+        "freihand": ("freihand", raw / "freihand", freihand.Options(split="evaluation"),
+                     lambda: write_freihand_sample(raw / "freihand", training=1)),
     }
 
 
