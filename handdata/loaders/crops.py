@@ -17,6 +17,7 @@ that batches collate without special cases.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -70,6 +71,42 @@ def check_size(info, expected: tuple[int, int] | None, where: str) -> None:
     if expected is not None and (info.width, info.height) != tuple(int(v) for v in expected):
         raise HanddataError(where, None, f"the stored image is {info.width}x{info.height}, the row's image_width x "
                             f"image_height {expected[0]}x{expected[1]}: its joints and boxes would be cut wrong")
+
+
+@dataclass(frozen=True)
+class PerspectiveView:
+    """What a crop camera sees of a stored image: `image` RGB (size, size, 3); `reduce` the JPEG decode reduction
+    used; `footprint` x0, y0, x1, y1 of the source pixels its rays reach (NaN when none); `maps` cv2.remap's
+    full-resolution maps (-1 where a ray misses the image)."""
+
+    image: np.ndarray
+    reduce: int
+    footprint: np.ndarray
+    maps: tuple[np.ndarray, np.ndarray]
+
+
+def perspective_image(data: bytes, camera: perspective.CropCamera, source: perspective.SourceCamera,
+                      reduced: bool = True, where: str = "image", expected: tuple[int, int] | None = None
+                      ) -> PerspectiveView:
+    """The crop camera's view of the encoded image `data` (bilinear, through the source camera model), decoded at
+    the smallest JPEG scale that still gives the crop its resolution when `reduced`."""
+    info = probe(data, where, check_end=False)
+    check_size(info, expected, where)
+    map_x, map_y = perspective.remap_maps(camera, source)  # source pixels of the crop's pixels
+    reached = (map_x >= 0) & (map_y >= 0)
+    footprint = np.array([map_x[reached].min(), map_y[reached].min(), map_x[reached].max(), map_y[reached].max()]) \
+        if reached.any() else np.full(4, np.nan)
+    side_px = np.nanmax(footprint[2:] - footprint[:2]) if reached.any() else 0.0
+    reduce = decode_scale(side_px, camera.size) if reduced and info.format == "jpeg" else 1
+    pixels = decode(data, reduce=reduce)
+    if pixels is None:
+        raise HanddataError(where, None, "image does not decode")
+    if pixels.ndim == 2:
+        pixels = cv2.cvtColor(pixels, cv2.COLOR_GRAY2BGR)
+    scaled = [np.where(reached, (m + 0.5) / reduce - 0.5, -1).astype(np.float32) for m in (map_x, map_y)]
+    image = cv2.cvtColor(cv2.remap(pixels, *scaled, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                         cv2.COLOR_BGR2RGB)
+    return PerspectiveView(image, reduce, footprint, (map_x, map_y))
 
 
 def crop_mask(rle: dict, box: np.ndarray, size: int = SIZE) -> np.ndarray:
@@ -214,22 +251,8 @@ class HandCrops:
                                      self.scale or CROP_SCALE.get(row["dataset"], DEFAULT_CROP_SCALE))
         size = (row["image_width"], row["image_height"])
         data = (dataset or self.datasets[0]).image_bytes(row["image"])
-        info = probe(data, row["sample_id"], check_end=False)
-        check_size(info, size, row["sample_id"])
-        map_x, map_y = perspective.remap_maps(camera, source)  # source pixels of the crop's pixels
-        reached = (map_x >= 0) & (map_y >= 0)
-        footprint = np.array([map_x[reached].min(), map_y[reached].min(), map_x[reached].max(), map_y[reached].max()]) \
-            if reached.any() else np.full(4, np.nan)
-        side_px = np.nanmax(footprint[2:] - footprint[:2]) if reached.any() else 0.0
-        reduce = decode_scale(side_px, self.size) if self.reduced and info.format == "jpeg" else 1
-        pixels = decode(data, reduce=reduce)
-        if pixels is None:
-            raise HanddataError(row["sample_id"], None, "image does not decode")
-        if pixels.ndim == 2:
-            pixels = cv2.cvtColor(pixels, cv2.COLOR_GRAY2BGR)
-        scaled = [np.where(reached, (m + 0.5) / reduce - 0.5, -1).astype(np.float32) for m in (map_x, map_y)]
-        image = cv2.cvtColor(cv2.remap(pixels, *scaled, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
-                             cv2.COLOR_BGR2RGB)
+        view = perspective_image(data, camera, source, self.reduced, row["sample_id"], size)
+        image, reduce, footprint, (map_x, map_y) = view.image, view.reduce, view.footprint, view.maps
         joints_3d = row[f"{side}_joints_3d"]
         rays = np.asarray(joints_3d, np.float64) if joints_3d is not None else source.unproject(joints_2d)
         crop_2d = camera.project(rays)
