@@ -3,6 +3,9 @@
 Allowed: what numpy arrays and plain containers need (numpy's array reconstruction, `ndarray`, `dtype`,
 scalars, the frombuffer path of protocol 5) and builtin containers. Any other global, such as `os.system` or
 `builtins.eval` in a `__reduce__`, is refused before it is called: HanddataError naming the file and the global.
+`load_path(path, opaque=True)` reads files that also hold objects of other libraries (MANO's model files: chumpy
+arrays, scipy sparse matrices) for their arrays and containers: every other global becomes `Opaque`, an inert
+stand-in that takes whatever the pickle hands it and calls nothing, so no code of the file runs either way.
 """
 
 from __future__ import annotations
@@ -44,10 +47,49 @@ class SafeUnpickler(pickle.Unpickler):
         return super().find_class(module, name)
 
 
-def load(file: BinaryIO, where: str | Path) -> Any:
-    """Unpickle from an open file; HanddataError naming `where` for a refused global or a damaged pickle."""
+class Opaque:
+    """What an opaque load gives for an object of a global it does not resolve (`module`.`name`): constructed,
+    filled and appended to as the pickle says, keeping nothing and calling nothing."""
+
+    module, name = "", ""
+
+    def __new__(cls, *args, **kwargs):
+        return super().__new__(cls)
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __setstate__(self, state) -> None:
+        pass
+
+    def append(self, item) -> None:
+        pass
+
+    def extend(self, items) -> None:
+        pass
+
+    def __setitem__(self, key, value) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return f"<opaque {self.module}.{self.name}>"
+
+
+class OpaqueUnpickler(SafeUnpickler):
+    """SafeUnpickler whose unknown globals resolve to a subclass of Opaque named after them."""
+
+    def find_class(self, module: str, name: str):
+        try:
+            return super().find_class(module, name)
+        except RefusedGlobal:
+            return type("Opaque", (Opaque,), {"module": module, "name": name})
+
+
+def load(file: BinaryIO, where: str | Path, opaque: bool = False) -> Any:
+    """Unpickle from an open file; HanddataError naming `where` for a refused global (unless `opaque`) or a
+    damaged pickle."""
     try:
-        return SafeUnpickler(file, encoding="latin1").load()
+        return (OpaqueUnpickler if opaque else SafeUnpickler)(file, encoding="latin1").load()
     except RefusedGlobal as exc:
         raise HanddataError(where, None, f"refused to unpickle {exc.module}.{exc.name}: a data file may hold only "
                             "arrays and containers (it could run code)") from None
@@ -56,8 +98,8 @@ def load(file: BinaryIO, where: str | Path) -> Any:
         raise HanddataError(where, None, f"not a readable pickle ({type(exc).__name__}: {exc})") from None
 
 
-def load_path(path: str | Path) -> Any:
-    """A whole pickle file (WildHands' .pkl) read with the restricted unpickler."""
+def load_path(path: str | Path, opaque: bool = False) -> Any:
+    """A whole pickle file (WildHands' .pkl) read with the restricted unpickler (`opaque`: see the module)."""
     try:
         data = Path(path).read_bytes()
     except FileNotFoundError:
@@ -65,7 +107,7 @@ def load_path(path: str | Path) -> Any:
     except OSError as exc:
         raise HanddataError(path, None, f"cannot read ({exc.strerror})") from None
     provenance.note(path, data)
-    return load(io.BytesIO(data), path)
+    return load(io.BytesIO(data), path, opaque=opaque)
 
 
 class SafeNpz:
