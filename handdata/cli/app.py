@@ -515,6 +515,49 @@ def export_images_command(dataset: Annotated[Path, typer.Argument(help="A handda
                f"{directory / 'image_list.txt'}, ids: {directory / 'sample_ids.tsv'}")
 
 
+export_app = typer.Typer(no_args_is_help=True, help="Export datasets in a training repository's own format.")
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("hamer")
+@_handles_errors
+def export_hamer_command(
+    datasets: Annotated[List[Path], typer.Argument(help="handdata dataset folders.")],
+    out: Annotated[Path, typer.Option("--out", help="The export folder: <name>/{000000..}.tar per dataset, "
+                                      "datasets_tar.yaml beside them.")],
+    name: Annotated[Optional[List[str]], typer.Option("--name", help="The folder name of each dataset, in order "
+                                                      "(repeatable; default {dataset}-{split}); its YAML key is it "
+                                                      "upper-cased.")] = None,
+    shard_size: Annotated[int, typer.Option("--shard-size", min=1, help="Samples (images) per tar shard.")] = 1000,
+    mano_dir: Annotated[Optional[Path], typer.Option("--mano-dir", help="The folder holding your MANO_RIGHT.pkl and "
+                                                     "MANO_LEFT.pkl: writes hand_pose and betas (without it HaMeR "
+                                                     "trains on the 2D and 3D keypoints).")] = None,
+    box_scale: Annotated[float, typer.Option("--box-scale", help="HaMeR's scale: this times the hand's joint box "
+                                             "(2.0: the crop HaMeR's demo and HInt evaluation take).")] = 2.0,
+    mix: Annotated[Optional[str], typer.Option("--mix", help="Also write mix_<MIX>.yaml, a training mix: hamer "
+                                               "(HaMeR's released sets and these), wilor (WiLoR's), exports (these "
+                                               "only).")] = None,
+    weight: Annotated[Optional[float], typer.Option("--weight", min=0.0, help="Each export's weight in the mix "
+                                                    "(default 0.05, or the base mix's own for a name it has).")] = None,
+) -> None:
+    """Webdataset tar shards HaMeR's and WiLoR's own training readers take unchanged (docs/hamer.md)."""
+    from handdata.tools.hamer import export_hamer
+
+    result = export_hamer(datasets, out, names=name, shard_size=shard_size, mano_dir=mano_dir, box_scale=box_scale,
+                          mix=mix, weight=weight)
+    for e in result.exports:
+        dropped = ", ".join(f"{k} {v}" for k, v in sorted(e.dropped.items()))
+        typer.echo(f"{e.key}: {e.hands_total} hands (right {e.hands['right']}, left {e.hands['left']}) of "
+                   f"{e.valid_hands} valid, in {e.samples} samples of {e.images} images, {len(e.shards)} shards "
+                   f"({e.bytes / 1e6:.1f} MB) at {e.folder}" + (f"; not written: {dropped}" if dropped else "")
+                   + ("" if e.status == "exported" else f" ({e.status})"))
+        kept = e.hands_total - e.filters["filter_numkp"]
+        typer.echo(f"  HaMeR's read-time filters (low1): {kept} hands trained on; " + "; ".join(
+            f"{k} {v}" for k, v in e.filters.items() if v))
+    typer.echo(f"entries: {result.tar_config}" + (f"; mix: {result.mix}" if result.mix else "")
+               + " (docs/hamer.md: add them to HaMeR's configs)")
+
+
 # ---------------------------------------------------------------------------------------- inspect, check
 
 
