@@ -539,12 +539,13 @@ def export_hamer_command(
                                                "only).")] = None,
     weight: Annotated[Optional[float], typer.Option("--weight", min=0.0, help="Each export's weight in the mix "
                                                     "(default 0.05, or the base mix's own for a name it has).")] = None,
+    limit: Annotated[Optional[int], typer.Option("--limit", min=1, help="Only each dataset's first N rows.")] = None,
 ) -> None:
     """Webdataset tar shards HaMeR's and WiLoR's own training readers take unchanged (docs/hamer.md)."""
     from handdata.tools.hamer import export_hamer
 
     result = export_hamer(datasets, out, names=name, shard_size=shard_size, mano_dir=mano_dir, box_scale=box_scale,
-                          mix=mix, weight=weight)
+                          mix=mix, weight=weight, limit=limit)
     for e in result.exports:
         dropped = ", ".join(f"{k} {v}" for k, v in sorted(e.dropped.items()))
         typer.echo(f"{e.key}: {e.hands_total} hands (right {e.hands['right']}, left {e.hands['left']}) of "

@@ -119,8 +119,8 @@ def _fingerprint(manifest_bytes: bytes, options: dict) -> str:
 
 def export_hamer(datasets: Sequence[str | Path], out: str | Path, *, names: Sequence[str] | None = None,
                  shard_size: int = SHARD_SIZE, mano_dir: str | Path | None = None, box_scale: float = BOX_SCALE,
-                 mix: str | None = None, weight: float | None = None, view_size: int = views.VIEW_SIZE
-                 ) -> HamerExport:
+                 mix: str | None = None, weight: float | None = None, view_size: int = views.VIEW_SIZE,
+                 limit: int | None = None) -> HamerExport:
     """Export handdata datasets as HaMeR tar shards into `out` (see the module); returns what each export holds.
 
     Args:
@@ -133,6 +133,7 @@ def export_hamer(datasets: Sequence[str | Path], out: str | Path, *, names: Sequ
         box_scale: HaMeR's `scale` is this times the hand box (2.0: HaMeR's demo and HInt evaluation crop).
         mix: "hamer", "wilor" or "exports": also write DIR/mix_<mix>.yaml (the exports at `weight` each).
         view_size: the pixel size of fisheye rows' pinhole views.
+        limit: export only each dataset's first `limit` rows (a quick look).
     """
     datasets = [Path(d) for d in datasets]
     out = Path(out)
@@ -140,6 +141,8 @@ def export_hamer(datasets: Sequence[str | Path], out: str | Path, *, names: Sequ
         raise HanddataError(None, None, "give at least one dataset to export")
     if shard_size < 1:
         raise HanddataError(None, None, f"--shard-size must be at least 1, got {shard_size}")
+    if limit is not None and limit < 1:
+        raise HanddataError(None, None, f"--limit must be at least 1, got {limit}")
     if not box_scale > 0:
         raise HanddataError(None, None, f"--box-scale must be positive, got {box_scale}")
     if mix is not None and mix not in configs.BASES:
@@ -156,7 +159,7 @@ def export_hamer(datasets: Sequence[str | Path], out: str | Path, *, names: Sequ
         raise HanddataError(None, None, f"two datasets would both be exported as {twice!r}: give --name for each")
     means = mano.hands_means(mano_dir) if mano_dir is not None else None
     options = {"shard_size": shard_size, "box_scale": float(box_scale), "view_size": int(view_size),
-               "view_scale": views.VIEW_SCALE,
+               "view_scale": views.VIEW_SCALE, "limit": limit,
                "mano": None if means is None else hashlib.sha256(b"".join(means[s].tobytes() for s in SIDES)).hexdigest()}
     _prepare(out)
     with OutputLock(out):
@@ -272,12 +275,12 @@ def _export_one(dataset: Path, name: str, out: Path, options: dict, means) -> Da
         save(False)
 
     ds = Dataset(dataset, decode=False)
-    if start == 0:
-        _check_trainable(ds, dataset)
     columns = [c for c in _ROW_COLUMNS if c in ds.column_names] + [
         f"{s}_{c}" for s in SIDES for c in HAND_COLUMNS if f"{s}_{c}" in ds.column_names]
     rows = ds.select(columns)
-    total = len(rows)
+    total = len(rows) if options["limit"] is None else min(len(rows), options["limit"])
+    if start == 0:
+        _check_trainable(ds.slice(0, total), dataset)
     writer = _Writer(folder, len(export.shards), options["shard_size"], placed)
     row = start
     try:
@@ -339,8 +342,9 @@ class _Writer:
     def close(self, next_row: int) -> None:
         if self.shard is None:
             return
-        shard, self.shard = self.shard, None
+        shard = self.shard
         size, sha = shard.close()
+        self.shard = None
         self.index += 1
         self.placed({"path": shard.path.name, "bytes": size, "sha256": sha, "samples": shard.samples,
                      "hands": self.hands, "next_row": next_row})

@@ -31,7 +31,6 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from handdata.core import geometry
 from handdata.core.joints import MANO21_NAMES, NUM_JOINTS, OPENPOSE21_ORDER
 from handdata.core.schema import fixed_list_to_numpy
 
@@ -126,8 +125,11 @@ def hamer_hands(hands: SideArrays, means: np.ndarray | None, box_scale: float = 
     keypoints_3d[..., 3] = valid_3d
 
     # the box: the valid 2D joints' tight box, else the row's (a joint box with no extent is no box)
-    joint_box, has_joint_box = geometry.bbox_from_points(hands.joints_2d, hands.valid_2d)
-    joint_box = joint_box.astype(np.float64)
+    masked = np.where(hands.valid_2d[..., None], hands.joints_2d, np.nan)  # float64: the box is not rounded
+    has_joint_box = hands.valid_2d.any(1)
+    joint_box = np.full((n, 4), np.nan)
+    joint_box[has_joint_box, :2] = np.nanmin(masked[has_joint_box], axis=1)
+    joint_box[has_joint_box, 2:] = np.nanmax(masked[has_joint_box], axis=1)
     extent = np.nan_to_num(np.maximum(joint_box[:, 2] - joint_box[:, 0], joint_box[:, 3] - joint_box[:, 1]))
     use_joints = has_joint_box & (hands.valid_2d.sum(1) >= 2) & (extent > 0)
     box = np.where(use_joints[:, None], joint_box, hands.bbox)

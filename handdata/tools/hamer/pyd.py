@@ -23,7 +23,7 @@ PROTOCOL = 4
 def _reduce_array(array: np.ndarray):
     if not array.flags.c_contiguous:
         array = array.copy(order="C")  # (np.ascontiguousarray would make a 0-d array 1-d)
-    return np.ndarray, ((0,), np.uint8), (1, array.shape, array.dtype, False, array.tobytes())
+    return np.ndarray, ((0,), "u1"), (1, array.shape, array.dtype, False, array.tobytes())
 
 
 class _Pickler(pickle.Pickler):
