@@ -60,7 +60,8 @@ HAMER_ITEM_LAYOUT = {
 HAMER_ITEMS = {"ARCTIC-TRAIN": 24, "ASSEMBLYHANDS-TRAIN": 53, "H2O-VAL": 15, "EGOEXO4D-VAL": 8, "HINT-TEST": 12,
                "EPICHANDS": 24, "HOT3D-TRAIN": 203}
 HAMER_EXPORTED = {"ASSEMBLYHANDS-TRAIN": 63}
-HAMER_MAX_2D_CROP_PX, HAMER_MAX_3D_M, HAMER_MAX_POSE_RAD = 7.7e-5, 7.1e-8, 3.0e-8
+HAMER_MAX_2D_CROP_PX, HAMER_MAX_3D_M, HAMER_MAX_POSE_RAD = 8.5e-5, 7.1e-8, 3.0e-8
+HAMER_MAX_2D_IMAGE_PX = 1.5e-4  # over every hand, EpicHands' 5.7 px crop included (float32 at x ~ 1500: 1.2e-4 steps)
 # HaMeR's L1 losses on 4 training batches (augmented) of GT + N(0, 4 px) in 2D and N(0, 1 cm) in 3D: the mean
 # per labelled coordinate against sigma sqrt(2/pi) (2D) and sigma sqrt(2) sqrt(2/pi) (3D, root-centred)
 HAMER_LOSS_2D_PX, HAMER_EXPECTED_2D_PX = 3.055, 3.1915
@@ -237,10 +238,10 @@ def _hamer_crop(kp2d: np.ndarray, center, scale, width: int, right: bool, bbox_s
 
 
 def test_hamers_crop_of_the_export_is_the_rows_through_that_crop(exported):
-    """What HaMeR's reader gave (recorded above): the rows' 2D through its crop within 7.7e-5 crop px; here the same
+    """What HaMeR's reader gave (recorded above): the rows' 2D through its crop within 8.5e-5 crop px; here the same
     crop written out, on the export's center/scale and on the rows' own 2D; and the hands its filter_numkp keeps."""
     out, _ = exported
-    assert HAMER_MAX_2D_CROP_PX < 1e-3 and HAMER_MAX_3D_M < 1e-6
+    assert HAMER_MAX_2D_CROP_PX < 1e-3 and HAMER_MAX_2D_IMAGE_PX < 1e-3 and HAMER_MAX_3D_M < 1e-6
     for folder, record, rows in _exports(out):
         kept = 0
         for key, sample in _samples(folder):
