@@ -98,11 +98,13 @@ def batch(fixture: dict, dataset: str, with_occlusion: bool = False):
                  meta=pa.array(["{}"] * n), hands=hand, pred=pred)
 
 
-def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = False) -> tuple[Path, Path, list]:
+def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = False,
+                 images: dict | None = None, predictions: bool = True) -> tuple[Path, Path, list]:
     """(dataset folder, predictions folder, the arrays of each shard): a converted H2O-like dataset of `rows`
     two-hand frames in the shard layout (the frame schema, tiny JPEGs, `chunk` rows per shard, the arrays of
     `hands(seed=shard index)`) and its predictions (handdata.write_predictions, one file per shard). An absent
-    hand's values are NaN, as the H2O and Ego-Exo4D converters write them."""
+    hand's values are NaN, as the H2O and Ego-Exo4D converters write them. `images`: (width, height) -> JPEGs of that
+    size (one of SIZES each), stored in turn (default: one 8 x 8 JPEG for all); `predictions=False` writes none."""
     import json
 
     import cv2
@@ -117,7 +119,7 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = 
     schema = frame_schema()
     parts = folder.parent / "predictions"  # a folder of Parquet files, one per shard
     parts.mkdir(parents=True, exist_ok=True)
-    jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    tiny = [cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()]
     (folder / "shards").mkdir(parents=True, exist_ok=True)
     shards, arrays = [], []
     for k, start in enumerate(range(0, rows, chunk)):
@@ -127,7 +129,8 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = 
         ids = [f"bench/seq{(start + i) // 1000}/cam/{start + i}" for i in range(n)]
         columns = {"sample_id": ids, "dataset": ["h2o"] * n, "split": ["val"] * n,
                    "sequence": [i.split("/")[1] for i in ids], "camera": ["cam"] * n,
-                   "frame": np.arange(start, start + n), "image": [{"bytes": jpeg, "path": f"{i}.jpg"} for i in ids],
+                   "frame": np.arange(start, start + n), "image": [{"bytes": _pick(images, fx["size"][j], start + j, tiny), "path": f"{i}.jpg"}
+                             for j, i in enumerate(ids)],
                    "image_width": fx["size"][:n, 0], "image_height": fx["size"][:n, 1],
                    "intrinsics": fx["intrinsics"][:n].astype(np.float32), "meta": ["{}"] * n,
                    "camera_model": ["pinhole"] * n}
@@ -144,11 +147,17 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = 
             writer.write_batch(batch)
         shards.append({"path": f"shards/{path.name}", "rows": n, "bytes": path.stat().st_size,
                        "sha256": sha256_file(path), "row_groups": [n]})
-        predicted = {f"{side}_joints_{kind}": fx[side][f"pred_{kind}"][:n] for side in SIDES for kind in ("3d", "2d")}
-        write_predictions(parts / f"{k:05d}.parquet", ids, **predicted)  # float32, as a user's file is
+        if predictions:
+            predicted = {f"{side}_joints_{kind}": fx[side][f"pred_{kind}"][:n] for side in SIDES for kind in ("3d", "2d")}
+            write_predictions(parts / f"{k:05d}.parquet", ids, **predicted)  # float32, as a user's file is
     record = {"id": "bench", "shards": shards, "skipped": {}, "errors": [],
               "counts": {"frames": rows, **{s: {"valid": 0, "with_3d": 0, "with_mask": 0} for s in SIDES}}}
     manifest = Manifest.build({"dataset": "h2o", "root": str(folder), "options": {}, "images": "embed", "limit": None},
                               [record], [], {}, {})
     (folder / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     return folder, parts, arrays
+
+
+def _pick(images: dict | None, size, k: int, default: list) -> bytes:
+    pool = default if images is None else images[(int(size[0]), int(size[1]))]
+    return pool[k % len(pool)]

@@ -352,6 +352,11 @@ class Dataset:
 
     def _iter_tables(self, columns: list[str] | None, with_row: bool = True) -> Iterator[pa.Table]:
         """Each row group with the rows of this view (in order), with their dataset row numbers as `__row`."""
+        for _, _, rows, table in self._iter_groups(columns):
+            yield table.append_column("__row", pa.array(rows)) if with_row else table
+
+    def _iter_groups(self, columns: list[str] | None) -> Iterator[tuple[int, int, np.ndarray, pa.Table]]:
+        """(shard, row group, the view's dataset rows in it, their table) for each row group holding rows of it."""
         starts, groups = self._row_groups()
         ends = np.append(starts[1:], sum(s["rows"] for s in self.shards))
         readers: dict = {}  # the current shard's (and its layers') readers, opened once for its row groups
@@ -370,7 +375,22 @@ class Dataset:
                 contiguous = picked[-1] - picked[0] == len(picked) - 1  # (views keep dataset order)
                 table = table.slice(int(picked[0]), len(picked)) if contiguous else table.take(pa.array(picked))
                 rows = rows[picked]
-            yield table.append_column("__row", pa.array(rows)) if with_row else table
+            yield shard, k, rows, table
+
+    def iter_image_places(self, columns: Sequence[str]) -> Iterator[tuple[pa.RecordBatch, Path, np.ndarray | None]]:
+        """The rows in order, a row group at a time, as (a batch of `columns`, its shard file, and where each row's
+        image bytes lie verbatim in that file: (n, 2) int64 offset and length), for copying images without
+        reading them through Arrow. The places are None for a row group that does not store its images plainly
+        (then `columns` should hold "image")."""
+        starts, _ = self._row_groups()
+        for shard, k, rows, table in self._iter_groups(list(columns)):
+            offsets = image_offsets_of(self._shard_path(shard), k)
+            if offsets is not None:
+                first = int(starts[self._row_groups()[1].index((shard, k))])
+                offsets = offsets[rows - first]
+            for batch in table.to_batches() or [pa.RecordBatch.from_pylist([], schema=table.schema)]:
+                yield batch, self._shard_path(shard), offsets
+                offsets = None if offsets is None else offsets[batch.num_rows:]
 
     def to_table(self, columns: Sequence[str] | None = None) -> pa.Table:
         """The rows (of this view) as one Arrow table; `columns` to leave the image bytes out."""
@@ -406,6 +426,25 @@ class Dataset:
         if self._rows is not None or self._columns is not None or self.layers:
             summary["view"] = {"rows": len(self), "columns": self.column_names, "layers": list(self.layers)}
         return summary
+
+
+def image_offsets_of(path: Path, k: int) -> np.ndarray | None:
+    """(n, 2) offset and length of each image of row group k of a shard file (handdata.dataset.pages), or None;
+    read from the page headers through a memory map that is closed again (no image page is touched)."""
+    try:
+        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
+            metadata = pq.ParquetFile(path).metadata
+            column = image_column_index(metadata)
+            if column is None:
+                return None
+            view = memoryview(mapped)
+            try:
+                found = image_offsets(view, metadata.row_group(k), column)
+            finally:
+                view.release()
+            return None if found is None else np.array(found, dtype=np.int64)
+    except (OSError, ValueError, pa.ArrowException) as exc:
+        raise HanddataError(path, f"row group {k}", f"unreadable ({first_line(exc)})") from None
 
 
 class _ShardFile:

@@ -194,7 +194,7 @@ def load_images(files: list[tuple[Path, str]], mode: ImageMode) -> LoadedImages:
                     if f.readinto(view) != size:
                         raise HanddataError(path, None, "file changed size while being read")
                 provenance.note(path, view, kind="image", stat=stats[i])
-                info = _probe_buffer(view, path)
+                info = probe_buffer(view, path)
             except HanddataError as exc:
                 errors.append(exc)
                 continue
@@ -222,7 +222,7 @@ def images_from_bytes(items: list[tuple[bytes | None, str, str]]) -> LoadedImage
         try:
             if data is None:
                 raise HanddataError(where, None, "missing image")
-            info = _probe_buffer(memoryview(data), where)
+            info = probe_buffer(memoryview(data), where)
         except HanddataError as exc:
             errors.append(exc)
             continue
@@ -235,7 +235,7 @@ def images_from_bytes(items: list[tuple[bytes | None, str, str]]) -> LoadedImage
     return LoadedImages(column, infos, ok, errors)
 
 
-def _probe_buffer(view: memoryview, path: Path) -> ImageInfo:
+def probe_buffer(view: memoryview, path: Path) -> ImageInfo:
     """probe() on a whole file in memory, copying only a small header window and the last bytes."""
     info = None
     for window in (_HEADER_WINDOW, _HEADER_READ, len(view)):  # the size is almost always in the first 4 KB
@@ -247,6 +247,22 @@ def _probe_buffer(view: memoryview, path: Path) -> ImageInfo:
                 raise
     if not _has_end_marker(info.format, bytes(view[-64:])):
         raise HanddataError(path, None, f"truncated {info.format.upper()} (no end marker)")
+    return info
+
+
+def probe_range(fd: int, offset: int, length: int, where: str | Path) -> ImageInfo:
+    """probe() of an image lying at offset .. offset + length of an open file, reading only its header window and
+    its last bytes (os.pread: the file's position is not moved)."""
+    info = None
+    for window in (_HEADER_WINDOW, _HEADER_READ, length):
+        try:
+            info = probe(os.pread(fd, min(window, length), offset), where, check_end=False)
+            break
+        except HanddataError:
+            if window >= length:
+                raise
+    if not _has_end_marker(info.format, os.pread(fd, min(64, length), offset + max(length - 64, 0))):
+        raise HanddataError(where, None, f"truncated {info.format.upper()} (no end marker)")
     return info
 
 

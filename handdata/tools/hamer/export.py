@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +33,7 @@ from handdata.dataset.open import Dataset
 from handdata.dataset.outdir import OutputLock
 from handdata.io.atomic import json_bytes, write_atomic
 from handdata.io.errors import HanddataError
-from handdata.io.media import probe
+from handdata.io.media import probe_buffer, probe_range
 from handdata.loaders.crops import check_size
 from handdata.tools.export import safe_name
 from handdata.tools.hamer import configs, mano, pyd, views
@@ -79,7 +80,7 @@ class DatasetExport:
     dropped: dict = field(default_factory=dict)  # export-time reason -> hands
     filters: dict = field(default_factory=lambda: {k: 0 for k in FILTERS})  # HaMeR's read-time filters
     images_without_hands: int = 0
-    shards: list = field(default_factory=list)  # {path, bytes, sha256, samples, hands, next_row}
+    shards: list = field(default_factory=list)  # {path, bytes, samples, hands, next_row}
     status: str = "exported"  # or "resumed", "unchanged"
 
     @property
@@ -277,20 +278,25 @@ def _export_one(dataset: Path, name: str, out: Path, options: dict, means) -> Da
     ds = Dataset(dataset, decode=False)
     columns = [c for c in _ROW_COLUMNS if c in ds.column_names] + [
         f"{s}_{c}" for s in SIDES for c in HAND_COLUMNS if f"{s}_{c}" in ds.column_names]
-    rows = ds.select(columns)
+    rows = ds
     total = len(rows) if options["limit"] is None else min(len(rows), options["limit"])
     if start == 0:
         _check_trainable(ds.slice(0, total), dataset)
     writer = _Writer(folder, len(export.shards), options["shard_size"], placed)
     row = start
+    images = _Images(ds)
     try:
-        for batch in (rows.slice(start, total).iter_batches() if start < total else ()):
-            _write_batch(batch, row, ds, export, writer, options, means)
+        labels = [c for c in columns if c != "image"] + ["image.path"]
+        for batch, path, places in (rows.slice(start, total).iter_image_places(labels) if start < total else ()):
+            images.use(path, places, row)
+            _write_batch(batch, row, images, export, writer, options, means)
             row += batch.num_rows
         writer.close(row)
     except BaseException:
         writer.discard()
         raise
+    finally:
+        images.close()
     listed = {s["path"] for s in export.shards}
     for stray in folder.iterdir():  # shards of an earlier, longer export that a killed run left unlisted
         if _SHARD_FILE.match(stray.name) and stray.name not in listed:
@@ -332,7 +338,10 @@ class _Writer:
         if self.shard is None:
             self.shard = ShardWriter(self.folder / SHARD_NAME.format(self.index))
             self.hands = 0
-        self.shard.add(f"{key}.{extension}", image)
+        if isinstance(image, tuple):  # (fd, offset, length): copied from where it lies
+            self.shard.add_range(f"{key}.{extension}", *image)
+        else:
+            self.shard.add(f"{key}.{extension}", image)
         self.shard.add(f"{key}.data.pyd", pyd.dumps(hands))
         self.shard.samples += 1
         self.hands += len(hands)
@@ -343,10 +352,10 @@ class _Writer:
         if self.shard is None:
             return
         shard = self.shard
-        size, sha = shard.close()
+        size = shard.close()
         self.shard = None
         self.index += 1
-        self.placed({"path": shard.path.name, "bytes": size, "sha256": sha, "samples": shard.samples,
+        self.placed({"path": shard.path.name, "bytes": size, "samples": shard.samples,
                      "hands": self.hands, "next_row": next_row})
 
     def discard(self) -> None:
@@ -366,14 +375,12 @@ def _count(export: DatasetExport, reason: str = "", flags: np.ndarray | None = N
             export.filters[name] += 1
 
 
-def _write_batch(batch, first_row: int, ds: Dataset, export: DatasetExport, writer: _Writer, options: dict,
+def _write_batch(batch, first_row: int, images: "_Images", export: DatasetExport, writer: _Writer, options: dict,
                  means) -> None:
     """Write the samples of one record batch (dataset rows first_row ...), counting row by row (a shard placed
     mid-batch is recorded with the counts of the rows before it)."""
     n = batch.num_rows
     ids = batch.column("sample_id").to_pylist()
-    images = batch.column("image")
-    image_bytes, image_paths = images.field("bytes"), images.field("path")
     widths, heights = batch.column("image_width").to_pylist(), batch.column("image_height").to_pylist()
     models = batch.column("camera_model").to_pylist() if "camera_model" in batch.schema.names else ["pinhole"] * n
     sides = {side: side_arrays(batch, side) for side in SIDES}
@@ -385,7 +392,7 @@ def _write_batch(batch, first_row: int, ds: Dataset, export: DatasetExport, writ
         where = ids[i]
         export.images += 1
         if (models[i] or "pinhole") != "pinhole":
-            _write_views(i, batch, sides, ds, export, writer, options, means, first_row + i + 1)
+            _write_views(i, batch, sides, images, export, writer, options, means, first_row + i + 1)
             continue
         hands = []
         for side in SIDES:
@@ -399,17 +406,58 @@ def _write_batch(batch, first_row: int, ds: Dataset, export: DatasetExport, writ
         if not hands:
             export.images_without_hands += 1
             continue
-        data = image_bytes[i].as_py()
-        if data is None:  # --images reference: read from the source tree, under its root
-            data = ds.image_bytes({"bytes": None, "path": image_paths[i].as_py()})
-        info = probe(data, where)
+        info = images.probe(i, where)
         check_size(info, (widths[i], heights[i]), where)
         export.samples += 1
-        writer.add(sample_key(where), EXTENSIONS[info.format], data, hands, first_row + i + 1)
+        writer.add(sample_key(where), EXTENSIONS[info.format], images.member(i), hands, first_row + i + 1)
 
 
-def _write_views(i: int, batch, sides: dict, ds: Dataset, export: DatasetExport, writer: _Writer, options: dict,
-                 means, next_row: int) -> None:
+class _Images:
+    """The image bytes of the current batch's rows: where the shard stores them verbatim (DESIGN §4), a place in
+    its file that the tar copies from file to file; else (a --images reference dataset, a file written without
+    plain pages) the bytes themselves, read through the dataset."""
+
+    def __init__(self, ds: Dataset):
+        self.ds, self.images = ds, ds.select(["image"])
+        self.path: Path | None = None
+        self.fd = -1
+
+    def use(self, path: Path, places: np.ndarray | None, first_row: int) -> None:
+        if path != self.path:
+            self.close()
+            self.fd, self.path = os.open(path, os.O_RDONLY | os.O_NOFOLLOW), path
+        self.places, self.first_row = places, first_row
+
+    def _bytes(self, i: int) -> bytes:
+        return self.ds.image_bytes(self.images.get(self.first_row + i, decode=False)["image"])
+
+    def probe(self, i: int, where: str):
+        if self.places is None:
+            return probe_buffer(memoryview(self._bytes(i)), where)
+        offset, length = (int(v) for v in self.places[i])
+        return probe_range(self.fd, offset, length, where)
+
+    def member(self, i: int):
+        """What _Writer.add takes: (fd, offset, length) of the bytes in the shard file, or the bytes."""
+        if self.places is None:
+            return self._bytes(i)
+        offset, length = (int(v) for v in self.places[i])
+        return (self.fd, offset, length)
+
+    def whole(self, i: int) -> bytes:
+        if self.places is None:
+            return self._bytes(i)
+        offset, length = (int(v) for v in self.places[i])
+        return os.pread(self.fd, length, offset)
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+        self.fd, self.path = -1, None
+
+
+def _write_views(i: int, batch, sides: dict, images: _Images, export: DatasetExport, writer: _Writer,
+                 options: dict, means, next_row: int) -> None:
     """A fisheye row: one sample per valid hand, its own pinhole view (the row's counts before its samples)."""
     row = {name: batch.column(name)[i].as_py() for name in ("sample_id", "image_width", "image_height",
                                                             "camera_model", "camera_params")}
@@ -420,7 +468,7 @@ def _write_views(i: int, batch, sides: dict, ds: Dataset, export: DatasetExport,
         if not arrays.present[i]:
             continue
         if data is None:
-            data = ds.image_bytes(batch.column("image")[i].as_py())
+            data = images.whole(i)
         view = views.hand_view(arrays, i, row, data, row["sample_id"], options["view_size"])
         if view is None:
             _count(export, views.NO_VIEW)

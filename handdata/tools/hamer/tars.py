@@ -3,14 +3,15 @@
 A sample is consecutive members sharing a key (`KEY.jpg`, `KEY.data.pyd`): webdataset groups members by the part
 of the name before its first dot, so keys hold no dot. Every header has mtime 0, uid/gid 0, no user or group
 name and mode 0644 (the same inputs give the same bytes); the archive ends as `tarfile` ends one (two zero blocks,
-padded to a 10240-byte record). Members are written straight from the caller's buffers (no copy through a file
-object). A shard is written to `.NAME.partial` beside its place and renamed there when closed: a killed run leaves
-no shard a reader would take for whole (webdataset reads every `*.tar` a brace pattern names).
+padded to a 10240-byte record). Members are written straight from the caller's buffers, or copied by the kernel
+from where they lie in another file (a Parquet shard's image bytes: `add_range`), never through a file object. A shard is written to `.NAME.partial` beside its place and renamed there when closed: a killed run leaves
+no shard a reader would take for whole (webdataset reads every `*.tar` a brace pattern names). No fsync and no
+checksum (handdata's Parquet shards' rule: the rename is what protects a killed run; hashing the bytes as they
+pass halved the export's rate).
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 import tarfile
 from pathlib import Path
@@ -35,7 +36,8 @@ def _header(name: str, size: int) -> bytes:
 
 
 class ShardWriter:
-    """One tar shard: `add(name, data)` per member, then `close()` (places it) or `discard()`."""
+    """One tar shard: `add(name, data)` or `add_range(name, fd, offset, length)` per member, then `close()` (places
+    it) or `discard()`."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -44,41 +46,71 @@ class ShardWriter:
         try:
             if self.partial.is_symlink():
                 raise HanddataError(self.partial, None, "is a symbolic link: not written through")
-            fd = os.open(self.partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+            self._fd = os.open(self.partial, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
         except OSError as exc:
             raise HanddataError(self.partial, None, f"cannot be written ({exc.strerror})") from None
-        self._file = os.fdopen(fd, "wb")
-        self._sha = hashlib.sha256()
         self.bytes = 0
         self.samples = 0
 
     def _write(self, data) -> None:
-        self._file.write(data)
-        self._sha.update(data)
-        self.bytes += len(data)
+        view = memoryview(data).cast("B")
+        self.bytes += len(view)
+        while view:
+            view = view[os.write(self._fd, view):]
 
-    def add(self, name: str, data) -> None:
-        """One member: its header, its bytes (any buffer), zero padding to the next 512-byte block."""
-        size = len(data) if not isinstance(data, memoryview) else data.nbytes
-        self._write(_header(name, size))
-        self._write(data)
+    def _pad(self, size: int) -> None:
         if size % tarfile.BLOCKSIZE:
             self._write(bytes(tarfile.BLOCKSIZE - size % tarfile.BLOCKSIZE))
 
-    def close(self) -> tuple[int, str]:
-        """End the archive and rename it into place; (bytes, sha256)."""
+    def add(self, name: str, data) -> None:
+        """One member: its header, its bytes (any buffer), zero padding to the next 512-byte block."""
+        size = memoryview(data).nbytes
+        if size < 1 << 16:  # a small member (data.pyd) in one write
+            self._write(_header(name, size) + bytes(data))
+        else:
+            self._write(_header(name, size))
+            self._write(data)
+        self._pad(size)
+
+    def add_range(self, name: str, fd: int, offset: int, length: int) -> None:
+        """A member whose bytes lie at offset .. offset + length of the open file `fd`: copied file to file by the
+        kernel (os.copy_file_range; read and written where that is not supported), never through Python."""
+        self._write(_header(name, length))
+        done = 0
+        try:
+            while done < length:
+                copied = os.copy_file_range(fd, self._fd, length - done, offset + done)
+                if copied == 0:
+                    raise HanddataError(self.path, name, "its source file ended before the image did")
+                done += copied
+        except (AttributeError, OSError):  # no copy_file_range here (another OS, a file system without it)
+            self.bytes += done
+            while done < length:
+                chunk = os.pread(fd, min(length - done, 1 << 22), offset + done)
+                if not chunk:
+                    raise HanddataError(self.path, name, "its source file ended before the image did") from None
+                self._write(chunk)
+                done += len(chunk)
+            self._pad(length)
+            return
+        self.bytes += length
+        self._pad(length)
+
+    def close(self) -> int:
+        """End the archive and rename it into place; its size in bytes."""
         self._write(bytes(2 * tarfile.BLOCKSIZE))
         if self.bytes % tarfile.RECORDSIZE:
             self._write(bytes(tarfile.RECORDSIZE - self.bytes % tarfile.RECORDSIZE))
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        os.close(self._fd)
+        self._fd = -1
         check_target(self.path)
         os.replace(self.partial, self.path)
-        return self.bytes, self._sha.hexdigest()
+        return self.bytes
 
     def discard(self) -> None:
-        self._file.close()
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
         try:
             os.unlink(self.partial)
         except OSError:
