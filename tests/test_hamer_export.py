@@ -40,7 +40,7 @@ from handdata.tools.hamer import tars as tars_module
 # handdata's mano21), reordered by this into OpenPose's order
 HAMER_MANO_TO_OPENPOSE = [0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20]
 # what HaMeR's reader unpickled from data.pyd (hand dict) and what process_webdataset_tar_item then yielded
-# (image_dataset.py:390-414), with the low1 filters: key -> [shape, dtype]
+# (image_dataset.py:417-434), with the low1 filters: key -> [shape, dtype]
 HAMER_PYD_LAYOUT = {
     "keypoints_2d": [[21, 3], "float32"], "keypoints_3d": [[21, 4], "float32"], "center": [[2], "float32"],
     "scale": [[2], "float32"], "hand_pose": [[48], "float32"], "betas": [[10], "float32"], "right": [[], "float32"],
@@ -269,7 +269,7 @@ def test_hamers_crop_of_the_export_is_the_rows_through_that_crop(exported):
 
 
 def test_hamers_keypoint_losses_on_noise_are_the_noise(exported):
-    """HaMeR's L1 losses (losses.py:27-29, 58-66) written out, on GT + noise of the export's hands after HaMeR's
+    """HaMeR's L1 losses (losses.py:31, 62-66) written out, on GT + noise of the export's hands after HaMeR's
     crop: finite, and per labelled coordinate the noise's mean size, as they were under HaMeR (recorded above)."""
     out, _ = exported
     rng = np.random.default_rng(0)

@@ -553,8 +553,8 @@ def export_hamer_command(
                    f"({e.bytes / 1e6:.1f} MB) at {e.folder}" + (f"; not written: {dropped}" if dropped else "")
                    + ("" if e.status == "exported" else f" ({e.status})"))
         kept = e.hands_total - e.filters["filter_numkp"]
-        typer.echo(f"  HaMeR's read-time filters (low1): {kept} hands trained on; " + "; ".join(
-            f"{k} {v}" for k, v in e.filters.items() if v))
+        hits = "; ".join(f"{k} {v}" for k, v in e.filters.items() if v) or "none changes a hand"
+        typer.echo(f"  HaMeR's read-time filters (low1): {kept} hands trained on; {hits}")
     typer.echo(f"entries: {result.tar_config}" + (f"; mix: {result.mix}" if result.mix else "")
                + " (docs/hamer.md: add them to HaMeR's configs)")
 

@@ -6,7 +6,7 @@
   several DataLoader workers must get its own shards and fails with fewer shards than workers).
 - a mix (`--mix`): a Hydra `data` config as hamer/configs_hydra/data/mix_all.yaml is (defaults low1 filtering,
   DATASETS.TRAIN weights, VAL, MOCAP), HaMeR's or WiLoR's released weights plus the exports'. HaMeR normalises the
-  weights (hamer/datasets/__init__.py:38-39), so they need not add up to 1.
+  weights (hamer/datasets/__init__.py:39-40), so they need not add up to 1.
 Written by hand (no YAML library in the base install); strings are double-quoted, keys are [A-Z0-9-].
 """
 
@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import json
 
-# hamer@3a01849f hamer/configs_hydra/data/mix_all.yaml:5-26
+# hamer@3a01849f hamer/configs_hydra/data/mix_all.yaml:6-26
 HAMER_MIX = {"FREIHAND-TRAIN": 0.25, "INTERHAND26M-TRAIN": 0.25, "MTC-TRAIN": 0.1, "RHD-TRAIN": 0.05,
              "COCOW-TRAIN": 0.1, "HALPE-TRAIN": 0.05, "MPIINZSL-TRAIN": 0.05, "HO3D-TRAIN": 0.05,
              "H2O3D-TRAIN": 0.05, "DEX-TRAIN": 0.05}
-# rolpotamias/WiLoR@819369a7 pretrained_models/model_config.yaml:8-36 (DATASETS.TRAIN)
+# rolpotamias/WiLoR@819369a7 pretrained_models/model_config.yaml:9-37 (DATASETS.TRAIN)
 WILOR_MIX = {"FREIHAND-TRAIN": 0.2, "INTERHAND26M-TRAIN": 0.1, "MTC-TRAIN": 0.05, "RHD-TRAIN": 0.05,
              "COCOW-TRAIN": 0.05, "HALPE-TRAIN": 0.05, "MPIINZSL-TRAIN": 0.05, "HO3D-TRAIN": 0.05,
              "H2O3D-TRAIN": 0.05, "DEX-TRAIN": 0.05, "BEDLAM-TRAIN": 0.05, "REINTER-TRAIN": 0.1,

@@ -1,12 +1,12 @@
 """A handdata hand as HaMeR's reader takes it: one `data.pyd` dict, and what HaMeR's read-time filters do to it.
 
-The dict (hamer@3a01849f hamer/datasets/image_dataset.py:342-356 reads it; every array float32, flags 0-d):
+The dict (hamer@3a01849f hamer/datasets/image_dataset.py:357-368 reads it; every array float32, flags 0-d):
 - `keypoints_2d` (21, 3): x, y in the stored image's pixels (pixel centres on integers, as handdata's and as
-  HaMeR's flip x -> W - 1 - x assumes, utils.py:415), confidence 1.0 where the row labels the joint in 2D
+  HaMeR's flip x -> W - 1 - x assumes, utils.py:423), confidence 1.0 where the row labels the joint in 2D
   (`{side}_joints_2d_valid`, else `{side}_joints_valid`), else 0 with x = y = 0: HaMeR multiplies the loss by the
-  confidence (models/losses.py:28), and 0 x NaN would still be NaN.
+  confidence (models/losses.py:31, 66), and 0 x NaN would still be NaN.
 - `keypoints_3d` (21, 4): x, y, z in metres in the camera frame, confidence 1.0 where valid in 3D, zeros without
-  3D. HaMeR's 3D loss subtracts joint 0 (the wrist) from both sides (losses.py:61-62): the camera-frame origin
+  3D. HaMeR's 3D loss subtracts joint 0 (the wrist) from both sides (losses.py:62-63): the camera-frame origin
   does not matter.
 - joints in OpenPose order (wrist, then thumb, index, middle, ring, pinky, each from the hand outward): the order
   HaMeR's MANO wrapper gives its joints in (models/mano_wrapper.py:20, mano_to_openpose), remapped by name from
@@ -20,7 +20,7 @@ The dict (hamer@3a01849f hamer/datasets/image_dataset.py:342-356 reads it; every
 - `hand_pose` (48,): global orientation (camera frame) then the 15 joints' full articulation, axis-angle; `betas`
   (10,); `has_hand_pose`, `has_betas` 1.0 only with the user's MANO files (handdata.tools.hamer.mano) and the row's
   parameters, else 0 with zeros.
-- `right` 1.0 or 0.0. Left hands are written as they are: HaMeR flips them itself (utils.py:550-552).
+- `right` 1.0 or 0.0. Left hands are written as they are: HaMeR flips them itself (utils.py:551-552).
 - `extra_info`: `sample_id`, `side` (and a perspective view's camera, handdata.tools.hamer.views).
 """
 
@@ -42,7 +42,7 @@ HAND_COLUMNS = ("valid", "joints_2d", "joints_valid", "joints_2d_valid", "joints
 
 # Export-time reasons a valid hand is not written (every other valid hand is).
 NO_BOX = "no_box"  # no valid 2D joint box and no {side}_bbox
-BOX_UNDER_1PX = "box_under_1px"  # HaMeR stops in breakpoint() on a crop under 1 px (image_dataset.py:376-377)
+BOX_UNDER_1PX = "box_under_1px"  # HaMeR stops in breakpoint() on a crop under 1 px (image_dataset.py:375-377)
 
 
 @dataclass
