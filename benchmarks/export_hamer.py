@@ -2,9 +2,9 @@
 tars with `tarfile` (TarFile.addfile per image, from memory), in the same process, interleaved, medians.
 
 The dataset: tests/evaluation_fixture.write_folder (the frame schema, H2O-like two-hand frames with 2D and 3D, 250
-rows per shard and row group), its images textured JPEGs (q90) of each row's size, a few per size, stored in turn
-(about 40 to 200 KB). The export streams the rows a row group at a time: its peak memory above the process's
-before the run is sampled (VmRSS, every 10 ms) and printed with the rates. Disk: the dataset plus two tar copies.
+rows per shard and row group), its images smooth textured JPEGs (q75) of each row's size, a few per size, stored in turn
+(about 15 to 60 KB: 100,000 of them make a 4 GB dataset, and the disk holds it and two tar copies). The export streams the rows a row group at a time: its peak memory above the process's
+before the run is sampled (VmRSS, every 10 ms) and printed with the rates.
 Run: python benchmarks/export_hamer.py [--frames 100000] [--repeat 3]
 """
 
@@ -36,11 +36,9 @@ def _jpegs(per_size: int = 3) -> dict:
     for w, h in SIZES:
         images = []
         for _ in range(per_size):
-            small = rng.integers(0, 256, (h // 8, w // 8, 3), dtype=np.uint8)
-            texture = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-            noise = rng.integers(-3, 4, (h, w, 3))
-            image = np.clip(texture.astype(int) + noise, 0, 255).astype(np.uint8)
-            images.append(cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
+            small = rng.integers(0, 256, (h // 96, w // 96, 3), dtype=np.uint8)
+            image = cv2.GaussianBlur(cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC), (0, 0), 3)
+            images.append(cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 75])[1].tobytes())
         pool[(int(w), int(h))] = images
     return pool
 
