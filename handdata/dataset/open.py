@@ -352,11 +352,12 @@ class Dataset:
 
     def _iter_tables(self, columns: list[str] | None, with_row: bool = True) -> Iterator[pa.Table]:
         """Each row group with the rows of this view (in order), with their dataset row numbers as `__row`."""
-        for _, _, rows, table in self._iter_groups(columns):
+        for _, _, _, rows, table in self._iter_groups(columns):
             yield table.append_column("__row", pa.array(rows)) if with_row else table
 
-    def _iter_groups(self, columns: list[str] | None) -> Iterator[tuple[int, int, np.ndarray, pa.Table]]:
-        """(shard, row group, the view's dataset rows in it, their table) for each row group holding rows of it."""
+    def _iter_groups(self, columns: list[str] | None) -> Iterator[tuple[int, int, int, np.ndarray, pa.Table]]:
+        """(shard, row group, its first dataset row, the view's dataset rows in it, their table) for each row group
+        holding rows of it."""
         starts, groups = self._row_groups()
         ends = np.append(starts[1:], sum(s["rows"] for s in self.shards))
         readers: dict = {}  # the current shard's (and its layers') readers, opened once for its row groups
@@ -375,22 +376,30 @@ class Dataset:
                 contiguous = picked[-1] - picked[0] == len(picked) - 1  # (views keep dataset order)
                 table = table.slice(int(picked[0]), len(picked)) if contiguous else table.take(pa.array(picked))
                 rows = rows[picked]
-            yield shard, k, rows, table
+            yield shard, k, first, rows, table
 
     def iter_image_places(self, columns: Sequence[str]) -> Iterator[tuple[pa.RecordBatch, Path, np.ndarray | None]]:
         """The rows in order, a row group at a time, as (a batch of `columns`, its shard file, and where each row's
         image bytes lie verbatim in that file: (n, 2) int64 offset and length), for copying images without
         reading them through Arrow. The places are None for a row group that does not store its images plainly
         (then `columns` should hold "image")."""
-        starts, _ = self._row_groups()
-        for shard, k, rows, table in self._iter_groups(list(columns)):
-            offsets = image_offsets_of(self._shard_path(shard), k)
+        footers: dict[int, pq.FileMetaData] = {}  # the current shard's, read once for its row groups
+        for shard, k, first, rows, table in self._iter_groups(list(columns)):
+            if shard not in footers:
+                footers.clear()
+                footers[shard] = self._read_footer(shard)
+            offsets = image_offsets_of(self._shard_path(shard), k, footers[shard])
             if offsets is not None:
-                first = int(starts[self._row_groups()[1].index((shard, k))])
                 offsets = offsets[rows - first]
             for batch in table.to_batches() or [pa.RecordBatch.from_pylist([], schema=table.schema)]:
                 yield batch, self._shard_path(shard), offsets
                 offsets = None if offsets is None else offsets[batch.num_rows:]
+
+    def _read_footer(self, shard: int) -> pq.FileMetaData:
+        try:
+            return pq.ParquetFile(self._shard_path(shard)).metadata
+        except (OSError, ValueError, pa.ArrowException) as exc:
+            raise HanddataError(self._shard_path(shard), None, f"unreadable ({first_line(exc)})") from None
 
     def to_table(self, columns: Sequence[str] | None = None) -> pa.Table:
         """The rows (of this view) as one Arrow table; `columns` to leave the image bytes out."""
@@ -428,15 +437,16 @@ class Dataset:
         return summary
 
 
-def image_offsets_of(path: Path, k: int) -> np.ndarray | None:
+def image_offsets_of(path: Path, k: int, metadata: pq.FileMetaData | None = None) -> np.ndarray | None:
     """(n, 2) offset and length of each image of row group k of a shard file (handdata.dataset.pages), or None;
-    read from the page headers through a memory map that is closed again (no image page is touched)."""
+    read from the page headers through a memory map that is closed again (no image page is touched). `metadata`:
+    the file's footer, when the caller has read it."""
     try:
+        metadata = metadata if metadata is not None else pq.ParquetFile(path).metadata
+        column = image_column_index(metadata)
+        if column is None:
+            return None
         with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
-            metadata = pq.ParquetFile(path).metadata
-            column = image_column_index(metadata)
-            if column is None:
-                return None
             view = memoryview(mapped)
             try:
                 found = image_offsets(view, metadata.row_group(k), column)
