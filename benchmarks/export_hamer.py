@@ -69,17 +69,21 @@ class _Peak:
         self._thread.join()
 
 
-def floor(images: list[bytes], out: Path, shard_size: int) -> float:
-    """Seconds to write `images` into tars of shard_size members with TarFile.addfile."""
+def floor(images: list[bytes], out: Path, shard_size: int) -> tuple[float, float]:
+    """(wall, CPU) seconds to write `images` into tars of shard_size members with TarFile.addfile."""
     out.mkdir(parents=True)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for s in range(0, len(images), shard_size):
         with tarfile.open(out / f"{s // shard_size:06d}.tar", "w") as tar:
             for k, data in enumerate(images[s:s + shard_size]):
                 info = tarfile.TarInfo(f"{s + k:09d}.jpg")
                 info.size = len(data)
                 tar.addfile(info, io.BytesIO(data))
-    return time.perf_counter() - start
+    return time.perf_counter() - start, time.process_time() - cpu
+
+
+def cpu_floor(values: list[float]) -> float:
+    return values[-1]
 
 
 def main() -> None:
@@ -100,24 +104,28 @@ def main() -> None:
         total = sum(len(b) for b in images)
         print(f"dataset: {args.frames} rows, {total / 1e9:.2f} GB of JPEG ({total / args.frames / 1e3:.0f} KB each), "
               f"written in {time.perf_counter() - t:.0f} s")
-        floors, exports, peaks = [], [], []
+        floors, exports, peaks, floor_cpu, export_cpu = [], [], [], [], []
         for r in range(args.repeat):
-            seconds = floor(images, tmp / f"floor{r}", args.shard_size)
+            seconds, cpu = floor(images, tmp / f"floor{r}", args.shard_size)
             floors.append(seconds)
+            floor_cpu.append(cpu)
             shutil.rmtree(tmp / f"floor{r}")
             with _Peak() as peak:
-                start = time.perf_counter()
+                start, cpu = time.perf_counter(), time.process_time()
                 result = export_hamer([dataset], tmp / f"export{r}", shard_size=args.shard_size)
                 exports.append(time.perf_counter() - start)
+                export_cpu.append(time.process_time() - cpu)
             peaks.append(peak.peak - peak.start)
             hands = result.exports[0].hands_total
             shutil.rmtree(tmp / f"export{r}")
-            print(f"  run {r}: floor {args.frames / seconds:,.0f} images/s, export {args.frames / exports[-1]:,.0f} "
-                  f"images/s ({hands} hands), peak memory +{peaks[-1] / 1e6:.0f} MB")
+            print(f"  run {r}: floor {args.frames / seconds:,.0f} images/s ({args.frames / cpu_floor(floor_cpu):,.0f} per "
+                  f"CPU s), export {args.frames / exports[-1]:,.0f} images/s ({args.frames / export_cpu[-1]:,.0f} per "
+                  f"CPU s; {hands} hands), peak memory +{peaks[-1] / 1e6:.0f} MB")
         f, e = statistics.median(floors), statistics.median(exports)
+        fc, ec = statistics.median(floor_cpu), statistics.median(export_cpu)
         print(f"median: floor {args.frames / f:,.0f} images/s ({total / f / 1e6:.0f} MB/s), export "
-              f"{args.frames / e:,.0f} images/s ({total / e / 1e6:.0f} MB/s): {f / e:.2f}x the floor; peak memory "
-              f"+{max(peaks) / 1e6:.0f} MB")
+              f"{args.frames / e:,.0f} images/s ({total / e / 1e6:.0f} MB/s): {f / e:.2f}x the floor in wall time, "
+              f"{fc / ec:.2f}x in CPU time; peak memory +{max(peaks) / 1e6:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -496,3 +496,26 @@ def test_opaque_pickles_call_nothing(tmp_path):
     assert value["hands_mean"].shape == (45,)
     with pytest.raises(HanddataError, match="refused"):
         safepickle.load_path(path)
+
+
+def test_tar_headers_and_data_pyd_templates_are_the_plain_ones(exported):
+    """The fast paths write what the plain ones would: tar headers byte for byte tarfile's, and data.pyd templates
+    that load to the values a plain pickle of the same hands holds."""
+    from handdata.tools.hamer import pyd
+    from handdata.tools.hamer.tars import _header, tarfile_header
+
+    for name, size in (("a.jpg", 0), ("hot3d__P0001__214-1__1201-1__3__right.jpg", 123456), ("x" * 99, 10**9),
+                       ("y" * 150 + ".data.pyd", 5)):
+        assert _header(name, size) == tarfile_header(name, size)
+    out, _ = exported
+    for folder, _, _ in _exports(out):
+        for _, sample in list(_samples(folder))[:3]:
+            hands = pickle.loads(sample["data.pyd"])
+            hands[0]["extra_info"]["sample_id"] += "/é"  # another length, not ASCII
+            fast, plain = pickle.loads(pyd.dumps(hands)), pickle.loads(pyd.pickle_hands(hands))
+            assert _layout(fast) == _layout(plain)
+            for a, b in zip(fast, plain):
+                assert a["extra_info"]["sample_id"] == b["extra_info"]["sample_id"]
+                for key, value in a.items():
+                    if isinstance(value, np.ndarray):
+                        np.testing.assert_array_equal(value, b[key])

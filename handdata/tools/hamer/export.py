@@ -364,7 +364,7 @@ class _Writer:
             self.shard = None
 
 
-def _count(export: DatasetExport, reason: str = "", flags: np.ndarray | None = None) -> None:
+def _count(export: DatasetExport, reason: str = "", flags: list | None = None) -> None:
     """One valid hand: dropped for `reason`, or written with HaMeR's read-time filter `flags` (FILTERS order)."""
     export.valid_hands += 1
     if reason:
@@ -387,7 +387,7 @@ def _write_batch(batch, first_row: int, images: "_Images", export: DatasetExport
     converted = {}
     for side, arrays in sides.items():
         h = hamer_hands(arrays, None if means is None else means[side], options["box_scale"])
-        converted[side] = (h, filter_flags(h))
+        converted[side] = (h, filter_flags(h).tolist())  # Python bools: counted row by row
     for i in range(n):
         where = ids[i]
         export.images += 1
@@ -474,7 +474,7 @@ def _write_views(i: int, batch, sides: dict, images: _Images, export: DatasetExp
             _count(export, views.NO_VIEW)
             continue
         h = hamer_hands(view.hands, None if means is None else means[side], options["box_scale"])
-        _count(export, h.dropped[0], filter_flags(h)[0])
+        _count(export, h.dropped[0], filter_flags(h)[0].tolist())
         if not h.dropped[0]:
             hand = record(h, 0, side == "right", {"sample_id": row["sample_id"], "side": side, **view.extra_info})
             samples.append((f"{sample_key(row['sample_id'])}__{side}", view.jpeg, hand))

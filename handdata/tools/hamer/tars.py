@@ -29,10 +29,32 @@ def brace_pattern(folder: str, shards: int) -> str:
     return f"{folder}/{{{0:06d}..{shards - 1:06d}}}.tar"
 
 
-def _header(name: str, size: int) -> bytes:
+def tarfile_header(name: str, size: int) -> bytes:
+    """The header `tarfile` writes for a regular file `name` of `size` bytes, mtime 0, uid/gid 0, mode 0644."""
     info = tarfile.TarInfo(name)
     info.size, info.mtime, info.mode, info.uid, info.gid, info.uname, info.gname = size, 0, 0o644, 0, 0, "", ""
     return info.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape")
+
+
+_TEMPLATE = bytearray(tarfile_header("x", 0))
+_TEMPLATE[0:100] = bytes(100)
+_TEMPLATE[124:136] = bytes(12)
+_TEMPLATE[148:156] = b" " * 8  # the checksum is taken with its own field as spaces
+_TEMPLATE_SUM = sum(_TEMPLATE)
+
+
+def _header(name: str, size: int) -> bytes:
+    """tarfile_header(name, size), built from a template when the name is short ASCII and the size fits the ustar
+    field (what tarfile itself then writes, byte for byte: no pax record), else by tarfile."""
+    encoded = name.encode("ascii", "replace")
+    if len(encoded) >= 100 or not name.isascii() or size >= 0o77777777777:
+        return tarfile_header(name, size)
+    header = bytearray(_TEMPLATE)
+    header[0:len(encoded)] = encoded
+    size_field = b"%011o\0" % size
+    header[124:136] = size_field
+    header[148:156] = b"%06o\0 " % (_TEMPLATE_SUM + sum(encoded) + sum(size_field) - 0)
+    return bytes(header)
 
 
 class ShardWriter:
