@@ -30,7 +30,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from handdata.core import fisheye
-from handdata.core.joints import MANO21_NAMES, OPENPOSE21_ORDER
+from handdata.core.joints import MANO21_NAMES, MANO21_TO_OPENPOSE21, OPENPOSE21_NAMES
 from handdata.io import safepickle
 from handdata.io.errors import HanddataError
 from handdata.tools.hamer import export_hamer
@@ -158,8 +158,8 @@ def _truth(row: dict, side: str):
 
 
 def test_openpose_order_is_hamers():
-    by_name = [MANO21_NAMES.index(name) for name in OPENPOSE21_ORDER]
-    assert by_name == HAMER_MANO_TO_OPENPOSE
+    by_name = [MANO21_NAMES.index(name) for name in OPENPOSE21_NAMES]
+    assert by_name == HAMER_MANO_TO_OPENPOSE == MANO21_TO_OPENPOSE21.tolist()
 
 
 def test_every_data_pyd_has_hamers_layout_and_no_nan(exported):

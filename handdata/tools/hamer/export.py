@@ -418,7 +418,7 @@ class _Images:
     plain pages) the bytes themselves, read through the dataset."""
 
     def __init__(self, ds: Dataset):
-        self.ds, self.images = ds, ds.select(["image"])
+        self.ds, self.images = ds, ds.select_columns(["image"])
         self.path: Path | None = None
         self.fd = -1
 

@@ -10,7 +10,7 @@ The dict (hamer@3a01849f hamer/datasets/image_dataset.py:357-368 reads it; every
   does not matter.
 - joints in OpenPose order (wrist, then thumb, index, middle, ring, pinky, each from the hand outward): the order
   HaMeR's MANO wrapper gives its joints in (models/mano_wrapper.py:20, mano_to_openpose), remapped by name from
-  mano21 (handdata.core.joints).
+  mano21 (handdata.core.joints.joint_map).
 - `center` (2,) px and `scale` (2,): the hand box's centre, and its width and height times `box_scale` / 200.
   HaMeR's tar reader crops a square of side max(scale * 200) (expanded to MODEL.BBOX_SHAPE's aspect first when
   the config sets one, image_dataset.py:375) and applies no factor of its own, while its demo and its HInt
@@ -31,11 +31,11 @@ from dataclasses import dataclass
 import numpy as np
 import pyarrow as pa
 
-from handdata.core.joints import MANO21_NAMES, NUM_JOINTS, OPENPOSE21_ORDER
+from handdata.core.joints import MANO21_TO_OPENPOSE21, NUM_JOINTS
 from handdata.core.schema import fixed_list_to_numpy
 
-OPENPOSE_FROM_MANO21 = np.array([MANO21_NAMES.index(name) for name in OPENPOSE21_ORDER], dtype=np.int64)
-"""openpose[i] = mano21[OPENPOSE_FROM_MANO21[i]]."""
+OPENPOSE_FROM_MANO21 = MANO21_TO_OPENPOSE21
+"""openpose[i] = mano21[OPENPOSE_FROM_MANO21[i]] (handdata.core.joints' map, derived from the joints' names)."""
 BOX_SCALE = 2.0
 HAND_COLUMNS = ("valid", "joints_2d", "joints_valid", "joints_2d_valid", "joints_3d", "bbox", "mano_pose",
                 "mano_shape")
