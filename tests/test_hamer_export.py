@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import pickle
 import pickletools
 import re
@@ -34,6 +35,7 @@ from handdata.core.joints import MANO21_NAMES, MANO21_TO_OPENPOSE21, OPENPOSE21_
 from handdata.io import safepickle
 from handdata.io.errors import HanddataError
 from handdata.tools.hamer import export_hamer
+from handdata.tools.hamer import export as export_module
 from handdata.tools.hamer import tars as tars_module
 
 # hamer/models/mano_wrapper.py:20: HaMeR's joints are MANO's 16 and the tips (thumb, index, middle, ring, pinky:
@@ -314,6 +316,19 @@ def test_every_valid_hand_is_written_or_counted_and_images_pass_through(exported
         assert len(valid) == len(written) + sum(record["dropped"].values()) == record["valid_hands"]
 
 
+def test_a_reference_dataset_exports_the_source_files_bytes(case_output, tmp_path):
+    """An --images reference dataset (no image bytes in its shards): each sample's image is the source file's."""
+    dataset, root = case_output("arctic_p2_full_reference")
+    export_hamer([dataset], tmp_path, limit=6)
+    rows = _rows(dataset)
+    samples = list(_samples(next(p for p in tmp_path.iterdir() if p.is_dir())))
+    assert len(samples) == 6
+    for _, sample in samples:
+        row = rows[pickle.loads(sample["data.pyd"])[0]["extra_info"]["sample_id"]]
+        assert row["image"]["bytes"] is None
+        assert sample["jpg"] == (root / row["image"]["path"]).read_bytes()
+
+
 def test_fisheye_views_are_pinhole_views_of_the_rows(exported):
     """HOT3D: the view's 2D is its K times its 3D (< 0.05 px), its 3D the row's rotated by R^T, and its pixels the
     fisheye image's at the rays of the view (bilinear samples of the decoded fisheye image, up to JPEG q95)."""
@@ -440,6 +455,15 @@ def test_shards_are_deterministic_resume_and_rerun_changes_nothing(demo_dir, tmp
     again = export_hamer([dataset], tmp_path / "a", shard_size=4)
     assert again.exports[0].status == "unchanged"
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "a").rglob("*")} == stamp
+
+    # one image per memory-mapped window, every buffer written by itself, and writes cut short at 700 bytes
+    real_writev = os.writev
+    monkeypatch.setattr(export_module._Images, "WINDOW_BYTES", 1)
+    monkeypatch.setattr(tars_module, "_GATHER_BYTES", 1)
+    monkeypatch.setattr(tars_module.os, "writev", lambda fd, buffers: real_writev(fd, [bytes(buffers[0])[:700]]))
+    export_hamer([dataset], tmp_path / "c", shard_size=4)
+    monkeypatch.setattr(tars_module.os, "writev", real_writev)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "c" / "assemblyhands-train").glob("*.tar")} == shards
 
     real_close, closed = tars_module.ShardWriter.close, []
 

@@ -653,8 +653,8 @@ class Dataset:
             path, offsets = None, None
             if local:
                 path = dataset_file(self.store.path, self._shard_rel(shard))
-                if footer is None or footer[0] != shard:
-                    footer = (shard, _footer(path))
+                if footer is None or footer[0] != shard:  # the scan's reader of the shard has read it
+                    footer = (shard, readers[(shard, None)].metadata if (shard, None) in readers else _footer(path))
                 offsets = image_offsets_of(path, k, footer[1])
                 offsets = None if offsets is None else offsets[picked]
             for batch in table.to_batches():

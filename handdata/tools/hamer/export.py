@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import mmap
 import os
 import re
 from dataclasses import dataclass, field
@@ -33,7 +34,7 @@ from handdata.dataset.open import Dataset
 from handdata.dataset.outdir import OutputLock
 from handdata.io.atomic import json_bytes, write_atomic
 from handdata.io.errors import HanddataError
-from handdata.io.media import probe_buffer, probe_range
+from handdata.io.media import probe_buffer
 from handdata.loaders.crops import check_size
 from handdata.tools.export import safe_name
 from handdata.tools.hamer import configs, mano, pyd, views
@@ -338,10 +339,7 @@ class _Writer:
         if self.shard is None:
             self.shard = ShardWriter(self.folder / SHARD_NAME.format(self.index))
             self.hands = 0
-        if isinstance(image, tuple):  # (fd, offset, length): copied from where it lies
-            self.shard.add_range(f"{key}.{extension}", *image)
-        else:
-            self.shard.add(f"{key}.{extension}", image)
+        self.shard.add(f"{key}.{extension}", image)
         self.shard.add(f"{key}.data.pyd", pyd.dumps(hands))
         self.shard.samples += 1
         self.hands += len(hands)
@@ -406,54 +404,60 @@ def _write_batch(batch, first_row: int, images: "_Images", export: DatasetExport
         if not hands:
             export.images_without_hands += 1
             continue
-        info = images.probe(i, where)
+        image = images.get(i)
+        info = probe_buffer(image, where)
         check_size(info, (widths[i], heights[i]), where)
         export.samples += 1
-        writer.add(sample_key(where), EXTENSIONS[info.format], images.member(i), hands, first_row + i + 1)
+        writer.add(sample_key(where), EXTENSIONS[info.format], image, hands, first_row + i + 1)
 
 
 class _Images:
-    """The image bytes of the current batch's rows: where the shard stores them verbatim (DESIGN §4), a place in
-    its file that the tar copies from file to file; else (a --images reference dataset, a file written without
-    plain pages) the bytes themselves, read through the dataset."""
+    """The image bytes of the current batch's rows: where the shard stores them verbatim (DESIGN §4), slices of a
+    read-only memory map of a window of consecutive images (up to WINDOW_BYTES, at least one image; unmapped when
+    the last slice of it is dropped: the tar writer holds slices only until it has written them); else (a
+    --images reference dataset, a file written without plain pages) the bytes themselves, read through the
+    dataset."""
+
+    WINDOW_BYTES = 16 << 20
 
     def __init__(self, ds: Dataset):
         self.ds, self.images = ds, ds.select_columns(["image"])
         self.path: Path | None = None
-        self.fd = -1
+        self.fd, self.size = -1, 0
+        self._clear()
+
+    def _clear(self) -> None:
+        self.window, self.window_start, self.window_end = memoryview(b""), 0, 0
 
     def use(self, path: Path, places: np.ndarray | None, first_row: int) -> None:
         if path != self.path:
             self.close()
             self.fd, self.path = os.open(path, os.O_RDONLY | os.O_NOFOLLOW), path
+            self.size = os.fstat(self.fd).st_size
         self.places, self.first_row = places, first_row
+        self._clear()
 
-    def _bytes(self, i: int) -> bytes:
-        return self.ds.image_bytes(self.images.get(self.first_row + i, decode=False)["image"])
-
-    def probe(self, i: int, where: str):
+    def get(self, i: int) -> memoryview:
+        """Row i's image bytes (a slice of the window holding them, or the bytes read through the dataset)."""
         if self.places is None:
-            return probe_buffer(memoryview(self._bytes(i)), where)
+            return memoryview(self.ds.image_bytes(self.images.get(self.first_row + i, decode=False)["image"]))
         offset, length = (int(v) for v in self.places[i])
-        return probe_range(self.fd, offset, length, where)
-
-    def member(self, i: int):
-        """What _Writer.add takes: (fd, offset, length) of the bytes in the shard file, or the bytes."""
-        if self.places is None:
-            return self._bytes(i)
-        offset, length = (int(v) for v in self.places[i])
-        return (self.fd, offset, length)
-
-    def whole(self, i: int) -> bytes:
-        if self.places is None:
-            return self._bytes(i)
-        offset, length = (int(v) for v in self.places[i])
-        return os.pread(self.fd, length, offset)
+        if not (self.window_start <= offset and offset + length <= self.window_end):
+            ends = self.places[i:, 0] + self.places[i:, 1]
+            last = max(int(np.searchsorted(ends, offset + self.WINDOW_BYTES, side="right")), 1) - 1
+            end = max(int(ends[last]), offset + length)
+            if end > self.size:
+                raise HanddataError(self.path, None, "ends before the images its pages place in it")
+            start = offset - offset % mmap.ALLOCATIONGRANULARITY
+            mapped = mmap.mmap(self.fd, end - start, offset=start, access=mmap.ACCESS_READ)
+            self.window, self.window_start, self.window_end = memoryview(mapped), start, end
+        return self.window[offset - self.window_start:offset - self.window_start + length]
 
     def close(self) -> None:
         if self.fd >= 0:
             os.close(self.fd)
         self.fd, self.path = -1, None
+        self._clear()
 
 
 def _write_views(i: int, batch, sides: dict, images: _Images, export: DatasetExport, writer: _Writer,
@@ -468,7 +472,7 @@ def _write_views(i: int, batch, sides: dict, images: _Images, export: DatasetExp
         if not arrays.present[i]:
             continue
         if data is None:
-            data = images.whole(i)
+            data = bytes(images.get(i))
         view = views.hand_view(arrays, i, row, data, row["sample_id"], options["view_size"])
         if view is None:
             _count(export, views.NO_VIEW)

@@ -24,6 +24,7 @@ import struct
 import numpy as np
 
 PROTOCOL = 3
+_LENGTH = struct.Struct("<I")
 
 
 def _reduce_array(array: np.ndarray):
@@ -88,8 +89,8 @@ class _Template:
                 raise ValueError("a template marker is not unique")  # not expected: random bytes, a few hundred
             if is_array:
                 holes.append((at, at + len(raw), h, k, "array"))
-            else:  # BINUNICODE: 'X', a 4-byte length, the UTF-8 bytes
-                holes.append((at - 5, at + len(raw), h, k, "str"))
+            else:  # BINUNICODE: 'X', a 4-byte length, the UTF-8 bytes (the 'X' left in the segment before)
+                holes.append((at - 4, at + len(raw), h, k, "str"))
         holes.sort()
         paths = [[path for path, _ in _leaves(hand)] for hand in hands]
         kinds = [[(v.shape, v.dtype) if isinstance(v, np.ndarray) else None for _, v in _leaves(hand)]
@@ -97,24 +98,27 @@ class _Template:
         self.segments, self.holes, start = [], [], 0
         for begin, end, h, k, kind in holes:
             self.segments.append(data[start:begin])
-            self.holes.append((h, paths[h][k], kinds[h][k]))
+            path = paths[h][k]
+            self.holes.append((h, path[0], path[1:], *(kinds[h][k] or (None, None))))
             start = end
         self.segments.append(data[start:])
 
     def fill(self, hands: list[dict]) -> bytes:
         parts = [self.segments[0]]
-        for (h, path, kind), segment in zip(self.holes, self.segments[1:]):
-            value = hands[h]
-            for key in path:
-                value = value[key]
-            if kind is not None:
-                if value.shape != kind[0] or value.dtype != kind[1]:
-                    raise ValueError(f"{'/'.join(path)}: {value.shape} {value.dtype}, the template's {kind}")
-                parts.append(value.tobytes())
+        append = parts.append
+        for (h, key, deeper, shape, dtype), segment in zip(self.holes, self.segments[1:]):
+            value = hands[h][key]
+            for inner in deeper:
+                value = value[inner]
+            if shape is not None:
+                if value.shape != shape or value.dtype != dtype:
+                    raise ValueError(f"{key}: {value.shape} {value.dtype}, the template's {shape} {dtype}")
+                append(value.tobytes())
             else:
                 encoded = value.encode("utf-8", "surrogatepass")
-                parts.append(b"X" + struct.pack("<I", len(encoded)) + encoded)
-            parts.append(segment)
+                append(_LENGTH.pack(len(encoded)))
+                append(encoded)
+            append(segment)
         return b"".join(parts)
 
 

@@ -3,11 +3,12 @@
 A sample is consecutive members sharing a key (`KEY.jpg`, `KEY.data.pyd`): webdataset groups members by the part
 of the name before its first dot, so keys hold no dot. Every header has mtime 0, uid/gid 0, no user or group
 name and mode 0644 (the same inputs give the same bytes); the archive ends as `tarfile` ends one (two zero blocks,
-padded to a 10240-byte record). Members are written straight from the caller's buffers, or copied by the kernel
-from where they lie in another file (a Parquet shard's image bytes: `add_range`), never through a file object. A shard is written to `.NAME.partial` beside its place and renamed there when closed: a killed run leaves
-no shard a reader would take for whole (webdataset reads every `*.tar` a brace pattern names). No fsync and no
-checksum (handdata's Parquet shards' rule: the rename is what protects a killed run; hashing the bytes as they
-pass halved the export's rate).
+padded to a 10240-byte record). Members are gathered from the caller's buffers (an image's bytes as a slice of
+the Parquet shard's bytes) and written with one os.writev per megabyte or so, never through a file object. A shard
+is written to `.NAME.partial` beside its place and renamed there when closed: a killed run leaves no shard a
+reader would take for whole (webdataset reads every `*.tar` a brace pattern names). No fsync and no checksum
+(handdata's Parquet shards' rule: the rename is what protects a killed run; hashing the bytes as they pass halved
+the export's rate).
 """
 
 from __future__ import annotations
@@ -57,9 +58,14 @@ def _header(name: str, size: int) -> bytes:
     return bytes(header)
 
 
+_GATHER_BYTES = 1 << 20  # written once this much is gathered
+_GATHER_BUFFERS = 512  # or this many buffers (IOV_MAX is 1024 on Linux)
+_ZEROS = bytes(tarfile.BLOCKSIZE)
+
+
 class ShardWriter:
-    """One tar shard: `add(name, data)` or `add_range(name, fd, offset, length)` per member, then `close()` (places
-    it) or `discard()`."""
+    """One tar shard: `add(name, data)` per member, then `close()` (places it) or `discard()`. A buffer given to
+    add() is written later (gathered): the caller leaves it unchanged until close()."""
 
     def __init__(self, path: Path):
         self.path = path
@@ -73,56 +79,45 @@ class ShardWriter:
             raise HanddataError(self.partial, None, f"cannot be written ({exc.strerror})") from None
         self.bytes = 0
         self.samples = 0
+        self._gathered: list[memoryview] = []
+        self._gathered_bytes = 0
 
-    def _write(self, data) -> None:
-        view = memoryview(data).cast("B")
-        self.bytes += len(view)
-        while view:
-            view = view[os.write(self._fd, view):]
+    def _write(self, *buffers) -> None:
+        for data in buffers:
+            view = memoryview(data).cast("B")
+            self.bytes += len(view)
+            self._gathered.append(view)
+            self._gathered_bytes += len(view)
+        if self._gathered_bytes >= _GATHER_BYTES or len(self._gathered) >= _GATHER_BUFFERS:
+            self._flush()
 
-    def _pad(self, size: int) -> None:
-        if size % tarfile.BLOCKSIZE:
-            self._write(bytes(tarfile.BLOCKSIZE - size % tarfile.BLOCKSIZE))
+    def _flush(self) -> None:
+        buffers, self._gathered, self._gathered_bytes = self._gathered, [], 0
+        while buffers:
+            written = os.writev(self._fd, buffers)
+            done = 0
+            while done < len(buffers) and written >= len(buffers[done]):  # a short write: the rest again
+                written -= len(buffers[done])
+                done += 1
+            buffers = buffers[done:]
+            if written:
+                buffers[0] = buffers[0][written:]
 
     def add(self, name: str, data) -> None:
         """One member: its header, its bytes (any buffer), zero padding to the next 512-byte block."""
         size = memoryview(data).nbytes
-        if size < 1 << 16:  # a small member (data.pyd) in one write
-            self._write(_header(name, size) + bytes(data))
+        pad = _ZEROS[size % tarfile.BLOCKSIZE:] if size % tarfile.BLOCKSIZE else b""
+        if size < 1 << 12:  # a small member (data.pyd) copied into one buffer with its header and padding
+            self._write(b"".join((_header(name, size), data, pad)))
         else:
-            self._write(_header(name, size))
-            self._write(data)
-        self._pad(size)
-
-    def add_range(self, name: str, fd: int, offset: int, length: int) -> None:
-        """A member whose bytes lie at offset .. offset + length of the open file `fd`: copied file to file by the
-        kernel (os.copy_file_range; read and written where that is not supported), never through Python."""
-        self._write(_header(name, length))
-        done = 0
-        try:
-            while done < length:
-                copied = os.copy_file_range(fd, self._fd, length - done, offset + done)
-                if copied == 0:
-                    raise HanddataError(self.path, name, "its source file ended before the image did")
-                done += copied
-        except (AttributeError, OSError):  # no copy_file_range here (another OS, a file system without it)
-            self.bytes += done
-            while done < length:
-                chunk = os.pread(fd, min(length - done, 1 << 22), offset + done)
-                if not chunk:
-                    raise HanddataError(self.path, name, "its source file ended before the image did") from None
-                self._write(chunk)
-                done += len(chunk)
-            self._pad(length)
-            return
-        self.bytes += length
-        self._pad(length)
+            self._write(_header(name, size), data, pad)
 
     def close(self) -> int:
         """End the archive and rename it into place; its size in bytes."""
         self._write(bytes(2 * tarfile.BLOCKSIZE))
         if self.bytes % tarfile.RECORDSIZE:
             self._write(bytes(tarfile.RECORDSIZE - self.bytes % tarfile.RECORDSIZE))
+        self._flush()
         os.close(self._fd)
         self._fd = -1
         check_target(self.path)
@@ -130,6 +125,7 @@ class ShardWriter:
         return self.bytes
 
     def discard(self) -> None:
+        self._gathered = []
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
