@@ -64,6 +64,15 @@ class SideArrays:
         return SideArrays(**{k: v[rows] for k, v in self.__dict__.items()})
 
 
+def _all_last(mask: np.ndarray) -> np.ndarray:
+    """mask.all(-1) for a short last axis (2 to 4), as ands of its columns: numpy's reduction over it takes about
+    ten times as long (250 hands' joints: 250 us against 20)."""
+    out = mask[..., 0].copy()
+    for k in range(1, mask.shape[-1]):
+        out &= mask[..., k]
+    return out
+
+
 def side_arrays(batch: pa.RecordBatch | pa.Table, side: str) -> SideArrays:
     n = batch.num_rows
     names = batch.schema.names
@@ -88,8 +97,8 @@ def side_arrays(batch: pa.RecordBatch | pa.Table, side: str) -> SideArrays:
     joints_3d, has_3d = floats(f"{side}_joints_3d", (NUM_JOINTS, 3))
     valid, _ = bools(f"{side}_joints_valid")
     valid_2d, own_2d = bools(f"{side}_joints_2d_valid")  # null: the same as joints_valid
-    valid_2d = np.where(own_2d[:, None], valid_2d, valid) & np.isfinite(joints_2d).all(-1) & present[:, None]
-    valid_3d = valid & has_3d[:, None] & np.isfinite(joints_3d).all(-1) & present[:, None]
+    valid_2d = np.where(own_2d[:, None], valid_2d, valid) & _all_last(np.isfinite(joints_2d)) & present[:, None]
+    valid_3d = valid & has_3d[:, None] & _all_last(np.isfinite(joints_3d)) & present[:, None]
     bbox, _ = floats(f"{side}_bbox", (4,))
     pose, has_pose = floats(f"{side}_mano_pose", (48,))
     shape, has_shape = floats(f"{side}_mano_shape", (10,))
@@ -125,21 +134,21 @@ def hamer_hands(hands: SideArrays, means: np.ndarray | None, box_scale: float = 
     keypoints_3d[..., 3] = valid_3d
 
     # the box: the valid 2D joints' tight box, else the row's (a joint box with no extent is no box)
-    masked = np.where(hands.valid_2d[..., None], hands.joints_2d, np.nan)  # float64: the box is not rounded
-    has_joint_box = hands.valid_2d.any(1)
-    joint_box = np.full((n, 4), np.nan)
-    joint_box[has_joint_box, :2] = np.nanmin(masked[has_joint_box], axis=1)
-    joint_box[has_joint_box, 2:] = np.nanmax(masked[has_joint_box], axis=1)
+    labelled, x, y = hands.valid_2d, hands.joints_2d[..., 0], hands.joints_2d[..., 1]  # float64: not rounded
+    has_joint_box = labelled.any(1)
+    joint_box = np.stack([np.where(labelled, x, np.inf).min(1), np.where(labelled, y, np.inf).min(1),
+                          np.where(labelled, x, -np.inf).max(1), np.where(labelled, y, -np.inf).max(1)], 1)
+    joint_box[~has_joint_box] = np.nan
     extent = np.nan_to_num(np.maximum(joint_box[:, 2] - joint_box[:, 0], joint_box[:, 3] - joint_box[:, 1]))
     use_joints = has_joint_box & (hands.valid_2d.sum(1) >= 2) & (extent > 0)
     box = np.where(use_joints[:, None], joint_box, hands.bbox)
     size = box[:, 2:] - box[:, :2]
-    has_box = np.isfinite(box).all(1) & (size >= 0).all(1) & (size.max(1, initial=0) > 0)
+    has_box = _all_last(np.isfinite(box)) & _all_last(size >= 0) & (np.maximum(size[:, 0], size[:, 1]) > 0)
     box = np.where(has_box[:, None], box, 0.0)
     center = (box[:, :2] + box[:, 2:]) / 2
     scale = box_scale * (box[:, 2:] - box[:, :2]) / 200.0
     dropped = np.full(n, "", dtype=object)
-    dropped[has_box & (scale.max(1, initial=0) * 200.0 < 1.0)] = BOX_UNDER_1PX
+    dropped[has_box & (np.maximum(scale[:, 0], scale[:, 1]) * 200.0 < 1.0)] = BOX_UNDER_1PX
     dropped[~has_box] = NO_BOX
     dropped[~hands.present] = "absent"
 
