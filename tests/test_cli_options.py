@@ -232,6 +232,21 @@ def test_dataset_commands(cli, monkeypatch, tmp_path):
     CHECKED["audit"] = {"dataset", "report", "layer"}
 
 
+def test_export_commands(cli, monkeypatch, tmp_path):
+    import handdata.tools.hamer as hamer
+
+    seen = _record(monkeypatch, hamer, "export_hamer")
+    result = cli("export", "hamer", tmp_path / "a", tmp_path / "b", "--out", tmp_path / "o", "--name", "x-1",
+                 "--name", "y-2", "--shard-size", "7", "--mano-dir", tmp_path / "mano", "--box-scale", "1.5",
+                 "--mix", "wilor", "--weight", "0.2", "--limit", "9")
+    assert result.exit_code == 0, result.output
+    assert seen["args"] == ([tmp_path / "a", tmp_path / "b"], tmp_path / "o")
+    assert seen["kwargs"] == {"names": ["x-1", "y-2"], "shard_size": 7, "mano_dir": tmp_path / "mano",
+                              "box_scale": 1.5, "mix": "wilor", "weight": 0.2, "limit": 9}
+    CHECKED["export hamer"] = {"datasets", "out", "name", "shard_size", "mano_dir", "box_scale", "mix", "weight",
+                               "limit"}
+
+
 def test_every_option_is_checked():
     """Runs after the tests above (pytest keeps the file's order)."""
     missing = {name: sorted(set(params) - CHECKED.get(name, set())) for name, params in _commands().items()}
