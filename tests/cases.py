@@ -8,7 +8,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 REAL = Path(os.environ.get("HANDDATA_REAL", Path(__file__).resolve().parents[2] / "shared" / "real"))
+
+
+def no_value(value) -> bool:
+    """A fixed-size list value read with plain pyarrow (to_pylist) that holds nothing: NaN throughout (what handdata
+    writes, schemas/frame.json) or None (another writer's null)."""
+    if value is None:
+        return True
+    flat = np.asarray(value, dtype=np.float64).reshape(-1)
+    return bool(np.isnan(flat).all())
 
 
 @dataclass(frozen=True)
@@ -95,6 +106,18 @@ def _hot3d(root):
     return write_hot3d_sample(root, frames=6)
 
 
+def _dexycb(root):
+    from handdata.samples.dexycb import write_dexycb_sample
+
+    return write_dexycb_sample(root)
+
+
+def _ho3d(release):
+    from handdata.samples.ho3d import write_ho3d_sample
+
+    return lambda root: write_ho3d_sample(root, release=release)
+
+
 CASES = {
     "arctic_p2": Case("arctic", _arctic(protocols=("p2",), image_sets=("cropped",)), {"protocol": "p2"}),
     "arctic_p1": Case("arctic", _arctic(protocols=("p1",), image_sets=("cropped",)), {"protocol": "p1"}),
@@ -113,6 +136,9 @@ CASES = {
     "egoexo4d_raw": Case("egoexo4d", _egoexo4d_raw, {}),
     "hot3d_train": Case("hot3d", _hot3d, {}),
     "hint_test": Case("hint", _hint, {"folders": "all", "ego4d_metadata": "{root}/ego4d/ego4d.json"}),
+    "dexycb_s0_val": Case("dexycb", _dexycb, {"setup": "s0", "split": "val"}),
+    "ho3d_evaluation_gt": Case("ho3d", _ho3d("ho3d"), {"split": "evaluation",
+                                                       "evaluation_xyz": "{root}/evaluation_xyz.json"}),
 }
 
 

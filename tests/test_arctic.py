@@ -17,6 +17,8 @@ from handdata.execution.convert import convert
 from handdata.core.schema import fixed_list_to_numpy
 from handdata.dataset.manifest import read_manifest
 
+from cases import no_value
+
 
 def read_table(out: Path) -> pa.Table:
     return handdata.open(out).to_table()
@@ -97,7 +99,7 @@ def test_p2_values_match_the_split_file(arctic_sample, p2_out):
                 uv = data["2d"][f"joints.{side}"][vidx, 0] * 0.3
                 np.testing.assert_allclose(row[f"{side}_bbox"], [*uv.min(0), *uv.max(0)], rtol=1e-5)
             else:
-                assert row[f"{side}_bbox"] is None
+                assert no_value(row[f"{side}_bbox"])  # NaN: no box (schemas/frame.json)
             assert row[f"{side}_mask"] is None and row[f"{side}_contact"] is None
     assert seen_invalid["right"] and seen_invalid["left"]  # the sample's invalid frames came through
     counts = read_manifest(p2_out)["counts"]
@@ -158,10 +160,14 @@ def test_p1_allocentric_views_through_the_crop(arctic_sample, p1_out):
     np.testing.assert_allclose(u, j2[..., 0], atol=1e-2)
 
 
-def test_full_resolution_image_set(arctic_sample, tmp_path):
+def test_full_resolution_image_set(tmp_path):
+    from handdata.samples.arctic import write_arctic_sample
+
+    sample = write_arctic_sample(tmp_path / "arctic_data" / "data", num_frames=22, protocols=("p2",), image_sets=("full",),
+                                 splits={"train": ["s01/box_grab_01"], "val": [], "test": []})  # 2 egocentric images
     out = tmp_path / "full"
-    convert("arctic", arctic_sample.root, out, Options(image_set="full"), workers=1)
-    split = load_split(arctic_sample.root, "p2")
+    convert("arctic", sample.root, out, Options(image_set="full"), workers=1)
+    split = load_split(sample.root, "p2")
     table = read_table(out)
     row = table.slice(0, 1).to_pylist()[0]
     data = split["data_dict"][row["sequence"]]

@@ -12,7 +12,7 @@ from handdata.converters.arctic import Options
 from handdata.execution.convert import convert
 from handdata.core.schema import frame_schema
 from handdata.dataset.shards import writer_options
-from handdata.io.atomic import sha256_file
+from handdata.io.atomic import file_digest
 from handdata.quality.validate import validate
 
 
@@ -87,7 +87,7 @@ def _rewrite(dataset, change, schema=None):
     schema = schema or table.schema
     with pq.ParquetWriter(path, schema, **writer_options(schema)) as writer:
         writer.write_table(table, row_group_size=table.num_rows)
-    entry.update(bytes=path.stat().st_size, sha256=sha256_file(path), row_groups=[table.num_rows])
+    entry.update(bytes=path.stat().st_size, sha256=file_digest(path), row_groups=[table.num_rows])
     (dataset / "manifest.json").write_text(json.dumps(manifest))
     return manifest
 
@@ -106,7 +106,7 @@ def _only(dataset, fragment):
 def test_schema_mismatch(dataset):
     _rewrite(dataset, lambda t: t.drop_columns(["right_contact"]))
     problems = validate(dataset, workers=1).problems  # the shard is not read further: its rows are not counted
-    assert "schema differs from frame v3 in ['right_contact']" in problems[0] and "counts frames" in problems[1]
+    assert "schema differs from frame v4 in ['right_contact']" in problems[0] and "counts frames" in problems[1]
 
 
 def test_missing_huggingface_metadata(dataset):

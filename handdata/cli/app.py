@@ -1,7 +1,9 @@
 """The `handdata` command (DESIGN.md §3): each command parses options, calls one library function, prints.
 
 Exit codes: 0 done; 1 done, but items were skipped under --on-error skip; 2 bad input or usage (one line naming
-the file and what was wrong); 3 an internal error (a bug: rerun with --debug for the traceback).
+the file and what was wrong); 3 an internal error (a bug: rerun with --debug for the traceback); 130 interrupted
+(Ctrl-C: one line). `--debug` and `--verbose` go before or after the command; a stdout its reader closed
+(`handdata demo | head -1`) ends the command quietly, exit 0.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import functools
 import inspect
 import json
 import logging
+import os
 import sys
 import typing
 from pathlib import Path
@@ -27,8 +30,8 @@ class _OneLineErrors(typer.core.TyperGroup):
     """Usage errors (an unknown option, a bad value) as one line on stderr, exit 2, like every other bad input."""
 
     def main(self, *args, standalone_mode: bool = True, **kwargs):
-        from typer._click.exceptions import ClickException, NoArgsIsHelpError
-        from typer.exceptions import Abort
+        from typer import Abort
+        from typer._click.exceptions import ClickException, NoArgsIsHelpError  # typer >= 0.26 (its own click)
 
         try:
             code = super().main(*args, standalone_mode=False, **kwargs)
@@ -48,6 +51,10 @@ class _OneLineErrors(typer.core.TyperGroup):
                 raise
             typer.echo("aborted", err=True)
             sys.exit(1)
+        if code == 130:  # typer's exit code for a KeyboardInterrupt anywhere in the command (it prints nothing)
+            from handdata.cli import interrupted
+
+            interrupted()
         if standalone_mode:
             sys.exit(code if isinstance(code, int) else 0)
         return code
@@ -89,6 +96,7 @@ def _handles_errors(command: Callable) -> Callable:
             raise typer.Exit(2) from None
         except (typer.Exit, typer.Abort, KeyboardInterrupt):
             raise
+
         except Exception as exc:
             if _state["debug"]:
                 raise
@@ -334,7 +342,7 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, or all (one line each).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
@@ -411,7 +419,8 @@ def _print_protocols(report: dict) -> None:
 @app.command("submit")
 @_handles_errors
 def submit_command(
-    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic or hot3d.")] = None,
+    benchmark: Annotated[Optional[str], typer.Argument(help="egoexo4d, assemblyhands, arctic, hot3d, dexycb or "
+                                                            "ho3d.")] = None,
     dataset: Annotated[Optional[Path], typer.Argument(help="The converted dataset the predictions are for.")] = None,
     predictions: Annotated[Optional[Path], typer.Argument(help="The predictions (handdata.write_predictions).")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="The submission file to write.")] = None,
@@ -421,10 +430,10 @@ def submit_command(
                                                        "(with DATASET: that it covers every scored hand).")] = None,
 ) -> None:
     """Write a benchmark's submission file, or check one before upload."""
-    from handdata.evaluation.submit import check, submit
+    from handdata.evaluation.submit import BENCHMARKS, check, submit
 
     if check_file is not None:
-        known = {"egoexo4d", "assemblyhands", "arctic", "hot3d"}
+        known = set(BENCHMARKS)
         if benchmark is not None and benchmark not in known and dataset is None:
             benchmark, dataset = None, Path(benchmark)  # handdata submit --check FILE DATASET
         result = check(check_file, benchmark, dataset, offset if offset else None)
@@ -693,6 +702,13 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         challenge = report["protocols"].get("hot3d")
         if challenge is not None and challenge["metrics"]["MPJPE"] is not None:
             shown.append(f"hot3d MPJPE {challenge['metrics']['MPJPE']:.1f}, PCK-AUC {challenge['metrics']['PCK_AUC']:.1f}")
+        for benchmark, metric, label in (("dexycb", ("procrustes", "mpjpe_mm"), "PA-MPJPE mm"),
+                                         ("ho3d", ("xyz_procrustes_al_mean3d",), "PA err cm")):
+            value = report["protocols"].get(benchmark, {}).get("metrics", {})
+            for key in metric:
+                value = value.get(key) if isinstance(value, dict) else None
+            if value is not None:
+                shown.append(f"{benchmark} {label} {value:.2f}")
         hamer = report["protocols"].get("hamer")
         if hamer is not None and name == "hint":
             shown.append(f"hamer PCK@0.1 {hamer['metrics']['ALL']['kpAvg_pck_0.1']:.3f}")
@@ -705,6 +721,11 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
         typer.echo(f"  {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} of {pair.eval_rows} "
                    f"frames are training frames ({found})")
+    pairs, objects = result.object_overlap
+    for pair in pairs:
+        found = ", ".join(f"{k} {v}" for k, v in pair.counts.items() if v) or "none"
+        typer.echo(f"YCB objects, not frames: {Path(pair.eval).name} <- {Path(pair.train).name}: {pair.eval_rows_shared} "
+                   f"of {pair.eval_rows} frames shared ({found}); objects in both: {', '.join(objects) or 'none'}")
     typer.echo(f"torch loader: {result.loader}")
     typer.echo(f"EpicHands audit report: {result.audit_report}")
     typer.echo(f"previews: {directory / 'previews'}; raw sample trees: {directory / 'raw'}; "
@@ -720,8 +741,60 @@ def read_manifest_for_info(dataset: str) -> dict:
     return read_manifest(dataset)
 
 
+GLOBAL_FLAGS = ("--debug", "--verbose", "-v")  # the callback's flags, taken wherever they are put
+
+
+def run(args: list[str]) -> None:
+    """The command line `args` (the console script's: handdata.cli.main)."""
+    options_end = args.index("--") if "--" in args else len(args)
+    flags = [a for a in args[:options_end] if a in GLOBAL_FLAGS]
+    rest = [a for k, a in enumerate(args) if not (k < options_end and a in GLOBAL_FLAGS)]
+    sys.stdout = _ReaderAware(sys.stdout)
+    code = 0
+    try:
+        try:
+            app(args=flags + rest, prog_name="handdata")
+        except SystemExit as exc:
+            code = exc.code
+        sys.stdout.flush()
+    except _StdoutClosed:  # the reader went away (| head): nothing more to say, and no error of its own
+        devnull = os.open(os.devnull, os.O_WRONLY)  # the interpreter's last flush then finds no broken pipe
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    sys.exit(code)
+
+
+class _StdoutClosed(BaseException):
+    """stdout's reader closed it. A BaseException: typer's own handler of a broken pipe (exit 1) and the commands'
+    handlers of errors let it through to `run`."""
+
+
+class _ReaderAware:
+    """sys.stdout, whose writes raise _StdoutClosed when the reader has gone (a BrokenPipeError)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            raise _StdoutClosed from None
+
+    def flush(self):
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            raise _StdoutClosed from None
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main() -> None:
-    app(prog_name="handdata")
+    from handdata.cli import main as console_main
+
+    console_main()
 
 
 if __name__ == "__main__":

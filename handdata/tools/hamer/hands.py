@@ -32,7 +32,7 @@ import numpy as np
 import pyarrow as pa
 
 from handdata.core.joints import MANO21_TO_OPENPOSE21, NUM_JOINTS
-from handdata.core.schema import fixed_list_to_numpy
+from handdata.core.schema import fixed_list_to_numpy, given
 
 OPENPOSE_FROM_MANO21 = MANO21_TO_OPENPOSE21
 """openpose[i] = mano21[OPENPOSE_FROM_MANO21[i]] (handdata.core.joints' map, derived from the joints' names)."""
@@ -47,7 +47,7 @@ BOX_UNDER_1PX = "box_under_1px"  # HaMeR stops in breakpoint() on a crop under 1
 
 @dataclass
 class SideArrays:
-    """One side of a batch of rows as float64 arrays (NaN where null), validity as bools."""
+    """One side of a batch of rows as float64 arrays (NaN where a row has no value), validity as bools."""
 
     present: np.ndarray  # (n,)
     joints_2d: np.ndarray  # (n, 21, 2) px
@@ -81,22 +81,22 @@ def side_arrays(batch: pa.RecordBatch | pa.Table, side: str) -> SideArrays:
         if name not in names:
             return np.full((n, *shape), np.nan), np.zeros(n, bool)
         column = batch.column(name)
-        return (fixed_list_to_numpy(column).astype(np.float64).reshape(n, *shape),
-                column.is_valid().to_numpy(zero_copy_only=False))
+        values = fixed_list_to_numpy(column)
+        return values.astype(np.float64).reshape(n, *shape), given(column, values)  # all NaN: no value
 
     def bools(name: str) -> tuple[np.ndarray, np.ndarray]:
         if name not in names:
             return np.zeros((n, NUM_JOINTS), bool), np.zeros(n, bool)
         column = batch.column(name)
-        given = column.is_valid().to_numpy(zero_copy_only=False)
-        values = fixed_list_to_numpy(column).astype(bool).reshape(n, NUM_JOINTS) & given[:, None]
-        return values, given
+        values = fixed_list_to_numpy(column)
+        has = given(column, values)  # another writer's null (v4 writes none)
+        return values.astype(bool).reshape(n, NUM_JOINTS) & has[:, None], has
 
     present = batch.column(f"{side}_valid").fill_null(False).to_numpy(zero_copy_only=False).astype(bool)
     joints_2d, _ = floats(f"{side}_joints_2d", (NUM_JOINTS, 2))
     joints_3d, has_3d = floats(f"{side}_joints_3d", (NUM_JOINTS, 3))
     valid, _ = bools(f"{side}_joints_valid")
-    valid_2d, own_2d = bools(f"{side}_joints_2d_valid")  # null: the same as joints_valid
+    valid_2d, own_2d = bools(f"{side}_joints_2d_valid")  # none: the same as joints_valid (v4 writes that copy)
     valid_2d = np.where(own_2d[:, None], valid_2d, valid) & _all_last(np.isfinite(joints_2d)) & present[:, None]
     valid_3d = valid & has_3d[:, None] & _all_last(np.isfinite(joints_3d)) & present[:, None]
     bbox, _ = floats(f"{side}_bbox", (4,))

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from handdata.core.linalg import matmul
 from handdata.io.media import encode_jpeg
 from handdata.loaders import perspective
 from handdata.loaders.crops import perspective_image
@@ -38,14 +39,14 @@ class HandView:
 
 
 def rotate_points(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """(..., 3) points in the source frame -> R^T X (the view's frame); written out, no BLAS (stable bits)."""
-    return (points[..., :, None] * rotation).sum(-2)
+    """(..., 3) points in the source frame -> R^T X (the view's frame): X R for row vectors (core.linalg: no BLAS)."""
+    return matmul(points, rotation)
 
 
 def rotate_orientation(axis_angle: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """(3,) axis-angle of an orientation in the source frame -> the same orientation in the view's frame."""
     matrix = cv2.Rodrigues(np.asarray(axis_angle, np.float64).reshape(3, 1))[0]
-    in_view = (rotation[:, :, None] * matrix[:, None, :]).sum(0)  # R^T M, written out
+    in_view = matmul(rotation.T, matrix)
     return cv2.Rodrigues(in_view)[0].reshape(3)
 
 
