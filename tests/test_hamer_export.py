@@ -2,7 +2,8 @@
 
 HaMeR (geopavlakos/hamer@3a01849f4148352e9260b69bf28b65d1671a4905) and WiLoR
 (rolpotamias/WiLoR@819369a764905a26a4e80aae04bbfa9c7e4f6512) were run out of tree on the export of the demo
-datasets (`handdata demo`: ARCTIC p2, AssemblyHands, H2O, HOT3D, Ego-Exo4D, HInt, EpicHands): HaMeR's
+datasets (`handdata demo`: ARCTIC p2, AssemblyHands, H2O, HOT3D's first 4 rows, Ego-Exo4D, HInt, EpicHands,
+DexYCB, HO-3D; handdata at the merge of rel-compat, f407493): HaMeR's
 `ImageDataset.load_tars_as_webdataset` (train=False and train=True, resampled with epoch_size, 2 DataLoader workers),
 its `get_example` (BBOX_SHAPE unset as in its training configs, and [192, 256] as in its released model config),
 WiLoR's `get_example` (wilor/datasets/utils.py) under WiLoR's model_config.yaml, and HaMeR's Keypoint2DLoss,
@@ -60,16 +61,16 @@ HAMER_ITEM_LAYOUT = {
 # 3D: metres; the MANO pose: radians, with the stand-in mean), the same under WiLoR's reader and under
 # BBOX_SHAPE [192, 256]
 HAMER_ITEMS = {"ARCTIC-TRAIN": 24, "ASSEMBLYHANDS-TRAIN": 53, "H2O-VAL": 15, "EGOEXO4D-VAL": 8, "HINT-TEST": 12,
-               "EPICHANDS": 24, "HOT3D-TRAIN": 203}
+               "EPICHANDS": 24, "DEXYCB-VAL": 41, "HO3D-EVALUATION": 10, "HOT3D-TRAIN": 8}
 HAMER_EXPORTED = {"ASSEMBLYHANDS-TRAIN": 63}
-HAMER_MAX_2D_CROP_PX, HAMER_MAX_3D_M, HAMER_MAX_POSE_RAD = 8.5e-5, 7.1e-8, 3.0e-8
+HAMER_MAX_2D_CROP_PX, HAMER_MAX_3D_M, HAMER_MAX_POSE_RAD = 8.5e-5, 6.2e-8, 3.0e-8
 HAMER_MAX_2D_IMAGE_PX = 1.5e-4  # over every hand, EpicHands' 5.7 px crop included (float32 at x ~ 1500: 1.2e-4 steps)
 # HaMeR's L1 losses on 4 training batches (augmented) of GT + N(0, 4 px) in 2D and N(0, 1 cm) in 3D: the mean
 # per labelled coordinate against sigma sqrt(2/pi) (2D) and sigma sqrt(2) sqrt(2/pi) (3D, root-centred)
 HAMER_LOSS_2D_PX, HAMER_EXPECTED_2D_PX = 3.055, 3.1915
 HAMER_LOSS_3D_M, HAMER_EXPECTED_3D_M = 0.011054, 0.011284
 # visor: no 2D keypoints, every hand dropped by filter_numkp; HaMeR's resampled reader then never yields
-DEMO = ("arctic_p2", "assemblyhands", "h2o", "egoexo4d", "hint", "epichands")
+DEMO = ("arctic_p2", "assemblyhands", "h2o", "egoexo4d", "hint", "epichands", "dexycb", "ho3d")
 HOT3D_ROWS = 4
 
 
@@ -264,7 +265,7 @@ def test_hamers_crop_of_the_export_is_the_rows_through_that_crop(exported):
                     if not labelled.any():
                         continue
                     assert np.abs(got[labelled] - want[labelled]).max() * 256 < 1e-3 * max(1.0, 32 / side)
-        assert kept == HAMER_ITEMS.get(record["key"], kept) or record["key"] == "HOT3D-TRAIN"
+        assert kept == HAMER_ITEMS[record["key"]]
         if record["key"] in HAMER_EXPORTED:
             assert sum(record["hands"].values()) == HAMER_EXPORTED[record["key"]]
         assert kept == sum(record["hands"].values()) - record["filters"]["filter_numkp"]
@@ -428,8 +429,7 @@ def _braces(pattern: str) -> list[str]:
 def test_configs_name_every_shard_and_hand(exported):
     out, _ = exported
     entries = _yaml((out / "datasets_tar.yaml").read_text())
-    assert set(entries) == {"ARCTIC-TRAIN", "ASSEMBLYHANDS-TRAIN", "H2O-VAL", "EGOEXO4D-VAL", "HINT-TEST",
-                            "EPICHANDS", "HOT3D-TRAIN"}
+    assert set(entries) == set(HAMER_ITEMS)
     for key, entry in entries.items():
         folder = out / key.lower()
         record = json.loads((folder / "export.json").read_text())
