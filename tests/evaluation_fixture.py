@@ -141,6 +141,7 @@ def write_folder(folder: Path, rows: int, chunk: int = 1 << 16, missing: bool = 
             columns[f"{side}_joints_2d"] = h["joints_2d"][:n].astype(np.float32)
             columns[f"{side}_joints_3d"] = h["joints_3d"][:n].astype(np.float32)
             columns[f"{side}_joints_valid"] = h["joints_valid"][:n]
+            columns[f"{side}_joints_2d_valid"] = h["joints_valid"][:n]  # v4: the copy, as converters write it
             columns[f"{side}_bbox"] = h["bbox"][:n].astype(np.float32)
         batch = schema.batch(columns, n)
         path = folder / "shards" / f"bench-{k:05d}.parquet"

@@ -442,6 +442,8 @@ class _Images:
         if self.places is None:
             return memoryview(self.ds.image_bytes(self.images.get(self.first_row + i, decode=False)["image"]))
         offset, length = (int(v) for v in self.places[i])
+        if length == 0:
+            return memoryview(b"")  # probe says what it is (no empty map)
         if not (self.window_start <= offset and offset + length <= self.window_end):
             ends = self.places[i:, 0] + self.places[i:, 1]
             last = max(int(np.searchsorted(ends, offset + self.WINDOW_BYTES, side="right")), 1) - 1
@@ -449,7 +451,10 @@ class _Images:
             if end > self.size:
                 raise HanddataError(self.path, None, "ends before the images its pages place in it")
             start = offset - offset % mmap.ALLOCATIONGRANULARITY
-            mapped = mmap.mmap(self.fd, end - start, offset=start, access=mmap.ACCESS_READ)
+            try:
+                mapped = mmap.mmap(self.fd, end - start, offset=start, access=mmap.ACCESS_READ)
+            except (OSError, ValueError) as exc:
+                raise HanddataError(self.path, None, f"cannot be read ({exc})") from None
             self.window, self.window_start, self.window_end = memoryview(mapped), start, end
         return self.window[offset - self.window_start:offset - self.window_start + length]
 
