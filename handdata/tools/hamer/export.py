@@ -435,13 +435,14 @@ class _Images:
             self.fd, self.path = os.open(path, os.O_RDONLY | os.O_NOFOLLOW), path
             self.size = os.fstat(self.fd).st_size
         self.places, self.first_row = places, first_row
+        self.place_list = None if places is None else places.tolist()  # (offset, length) per row, as ints
         self._clear()
 
     def get(self, i: int) -> memoryview:
         """Row i's image bytes (a slice of the window holding them, or the bytes read through the dataset)."""
         if self.places is None:
             return memoryview(self.ds.image_bytes(self.images.get(self.first_row + i, decode=False)["image"]))
-        offset, length = (int(v) for v in self.places[i])
+        offset, length = self.place_list[i]
         if length == 0:
             return memoryview(b"")  # probe says what it is (no empty map)
         if not (self.window_start <= offset and offset + length <= self.window_end):
