@@ -414,9 +414,9 @@ def _write_batch(batch, first_row: int, images: "_Images", export: DatasetExport
 class _Images:
     """The image bytes of the current batch's rows: where the shard stores them verbatim (DESIGN §4), slices of a
     read-only memory map of a window of consecutive images (up to WINDOW_BYTES, at least one image; unmapped when
-    the last slice of it is dropped: the tar writer holds slices only until it has written them); else (a
-    --images reference dataset, a file written without plain pages) the bytes themselves, read through the
-    dataset."""
+    the last slice of it is dropped: the tar writer holds slices only until it has written them; the next window
+    read ahead); else (a --images reference dataset, a file written without plain pages) the bytes themselves,
+    read through the dataset."""
 
     WINDOW_BYTES = 16 << 20
 
@@ -457,6 +457,8 @@ class _Images:
             except (OSError, ValueError) as exc:
                 raise HanddataError(self.path, None, f"cannot be read ({exc})") from None
             self.window, self.window_start, self.window_end = memoryview(mapped), start, end
+            if hasattr(os, "posix_fadvise"):  # this window and the next read from disk while this one is written
+                os.posix_fadvise(self.fd, start, end - start + self.WINDOW_BYTES, os.POSIX_FADV_WILLNEED)
         return self.window[offset - self.window_start:offset - self.window_start + length]
 
     def close(self) -> None:
