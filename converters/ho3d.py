@@ -44,6 +44,7 @@ from handdata.core.joints import HO3D_TO_MANO21, NUM_JOINTS
 from handdata.core.options import SourceOptions, option
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
+from handdata.io.paths import read_regular
 from handdata.io.fields import Array, Invalid, Optional, Str
 from handdata.io.safepickle import load_path
 
@@ -96,7 +97,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     split = options.split.value
     listing = root / f"{split}.txt"
     try:
-        data = listing.read_bytes()
+        data = read_regular(listing)
         text = data.decode("utf-8")
     except FileNotFoundError:
         raise HanddataError(listing, None, f"missing (HO-3D lists a split's frames in {split}.txt)") from None

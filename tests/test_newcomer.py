@@ -72,7 +72,7 @@ def test_write_predictions_takes_arrays_and_nan_for_no_prediction(demo, tmp_path
     path = write_predictions(tmp_path / "p.parquet", ids, right_joints_3d=joints)
     report = evaluate(demo / "h2o", path)
     assert report["counts"]["hands_missing"] >= 1 and report["metrics"]["mpjpe_mm"]["right"] == pytest.approx(0, abs=1e-3)
-    with pytest.raises(HanddataError, match="not finite"):
+    with pytest.raises(HanddataError, match="right_joints_3d: infinite values"):  # the reader's rule
         bad = joints.copy()
         bad[1, 3, 0] = np.inf
         write_predictions(tmp_path / "q.parquet", ids, right_joints_3d=bad)
@@ -103,7 +103,7 @@ def test_a_reference_dataset_whose_root_moved(demo, tmp_path, cli):
         handdata.open(out)[0]
     assert handdata.open(out, root=moved)[0]["image"].ndim == 3
     result = cli("validate", out)
-    assert result.exit_code == 2 and "validate --root NEW_ROOT" in result.stderr
+    assert result.exit_code == 1 and "validate --root NEW_ROOT" in result.stderr
     assert len([line for line in result.stderr.splitlines() if "not there" in line]) <= len(handdata.open(out).shards)
     assert cli("validate", out, "--root", moved).exit_code == 0
 

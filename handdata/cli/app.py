@@ -342,7 +342,9 @@ def eval_command(
                                                 "{right,left}_joints_3d (21x3 m, camera frame, mano21) and/or "
                                                 "{right,left}_joints_2d (21x2 px).")],
     protocol: Annotated[str, typer.Option("--protocol", help="handdata (default), wildhands, arctic, egoexo4d, "
-                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, or all (one line each).")] = "handdata",
+                                          "assemblyhands, freihand, hamer, hot3d, dexycb, ho3d, or all (one line "
+                                          "each; exit 1 when one that applies cannot score the predictions: it is "
+                                          "named).")] = "handdata",
     json_path: Annotated[Optional[Path], typer.Option("--json", help="Write the report as JSON here.")] = None,
     by: Annotated[Optional[str], typer.Option("--by", help="Also score per sequence, camera, dataset or source (HInt: ego4d, epick, newdays).")] = None,
     exclude_flags: Annotated[Optional[List[str]], typer.Option("--exclude-flags", help="Leave out the hands "
@@ -350,9 +352,11 @@ def eval_command(
     workers: Workers = None,
 ) -> None:
     """Score predictions under a benchmark's own protocol (the report names its source and choices)."""
-    from handdata.io.atomic import write_json_atomic
+    from handdata.io.atomic import check_output, json_bytes, write_atomic
     from handdata.evaluation import evaluate
 
+    if json_path is not None:
+        check_output(json_path, parents=False)  # before the work: a link, a folder or a file on the way is refused
     report = evaluate(location(dataset), predictions, protocol=protocol, by=by, exclude_flags=exclude_flags or (),
                       run=RunOptions(workers=workers))
     if protocol == "all":
@@ -360,8 +364,10 @@ def eval_command(
     else:
         _print_report(report)
     if json_path is not None:
-        write_json_atomic(json_path, report)
+        write_atomic(json_path, json_bytes(report))
         typer.echo(f"report: {json_path}")
+    if report.get("not_scored"):  # --protocol all: done, but a protocol that applies could not score them
+        raise typer.Exit(1)
 
 
 def _value(metrics: dict, path: tuple[str, ...]):
@@ -414,6 +420,8 @@ def _print_protocols(report: dict) -> None:
         typer.echo(f"  {name:<14} {shown or '-'}")
     for name, why in report["not_applicable"].items():
         typer.echo(f"  {name:<14} not applicable: {why}")
+    for name, why in report["not_scored"].items():
+        typer.echo(f"  {name:<14} not scored: {why}")
 
 
 @app.command("submit")
@@ -449,7 +457,9 @@ def submit_command(
     if benchmark is None or dataset is None or predictions is None or out is None:
         raise HanddataError(None, None, "usage: handdata submit BENCHMARK DATASET PREDICTIONS --out FILE, or "
                                         "handdata submit --check FILE [BENCHMARK] [DATASET]")
-    summary = submit(benchmark, dataset, predictions, out, offset=offset)
+    from handdata.io.atomic import check_output
+
+    summary = submit(benchmark, dataset, predictions, check_output(out, parents=False), offset=offset)
     typer.echo(f"{summary.hands} hands in {summary.frames} frames: {summary.out}")
     for note in summary.notes:
         typer.echo(f"  {note}")
@@ -624,8 +634,8 @@ def validate_command(dataset: DatasetOrUri,
         typer.echo(problem, err=True)
     status = "ok" if report.ok else f"{len(report.problems)} problem(s)"
     typer.echo(f"{dataset}: {report.rows} rows, {report.images} images decoded, {report.shards} shards: {status}")
-    if not report.ok:
-        raise typer.Exit(2)
+    if not report.ok:  # a check that found problems, as verify and submit --check (a bad manifest is 2)
+        raise typer.Exit(1)
 
 
 @app.command("audit")

@@ -27,6 +27,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from handdata.io.paths import open_regular
 from handdata.dataset import pages
 from handdata.io.errors import HanddataError, first_line
 
@@ -88,7 +89,7 @@ class LocalShard:
         self.path = path
         try:
             self.parquet = pq.ParquetFile(path, memory_map=True, pre_buffer=False)
-            with open(path, "rb") as f:
+            with open_regular(path) as f:
                 self.map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         except (OSError, ValueError, pa.ArrowException) as exc:
             raise HanddataError(path, None, f"unreadable shard ({first_line(exc)})") from None

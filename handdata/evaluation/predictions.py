@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 from handdata.core.joints import NUM_JOINTS
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.io.errors import HanddataError, first_line
+from handdata.io.paths import regular_file
 
 log = logging.getLogger(__name__)
 PREDICTION_COLUMNS = {f"{side}_joints_{kind}": (side, kind) for side in SIDES for kind in ("3d", "2d")}
@@ -88,7 +89,7 @@ class PredictionSource:
 
     def _open(self, path: Path) -> pq.ParquetFile:
         try:
-            return pq.ParquetFile(path, pre_buffer=False, buffer_size=READ_BUFFER)
+            return pq.ParquetFile(regular_file(path), pre_buffer=False, buffer_size=READ_BUFFER)
         except (pa.ArrowException, OSError) as exc:
             raise HanddataError(path, None, f"not readable as Parquet ({first_line(exc)})") from None
 
@@ -338,7 +339,7 @@ def check_values(values: np.ndarray, source: str, name: str, id_of: Callable[[in
     """Every joint of a given hand is finite and under MAX_COORDINATE: NaN for all 21 is "no prediction", anything
     else an error. One pass finds the hands to look at: those whose sum of squares is not under MAX_COORDINATE^2
     (NaN, infinite, or large)."""
-    flat = values.reshape(len(values), -1)
+    flat = values.reshape(len(values), int(np.prod(values.shape[1:])))
     with np.errstate(invalid="ignore", over="ignore"):  # a sum of squares under MAX^2: every value under MAX
         suspect = np.flatnonzero(~(np.einsum("nj,nj->n", flat, flat) <= MAX_COORDINATE ** 2))
     if not len(suspect):
@@ -360,7 +361,7 @@ def read_predictions(path: str | Path) -> pa.Table:
     """A predictions file or folder, whole (for submissions that need every column at once)."""
     path = _existing(path)
     try:
-        return pq.read_table(path, memory_map=True)
+        return pq.read_table(path if path.is_dir() else regular_file(path), memory_map=True)
     except (pa.ArrowException, OSError) as exc:
         raise HanddataError(path, None, f"not readable as Parquet ({first_line(exc)})") from None
 

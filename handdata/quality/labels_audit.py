@@ -38,8 +38,9 @@ import pyarrow.parquet as pq
 from handdata.core import fisheye, geometry
 from handdata.core.joints import MANO21_NAMES, SKELETON_EDGES, finger_chains
 from handdata.core.schema import SIDES, fixed_list_to_numpy
-from handdata.io.atomic import write_atomic
+from handdata.io.atomic import output_folder, replacing
 from handdata.io.errors import HanddataError
+from handdata.io.jsonfiles import read_json
 
 log = logging.getLogger(__name__)
 THRESHOLDS = {  # reason -> (threshold, unit, why)
@@ -61,6 +62,18 @@ MIN_ROWS_FOR_SEQUENCE = 8
 COLUMNS = ["sample_id", "sequence", "camera", "frame", "image_width", "image_height", "intrinsics"]
 PARENTS = np.array([p for p, _ in SKELETON_EDGES])
 CHILDREN = np.array([c for _, c in SKELETON_EDGES])
+
+
+def check_reasons(names, option: str = "exclude_flags") -> None:
+    """HanddataError naming the first of `names` that is not a reason the audit gives (THRESHOLDS), with a close one."""
+    import difflib
+
+    for name in names:
+        if name not in THRESHOLDS:
+            close = difflib.get_close_matches(str(name), list(THRESHOLDS), n=1, cutoff=0.6)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise HanddataError(None, None, f"{option}: unknown reason {name!r}{hint}; the audit's: "
+                                f"{', '.join(THRESHOLDS)}")
 
 
 @dataclass
@@ -379,12 +392,21 @@ def _project_rows(rows: dict, which: np.ndarray, points: np.ndarray) -> np.ndarr
 
 
 def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40) -> AuditSummary:
-    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer."""
+    """Run every check on `dataset`, write the report to `report_dir` and (by default) the `audit` layer. With the
+    layer, the dataset's lock is taken before its rows are read and held until the layer is written: the flags are
+    those of the rows the layer is aligned with (another run writing the dataset meanwhile is refused)."""
+    from contextlib import nullcontext
+
+    from handdata.labels.layer import locked
+
+    report_dir = report_folder(report_dir)
+    with locked(dataset, "audit") if layer else nullcontext() as store:
+        return _audit(dataset, report_dir, store, gallery)
+
+
+def _audit(dataset, report_dir: Path, store, gallery: int) -> AuditSummary:
     from handdata.dataset.open import Dataset
 
-    report_dir = Path(report_dir)
-    if report_dir.exists() and not report_dir.is_dir():
-        raise HanddataError(report_dir, None, "is a file, not a folder: give a folder for the report")
     ds = Dataset(dataset, decode=False)
     rows, hands = _load(ds)
     flags, measures = audit_flags(rows, hands)
@@ -397,8 +419,6 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
         "value": pa.array([f[4] for f in flags], pa.float32()),
         "threshold": pa.array([f[5] for f in flags], pa.float32()),
         "unit": pa.array([THRESHOLDS[f[3]][1] for f in flags], pa.string())})
-    report_dir.mkdir(parents=True, exist_ok=True)
-    write_atomic(report_dir / "flags.parquet", lambda f: pq.write_table(table, f))
     hands_total = int(sum(hands[s]["present"].sum() for s in SIDES))
     by_hand: dict[tuple[int, str], set[str]] = {}
     for f in flags:
@@ -407,11 +427,39 @@ def audit(dataset, report_dir: str | Path, layer: bool = True, gallery: int = 40
     summary = {"dataset": str(dataset), "hands": hands_total, "hands_flagged": len(by_hand),
                "checks": {r: {"hands": counts[r], "threshold": t, "unit": u, "why": why}
                           for r, (t, u, why) in THRESHOLDS.items()}}
-    write_atomic(report_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
-    write_atomic(report_dir / "report.html", _report(ds, summary, measures, flags, rows, gallery))
-    if layer:
-        _write_layer(ds, by_hand, hands, rows)
+    with replacing(report_files(report_dir, table, summary, _report(ds, summary, measures, flags, rows, gallery)),
+                   parents=True):  # the report lands only with the layer: a failure leaves neither changed
+        if store is not None:
+            _write_layer(ds, by_hand, hands, rows, store)
     return AuditSummary(report_dir / "report.html", hands_total, len(by_hand), counts, table)
+
+
+REPORT_FILES = ("flags.parquet", "summary.json", "report.html")
+REPORT_FORMAT = "handdata-audit-report"  # summary.json's "format": what makes a folder an earlier report
+
+
+def report_folder(folder: str | Path) -> Path:
+    """An audit's --report folder, looked at before the work: new, empty, or an earlier audit report and nothing
+    else (handdata.io.atomic.output_folder): the report never replaces a file of the user's."""
+    return output_folder(folder, _earlier_report, "an earlier audit report")
+
+
+def _earlier_report(folder: Path) -> set[str] | None:
+    try:
+        summary = read_json(folder / "summary.json", root=folder)  # a link out of the folder is not read
+    except HanddataError:
+        return None
+    legacy = {"dataset", "hands", "hands_flagged", "checks"}  # a report written before summaries had a format
+    if isinstance(summary, dict) and (summary.get("format") == REPORT_FORMAT or legacy <= set(summary)):
+        return set(REPORT_FILES)
+    return None
+
+
+def report_files(folder: Path, flags: pa.Table, summary: dict, html: str) -> dict:
+    """An audit report's files (flags.parquet, summary.json, report.html), for handdata.io.atomic.replacing."""
+    return {folder / "flags.parquet": lambda f: pq.write_table(flags, f),
+            folder / "summary.json": json.dumps({"format": REPORT_FORMAT, **summary}, indent=1) + "\n",
+            folder / "report.html": html}
 
 
 def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery: int) -> str:
@@ -445,15 +493,15 @@ def _report(ds, summary: dict, measures: dict, flags: list, rows: dict, gallery:
             f"</h2>{''.join(tiles)}</body></html>")
 
 
-def _write_layer(ds, by_hand: dict, hands: dict, rows: dict) -> None:
+def _write_layer(ds, by_hand: dict, hands: dict, rows: dict, store) -> None:
     """The `audit` label layer: `{side}_audit_flags` per row (the reasons; empty for an audited hand without any,
-    null where there is no hand)."""
+    null where there is no hand), written under the lock `store` holds."""
     from handdata.labels.layer import write_layer
 
     index = {sid: i for i, sid in enumerate(rows["sample_id"])}
     write_layer(ds.path, "audit", _Flags(by_hand, index, {s: hands[s]["present"] for s in SIDES}),
                 {"stage": "audit", "options": {"thresholds": {r: t for r, (t, _, _) in THRESHOLDS.items()}},
-                 "inputs": [], "counts": {}})
+                 "inputs": [], "counts": {}}, store=store)
 
 
 @dataclass

@@ -18,7 +18,6 @@ Hashes are computed in parallel over files (threads: hashlib releases the GIL), 
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
@@ -29,8 +28,9 @@ from tqdm import tqdm
 
 from handdata.io.atomic import file_digest, write_json_atomic
 from handdata.io.errors import HanddataError
-from handdata.io.jsonfiles import read_json
-from handdata.io.paths import inside
+from handdata.io.fields import Int, Optional, Record, Str, check
+from handdata.io.jsonfiles import parse, read_json
+from handdata.io.paths import confined, inside, stat_regular
 
 log = logging.getLogger(__name__)
 HEX = {"sha256": 64, "sha1": 40}
@@ -60,26 +60,35 @@ class VerifyReport:
         return not self.problems
 
 
+MAX_SIZE = 1 << 50  # bytes: no file of a download is a petabyte
+HOT3D_ENTRY = Record(filename=Str(), sha1sum=Str())
+EGOEXO_PATH = Record(relative_path=Str(), size=Optional(Int(0, MAX_SIZE)))
+
+
 def read_checksums(path: Path) -> tuple[str, list[Expected]]:
-    """(kind, expected files) of a release's integrity list; an unknown shape is an error naming the file."""
+    """(kind, expected files) of a release's integrity list; an unknown shape, or an entry of the known shape that
+    holds something else (a size that is not a whole number of bytes, a sequence that is not an object), is an
+    error naming the file and the entry."""
     value = read_json(path, "checksum list")
     if isinstance(value, dict) and isinstance(value.get("sequences"), dict):
         out = []
         for seq, types in value["sequences"].items():
-            for kind, entry in (types or {}).items():
-                if isinstance(entry, dict) and isinstance(entry.get("filename"), str):
-                    out.append(Expected(f"{seq}/{entry['filename']}", "sha1", _hex(entry.get("sha1sum"), "sha1", path, seq), None))
+            if not isinstance(types, dict):
+                raise HanddataError(path, f"sequences.{seq}", "expected {type: {filename, sha1sum}}")
+            for kind, entry in types.items():
+                entry = check(HOT3D_ENTRY, entry, path, f"sequences.{seq}.{kind}")
+                out.append(Expected(f"{seq}/{entry['filename']}", "sha1", _hex(entry["sha1sum"], "sha1", path, seq),
+                                    None))
         return "hot3d", out
     if isinstance(value, dict) and value and all(isinstance(v, str) for v in value.values()):
         return ("arctic" if all(k.startswith("/") for k in value) else "oakink"), [
             Expected(k.lstrip("/"), "sha256", _hex(v, "sha256", path, k), None) for k, v in value.items()]
     if isinstance(value, list) and all(isinstance(t, dict) and isinstance(t.get("paths"), list) for t in value):
         out = []
-        for take in value:
-            for item in take["paths"]:
-                rel, size = item.get("relative_path"), item.get("size")
-                if isinstance(rel, str):
-                    out.append(Expected(rel, None, None, int(size) if isinstance(size, (int, float)) else None))
+        for k, take in enumerate(value):
+            for j, item in enumerate(take["paths"]):
+                item = check(EGOEXO_PATH, item, path, f"[{k}] (uid {take.get('uid')}) paths[{j}]")
+                out.append(Expected(item["relative_path"], None, None, item["size"]))
         return "egoexo4d", out
     raise HanddataError(path, None, "not a checksum list handdata knows (ARCTIC/OakInk {path: sha256}, HOT3D's "
                         "download-URL JSON, Ego-Exo4D's manifest.json)")
@@ -111,10 +120,12 @@ class HashCache:
         base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "handdata" / "verify"
         self.path = base / (hashlib.sha256(str(root.resolve()).encode()).hexdigest()[:16] + ".json")
         try:
-            self.entries = json.loads(self.path.read_text()) if self.path.is_file() else {}
-        except (OSError, ValueError):
+            self.entries = parse(self.path.read_bytes(), self.path) if self.path.is_file() else {}
+        except (OSError, ValueError, HanddataError) as exc:  # damaged: the cache only saves work, it is rebuilt
+            log.warning("the verify cache %s is unreadable (%s): ignored, and rewritten", self.path, exc)
             self.entries = {}
         if not isinstance(self.entries, dict):
+            log.warning("the verify cache %s is not an object: ignored, and rewritten", self.path)
             self.entries = {}
         self.changed = False
 
@@ -155,15 +166,12 @@ def verify(source: str, downloads: str | Path, checksums: str | Path | None = No
     cache = HashCache(root)
     to_hash = []
     for e in expected:
-        try:  # a listed path stays inside DOWNLOADS, as written and once resolved (a link out is not followed)
+        try:  # a listed path stays inside DOWNLOADS, as written and once resolved, and names a regular file
             path = inside(root, e.rel, checksums, e.rel)
-            if path.is_symlink() or (path.exists() and not path.resolve().is_relative_to(root.resolve())):
-                raise HanddataError(path, None, "a symbolic link: not read")
+            stat = stat_regular(path, root)
         except HanddataError as exc:
             report.problems.append({"path": e.rel, "status": "refused", "detail": exc.reason})
             continue
-        try:
-            stat = path.stat()
         except FileNotFoundError:
             report.problems.append({"path": e.rel, "status": "missing", "detail": "listed, not downloaded"})
             continue
@@ -191,6 +199,9 @@ def verify(source: str, downloads: str | Path, checksums: str | Path | None = No
         for (e, path, key, size), future in futures:
             try:
                 digest = future.result()
+            except HanddataError as exc:  # replaced by a FIFO or a link since it was looked at
+                report.problems.append({"path": e.rel, "status": "refused", "detail": exc.reason})
+                continue
             except OSError as exc:
                 report.problems.append({"path": e.rel, "status": "unreadable", "detail": exc.strerror or str(exc)})
                 continue
@@ -249,7 +260,8 @@ def _by_discovery(source: str, root: Path) -> VerifyReport:
         with tempfile.TemporaryDirectory(prefix="handdata-verify-") as scratch:
             ctx = Context(on_error=OnError.skip, scratch=Path(scratch), select=lambda ids: set())  # extract nothing
             try:
-                units = converter.units(root, options, ctx)
+                with confined(root):  # what discovery reads stays in DOWNLOADS, as in a conversion
+                    units = converter.units(root, options, ctx)
             except HanddataError as exc:
                 if exc.path is None:  # an option the source needs (EpicHands' --keypoints): not the download's fault
                     raise HanddataError(None, None, f"verify {source} without --checksums runs its discovery, which "
@@ -262,6 +274,12 @@ def _by_discovery(source: str, root: Path) -> VerifyReport:
         for error in ctx.errors:
             report.problems.append({"path": error.get("file") or str(root), "status": "missing",
                                     "detail": f"split {split}: {error.get('reason')}"})
+    if not report.listed and not report.problems:  # nothing of the source here: not a download that holds
+        explain = getattr(converter, "explain_empty", None)
+        hint = explain(root, converter.Options()) if explain is not None and _constructs(converter) else None
+        report.problems.append({"path": str(root), "status": "missing", "detail": "the converter's discovery finds "
+                                f"nothing of {source} here, in any split ({converter.ROOT_HELP.rstrip('.')})"
+                                + (f"; {hint}" if hint else "")})
     return report
 
 
