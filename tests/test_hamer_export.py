@@ -487,6 +487,19 @@ def test_shards_are_deterministic_resume_and_rerun_changes_nothing(demo_dir, tmp
     assert {k: v for k, v in first.items() if k != "dataset"} == {k: v for k, v in second.items() if k != "dataset"}
 
 
+def test_a_full_disk_is_one_line_and_leaves_no_partial_shard(demo_dir, tmp_path, cli, monkeypatch):
+    import errno
+
+    def full(fd, buffers):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(tars_module.os, "writev", full)
+    result = cli("export", "hamer", demo_dir / "h2o", "--out", tmp_path / "o")
+    assert result.exit_code == 2 and "No space left on device" in result.output
+    assert len(result.output.strip().splitlines()) == 1 and "000000.tar" in result.output
+    assert not list((tmp_path / "o").rglob("*.tar")) and not list((tmp_path / "o").rglob(".*partial"))
+
+
 def test_bad_inputs_get_one_line(demo_dir, tmp_path, cli):
     (tmp_path / "taken").mkdir()
     (tmp_path / "taken" / "notes.txt").write_text("mine")

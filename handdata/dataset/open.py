@@ -26,7 +26,6 @@ import copy
 import difflib
 import json
 import logging
-import mmap
 import threading
 from collections.abc import Mapping
 from math import ceil, floor
@@ -45,7 +44,6 @@ from handdata.core.joints import JOINT_ORDERS
 from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_schema, given, load
 from handdata.dataset import rows as forms
 from handdata.dataset.manifest import MANIFEST, Manifest, dataset_file, read_manifest
-from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.dataset.shardfile import LocalShard, LruCache, RemoteShard
 from handdata.dataset.shards import LABELS_DIR, count_differences, schema_difference
 from handdata.dataset.store import LocalStore, location, open_store
@@ -639,10 +637,9 @@ class Dataset:
         if rows is not None and len(rows) and not (np.diff(rows) >= 0).all():
             raise HanddataError(self.store.display, None, "iter_image_places reads rows in the folder's order")
         local = isinstance(self.store, LocalStore)
-        starts, groups = self._row_groups()
-        ends = np.append(starts[1:], sum(s["rows"] for s in self.shards))
+        starts, groups, total = self._row_groups()
+        ends = np.append(starts[1:], total)
         readers: dict = {}
-        footer: tuple[int, pq.FileMetaData] | None = None  # the current shard's, read once for its row groups
         for g, (shard, k) in enumerate(groups):
             first = int(starts[g])
             if rows is not None:
@@ -657,12 +654,10 @@ class Dataset:
                 contiguous = picked[-1] - picked[0] == len(picked) - 1
                 table = table.slice(int(picked[0]), len(picked)) if contiguous else table.take(pa.array(picked))
             path, offsets = None, None
-            if local:
-                path = dataset_file(self.store.path, self._shard_rel(shard))
-                if footer is None or footer[0] != shard:  # the scan's reader of the shard has read it
-                    footer = (shard, readers[(shard, None)].metadata if (shard, None) in readers else _footer(path))
-                offsets = image_offsets_of(path, k, footer[1])
-                offsets = None if offsets is None else offsets[picked]
+            if local:  # the shard's own places (from its page headers, read once)
+                shard_file = self._shard_file(shard)
+                path, offsets = shard_file.path, shard_file.places(k)
+                offsets = None if offsets is None else np.asarray(offsets, dtype=np.int64)[picked]
             for batch in table.to_batches():
                 yield batch, path if offsets is not None else None, offsets
                 offsets = None if offsets is None else offsets[batch.num_rows:]
@@ -765,31 +760,6 @@ class Dataset:
         if self._rows is not None or self._columns is not None or self.layers:
             summary["view"] = {"rows": len(self), "columns": self.column_names, "layers": list(self.layers)}
         return summary
-
-
-def _footer(path: Path) -> pq.FileMetaData:
-    try:
-        return pq.ParquetFile(path).metadata
-    except (OSError, ValueError, pa.ArrowException) as exc:
-        raise HanddataError(path, None, f"unreadable ({first_line(exc)})") from None
-
-
-def image_offsets_of(path: Path, k: int, metadata: pq.FileMetaData) -> np.ndarray | None:
-    """(n, 2) offset and length of each image of row group k of a local shard file (handdata.dataset.pages), or
-    None; read from the page headers through a memory map that is closed again (no image page is touched)."""
-    column = image_column_index(metadata)
-    if column is None:
-        return None
-    try:
-        with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
-            view = memoryview(mapped)
-            try:
-                found = image_offsets(view, metadata.row_group(k), column)
-            finally:
-                view.release()
-    except (OSError, ValueError) as exc:
-        raise HanddataError(path, f"row group {k}", f"unreadable ({first_line(exc)})") from None
-    return None if found is None else np.array(found, dtype=np.int64)
 
 
 class _Group:

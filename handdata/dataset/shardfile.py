@@ -114,6 +114,10 @@ class LocalShard:
     def image_places(self, k: int) -> bool:
         return self._places(k) is not None
 
+    def places(self, k: int) -> np.ndarray | None:
+        """(rows, 2) file offset and length of row group k's images, or None where they are not stored plainly."""
+        return self._places(k)
+
     def image(self, k: int, row: int) -> bytes:
         offset, length = self._places(k)[row]
         return bytes(memoryview(self.map)[int(offset) : int(offset) + int(length)])

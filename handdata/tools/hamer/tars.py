@@ -18,7 +18,7 @@ import tarfile
 from pathlib import Path
 
 from handdata.io.atomic import check_target
-from handdata.io.errors import HanddataError
+from handdata.io.errors import EnvironmentFailure, HanddataError
 
 SHARD_NAME = "{:06d}.tar"  # HaMeR's: dataset_tars/<name>/{000000..000130}.tar
 
@@ -94,7 +94,10 @@ class ShardWriter:
     def _flush(self) -> None:
         buffers, self._gathered, self._gathered_bytes = self._gathered, [], 0
         while buffers:
-            written = os.writev(self._fd, buffers)
+            try:
+                written = os.writev(self._fd, buffers)
+            except OSError as exc:  # a full disk, a quota: exit 2, the .partial removed by discard()
+                raise EnvironmentFailure.from_os_error(exc, self.path) from None
             done = 0
             while done < len(buffers) and written >= len(buffers[done]):  # a short write: the rest again
                 written -= len(buffers[done])
