@@ -1,15 +1,20 @@
-"""Shard files and the manifest: the Parquet writer, atomic placement, checksums, and reading back.
+"""Shard files: the one Parquet writer (ShardWriter), placing finished files, and reading shards back.
 
-On disk (DESIGN.md §4): OUT/shards/<unit-id>-NNNNN.parquet, OUT/manifest.json. A shard is written under
-OUT/_work/tmp/ and renamed into OUT/shards/ once complete, so a killed run leaves no half file visible.
-Parquet settings follow Hugging Face's writer: image bytes uncompressed, plain-encoded and without statistics;
-other columns zstd; row groups sized in bytes; files capped in bytes; the schema's `huggingface` metadata kept.
+On disk (DESIGN.md §4; names in handdata.dataset.layout): a unit's frame rows in OUT/shards/<unit-id>-NNNNN.parquet
+(a new file past FILE_BYTES), a label layer's in OUT/labels/<layer>/<the frame shard's file name>, with the frame
+shard's row groups. A file is written in the store's tmp_dir (OUT/_work/tmp/ for a folder, a local temporary folder
+for a URI) and hashed as it is written; the process holding OUT's lock then puts it in place (`place_shards`:
+os.replace, or an upload and a move), so a killed run leaves no half file visible. The manifest lists each file
+with its rows, bytes, sha256 and row groups.
+Parquet settings (`writer_options`, after Hugging Face's writer): image bytes uncompressed, plain-encoded, without
+statistics or dictionary, in data pages v1 (handdata.dataset.pages finds an image's bytes from the page headers);
+other columns zstd, dictionaries only for repeating top-level strings, statistics for top-level scalars; a page
+index; row groups of about ROW_GROUP_BYTES (a random row costs one row group read); the schema's `huggingface`
+metadata kept.
 """
-
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from typing import Iterator
@@ -17,27 +22,14 @@ from typing import Iterator
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from handdata.dataset.manifest import dataset_file, listed_path, read_manifest
+from handdata.dataset.layout import LABELS_DIR, SHARDS_DIR, dataset_file, listed_path  # noqa: F401
+from handdata.dataset.manifest import ShardInfo, read_manifest
 from handdata.io.errors import HanddataError, first_line
 from handdata.core.schema import TableSchema, frame_schema
 
 ROW_GROUP_BYTES = 32 << 20  # uncompressed Arrow bytes per row group; random access reads images by place (pages.py)
 FILE_BYTES = 1 << 30  # start a new file once a shard holds this many bytes
-SHARDS_DIR = "shards"
-LABELS_DIR = "labels"
 UNIQUE_STRINGS = frozenset({"sample_id", "meta"})  # one value per row: a dictionary would only cost
-
-
-@dataclass(frozen=True)
-class ShardInfo:
-    """A manifest `shards` entry; `path` is relative to the dataset folder."""
-
-    path: str
-    rows: int
-    bytes: int
-    sha256: str
-    unit: str
-    row_groups: list[int] = field(default_factory=list)  # rows of each row group, in order: the random-access index
 
 
 class _HashingFile:
@@ -102,12 +94,19 @@ def writer_options(schema: pa.Schema, image_columns: tuple[str, ...] = ("image",
 
 
 class ShardWriter:
-    """Writes one unit's batches into files `<unit>-NNNNN.parquet`, placed in `dest` only when complete."""
+    """The one Parquet writer of handdata's files (frame shards, label layers): writes batches into files
+    `<unit>-NNNNN.parquet`, placed in `dest` only when complete, hashed as they are written.
+
+    Frame shards: `write(batch)`, row groups of about `row_group_bytes`, a new file past `file_bytes`. A label layer
+    file (`name=`, one file of that name): `write_row_group(table)`, each call one row group, so that the layer's
+    row groups are the frame shard's."""
 
     def __init__(self, tmp_dir: Path, unit: str, schema: TableSchema, dest: str = SHARDS_DIR,
-                 row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES):
+                 row_group_bytes: int = ROW_GROUP_BYTES, file_bytes: int = FILE_BYTES, name: str | None = None):
         """Files are written in `tmp_dir` (a local folder); their records name them `dest/<file>`."""
-        self.unit, self.schema, self.dest = unit, schema, dest
+        self.unit, self.schema, self.dest, self.name = unit, schema, dest, name
+        if name is not None:
+            file_bytes = 1 << 62  # one file, never split
         self.row_group_bytes, self.file_bytes = row_group_bytes, file_bytes
         self.tmp_dir = Path(tmp_dir)
         self.tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -145,14 +144,19 @@ class ShardWriter:
         self._pending = rest.to_batches() if rest.num_rows else []
         self._pending_bytes = table.nbytes * rest.num_rows // max(table.num_rows, 1)
 
+    def write_row_group(self, table: pa.Table) -> None:
+        """`table` as one row group of its own (after what `write` left pending)."""
+        self._flush_row_groups(final=True)
+        self._write_row_group(table)
+
     def _write_row_group(self, table: pa.Table) -> None:
         if self._writer is None:
-            name = f"{self.unit}-{len(self.shards):05d}.parquet"
+            name = self.name or f"{self.unit}-{len(self.shards):05d}.parquet"
             tmp = self.tmp_dir / name
             self._tmp_paths.append(tmp)
             self._file = _HashingFile(tmp)
             self._writer = pq.ParquetWriter(self._file, self.schema.arrow, **self._options)
-        self._writer.write_table(table, row_group_size=table.num_rows)
+        self._writer.write_table(table, row_group_size=max(table.num_rows, 1))
         self._file_rows += table.num_rows
         self._group_rows.append(table.num_rows)
         if self._file.size >= self.file_bytes:

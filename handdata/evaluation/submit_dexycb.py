@@ -13,13 +13,12 @@ from pathlib import Path
 
 import numpy as np
 
-from handdata.converters.dexycb import DEXYCB_TO_MANO21
+from handdata.core.joints import MANO21_TO_DEXYCB21
 from handdata.core.schema import SIDES
 from handdata.evaluation.inputs import batches
 from handdata.evaluation.submit import SubmitSummary, WriteChecked, units_problem
 from handdata.io.errors import HanddataError
 
-TO_TOOLKIT = np.argsort(DEXYCB_TO_MANO21)  # toolkit[k] = mano21[TO_TOOLKIT[k]]
 MM = 1000.0
 
 
@@ -29,14 +28,10 @@ def _labelled(hand, i: int) -> bool:
 
 def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     """One line per hand predicted; refuses predictions that leave a labelled sample out (the scorer asserts)."""
-    from handdata.evaluation import open_inputs
-    from handdata.evaluation.submit import open_dataset
+    from handdata.evaluation.submit import open_joints_3d
 
-    data, pred = open_inputs(open_dataset(dataset, "dexycb"), predictions)
+    data, pred = open_joints_3d(dataset, predictions, "dexycb")
     try:
-        if "3d" not in pred.kinds:
-            raise HanddataError(pred.source, None, "dexycb scores 3D joints: the predictions have no "
-                                "{right,left}_joints_3d")
         lines, labelled = _lines(data, pred)
     finally:
         pred.close()
@@ -64,7 +59,7 @@ def _lines(data, pred) -> tuple[dict[int, str], int]:
                                             "toolkit asserts a line for every labelled sample (hpe_eval.py:161)")
                     continue
                 if hand.present[i] or needed:
-                    mm = joints[TO_TOOLKIT].astype(np.float64) * MM  # metres -> mm, mano21 -> the toolkit's order
+                    mm = joints[MANO21_TO_DEXYCB21].astype(np.float64) * MM  # metres -> mm, mano21 -> the toolkit's order
                     lines[index] = ",".join([str(index)] + [repr(float(v)) for v in mm.reshape(-1)])
     return lines, labelled
 

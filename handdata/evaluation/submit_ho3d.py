@@ -13,27 +13,22 @@ from pathlib import Path
 
 import numpy as np
 
-from handdata.core.joints import HO3D_TO_MANO21
+from handdata.core.joints import MANO21_TO_HO3D21
 from handdata.evaluation.inputs import batches
 from handdata.evaluation.submit import SubmitSummary, WriteChecked, load_json, numbers, units_problem
 from handdata.io.atomic import json_bytes
 from handdata.io.errors import HanddataError
 
-TO_HO3D = np.argsort(HO3D_TO_MANO21)
 OPENCV_TO_OPENGL = np.array([1.0, -1.0, -1.0])  # diag(1, -1, -1), its own inverse
 HO3D_DB_SIZE = {"v2": 11524, "v3": 20137}  # utils/vis_utils.py db_size('evaluation'): eval.py asserts one of them
 
 
 def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: bool = False) -> SubmitSummary:
     """One entry per listed evaluation frame, in evaluation.txt's order."""
-    from handdata.evaluation import open_inputs
-    from handdata.evaluation.submit import open_dataset
+    from handdata.evaluation.submit import open_joints_3d
 
-    data, pred = open_inputs(open_dataset(dataset, "ho3d"), predictions)
+    data, pred = open_joints_3d(dataset, predictions, "ho3d")
     try:
-        if "3d" not in pred.kinds:
-            raise HanddataError(pred.source, None, "ho3d scores 3D joints: the predictions have no "
-                                "{right,left}_joints_3d")
         ordered = _entries(data, pred)
     finally:
         pred.close()
@@ -55,7 +50,7 @@ def _entries(data, pred) -> list:
             if not np.isfinite(joints).all():
                 raise HanddataError(pred.source, f"{batch.sample_id[i]} right hand", "no prediction: eval.py takes "
                                     "one entry per line of evaluation.txt (eval.py:194-197)")
-            gl = joints[TO_HO3D].astype(np.float64) * OPENCV_TO_OPENGL  # OpenCV -> HO-3D's OpenGL, mano21 -> HO-3D
+            gl = joints[MANO21_TO_HO3D21].astype(np.float64) * OPENCV_TO_OPENGL  # OpenCV -> HO-3D's OpenGL, mano21 -> HO-3D
             xyz[meta["list_index"]] = gl.tolist()
     missing = sorted(set(range(max(xyz, default=-1) + 1)) - set(xyz))
     if missing:
