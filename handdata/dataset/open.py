@@ -616,6 +616,13 @@ class Dataset:
             yield table.take(pa.array(inverse))
 
     def _ordered_tables(self, rows: np.ndarray | None, columns: list[str] | None, with_row: bool) -> Iterator[pa.Table]:
+        for _, _, table, picked, first in self._groups_in_order(rows, columns):
+            yield table.append_column("__row", pa.array(first + picked)) if with_row else table
+
+    def _groups_in_order(self, rows: np.ndarray | None, columns: list[str] | None
+                         ) -> Iterator[tuple[int, int, pa.Table, np.ndarray, int]]:
+        """(shard, row group, its table of `columns` holding `rows` (ascending folder rows; None: all), the picked
+        rows' indices in the group, the group's first folder row) for each row group `rows` touch, in order."""
         starts, groups, total = self._row_groups()
         ends = np.append(starts[1:], total)
         readers: dict = {}  # the current shard's (and its layers') readers, opened once for its row groups
@@ -628,13 +635,12 @@ class Dataset:
             if readers and next(iter(readers))[0] != shard:
                 readers.clear()
             table = self._read_group(shard, k, columns, scan=readers)
-            numbers = np.arange(first, first + table.num_rows, dtype=np.int64)
+            picked = np.arange(table.num_rows, dtype=np.int64)
             if rows is not None:
-                picked = rows[lo:hi] - first
+                picked = (rows[lo:hi] - first).astype(np.int64)
                 contiguous = picked[-1] - picked[0] == len(picked) - 1
                 table = table.slice(int(picked[0]), len(picked)) if contiguous else table.take(pa.array(picked))
-                numbers = numbers[picked]
-            yield table.append_column("__row", pa.array(numbers)) if with_row else table
+            yield shard, k, table, picked, first
 
     def iter_image_places(self, columns: Sequence[str]) -> Iterator[tuple[pa.RecordBatch, Path | None, np.ndarray | None]]:
         """The rows in order (a view in the folder's order), a row group at a time, as (a batch of `columns`, its
@@ -645,22 +651,7 @@ class Dataset:
         if rows is not None and len(rows) and not (np.diff(rows) >= 0).all():
             raise HanddataError(self.store.display, None, "iter_image_places reads rows in the folder's order")
         local = isinstance(self.store, LocalStore)
-        starts, groups, total = self._row_groups()
-        ends = np.append(starts[1:], total)
-        readers: dict = {}
-        for g, (shard, k) in enumerate(groups):
-            first = int(starts[g])
-            if rows is not None:
-                lo, hi = np.searchsorted(rows, [first, ends[g]])
-                if lo == hi:
-                    continue
-            if readers and next(iter(readers))[0] != shard:
-                readers.clear()
-            table = self._read_group(shard, k, list(columns), scan=readers)
-            picked = np.arange(table.num_rows) if rows is None else rows[lo:hi] - first
-            if rows is not None:
-                contiguous = picked[-1] - picked[0] == len(picked) - 1
-                table = table.slice(int(picked[0]), len(picked)) if contiguous else table.take(pa.array(picked))
+        for shard, k, table, picked, _ in self._groups_in_order(rows, list(columns)):
             path, offsets = None, None
             if local:  # the shard's own places (from its page headers, read once)
                 shard_file = self._shard_file(shard)

@@ -32,7 +32,7 @@ from handdata.core.schema import SIDES
 from handdata.dataset.manifest import MANIFEST, read_manifest
 from handdata.dataset.open import Dataset
 from handdata.dataset.outdir import OutputLock
-from handdata.io.atomic import json_bytes, write_atomic
+from handdata.io.atomic import json_bytes, make_folder, output_folder, write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.media import probe_buffer
 from handdata.loaders.crops import check_size
@@ -176,21 +176,15 @@ def export_hamer(datasets: Sequence[str | Path], out: str | Path, *, names: Sequ
 
 
 def _prepare(out: Path) -> None:
-    """The export folder: new or empty, or one holding only what this command writes there."""
-    if out.is_symlink():
-        raise HanddataError(out, None, "is a symbolic link: give the real folder")
-    if out.exists() and not out.is_dir():
-        raise HanddataError(out, None, "is a file, not a folder: give a folder for the export")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise HanddataError(out, None, f"cannot create the folder ({exc.strerror})") from None
-    ours = {TAR_CONFIG, "_work"} | {p.name for p in out.glob("mix_*.yaml")}
-    for child in out.iterdir():
-        if child.name in ours or (child.is_dir() and not child.is_symlink() and _is_export_folder(child)):
-            continue
-        raise HanddataError(out, None, f"holds {child.name}, which handdata export hamer did not write; give an "
-                            "empty or new folder, or one this command wrote (nothing here was changed)")
+    """The export folder: new or empty, or one holding only what this command writes there (io.atomic's rule)."""
+    output_folder(out, _written_here, "an export of handdata export hamer")
+    make_folder(out)
+
+
+def _written_here(out: Path) -> set[str]:
+    """The names in `out` this command writes: the configs, its work folder and each dataset's export folder."""
+    names = {TAR_CONFIG, "_work"} | {p.name for p in out.glob("mix_*.yaml")}
+    return names | {p.name for p in out.iterdir() if p.is_dir() and not p.is_symlink() and _is_export_folder(p)}
 
 
 def _is_export_folder(folder: Path) -> bool:
@@ -441,7 +435,7 @@ class _Images:
     def get(self, i: int) -> memoryview:
         """Row i's image bytes (a slice of the window holding them, or the bytes read through the dataset)."""
         if self.places is None:
-            return memoryview(self.ds.image_bytes(self.images.get(self.first_row + i, decode=False)["image"]))
+            return memoryview(self.ds.image_bytes(self.images.raw_row(self.first_row + i, decode=False)["image"]))
         offset, length = self.place_list[i]
         if length == 0:
             return memoryview(b"")  # probe says what it is (no empty map)
