@@ -5,7 +5,7 @@ The dataset: tests/evaluation_fixture.write_folder (the frame schema, H2O-like t
 rows per shard and row group), its images smooth textured JPEGs (q75) of each row's size, a few per size, stored in turn
 (about 15 to 60 KB: 100,000 of them make a 4 GB dataset, and the disk holds it and two tar copies). The export streams the rows a row group at a time: its peak memory above the process's
 before the run is sampled (VmRSS, every 10 ms) and printed with the rates.
-Run: python benchmarks/export_hamer.py [--frames 100000] [--repeat 3]
+Run: python benchmarks/export_hamer.py [--frames 100000] [--repeat 3] [--small: 2,000 frames, CI's size]
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import io
 import shutil
-import statistics
 import sys
 import tarfile
 import tempfile
@@ -25,7 +24,9 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from evaluation_fixture import SIZES, write_folder  # noqa: E402
+from floors import load, median, ratio  # noqa: E402
 
 from handdata.tools.hamer import export_hamer  # noqa: E402
 
@@ -91,7 +92,10 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100_000)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--shard-size", type=int, default=1000)
+    parser.add_argument("--small", action="store_true", help="CI's size: 2,000 frames")
     args = parser.parse_args()
+    if args.small:
+        args.frames = 2000
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
         tmp = Path(tmp)
         pool = _jpegs()
@@ -103,7 +107,7 @@ def main() -> None:
             images.append(pool[(int(w), int(h))][len(images) % len(pool[(int(w), int(h))])])
         total = sum(len(b) for b in images)
         print(f"dataset: {args.frames} rows, {total / 1e9:.2f} GB of JPEG ({total / args.frames / 1e3:.0f} KB each), "
-              f"written in {time.perf_counter() - t:.0f} s")
+              f"written in {time.perf_counter() - t:.0f} s; medians of {args.repeat}, interleaved; {load()}")
         floors, exports, peaks, floor_cpu, export_cpu = [], [], [], [], []
         for r in range(args.repeat):
             seconds, cpu = floor(images, tmp / f"floor{r}", args.shard_size)
@@ -121,11 +125,12 @@ def main() -> None:
             print(f"  run {r}: floor {args.frames / seconds:,.0f} images/s ({args.frames / cpu_floor(floor_cpu):,.0f} per "
                   f"CPU s), export {args.frames / exports[-1]:,.0f} images/s ({args.frames / export_cpu[-1]:,.0f} per "
                   f"CPU s; {hands} hands), peak memory +{peaks[-1] / 1e6:.0f} MB")
-        f, e = statistics.median(floors), statistics.median(exports)
-        fc, ec = statistics.median(floor_cpu), statistics.median(export_cpu)
+        f, e = median(floors), median(exports)
+        fc, ec = median(floor_cpu), median(export_cpu)
         print(f"median: floor {args.frames / f:,.0f} images/s ({total / f / 1e6:.0f} MB/s), export "
-              f"{args.frames / e:,.0f} images/s ({total / e / 1e6:.0f} MB/s): {f / e:.2f}x the floor in wall time, "
-              f"{fc / ec:.2f}x in CPU time; peak memory +{max(peaks) / 1e6:.0f} MB")
+              f"{args.frames / e:,.0f} images/s ({total / e / 1e6:.0f} MB/s); peak memory +{max(peaks) / 1e6:.0f} MB")
+        ratio(f"tarfile of the same bytes / export hamer of {args.frames:,} frames (wall)", f / e, 0.5,
+              f"CPU {fc / ec:.2f}")
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import copy
 import difflib
 import json
 import logging
+import mmap
 import threading
 import warnings
 from collections.abc import Mapping
@@ -45,12 +46,13 @@ from handdata.core.joints import JOINT_ORDERS
 from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_schema, given, load
 from handdata.dataset import rows as forms
 from handdata.dataset.manifest import MANIFEST, Manifest, dataset_file, read_manifest
+from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.dataset.shardfile import LocalShard, LruCache, RemoteShard
 from handdata.dataset.shards import LABELS_DIR, count_differences, schema_difference
 from handdata.dataset.store import LocalStore, location, open_store
 from handdata.io.errors import ColumnNotFound, HanddataError, first_line
 from handdata.io.media import decode
-from handdata.io.paths import read_under
+from handdata.io.paths import open_regular, read_under
 
 log = logging.getLogger(__name__)
 
@@ -653,10 +655,10 @@ class Dataset:
         local = isinstance(self.store, LocalStore)
         for shard, k, table, picked, _ in self._groups_in_order(rows, list(columns)):
             path, offsets = None, None
-            if local:  # the shard's own places (from its page headers, read once)
-                shard_file = self._shard_file(shard)
-                path, offsets = shard_file.path, shard_file.places(k)
-                offsets = None if offsets is None else np.asarray(offsets, dtype=np.int64)[picked]
+            if local:
+                shard_file = self._shard_file(shard)  # its footer, read once (the index)
+                path, offsets = shard_file.path, _scan_places(shard_file.path, shard_file.parquet.metadata, k)
+                offsets = None if offsets is None else offsets[picked]
             for batch in table.to_batches():
                 yield batch, path if offsets is not None else None, offsets
                 offsets = None if offsets is None else offsets[batch.num_rows:]
@@ -759,6 +761,25 @@ class Dataset:
         if self._rows is not None or self._columns is not None or self.layers:
             summary["view"] = {"rows": len(self), "columns": self.column_names, "layers": list(self.layers)}
         return summary
+
+
+def _scan_places(path: Path, metadata: pq.FileMetaData, k: int) -> np.ndarray | None:
+    """(n, 2) int64 offset and length of each image of row group k of a local shard (handdata.dataset.pages), or
+    None; the page headers read through a memory map closed again at once: the shard's own map would keep every
+    page the scan touched (the headers sit between the images) mapped, and counted in the process's memory."""
+    column = image_column_index(metadata)
+    if column is None:
+        return None
+    try:
+        with open_regular(path) as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
+            view = memoryview(mapped)
+            try:
+                found = image_offsets(view, metadata.row_group(k), column)
+            finally:
+                view.release()
+    except (OSError, ValueError) as exc:
+        raise HanddataError(path, f"row group {k}", f"unreadable ({first_line(exc)})") from None
+    return None if found is None else np.asarray(found, dtype=np.int64)
 
 
 class _Group:

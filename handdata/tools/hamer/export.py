@@ -35,6 +35,7 @@ from handdata.dataset.outdir import OutputLock
 from handdata.io.atomic import json_bytes, make_folder, output_folder, write_atomic
 from handdata.io.errors import HanddataError
 from handdata.io.media import probe_buffer
+from handdata.io.paths import open_regular
 from handdata.loaders.crops import check_size
 from handdata.tools.export import safe_name
 from handdata.tools.hamer import configs, mano, pyd, views
@@ -417,7 +418,7 @@ class _Images:
     def __init__(self, ds: Dataset):
         self.ds, self.images = ds, ds.select_columns(["image"])
         self.path: Path | None = None
-        self.fd, self.size = -1, 0
+        self.file, self.fd, self.size = None, -1, 0
         self._clear()
 
     def _clear(self) -> None:
@@ -426,7 +427,11 @@ class _Images:
     def use(self, path: Path, places: np.ndarray | None, first_row: int) -> None:
         if path != self.path:
             self.close()
-            self.fd, self.path = os.open(path, os.O_RDONLY | os.O_NOFOLLOW), path
+            try:
+                self.file = open_regular(path)  # the one open rule (no link out, no FIFO)
+            except OSError as exc:
+                raise HanddataError(path, None, f"cannot be read ({exc.strerror})") from None
+            self.path, self.fd = path, self.file.fileno()
             self.size = os.fstat(self.fd).st_size
         self.places, self.first_row = places, first_row
         self.place_list = None if places is None else places.tolist()  # (offset, length) per row, as ints
@@ -456,9 +461,9 @@ class _Images:
         return self.window[offset - self.window_start:offset - self.window_start + length]
 
     def close(self) -> None:
-        if self.fd >= 0:
-            os.close(self.fd)
-        self.fd, self.path = -1, None
+        if self.file is not None:
+            self.file.close()
+        self.file, self.fd, self.path = None, -1, None
         self._clear()
 
 
