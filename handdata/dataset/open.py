@@ -26,6 +26,7 @@ import copy
 import difflib
 import json
 import logging
+import mmap
 import threading
 import warnings
 from collections.abc import Mapping
@@ -45,12 +46,13 @@ from handdata.core.joints import JOINT_ORDERS
 from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_schema, given, load
 from handdata.dataset import rows as forms
 from handdata.dataset.manifest import MANIFEST, Manifest, dataset_file, read_manifest
+from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.dataset.shardfile import LocalShard, LruCache, RemoteShard
 from handdata.dataset.shards import LABELS_DIR, count_differences, schema_difference
 from handdata.dataset.store import LocalStore, location, open_store
 from handdata.io.errors import ColumnNotFound, HanddataError, first_line
 from handdata.io.media import decode
-from handdata.io.paths import read_under
+from handdata.io.paths import open_regular, read_under
 
 log = logging.getLogger(__name__)
 
@@ -616,6 +618,13 @@ class Dataset:
             yield table.take(pa.array(inverse))
 
     def _ordered_tables(self, rows: np.ndarray | None, columns: list[str] | None, with_row: bool) -> Iterator[pa.Table]:
+        for _, _, table, picked, first in self._groups_in_order(rows, columns):
+            yield table.append_column("__row", pa.array(first + picked)) if with_row else table
+
+    def _groups_in_order(self, rows: np.ndarray | None, columns: list[str] | None
+                         ) -> Iterator[tuple[int, int, pa.Table, np.ndarray, int]]:
+        """(shard, row group, its table of `columns` holding `rows` (ascending folder rows; None: all), the picked
+        rows' indices in the group, the group's first folder row) for each row group `rows` touch, in order."""
         starts, groups, total = self._row_groups()
         ends = np.append(starts[1:], total)
         readers: dict = {}  # the current shard's (and its layers') readers, opened once for its row groups
@@ -628,13 +637,31 @@ class Dataset:
             if readers and next(iter(readers))[0] != shard:
                 readers.clear()
             table = self._read_group(shard, k, columns, scan=readers)
-            numbers = np.arange(first, first + table.num_rows, dtype=np.int64)
+            picked = np.arange(table.num_rows, dtype=np.int64)
             if rows is not None:
-                picked = rows[lo:hi] - first
+                picked = (rows[lo:hi] - first).astype(np.int64)
                 contiguous = picked[-1] - picked[0] == len(picked) - 1
                 table = table.slice(int(picked[0]), len(picked)) if contiguous else table.take(pa.array(picked))
-                numbers = numbers[picked]
-            yield table.append_column("__row", pa.array(numbers)) if with_row else table
+            yield shard, k, table, picked, first
+
+    def iter_image_places(self, columns: Sequence[str]) -> Iterator[tuple[pa.RecordBatch, Path | None, np.ndarray | None]]:
+        """The rows in order (a view in the folder's order), a row group at a time, as (a batch of `columns`, its
+        shard file, and where each row's image bytes lie verbatim in that file: (n, 2) int64 offset and length),
+        for copying images without reading them through Arrow. The file and places are None where they are not
+        known (a folder on an object store; a row group whose images are not stored plainly): read the image then."""
+        rows = self._rows
+        if rows is not None and len(rows) and not (np.diff(rows) >= 0).all():
+            raise HanddataError(self.store.display, None, "iter_image_places reads rows in the folder's order")
+        local = isinstance(self.store, LocalStore)
+        for shard, k, table, picked, _ in self._groups_in_order(rows, list(columns)):
+            path, offsets = None, None
+            if local:
+                shard_file = self._shard_file(shard)  # its footer, read once (the index)
+                path, offsets = shard_file.path, _scan_places(shard_file.path, shard_file.parquet.metadata, k)
+                offsets = None if offsets is None else offsets[picked]
+            for batch in table.to_batches():
+                yield batch, path if offsets is not None else None, offsets
+                offsets = None if offsets is None else offsets[batch.num_rows:]
 
     def to_table(self, columns: Sequence[str] | None = None) -> pa.Table:
         """The rows (of this view, in its order) as one Arrow table; `columns` to leave the image bytes out."""
@@ -734,6 +761,25 @@ class Dataset:
         if self._rows is not None or self._columns is not None or self.layers:
             summary["view"] = {"rows": len(self), "columns": self.column_names, "layers": list(self.layers)}
         return summary
+
+
+def _scan_places(path: Path, metadata: pq.FileMetaData, k: int) -> np.ndarray | None:
+    """(n, 2) int64 offset and length of each image of row group k of a local shard (handdata.dataset.pages), or
+    None; the page headers read through a memory map closed again at once: the shard's own map would keep every
+    page the scan touched (the headers sit between the images) mapped, and counted in the process's memory."""
+    column = image_column_index(metadata)
+    if column is None:
+        return None
+    try:
+        with open_regular(path) as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
+            view = memoryview(mapped)
+            try:
+                found = image_offsets(view, metadata.row_group(k), column)
+            finally:
+                view.release()
+    except (OSError, ValueError) as exc:
+        raise HanddataError(path, f"row group {k}", f"unreadable ({first_line(exc)})") from None
+    return None if found is None else np.asarray(found, dtype=np.int64)
 
 
 class _Group:

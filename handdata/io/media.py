@@ -196,7 +196,7 @@ def load_images(files: list[tuple[Path, str]], mode: str, sizes: list[int] | Non
                         raise HanddataError(path, None, "file changed size while being read")
                 view = memoryview(buffer)[start : start + size]
                 provenance.note(path, view, kind="image", stat=st)
-                info = _probe_buffer(view, path)
+                info = probe_buffer(view, path)
             except HanddataError as exc:
                 errors.append(exc)
                 continue
@@ -227,7 +227,7 @@ def images_from_bytes(items: list[tuple[bytes | None, str, str]]) -> LoadedImage
         try:
             if data is None:
                 raise HanddataError(where, None, "missing image")
-            info = _probe_buffer(memoryview(data), where)
+            info = probe_buffer(memoryview(data), where)
         except HanddataError as exc:
             errors.append(exc)
             continue
@@ -240,7 +240,7 @@ def images_from_bytes(items: list[tuple[bytes | None, str, str]]) -> LoadedImage
     return LoadedImages(column, infos, ok, errors)
 
 
-def _probe_buffer(view: memoryview, path: Path) -> ImageInfo:
+def probe_buffer(view: memoryview, path: Path) -> ImageInfo:
     """probe() on a whole file in memory, copying only a small header window and the last bytes."""
     info = None
     for window in (_HEADER_WINDOW, _HEADER_READ, len(view)):  # the size is almost always in the first 4 KB
