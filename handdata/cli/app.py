@@ -161,7 +161,7 @@ def _convert_command(name: str, module) -> Callable:
     fields = dataclasses.fields(module.Options)
     repeatable = {f.name for f in fields if typing.get_origin(field_type(module.Options, f)[0]) is tuple}
 
-    def command(root: Path, out: Path, **values) -> None:
+    def command(root: Path, out: str, **values) -> None:
         run_values = {key: values.pop(key) for key in RUN_OPTIONS}
         values.update({key: tuple(values[key] or ()) for key in repeatable})  # typer gives a list or None
         _convert(name, root, out, module.Options(**values), **run_values)
@@ -188,7 +188,7 @@ def _register_converters() -> None:
         convert_app.command(name)(_convert_command(name, module))
 
 
-def _convert(source: str, root: Path, out: Path, options, **run_values) -> None:
+def _convert(source: str, root: Path, out: str, options, **run_values) -> None:
     from handdata.converters import convert
 
     summary = convert(source, root, out, options, RunOptions(**run_values, progress=True))
