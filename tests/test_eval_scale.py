@@ -174,7 +174,8 @@ def test_each_protocol_reads_every_column_it_uses(demo_dir, monkeypatch):
     from handdata.evaluation import write_predictions
 
     checked = set()
-    for name in ("h2o", "assemblyhands_val", "egoexo4d", "hot3d", "hint", "epichands", "arctic_p2", "dexycb", "ho3d"):
+    for name in ("h2o", "assemblyhands_val", "egoexo4d", "hot3d", "hint", "epichands", "arctic_p2", "dexycb", "ho3d",
+                 "interhand", "freihand"):
         folder = demo_dir / name
         table = handdata.open(folder, decode=False).to_table(
             columns=["sample_id"] + [f"{s}_joints_{k}" for s in SIDES for k in ("3d", "2d")])
