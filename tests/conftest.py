@@ -18,12 +18,33 @@ REPO = Path(__file__).resolve().parents[1]
 ARCTIC_FRAMES = 26  # images 10..15 of each sequence (ARCTIC's split rule: 10 .. T-11)
 
 
+def _once_per_run(tmp_path_factory, name: str, make):
+    """make(folder) run once per pytest run, its value returned to every caller: under pytest-xdist the workers
+    share it (the first to take the lock makes it, the others wait, then read its pickled value). For read-only
+    sample trees and conversions that several test files read (each is seconds of CPU)."""
+    import fcntl
+    import pickle
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the run's folder, above each worker's
+    folder, value = shared / name, shared / f"{name}.pickle"
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not value.is_file():
+            folder.mkdir(exist_ok=True)
+            made = make(folder)
+            value.write_bytes(pickle.dumps(made))
+            return made
+    return pickle.loads(value.read_bytes())
+
+
+
 @pytest.fixture(scope="session")
 def arctic_sample(tmp_path_factory):
     """A read-only ARCTIC tree: p1 and p2 splits, cropped images, processed sequences (the full-resolution images,
     2800x2000, are written only by the test that reads them: tests/test_arctic.py)."""
-    root = tmp_path_factory.mktemp("arctic") / "arctic_data" / "data"
-    return write_arctic_sample(root, num_frames=ARCTIC_FRAMES, processed=True, image_sets=("cropped",))
+    return _once_per_run(tmp_path_factory, "arctic", lambda folder: write_arctic_sample(
+        folder / "arctic_data" / "data", num_frames=ARCTIC_FRAMES, processed=True, image_sets=("cropped",)))
 
 
 @pytest.fixture
@@ -45,16 +66,18 @@ def real_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory) -> tuple[Path, str]:
-    """`handdata demo DIR --workers 2` run once per session, as a user runs it: (DIR, what it printed). Read it,
-    or copy what a test changes."""
+    """`handdata demo DIR --workers 2` run once per pytest run (all workers), as a user runs it: (DIR, what it
+    printed). Read it, or copy what a test changes."""
     import subprocess
     import sys
 
-    directory = tmp_path_factory.mktemp("shared_demo") / "demo"
-    result = subprocess.run([sys.executable, "-m", "handdata.cli", "demo", str(directory), "--workers", "2"],
-                            capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stdout + result.stderr
-    return directory, result.stdout
+    def run(folder: Path) -> tuple[Path, str]:
+        result = subprocess.run([sys.executable, "-m", "handdata.cli", "demo", str(folder / "demo"), "--workers", "2"],
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stdout + result.stderr
+        return folder / "demo", result.stdout
+
+    return _once_per_run(tmp_path_factory, "shared_demo", run)
 
 
 @pytest.fixture(scope="session")
@@ -64,14 +87,14 @@ def demo_dir(demo_run) -> Path:
 
 @pytest.fixture(scope="session")
 def case_output(tmp_path_factory):
-    """`case_output(name)` -> (out, root) of tests/cases.py's case, converted once per session (read only)."""
+    """`case_output(name)` -> (out, root) of tests/cases.py's case, converted once per pytest run (read only)."""
     from cases import convert_case
 
     done: dict[str, tuple[Path, Path]] = {}
 
     def get(name: str) -> tuple[Path, Path]:
         if name not in done:
-            done[name] = convert_case(name, tmp_path_factory.mktemp(f"case_{name}"))
+            done[name] = _once_per_run(tmp_path_factory, f"case_{name}", lambda folder: convert_case(name, folder))
         return done[name]
 
     return get

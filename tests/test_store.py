@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from test_rows_stable import table_digest
 
@@ -33,8 +34,6 @@ def test_the_path_the_store_is_asked_for_never_leaves_it(object_store, tmp_path)
 # locally. tests/test_s3.py does the same against a real S3 endpoint.
 
 def _same_rows(local, remote):
-    import numpy as np
-
     assert len(local) == len(remote) and local.column_names == remote.column_names
     for i in np.random.default_rng(0).permutation(len(local)):  # random access, in no order
         a, b = local[int(i)], remote[int(i)]
@@ -60,11 +59,9 @@ def test_a_dataset_on_an_object_store_reads_as_the_folder(object_store, demo_dir
         assert there.column("image").to_pylist() == whole.column("image").to_pylist()  # the bytes too
         shuffled = remote.shuffle(seed=1)
         assert shuffled.to_table(["sample_id"]).equals(local.shuffle(seed=1).to_table(["sample_id"]))
-    decoded = handdata.open(f"test://{demo_dir / 'visor'}").with_format("torch")
-    import numpy as np
-
-    np.testing.assert_array_equal(decoded[3]["image"].numpy(),
-                                  handdata.open(demo_dir / "visor").with_format("torch")[3]["image"].numpy())
+    # decoded images too (numpy: the Python 3.10 leg has no torch; the torch form of a row is test_api's)
+    decoded = handdata.open(f"test://{demo_dir / 'visor'}").with_format("numpy")
+    np.testing.assert_array_equal(decoded[3]["image"], handdata.open(demo_dir / "visor").with_format("numpy")[3]["image"])
 
 
 def test_info_validate_and_export_of_a_dataset_on_an_object_store(object_store, demo_dir, tmp_path, cli):

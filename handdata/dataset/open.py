@@ -32,11 +32,10 @@ import warnings
 from collections.abc import Mapping
 from math import ceil, floor
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
 
 import cv2
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
@@ -53,6 +52,9 @@ from handdata.dataset.store import LocalStore, location, open_store
 from handdata.io.errors import ColumnNotFound, HanddataError, first_line
 from handdata.io.media import decode
 from handdata.io.paths import open_regular, read_under
+
+if TYPE_CHECKING:  # pandas is imported by to_pandas: a command that never makes a DataFrame starts without it
+    import pandas as pd
 
 log = logging.getLogger(__name__)
 
@@ -671,6 +673,8 @@ class Dataset:
 
     def to_pandas(self, columns: Sequence[str] | None = None) -> pd.DataFrame:
         """A DataFrame of the rows; fixed-size lists come out as numpy arrays of their shape."""
+        import pandas as pd
+
         table = self.to_table(columns)
         frame = {}
         for name in table.column_names:

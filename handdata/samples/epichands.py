@@ -50,12 +50,15 @@ def _hand_2d(side: str, centre: tuple[float, float], size: float, angle: float) 
 
 
 def _outline(joints: np.ndarray, margin: int = 24) -> list[list[float]]:
-    """A VISOR-style polygon around the joints: their hull grown by `margin` px."""
-    mask = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+    """A VISOR-style polygon around the joints: their hull grown by `margin` px (drawn in the window that holds the
+    grown hull and a pixel more, clipped to the image: the polygon of the whole frame, in a fraction of the time)."""
     hull = cv2.convexHull(np.round(joints).astype(np.int32))
-    cv2.fillConvexPoly(mask, hull, 1)
+    (x0, y0), (x1, y1) = hull.min(axis=(0, 1)) - margin - 1, hull.max(axis=(0, 1)) + margin + 2
+    x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), SIZE[0]), min(int(y1), SIZE[1])
+    mask = np.zeros((max(y1 - y0, 1), max(x1 - x0, 1)), np.uint8)
+    cv2.fillConvexPoly(mask, hull - np.array([x0, y0], np.int32), 1)
     mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin + 1, 2 * margin + 1)))
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
     contour = max(contours, key=cv2.contourArea)[:, 0]
     return [[float(x), float(y)] for x, y in contour]
 

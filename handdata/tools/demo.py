@@ -146,8 +146,11 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
         seconds[name] = time.perf_counter() - t
     for name in ("visor", "ego4d"):  # pseudo-labels: detections generated for the converted images
         t = time.perf_counter()
-        detections = write_hands23_result(directory / name, raw / "hands23" / name)
-        label_hands23(directory / name, detections.result, workers=workers)
+        detections, marker = raw / "hands23" / name, raw / f".hands23_{name}.written"
+        if not marker.exists():  # a second run rewrites no raw file (another process may be reading them)
+            write_hands23_result(directory / name, detections)
+            marker.touch()
+        label_hands23(directory / name, detections / "result.json", workers=workers)
         seconds[name] += time.perf_counter() - t
     t = time.perf_counter()
     epic = raw / "epichands"
