@@ -63,8 +63,8 @@ def test_the_first_block_is_install_and_demo_then_the_ci_line():
     assert patterns == [r"^pip install -e \. && handdata demo$", r"^pip install .*python -m pytest"]
     readme = (REPO / "README.md").read_text().splitlines()
     assert [next(line for line in readme if re.search(p, line)) for p in patterns] == lines[:2]
-    assert re.match(r"^pip install torch==2\.13\.0 && pip install -e \"\.\[dev,hf,torch,ray,aria\]\" && python -m pytest -q -n auto --dist loadfile$",
-                    lines[1])
+    assert re.match(r"^pip install torch==2\.13\.0 uv && uv pip install -e \"\.\[dev,hf,torch,ray,aria\]\" && "
+                    r"python -m pytest -q -n auto --dist loadfile$", lines[1])
 
 
 @pytest.mark.parametrize("page", PAGES)
