@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 from pathlib import Path
@@ -18,18 +19,46 @@ REPO = Path(__file__).resolve().parents[1]
 ARCTIC_FRAMES = 26  # images 10..15 of each sequence (ARCTIC's split rule: 10 .. T-11)
 
 
+def _run_folder(tmp_path_factory) -> Path:
+    """The pytest run's own folder: under pytest-xdist, the one above each worker's."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def _run_lock(tmp_path_factory, name: str):
+    """An exclusive lock among this run's xdist workers (a file lock in the run's folder)."""
+    import fcntl
+
+    with open(_run_folder(tmp_path_factory) / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        yield
+
+
+@pytest.fixture(scope="module")
+def ray_alone(tmp_path_factory):
+    """Ray on this machine for the module alone: `ray stop` (docs/cluster.md) ends every Ray process of the machine,
+    and a test that counts Ray processes would see another worker's, so the xdist workers take turns."""
+    with _run_lock(tmp_path_factory, "ray"):
+        yield
+
+
+@pytest.fixture
+def ray_turn(tmp_path_factory):
+    """ray_alone for one test."""
+    with _run_lock(tmp_path_factory, "ray"):
+        yield
+
+
 def _once_per_run(tmp_path_factory, name: str, make):
     """make(folder) run once per pytest run, its value returned to every caller: under pytest-xdist the workers
     share it (the first to take the lock makes it, the others wait, then read its pickled value). For read-only
     sample trees and conversions that several test files read (each is seconds of CPU)."""
-    import fcntl
     import pickle
 
-    base = tmp_path_factory.getbasetemp()
-    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the run's folder, above each worker's
+    shared = _run_folder(tmp_path_factory)
     folder, value = shared / name, shared / f"{name}.pickle"
-    with open(shared / f"{name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+    with _run_lock(tmp_path_factory, name):
         if not value.is_file():
             folder.mkdir(exist_ok=True)
             made = make(folder)

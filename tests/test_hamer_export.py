@@ -188,6 +188,31 @@ def test_every_data_pyd_has_hamers_layout_and_no_nan(exported):
         assert n == sum(record["hands"].values())
 
 
+def test_the_items_hamers_reader_gave_follow_from_each_data_pyd(exported):
+    """HAMER_ITEM_LAYOUT (what HaMeR's get_example yielded on this export, recorded above) from the export's hands by
+    the rules of HaMeR's reader, written out (image_dataset.py:417-434, utils.py get_example): the keypoints as they
+    are (orig_keypoints_2d the uncropped copy), box_center and _scale from center and scale, box_size their larger
+    side x 200, MANO's global orientation the pose's first 3 values and hand_pose the other 45, betas as they are,
+    each has_* a float64 scalar, the crop an IMAGE_SIZE of 256 (img 3 x 256 x 256, mask 256 x 256)."""
+    out, _ = exported
+    item = HAMER_ITEM_LAYOUT
+    assert item["img"][0] == [3, 256, 256] and item["mask"][0] == [256, 256]
+    assert set(item["mano_params"]) == set(item["has_mano_params"]) == set(item["mano_params_is_axis_angle"])
+    assert all(v == [[], "float64"] for v in item["has_mano_params"].values())
+    seen = 0
+    for folder, _, _ in _exports(out):
+        for _, sample in _samples(folder):
+            for hand in pickle.loads(sample["data.pyd"]):
+                pose = np.asarray(hand["hand_pose"])
+                derived = {"keypoints_2d": hand["keypoints_2d"], "orig_keypoints_2d": hand["keypoints_2d"],
+                           "keypoints_3d": hand["keypoints_3d"], "box_center": hand["center"], "_scale": hand["scale"],
+                           "mano_params": {"global_orient": pose[:3], "hand_pose": pose[3:], "betas": hand["betas"]}}
+                assert _layout(derived) == {k: item[k] for k in derived}
+                assert type((hand["scale"] * 200).max()).__name__ == item["box_size"]
+                seen += 1
+    assert seen > sum(HAMER_ITEMS.values())  # every exported hand (filter_numkp's drops among them)
+
+
 def test_keypoints_are_the_rows_in_hamers_convention(exported):
     """2D in the stored image's pixels, confidence 1 where labelled, 0 (and x = y = 0) elsewhere; 3D in metres, camera
     frame; OpenPose order; center and scale 2.0 x the valid joints' box / 200; left hands as they are (HaMeR

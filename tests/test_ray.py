@@ -20,7 +20,8 @@ from handdata.samples.assemblyhands import write_assemblyhands_sample
 from handdata.dataset.manifest import read_manifest
 
 ray = pytest.importorskip("ray")  # the [ray] extra; CI installs it (the README's test command)
-pytestmark = pytest.mark.slow  # a Ray cluster per module (seconds to start): CI runs it, the quick suite leaves it out
+# a Ray cluster per module (seconds to start): CI runs it, the quick suite leaves it out; no other Ray meanwhile
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("ray_alone")]
 
 
 @pytest.fixture(scope="module")

@@ -146,10 +146,12 @@ EXTRAS = {"torch": re.compile(r"^\s*(import|from) torch\b", re.M), "ray": re.com
 # (issue 29, item 5, on branch rel-compat). Strict: the day it passes, this mark must go.
 @pytest.mark.slow  # commands and scripts, seconds each (a Ray cluster among them): CI runs them
 @pytest.mark.parametrize("block", [pytest.param(b, id=b.name) for b in RUN])
-def test_each_block_runs(workdir, block):
+def test_each_block_runs(workdir, block, request):
     for extra, uses in EXTRAS.items():
         if uses.search(block.body) and importlib.util.find_spec(extra) is None:
             pytest.skip(f"{block.name} needs the {extra} extra, not installed here")
+    if EXTRAS["ray"].search(block.body):
+        request.getfixturevalue("ray_turn")  # its `ray stop` ends every Ray process of the machine
     if block.language == "bash":
         for line in block.body.strip().splitlines():
             result = subprocess.run(["bash", "-c", f"set -o pipefail; {line}"], cwd=workdir, env=_env(),
