@@ -140,7 +140,7 @@ class Counts:
 @dataclass(frozen=True)
 class LayerInfo:
     """A label layer: its stage, schema and version, the options and input files (with checksums) it was made
-    from, its counts and the items it skipped."""
+    from, its counts, the items it skipped and its files (one per frame shard, in order, under labels/<name>/)."""
 
     name: str
     stage: str | None
@@ -150,19 +150,41 @@ class LayerInfo:
     inputs: list
     counts: dict
     errors: list
+    shards: list[ShardInfo] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
 class Provenance:
     """The source files discovery read (path under ROOT -> size, mtime, sha256) and the source's version where it
-    states one; each unit's own inputs are in `Manifest.units`."""
+    states one; each unit's own inputs are in `Manifest.units`. `recorded` is False for a manifest written before
+    handdata recorded provenance."""
 
     files: dict
     version: Any = None
+    recorded: bool = True
+
+
+@dataclass(frozen=True)
+class UnitInfo:
+    """A unit of the conversion (a sequence and camera, a video): its id, its shard files, its counts and errors,
+    and the source files it read (`inputs`: files, path under ROOT -> size, mtime_ns, sha256; images, the count and
+    digests of the images it referenced: handdata.io.provenance)."""
+
+    id: str
+    shards: list[ShardInfo]
+    counts: dict
+    errors: list
+    input_files: dict
+    input_images: dict | None
 
 
 def _mapping(value) -> dict:
     return dict(value) if isinstance(value, dict) else {}
+
+
+def _shard_infos(entries) -> list[ShardInfo]:
+    return [ShardInfo(s["path"], s["rows"], s["bytes"], s["sha256"], s.get("unit", ""), list(s.get("row_groups") or []))
+            for s in entries or []]
 
 
 class Manifest(dict):
@@ -214,19 +236,29 @@ class Manifest(dict):
             out[name] = LayerInfo(name, entry.get("stage"), entry.get("schema", "labels"),
                                   entry.get("schema_version"), _mapping(entry.get("options")),
                                   list(entry.get("inputs") or []), _mapping(entry.get("counts")),
-                                  list(entry.get("errors") or []))
+                                  list(entry.get("errors") or []), _shard_infos(entry.get("shards")))
         return out
 
     @property
     def provenance(self) -> Provenance:
         found = _mapping(self.get("provenance"))
-        return Provenance(_mapping(_mapping(found.get("discovery")).get("files")), found.get("version"))
+        return Provenance(_mapping(_mapping(found.get("discovery")).get("files")), found.get("version"),
+                          "provenance" in self)
 
     @property
-    def shards(self) -> list:
-        """The shard files (ShardInfo: path, rows, bytes, sha256, unit, row_groups)."""
-        return [ShardInfo(s["path"], s["rows"], s["bytes"], s["sha256"], s.get("unit", ""),
-                          list(s.get("row_groups") or [])) for s in self.get("shards") or []]
+    def shards(self) -> list[ShardInfo]:
+        """The frame shard files, in row order (ShardInfo: path, rows, bytes, sha256, unit, row_groups)."""
+        return _shard_infos(self.get("shards"))
+
+    @property
+    def total_bytes(self) -> int:
+        """Bytes of the frame shard files (label layers not included)."""
+        return sum(s["bytes"] for s in self.get("shards") or [])
+
+    @property
+    def card(self) -> str | None:
+        """The dataset card's path in the folder (README.md), None when the manifest names none."""
+        return self.get("card")
 
     @property
     def schema_version(self) -> int | None:
@@ -245,8 +277,32 @@ class Manifest(dict):
         return list(self.get("errors") or [])
 
     @property
-    def units(self) -> list:
-        return list(self.get("units") or [])
+    def units(self) -> list[UnitInfo]:
+        out = []
+        for unit in self.get("units") or []:
+            inputs = _mapping(unit.get("inputs"))
+            out.append(UnitInfo(unit["id"], _shard_infos(unit.get("shards")), _mapping(unit.get("counts")),
+                                list(unit.get("errors") or []), _mapping(inputs.get("files")), inputs.get("images")))
+        return out
+
+    def unit_records(self) -> dict[str, dict]:
+        """The units' records as written, by id: what a resumed conversion takes back into `build`."""
+        return {u["id"]: u for u in self.get("units") or [] if isinstance(u, dict) and "id" in u}
+
+    def summary(self) -> dict:
+        """What `handdata info` shows: the source, schema and handdata versions, rows, shards and bytes of the frame
+        shards, the counts and the layers as written, and the number of errors recorded."""
+        return {
+            "source": self["source"],
+            "schema_version": self["schema_version"],
+            "handdata_version": self.get("handdata_version"),
+            "rows": self.total_frames,
+            "shards": len(self["shards"]),
+            "bytes": self.total_bytes,
+            "counts": self["counts"],
+            "layers": self.get("layers") or {},
+            "errors": len(self["errors"]),
+        }
 
     def __repr__(self) -> str:
         source = self.source

@@ -30,6 +30,7 @@ import mmap
 import threading
 import warnings
 from collections.abc import Mapping
+from dataclasses import asdict
 from math import ceil, floor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
@@ -44,7 +45,7 @@ from handdata.core.extras import require
 from handdata.core.joints import JOINT_ORDERS
 from handdata.core.schema import Feature, feature, fixed_list_to_numpy, frame_schema, given, load
 from handdata.dataset import rows as forms
-from handdata.dataset.manifest import MANIFEST, Manifest, dataset_file, read_manifest
+from handdata.dataset.manifest import MANIFEST, LayerInfo, Manifest, dataset_file, read_manifest
 from handdata.dataset.pages import image_column_index, image_offsets
 from handdata.dataset.shardfile import LocalShard, LruCache, RemoteShard
 from handdata.dataset.shards import LABELS_DIR, count_differences, schema_difference
@@ -88,6 +89,7 @@ class Dataset:
         self.store = open_store(self.path)
         self.manifest: Manifest = read_manifest(self.store)
         _check_version(self._where(MANIFEST), self.manifest)
+        self._frame_shards = self.manifest.shards  # ShardInfo records, in row order
         self.layers = self._checked_layers(layers)
         self.decode = decode
         self._form, self._joint_order = forms.format_name(format), forms.check_joint_order(joint_order)
@@ -102,17 +104,18 @@ class Dataset:
         self._windows: tuple | None = None
         self._offsets = _offsets(offsets, self.column_names)
         # --images reference: the source tree the rows' image paths are under; `root` when it has moved
-        self._root = Path(root) if root is not None else Path(self.manifest["source"]["root"])
+        self._root = Path(root) if root is not None else Path(self.manifest.source.root)
         self._root_given = root
         self._fresh_caches()
 
     def _checked_layers(self, layers: Sequence[str] | None) -> tuple[str, ...]:
         layers = tuple(layers or ())
+        recorded = self.manifest.layers
         for layer in layers:
-            if layer not in self.manifest.get("layers", {}):
-                known = ", ".join(self.manifest.get("layers", {})) or "none"
+            if layer not in recorded:
+                known = ", ".join(recorded) or "none"
                 raise HanddataError(self.store.display, None, f"no label layer {layer!r} (layers: {known})")
-            _check_layer_version(self._where(MANIFEST), layer, self.manifest["layers"][layer])
+            _check_layer_version(self._where(MANIFEST), recorded[layer])
         _check_distinct_columns(self.store.display, self.manifest, layers)
         return layers
 
@@ -129,7 +132,9 @@ class Dataset:
 
     @property
     def shards(self) -> list[dict]:
-        return self.manifest["shards"]
+        """The frame shard files as the manifest lists them (path, rows, bytes, sha256, unit, row_groups); typed,
+        as ShardInfo records: `metadata.shards`."""
+        return [asdict(s) for s in self._frame_shards]
 
     @property
     def metadata(self) -> Manifest:
@@ -275,7 +280,7 @@ class Dataset:
         size or index anything (a file of another schema, or of other rows, is a HanddataError naming it)."""
         if self._index is None:
             starts, groups, offset = [], [], 0
-            for s, shard in enumerate(self.shards):
+            for s, shard in enumerate(self._frame_shards):
                 parquet = self._shard_file(s).parquet
                 problem = schema_difference(parquet, frame_schema()) or next(iter(count_differences(parquet, shard)),
                                                                               None)
@@ -290,7 +295,7 @@ class Dataset:
         return self._index
 
     def _shard_rel(self, shard: int, layer: str | None = None) -> str:
-        rel = self.shards[shard]["path"]
+        rel = self._frame_shards[shard].path
         return f"{LABELS_DIR}/{layer}/{Path(rel).name}" if layer is not None else rel
 
     def _shard_file(self, shard: int, layer: str | None = None) -> LocalShard | RemoteShard:
@@ -374,9 +379,9 @@ class Dataset:
         from handdata.core.schema import load
 
         names = []
+        recorded = self.manifest.layers
         for layer in self.layers:
-            kind = self.manifest["layers"][layer].get("schema", "labels")
-            names += [n for n in load(kind).names if n != "sample_id"]
+            names += [n for n in load(recorded[layer].schema).names if n != "sample_id"]
         return names
 
     def _known(self, columns: Iterable[str]) -> list[str]:
@@ -949,26 +954,27 @@ def _pad_value(pad: np.ndarray, form: str):
     return pad.copy() if form == "numpy" else pad.tolist()
 
 
-def _check_distinct_columns(where: str, manifest: dict, layers: tuple[str, ...]) -> None:
+def _check_distinct_columns(where: str, manifest: Manifest, layers: tuple[str, ...]) -> None:
     """Layers read side by side must not share a column name (a row holds one value per name)."""
     from handdata.core.schema import load
 
     owner: dict[str, str] = {}
+    recorded = manifest.layers
     for layer in layers:
-        for name in load(manifest["layers"][layer].get("schema", "labels")).names:
+        for name in load(recorded[layer].schema).names:
             if name != "sample_id" and name in owner:
                 raise HanddataError(where, None, f"layers {owner[name]} and {layer} both have the column {name}: "
                                     "open them one at a time (handdata.open(p, layers=[name]))")
             owner.setdefault(name, layer)
 
 
-def _check_layer_version(where: str, name: str, entry: dict) -> None:
+def _check_layer_version(where: str, layer: LayerInfo) -> None:
     from handdata.core.schema import load
 
-    schema = load(entry.get("schema", "labels"))
-    if entry.get("schema_version") != schema.version:
-        raise HanddataError(where, f"layer {name}", f"written with {schema.name} schema version "
-                            f"{entry.get('schema_version')}; this handdata reads version {schema.version} (run the "
+    schema = load(layer.schema)
+    if layer.schema_version != schema.version:
+        raise HanddataError(where, f"layer {layer.name}", f"written with {schema.name} schema version "
+                            f"{layer.schema_version}; this handdata reads version {schema.version} (run the "
                             "label stage again)")
 
 
@@ -980,9 +986,9 @@ def _has_value(name: str, column: pa.Array, values: np.ndarray) -> np.ndarray:
     return given(column, values)
 
 
-def _check_version(where: str, manifest: dict) -> None:
+def _check_version(where: str, manifest: Manifest) -> None:
     supported = frame_schema().version
-    version = manifest.get("schema_version")
+    version = manifest.schema_version
     if version != supported:
         raise HanddataError(where, None, f"written with schema version {version}; this handdata "
                             f"reads version {supported} (convert again, or use the handdata that wrote it)")

@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from handdata.dataset.layout import LABELS_DIR, SHARDS_DIR, dataset_file, listed_path  # noqa: F401
-from handdata.dataset.manifest import ShardInfo, read_manifest
+from handdata.dataset.manifest import Manifest, ShardInfo, read_manifest
 from handdata.io.errors import HanddataError, first_line
 from handdata.core.schema import TableSchema, frame_schema
 
@@ -195,21 +195,21 @@ def place_shards(store, shards: list[ShardInfo]) -> None:
         store.put(store.tmp_dir / Path(shard.path).name, shard.path)
 
 
-def shard_paths(dataset: str | Path, manifest: dict | None = None) -> list[Path]:
+def shard_paths(dataset: str | Path, manifest: Manifest | None = None) -> list[Path]:
     manifest = manifest or read_manifest(dataset)
-    return [dataset_file(dataset, s["path"]) for s in manifest["shards"]]
+    return [dataset_file(dataset, s.path) for s in manifest.shards]
 
 
 def iter_batches(dataset, columns: list[str] | None = None,
-                 manifest: dict | None = None) -> Iterator[pa.RecordBatch]:
+                 manifest: Manifest | None = None) -> Iterator[pa.RecordBatch]:
     """Every row of the dataset (a folder, a pyarrow.fs URI or a store) in manifest order, one row group at a time
     (bounded memory: no pre-buffering of the whole file)."""
     from handdata.dataset.store import location, open_store
 
     store = dataset if hasattr(dataset, "source") else open_store(location(dataset))
     manifest = manifest or read_manifest(store)
-    for shard in manifest["shards"]:
-        rel = listed_path(shard["path"], f"{store.display}/manifest.json")
+    for shard in manifest.shards:
+        rel = listed_path(shard.path, f"{store.display}/manifest.json")
         for _, batches in row_groups(store.source(rel), columns, where=f"{store.display}/{rel}"):
             yield from batches
 
@@ -224,14 +224,14 @@ def schema_difference(parquet: pq.ParquetFile, schema: TableSchema) -> str | Non
     return f"schema differs from {schema.name} v{schema.version} in {shown or 'column order'}"
 
 
-def count_differences(parquet: pq.ParquetFile, entry: dict) -> list[str]:
+def count_differences(parquet: pq.ParquetFile, entry: ShardInfo) -> list[str]:
     """Where a shard file's rows and row groups differ from its manifest entry (what readers index it by)."""
     out = []
-    if parquet.metadata.num_rows != entry["rows"]:
-        out.append(f"{parquet.metadata.num_rows} rows, manifest says {entry['rows']}")
+    if parquet.metadata.num_rows != entry.rows:
+        out.append(f"{parquet.metadata.num_rows} rows, manifest says {entry.rows}")
     groups = [parquet.metadata.row_group(i).num_rows for i in range(parquet.num_row_groups)]
-    if entry.get("row_groups") is not None and entry["row_groups"] != groups:
-        out.append(f"row groups of {groups} rows, manifest says {entry['row_groups']}")
+    if entry.row_groups and entry.row_groups != groups:  # [] when the manifest lists none
+        out.append(f"row groups of {groups} rows, manifest says {entry.row_groups}")
     return out
 
 

@@ -10,7 +10,7 @@ the dataset: no sample_id twice, and the manifest's counts equal the ones recomp
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ from handdata.io.jsonfiles import parse
 from handdata.io.media import decode_strict
 from handdata.io.paths import read_under
 from handdata.core.options import RunOptions
-from handdata.dataset.manifest import Manifest, count_batch, empty_counts, listed_path
+from handdata.dataset.manifest import Manifest, ShardInfo, count_batch, empty_counts, listed_path
 from handdata.execution.jobs import run_jobs
 from handdata.core.schema import SIDES, fixed_list_to_numpy, frame_schema, given
 from handdata.dataset.shards import SHARDS_DIR, count_differences, schema_difference
@@ -67,7 +67,7 @@ class _CheckShard:
 
     @staticmethod
     def failure(job: tuple, message: str) -> ShardCheck:
-        result = ShardCheck(job[1]["path"])
+        result = ShardCheck(job[1].path)
         result.problem(f"checking it, {message}")
         return result
 
@@ -82,24 +82,23 @@ def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarra
     run = RunOptions.of(run, run_options)
     dataset = location(dataset)
     store = open_store(dataset)
-    manifest = read_manifest(store)
+    manifest = read_manifest(store)  # checked: every key read below is there, of its type
     where = f"{store.display}/{MANIFEST}"
-    Manifest(manifest).check(where)
     problems: list[str] = []
     schema = frame_schema()
-    if manifest["schema_version"] != schema.version:
-        problems.append(f"{where}: schema_version {manifest['schema_version']}, this handdata reads "
+    if manifest.schema_version != schema.version:
+        problems.append(f"{where}: schema_version {manifest.schema_version}, this handdata reads "
                         f"{schema.version}")
-    listed = {Path(s["path"]).name for s in manifest["shards"]}
+    listed = {Path(s.path).name for s in manifest.shards}
     if rows is None and store.kind(SHARDS_DIR) == "dir":
         for name in store.listdir(SHARDS_DIR):
             if name not in listed:
                 problems.append(f"{store.display}/{SHARDS_DIR}/{name}: not listed in the manifest (readers of "
                                 "shards/*.parquet would take it)")
-    root = str(root) if root is not None else manifest["source"]["root"]  # reference mode: where ROOT is now
-    jobs = [(str(dataset), shard, root, part) for shard, part in zip(manifest["shards"], _rows_by_shard(manifest, rows))
+    root = str(root) if root is not None else manifest.source.root  # reference mode: where ROOT is now
+    jobs = [(str(dataset), shard, root, part) for shard, part in zip(manifest.shards, _rows_by_shard(manifest, rows))
             if part is None or len(part)]
-    done = {id(job): result for job, result in run_jobs(_CheckShard(), jobs, run, name=lambda j: j[1]["path"],
+    done = {id(job): result for job, result in run_jobs(_CheckShard(), jobs, run, name=lambda j: j[1].path,
                                                         bar="validate shards", total=len(jobs))}
     checks = [done[id(job)] for job in jobs]  # in the manifest's order
     seen: set[str] = set()
@@ -113,7 +112,7 @@ def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarra
         for key, value in shard_check.counts.items():
             counts[key] = value + counts[key] if isinstance(value, int) else {
                 k: v + counts[key][k] for k, v in value.items()}
-    recorded = {key: manifest["counts"][key] for key in counts}
+    recorded = {key: asdict(manifest.counts)[key] for key in counts}
     if rows is None and recorded != counts:
         problems.append(f"{where}: counts {_differences(recorded, counts)} (manifest, then rows)")
     if rows is None:
@@ -124,29 +123,27 @@ def validate(dataset: str | Path, run: RunOptions | None = None, rows: np.ndarra
     return ValidationReport(dataset, len(checks), rows, sum(c.images for c in checks), problems)
 
 
-def source_changes(store, manifest: dict, root: Path) -> list[str]:
+def source_changes(store, manifest: Manifest, root: Path) -> list[str]:
     """The source files that are not as the conversion read them (handdata.io.provenance), named with the units
     that read them: a file discovery read concerns every unit."""
     from handdata.io import provenance
 
     if not root.is_dir():
         return [f"{root}: the source ROOT is not a folder"]
-    if "provenance" not in manifest:
+    if not manifest.provenance.recorded:
         return [f"{store.display}/{MANIFEST}: no provenance (converted before handdata recorded it): convert again to "
                 "record it"]
-    discovery = (manifest["provenance"] or {}).get("discovery") or {}
     problems = [f"{root / rel}: {what} since the conversion (read at discovery: every unit depends on it)"
-                for rel, what in provenance.changes(discovery.get("files") or {}, root)]
-    for unit in manifest["units"]:
-        inputs = unit.get("inputs") or {}
-        problems += [f"unit {unit['id']}: {root / rel}: {what} since the conversion"
-                     for rel, what in provenance.changes(inputs.get("files") or {}, root)]
-        if inputs.get("images"):
-            paths = [p for s in unit["shards"] for p in pq.read_table(store.source(listed_path(s["path"], None)),
-                                                                       columns=["image.path"]).column(0).to_pylist()]
-            what = provenance.image_changes(inputs["images"], paths, root)
+                for rel, what in provenance.changes(manifest.provenance.files, root)]
+    for unit in manifest.units:
+        problems += [f"unit {unit.id}: {root / rel}: {what} since the conversion"
+                     for rel, what in provenance.changes(unit.input_files, root)]
+        if unit.input_images:
+            paths = [p for s in unit.shards for p in pq.read_table(store.source(listed_path(s.path, None)),
+                                                                    columns=["image.path"]).column(0).to_pylist()]
+            what = provenance.image_changes(unit.input_images, paths, root)
             if what:
-                problems.append(f"unit {unit['id']}: {what} since the conversion")
+                problems.append(f"unit {unit.id}: {what} since the conversion")
     return problems
 
 
@@ -160,30 +157,31 @@ def _differences(recorded: dict, counted: dict) -> str:
     return ", ".join(out)
 
 
-def _rows_by_shard(manifest: dict, rows: np.ndarray | None) -> list[np.ndarray | None]:
+def _rows_by_shard(manifest: Manifest, rows: np.ndarray | None) -> list[np.ndarray | None]:
     """Each shard's own row numbers among `rows` (dataset rows); None for every shard when rows is None."""
+    shard_rows = [s.rows for s in manifest.shards]
     if rows is None:
-        return [None] * len(manifest["shards"])
-    ends = np.cumsum([s["rows"] for s in manifest["shards"]])
-    starts = ends - [s["rows"] for s in manifest["shards"]]
+        return [None] * len(shard_rows)
+    ends = np.cumsum(shard_rows)
+    starts = ends - shard_rows
     rows = np.asarray(rows, np.int64)
     return [rows[(rows >= lo) & (rows < hi)] - lo for lo, hi in zip(starts, ends)]
 
 
-def check_shard(dataset: str, shard: dict, root: str, rows: np.ndarray | None = None) -> ShardCheck:
+def check_shard(dataset: str, shard: ShardInfo, root: str, rows: np.ndarray | None = None) -> ShardCheck:
     """A shard file against its manifest entry and the schema, then its rows (all, or the shard rows `rows`)."""
-    check_ = ShardCheck(shard["path"])
+    check_ = ShardCheck(shard.path)
     store = open_store(location(dataset))
     try:
-        rel = listed_path(shard["path"], f"{store.display}/{MANIFEST}")
+        rel = listed_path(shard.path, f"{store.display}/{MANIFEST}")
         source = store.source(rel)
         if store.kind(rel) != "file":
             check_.problem("missing shard file")
             return check_
-        if store.size(rel) != shard["bytes"]:
-            check_.problem(f"size {store.size(rel)} bytes, manifest says {shard['bytes']}")
+        if store.size(rel) != shard.bytes:
+            check_.problem(f"size {store.size(rel)} bytes, manifest says {shard.bytes}")
             return check_
-        if store.sha256(rel) != shard["sha256"]:
+        if store.sha256(rel) != shard.sha256:
             check_.problem("sha256 differs from the manifest (file changed or corrupt)")
             return check_
     except HanddataError as exc:
@@ -287,30 +285,30 @@ def _check_rows(table: pa.Table, check_: ShardCheck, root: Path, manifest_path: 
             check_.problem(f"row {ids[row]}: meta is not a JSON object ({getattr(exc, 'reason', 'null')})")
 
 
-def check_layers(store, manifest: dict) -> list[str]:
+def check_layers(store, manifest: Manifest) -> list[str]:
     """Each label layer: its files as the manifest lists them (size, sha256), the labels schema, and row for row
     and row group for row group in step with the frame shards (sample_id equal)."""
     from handdata.core.schema import load
 
     problems = []
     schema = load("labels")
-    for name, layer in (manifest.get("layers") or {}).items():
-        listed = layer.get("shards") or []
-        if [Path(s["path"]).name for s in listed] != [Path(s["path"]).name for s in manifest["shards"]]:
+    frame_shards = manifest.shards
+    for name, layer in manifest.layers.items():
+        if [Path(s.path).name for s in layer.shards] != [Path(s.path).name for s in frame_shards]:
             problems.append(f"layer {name}: its files are not one per frame shard, in order")
             continue
-        for frame_shard, shard in zip(manifest["shards"], listed):
-            where = f"layer {name}: {shard['path']}"
+        for frame_shard, shard in zip(frame_shards, layer.shards):
+            where = f"layer {name}: {shard.path}"
             try:
-                rel = listed_path(shard["path"], f"{store.display}/{MANIFEST}")
+                rel = listed_path(shard.path, f"{store.display}/{MANIFEST}")
                 store.source(rel)
                 if store.kind(rel) != "file":
                     problems.append(f"{where}: missing")
-                elif store.size(rel) != shard["bytes"] or store.sha256(rel) != shard["sha256"]:
+                elif store.size(rel) != shard.bytes or store.sha256(rel) != shard.sha256:
                     problems.append(f"{where}: size or sha256 differs from the manifest (changed since the stage "
                                     "wrote it)")
                 else:
-                    problems += _check_layer_file(store, rel, listed_path(frame_shard["path"], None), schema, where)
+                    problems += _check_layer_file(store, rel, listed_path(frame_shard.path, None), schema, where)
             except HanddataError as exc:
                 problems.append(str(exc))
     return problems
@@ -338,18 +336,5 @@ def info(dataset: str | Path) -> dict:
     """A summary of a dataset from its manifest: source, rows, shards, bytes, counts, layers, errors."""
     dataset = location(dataset)
     store = open_store(dataset)
-    manifest = read_manifest(store)
-    Manifest(manifest).check(f"{store.display}/{MANIFEST}")
-    return {
-        "dataset": str(dataset),
-        "source": manifest["source"],
-        "schema_version": manifest["schema_version"],
-        "handdata_version": manifest.get("handdata_version"),
-        "rows": sum(s["rows"] for s in manifest["shards"]),
-        "shards": len(manifest["shards"]),
-        "bytes": sum(s["bytes"] for s in manifest["shards"]),
-        "counts": manifest["counts"],
-        "layers": manifest.get("layers") or {},
-        "errors": len(manifest["errors"]),
-    }
+    return {"dataset": str(dataset), **read_manifest(store).summary()}
 
