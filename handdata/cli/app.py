@@ -193,15 +193,14 @@ def _convert(source: str, root: Path, out: str, options, **run_values) -> None:
 
     summary = convert(source, root, out, options, RunOptions(**run_values, progress=True))
     manifest = summary.manifest
-    counts = manifest["counts"]
-    size_mb = sum(s["bytes"] for s in manifest["shards"]) / 1e6
-    typer.echo(f"{source}: {counts['frames']} frames in {len(manifest['shards'])} shards ({size_mb:.1f} MB) at "
-               f"{out}; units: {summary.converted} converted, {summary.resumed} already done")
-    hands = ", ".join(f"{side} {counts[side]['valid']} valid / {counts[side]['with_3d']} 3D / "
-                      f"{counts[side]['with_mask']} mask" for side in ("right", "left"))
+    counts = manifest.counts
+    typer.echo(f"{source}: {counts.frames} frames in {len(manifest.shards)} shards ({manifest.total_bytes / 1e6:.1f} MB) "
+               f"at {out}; units: {summary.converted} converted, {summary.resumed} already done")
+    hands = ", ".join(f"{side} {c.valid} valid / {c.with_3d} 3D / {c.with_mask} mask"
+                      for side, c in (("right", counts.right), ("left", counts.left)))
     typer.echo(f"hands: {hands}")
-    if counts["skipped"]:
-        typer.echo("skipped: " + ", ".join(f"{k} {v}" for k, v in counts["skipped"].items()))
+    if counts.skipped:
+        typer.echo("skipped: " + ", ".join(f"{k} {v}" for k, v in counts.skipped.items()))
     if summary.errors:
         for error in summary.errors[:10]:
             typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)
@@ -226,8 +225,8 @@ def _print_layer(summary) -> None:
                       for s in ("right", "left"))
     typer.echo(f"layer {summary.name} of {summary.dataset}: {sides}; " + ", ".join(
         f"{k} {v}" for k, v in counts.items() if not isinstance(v, list) and not k.startswith(("right", "left"))))
-    if summary.entry.get("errors"):
-        for error in summary.entry["errors"][:10]:
+    if summary.errors:
+        for error in summary.errors[:10]:
             typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)
         raise typer.Exit(1)
 
@@ -301,7 +300,7 @@ def epichands_build_command(
                      overwrite=overwrite, progress=True)
     summary = build(out, keypoints, visor_root, detections, min_visible, min_iou, correct, run)
     _print_filter(filter_counts(summary.manifest))
-    typer.echo(f"epichands: {summary.counts['frames']} frames at {out}")
+    typer.echo(f"epichands: {summary.manifest.counts.frames} frames at {out}")
     if summary.errors:
         for error in summary.errors[:10]:
             typer.echo("skipped item: " + str(HanddataError(error["file"], error["item"], error["reason"])), err=True)

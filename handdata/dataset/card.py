@@ -10,24 +10,24 @@ from pathlib import Path
 
 from handdata.core.schema import frame_schema
 from handdata.dataset.layout import CARD
+from handdata.dataset.manifest import Manifest
 
 GENERIC_LICENSE = "the source dataset's own licence applies to these shards: they hold its images and labels"
 _LICENCE_START, _LICENCE_END = "\n## Licence\n\n", "\n\n## Columns\n"
 _CARD_BYTES = 1 << 20  # a card read back for its licence: far above what card_text writes
 
 
-def card_text(manifest: dict, license_note: str = GENERIC_LICENSE) -> str:
-    source = manifest["source"]
-    split = (source.get("options") or {}).get("split") or "train"
-    counts = manifest["counts"]
-    layers = manifest.get("layers", {})
+def card_text(manifest: Manifest | dict, license_note: str = GENERIC_LICENSE) -> str:
+    manifest = Manifest(manifest)
+    source, counts, layers = manifest.source, manifest.counts, manifest.layer_names
+    split = source.split or "train"
     configs = [f"- config_name: default\n  data_files:\n  - split: {split}\n    path: shards/*.parquet"]
     configs += [f"- config_name: {name}\n  data_files:\n  - split: {split}\n    path: labels/{name}/*.parquet"
                 for name in sorted(layers)]
-    options = ", ".join(f"{k}={v}" for k, v in (source.get("options") or {}).items() if v not in (None, [], ()))
-    hands = "\n".join(f"| {side} | {counts[side]['valid']} | {counts[side]['with_3d']} | {counts[side]['with_mask']} |"
-                      for side in ("right", "left"))
-    skipped = "\n".join(f"- {reason}: {n}" for reason, n in counts.get("skipped", {}).items()) or "- none"
+    options = ", ".join(f"{k}={v}" for k, v in source.options.items() if v not in (None, [], ()))
+    hands = "\n".join(f"| {side} | {c.valid} | {c.with_3d} | {c.with_mask} |"
+                      for side, c in (("right", counts.right), ("left", counts.left)))
+    skipped = "\n".join(f"- {reason}: {n}" for reason, n in counts.skipped.items()) or "- none"
     columns = "\n".join(f"| `{name}` | {frame_schema().docs[name]} |" for name in frame_schema().names)
     return f"""---
 license: other
@@ -39,10 +39,10 @@ configs:
 {chr(10).join(configs)}
 ---
 
-# {source['dataset']} ({split}) as handdata shards
+# {source.dataset} ({split}) as handdata shards
 
-Written by handdata {manifest['handdata_version']} (schema version {manifest['schema_version']}, joint order
-`{manifest['joint_convention']}`) from `{source['root']}`; options: {options or 'defaults'}; images: {source['images']}.
+Written by handdata {manifest.handdata_version} (schema version {manifest.schema_version}, joint order
+`{manifest.joint_convention}`) from `{source.root}`; options: {options or 'defaults'}; images: {source.images}.
 
 ```python
 import handdata
@@ -51,8 +51,8 @@ ds = handdata.open("path/to/this/folder")   # or: datasets.load_dataset("path/to
 
 ## Counts
 
-{counts['frames']} frames in {len(manifest['shards'])} shard files; label layers: {', '.join(sorted(layers)) or 'none'};
-errors recorded: {len(manifest['errors'])}.
+{counts.frames} frames in {len(manifest.shards)} shard files; label layers: {', '.join(sorted(layers)) or 'none'};
+errors recorded: {len(manifest.errors)}.
 
 | side | valid | with 3D | with mask |
 |---|---|---|---|
@@ -67,7 +67,7 @@ Left out, by reason:
 
 ## Columns
 
-One row per stored image, both hands as columns (`schemas/frame.json`, version {manifest['schema_version']}):
+One row per stored image, both hands as columns (`schemas/frame.json`, version {manifest.schema_version}):
 
 | column | meaning |
 |---|---|

@@ -27,7 +27,7 @@ WORK_ENTRIES = {"lock", RUN_FILE, f".{RUN_FILE}.tmp", "scratch", "tmp", "units"}
 @dataclass
 class OutState:
     kind: str  # "new", "dataset" or "unfinished"
-    manifest: dict | None = None
+    manifest: Manifest | None = None  # a finished dataset's, checked
     run: dict | None = None
 
 
@@ -76,8 +76,8 @@ def refuse_links(store, also: tuple[str, ...] = ()) -> None:
                             "only in folders it made; give OUT as the real folder")
 
 
-def _stray_shards(store, manifest: dict) -> list[str]:
-    listed = {Path(s.get("path", "")).name for s in manifest.get("shards", []) if isinstance(s, dict)}
+def _stray_shards(store, manifest: Manifest) -> list[str]:
+    listed = {Path(s.path).name for s in manifest.shards}
     return [name for name in store.listdir(SHARDS_DIR) if name not in listed]
 
 
@@ -85,17 +85,17 @@ def clear(store, state: OutState) -> None:
     """--overwrite: delete what handdata wrote in OUT (under the lock), leaving OUT as a new folder would be."""
     manifest_path = f"{store.display}/{MANIFEST}"
     if state.kind == "dataset":
-        for shard in state.manifest.get("shards", []):
-            rel = listed_path(shard.get("path"), manifest_path)
+        for shard in state.manifest.shards:
+            rel = listed_path(shard.path, manifest_path)
             if PurePosixPath(rel).parent == PurePosixPath(SHARDS_DIR):
                 store.delete(rel)
-        for name, layer in (state.manifest.get("layers") or {}).items():
-            for shard in layer.get("shards", []):
-                rel = listed_path(shard.get("path"), manifest_path)
+        for name, layer in state.manifest.layers.items():
+            for shard in layer.shards:
+                rel = listed_path(shard.path, manifest_path)
                 if PurePosixPath(rel).parent == PurePosixPath(LABELS_DIR) / name:
                     store.delete(rel)
             store.remove_if_empty(f"{LABELS_DIR}/{name}")
-        if state.manifest.get("card"):
+        if state.manifest.card:
             store.delete(CARD)
         store.delete(MANIFEST)
     elif state.kind == "unfinished":  # the run file proves these are ours
@@ -127,7 +127,7 @@ def unit_records(store, state: OutState) -> dict[str, dict]:
     names is there with its size."""
     records: dict[str, dict] = {}
     if state.manifest is not None:
-        records.update({u["id"]: u for u in state.manifest.get("units", []) if isinstance(u, dict) and "id" in u})
+        records.update(state.manifest.unit_records())
     for name in store.listdir(f"{WORK_DIR}/units"):
         if not name.endswith(".json"):
             continue

@@ -157,7 +157,7 @@ def fingerprints(dataset: str | Path, run: RunOptions | None = None) -> Fingerpr
     from handdata.dataset.open import Dataset
 
     data = Dataset(dataset, decode=False)
-    jobs = [(str(dataset), s["path"]) for s in data.shards]
+    jobs = [(str(dataset), s.path) for s in data.metadata.shards]
     done = {id(job): part for job, part in run_jobs(_Fingerprint(), jobs, run or RunOptions(), name=lambda j: j[1],
                                                     bar=f"fingerprints {str(dataset).rstrip('/').rsplit('/', 1)[-1].split('?')[0]}", total=len(jobs))}
     parts = [done[id(job)] for job in jobs]

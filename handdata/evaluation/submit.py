@@ -101,7 +101,7 @@ def open_dataset(dataset, source: str):
     from handdata.dataset.open import Dataset
 
     data = dataset if isinstance(dataset, Dataset) else Dataset(dataset, decode=False)
-    found = (data.manifest.get("source") or {}).get("dataset")
+    found = data.metadata.source.dataset
     if found != source:
         raise HanddataError(data.path, None, f"a {found} dataset: {source} submissions are made and checked against "
                             f"a converted {source} dataset")

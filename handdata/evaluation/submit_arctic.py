@@ -53,8 +53,8 @@ def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: 
     if missing or "sample_id" not in table.column_names:
         raise HanddataError(source, None, f"ARCTIC's leaderboard takes MANO and object parameters: no column "
                             f"{', '.join(missing or ['sample_id'])} (see handdata.evaluation.submit_arctic)")
-    options = data.manifest["source"]["options"]
-    task = f"pose_{options['protocol']}_{options['split']}"
+    converted = data.metadata.source  # the converter's options: --protocol, --split
+    task = f"pose_{converted.protocol}_{converted.split}"
     folders = frames_by_folder(data)
     ids = table.column("sample_id").to_pylist()
     where = {sample: (folder, name) for folder, frames in folders.items() for name, sample in frames}
@@ -236,8 +236,8 @@ def _load(archive: zipfile.ZipFile, name: str, torch):
 
 def _coverage(names: dict[str, list | None], data) -> list[str]:
     """Each sequence-view of the dataset there, with its frames in order; nothing else."""
-    options = data.manifest["source"]["options"]
-    task = f"pose_{options['protocol']}_{options['split']}"
+    converted = data.metadata.source  # the converter's options: --protocol, --split
+    task = f"pose_{converted.protocol}_{converted.split}"
     expected = {f"{task}/eval/{folder}": [n for n, _ in frames] for folder, frames in frames_by_folder(data).items()}
     problems = []
     for folder in sorted(set(expected) - set(names)):

@@ -27,7 +27,7 @@ def write(dataset, predictions, out: Path, write_checked: WriteChecked, offset: 
     from handdata.evaluation.submit import open_dataset, open_joints_3d
 
     data = open_dataset(dataset, "freihand")
-    if (data.manifest["source"].get("options") or {}).get("split") != "evaluation":
+    if data.metadata.source.split != "evaluation":
         raise HanddataError(data.path, None, "is not FreiHAND's evaluation set: its pred.json holds the evaluation "
                             "samples (convert with --split evaluation)")
     data, pred = open_joints_3d(data, predictions, "freihand")

@@ -45,18 +45,20 @@ EXECUTORS = ("local", "ray")  # a process pool on this machine; Ray tasks on a c
 @dataclass
 class RunSummary:
     out: Path | str  # a folder, or the URI of OUT on another file system
-    manifest: dict
+    manifest: Manifest
     converted: int  # units converted by this call (the rest were already done)
     resumed: int  # units found finished by an earlier call
     seconds: dict = field(default_factory=dict)  # wall time: discovery, conversion (pool), total
 
     @property
     def errors(self) -> list[dict]:
-        return self.manifest["errors"]
+        return self.manifest.errors
 
     @property
     def counts(self) -> dict:
-        return self.manifest["counts"]
+        """The manifest's counts as written (frames, per side valid / with_3d / with_mask, skipped, observed);
+        typed: `manifest.counts`."""
+        return asdict(self.manifest.counts)
 
 
 @dataclass
@@ -131,7 +133,7 @@ def run_unit(job: _Job, folder: Path, on_rows: Callable[[int], None] = report_pr
 # ------------------------------------------------------------------------------------------ the run state
 
 
-def _prepare_out(store, source: dict, overwrite: bool) -> tuple[dict[str, dict], dict | None]:
+def _prepare_out(store, source: dict, overwrite: bool) -> tuple[dict[str, dict], Manifest | None]:
     """Under the lock: check OUT against this run (--overwrite first clears what handdata wrote there); return
     the unit records of earlier finished work, keyed by unit id, and the finished dataset's manifest (or None)."""
     out = store.display
@@ -139,9 +141,10 @@ def _prepare_out(store, source: dict, overwrite: bool) -> tuple[dict[str, dict],
     if overwrite and state.kind != "new":
         clear(store, state)
         state = OutState("new")
-    previous = state.manifest or state.run
-    if previous is not None and _comparable(previous.get("source")) != _comparable(source):
-        diff = _describe_difference(_comparable(previous.get("source") or {}), _comparable(source))
+    # the source record (dataset, root, options, images, limit) of the finished dataset, else of the unfinished run
+    previous = asdict(state.manifest.source) if state.manifest is not None else state.run and state.run["source"]
+    if previous is not None and _comparable(previous) != _comparable(source):
+        diff = _describe_difference(_comparable(previous), _comparable(source))
         raise HanddataError(out, None, f"holds a conversion with other options ({diff}); "
                             "use --overwrite to replace it, or another OUT")
     shutil.rmtree(store.tmp_dir, ignore_errors=True)
@@ -215,14 +218,14 @@ def convert(converter: ModuleType, root: str | Path, out: str | Path, options: S
         store.remove_tree(WORK_DIR)
     finally:
         store.close()
-    log.info("%s: %d frames in %d shards, %d errors", source, manifest["counts"]["frames"],
-             len(manifest["shards"]), len(manifest["errors"]))
+    log.info("%s: %d frames in %d shards, %d errors", source, manifest.counts.frames,
+             len(manifest.shards), len(manifest.errors))
     return RunSummary(store.display, manifest, **summary_args)
 
 
 def _run_locked(store, source: str, root: Path, converter, options: SourceOptions, source_record: dict,
                 run: RunOptions, row_group_bytes: int, file_bytes: int, discard_on_failure: bool,
-                created: bool) -> tuple[dict, dict]:
+                created: bool) -> tuple[Manifest, dict]:
     """Discovery, conversion and the manifest, under the lock; returns the manifest and the summary's figures.
     A failure in a folder that was new, before any unit finished, leaves nothing behind (discard_unfinished)."""
     with store.lock():
@@ -238,17 +241,17 @@ def _run_locked(store, source: str, root: Path, converter, options: SourceOption
             units, todo = selection.apply(units)
             if not units and not ctx.errors:
                 raise _nothing_found(converter, root, options, "no unit of work (sequence, video, take) found")
-            if finished is not None and not todo and {u.id for u in units} <= {u["id"] for u in finished["units"]}:
+            if finished is not None and not todo and {u.id for u in units} <= {u.id for u in finished.units}:
                 # a finished dataset and nothing to convert (a re-run, or --limit on it): it stays as it is,
                 # manifest, label layers and card included
                 log.info("%s: %s is finished and this run has nothing to convert: unchanged", source, store.display)
                 clear_work(store)
                 seconds = {"discovery": time.perf_counter() - started, "conversion": 0.0,
                            "total": time.perf_counter() - started}
-                return Manifest(finished), {"converted": 0, "resumed": len(finished["units"]), "seconds": seconds}
-            if finished is not None and finished.get("layers"):
+                return finished, {"converted": 0, "resumed": finished.total_units, "seconds": seconds}
+            if finished is not None and finished.layer_names:
                 log.warning("%s: new units change the frame shards; the label layers %s are dropped (run the label "
-                            "stages again)", store.display, ", ".join(finished["layers"]))
+                            "stages again)", store.display, ", ".join(finished.layer_names))
             log.info("%s: %d units, %d already done, %d to convert", source, len(units), len(units) - len(todo), len(todo))
             jobs = [_Job(source, converter.convert, u, run.on_error, run.images, row_group_bytes, file_bytes,
                          str(root))

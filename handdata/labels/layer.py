@@ -56,6 +56,11 @@ class LayerSummary:
     def counts(self) -> dict:
         return self.entry["counts"]
 
+    @property
+    def errors(self) -> list[dict]:
+        """The items the stage skipped (file, item, reason)."""
+        return self.entry["errors"]
+
 
 def input_record(path: Path) -> dict:
     """How the manifest remembers an input file: path, size and sha256."""
@@ -63,18 +68,18 @@ def input_record(path: Path) -> dict:
     return {"path": str(path.resolve()), "bytes": path.stat().st_size, "sha256": file_digest(path)}  # regular files only
 
 
-def read_frame_columns(dataset, manifest: dict):
+def read_frame_columns(dataset, manifest: Manifest):
     """Yield (shard index, row group index, table of FRAME_COLUMNS) over the whole dataset, in order; `dataset` is
     a folder, a pyarrow.fs URI or a store."""
     store = dataset if hasattr(dataset, "open_input") else open_store(dataset)
-    for s, shard in enumerate(manifest["shards"]):
-        with store.open_input(listed_path(shard["path"], f"{store.display}/{MANIFEST}")) as f:
-            parquet = open_shard(f, f"{store.display}/{shard['path']}")
+    for s, shard in enumerate(manifest.shards):
+        with store.open_input(listed_path(shard.path, f"{store.display}/{MANIFEST}")) as f:
+            parquet = open_shard(f, f"{store.display}/{shard.path}")
             for k in range(parquet.num_row_groups):
                 try:
                     table = parquet.read_row_group(k, columns=list(FRAME_COLUMNS))
                 except (pa.ArrowException, OSError, ValueError) as exc:
-                    raise HanddataError(f"{store.display}/{shard['path']}", f"row group {k}",
+                    raise HanddataError(f"{store.display}/{shard.path}", f"row group {k}",
                                         f"unreadable ({first_line(exc)})") from None
                 i = table.column_names.index("image")
                 paths = table.column("image").combine_chunks().field("path")  # the struct's one field read
@@ -153,22 +158,23 @@ class _ShardResult:
     observed: dict
 
 
-def _jobs(dataset, manifest: dict, labeler: Labeler, on_error: OnError) -> Iterator[_ShardJob]:
+def _jobs(dataset, manifest: Manifest, labeler: Labeler, on_error: OnError) -> Iterator[_ShardJob]:
+    shard_names = [Path(s.path).name for s in manifest.shards]  # a layer file takes its frame shard's name
     row0, current, tables = 0, None, []
     for s, _, table in read_frame_columns(dataset, manifest):
         if s != current and tables:
-            yield _job(manifest, current, row0, tables, labeler, on_error)
+            yield _job(shard_names[current], row0, tables, labeler, on_error)
             row0 += sum(t.num_rows for t in tables)
             tables = []
         current = s
         tables.append(table)
     if tables:
-        yield _job(manifest, current, row0, tables, labeler, on_error)
+        yield _job(shard_names[current], row0, tables, labeler, on_error)
 
 
-def _job(manifest: dict, s: int, row0: int, tables: list, labeler: Labeler, on_error: OnError) -> _ShardJob:
+def _job(shard: str, row0: int, tables: list, labeler: Labeler, on_error: OnError) -> _ShardJob:
     rows = sum(t.num_rows for t in tables)
-    return _ShardJob(Path(manifest["shards"][s]["path"]).name, row0, tables, labeler.part(row0, rows), on_error)
+    return _ShardJob(shard, row0, tables, labeler.part(row0, rows), on_error)
 
 
 class _LabelTask:

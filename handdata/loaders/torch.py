@@ -161,7 +161,7 @@ class FrameStream(IterableDataset):
 
         out = []
         for ds in self.crops.datasets:
-            digest = hashlib.sha256("".join(s["sha256"] for s in ds.shards).encode()).hexdigest()
+            digest = hashlib.sha256("".join(s.sha256 for s in ds.metadata.shards).encode()).hexdigest()
             out.append({"rows": len(ds), "shards_sha256": digest, "layers": list(ds.layers)})
         return out
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from handdata.core.options import RunOptions
 from handdata.execution.convert import RunSummary, convert
 from handdata.core.schema import SIDES
-from handdata.dataset.manifest import read_manifest
+from handdata.dataset.manifest import Manifest, read_manifest
 
 
 def build(out: str | Path, keypoints: str | Path, visor: str | Path, detections: str | Path | None = None,
@@ -35,14 +35,15 @@ def build(out: str | Path, keypoints: str | Path, visor: str | Path, detections:
     return summary
 
 
-def filter_counts(manifest: dict) -> dict[str, dict[str, int]]:
+def filter_counts(manifest: Manifest | dict) -> dict[str, dict[str, int]]:
     """side -> {annotated, no_annotation, removed_<rule>..., remaining} from an EpicHands manifest."""
-    observed = manifest["counts"].get("observed", {})
+    recorded = Manifest(manifest).counts
+    observed = recorded.observed
     out = {}
     for side in SIDES:
         counts = {k[len(side) + 1 :]: v for k, v in observed.items() if k.startswith(f"{side}_")}
         counts.setdefault("annotated", 0)
         counts.setdefault("no_annotation", 0)
-        counts["remaining"] = manifest["counts"][side]["valid"]
+        counts["remaining"] = recorded.side(side).valid
         out[side] = dict(sorted(counts.items()))
     return out

@@ -24,7 +24,7 @@ from handdata.labels.layer import read_frame_columns
 from handdata.samples.hands23 import RESULT_GRASP_NAMES
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.dataset.shards import LABELS_DIR
-from handdata.dataset.manifest import read_manifest
+from handdata.dataset.manifest import ShardInfo, read_manifest
 
 NAMES = {"visor": ("grasp_visor_train.pkl", "visor_pred_masks_train.npz"),
          "ego4d": ("grasp_ego.pkl", "ego_blur_pred_masks.npz")}
@@ -45,11 +45,12 @@ def write_wildhands_files(dataset: str | Path, out: str | Path, seed: int = 0, l
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     manifest = read_manifest(dataset)
-    grasp_name, masks_name = NAMES.get(manifest["source"]["dataset"], NAMES["visor"])
+    grasp_name, masks_name = NAMES.get(manifest.source.dataset, NAMES["visor"])
     sample = WildHandsSample(out / grasp_name, out / masks_name, out / "modal_amodal_annot.pkl")
     arrays = {}
+    frame_shards = manifest.shards
     for s, k, table in read_frame_columns(dataset, manifest):
-        detected = _layer_row_group(dataset, manifest, layer, s, k)
+        detected = _layer_row_group(dataset, frame_shards[s], layer, k)
         for i in range(table.num_rows):
             key = PurePosixPath(table.column("image_path")[i].as_py()).name
             if "#frame=" in key:  # a frame of a video has no file of its own: the name export-images writes
@@ -81,9 +82,10 @@ def write_wildhands_files(dataset: str | Path, out: str | Path, seed: int = 0, l
     return sample
 
 
-def _layer_row_group(dataset: Path, manifest: dict, layer: str | None, shard: int, k: int):
+def _layer_row_group(dataset: Path, frame_shard: ShardInfo, layer: str | None, k: int):
+    """Row group k of the layer file of `frame_shard` (the detector's boxes and masks); None without a layer."""
     if layer is None:
         return None
-    path = dataset / LABELS_DIR / layer / Path(manifest["shards"][shard]["path"]).name
+    path = dataset / LABELS_DIR / layer / Path(frame_shard.path).name
     columns = [f"{side}_{c}" for side in SIDES for c in ("det_bbox", "det_mask")]
     return pq.ParquetFile(path).read_row_group(k, columns=columns)

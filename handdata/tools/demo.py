@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 from handdata.core.schema import SIDES, fixed_list_to_numpy
 from handdata.io.errors import HanddataError
-from handdata.dataset.manifest import read_manifest
+from handdata.dataset.manifest import Manifest, read_manifest
 from handdata.tools.preview import preview
 
 log = logging.getLogger(__name__)
@@ -171,7 +171,7 @@ def run_demo(directory: str | Path, workers: int | None = None, progress: bool =
     for name in seconds:
         report = validate(directory / name, workers=workers)
         lines.append(_line(name, directory / name, seconds[name], report))
-        layers = list(read_manifest(directory / name).get("layers") or {})
+        layers = read_manifest(directory / name).layer_names
         previews[name] = preview(directory / name, directory / "previews" / f"{name}.jpg", n=8, layers=layers).path
     return DemoResult(directory, lines, evaluations, audit.report, shared.pairs,
                       [objects.pairs, shared_objects(directory / OBJECT_OVERLAP[0], directory / OBJECT_OVERLAP[1])],
@@ -193,21 +193,20 @@ def shared_objects(dexycb: Path, ho3d: Path) -> list[str]:
 
 def _line(name: str, path: Path, seconds: float, report) -> DatasetLine:
     manifest = read_manifest(path)
-    counts = manifest["counts"]
+    counts = manifest.counts
+    sides = [counts.side(s) for s in SIDES]
     grasp = grasp_hands(path, manifest)
-    size = sum(s["bytes"] for s in manifest["shards"]) + sum(s["bytes"] for layer in manifest.get("layers", {}).values()
-                                                            for s in layer["shards"])
-    return DatasetLine(name, path, counts["frames"], sum(counts[s]["valid"] for s in SIDES),
-                       sum(counts[s]["with_3d"] for s in SIDES), sum(counts[s]["with_mask"] for s in SIDES),
-                       grasp, size / 1e6, seconds, report.ok, list(report.problems))
+    size = manifest.total_bytes + sum(s.bytes for layer in manifest.layers.values() for s in layer.shards)
+    return DatasetLine(name, path, counts.frames, sum(c.valid for c in sides), sum(c.with_3d for c in sides),
+                       sum(c.with_mask for c in sides), grasp, size / 1e6, seconds, report.ok, list(report.problems))
 
 
-def grasp_hands(path: Path, manifest: dict) -> int:
+def grasp_hands(path: Path, manifest: Manifest) -> int:
     """Hands with a grasp class in some label layer (each row and side once; on Ego4D, hands no GT has)."""
     import handdata
 
     has: dict[str, np.ndarray] = {}
-    for layer in manifest.get("layers", {}):
+    for layer in manifest.layer_names:
         table = handdata.open(path, layers=[layer]).to_table(columns=[f"{s}_grasp" for s in SIDES])
         for side in SIDES:
             found = table.column(f"{side}_grasp").is_valid().to_numpy(zero_copy_only=False)

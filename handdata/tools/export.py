@@ -54,7 +54,7 @@ def export_images(dataset: str | Path, directory: str | Path) -> ExportSummary:
     dataset, directory = location(dataset), Path(directory)
     store = open_store(dataset)
     manifest = read_manifest(store)
-    root = Path(manifest["source"].get("root", "."))
+    root = Path(manifest.source.root or ".")
     _clear_previous_export(make_folder(directory))
     ids = [i for b in iter_batches(store, columns=["sample_id"], manifest=manifest)
            for i in b.column("sample_id").to_pylist()]

@@ -162,7 +162,7 @@ class WildHandsFrames:
         """(n, 2) dataset, row of every sample."""
         parts = []
         for d, ds in enumerate(self.datasets):
-            if self.options.task == "pose" and official_class(ds.manifest["source"]["dataset"], "pose").needs_3d:
+            if self.options.task == "pose" and official_class(ds.metadata.source.dataset, "pose").needs_3d:
                 table = ds.to_table(columns=[f"{s}_joints_3d" for s in SIDES])  # the frames the class can load
                 rows = np.flatnonzero(np.logical_or.reduce([given(table.column(c)) for c in table.column_names]))
             elif self.options.task == "pose":

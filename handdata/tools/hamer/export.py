@@ -21,7 +21,7 @@ import logging
 import mmap
 import os
 import re
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -29,7 +29,7 @@ import numpy as np
 
 from handdata import __version__
 from handdata.core.schema import SIDES
-from handdata.dataset.manifest import MANIFEST, read_manifest
+from handdata.dataset.manifest import MANIFEST, Manifest, read_manifest
 from handdata.dataset.open import Dataset
 from handdata.dataset.outdir import OutputLock
 from handdata.io.atomic import json_bytes, make_folder, output_folder, write_atomic
@@ -107,10 +107,9 @@ class HamerExport:
     weights: dict | None = None
 
 
-def _default_name(manifest: dict) -> str:
-    source = manifest["source"]
-    split = (source.get("options") or {}).get("split")
-    name = f"{source['dataset']}-{split}" if split else str(source["dataset"])
+def _default_name(manifest: Manifest) -> str:
+    source = manifest.source
+    name = f"{source.dataset}-{source.split}" if source.split else source.dataset
     return re.sub(r"[^a-z0-9-]+", "-", name.lower()).strip("-") or "dataset"
 
 
@@ -261,7 +260,7 @@ def _export_one(dataset: Path, name: str, out: Path, options: dict, means) -> Da
 
     def save(complete: bool) -> None:
         state = {"format": FORMAT, "handdata_version": __version__, "fingerprint": fingerprint,
-                 "dataset": export.dataset, "source": manifest["source"], "options": options, "key": export.key,
+                 "dataset": export.dataset, "source": asdict(manifest.source), "options": options, "key": export.key,
                  "complete": complete, "images": export.images, "samples": export.samples, "hands": export.hands,
                  "valid_hands": export.valid_hands, "dropped": export.dropped, "filters": export.filters,
                  "images_without_hands": export.images_without_hands, "shards": export.shards}
