@@ -753,7 +753,7 @@ def demo_command(directory: Annotated[Path, typer.Argument(help="Where to write 
         raise typer.Exit(2)
 
 
-def read_manifest_for_info(dataset: str) -> dict:
+def read_manifest_for_info(dataset: str):
     from handdata.dataset.manifest import read_manifest
 
     return read_manifest(dataset)

@@ -75,7 +75,7 @@ One row per stored image, both hands as columns (`schemas/frame.json`, version {
 """
 
 
-def write_card(out, manifest: dict, license_note: str | None = None) -> None:
+def write_card(out, manifest: Manifest | dict, license_note: str | None = None) -> None:
     """Write OUT/README.md atomically (it is rewritten with the manifest, e.g. when a layer is added); `out` is a
     folder or a handdata.dataset.store Store. `license_note`: the source's terms (its converter's LICENSE); None
     keeps those of the card already there (a stage that adds a layer does not know the source's converter)."""

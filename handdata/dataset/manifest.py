@@ -4,14 +4,14 @@ A manifest is a JSON object: `format` ("handdata"), `schema_version`, `joint_con
 `source` (dataset, root, options, images, limit), `shards` (path, rows, bytes, sha256, row_groups), `layers`
 (name -> stage, options, inputs, counts, errors, shards), `card`, `counts` (frames, per side valid / with_3d /
 with_mask, skipped, observed), `units` (each unit's shards, counts and errors, for resume) and `errors`.
-`Manifest` is that dict (every reader indexes it as one), with the operations on it: `read` from a folder, a
-URI or a store; `build` from a run's unit records; `problems` of its structure; `with_layer`; `write` through a
-store (so a layer is recorded on a URI OUT as on a folder). It is written last, atomically: a folder with a
-manifest is a finished dataset.
+`Manifest` is that dict, with the operations on it: `read` from a folder, a URI or a store; `build` from a run's
+unit records; `check` of its structure; `with_layer`; `write` through a store (so a layer is recorded on a URI
+OUT as on a folder). It is written last, atomically: a folder with a manifest is a finished dataset.
 
 It is also the typed metadata a Dataset gives (`ds.metadata`, as LeRobot's `LeRobotDatasetMetadata`): named
-properties (`source`, `counts`, `total_frames`, `splits`, `layers`, `provenance`, `shards`, ...) returning frozen
-records, read from the same JSON (nothing on disk changes), so that code stops reading it by key.
+properties (`source`, `counts`, `total_frames`, `total_bytes`, `splits`, `layers`, `provenance`, `shards`,
+`units`, `card`, ...) returning frozen records, read from the same JSON (nothing on disk changes). Readers use
+these; only this module reads the JSON by key (the code that builds or edits a manifest works on the dict).
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from pathlib import Path, PurePosixPath
 
 from handdata.io.errors import HanddataError
 from handdata.core.file_names import export_names
+from handdata.dataset.manifest import Manifest
 
 HANDS23_EPIC_PREFIX = re.compile(r"^EK_\d{4}_(?=P\d+_\d+_frame_\d+\.jpg$)")  # formats §2.1: EK_0010_P04_101_frame_...
 
@@ -40,7 +41,7 @@ class RowIndex:
         self.paths = [p for p in paths if p]
 
     @classmethod
-    def of_dataset(cls, dataset, manifest: dict) -> "RowIndex":
+    def of_dataset(cls, dataset, manifest: Manifest) -> "RowIndex":
         """The index of a dataset's rows, from its frame columns (sample ids and image paths only)."""
         from handdata.labels.layer import read_frame_columns
 
