@@ -46,7 +46,7 @@ if __name__ == "__main__":
     # VmHWM, not ru_maxrss: Linux keeps ru_maxrss across execve, so a child would report its parent's peak.
     hwm = [l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM")][0]
     print(json.dumps({"seconds": seconds, "conversion_s": summary.seconds["conversion"],
-                      "frames": summary.manifest["counts"]["frames"], "main_rss_mb": int(hwm.split()[1]) / 1024,
+                      "frames": summary.manifest.counts.frames, "main_rss_mb": int(hwm.split()[1]) / 1024,
                       "worker_rss_mb": peak.mb, "cpu_s": peak.own_cpu_s + peak.cpu_s}))
 """
 

@@ -93,7 +93,7 @@ def run(args) -> None:
         csv_path = Path(tmp) / "frames.csv"
         csv_path.write_text("".join(f"{uid},{f}\n" for f in wanted))
         summary = convert("ego4d", root, Path(tmp) / "out", Options(frames=csv_path), workers=1)
-        frames = summary.manifest["counts"]["frames"]
+        frames = summary.manifest.counts.frames
         print(f"convert (decode + JPEG q95 + shards): {frames} frames in {summary.seconds['total']:.2f} s "
               f"({frames / summary.seconds['total']:.1f} frames/s)")
 

@@ -57,7 +57,7 @@ def main() -> None:
                 start = time.perf_counter()
                 summary = convert("hot3d", tmp / name, tmp / f"out_{name}", workers=2)
                 seconds = time.perf_counter() - start
-            results[name] = (summary.manifest["counts"]["frames"], seconds, peak.mb)
+            results[name] = (summary.manifest.counts.frames, seconds, peak.mb)
         print(f"floor: reading every member of the same tars, one process: {members / floor_s:.0f} members/s "
               f"({floor_s:.2f} s)")
         for name, (rows, seconds, peak) in results.items():

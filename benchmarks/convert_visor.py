@@ -95,7 +95,7 @@ def main() -> None:
             else:
                 (root / "hidden").rename(root / SPARSE / "rgb_frames" / "train" / "P01" / "P01_01")
             summary = convert("visor", root, Path(tmp) / f"out_{form}", workers=args.workers)
-            frames = summary.manifest["counts"]["frames"]
+            frames = summary.manifest.counts.frames
             print(f"convert from the {form}: {frames} frames of 1920x1080 in {summary.seconds['total']:.2f} s: "
                   f"{frames / summary.seconds['total']:.0f} frames/s ({frames / summary.seconds['conversion']:.0f} "
                   f"frames/s in the conversion phase, one unit: one worker)")

@@ -82,7 +82,7 @@ def crop_rates(out: Path, args) -> None:
     if True:
         crops = HandCrops(out)
         ds = handdata.open(out, decode=False)
-        root = Path(ds.manifest["source"]["root"])
+        root = Path(ds.metadata.source.root)
         hands = []  # (loose file, crop box) of every hand, the boxes as the loader computes them
         for d, row, side in crops.index:
             r = ds[int(row)]
@@ -169,7 +169,7 @@ def wildhands_rates(out: Path, args) -> None:
 
     frames = {f: WildHandsFrames(out, fidelity=f) for f in ("official", "sharp")}
     ds = handdata.open(out, decode=False)
-    root = Path(ds.manifest["source"]["root"])
+    root = Path(ds.metadata.source.root)
     jobs = []  # (loose file, the letterbox's and the crops' image -> 224 px affines), from the sharp samples
     for i in range(len(ds)):
         inputs, _, meta = frames["sharp"][i]

@@ -54,9 +54,9 @@ def main() -> None:
         layout = args.row_group_bytes or ROW_GROUP_BYTES
         convert("arctic", root, out, Options(), workers=2, row_group_bytes=layout)
         ds = handdata.open(out)
-        groups = sum(len(s["row_groups"]) for s in ds.manifest["shards"])
+        groups = sum(len(s.row_groups) for s in ds.metadata.shards)
         size_kb = np.mean([f.stat().st_size for f in files]) / 1e3
-        print(f"{len(ds)} rows of {size_kb:.0f} KB JPEGs in {len(ds.manifest['shards'])} files, {groups} row groups "
+        print(f"{len(ds)} rows of {size_kb:.0f} KB JPEGs in {len(ds.metadata.shards)} files, {groups} row groups "
               f"(target {layout >> 20} MB, {len(ds) / groups:.0f} rows each)")
         by_path = {str(f.relative_to(root)): f for f in files}
         paths = ds.select_columns(["image"]).to_table(columns=["image"]).column("image").combine_chunks().field("path").to_pylist()
