@@ -209,7 +209,13 @@ def test_metadata_is_the_manifest_typed(demo_dir):
     assert list(meta.layers) == list(written["layers"]) and meta.layers["hands23"].stage == "hands23"
     assert meta.layers["hands23"].inputs[0]["sha256"] == written["layers"]["hands23"]["inputs"][0]["sha256"]
     assert meta.shards[0].sha256 == written["shards"][0]["sha256"] and meta.total_units == len(written["units"])
-    assert meta.provenance.files == written["provenance"]["discovery"]["files"]
+    assert meta.provenance.files == written["provenance"]["discovery"]["files"] and meta.provenance.recorded
+    assert meta.total_bytes == sum(s["bytes"] for s in written["shards"]) and meta.card == written["card"]
+    assert [s.path for s in meta.layers["hands23"].shards] == [s["path"] for s in written["layers"]["hands23"]["shards"]]
+    unit = written["units"][0]
+    assert meta.units[0].id == unit["id"] and [s.sha256 for s in meta.units[0].shards] == [s["sha256"] for s in unit["shards"]]
+    assert meta.units[0].input_files == unit["inputs"].get("files", {})
+    assert meta.summary()["source"] == written["source"] and meta.summary()["layers"] == written["layers"]
     assert meta["counts"] == written["counts"]  # and still the dict every reader indexes
 
 
