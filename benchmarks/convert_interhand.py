@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -24,15 +23,8 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from convert_arctic import MEASURE  # noqa: E402  (the same measuring child, for another source)
+from json_annotations import convert_in_child, json_load_rss_mb, print_summary  # noqa: E402
 
-BASELINE = r"""
-import json, sys
-from pathlib import Path
-files = [json.load(open(p, "rb")) for p in sys.argv[1:]]
-hwm = [l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM")][0]
-print(json.dumps({"rss_mb": int(hwm.split()[1]) / 1024}))
-"""
 CAMERAS = [f"4000{c:02d}" for c in range(40)]
 SEQUENCES = 10  # per capture
 FRAMES = 25  # per sequence
@@ -99,9 +91,6 @@ def main() -> None:
     parser.add_argument("--images", type=int, nargs="+", default=[20000, 80000])
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
-    measure = MEASURE.replace("from handdata.converters.arctic import Options",
-                              "from handdata.converters.interhand import Options").replace('convert("arctic"',
-                                                                                           'convert("interhand"')
     rows = []
     with tempfile.TemporaryDirectory(prefix="handdata-bench-ih-") as tmp:
         for images in args.images:
@@ -110,24 +99,16 @@ def main() -> None:
             sizes = write_split(root, images)
             print(f"[{images} images] wrote the split in {time.perf_counter() - t:.1f} s: "
                   + ", ".join(f"{k} {v / 1e6:.0f} MB" for k, v in sizes.items()))
-            files = [str(p) for p in sorted((root / "annotations" / "train").glob("*.json"))]
-            baseline = json.loads(subprocess.run([sys.executable, "-c", BASELINE, *files], check=True,
-                                                 capture_output=True, text=True).stdout)
-            proc = subprocess.run([sys.executable, "-c", measure, str(root), str(Path(tmp) / f"out_{images}"),
-                                   str(args.workers), "local", str(Path(__file__).resolve().parent)],
-                                  check=True, capture_output=True, text=True)
-            run = json.loads(proc.stdout.strip().splitlines()[-1])
-            row = {"images": run["frames"], "json_mb": sum(sizes.values()) / 1e6, "json_load_mb": baseline["rss_mb"],
+            files = sorted((root / "annotations" / "train").glob("*.json"))
+            json_load_mb = json_load_rss_mb(files)
+            run = convert_in_child("interhand", root, Path(tmp) / f"out_{images}", args.workers)
+            row = {"images": run["frames"], "json_mb": sum(sizes.values()) / 1e6, "json_load_mb": json_load_mb,
                    "main_mb": run["main_rss_mb"], "worker_mb": run["worker_rss_mb"],
                    "frames_per_s": run["frames"] / run["seconds"], "seconds": run["seconds"]}
             rows.append(row)
             print(f"[{images} images] {row['seconds']:.1f} s ({row['frames_per_s']:.0f} frames/s) | peak RSS: json.load "
                   f"{row['json_load_mb']:.0f} MB, convert main {row['main_mb']:.0f} MB, worker {row['worker_mb']:.0f} MB")
-    print(f"\nsummary (workers={args.workers})")
-    print(f"{'images':>7} {'JSON MB':>8} {'json.load RSS':>14} {'main RSS':>9} {'ratio':>6} {'worker RSS':>11} {'frames/s':>9}")
-    for r in rows:
-        print(f"{r['images']:>7} {r['json_mb']:>8.0f} {r['json_load_mb']:>13.0f}M {r['main_mb']:>8.0f}M "
-              f"{r['main_mb'] / r['json_load_mb']:>6.2f} {r['worker_mb']:>10.0f}M {r['frames_per_s']:>9.0f}")
+    print_summary(rows, args.workers)
 
 
 if __name__ == "__main__":
