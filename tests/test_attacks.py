@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from cli_checks import one_line_exit_2 as _one_line_exit_2
 import handdata
 from handdata.io.errors import HanddataError
 
@@ -32,14 +33,6 @@ def demo(demo_dir, tmp_path) -> Path:
     copy = tmp_path / "demo"
     shutil.copytree(demo_dir, copy, symlinks=True)
     return copy
-
-
-def _one_line_exit_2(result, *needles: str) -> None:
-    assert result.exit_code == 2, (result.exit_code, result.output)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
 
 
 def _edit_manifest(folder: Path, change) -> None:

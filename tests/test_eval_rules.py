@@ -10,16 +10,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from cli_checks import one_line as _one_line
 from evaluation_fixture import batch, hands
 from handdata.evaluation import PROTOCOLS, write_predictions
-
-
-def _one_line(result, code: int, *needles: str) -> None:
-    assert result.exit_code == code, (result.exit_code, result.output)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
 
 
 def _egoexo_without_one_hand(demo_dir, tmp_path):

@@ -20,18 +20,11 @@ import pyarrow.parquet as pq
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from cli_checks import one_line_exit_2 as _one_line_exit_2
 import handdata
 from handdata.io import paths
 from handdata.io.errors import HanddataError
 from handdata.io.jsonfiles import MAX_DEPTH, MAX_DIGITS, Bounds, parse, streaming
-
-
-def _one_line_exit_2(result, *needles: str) -> None:
-    assert result.exit_code == 2, (result.exit_code, result.output)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
 
 
 def _copy(demo_dir: Path, tmp_path: Path, name: str) -> Path:
