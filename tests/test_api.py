@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import handdata
+from window_rows import window_rows
 
 DEMOS = ("arctic_p2", "assemblyhands", "visor", "ego4d", "h2o", "egoexo4d", "hot3d", "hint", "epichands")
 
@@ -213,24 +214,10 @@ def test_metadata_is_the_manifest_typed(demo_dir):
     assert meta["counts"] == written["counts"]  # and still the dict every reader indexes
 
 
-def _neighbours(table, offsets):
-    """Each row's window by pandas: rows of its (sequence, camera) sorted by frame, clamped at both ends."""
-    frame = table.select(["sequence", "camera", "frame"]).to_pandas()
-    frame["row"] = np.arange(len(frame))
-    out = {}
-    for _, group in frame.sort_values(["sequence", "camera", "frame", "row"]).groupby(["sequence", "camera"]):
-        order = group["row"].tolist()
-        for p, row in enumerate(order):
-            wanted = [p + o for o in offsets]
-            out[row] = ([order[min(max(w, 0), len(order) - 1)] for w in wanted],
-                        [not 0 <= w < len(order) for w in wanted])
-    return out
-
-
 def test_temporal_windows_stay_in_their_sequence_and_camera(demo_dir):
     table = _table(demo_dir, "hot3d")
     offsets = (-2, -1, 0)
-    expected = _neighbours(table, offsets)
+    expected = window_rows(table, offsets)
     ids = table.column("sample_id").to_pylist()
     ds = handdata.open(demo_dir / "hot3d", decode=False).with_offsets(offsets)
     numpy = ds.with_format("numpy")
@@ -246,7 +233,7 @@ def test_temporal_windows_stay_in_their_sequence_and_camera(demo_dir):
     assert batch["right_joints_3d"].shape == (4, 3, 21, 3) and batch["is_pad"].shape == (4, 3)
     keyed = handdata.open(demo_dir / "hot3d", decode=False).with_offsets({"right_joints_3d": (-1, 0, 1)})
     row = keyed.with_format("numpy")[5]
-    rows, pad = _neighbours(table, (-1, 0, 1))[5]
+    rows, pad = window_rows(table, (-1, 0, 1))[5]
     assert row["right_joints_3d"].shape == (3, 21, 3) and row["right_joints_3d_is_pad"].tolist() == pad
     assert row["sample_id"] == ids[5]  # a column without offsets is the row's own
     first = ds.shuffle(seed=0)[0]  # a view's row keeps its window in the folder

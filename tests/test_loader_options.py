@@ -13,6 +13,7 @@ import pytest
 
 import handdata
 from handdata.loaders.crops import HandCrops, flip_sample
+from window_rows import window_rows
 
 SIZE = 224
 
@@ -103,22 +104,11 @@ def test_a_transform_gets_the_finished_sample_and_a_view_keeps_its_rows(demo_dir
     assert len(crops) == expected < len(HandCrops(ds))
 
 
-def _windows(table: pa.Table, offsets):
-    frame = table.select(["sequence", "camera", "frame"]).to_pandas()
-    frame["row"] = np.arange(len(frame))
-    out = {}
-    for _, group in frame.sort_values(["sequence", "camera", "frame", "row"]).groupby(["sequence", "camera"]):
-        order = group["row"].tolist()
-        for p, row in enumerate(order):
-            out[row] = [(order[min(max(p + o, 0), len(order) - 1)], not 0 <= p + o < len(order)) for o in offsets]
-    return out
-
-
 def test_crop_windows_stay_in_the_sequence_and_flag_what_is_missing(demo_dir):
     manifest = json.loads((demo_dir / "hot3d" / "manifest.json").read_text())
     table = pa.concat_tables([pq.read_table(demo_dir / "hot3d" / s["path"]) for s in manifest["shards"]])
     offsets = (-2, -1, 0)
-    windows = _windows(table, offsets)
+    windows = window_rows(table, offsets)
     ids = table.column("sample_id").to_pylist()
     present = {s: [bool(v) for v in table.column(f"{s}_valid").to_pylist()] for s in ("right", "left")}
     crops = HandCrops(demo_dir / "hot3d", offsets=offsets)
@@ -127,7 +117,7 @@ def test_crop_windows_stay_in_the_sequence_and_flag_what_is_missing(demo_dir):
         _, row, side = (int(v) for v in crops.index[i])
         side = ("right", "left")[side]
         sample = crops[i]
-        expected = windows[row]
+        expected = list(zip(*windows[row]))  # (row, is pad) per offset
         pad = [p or not present[side][r] for r, p in expected]
         assert sample["is_pad"].tolist() == pad and sample["image"].shape == (3, SIZE, SIZE, 3)
         assert sample["sample_id"][-1] == ids[row]
