@@ -25,6 +25,7 @@ from handdata.evaluation.submit import check
 from handdata.core.joints import ASSEMBLYHANDS21_TO_MANO21, OPENPOSE21_TO_MANO21
 from handdata.converters import convert
 from handdata.core.schema import fixed_list_to_numpy
+from submissions import arctic_predictions
 
 SIDES = ("right", "left")
 OFFICIAL_EGOEXO4D = {  # evaluate.py's two np.mean values, at full precision
@@ -167,17 +168,7 @@ def test_arctic_submission_is_the_leaderboards_folder(tmp_path, cli, case_output
     torch = pytest.importorskip("torch")
     out, _ = case_output("arctic_p2")
     source = handdata.open(out).manifest["source"]["options"]
-    ids = handdata.open(out).to_table(columns=["sample_id"]).column("sample_id").to_pylist()
-    n = len(ids)
-    rng = np.random.default_rng(0)
-    columns = {"sample_id": ids}
-    for side in SIDES:
-        columns[f"{side}_mano_pose"] = rng.normal(0, 0.3, (n, 48)).tolist()
-        columns[f"{side}_mano_shape"] = rng.normal(0, 1, (n, 10)).tolist()
-        columns[f"{side}_cam_t"] = rng.normal(0, 0.1, (n, 3)).tolist()
-    columns.update(object_rot=rng.normal(0, 1, (n, 3)).tolist(), object_cam_t=rng.normal(0, 1, (n, 3)).tolist(),
-                   object_radian=rng.normal(0, 1, (n, 1)).tolist())
-    pq.write_table(pa.table(columns), tmp_path / "pred.parquet")
+    columns = arctic_predictions(out, tmp_path / "pred.parquet")
     result = cli("submit", "arctic", out, tmp_path / "pred.parquet", "--out", tmp_path / "arctic.zip")
     assert result.exit_code == 0, result.output
     with zipfile.ZipFile(tmp_path / "arctic.zip") as archive:

@@ -27,26 +27,11 @@ import pytest
 import handdata
 from handdata.evaluation.submit import check, submit
 from handdata.io.errors import HanddataError
+from submissions import arctic_predictions
 from zips import mark_encrypted
 
 SIDES = ("right", "left")
 MEMBER = "result_pose_hot3d.json"
-
-
-def _arctic_predictions(dataset: Path, path: Path, ids=None) -> dict:
-    """Random MANO and object parameters for each given frame (all of the dataset's by default)."""
-    ids = ids if ids is not None else handdata.open(dataset).to_table(columns=["sample_id"]).column("sample_id").to_pylist()
-    rng = np.random.default_rng(0)
-    n = len(ids)
-    columns = {"sample_id": ids}
-    for side in SIDES:
-        columns[f"{side}_mano_pose"] = rng.normal(0, 0.3, (n, 48)).tolist()
-        columns[f"{side}_mano_shape"] = rng.normal(0, 1, (n, 10)).tolist()
-        columns[f"{side}_cam_t"] = rng.normal(0, 0.1, (n, 3)).tolist()
-    columns.update(object_rot=rng.normal(0, 1, (n, 3)).tolist(), object_cam_t=rng.normal(0, 1, (n, 3)).tolist(),
-                   object_radian=rng.normal(0, 1, (n, 1)).tolist())
-    pq.write_table(pa.table(columns), path)
-    return columns
 
 
 def _hot3d_mano(dataset: Path, path: Path) -> None:
@@ -65,7 +50,7 @@ def good(demo_dir, tmp_path_factory) -> dict[str, Path]:
     """The demo's datasets and a good submission of each benchmark."""
     pytest.importorskip("torch")
     tmp = tmp_path_factory.mktemp("good_submissions")
-    _arctic_predictions(demo_dir / "arctic_p2", tmp / "arctic.parquet")
+    arctic_predictions(demo_dir / "arctic_p2", tmp / "arctic.parquet")
     _hot3d_mano(demo_dir / "hot3d", tmp / "hot3d.parquet")
     out = {"dir": tmp, "demo": demo_dir}
     for benchmark, dataset, pred, name in (
@@ -206,7 +191,7 @@ def test_submit_arctic_refuses_what_the_leaderboard_would_misread(good, tmp_path
              "1e300 pose": (ids, ("right_mano_pose", 1e300), "right_mano_pose: not a rotation"),
              "cam_t 1e6": (ids, ("left_cam_t", 1e6), "left_cam_t: not finite or beyond 65504, the largest float16")}
     for name, (given, change, expected) in cases.items():
-        columns = _arctic_predictions(dataset, tmp_path / "p.parquet", given)
+        columns = arctic_predictions(dataset, tmp_path / "p.parquet", given)
         if change is not None:
             column, value = change
             columns[column][4] = [value] * len(columns[column][4])
