@@ -26,6 +26,13 @@ def trees(tmp_path_factory):
     return tmp, extracted, zipped
 
 
+def _damageable_copy(zipped, tmp_path):
+    """A copy of the zipped tree, free to damage, and its first image archive."""
+    root = tmp_path / "arctic_data" / "data"
+    shutil.copytree(zipped, root)
+    return root, sorted((root / "cropped_images_zips").rglob("*.zip"))[0]
+
+
 @pytest.mark.parametrize("protocol", ["p1", "p2"])
 def test_the_zips_give_the_extracted_trees_rows(trees, protocol):
     tmp, extracted, zipped = trees
@@ -51,9 +58,7 @@ def test_zips_in_the_download_folder(trees, tmp_path):
 
 def test_a_damaged_member_is_named(trees, tmp_path):
     _, _, zipped = trees
-    root = tmp_path / "arctic_data" / "data"
-    shutil.copytree(zipped, root)
-    archive = sorted((root / "cropped_images_zips").rglob("*.zip"))[0]
+    root, archive = _damageable_copy(zipped, tmp_path)
     with zipfile.ZipFile(archive) as source:
         members = {n: source.read(n) for n in source.namelist()}
     name = sorted(members)[0]
@@ -72,9 +77,7 @@ def test_an_encrypted_member_is_an_item_error(trees, tmp_path):
     from zips import mark_encrypted
 
     _, _, zipped = trees
-    root = tmp_path / "arctic_data" / "data"
-    shutil.copytree(zipped, root)
-    archive = sorted((root / "cropped_images_zips").rglob("*.zip"))[0]
+    root, archive = _damageable_copy(zipped, tmp_path)
     with zipfile.ZipFile(archive) as source:
         name = sorted(n for n in source.namelist() if n.split("/")[-2] == "0")[0]  # an egocentric (p2) image
     mark_encrypted(archive, name)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import pickle
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -90,12 +91,18 @@ def test_the_real_detections_land_on_the_epic_rows(demo, epic_visor):
             assert masks.area(row[f"{side}_det_mask"]) == int((png[:, :, 2] > 128).sum()) > 0
 
 
-@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
-def test_a_layer_reads_in_step_and_touches_no_image_bytes(tmp_path, monkeypatch):
+def _converted_visor(tmp_path, videos: dict) -> Path:
+    """A VISOR sample of the given videos (extracted frames), converted: the dataset a layer is written to."""
     root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01", "P02_03"]}, zipped=False)
+    write_visor_sample(root, videos=videos, zipped=False)
     out = tmp_path / "out"
     convert("visor", root, out, workers=1)
+    return out
+
+
+@pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
+def test_a_layer_reads_in_step_and_touches_no_image_bytes(tmp_path, monkeypatch):
+    out = _converted_visor(tmp_path, {"train": ["P01_01", "P02_03"]})
     detections = write_hands23_result(out, tmp_path / "det")
     import pyarrow.parquet as pq
 
@@ -129,10 +136,7 @@ def test_a_layer_reads_in_step_and_touches_no_image_bytes(tmp_path, monkeypatch)
 
 @pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_rerunning_replaces_the_layer_and_validate_notices_a_changed_file(tmp_path):
-    root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
-    out = tmp_path / "out"
-    convert("visor", root, out, workers=1)
+    out = _converted_visor(tmp_path, {"train": ["P01_01"]})
     detections = write_hands23_result(out, tmp_path / "det")
     label_hands23(out, detections.result, min_iou=0.5)
     first = json.loads((out / "manifest.json").read_text())["layers"]["hands23"]
@@ -151,10 +155,7 @@ def test_rerunning_replaces_the_layer_and_validate_notices_a_changed_file(tmp_pa
 
 
 def test_an_ambiguous_image_name_is_an_error(tmp_path):
-    root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01"], "val": ["P04_109"]}, zipped=False)
-    out = tmp_path / "out"
-    convert("visor", root, out, workers=1)
+    out = _converted_visor(tmp_path, {"train": ["P01_01"], "val": ["P04_109"]})
     name = "P01_01_frame_0000000140.jpg"
     (tmp_path / "result.json").write_text(json.dumps({"images": [{"file_name": name, "predictions": []}]}))
     label_hands23(out, tmp_path / "result.json")  # one row has that base name: fine
@@ -169,10 +170,7 @@ def test_an_ambiguous_image_name_is_an_error(tmp_path):
 
 @pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_a_mask_of_another_size_than_its_image(tmp_path):
-    root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
-    out = tmp_path / "out"
-    convert("visor", root, out, workers=1)
+    out = _converted_visor(tmp_path, {"train": ["P01_01"]})
     detections = write_hands23_result(out, tmp_path / "det")
     first = sorted(detections.masks.glob("2_*.png"))[0]
     cv2.imwrite(str(first), np.zeros((10, 10, 3), np.uint8))
@@ -184,10 +182,7 @@ def test_a_mask_of_another_size_than_its_image(tmp_path):
 
 @pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_wildhands_files_become_the_same_kind_of_layer(tmp_path):
-    root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01", "P02_03"]}, zipped=False)
-    out = tmp_path / "out"
-    convert("visor", root, out, workers=1)
+    out = _converted_visor(tmp_path, {"train": ["P01_01", "P02_03"]})
     sample = write_wildhands_files(out, tmp_path / "wildhands")
     summary = label_wildhands(out, sample.grasp, sample.masks, modal=sample.modal)
     assert summary.counts["entries_matched"] == summary.counts["entries"] == len(handdata.open(out))
@@ -221,10 +216,7 @@ def test_wildhands_files_become_the_same_kind_of_layer(tmp_path):
 
 
 def test_a_wildhands_pickle_that_would_run_code_is_refused(tmp_path, cli):
-    root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
-    out = tmp_path / "out"
-    convert("visor", root, out, workers=1)
+    out = _converted_visor(tmp_path, {"train": ["P01_01"]})
     marker = tmp_path / "ran"
 
     class Evil:
@@ -240,10 +232,7 @@ def test_a_wildhands_pickle_that_would_run_code_is_refused(tmp_path, cli):
 
 @pytest.mark.slow  # one of the quick suite's longest (seconds on 2 cores): CI runs it
 def test_the_cli_labels_and_info_shows_the_layer(tmp_path, cli):
-    root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
-    out = tmp_path / "out"
-    convert("visor", root, out, workers=1)
+    out = _converted_visor(tmp_path, {"train": ["P01_01"]})
     detections = write_hands23_result(out, tmp_path / "det")
     result = cli("label", "hands23", out, "--detections", detections.result, "--name", "h23")
     assert result.exit_code == 0 and "layer h23" in result.stdout
@@ -279,10 +268,7 @@ def test_a_card_rewritten_without_the_converter_keeps_only_a_licence_of_its_own(
     from handdata.dataset.card import GENERIC_LICENSE, card_license, write_card
     from handdata.dataset.store import LocalStore
 
-    root = tmp_path / "visor"
-    write_visor_sample(root, videos={"train": ["P01_01"]}, zipped=False)
-    out = tmp_path / "out"
-    convert("visor", root, out, workers=1)
+    out = _converted_visor(tmp_path, {"train": ["P01_01"]})
     manifest = json.loads((out / "manifest.json").read_text())
     (out / "README.md").write_text((out / "README.md").read_text().replace("CC BY-NC 4.0", "TERMS-X"))
     write_card(out, manifest)
