@@ -37,7 +37,7 @@ from handdata.io.fields import MAX_FRAME, Int, ListOf, Num, Optional, Record, St
 from handdata.core.frames import Frames, ImageRef
 from handdata.io.jsonfiles import read_json, streaming
 from handdata.io.media import encode_jpeg
-from handdata.io.paths import open_text, regular_file
+from handdata.io.paths import open_csv, regular_file
 from handdata.core.options import SourceOptions, option
 
 log = logging.getLogger(__name__)
@@ -181,23 +181,16 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
 def read_frames_csv(path: Path) -> dict[str, list[int]]:
     """video_uid, frame rows (a header line is allowed) -> uid -> sorted frame numbers."""
     frames: dict[str, set[int]] = defaultdict(set)
-    try:
-        with open_text(path) as f:
-            for line, row in enumerate(csv.reader(f), start=1):
-                if not row or (line == 1 and row[0].strip() == "video_uid"):
-                    continue
-                try:
-                    uid = Str(UID)(row[0].strip())
-                    frame = Int(0, MAX_FRAME)(int(row[1]))
-                except (IndexError, ValueError):
-                    raise HanddataError(path, f"line {line}", f"expected video_uid,frame (0-based), got {row}") from None
-                frames[uid].add(frame)
-    except FileNotFoundError:
-        raise HanddataError(path, None, "missing file (--frames)") from None
-    except UnicodeDecodeError as exc:
-        raise HanddataError(path, None, f"not UTF-8 text (byte {exc.start})") from None
-    except (OSError, csv.Error) as exc:
-        raise HanddataError(path, None, f"unreadable CSV ({exc})") from None
+    with open_csv(path, "file (--frames)") as f:
+        for line, row in enumerate(csv.reader(f), start=1):
+            if not row or (line == 1 and row[0].strip() == "video_uid"):
+                continue
+            try:
+                uid = Str(UID)(row[0].strip())
+                frame = Int(0, MAX_FRAME)(int(row[1]))
+            except (IndexError, ValueError):
+                raise HanddataError(path, f"line {line}", f"expected video_uid,frame (0-based), got {row}") from None
+            frames[uid].add(frame)
     return {uid: sorted(v) for uid, v in frames.items()}
 
 

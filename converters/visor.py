@@ -40,7 +40,7 @@ from handdata.io.fields import AnyOf, Int, ListOf, MapOf, Optional, Record, Spec
 from handdata.core.frames import Frames, Hand, ImageRef, Polygons
 from handdata.io.jsonfiles import read_json
 from handdata.io.media import ZipArchive
-from handdata.io.paths import open_text
+from handdata.io.paths import open_csv
 from handdata.core.options import SourceOptions, option
 from handdata.core.schema import SIDES
 
@@ -142,15 +142,8 @@ def load_corrections(path: Path) -> dict[str, dict[str, str]]:
 
 def load_classes(path: Path) -> dict[int, str]:
     """EPIC_100_noun_classes_v2.csv: id -> key (e.g. 300 -> 'hand:left')."""
-    try:
-        with open_text(path) as f:
-            rows = list(csv.DictReader(f))
-    except FileNotFoundError:
-        raise HanddataError(path, None, "missing file (--classes)") from None
-    except UnicodeDecodeError as exc:
-        raise HanddataError(path, None, f"not UTF-8 text (byte {exc.start})") from None
-    except (OSError, csv.Error) as exc:
-        raise HanddataError(path, None, f"unreadable CSV ({exc})") from None
+    with open_csv(path, "file (--classes)") as f:
+        rows = list(csv.DictReader(f))
     if not rows or not {"id", "key"} <= set(rows[0]):
         raise HanddataError(path, None, "expected the columns id, key, instances, category")
     classes = {}

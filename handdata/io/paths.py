@@ -11,6 +11,7 @@ manifests):
 
 from __future__ import annotations
 
+import csv
 import errno
 import io
 import os
@@ -178,6 +179,22 @@ def stat_regular(path: str | Path, root: str | Path | None = None, item: object 
 def open_text(path: str | Path, root: str | Path | None = None, item: object = None) -> io.TextIOWrapper:
     """A regular file (`open_regular`) as UTF-8 text, newlines left as they are (for the csv module)."""
     return io.TextIOWrapper(open_regular(path, root, item), encoding="utf-8", newline="")
+
+
+@contextmanager
+def open_csv(path: str | Path, what: str) -> Iterator[io.TextIOWrapper]:
+    """`open_text(path)` for the csv module; what opening or reading it raises inside the block (missing, not
+    UTF-8, unreadable, csv.Error) becomes one HanddataError naming the file; `what` names it in the missing case
+    (e.g. "file (--frames)")."""
+    try:
+        with open_text(path) as f:
+            yield f
+    except FileNotFoundError:
+        raise HanddataError(path, None, f"missing {what}") from None
+    except UnicodeDecodeError as exc:
+        raise HanddataError(path, None, f"not UTF-8 text (byte {exc.start})") from None
+    except (OSError, csv.Error) as exc:
+        raise HanddataError(path, None, f"unreadable CSV ({exc})") from None
 
 
 def read_regular(path: str | Path, root: str | Path | None = None, item: object = None) -> bytes:
