@@ -54,9 +54,15 @@ class AssemblyHandsSample:
 
 def _world_hands(t: float) -> np.ndarray:
     """(42, 3) world joints in mm, AssemblyHands order: right 0-20 then left 21-41, each InterHand layout."""
+    return two_hands_mm(((60.0, 20.0, 0.0), (-70.0, 30.0, 20.0)), 15 * np.sin(t + np.arange(3)))
+
+
+def two_hands_mm(bases: tuple, wobble: np.ndarray) -> np.ndarray:
+    """(42, 3) world joints in mm in InterHand2.6M's two-hand layout, which AssemblyHands keeps (right 0-20 then
+    left 21-41, each tip -> wrist): each side's canonical_hand (m -> mm), moved to its base (right, left) + wobble."""
     out = np.zeros((42, 3))
-    for offset, side, base in ((0, "right", (60.0, 20.0, 0.0)), (21, "left", (-70.0, 30.0, 20.0))):
-        hand = canonical_hand(side) * 1000 + np.array(base) + 15 * np.sin(t + np.arange(3))
+    for offset, side, base in ((0, "right", bases[0]), (21, "left", bases[1])):
+        hand = canonical_hand(side) * 1000 + np.array(base) + wobble
         for i, name in enumerate(ASSEMBLYHANDS21_NAMES):
             out[offset + i] = hand[MANO21_NAMES.index(name)]
     return out
@@ -159,9 +165,18 @@ def skeleton_text() -> str:
 def _write_image(path: Path, uv_assembly: np.ndarray, grey: bool) -> None:
     w, h = IMAGE_SIZE
     image = np.broadcast_to(np.linspace(40, 160, w, dtype=np.uint8)[None, :], (h, w)).copy()
-    for offset in (0, 21):
-        mano = [uv_assembly[offset + ASSEMBLYHANDS21_NAMES.index(name)] for name in MANO21_NAMES]
-        for a, b in SKELETON_EDGES:
-            cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), 255, 1)
+    draw_two_hands(image, uv_assembly, 1)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), image if grey else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
+
+
+def draw_two_hands(image: np.ndarray, uv: np.ndarray, thickness: int, valid: np.ndarray | None = None) -> None:
+    """Draws both hands' skeletons in white on the grey `image`, in place, at the (42, 2) pixels `uv` in the
+    two-hand layout of `two_hands_mm`; an edge with an end not `valid` ((42,), all by default) is left out."""
+    for offset in (0, 21):
+        mano = [uv[offset + ASSEMBLYHANDS21_NAMES.index(name)] for name in MANO21_NAMES]
+        ok = [valid is None or bool(valid[offset + ASSEMBLYHANDS21_NAMES.index(name)]) for name in MANO21_NAMES]
+        for a, b in SKELETON_EDGES:
+            if ok[a] and ok[b]:
+                cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), 255,
+                         thickness)

@@ -34,9 +34,7 @@ import cv2
 import numpy as np
 
 from handdata.core import linalg
-from handdata.core.joints import INTERHAND21_NAMES, MANO21_NAMES, SKELETON_EDGES
-from handdata.samples.arctic import canonical_hand
-from handdata.samples.assemblyhands import skeleton_text
+from handdata.samples.assemblyhands import draw_two_hands, skeleton_text, two_hands_mm
 
 PORTRAIT = (334, 512)  # (w, h) of most InterHand2.6M cameras
 PLACEHOLDER = 1.0  # world_coord of a joint the release does not annotate, mm
@@ -82,12 +80,8 @@ def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def _world_hands(t: float) -> np.ndarray:
     """(42, 3) world joints in mm, InterHand2.6M order: right 0-20 then left 21-41, each tip -> wrist."""
-    out = np.zeros((42, 3))
-    for offset, side, base in ((0, "right", (50.0, 40.0, 1000.0)), (21, "left", (-55.0, 45.0, 1010.0))):
-        hand = canonical_hand(side) * 1000 + np.array(base) + 12 * np.array([np.sin(t), np.cos(t), np.sin(2 * t)])
-        for i, name in enumerate(INTERHAND21_NAMES):
-            out[offset + i] = hand[MANO21_NAMES.index(name)]
-    return np.round(out, 3)
+    wobble = 12 * np.array([np.sin(t), np.cos(t), np.sin(2 * t)])
+    return np.round(two_hands_mm(((50.0, 40.0, 1000.0), (-55.0, 45.0, 1010.0)), wobble), 3)
 
 
 def _cameras(rng: np.random.Generator, cameras: dict) -> dict:
@@ -193,11 +187,6 @@ def _project(world_mm: np.ndarray, cam: dict, camera: str) -> np.ndarray:
 def _write_image(path: Path, uv: np.ndarray, valid: np.ndarray, grey: bool, size: tuple[int, int]) -> None:
     w, h = size
     image = np.broadcast_to(np.linspace(50, 150, h, dtype=np.uint8)[:, None], (h, w)).copy()
-    for offset in (0, 21):
-        mano = [uv[offset + INTERHAND21_NAMES.index(name)] for name in MANO21_NAMES]
-        ok = [bool(valid[offset + INTERHAND21_NAMES.index(name)]) for name in MANO21_NAMES]
-        for a, b in SKELETON_EDGES:
-            if ok[a] and ok[b]:
-                cv2.line(image, tuple(np.round(mano[a]).astype(int)), tuple(np.round(mano[b]).astype(int)), 255, 2)
+    draw_two_hands(image, uv, 2, valid)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), image if grey else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR))
