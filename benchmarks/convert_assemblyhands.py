@@ -11,7 +11,6 @@ Run: python benchmarks/convert_assemblyhands.py [--sequences 4 12] [--frames 150
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -22,7 +21,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from json_annotations import convert_in_child, json_load_rss_mb, print_summary  # noqa: E402
+from json_annotations import measure, print_summary, write_annotations  # noqa: E402
 
 CAMERAS = ["HMC_21176875", "HMC_21176623", "HMC_21110305", "HMC_21179183"]
 
@@ -59,15 +58,9 @@ def write_split(root: Path, sequences: int, frames: int) -> dict[str, int]:
                 annotations.append({"id": image_id, "image_id": image_id, "joint_valid": [1] * 42,
                                     "bbox": {"right": [100.5, 120.25, 220.0, 260.75], "left": None if f % 7 == 0 else
                                              [300.5, 110.0, 420.25, 250.5]}})
-    folder = root / "annotations" / "train"
-    folder.mkdir(parents=True, exist_ok=True)
-    sizes = {}
-    for kind, value in (("ego_data", {"images": images, "annotations": annotations}),
-                        ("joint_3d", {"annotations": joints}), ("ego_calib", {"calibration": calib})):
-        path = folder / f"assemblyhands_train_{kind}_v1-1.json"
-        path.write_text(json.dumps(value))
-        sizes[kind] = path.stat().st_size
-    return sizes
+    return write_annotations(root / "annotations" / "train", {
+        "ego_data": {"images": images, "annotations": annotations}, "joint_3d": {"annotations": joints},
+        "ego_calib": {"calibration": calib}}, "assemblyhands_train_{kind}_v1-1.json")
 
 
 def main() -> None:
@@ -84,14 +77,9 @@ def main() -> None:
             sizes = write_split(root, sequences, args.frames)
             print(f"[{sequences} sequences] wrote the split in {time.perf_counter() - t:.1f} s: "
                   + ", ".join(f"{k} {v / 1e6:.0f} MB" for k, v in sizes.items()))
-            files = sorted((root / "annotations" / "train").glob("*.json"))
-            json_load_mb = json_load_rss_mb(files)
-            run = convert_in_child("assemblyhands", root, Path(tmp) / f"out_{sequences}", args.workers)
-            image_mb = sum(p.stat().st_size for p in root.glob("template_*.jpg")) / 4 * run["frames"] / 1e6
-            row = {"images": run["frames"], "json_mb": sum(sizes.values()) / 1e6, "json_load_mb": json_load_mb,
-                   "image_mb_per_s": image_mb / run["seconds"],
-                   "main_mb": run["main_rss_mb"], "worker_mb": run["worker_rss_mb"],
-                   "frames_per_s": run["frames"] / run["seconds"], "seconds": run["seconds"]}
+            row = measure("assemblyhands", root, Path(tmp) / f"out_{sequences}", args.workers, sizes)
+            image_mb = sum(p.stat().st_size for p in root.glob("template_*.jpg")) / 4 * row["images"] / 1e6
+            row["image_mb_per_s"] = image_mb / row["seconds"]
             rows.append(row)
             print(f"[{sequences} sequences] {row['images']} images: {row['seconds']:.1f} s ({row['frames_per_s']:.0f} frames/s, "
                   f"{row['image_mb_per_s']:.0f} MB/s of JPEG) "

@@ -12,7 +12,6 @@ Run: python benchmarks/convert_interhand.py [--images 20000 80000] [--workers 2]
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -23,7 +22,7 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from json_annotations import convert_in_child, json_load_rss_mb, print_summary  # noqa: E402
+from json_annotations import measure, print_summary, write_annotations  # noqa: E402
 
 CAMERAS = [f"4000{c:02d}" for c in range(40)]
 SEQUENCES = 10  # per capture
@@ -76,14 +75,8 @@ def write_split(root: Path, images: int) -> dict[str, int]:
                     data["annotations"].append({"id": image_id, "image_id": image_id, "bbox": [40.5, 80.25, 200.0, 190.75],
                                                 "joint_valid": [[1]] * 42, "hand_type": "interacting",
                                                 "hand_type_valid": 1})
-    folder = root / "annotations" / "train"
-    folder.mkdir(parents=True, exist_ok=True)
-    sizes = {}
-    for kind, value in (("data", data), ("camera", cameras), ("joint_3d", joints), ("MANO_NeuralAnnot", mano)):
-        path = folder / f"InterHand2.6M_train_{kind}.json"
-        path.write_text(json.dumps(value))
-        sizes[kind] = path.stat().st_size
-    return sizes
+    return write_annotations(root / "annotations" / "train", {
+        "data": data, "camera": cameras, "joint_3d": joints, "MANO_NeuralAnnot": mano}, "InterHand2.6M_train_{kind}.json")
 
 
 def main() -> None:
@@ -99,12 +92,7 @@ def main() -> None:
             sizes = write_split(root, images)
             print(f"[{images} images] wrote the split in {time.perf_counter() - t:.1f} s: "
                   + ", ".join(f"{k} {v / 1e6:.0f} MB" for k, v in sizes.items()))
-            files = sorted((root / "annotations" / "train").glob("*.json"))
-            json_load_mb = json_load_rss_mb(files)
-            run = convert_in_child("interhand", root, Path(tmp) / f"out_{images}", args.workers)
-            row = {"images": run["frames"], "json_mb": sum(sizes.values()) / 1e6, "json_load_mb": json_load_mb,
-                   "main_mb": run["main_rss_mb"], "worker_mb": run["worker_rss_mb"],
-                   "frames_per_s": run["frames"] / run["seconds"], "seconds": run["seconds"]}
+            row = measure("interhand", root, Path(tmp) / f"out_{images}", args.workers, sizes)
             rows.append(row)
             print(f"[{images} images] {row['seconds']:.1f} s ({row['frames_per_s']:.0f} frames/s) | peak RSS: json.load "
                   f"{row['json_load_mb']:.0f} MB, convert main {row['main_mb']:.0f} MB, worker {row['worker_mb']:.0f} MB")

@@ -35,6 +35,26 @@ def convert_in_child(source: str, root: Path, out: Path, workers: int) -> dict:
     return run_child(measure, root, out, workers, "local", Path(__file__).resolve().parent)
 
 
+def write_annotations(folder: Path, values: dict[str, object], name: str) -> dict[str, int]:
+    """Each value as a JSON file `name.format(kind=kind)` in `folder`; their sizes in bytes, by kind."""
+    folder.mkdir(parents=True, exist_ok=True)
+    sizes = {}
+    for kind, value in values.items():
+        path = folder / name.format(kind=kind)
+        path.write_text(json.dumps(value))
+        sizes[kind] = path.stat().st_size
+    return sizes
+
+
+def measure(source: str, root: Path, out: Path, workers: int, sizes: dict[str, int]) -> dict:
+    """The floor (json.load of root/annotations/train/*.json) and the conversion, each in a child: a summary row."""
+    json_load_mb = json_load_rss_mb(sorted((root / "annotations" / "train").glob("*.json")))
+    run = convert_in_child(source, root, out, workers)
+    return {"images": run["frames"], "json_mb": sum(sizes.values()) / 1e6, "json_load_mb": json_load_mb,
+            "main_mb": run["main_rss_mb"], "worker_mb": run["worker_rss_mb"],
+            "frames_per_s": run["frames"] / run["seconds"], "seconds": run["seconds"]}
+
+
 def print_summary(rows: list[dict], workers: int) -> None:
     print(f"\nsummary (workers={workers})")
     print(f"{'images':>7} {'JSON MB':>8} {'json.load RSS':>14} {'main RSS':>9} {'ratio':>6} {'worker RSS':>11} {'frames/s':>9}")
