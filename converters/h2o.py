@@ -30,7 +30,7 @@ import numpy as np
 
 from handdata.core import geometry
 from handdata.core.converter import Unit, unit_id
-from handdata.core.context import Context
+from handdata.core.context import Context, listed_lines
 from handdata.io import provenance
 from handdata.io.errors import HanddataError
 from handdata.io.paths import read_regular
@@ -87,14 +87,7 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
     except (OSError, UnicodeDecodeError) as exc:
         raise HanddataError(listing, None, f"unreadable ({exc})") from None
     takes: dict[str, set[int]] = defaultdict(set)
-    for number, line in enumerate(lines, start=1):
-        line = line.strip()
-        if not line:
-            continue
-        match = LINE.match(line)
-        if not match:
-            ctx.error(HanddataError(listing, f"line {number}", f"not subjectN/<env>/<take>/cam4/rgb/NNNNNN.png: {line[:80]!r}"))
-            continue
+    for _, match in listed_lines(lines, LINE, listing, "subjectN/<env>/<take>/cam4/rgb/NNNNNN.png", ctx):
         takes[f"{match['subject']}/{match['env']}/{match['take']}"].add(int(match["frame"]))
     out = []
     for take in sorted(takes):

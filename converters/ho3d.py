@@ -37,7 +37,7 @@ from typing import Iterator
 
 import numpy as np
 
-from handdata.core.context import Context
+from handdata.core.context import Context, listed_lines
 from handdata.core.converter import Unit, unit_id
 from handdata.core.frames import Frames, Hand, ImageRef
 from handdata.core.joints import HO3D_TO_MANO21, NUM_JOINTS
@@ -105,18 +105,11 @@ def units(root: Path, options: Options, ctx: Context) -> list[Unit]:
         raise HanddataError(listing, None, f"unreadable ({exc})") from None
     provenance.note(listing, data)
     sequences: dict[str, dict[int, tuple[int, str, int]]] = defaultdict(dict)
-    for number, line in enumerate(text.splitlines()):
-        line = line.strip()
-        if not line:
-            continue
-        match = LINE.match(line)
-        if not match:
-            ctx.error(HanddataError(listing, f"line {number + 1}", f"not <SEQ>/<ID>: {line[:80]!r}"))
-            continue
+    for number, match in listed_lines(text.splitlines(), LINE, listing, "<SEQ>/<ID>", ctx):
         frame = int(match["id"])
         if frame in sequences[match["seq"]]:
-            raise HanddataError(listing, f"line {number + 1}", f"{line} is listed twice")
-        sequences[match["seq"]][frame] = (frame, match["id"], number)
+            raise HanddataError(listing, f"line {number}", f"{match.string} is listed twice")
+        sequences[match["seq"]][frame] = (frame, match["id"], number - 1)  # the 0-based line index
     truth = _ground_truth(options, sum(len(f) for f in sequences.values()))
     out = []
     for seq, frames in sorted(sequences.items()):

@@ -3,10 +3,11 @@ the image mode, scratch space, what is counted (skipped, observed) and which uni
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 from handdata.io.errors import HanddataError
 from handdata.core.options import ImageMode, OnError
@@ -48,3 +49,18 @@ class Context:
         """Count `n` items left out for an expected reason (not an error)."""
         if n:
             self.skipped[reason] += n
+
+
+def listed_lines(lines: Iterable[str], pattern: re.Pattern, listing: Path, shape: str,
+                 ctx: Context) -> Iterator[tuple[int, re.Match]]:
+    """(line number from 1, match) for each non-blank line of a list file, stripped, that `pattern` matches; any
+    other line is an item error under ctx's policy: `line N: not SHAPE: 'the line'`."""
+    for number, line in enumerate(lines, start=1):
+        line = line.strip()
+        if not line:
+            continue
+        match = pattern.match(line)
+        if not match:
+            ctx.error(HanddataError(listing, f"line {number}", f"not {shape}: {line[:80]!r}"))
+            continue
+        yield number, match
