@@ -82,24 +82,32 @@ def _image_column(metadata: pq.FileMetaData) -> int | None:
     return pages.image_column_index(metadata, IMAGE_COLUMN)
 
 
-class LocalShard:
-    """A local shard: its Parquet reader, a read-only memory map, and the images' places per row group."""
+class _Shard:
+    """What both kinds of shard hold: the Parquet reader, read under one lock, and its image column's index."""
 
-    def __init__(self, path: Path):
-        self.path = path
-        try:
-            self.parquet = pq.ParquetFile(path, memory_map=True, pre_buffer=False)
-            with open_regular(path) as f:
-                self.map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-        except (OSError, ValueError, pa.ArrowException) as exc:
-            raise HanddataError(path, None, f"unreadable shard ({first_line(exc)})") from None
-        self._column = _image_column(self.parquet.metadata)
-        self._offsets: dict[int, np.ndarray | None] = {}
+    def __init__(self, parquet: pq.ParquetFile):
+        self.parquet = parquet
+        self._column = _image_column(parquet.metadata)
         self._lock = threading.Lock()
 
     def read_row_group(self, k: int, columns: list[str] | None) -> pa.Table:
         with self._lock:
             return self.parquet.read_row_group(k, columns=columns)
+
+
+class LocalShard(_Shard):
+    """A local shard: its Parquet reader, a read-only memory map, and the images' places per row group."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        try:
+            parquet = pq.ParquetFile(path, memory_map=True, pre_buffer=False)
+            with open_regular(path) as f:
+                self.map = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except (OSError, ValueError, pa.ArrowException) as exc:
+            raise HanddataError(path, None, f"unreadable shard ({first_line(exc)})") from None
+        super().__init__(parquet)
+        self._offsets: dict[int, np.ndarray | None] = {}
 
     def _places(self, k: int) -> np.ndarray | None:
         if k not in self._offsets:
@@ -119,24 +127,19 @@ class LocalShard:
         return bytes(memoryview(self.map)[int(offset) : int(offset) + int(length)])
 
 
-class RemoteShard:
+class RemoteShard(_Shard):
     """A shard on a pyarrow.fs file system, read by ranged requests (module docstring); `pages_cache` holds the
     image pages read (shared by the dataset's files)."""
 
     def __init__(self, file, where: str, pages_cache: LruCache):
         self.where, self.file, self._pages_cache = where, file, pages_cache
         try:
-            self.parquet = pq.ParquetFile(file, pre_buffer=True)
+            parquet = pq.ParquetFile(file, pre_buffer=True)
         except (OSError, ValueError, pa.ArrowException) as exc:
             raise HanddataError(where, None, f"unreadable shard ({first_line(exc)})") from None
-        self._column = _image_column(self.parquet.metadata)
+        super().__init__(parquet)
         self._footer: dict | None = None
         self._locations: dict[int, np.ndarray | None] = {}
-        self._lock = threading.Lock()
-
-    def read_row_group(self, k: int, columns: list[str] | None) -> pa.Table:
-        with self._lock:
-            return self.parquet.read_row_group(k, columns=columns)
 
     def _pages(self, k: int) -> np.ndarray | None:
         """(pages, 3) offset, size, first row of the row group's image pages, or None (read the column)."""
