@@ -120,7 +120,9 @@ def test_bad_videos_and_input(sample, tmp_path, cli):
     shutil.copytree(sample.root, root)
     broken = root / "full_scale" / f"{sample.videos[1]['video_uid']}.mp4"
     broken.write_bytes(b"not a video at all" * 100)
-    result = cli("convert", "ego4d", root, tmp_path / "a", "--kitchen")
+    # one worker: the units in order, so the broken video's error comes before the short one's ("past the end of
+    # the video", by design of the sample); in a pool whichever ends first is the one a fail-fast run reports
+    result = cli("convert", "ego4d", root, tmp_path / "a", "--kitchen", "--workers", "1")
     assert result.exit_code == 2 and "unreadable video" in result.stderr and str(broken) in result.stderr
     result = cli("convert", "ego4d", root, tmp_path / "b", "--kitchen", "--on-error", "skip")
     assert result.exit_code == 1
