@@ -132,10 +132,10 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=5, help="timed runs of each, interleaved (medians reported)")
     parser.add_argument("--no-ray", action="store_true", help="skip the --executor ray column")
     parser.add_argument("--no-zips", action="store_true", help="skip the release-zips column")
-    parser.add_argument("--small", action="store_true", help="CI's size: 600 frames, 3 runs, no Ray, no zips")
+    parser.add_argument("--small", action="store_true", help="CI's size: 300 frames, 3 runs, no Ray, no zips")
     args = parser.parse_args()
     if args.small:
-        args.sizes, args.repeat, args.no_ray, args.no_zips = [600], 3, True, True
+        args.sizes, args.repeat, args.no_ray, args.no_zips = [300], 3, True, True
     executors = ["local"] + ([] if args.no_ray else ["ray"]) + ([] if args.no_zips else ["zips"])
     here = str(Path(__file__).resolve().parent)
     print(load())

@@ -203,11 +203,11 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=66_000)
     parser.add_argument("--folder-rows", type=int, default=1_000_000, help="0: skip the dataset-folder run")
     parser.add_argument("--repeat", type=int, default=5, help="runs of eval and of its decode floor, interleaved")
-    parser.add_argument("--small", action="store_true", help="CI's size: only the folder run, on one 32,768-row "
+    parser.add_argument("--small", action="store_true", help="CI's size: only the folder run, on one 16,384-row "
                         "shard (scored in one process: a pool starts from PARALLEL_MIN_ROWS), the handdata protocol, 3 runs")
     args = parser.parse_args()
     if args.small:
-        folder_benchmark(1 << 15, 3, ("handdata",))
+        folder_benchmark(1 << 14, 3, ("handdata",))
         return
     made = time.perf_counter()
     fx = fixture_hands(0, n=args.frames, missing=False)  # egoexo4d refuses a scored hand without a prediction

@@ -60,10 +60,10 @@ def main() -> None:
     parser.add_argument("--skip-crops", action="store_true", help="only the WildHands frames")
     parser.add_argument("--repeat", type=int, default=5, help="runs of each WildHands loader, interleaved (medians)")
     parser.add_argument("--small", action="store_true", help="CI's size: 32 frames, only the WildHands streams "
-                        "and their floors with 2 workers, 3 runs")
+                        "and their floors with 2 workers, 2 runs")
     args = parser.parse_args()
     if args.small:
-        args.frames, args.skip_crops, args.repeat = 32, True, 3
+        args.frames, args.skip_crops, args.repeat = 32, True, 2
     with tempfile.TemporaryDirectory(prefix="handdata-bench-") as tmp:
         out = write_dataset(Path(tmp), args.frames)
         if not args.skip_crops:

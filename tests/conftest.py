@@ -153,9 +153,10 @@ def object_store(monkeypatch):
     monkeypatch.setattr(store_module, "_from_uri", from_uri)
 
 
-# The longest test files first (each a minute to a quarter of a minute on 2 cores, by a whole-suite run):
-# pytest-xdist's `--dist loadfile` hands the files out in the order they are collected, and a long one handed out
-# last keeps one core idle while the other finishes it. Each file's own tests keep their order.
+# The longest test files first (each a minute to a quarter of a minute on 2 cores, by a whole-suite run), so that
+# the short ones fill in at the end: pytest-xdist's `--dist loadfile` hands the files out in the order they are
+# collected (with its reordering by number of tests turned off, below: that put files of few, long tests last, where
+# one core finished them while the other idled). Each file's own tests keep their order.
 LONGEST_FIRST = ["test_readme.py", "test_ray.py", "test_demo.py", "test_wildhands.py", "test_dataset.py",
                  "test_eval_scale.py", "test_fuzz.py", "test_train_example.py", "test_epichands.py", "test_hot3d_core.py",
                  "test_cli_edges.py", "test_s3.py", "test_ego4d.py", "test_loaders.py", "test_outdir.py",
@@ -166,3 +167,8 @@ LONGEST_FIRST = ["test_readme.py", "test_ray.py", "test_demo.py", "test_wildhand
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # a stable sort
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: as --no-loadscope-reorder
+        config.option.loadscopereorder = False
