@@ -157,7 +157,9 @@ def object_store(monkeypatch):
 # the short ones fill in at the end: pytest-xdist's `--dist loadfile` hands the files out in the order they are
 # collected (with its reordering by number of tests turned off, below: that put files of few, long tests last, where
 # one core finished them while the other idled). Each file's own tests keep their order.
-LONGEST_FIRST = ["test_readme.py", "test_ray.py", "test_demo.py", "test_wildhands.py", "test_dataset.py",
+# xdist gives each worker two files at the start: test_readme and test_ray on one (its docs/cluster.md block and
+# test_ray take turns with Ray: on two workers at once one would wait), test_demo and test_wildhands on the other.
+LONGEST_FIRST = ["test_readme.py", "test_demo.py", "test_ray.py", "test_wildhands.py", "test_dataset.py",
                  "test_eval_scale.py", "test_fuzz.py", "test_train_example.py", "test_epichands.py", "test_hot3d_core.py",
                  "test_cli_edges.py", "test_s3.py", "test_ego4d.py", "test_loaders.py", "test_outdir.py",
                  "test_attacks.py", "test_contract.py", "test_fuzz_surfaces.py", "test_run.py", "test_compat.py",

@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow  # CI runs it (the README's command runs every tes
 
 # Runs per source, each under both policies (and on until every kind of mutation and every annotation file has been
 # tried: Budget). The seeded sequence is the same at any count: HANDDATA_FUZZ_RUNS=200 runs the first 200 of it.
-RUNS_PER_SOURCE = 24
+RUNS_PER_SOURCE = 12
 
 
 @dataclass

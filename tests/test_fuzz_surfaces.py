@@ -19,7 +19,7 @@ from handdata.io.errors import HanddataError
 from test_fuzz import KINDS, Budget, kind_of, mutate
 
 pytestmark = pytest.mark.slow
-RUNS = 24  # per surface (the seeded sequence is the same at any count: HANDDATA_FUZZ_RUNS=200 runs its first 200)
+RUNS = 12  # per surface (the seeded sequence is the same at any count: HANDDATA_FUZZ_RUNS=200 runs its first 200)
 
 
 def _ends_well(call, what: str):

@@ -19,8 +19,8 @@ import pytest
 from markdown_it import MarkdownIt
 
 REPO = Path(__file__).resolve().parents[1]
-FIRST_PAGES = ["README.md", "docs/cli.md", "docs/evaluation.md", "docs/python.md", "docs/loaders.md",
-               "docs/cluster.md"]  # run order
+FIRST_PAGES = ["README.md", "docs/cluster.md", "docs/cli.md", "docs/evaluation.md", "docs/python.md",
+               "docs/loaders.md"]  # run order (the cluster's block early, while no other test runs Ray)
 PAGES = FIRST_PAGES + sorted(str(p.relative_to(REPO)) for p in (REPO / "docs").glob("*.md")
                              if str(p.relative_to(REPO)) not in FIRST_PAGES)
 LANGUAGES = {"bash", "python", "text"}  # text: shown, not run
