@@ -64,7 +64,7 @@ def test_the_first_block_is_install_and_demo_then_the_ci_line():
     readme = (REPO / "README.md").read_text().splitlines()
     assert [next(line for line in readme if re.search(p, line)) for p in patterns] == lines[:2]
     assert re.match(r"^pip install torch==2\.13\.0 uv && uv pip install -e \"\.\[dev,hf,torch,ray,aria\]\" && "
-                    r"python -m pytest -q -n auto --dist loadfile$", lines[1])
+                    r"python -m pytest -q -n auto --dist loadfile -m \"not slow\"$", lines[1])
 
 
 @pytest.mark.parametrize("page", PAGES)
