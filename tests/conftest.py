@@ -67,7 +67,6 @@ def _once_per_run(tmp_path_factory, name: str, make):
     return pickle.loads(value.read_bytes())
 
 
-
 @pytest.fixture(scope="session")
 def arctic_sample(tmp_path_factory):
     """A read-only ARCTIC tree: p1 and p2 splits, cropped images, processed sequences (the full-resolution images,
