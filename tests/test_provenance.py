@@ -39,10 +39,25 @@ def test_the_manifest_records_what_each_unit_read(h2o):
                              for rel, e in files.items())
         images = unit["inputs"]["images"]
         rows = unit["counts"]["frames"]
-        assert images["count"] == rows and images["bytes"] > 0  # one PNG per row, read once, hashed as read
-        lines = "".join(f"{rel}:{(root / rel).stat().st_size}:{_sha256(root / rel)}\n" for rel in sorted(
-            f"{unit_take(files)}/rgb/{Path(p).stem}.png" for p in files if "/hand_pose/" in p))
-        assert images["content_digest"] == hashlib.sha256(lines.encode()).hexdigest()
+        pngs = _unit_images(root, files)
+        assert images["count"] == rows == len(pngs)  # one PNG per row, read once
+        assert images["bytes"] == sum((root / rel).stat().st_size for rel in pngs)
+        lines = "".join(f"{rel}:{(root / rel).stat().st_size}:{(root / rel).stat().st_mtime_ns}\n" for rel in pngs)
+        assert images["stat_digest"] == hashlib.sha256(lines.encode()).hexdigest()
+        # embedded in the rows: the shard's sha256 covers their bytes, provenance hashes none of them
+        assert images["content"] == "embedded" and "content_digest" not in images
+
+
+def _unit_images(root: Path, files: dict) -> list[str]:
+    """The PNG paths (under ROOT) of a unit's frames: one per pose file it read, sorted."""
+    return sorted(f"{unit_take(files)}/rgb/{Path(p).stem}.png" for p in files if "/hand_pose/" in p)
+
+
+def _content_digest(root: Path, images: list[str]) -> str:
+    """An images record's `content_digest` as handdata wrote it before embedded images were their own record:
+    sha256 over "path:size:sha256" lines, sorted by path."""
+    lines = "".join(f"{rel}:{(root / rel).stat().st_size}:{_sha256(root / rel)}\n" for rel in sorted(images))
+    return hashlib.sha256(lines.encode()).hexdigest()
 
 
 def unit_take(files: dict) -> str:
@@ -76,7 +91,64 @@ def test_a_touched_file_is_not_a_change_and_an_image_change_is(h2o):
     data[-20] ^= 0xFF
     first.write_bytes(bytes(data))
     problems = validate(out, source=root).problems
-    assert problems == [f"unit {other['id']}: image content changed (sha256) since the conversion"]
+    rel = first.relative_to(root).as_posix()
+    assert problems == [f"unit {other['id']}: image {rel}: content changed (not the bytes embedded in the rows) "
+                        "since the conversion"]
+
+
+def test_a_missing_or_resized_embedded_image_names_its_unit(h2o):
+    root, out = h2o
+    unit = read_manifest(out)["units"][0]
+    first = root / _unit_images(root, unit["inputs"]["files"])[0]
+    data = first.read_bytes()
+    first.write_bytes(data + b"\0")  # one byte more, at the end (a PNG decoders still read)
+    problems = validate(out, source=root).problems
+    assert len(problems) == 1 and problems[0].startswith(f"unit {unit['id']}: image ") and "changed" in problems[0]
+    first.unlink()
+    rel = first.relative_to(root).as_posix()
+    assert validate(out, source=root).problems == [f"unit {unit['id']}: image {rel}: missing since the conversion"]
+    first.write_bytes(data)  # back, with a new mtime: the same bytes as the rows'
+    assert validate(out, source=root).ok
+
+
+def test_a_manifest_with_content_digests_is_honoured(h2o):
+    """As handdata wrote it before embedded images were their own record: each unit's images with a content_digest
+    of their sha256es. A touched image is not a change; another content is."""
+    root, out = h2o
+    manifest = json.loads((out / "manifest.json").read_text())
+    for unit in manifest["units"]:
+        images = unit["inputs"]["images"]
+        del images["content"]
+        images["content_digest"] = _content_digest(root, _unit_images(root, unit["inputs"]["files"]))
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    unit = manifest["units"][0]
+    first = root / _unit_images(root, unit["inputs"]["files"])[0]
+    os.utime(first, ns=(1, 1))
+    assert validate(out, source=root).ok
+    data = bytearray(first.read_bytes())
+    data[-20] ^= 0xFF
+    first.write_bytes(bytes(data))
+    assert validate(out, source=root).problems == [
+        f"unit {unit['id']}: image content changed (sha256) since the conversion"]
+
+
+def test_reference_images_keep_a_content_digest(tmp_path):
+    """--images reference: the bytes are not in the rows, so the record is a content_digest (over the images'
+    sha256, null: only their headers were read, so a moved stat is judged a change), as before."""
+    root = tmp_path / "h2o"
+    write_h2o_sample(root)
+    convert("h2o", root, tmp_path / "out", workers=1, images="reference")
+    manifest = read_manifest(tmp_path / "out")
+    unit = manifest["units"][0]
+    images = unit["inputs"]["images"]
+    pngs = _unit_images(root, unit["inputs"]["files"])
+    lines = "".join(f"{rel}:{(root / rel).stat().st_size}:None\n" for rel in pngs)
+    assert images["content_digest"] == hashlib.sha256(lines.encode()).hexdigest() and "content" not in images
+    assert validate(tmp_path / "out", source=root).ok
+    first = root / pngs[0]
+    first.write_bytes(first.read_bytes() + b"\0")  # the rows' check of the referenced file names it too
+    problems = validate(tmp_path / "out", source=root).problems
+    assert f"unit {unit['id']}: image content changed (sha256) since the conversion" in problems
 
 
 def test_a_discovery_file_concerns_every_unit(h2o):

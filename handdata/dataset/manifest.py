@@ -25,7 +25,8 @@ from typing import Any, Iterable
 from handdata.dataset.layout import MANIFEST, WORK_DIR, dataset_file, listed_path  # noqa: F401 (the names' home)
 from handdata.core.schema import SIDES
 from handdata.io.errors import HanddataError
-from handdata.io.fields import Int, ListOf, MapOf, Optional, Record, Spec, Str, check
+from handdata.io.fields import AnyOf, Choice, Int, ListOf, MapOf, Optional, Record, Spec, Str, check
+from handdata.io.provenance import EMBEDDED
 
 FORMAT = "handdata"
 LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")  # a layer's name is its folder's, labels/<name>: never a path
@@ -41,8 +42,11 @@ SHA256 = Str(r"[0-9a-f]{64}")
 SIDE_COUNTS = Record(valid=COUNT, with_3d=COUNT, with_mask=COUNT)
 SHARD = Record(path=Str(), rows=COUNT, bytes=COUNT, sha256=SHA256, row_groups=Optional(ListOf(COUNT)))
 INPUT = Record(size=COUNT, mtime_ns=Int(), sha256=Optional(SHA256))  # a source file read (handdata.io.provenance)
-INPUTS = Record(files=Optional(MapOf(Str(), INPUT)),
-                images=Optional(Record(count=COUNT, stat_digest=SHA256, content_digest=SHA256)))
+IMAGES = AnyOf((  # a unit's images, summarised: their content embedded in its rows, or a digest of it
+    Record(count=COUNT, stat_digest=SHA256, content=Choice((EMBEDDED,)), content_digest=Optional(SHA256)),
+    Record(count=COUNT, stat_digest=SHA256, content_digest=SHA256)),
+    f"an object with count, stat_digest and content_digest, or content {EMBEDDED!r}")
+INPUTS = Record(files=Optional(MapOf(Str(), INPUT)), images=Optional(IMAGES))
 FIELDS = Record(
     format=Str(), schema_version=Int(0, 1 << 20), source=Record(root=Str(), dataset=Str()),
     shards=ListOf(SHARD),
@@ -167,8 +171,9 @@ class Provenance:
 @dataclass(frozen=True)
 class UnitInfo:
     """A unit of the conversion (a sequence and camera, a video): its id, its shard files, its counts and errors,
-    and the source files it read (`inputs`: files, path under ROOT -> size, mtime_ns, sha256; images, the count and
-    digests of the images it referenced: handdata.io.provenance)."""
+    and the source files it read (`inputs`: files, path under ROOT -> size, mtime_ns, sha256; images, the count, the
+    stat digest and the content of the images it read, `content` "embedded" where their bytes are its rows' own,
+    else a `content_digest`: handdata.io.provenance)."""
 
     id: str
     shards: list[ShardInfo]

@@ -195,7 +195,7 @@ def load_images(files: list[tuple[Path, str]], mode: str, sizes: list[int] | Non
                     if st.st_size != size or f.readinto(memoryview(buffer)[start : start + size]) != size:
                         raise HanddataError(path, None, "file changed size while being read")
                 view = memoryview(buffer)[start : start + size]
-                provenance.note(path, view, kind="image", stat=st)
+                provenance.note(path, kind="image", stat=st, embedded=True)  # the row holds these bytes: not hashed
                 info = probe_buffer(view, path)
             except HanddataError as exc:
                 errors.append(exc)

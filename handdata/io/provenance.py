@@ -2,10 +2,17 @@
 read (not in a second pass), recorded per unit in the manifest; `changes` says which units' inputs changed since.
 
 The readers of handdata.io note what they read while a `recording()` is open (one per unit in a worker, one for
-discovery): whole-file reads (JSON, pickles, text, images) hash the bytes they hold; streamed JSON hashes as it
-streams; files read in part (memory-mapped arrays, zip and tar archives whose members are read, videos) record size
-and mtime only (`sha256` null), so a change there is judged by those two. Paths are recorded as the readers saw
-them (absolute); the runner stores them relative to ROOT where they are under it.
+discovery): whole-file reads (JSON, pickles, text) hash the bytes they hold; streamed JSON hashes as it streams;
+files read in part (memory-mapped arrays, zip and tar archives whose members are read, videos) record size and
+mtime only (`sha256` null), so a change there is judged by those two. Paths are recorded as the readers saw them
+(absolute); the runner stores them relative to ROOT where they are under it.
+
+Images are many, so a unit's are summarised: a digest of their (path, size, mtime) and their content. An image
+embedded in the rows (--images embed) is its own record of content: the bytes in the unit's shards are the bytes
+read, and the shard's sha256 in the manifest covers them, so it is noted `embedded` with its stat and not hashed
+a second time; a unit whose images are all embedded records `"content": "embedded"` where the others record a
+`content_digest` (over each image's sha256: null for a reference-mode image, whose headers alone are read).
+`validate --source` compares an embedded image whose stat moved with the bytes in the shards (`image_changes`).
 """
 
 from __future__ import annotations
@@ -14,10 +21,11 @@ import hashlib
 import os
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO, Iterator
+from typing import BinaryIO, Callable, Iterable, Iterator
 
 from handdata.io.atomic import file_digest
 
+EMBEDDED = "embedded"  # a unit's images record `content`: their bytes are the rows' own (image.bytes)
 _current: dict[str, dict] | None = None  # the open recording of this process (units run one at a time per process)
 
 
@@ -41,10 +49,11 @@ def _stat(path: Path) -> dict | None:
 
 
 def note(path: str | Path, data: bytes | memoryview | None = None, sha256: str | None = None,
-         kind: str = "file", stat: os.stat_result | None = None) -> None:
+         kind: str = "file", stat: os.stat_result | None = None, embedded: bool = False) -> None:
     """`path` was read: whole (`data`, hashed here; or its `sha256`), or in part (neither); `kind` "image" for the
     image files rows store or reference (summarised per unit, they are many); `stat`: the reader's own stat of
-    it, when it made one (no second stat)."""
+    it, when it made one (no second stat); `embedded`: read whole, its bytes stored verbatim in the rows (not
+    hashed: the shard's own sha256 covers them)."""
     if _current is None:
         return
     entry = {"size": stat.st_size, "mtime_ns": stat.st_mtime_ns} if stat is not None else _stat(Path(path))
@@ -54,7 +63,7 @@ def note(path: str | Path, data: bytes | memoryview | None = None, sha256: str |
     previous = _current.get(str(path))
     if previous is not None and previous.get("sha256") and digest is None:
         return  # read whole before: keep the hash
-    _current[str(path)] = {**entry, "sha256": digest, "kind": kind}
+    _current[str(path)] = {**entry, "sha256": digest, "kind": kind, **({"embedded": True} if embedded else {})}
 
 
 class HashingReader:
@@ -86,23 +95,30 @@ class HashingReader:
 
 def summarise(inputs: dict[str, dict], root: Path) -> dict:
     """What a unit's manifest entry keeps: {"files": {path: {size, mtime_ns, sha256}}, "images": {count, bytes,
-    stat_digest, content_digest}}, paths relative to ROOT where they are under it. Images are summarised (a unit
-    has thousands): `stat_digest` over their (path, size, mtime), `content_digest` over (path, size, sha256)."""
+    stat_digest, and content_digest or content}}, paths relative to ROOT where they are under it. Images are
+    summarised (a unit has thousands): `stat_digest` over their (path, size, mtime); when all are embedded in the
+    rows, `"content": "embedded"` (their bytes are in the unit's shards), otherwise `content_digest` over (path,
+    size, sha256)."""
     keyed = _keys(Path(root))
     files, images = {}, []
+    embedded = True
     for path, entry in inputs.items():
         key = keyed(path)
         record = {k: entry[k] for k in ("size", "mtime_ns", "sha256")}
         if entry.get("kind") == "image":
             images.append((key, record))
+            embedded = embedded and entry.get("embedded", False)
         else:
             files[key] = record
     images.sort()
     out: dict = {"files": dict(sorted(files.items()))}
     if images:
         out["images"] = {"count": len(images), "bytes": sum(r["size"] for _, r in images),
-                         "stat_digest": _digest(f"{k}:{r['size']}:{r['mtime_ns']}" for k, r in images),
-                         "content_digest": _digest(f"{k}:{r['size']}:{r['sha256']}" for k, r in images)}
+                         "stat_digest": _digest(f"{k}:{r['size']}:{r['mtime_ns']}" for k, r in images)}
+        if embedded:
+            out["images"]["content"] = EMBEDDED
+        else:  # an embedded image among others has no sha256 here (null, as a reference-mode image's)
+            out["images"]["content_digest"] = _digest(f"{k}:{r['size']}:{r['sha256']}" for k, r in images)
     return out
 
 
@@ -149,8 +165,12 @@ def _now(root: Path, rel: str) -> dict | str:
     return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
 
 
-def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
-    """What changed in a unit's images (their paths under ROOT, from its rows), or None."""
+def image_changes(summary: dict, images: list[str], root: Path,
+                  embedded: Callable[[], Iterable[tuple[str, bytes]]] | None = None) -> str | None:
+    """What changed in a unit's images (their paths under ROOT, from its rows), or None. Where their stats moved,
+    their content is compared: with the `content_digest` recorded, or, for images embedded in the rows
+    (`"content": "embedded"`), with the bytes `embedded()` gives (path, bytes: the unit's rows, a row group at a
+    time; the caller reads the shards)."""
     stats = []
     for rel in sorted(images):
         now = _now(root, rel)
@@ -161,8 +181,31 @@ def image_changes(summary: dict, images: list[str], root: Path) -> str | None:
         return f"{len(stats)} images where {summary['count']} were read"
     if _digest(f"{k}:{s['size']}:{s['mtime_ns']}" for k, s in stats) == summary["stat_digest"]:
         return None
+    if summary.get("content") == EMBEDDED:
+        if embedded is None:
+            raise ValueError("images embedded in the rows: their bytes are needed to compare")
+        for rel, data in embedded():
+            now = _read(root, rel)
+            if isinstance(now, str):
+                return f"image {rel}: {now}"
+            if now != data:
+                return f"image {rel}: content changed (not the bytes embedded in the rows)"
+        return None
     content = _digest(f"{k}:{s['size']}:{file_digest(Path(root) / k)}" for k, s in stats)
     return None if content == summary["content_digest"] else "image content changed (sha256)"
+
+
+def _read(root: Path, rel: str) -> bytes | str:
+    """The bytes of the file `rel` names under ROOT, checked as `_now` checks it, or what keeps it from being read."""
+    from handdata.io.errors import HanddataError
+    from handdata.io.paths import inside, read_regular
+
+    try:
+        return read_regular(inside(Path(root), rel, "manifest.json"), root)
+    except HanddataError as exc:
+        return exc.reason
+    except OSError:
+        return "missing"
 
 
 def changes(inputs: dict[str, dict], root: Path) -> list[tuple[str, str]]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pyarrow as pa
@@ -141,10 +142,22 @@ def source_changes(store, manifest: Manifest, root: Path) -> list[str]:
         if unit.input_images:
             paths = [p for s in unit.shards for p in pq.read_table(store.source(listed_path(s.path, None)),
                                                                     columns=["image.path"]).column(0).to_pylist()]
-            what = provenance.image_changes(unit.input_images, paths, root)
+            what = provenance.image_changes(unit.input_images, paths, root, lambda: _embedded_images(store, unit))
             if what:
                 problems.append(f"unit {unit.id}: {what} since the conversion")
     return problems
+
+
+def _embedded_images(store, unit) -> Iterator[tuple[str, bytes]]:
+    """(image.path, image.bytes) of each of a unit's rows, read a row group at a time (bounded memory): the
+    bytes a conversion in embed mode read, for provenance.image_changes to compare with the source's."""
+    for shard in unit.shards:
+        parquet = pq.ParquetFile(store.source(listed_path(shard.path, None)), pre_buffer=False)
+        for group in range(parquet.num_row_groups):
+            image = parquet.read_row_group(group, columns=["image.path", "image.bytes"]).column("image")
+            for chunk in image.chunks:
+                for rel, data in zip(chunk.field("path").to_pylist(), chunk.field("bytes")):
+                    yield rel, data.as_py()
 
 
 def _differences(recorded: dict, counted: dict) -> str:
