@@ -132,9 +132,9 @@ def test_a_manifest_with_content_digests_is_honoured(h2o):
         f"unit {unit['id']}: image content changed (sha256) since the conversion"]
 
 
-def test_reference_images_keep_a_content_digest(tmp_path):
-    """--images reference: the bytes are not in the rows, so the record is a content_digest (over the images'
-    sha256, null: only their headers were read, so a moved stat is judged a change), as before."""
+def test_reference_images_are_judged_by_their_stats(tmp_path):
+    """--images reference: the bytes are not in the rows and only the images' headers were read, so the record is
+    their stats (content "headers"): a moved size or mtime is named as such, never as a content change."""
     root = tmp_path / "h2o"
     write_h2o_sample(root)
     convert("h2o", root, tmp_path / "out", workers=1, images="reference")
@@ -142,13 +142,15 @@ def test_reference_images_keep_a_content_digest(tmp_path):
     unit = manifest["units"][0]
     images = unit["inputs"]["images"]
     pngs = _unit_images(root, unit["inputs"]["files"])
-    lines = "".join(f"{rel}:{(root / rel).stat().st_size}:None\n" for rel in pngs)
-    assert images["content_digest"] == hashlib.sha256(lines.encode()).hexdigest() and "content" not in images
+    lines = "".join(f"{rel}:{(root / rel).stat().st_size}:{(root / rel).stat().st_mtime_ns}\n" for rel in pngs)
+    assert images["stat_digest"] == hashlib.sha256(lines.encode()).hexdigest()
+    assert images["content"] == "headers" and "content_digest" not in images
     assert validate(tmp_path / "out", source=root).ok
     first = root / pngs[0]
-    first.write_bytes(first.read_bytes() + b"\0")  # the rows' check of the referenced file names it too
-    problems = validate(tmp_path / "out", source=root).problems
-    assert f"unit {unit['id']}: image content changed (sha256) since the conversion" in problems
+    os.utime(first, ns=(1, 1))
+    assert validate(tmp_path / "out", source=root).problems == [
+        f"unit {unit['id']}: images modified (only their headers were read: judged by size and mtime) since the "
+        "conversion"]
 
 
 def test_a_discovery_file_concerns_every_unit(h2o):

@@ -26,7 +26,7 @@ from handdata.dataset.layout import MANIFEST, WORK_DIR, dataset_file, listed_pat
 from handdata.core.schema import SIDES
 from handdata.io.errors import HanddataError
 from handdata.io.fields import AnyOf, Choice, Int, ListOf, MapOf, Optional, Record, Spec, Str, check
-from handdata.io.provenance import EMBEDDED
+from handdata.io.provenance import EMBEDDED, HEADERS
 
 FORMAT = "handdata"
 LAYER_NAME = re.compile(r"[a-z][a-z0-9_]{0,39}")  # a layer's name is its folder's, labels/<name>: never a path
@@ -43,9 +43,9 @@ SIDE_COUNTS = Record(valid=COUNT, with_3d=COUNT, with_mask=COUNT)
 SHARD = Record(path=Str(), rows=COUNT, bytes=COUNT, sha256=SHA256, row_groups=Optional(ListOf(COUNT)))
 INPUT = Record(size=COUNT, mtime_ns=Int(), sha256=Optional(SHA256))  # a source file read (handdata.io.provenance)
 IMAGES = AnyOf((  # a unit's images, summarised: their content embedded in its rows, or a digest of it
-    Record(count=COUNT, stat_digest=SHA256, content=Choice((EMBEDDED,)), content_digest=Optional(SHA256)),
+    Record(count=COUNT, stat_digest=SHA256, content=Choice((EMBEDDED, HEADERS)), content_digest=Optional(SHA256)),
     Record(count=COUNT, stat_digest=SHA256, content_digest=SHA256)),
-    f"an object with count, stat_digest and content_digest, or content {EMBEDDED!r}")
+    f"an object with count, stat_digest and content_digest, or content {EMBEDDED!r} or {HEADERS!r}")
 INPUTS = Record(files=Optional(MapOf(Str(), INPUT)), images=Optional(IMAGES))
 FIELDS = Record(
     format=Str(), schema_version=Int(0, 1 << 20), source=Record(root=Str(), dataset=Str()),

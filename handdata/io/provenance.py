@@ -26,6 +26,7 @@ from typing import BinaryIO, Callable, Iterable, Iterator
 from handdata.io.atomic import file_digest
 
 EMBEDDED = "embedded"  # a unit's images record `content`: their bytes are the rows' own (image.bytes)
+HEADERS = "headers"  # or: only their headers were read (--images reference), so size and mtime are what is known
 _current: dict[str, dict] | None = None  # the open recording of this process (units run one at a time per process)
 
 
@@ -97,7 +98,8 @@ def summarise(inputs: dict[str, dict], root: Path) -> dict:
     """What a unit's manifest entry keeps: {"files": {path: {size, mtime_ns, sha256}}, "images": {count, bytes,
     stat_digest, and content_digest or content}}, paths relative to ROOT where they are under it. Images are
     summarised (a unit has thousands): `stat_digest` over their (path, size, mtime); when all are embedded in the
-    rows, `"content": "embedded"` (their bytes are in the unit's shards), otherwise `content_digest` over (path,
+    rows, `"content": "embedded"` (their bytes are in the unit's shards); when only their headers were read
+    (reference mode), `"content": "headers"` (judged by size and mtime); otherwise `content_digest` over (path,
     size, sha256)."""
     keyed = _keys(Path(root))
     files, images = {}, []
@@ -117,6 +119,8 @@ def summarise(inputs: dict[str, dict], root: Path) -> dict:
                          "stat_digest": _digest(f"{k}:{r['size']}:{r['mtime_ns']}" for k, r in images)}
         if embedded:
             out["images"]["content"] = EMBEDDED
+        elif all(r["sha256"] is None for _, r in images):
+            out["images"]["content"] = HEADERS
         else:  # an embedded image among others has no sha256 here (null, as a reference-mode image's)
             out["images"]["content_digest"] = _digest(f"{k}:{r['size']}:{r['sha256']}" for k, r in images)
     return out
@@ -191,6 +195,8 @@ def image_changes(summary: dict, images: list[str], root: Path,
             if now != data:
                 return f"image {rel}: content changed (not the bytes embedded in the rows)"
         return None
+    if summary.get("content") == HEADERS:
+        return "images modified (only their headers were read: judged by size and mtime)"
     content = _digest(f"{k}:{s['size']}:{file_digest(Path(root) / k)}" for k, s in stats)
     return None if content == summary["content_digest"] else "image content changed (sha256)"
 
