@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 import handdata
+import handdata.converters.ego4d
 from handdata.converters import hint
 from handdata.core.context import Context
 from handdata.core.joints import MANO21_NAMES

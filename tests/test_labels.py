@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import handdata
+import handdata.converters.visor
 from handdata.core import masks
 from handdata.core.context import Context
 from handdata.io.errors import HanddataError

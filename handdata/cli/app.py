@@ -21,11 +21,13 @@ from typing import Annotated, Callable, List, Optional
 
 import typer
 import typer.core
+import typer.main
 
+from handdata.converters import SUMMARIES
 from handdata.io.errors import HanddataError
 from handdata.core.options import OnError
 from handdata.core.options import RunOptions, field_type, flag_name
-from handdata.dataset.store import location
+from handdata.dataset.layout import location
 
 class _OneLineErrors(typer.core.TyperGroup):
     """Usage errors (an unknown option, a bad value) as one line on stderr, exit 2, like every other bad input."""
@@ -125,10 +127,35 @@ Workers, Executor, RayAddress = (RUN_OPTIONS[k][0] for k in EXECUTION)
 
 
 class _SourceGroup(typer.core.TyperGroup):
-    """`handdata convert SOURCE`: an unknown SOURCE gets the registry's message (the known sources)."""
+    """`handdata convert SOURCE`: one command per registered source, built from its converter's Options when that
+    source is first asked for, so that `handdata --help` and `handdata convert --help` (names and summaries, from
+    the registry) import no converter. An unknown SOURCE gets the registry's message (the known sources)."""
+
+    _listing = False  # formatting this group's help: the commands' names and summaries are enough
+
+    def list_commands(self, ctx) -> list[str]:
+        return list(SUMMARIES)
+
+    def get_command(self, ctx, name: str):
+        if name not in SUMMARIES:
+            return None
+        if self._listing:
+            return typer.core.TyperCommand(name, help=SUMMARIES[name])
+        if name not in self.commands:
+            from handdata.converters import get
+
+            self.commands[name] = _click_command(_convert_command(name, get(name)), name)
+        return self.commands[name]
+
+    def format_help(self, ctx, formatter) -> None:
+        self._listing = True
+        try:
+            super().format_help(ctx, formatter)
+        finally:
+            self._listing = False
 
     def resolve_command(self, ctx, args):
-        if args and args[0] not in self.commands and not args[0].startswith("-"):
+        if args and args[0] not in SUMMARIES and not args[0].startswith("-"):
             from handdata.converters import get
 
             try:
@@ -136,6 +163,13 @@ class _SourceGroup(typer.core.TyperGroup):
             except HanddataError as exc:
                 ctx.fail(str(exc))
         return super().resolve_command(ctx, args)
+
+
+def _click_command(function: Callable, name: str):
+    """The click command typer makes of `function` (as `app.command(name)` would)."""
+    single = typer.Typer(add_completion=False)
+    single.command(name)(function)
+    return typer.main.get_command(single)
 
 
 convert_app = typer.Typer(no_args_is_help=True, cls=_SourceGroup, help="Convert a source dataset into handdata "
@@ -177,15 +211,8 @@ def _convert_command(name: str, module) -> Callable:
           for key, (annotation, default) in RUN_OPTIONS.items()),
     ]
     command.__signature__ = inspect.Signature(parameters)
-    command.__doc__ = (module.__doc__ or name).strip().splitlines()[0]
+    command.__doc__ = SUMMARIES[name]
     return _handles_errors(command)
-
-
-def _register_converters() -> None:
-    from handdata.converters import CONVERTERS
-
-    for name, module in CONVERTERS.items():
-        convert_app.command(name)(_convert_command(name, module))
 
 
 def _convert(source: str, root: Path, out: str, options, **run_values) -> None:
@@ -208,8 +235,6 @@ def _convert(source: str, root: Path, out: str, options, **run_values) -> None:
             typer.echo(f"... and {len(summary.errors) - 10} more (manifest.json 'errors')", err=True)
         raise typer.Exit(1)
 
-
-_register_converters()
 
 
 label_app = typer.Typer(no_args_is_help=True, help="Add a label layer (pseudo-labels) to a dataset.")

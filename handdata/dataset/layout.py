@@ -1,5 +1,6 @@
-"""Where things are in a dataset folder (DESIGN.md §4): the names of its files and folders, and the one rule by
-which a path that a manifest lists becomes a file inside OUT (never outside it).
+"""Where things are in a dataset folder (DESIGN.md §4): the names of its files and folders, the one rule by
+which a path that a manifest lists becomes a file inside OUT (never outside it), and how a dataset argument names
+its place (a local path, or a pyarrow.fs URI kept as a string).
 
     OUT/manifest.json  OUT/README.md (the card)  OUT/shards/  OUT/labels/<layer>/  OUT/_work/ (a run's, until done)
 """
@@ -15,6 +16,15 @@ CARD = "README.md"
 SHARDS_DIR = "shards"
 LABELS_DIR = "labels"
 WORK_DIR = "_work"
+
+
+def is_uri(location: str | Path) -> bool:
+    return isinstance(location, str) and "://" in location
+
+
+def location(value: str | Path) -> str | Path:
+    """A dataset argument as given: a URI stays a string (a Path would fold its `//`), anything else is a Path."""
+    return value if is_uri(value) else Path(value)
 
 
 def listed_path(rel, named_in: str | Path | None) -> str:

@@ -26,21 +26,12 @@ import tempfile
 from pathlib import Path, PurePosixPath
 from typing import Iterator
 
-from handdata.dataset.layout import WORK_DIR, dataset_file
+from handdata.dataset.layout import WORK_DIR, dataset_file, is_uri, location  # noqa: F401 (location: also here)
 from handdata.io.atomic import json_bytes, stream_digest, write_atomic
 from handdata.io.errors import HanddataError, first_line
 from handdata.io.paths import open_regular
 
 log = logging.getLogger(__name__)
-
-
-def is_uri(location: str | Path) -> bool:
-    return isinstance(location, str) and "://" in location
-
-
-def location(value: str | Path) -> str | Path:
-    """A dataset argument as given: a URI stays a string (a Path would fold its `//`), anything else is a Path."""
-    return value if is_uri(value) else Path(value)
 
 
 def local_root(location: str | Path, what: str = "dataset root") -> Path:
