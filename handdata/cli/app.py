@@ -4,6 +4,10 @@ Exit codes: 0 done; 1 done, but items were skipped under --on-error skip; 2 bad 
 the file and what was wrong); 3 an internal error (a bug: rerun with --debug for the traceback); 130 interrupted
 (Ctrl-C: one line). `--debug` and `--verbose` go before or after the command; a stdout its reader closed
 (`handdata demo | head -1`) ends the command quietly, exit 0.
+
+Start-up: every command, and `--help`, first imports this module, so it imports only typer and light modules
+(options, errors, the converter registry's names); each command imports the library it calls in its body, and a
+source's `convert` command is built from its converter when that source runs (tests/test_cli_startup.py).
 """
 
 from __future__ import annotations
