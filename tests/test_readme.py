@@ -150,14 +150,19 @@ def test_each_block_runs(workdir, block, request):
     for extra, uses in EXTRAS.items():
         if uses.search(block.body) and importlib.util.find_spec(extra) is None:
             pytest.skip(f"{block.name} needs the {extra} extra, not installed here")
-    if EXTRAS["ray"].search(block.body):
+    starts_ray = EXTRAS["ray"].search(block.body)
+    if starts_ray:
         request.getfixturevalue("ray_turn")  # its `ray stop` ends every Ray process of the machine
     if block.language == "bash":
-        for line in block.body.strip().splitlines():
-            result = subprocess.run(["bash", "-c", f"set -o pipefail; {line}"], cwd=workdir, env=_env(),
-                                    capture_output=True, text=True, timeout=600)
-            assert result.returncode == 0, f"{block.name}: {line}\n{result.stdout}\n{result.stderr}"
-            assert "Traceback" not in result.stderr, f"{block.name}: {line}\n{result.stderr}"
+        try:
+            for line in block.body.strip().splitlines():
+                result = subprocess.run(["bash", "-c", f"set -o pipefail; {line}"], cwd=workdir, env=_env(),
+                                        capture_output=True, text=True, timeout=600)
+                assert result.returncode == 0, f"{block.name}: {line}\n{result.stdout}\n{result.stderr}"
+                assert "Traceback" not in result.stderr, f"{block.name}: {line}\n{result.stderr}"
+        finally:  # a `ray start` that failed half-way (e.g. timed out on a loaded machine) leaves its GCS running
+            if starts_ray:
+                subprocess.run(["ray", "stop", "--force"], env=_env(), capture_output=True, timeout=120)
     else:
         script = workdir / "scripts" / f"{block.page.replace('/', '_').removesuffix('.md')}_{block.index}.py"
         script.write_text(block.body)
