@@ -26,7 +26,7 @@ from handdata.core import masks  # noqa: E402
 from handdata.io.errors import HanddataError  # noqa: E402
 from handdata.tools.export import export_names  # noqa: E402
 from handdata.labels.wildhands import label_wildhands  # noqa: E402
-from handdata.loaders.wildhands import WildHandsFrames, WildHandsTransform  # noqa: E402
+from handdata.loaders.wildhands import WildHandsFrames, WildHandsTransform, official  # noqa: E402
 from handdata.samples.wildhands import write_wildhands_files  # noqa: E402
 from handdata.loaders.wildhands.classes import hand_source, official_class  # noqa: E402
 from handdata.core.schema import given  # noqa: E402
@@ -215,6 +215,60 @@ def test_official_crops_are_the_blurred_letterbox_upsampled(demo):
             assert _psnr(_denormalise(inputs[f"{s}_img"]), np.clip(crop, 0, 255)) > 35
             checked += 1
     assert checked >= 8
+
+
+def _rgb_processing(bgr: np.ndarray, rot: float = 0.0, pn=(1.0, 1.0, 1.0), centre=None) -> np.ndarray:
+    """read_img and rgb_processing as WildHands writes them (common/data_utils.py): the whole image to RGB float32,
+    the 5x5 sigma-8 blur over all of it, the bicubic warp by gen_trans_from_patch_cv's float32 matrix (the patch
+    centre, its middle bottom and middle right -> 224 px), the colour gains, clipped, / 255."""
+    h, w = bgr.shape[:2]
+    cx, cy = centre if centre is not None else (w / 2, h / 2)
+    side, a = int(max(w, h)), np.pi * rot / 180
+    centre_pt = np.array([cx, cy], np.float32)
+    down = np.array([-np.sin(a) * side / 2, np.cos(a) * side / 2], np.float32)
+    right = np.array([np.cos(a) * side / 2, np.sin(a) * side / 2], np.float32)
+    src = np.stack([centre_pt, centre_pt + down, centre_pt + right]).astype(np.float32)
+    dst = np.array([[112, 112], [112, 224], [224, 112]], np.float32)
+    matrix = cv2.getAffineTransform(src, dst).astype(np.float32)
+    blurred = cv2.GaussianBlur(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32), (5, 5), 8.0)
+    patch = cv2.warpAffine(blurred, matrix, (224, 224), flags=cv2.INTER_CUBIC)
+    return (np.clip(patch * np.asarray(pn, np.float32), 0, 255) / 255.0).astype(np.float32)
+
+
+def _normalised(image01: np.ndarray) -> np.ndarray:
+    """torchvision's Normalize(ImageNet mean, std) of a (224, 224, 3) image, as (3, 224, 224) float32."""
+    mean, std = np.array([0.485, 0.456, 0.406], np.float32), np.array([0.229, 0.224, 0.225], np.float32)
+    return ((image01 - mean) / std).transpose(2, 0, 1)
+
+
+def test_the_letterbox_blurs_only_the_rows_read_and_is_the_whole_blur_bit_for_bit():
+    """letterbox_image converts and blurs only the bands of rows the unrotated warp reads (a 2800 px side: about a
+    third of them), in a buffer each thread reuses: equal, to the last bit, to the blur of the whole image; a
+    second image of the same size and then another size leave nothing of the first one behind."""
+    rng = np.random.default_rng(5)
+    frames = [rng.integers(0, 256, shape, dtype=np.uint8) for shape in ((900, 2800, 3), (900, 2800, 3), (2800, 501, 3),
+                                                                        (400, 560, 3))]
+    for bgr, rot, pn, centre in ((frames[0], 0.0, (1.0, 1.0, 1.0), None), (frames[1], 0.0, (1.3, 0.7, 1.1), None),
+                                 (frames[2], 0.0, (1.0, 1.0, 1.0), (500, 1499)), (frames[3], 12.5, (1.0, 1.0, 1.0), None),
+                                 (frames[0], 0.0, (1.0, 1.0, 1.0), None)):
+        size = (bgr.shape[1], bgr.shape[0])
+        got = official.letterbox_image(bgr, size, rot, pn, centre)
+        assert got.dtype == np.float32 and got.shape == (224, 224, 3)
+        np.testing.assert_array_equal(got, _rgb_processing(bgr, rot, pn, centre))
+
+
+def test_official_images_handed_over_are_float32_and_the_official_values(demo):
+    """The official fidelity's img, as the user gets it (the conversion to float32 now happens per band of rows
+    read): float32 (3, 224, 224), C-contiguous, equal to the last bit to Normalize(rgb_processing(read_img))."""
+    frames = _frames(demo, "epichands/pose")
+    ds = frames.datasets[0]
+    for i in range(2):
+        inputs, _, _ = frames[i]
+        bgr = cv2.imdecode(np.frombuffer(ds.image_bytes(ds[int(frames.index[i, 1])]["image"]), np.uint8),
+                           cv2.IMREAD_COLOR)
+        assert inputs["img"].dtype == np.float32 and inputs["img"].shape == (3, 224, 224)
+        assert inputs["img"].flags.c_contiguous
+        np.testing.assert_array_equal(inputs["img"], _normalised(_rgb_processing(bgr)))
 
 
 def test_mask_targets_are_the_gt_mask_letterboxed(demo):

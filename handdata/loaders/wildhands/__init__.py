@@ -243,7 +243,7 @@ def wildhands_sample(row: dict, dataset: Dataset, spec: OfficialClass, options: 
         image224 = native.warp(np.vstack([matrix, [0, 0, 1]]), float(max(size)))  # BGR uint8
     else:
         native = None
-        image224 = official.letterbox_image(_decode_rgb(data, row["sample_id"]), size, aug.rot, aug.pn, centre)
+        image224 = official.letterbox_image(_decoded(data, row["sample_id"]), size, aug.rot, aug.pn, centre)
     normalise = (lambda image: _normalise_bgr8(image, aug.pn)) if sharp else official.normalise_image
     inputs["img"] = normalise(image224)
     crops = {side: _crop(image224, native, size, matrix, box, spec.crop_scale) for side, box in boxes.items()}
@@ -398,10 +398,7 @@ class _Native:
     def need(self, extents_px) -> None:
         """Decode for outputs covering these image-pixel extents (call before warp)."""
         r = min(decode_scale(e) for e in extents_px) if self.jpeg else 1
-        pixels = decode(self.data, reduce=r)
-        if pixels is None:
-            raise HanddataError(self.where, None, "image does not decode")
-        self.finest, self.reduced = r, {r: pixels}
+        self.finest, self.reduced = r, {r: _decoded(self.data, self.where, r)}
 
     def _pixels(self, r: int) -> np.ndarray:
         if r not in self.reduced:
@@ -424,12 +421,12 @@ class _Native:
         return out
 
 
-def _decode_rgb(data: bytes, where: str) -> np.ndarray:
-    """read_img: the full image, RGB float32 0-255."""
-    pixels = decode(data)
+def _decoded(data: bytes, where: str, reduce: int = 1) -> np.ndarray:
+    """The image, BGR uint8, at 1/reduce of its size (read_img's is the full one)."""
+    pixels = decode(data, reduce=reduce)
     if pixels is None:
         raise HanddataError(where, None, "image does not decode")
-    return cv2.cvtColor(pixels, cv2.COLOR_BGR2RGB).astype(np.float32)
+    return pixels
 
 
 def _mirrored(crop):

@@ -19,6 +19,7 @@ side h = max(W, H); `rgb_processing`, `j2d_processing`), then cuts each hand's c
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -29,6 +30,7 @@ IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)  # args.img_norm_mea
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 BLUR_KERNEL, BLUR_SIGMA = 5, 8.0  # generate_patch_image's anti-aliasing
 WEAK_PERSPECTIVE_FOCAL = 1000.0  # args.focal_length, in full-image pixels
+_BUFFERS = threading.local()  # letterbox_image's image buffer, one per thread (FrameStream prefetches in threads)
 
 
 @dataclass(frozen=True)
@@ -108,15 +110,66 @@ def normalised(uv224: np.ndarray) -> np.ndarray:
     return (2.0 * np.asarray(uv224, np.float64) / RES - 1.0).astype(np.float32)
 
 
-def letterbox_image(rgb: np.ndarray, size: tuple[int, int], rot: float, pn, centre=None) -> np.ndarray:
-    """rgb_processing: (H, W, 3) float32 RGB 0-255 -> (224, 224, 3) float32 in [0, 1], blurred, warped bicubic,
-    with the colour gains."""
+def letterbox_image(bgr: np.ndarray, size: tuple[int, int], rot: float, pn, centre=None) -> np.ndarray:
+    """rgb_processing of read_img's image: the decoder's (H, W, 3) BGR uint8 -> (224, 224, 3) float32 RGB in [0, 1],
+    the RGB float32 image blurred at full resolution, warped bicubic, with the colour gains.
+
+    Without rotation only the bands of rows the warp reads are converted and blurred, each with 2 rows of context
+    either side (OpenCV's reflect-101 border at the image's edges, as for the whole image): a blurred pixel depends
+    on its 5x5 neighbourhood alone and each row keeps its full width, so the rows read are the whole image's blur,
+    bit for bit (a 2800 x 2000 frame: 36% of its rows are read, 68% converted and blurred; a 1920 x 1080 one: all of
+    them); the rows never read stay zero. A rotated warp reads nearly every row (and images under 6 rows have no inner rows): the whole image is
+    blurred."""
     w, h = size
     cx, cy = centre if centre is not None else (w / 2, h / 2)
-    blur = cv2.GaussianBlur(rgb, (BLUR_KERNEL, BLUR_KERNEL), BLUR_SIGMA)
-    patch = cv2.warpAffine(blur, patch_matrix(cx, cy, int(max(w, h)), rot), (RES, RES), flags=cv2.INTER_CUBIC)
+    matrix = patch_matrix(cx, cy, int(max(w, h)), rot)
+    if rot or h <= BLUR_KERNEL:
+        source = cv2.GaussianBlur(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB).astype(np.float32), (BLUR_KERNEL, BLUR_KERNEL),
+                                  BLUR_SIGMA)
+    else:  # each band of rows read, with its context, converted and blurred where it lies; the rest stays zero
+        reach = BLUR_KERNEL // 2
+        runs = _runs(_rows_read(matrix, h), 2 * reach)
+        source = _band_buffer((h, w, 3), runs)
+        for first, end in runs:
+            band = source[max(first - reach, 0):min(end + reach, h)]
+            band[...] = cv2.cvtColor(bgr[max(first - reach, 0):min(end + reach, h)], cv2.COLOR_BGR2RGB)
+            cv2.GaussianBlur(band, (BLUR_KERNEL, BLUR_KERNEL), BLUR_SIGMA, dst=band)
+    patch = cv2.warpAffine(source, matrix, (RES, RES), flags=cv2.INTER_CUBIC)
     patch = np.clip(patch * np.asarray(pn, np.float32), 0.0, 255.0)
     return (patch / 255.0).astype(np.float32)
+
+
+def _rows_read(matrix: np.ndarray, height: int, margin: float = 0.25) -> np.ndarray:
+    """The image rows an unrotated bicubic warp (`matrix`: image -> 224 px) reads: floor(y) - 1 .. floor(y) + 2 of
+    each output row's source y, widened by `margin` px for OpenCV's 1/32 px fixed-point coordinates; sorted."""
+    inverse = cv2.invertAffineTransform(matrix.astype(np.float64))
+    y = inverse[1, 1] * np.arange(RES) + inverse[1, 2]  # no rotation: x does not move y
+    first = np.floor(y - margin).astype(np.int64) - 1
+    last = np.floor(y + margin).astype(np.int64) + 2
+    read = np.zeros(height, bool)
+    for a, b in zip(first.clip(0, height), (last + 1).clip(0, height)):
+        read[a:b] = True
+    return np.flatnonzero(read)
+
+
+def _band_buffer(shape: tuple[int, int, int], runs: list[tuple[int, int]]) -> np.ndarray:
+    """The calling thread's float32 image buffer for these bands of rows: zeros when first made, then reused while
+    the same bands are written (the same image size and centre), so the rows outside them stay zero and its pages
+    are faulted in once (up to one image of float32 per thread, of which only the bands are touched)."""
+    key = (shape, tuple(runs))
+    held = getattr(_BUFFERS, "held", None)
+    if held is None or held[0] != key:
+        held = _BUFFERS.held = (key, np.zeros(shape, np.float32))
+    return held[1]
+
+
+def _runs(rows: np.ndarray, gap: int) -> list[tuple[int, int]]:
+    """Sorted `rows` as runs (first, end), rows at most `gap` apart in one run (a band's context rows then never
+    overlap the next band's)."""
+    if not len(rows):
+        return []
+    cuts = np.flatnonzero(np.diff(rows) > gap + 1)
+    return [(int(rows[a]), int(rows[b - 1]) + 1) for a, b in zip(np.r_[0, cuts + 1], np.r_[cuts + 1, len(rows)])]
 
 
 def crop_and_pad(image224: np.ndarray, box_xywh: np.ndarray | None, scale: float) -> tuple[np.ndarray, np.ndarray]:
@@ -182,7 +235,8 @@ def mask_224(mask: np.ndarray, box_xyxy_int: np.ndarray | None, size: tuple[int,
 
 def normalise_image(image01: np.ndarray) -> np.ndarray:
     """torchvision Normalize(ImageNet) of an (H, W, 3) [0, 1] image -> (3, H, W) float32."""
-    return ((image01.astype(np.float32) - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1).astype(np.float32)
+    chw = np.subtract(image01.transpose(2, 0, 1), IMAGENET_MEAN[:, None, None], dtype=np.float32, order="C")
+    return np.divide(chw, IMAGENET_STD[:, None, None], out=chw)
 
 
 def rotate_axis_angle(aa: np.ndarray, rot: float) -> np.ndarray:
