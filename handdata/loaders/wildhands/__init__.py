@@ -381,7 +381,10 @@ def _normalise_bgr8(bgr: np.ndarray, pn) -> np.ndarray:
     values = np.arange(256, dtype=np.float32)
     table = (np.minimum(values[None, :] * np.asarray(pn, np.float32)[:, None], 255.0) / 255.0
              - official.IMAGENET_MEAN[:, None]) / official.IMAGENET_STD[:, None]  # (3 RGB, 256)
-    return np.stack([table[c].take(bgr[:, :, 2 - c]) for c in range(3)]).astype(np.float32, copy=False)
+    out = np.empty((3, *bgr.shape[:2]), np.float32)
+    for c in range(3):  # uint8 indices are always in the table: "clip" takes them unbuffered, straight into `out`
+        np.take(table[c], bgr[:, :, 2 - c], out=out[c], mode="clip")
+    return out
 
 
 class _Native:
