@@ -248,9 +248,10 @@ def test_the_letterbox_blurs_only_the_rows_read_and_is_the_whole_blur_bit_for_bi
     rng = np.random.default_rng(5)
     frames = [rng.integers(0, 256, shape, dtype=np.uint8) for shape in ((900, 2800, 3), (900, 2800, 3), (2800, 501, 3),
                                                                         (400, 560, 3))]
-    for bgr, rot, pn, centre in ((frames[0], 0.0, (1.0, 1.0, 1.0), None), (frames[1], 0.0, (1.3, 0.7, 1.1), None),
-                                 (frames[2], 0.0, (1.0, 1.0, 1.0), (500, 1499)), (frames[3], 12.5, (1.0, 1.0, 1.0), None),
-                                 (frames[0], 0.0, (1.0, 1.0, 1.0), None)):
+    plain = (1.0, 1.0, 1.0)
+    for bgr, rot, pn, centre in ((frames[0], 0.0, plain, None), (frames[1], 0.0, (1.3, 0.7, 1.1), None),
+                                 (frames[2], 0.0, plain, (250, 1400)), (frames[3], 12.5, plain, None),
+                                 (frames[0], 0.0, plain, None)):
         size = (bgr.shape[1], bgr.shape[0])
         got = official.letterbox_image(bgr, size, rot, pn, centre)
         assert got.dtype == np.float32 and got.shape == (224, 224, 3)

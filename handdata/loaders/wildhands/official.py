@@ -118,8 +118,8 @@ def letterbox_image(bgr: np.ndarray, size: tuple[int, int], rot: float, pn, cent
     either side (OpenCV's reflect-101 border at the image's edges, as for the whole image): a blurred pixel depends
     on its 5x5 neighbourhood alone and each row keeps its full width, so the rows read are the whole image's blur,
     bit for bit (a 2800 x 2000 frame: 36% of its rows are read, 68% converted and blurred; a 1920 x 1080 one: all of
-    them); the rows never read stay zero. A rotated warp reads nearly every row (and images under 6 rows have no inner rows): the whole image is
-    blurred."""
+    them); the rows never read stay zero. A rotated warp reads nearly every row (and images under 6 rows have no
+    inner rows): the whole image is blurred."""
     w, h = size
     cx, cy = centre if centre is not None else (w / 2, h / 2)
     matrix = patch_matrix(cx, cy, int(max(w, h)), rot)
