@@ -276,6 +276,22 @@ def test_a_dead_ray_address_is_an_error_in_seconds(demo, tmp_path, cli):
     assert time.monotonic() - start < 30
 
 
+def test_a_refused_connection_names_rays_token_file(tmp_path, monkeypatch):
+    """Ray 2.60's `ray start` turns token authentication on where ~/.ray/auth_token exists and RAY_AUTH_MODE is
+    unset (ray/_private/authentication/authentication_token_setup.py, maybe_enable_token_auth_if_token_available);
+    a driver connecting by address is then refused. The error says what to set."""
+    from handdata.execution.cluster import _auth_hint
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
+    assert _auth_hint() == ""
+    (tmp_path / ".ray").mkdir()
+    (tmp_path / ".ray" / "auth_token").write_text("x" * 64)
+    assert "RAY_AUTH_MODE=token" in _auth_hint() and "~/.ray/auth_token" in _auth_hint()
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")
+    assert _auth_hint() == ""
+
+
 def test_a_uri_shaped_out_is_never_a_local_folder(demo, tmp_path, cli, monkeypatch):
     monkeypatch.chdir(tmp_path)
     result = cli("convert", "h2o", demo / "raw" / "h2o", "nosuchscheme://bucket/x")

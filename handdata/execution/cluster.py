@@ -73,6 +73,15 @@ def _reachable(address: str, seconds: float = 5.0) -> None:
                             "with `ray start --head`, or leave the address out for a Ray of this run") from None
 
 
+def _auth_hint() -> str:
+    """Ray 2.60 (the last for Python 3.10): `ray start` turns token authentication on where a token file exists
+    (~/.ray/auth_token) and RAY_AUTH_MODE is unset, but a driver connecting to it does not: it is refused."""
+    if "RAY_AUTH_MODE" in os.environ or not (Path.home() / ".ray" / "auth_token").is_file():
+        return ""
+    return ("; ~/.ray/auth_token exists, so `ray start` may have turned token authentication on: set "
+            "RAY_AUTH_MODE=token here too")
+
+
 def _init(ray, address: str | None, wait: bool) -> None:
     if address is not None and not wait:
         _reachable(address)
@@ -83,7 +92,7 @@ def _init(ray, address: str | None, wait: bool) -> None:
             return
         except ConnectionError as exc:
             if time.monotonic() > deadline:
-                raise HanddataError(None, None, f"--ray-address {address}: cannot connect ({exc})") from None
+                raise HanddataError(None, None, f"--ray-address {address}: cannot connect ({exc}){_auth_hint()}") from None
             time.sleep(0.5)
 
 
