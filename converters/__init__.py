@@ -43,18 +43,30 @@ SUMMARIES: dict[str, str] = {  # name -> the first paragraph of its module's doc
 
 
 class _Converters(Mapping):
-    """name -> converter module, in SUMMARIES' order; a module is imported when its name is first looked up."""
+    """name -> converter module, in SUMMARIES' order; a module is imported when its name is first looked up. A
+    converter of another package registers itself by assignment (`CONVERTERS["mine"] = module`), after these."""
+
+    def __init__(self):
+        self._added: dict[str, ModuleType] = {}
 
     def __getitem__(self, name: str) -> ModuleType:
+        if name in self._added:
+            return self._added[name]
         if name not in SUMMARIES:
             raise KeyError(name)
         return importlib.import_module(f"{__name__}.{name}")
 
+    def __setitem__(self, name: str, module: ModuleType) -> None:
+        if name in SUMMARIES:
+            raise ValueError(f"{name!r} is handdata's own converter: a converter of another package takes another name")
+        self._added[name] = module
+
     def __iter__(self) -> Iterator[str]:
-        return iter(SUMMARIES)
+        yield from SUMMARIES
+        yield from self._added
 
     def __len__(self) -> int:
-        return len(SUMMARIES)
+        return len(SUMMARIES) + len(self._added)
 
 
 CONVERTERS: Mapping[str, ModuleType] = _Converters()
