@@ -162,7 +162,7 @@ def test_each_block_runs(workdir, block, request):
                 assert "Traceback" not in result.stderr, f"{block.name}: {line}\n{result.stderr}"
         finally:  # a `ray start` that failed half-way (e.g. timed out on a loaded machine) leaves its GCS running
             if starts_ray:
-                subprocess.run(["ray", "stop", "--force"], env=_env(), capture_output=True, timeout=120)
+                subprocess.run(["bash", "-c", "ray stop --force"], env=_env(), capture_output=True, timeout=120)
     else:
         script = workdir / "scripts" / f"{block.page.replace('/', '_').removesuffix('.md')}_{block.index}.py"
         script.write_text(block.body)
