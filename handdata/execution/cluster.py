@@ -92,7 +92,8 @@ def _init(ray, address: str | None, wait: bool) -> None:
             return
         except ConnectionError as exc:
             if time.monotonic() > deadline:
-                raise HanddataError(None, None, f"--ray-address {address}: cannot connect ({exc}){_auth_hint()}") from None
+                raise HanddataError(None, None,
+                                    f"--ray-address {address}: cannot connect ({exc}){_auth_hint()}") from None
             time.sleep(0.5)
 
 

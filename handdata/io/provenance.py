@@ -10,9 +10,10 @@ mtime only (`sha256` null), so a change there is judged by those two. Paths are 
 Images are many, so a unit's are summarised: a digest of their (path, size, mtime) and their content. An image
 embedded in the rows (--images embed) is its own record of content: the bytes in the unit's shards are the bytes
 read, and the shard's sha256 in the manifest covers them, so it is noted `embedded` with its stat and not hashed
-a second time; a unit whose images are all embedded records `"content": "embedded"` where the others record a
-`content_digest` (over each image's sha256: null for a reference-mode image, whose headers alone are read).
-`validate --source` compares an embedded image whose stat moved with the bytes in the shards (`image_changes`).
+a second time; a unit whose images are all embedded records `"content": "embedded"`, one whose images had only
+their headers read (--images reference) `"content": "headers"` (judged by size and mtime), and any other a
+`content_digest` over each image's sha256. `validate --source` compares an embedded image whose stat moved with
+the bytes in the shards (`image_changes`).
 """
 
 from __future__ import annotations
